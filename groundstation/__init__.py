@@ -1,0 +1,1 @@
+"""The ground station: estimation, FF-AMPC, allocation, missions, telemetry (oat-gcs)."""

@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop harness: plant, virtual links, lockstep, offline runner, launcher."""
