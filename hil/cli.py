@@ -18,6 +18,7 @@ from protocol.errors import OatError
 
 _SUBCOMMANDS: dict[str, str] = {
     # name: module
+    "vlink": "hil.cmd_vlink",
 }
 
 

@@ -1,0 +1,99 @@
+"""``oat-hil vlink``: a virtual null-modem between two pty devices, like socat, with impairments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+from dataclasses import asdict
+from pathlib import Path
+from types import FrameType
+
+HELP = "virtual null-modem: two linked pty devices with baud pacing, latency, loss and bit errors"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``oat-hil vlink``."""
+    parser.add_argument(
+        "--baud", type=int, default=57600, help="emulated baud rate, 10 bits a byte (default 57600; 0: no pacing)"
+    )
+    parser.add_argument("--no-pacing", action="store_true", help="relay at full speed (same as --baud 0)")
+    parser.add_argument("--latency-ms", type=float, default=0.0, help="fixed one-way delay in ms")
+    parser.add_argument("--jitter-ms", type=float, default=0.0, help="extra delay uniform in [0, Y] ms per chunk")
+    parser.add_argument("--loss", type=float, default=0.0, help="probability a block of the stream is lost")
+    parser.add_argument(
+        "--loss-block", type=int, default=1, metavar="BYTES", help="size of the lost blocks (default 1: per byte)"
+    )
+    parser.add_argument("--ber", type=float, default=0.0, help="bit error rate: probability each bit is flipped")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the loss, bit-error and jitter draws")
+    parser.add_argument("--link-a", type=Path, default=None, help="make a symlink PATH to device A (socat link=)")
+    parser.add_argument("--link-b", type=Path, default=None, help="make a symlink PATH to device B")
+    parser.add_argument(
+        "--paths-file", type=Path, default=None, help="write {\"a\": ..., \"b\": ..., \"pid\": ...} as JSON here"
+    )
+    parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+
+
+def _write_paths_file(path: Path, content: dict[str, object]) -> None:
+    # Atomic: a script polling for the file never reads half of it.
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(content) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the null-modem until SIGINT or SIGTERM, then print its statistics."""
+    from hil.vlink import Impairments, VirtualNullModem
+
+    imp = Impairments(
+        baud=0 if args.no_pacing else args.baud,
+        latency_s=args.latency_ms / 1000.0,
+        jitter_s=args.jitter_ms / 1000.0,
+        loss=args.loss,
+        ber=args.ber,
+        loss_block_bytes=args.loss_block,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    modem = VirtualNullModem(imp, seed=args.seed, link_a=args.link_a, link_b=args.link_b)
+    try:
+        modem.start()
+        a, b = modem.paths
+        info: dict[str, object] = {
+            "a": a,
+            "b": b,
+            "pty_a": modem.path_a,
+            "pty_b": modem.path_b,
+            "pid": os.getpid(),
+            "impairments": asdict(imp),
+        }
+        if args.json:
+            print(json.dumps(info), flush=True)
+        else:
+            print(f"vlink a: {a}\nvlink b: {b}", flush=True)
+        if args.paths_file is not None:
+            _write_paths_file(args.paths_file, info)
+        while not stop.wait(0.5):
+            modem.check()
+    finally:
+        modem.stop()
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        if args.paths_file is not None:
+            args.paths_file.unlink(missing_ok=True)
+    stats = {name: asdict(s) for name, s in modem.stats().items()}
+    if args.json:
+        print(json.dumps({"stats": stats}), flush=True)
+    else:
+        for name, s in stats.items():
+            fields = " ".join(f"{k}={v}" for k, v in s.items())
+            print(f"vlink {name}: {fields}", flush=True)
+    sys.stdout.flush()
+    return 0
