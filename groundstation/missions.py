@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.control_types import DOF_NAMES, ReferenceWindow
-from protocol.errors import OatError
+from groundstation.errors import GroundstationError
 
 __all__ = [
     "BUILTIN_MISSIONS",
@@ -58,11 +58,11 @@ BUILTIN_MISSIONS: tuple[str, ...] = (
 TrajectoryKind = Literal["sine", "helix", "setpoints"]
 
 
-class MissionError(OatError, ValueError):
+class MissionError(GroundstationError, ValueError):
     """A mission file or mapping is missing a field or holds a bad value.
 
-    Defined here rather than in ``groundstation/errors.py`` (another engineer's file,
-    not present when this module was written); move it there when convenient.
+    Defined here rather than in ``groundstation/errors.py`` (another engineer's file);
+    move it there when convenient (the name stays).
     """
 
     def __init__(self, field_name: str, reason: str, source: str | None = None) -> None:
@@ -87,11 +87,11 @@ class Trajectory(Protocol):
 
     kind: TrajectoryKind
 
-    def eta(self, t_s: float) -> FloatArray:
-        """Desired pose [x, y, z, roll, pitch, yaw] (m, rad) at ``t_s``."""
+    def eta(self, t_s: float | FloatArray) -> FloatArray:
+        """Desired pose [x, y, z, roll, pitch, yaw] (m, rad) at ``t_s``: (6,) or (n, 6)."""
         ...
 
-    def eta_dot(self, t_s: float) -> FloatArray:
+    def eta_dot(self, t_s: float | FloatArray) -> FloatArray:
         """Time derivative of :meth:`eta` at ``t_s``."""
         ...
 
@@ -115,15 +115,17 @@ class SineTrajectory:
         with np.errstate(divide="ignore"):
             return np.where(np.isfinite(self.period_s), 2.0 * math.pi / self.period_s, 0.0)
 
-    def eta(self, t_s: float) -> FloatArray:
-        """Desired pose at ``t_s``."""
+    def eta(self, t_s: float | FloatArray) -> FloatArray:
+        """Desired pose at ``t_s``: (6,) for a scalar time, (n, 6) for n times."""
+        t = np.asarray(t_s, dtype=np.float64)[..., None]
         w = self._omega()
-        return self.offset + self.amplitude * np.sin(w * t_s + self.phase_rad) + self.rate * t_s
+        return self.offset + self.amplitude * np.sin(w * t + self.phase_rad) + self.rate * t
 
-    def eta_dot(self, t_s: float) -> FloatArray:
-        """Its analytic time derivative."""
+    def eta_dot(self, t_s: float | FloatArray) -> FloatArray:
+        """Its analytic time derivative, same shape as :meth:`eta`."""
+        t = np.asarray(t_s, dtype=np.float64)[..., None]
         w = self._omega()
-        return self.amplitude * w * np.cos(w * t_s + self.phase_rad) + self.rate
+        return self.amplitude * w * np.cos(w * t + self.phase_rad) + self.rate * np.ones_like(t)
 
 
 @dataclass(frozen=True)
@@ -145,32 +147,39 @@ class HelixTrajectory:
     pitch_rad: float = 0.0
     kind: TrajectoryKind = "helix"
 
-    def eta(self, t_s: float) -> FloatArray:
-        """Desired pose at ``t_s``."""
+    def eta(self, t_s: float | FloatArray) -> FloatArray:
+        """Desired pose at ``t_s``: (6,) for a scalar time, (n, 6) for n times."""
+        t = np.asarray(t_s, dtype=np.float64)
         w = 2.0 * math.pi / self.period_s
-        r = self.radius_m + self.radius_rate_m_s * t_s
-        s, c = math.sin(w * t_s), math.cos(w * t_s)
+        r = self.radius_m + self.radius_rate_m_s * t
         # heading of v = r' e_r + r w e_t, e_t at angle wt, e_r at wt - pi/2
-        yaw = w * t_s - math.atan2(self.radius_rate_m_s, r * w)
-        return np.array(
+        yaw = w * t - np.arctan2(self.radius_rate_m_s, r * w)
+        ones = np.ones_like(t)
+        return np.stack(
             [
-                self.center_m[0] + r * s,
-                self.center_m[1] - r * c,
-                self.center_m[2] + self.heave_rate_m_s * t_s,
-                self.roll_rad,
-                self.pitch_rad,
+                self.center_m[0] + r * np.sin(w * t),
+                self.center_m[1] - r * np.cos(w * t),
+                self.center_m[2] + self.heave_rate_m_s * t,
+                self.roll_rad * ones,
+                self.pitch_rad * ones,
                 yaw,
-            ]
+            ],
+            axis=-1,
         )
 
-    def eta_dot(self, t_s: float) -> FloatArray:
-        """Its analytic time derivative."""
+    def eta_dot(self, t_s: float | FloatArray) -> FloatArray:
+        """Its analytic time derivative, same shape as :meth:`eta`."""
+        t = np.asarray(t_s, dtype=np.float64)
         w = 2.0 * math.pi / self.period_s
         rd = self.radius_rate_m_s
-        r = self.radius_m + rd * t_s
-        s, c = math.sin(w * t_s), math.cos(w * t_s)
+        r = self.radius_m + rd * t
+        s, c = np.sin(w * t), np.cos(w * t)
         yaw_rate = w + rd * rd * w / ((r * w) ** 2 + rd * rd)
-        return np.array([rd * s + r * w * c, -rd * c + r * w * s, self.heave_rate_m_s, 0.0, 0.0, yaw_rate])
+        zeros = np.zeros_like(t)
+        return np.stack(
+            [rd * s + r * w * c, -rd * c + r * w * s, self.heave_rate_m_s + zeros, zeros, zeros, yaw_rate],
+            axis=-1,
+        )
 
 
 @dataclass(frozen=True)
@@ -185,22 +194,25 @@ class SetpointTrajectory:
     interpolation: Literal["hold", "linear"] = "hold"
     kind: TrajectoryKind = "setpoints"
 
-    def eta(self, t_s: float) -> FloatArray:
-        """Desired pose at ``t_s``."""
+    def eta(self, t_s: float | FloatArray) -> FloatArray:
+        """Desired pose at ``t_s``: (6,) for a scalar time, (n, 6) for n times."""
+        t = np.asarray(t_s, dtype=np.float64)
         if self.interpolation == "linear":
-            return np.array([np.interp(t_s, self.t_s, self.points[:, j]) for j in range(6)])
-        i = int(np.searchsorted(self.t_s, t_s, side="right")) - 1
-        return self.points[max(i, 0)].copy()
+            return np.stack([np.interp(t, self.t_s, self.points[:, j]) for j in range(6)], axis=-1)
+        i = np.maximum(np.searchsorted(self.t_s, t, side="right") - 1, 0)
+        return self.points[i].copy()
 
-    def eta_dot(self, t_s: float) -> FloatArray:
+    def eta_dot(self, t_s: float | FloatArray) -> FloatArray:
         """Zero when held; the segment's slope when interpolated."""
+        t = np.asarray(t_s, dtype=np.float64)
+        out = np.zeros((*t.shape, 6))
         if self.interpolation == "hold" or len(self.t_s) < 2:
-            return np.zeros(6)
-        i = int(np.searchsorted(self.t_s, t_s, side="right")) - 1
-        if i < 0 or i >= len(self.t_s) - 1:
-            return np.zeros(6)
-        dt = self.t_s[i + 1] - self.t_s[i]
-        return (self.points[i + 1] - self.points[i]) / dt
+            return out
+        i = np.searchsorted(self.t_s, t, side="right") - 1
+        inside = (i >= 0) & (i < len(self.t_s) - 1)
+        ii = np.clip(i, 0, len(self.t_s) - 2)
+        slope = (self.points[ii + 1] - self.points[ii]) / (self.t_s[ii + 1] - self.t_s[ii])[..., None]
+        return np.where(inside[..., None], slope, out)
 
 
 # ---------------------------------------------------------------- mission
@@ -270,19 +282,14 @@ class Mission:
         """The control period."""
         return 1.0 / self.control_rate_hz
 
-    def reference(self, t_s: float) -> tuple[FloatArray, FloatArray]:
-        """The desired pose (6,) and its time derivative (6,) at ``t_s``."""
+    def reference(self, t_s: float | FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The desired pose and its time derivative at ``t_s``: (6,) each, or (n, 6) for n times."""
         return self.trajectory.eta(t_s), self.trajectory.eta_dot(t_s)
 
     def window(self, t0_s: float, horizon: int, dt_s: float) -> ReferenceWindow:
         """The reference at ``t0_s + j dt_s``, j = 0..horizon, as the controller wants it."""
-        t = t0_s + dt_s * np.arange(horizon + 1)
-        eta = np.empty((horizon + 1, 6))
-        eta_dot = np.empty((horizon + 1, 6))
-        for j, tj in enumerate(t):
-            eta[j] = self.trajectory.eta(float(tj))
-            eta_dot[j] = self.trajectory.eta_dot(float(tj))
-        return ReferenceWindow(t_s=t, eta=eta, eta_dot=eta_dot)
+        t = t0_s + dt_s * np.arange(horizon + 1, dtype=np.float64)
+        return ReferenceWindow(t_s=t, eta=self.trajectory.eta(t), eta_dot=self.trajectory.eta_dot(t))
 
     def controller_initial_eta(self) -> FloatArray:
         """The pose the controller is reset with (the true one, off by ``controller_error``)."""
@@ -553,7 +560,8 @@ def load_mission(name_or_path: str | Path) -> Mission:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as err:
-            raise MissionError("<json>", f"line {err.lineno} column {err.colno}: {err.msg}", str(path)) from err
+            where = f"line {err.lineno} column {err.colno}: {err.msg}"
+            raise MissionError("<json>", where, str(path)) from err
     else:
         try:
             data = tomllib.loads(text)

@@ -58,7 +58,8 @@ def test_helix_is_a_circle_with_tangent_heading_and_heave() -> None:
         eta, eta_dot = m.reference(t)
         r = math.hypot(eta[0] - traj.center_m[0], eta[1] - traj.center_m[1])
         assert r == pytest.approx(traj.radius_m)
-        assert math.atan2(eta_dot[1], eta_dot[0]) == pytest.approx(math.remainder(eta[5], 2 * math.pi), abs=1e-9)
+        heading = math.atan2(eta_dot[1], eta_dot[0])
+        assert heading == pytest.approx(math.remainder(eta[5], 2 * math.pi), abs=1e-9)
         assert eta_dot[2] == pytest.approx(traj.heave_rate_m_s)
 
 
@@ -69,7 +70,8 @@ def test_spiral_radius_grows_and_heading_follows_velocity() -> None:
     assert radii[0] < radii[1] < radii[2]
     for t in (0.0, 13.0, 50.0):
         eta, eta_dot = m.reference(t)
-        assert math.atan2(eta_dot[1], eta_dot[0]) == pytest.approx(math.remainder(eta[5], 2 * math.pi), abs=1e-9)
+        heading = math.atan2(eta_dot[1], eta_dot[0])
+        assert heading == pytest.approx(math.remainder(eta[5], 2 * math.pi), abs=1e-9)
     assert m.initial.eta[5] == pytest.approx(m.reference(0.0)[0][5])
 
 
@@ -149,7 +151,9 @@ BAD_CASES = [
 
 
 @pytest.mark.parametrize(("path", "value", "field", "reason"), BAD_CASES, ids=[c[2] for c in BAD_CASES])
-def test_bad_mission_names_field_and_reason(path: tuple[str, ...], value: Any, field: str, reason: str) -> None:
+def test_bad_mission_names_field_and_reason(
+    path: tuple[str, ...], value: Any, field: str, reason: str
+) -> None:
     with pytest.raises(MissionError) as info:
         mission_from_mapping(_mutate(path, value), "bad.toml")
     assert info.value.field == field
@@ -160,7 +164,7 @@ def test_bad_mission_names_field_and_reason(path: tuple[str, ...], value: Any, f
 def test_bad_setpoints_and_helix_are_refused() -> None:
     data = _builtin_data("yaw-step")
     data["trajectory"]["points"] = [[0.0, 0, 0, 1, 0, 0, 0], [0.0, 0, 0, 1, 0, 0, 1]]
-    with pytest.raises(MissionError, match=r"trajectory\.points: set-point times must be strictly increasing"):
+    with pytest.raises(MissionError, match=r"trajectory\.points: set-point times must be strictly incr"):
         mission_from_mapping(data)
     data["trajectory"]["points"] = [[0.0, 0, 0, 1, 0, 0]]
     with pytest.raises(MissionError, match=r"trajectory\.points\[0\]: expected 7 numbers"):
@@ -190,3 +194,15 @@ def test_bad_files_are_refused_with_location(tmp_path: Path) -> None:
     notable.write_text("[1, 2]", encoding="utf-8")
     with pytest.raises(MissionError, match="expected a table"):
         load_mission(notable)
+
+
+@pytest.mark.parametrize("name", BUILTIN_MISSIONS)
+def test_vectorised_reference_equals_pointwise(name: str) -> None:
+    m = load_mission(name)
+    t = np.linspace(0.0, m.duration_s, 13)
+    eta, eta_dot = m.reference(t)
+    assert eta.shape == (13, 6) and eta_dot.shape == (13, 6)
+    for i, ti in enumerate(t):
+        e1, d1 = m.reference(float(ti))
+        np.testing.assert_allclose(eta[i], e1, atol=1e-12)
+        np.testing.assert_allclose(eta_dot[i], d1, atol=1e-12)
