@@ -1,0 +1,419 @@
+"""Estimator tests on synthetic sensor streams built from a known analytic 6-DOF truth.
+
+Noise figures (per sample, 50 Hz IMU, 20 Hz pressure and camera):
+- IMU: InvenSense MPU-9250 (datasheet PS-MPU-9250A-01 rev 1.1): gyro 0.01 deg/s/sqrt(Hz)
+  -> ~1.3e-3 rad/s in a ~20 Hz bandwidth; accel 300 ug/sqrt(Hz) -> ~0.02 m/s^2; a
+  residual gyro bias of a few tenths of a deg/s after the start-up calibration
+  (the raw zero-rate offset is +-5 deg/s), a residual accel bias of ~5 mg;
+  magnetometer (AK8963 inside) a few mgauss;
+- pressure: MS5837-30BA / Bar30, 0.2 mbar resolution at OSR 8192 -> 20 Pa;
+- camera: a pool camera of ~5 mm per axis.
+Streams go through the MAVLink units and integer quantisation of SCALED_IMU.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+from scipy.spatial.transform import Rotation
+
+from groundstation.control_types import VehicleState
+from groundstation.estimation import (
+    STANDARD_GRAVITY_M_S2,
+    EstimationError,
+    EstimatorConfig,
+    ImuSample,
+    PerfectState,
+    PositionFix,
+    PressureSample,
+    StateEstimator,
+    euler_from_quat,
+    fix_from_att_pos_mocap,
+    fix_from_vision_position_estimate,
+    imu_from_scaled_imu,
+    pressure_from_scaled_pressure,
+    quat_from_euler,
+    rotation_from_quat,
+)
+
+F = NDArray[np.float64]
+
+G = 9.80665  # the vehicle TOML's gravity is checked against this in test_vehicle_description
+RHO = 997.05  # fresh water, 25 deg C (CRC Handbook)
+P0 = 101_325.0  # standard atmosphere (Pa)
+MAG_NED = np.array([0.2, 0.0, 0.45])  # gauss, a mid-latitude field (inclination ~66 deg)
+
+GYRO_SIGMA = 1.3e-3
+ACCEL_SIGMA = 0.02
+MAG_SIGMA = 4e-3
+PRESSURE_SIGMA = 20.0
+FIX_SIGMA = 0.005
+
+
+# ---------------------------------------------------------------- the truth
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A smooth analytic 6-DOF motion: sums of sines on position and Euler angles."""
+
+    still_s: float = 10.0
+    roll_amp_rad: float = math.radians(20.0)
+    pitch_amp_rad: float = math.radians(15.0)
+    yaw_amp_rad: float = math.radians(60.0)
+
+    def _ramp(self, t: F) -> tuple[F, F, F]:
+        """Smooth start after the still period: s(t) with s, s', s'' (C2)."""
+        tau = np.clip((t - self.still_s) / 5.0, 0.0, 1.0)
+        s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+        ds = np.where((tau > 0) & (tau < 1), 30 * tau**2 * (1 - tau) ** 2 / 5.0, 0.0)
+        dds = np.where((tau > 0) & (tau < 1), 60 * tau * (1 - tau) * (1 - 2 * tau) / 25.0, 0.0)
+        return s, ds, dds
+
+    def _signals(self, t: F) -> tuple[F, F, F]:
+        """Six signals (x, y, z, roll, pitch, yaw) with first and second derivatives."""
+        amp = np.array([1.5, 1.0, 0.4, self.roll_amp_rad, self.pitch_amp_rad, self.yaw_amp_rad])
+        w = np.array([0.21, 0.17, 0.13, 0.45, 0.37, 0.11])
+        ph = np.array([0.0, 0.5, 1.0, 0.3, 1.1, 0.0])
+        base = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.4])
+        dive = np.array([0.0, 0.0, 1.2, 0.0, 0.0, 0.0])  # at the surface while still, then down
+        tt = (t - self.still_s)[:, None]
+        sn, cs = np.sin(w * tt + ph), np.cos(w * tt + ph)
+        f, df, ddf = amp * (sn - np.sin(ph)) + dive, amp * w * cs, -amp * w**2 * sn
+        s, ds, dds = (a[:, None] for a in self._ramp(t))
+        val = base + s * f
+        der = ds * f + s * df
+        der2 = dds * f + 2 * ds * df + s * ddf
+        return val, der, der2
+
+    def truth(self, t: F) -> tuple[F, F, F, F, F]:
+        """Position (NED), velocity, acceleration, Euler angles and body rates at times ``t``."""
+        val, der, der2 = self._signals(t)
+        phi, th = val[:, 3], val[:, 4]
+        dphi, dth, dpsi = der[:, 3], der[:, 4], der[:, 5]
+        # body rates from Euler rates (Fossen eq. 2.28 inverted)
+        p = dphi - dpsi * np.sin(th)
+        q = dth * np.cos(phi) + dpsi * np.cos(th) * np.sin(phi)
+        r = -dth * np.sin(phi) + dpsi * np.cos(th) * np.cos(phi)
+        return val[:, 0:3], der[:, 0:3], der2[:, 0:3], val[:, 3:6], np.stack([p, q, r], axis=1)
+
+
+def rotations(euler: F) -> Rotation:
+    """Body-to-NED rotations of ZYX Euler rows [roll, pitch, yaw]."""
+    return Rotation.from_euler("ZYX", euler[:, ::-1])
+
+
+@dataclass(frozen=True)
+class Streams:
+    t_imu: F
+    imu: list[ImuSample]
+    pressure: list[PressureSample]
+    fixes: list[PositionFix]
+    motion: Motion
+
+
+def make_streams(
+    motion: Motion, duration_s: float, seed: int, imu_hz: float = 50.0, fix_hz: float = 20.0
+) -> Streams:
+    """Sensor streams with MPU-9250 / Bar30 / camera noise, quantised as SCALED_IMU carries them."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, 1.0 / imu_hz)
+    pos, _vel, acc, euler, rates = motion.truth(t)
+    rot = rotations(euler)
+    gyro_bias = np.radians([0.3, -0.2, 0.25])  # residual after start-up calibration
+    accel_bias = np.array([0.04, -0.03, 0.05])  # ~5 mg
+    gyro = rates + gyro_bias + rng.normal(0, GYRO_SIGMA, rates.shape)
+    g_ned = np.array([0.0, 0.0, G])
+    accel = rot.inv().apply(acc - g_ned) + accel_bias + rng.normal(0, ACCEL_SIGMA, acc.shape)
+    mag = rot.inv().apply(np.tile(MAG_NED, (len(t), 1))) + rng.normal(0, MAG_SIGMA, acc.shape)
+    # the MAVLink path: int16 mG, mrad/s, mgauss
+    accel = np.round(accel / (G * 1e-3)) * (G * 1e-3)
+    gyro = np.round(gyro / 1e-3) * 1e-3
+    mag = np.round(mag / 1e-3) * 1e-3
+    imu = [ImuSample(float(t[i]), gyro[i], accel[i], mag[i]) for i in range(len(t))]
+
+    t_p = np.arange(0.0, duration_s, 1.0 / 20.0) + 0.003
+    depth = motion.truth(t_p)[0][:, 2]
+    p = P0 + RHO * G * depth + rng.normal(0, PRESSURE_SIGMA, t_p.shape)
+    pressure = [PressureSample(float(t_p[i]), float(p[i]), 20.0) for i in range(len(t_p))]
+
+    t_f = np.arange(0.0, duration_s, 1.0 / fix_hz) + 0.007
+    pos_f = motion.truth(t_f)[0] + rng.normal(0, FIX_SIGMA, (len(t_f), 3))
+    fixes = [PositionFix(float(t_f[i]), pos_f[i]) for i in range(len(t_f))]
+    return Streams(t, imu, pressure, fixes, motion)
+
+
+def run(streams: Streams, config: EstimatorConfig | None = None) -> tuple[StateEstimator, list[VehicleState]]:
+    """Feed all streams in time order; one state per IMU sample."""
+    est = StateEstimator(config or EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED)))
+    events: list[tuple[float, int, object]] = [(s.t_s, 0, s) for s in streams.imu]
+    events += [(s.t_s, 1, s) for s in streams.pressure] + [(s.t_s, 2, s) for s in streams.fixes]
+    events.sort(key=lambda e: (e[0], e[1]))
+    states: list[VehicleState] = []
+    for _, kind, sample in events:
+        if kind == 0:
+            assert isinstance(sample, ImuSample)
+            est.update_imu(sample)
+            states.append(est.state())
+        elif kind == 1:
+            assert isinstance(sample, PressureSample)
+            est.update_pressure(sample)
+        else:
+            assert isinstance(sample, PositionFix)
+            est.update_fix(sample)
+    return est, states
+
+
+def errors(streams: Streams, states: list[VehicleState], after_s: float) -> dict[str, F]:
+    """Attitude (geodesic, rad), depth, position and velocity errors after ``after_s``."""
+    t = np.array([s.t_s for s in states])
+    sel = t >= after_s
+    t = t[sel]
+    pos, vel, _acc, euler, rates = streams.motion.truth(t)
+    eta = np.array([s.eta for s in states])[sel]
+    nu = np.array([s.nu for s in states])[sel]
+    rot_true = rotations(euler)
+    rot_est = rotations(eta[:, 3:6])
+    att = (rot_true.inv() * rot_est).magnitude()
+    vel_body_true = rot_true.inv().apply(vel)
+    return {
+        "attitude": att,
+        "depth": eta[:, 2] - pos[:, 2],
+        "position": np.linalg.norm(eta[:, 0:3] - pos, axis=1),
+        "velocity": np.linalg.norm(nu[:, 0:3] - vel_body_true, axis=1),
+        "rates": np.linalg.norm(nu[:, 3:6] - rates, axis=1),
+    }
+
+
+def rms(x: F) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+# ---------------------------------------------------------------- accuracy on known truth
+
+
+@pytest.fixture(scope="module")
+def nominal() -> tuple[Streams, StateEstimator, list[VehicleState]]:
+    streams = make_streams(Motion(), duration_s=70.0, seed=1)
+    est, states = run(streams)
+    return streams, est, states
+
+
+def test_attitude_rms_within_one_degree(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    streams, _, states = nominal
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert math.degrees(rms(err["attitude"])) <= 1.0
+    assert math.degrees(float(np.max(err["attitude"]))) <= 3.0
+
+
+def test_depth_rms_within_one_centimetre(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    streams, _, states = nominal
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert rms(err["depth"]) <= 0.01
+
+
+def test_position_rms_within_two_centimetres(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    streams, _, states = nominal
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert rms(err["position"]) <= 0.02
+    # velocity and rates are outputs too: they must track, not just exist
+    assert rms(err["velocity"]) <= 0.05
+    assert rms(err["rates"]) <= math.radians(0.5)
+
+
+def test_gyro_bias_is_learned(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    _, est, _ = nominal
+    bias = est.health(est.state().t_s).gyro_bias_rad_s
+    np.testing.assert_allclose(bias, np.radians([0.3, -0.2, 0.25]), atol=np.radians(0.05))
+
+
+def test_health_is_ok_and_nis_consistent(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    _, est, _ = nominal
+    h = est.health(est.state().t_s)
+    assert h.ok, h.reasons
+    assert h.surface_pressure_pa == pytest.approx(P0, abs=3 * PRESSURE_SIGMA)
+    # a consistent filter's NIS averages about the measurement dimension
+    assert 0.2 < h.nis["fix"] < 3 * 3
+    assert 0.1 < h.nis["depth"] < 3 * 1
+    assert h.accepted["fix"] > 0.99 * 70 * 20 - 2
+
+
+def test_large_roll_through_ninety_degrees() -> None:
+    streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=40.0, seed=2)
+    _, states = run(streams)
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert math.degrees(rms(err["attitude"])) <= 1.0
+    assert rms(err["position"]) <= 0.02
+
+
+def test_noise_makes_a_difference() -> None:
+    """The accuracy tests can fail: ten-times worse sensors break the attitude bound."""
+    streams = make_streams(Motion(), duration_s=30.0, seed=3)
+    rng = np.random.default_rng(9)
+    noisy = [
+        ImuSample(s.t_s, s.gyro_rad_s + rng.normal(0, 0.05, 3), s.accel_m_s2 + rng.normal(0, 1.0, 3), s.mag_gauss)
+        for s in streams.imu
+    ]
+    _, states = run(Streams(streams.t_imu, noisy, streams.pressure, streams.fixes, streams.motion))
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert math.degrees(rms(err["attitude"])) > 1.0
+
+
+# ---------------------------------------------------------------- health and bad input
+
+
+def test_staleness_and_garbage_are_reported() -> None:
+    streams = make_streams(Motion(), duration_s=3.0, seed=4)
+    est, _ = run(streams)
+    t_last = est.state().t_s
+    est.update_imu(ImuSample(t_last + 0.02, np.array([math.nan, 0, 0]), np.zeros(3)))
+    est.update_fix(PositionFix(t_last + 0.02, np.array([1.0, math.inf, 0.0])))
+    est.update_pressure(PressureSample(t_last + 0.02, -5.0))
+    est.update_imu(ImuSample(t_last - 1.0, np.zeros(3), np.array([0, 0, -G])))  # out of order
+    h = est.health(t_last + 2.0)
+    assert h.invalid == 4
+    assert not h.ok
+    assert any("imu stale" in r for r in h.reasons)
+    assert any("fix stale" in r for r in h.reasons)
+    assert est.state().t_s == t_last  # nothing bad was integrated
+
+
+def test_outlier_fix_is_gated() -> None:
+    streams = make_streams(Motion(), duration_s=12.0, seed=5)
+    est, states = run(streams)
+    before = est.state().eta[0:3].copy()
+    est.update_fix(PositionFix(est.state().t_s, before + np.array([2.0, 0.0, 0.0])))
+    assert est.health(est.state().t_s).rejected["fix"] == 1
+    np.testing.assert_allclose(est.state().eta[0:3], before)
+
+
+def test_surface_pressure_parameter_and_density() -> None:
+    est = StateEstimator(EstimatorConfig(surface_pressure_pa=100_000.0, water_density_kg_m3=1025.0))
+    est.update_imu(ImuSample(0.0, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+    for k in range(200):
+        t = 0.01 * (k + 1)
+        est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+        est.update_pressure(PressureSample(t, 100_000.0 + 1025.0 * STANDARD_GRAVITY_M_S2 * 2.0))
+    assert est.state().eta[2] == pytest.approx(2.0, abs=0.01)
+    with pytest.raises(EstimationError):
+        est.set_surface_pressure(-1.0)
+
+
+def test_bad_config_is_refused() -> None:
+    with pytest.raises(EstimationError, match="water_density"):
+        EstimatorConfig(water_density_kg_m3=0.0)
+    with pytest.raises(ValueError):
+        EstimatorConfig(fix_noise_m=math.nan)
+
+
+def test_state_before_any_imu_raises() -> None:
+    with pytest.raises(EstimationError):
+        StateEstimator().state()
+
+
+def test_perfect_state_passes_an_explicit_copy() -> None:
+    eta = np.arange(6.0)
+    src = PerfectState()
+    assert not src.health(0.0).ok
+    src.update(VehicleState(1.0, eta, np.ones(6)))
+    eta[0] = 99.0
+    out = src.state()
+    assert out.eta[0] == 0.0 and out.t_s == 1.0
+    assert src.health(1.5).age_s["truth"] == pytest.approx(0.5)
+
+
+# ---------------------------------------------------------------- MAVLink adapters
+
+
+def _roundtrip(msg: mavlink.MAVLink_message) -> mavlink.MAVLink_message:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    decoded = mav.parse_buffer(msg.pack(mav))
+    assert decoded is not None and len(decoded) == 1
+    return decoded[0]
+
+
+def test_scaled_imu_adapter_units() -> None:
+    msg = _roundtrip(mavlink.MAVLink_scaled_imu_message(12_340, 10, -20, -1000, 5, -6, 7, 200, -3, 450, 2500))
+    s = imu_from_scaled_imu(msg)
+    assert s.t_s == pytest.approx(12.34)
+    np.testing.assert_allclose(s.accel_m_s2, np.array([10, -20, -1000]) * 9.80665e-3)
+    np.testing.assert_allclose(s.gyro_rad_s, [0.005, -0.006, 0.007])
+    assert s.mag_gauss is not None
+    np.testing.assert_allclose(s.mag_gauss, [0.2, -0.003, 0.45])
+    assert imu_from_scaled_imu(msg, t_s=3.0).t_s == 3.0
+
+
+def test_pressure_and_fix_adapters() -> None:
+    p = pressure_from_scaled_pressure(_roundtrip(mavlink.MAVLink_scaled_pressure_message(500, 1013.25, 0.0, 2150, 0)))
+    assert p.pressure_pa == pytest.approx(101_325.0, abs=0.01)
+    assert p.temperature_c == pytest.approx(21.5) and p.t_s == pytest.approx(0.5)
+    v = fix_from_vision_position_estimate(
+        _roundtrip(mavlink.MAVLink_vision_position_estimate_message(2_000_000, 1.0, -2.0, 0.5, 0.0, 0.0, 0.3))
+    )
+    assert v.t_s == pytest.approx(2.0) and v.yaw_rad == pytest.approx(0.3)
+    np.testing.assert_allclose(v.position_m, [1.0, -2.0, 0.5])
+    q = quat_from_euler(0.0, 0.0, 0.7)
+    m = fix_from_att_pos_mocap(_roundtrip(mavlink.MAVLink_att_pos_mocap_message(1_500_000, list(q), 3.0, 4.0, 1.0)))
+    assert m.yaw_rad == pytest.approx(0.7, abs=1e-6)
+    np.testing.assert_allclose(m.position_m, [3.0, 4.0, 1.0])
+
+
+def test_estimator_runs_on_decoded_messages() -> None:
+    """The same truth through real SCALED_IMU / SCALED_PRESSURE / ATT_POS_MOCAP bytes."""
+    streams = make_streams(Motion(still_s=5.0), duration_s=20.0, seed=6)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    wire = bytearray()
+    items: list[tuple[float, bytes]] = []
+    for s in streams.imu:
+        assert s.mag_gauss is not None
+        a = np.round(s.accel_m_s2 / 9.80665e-3).astype(int)
+        g = np.round(s.gyro_rad_s * 1e3).astype(int)
+        m = np.round(s.mag_gauss * 1e3).astype(int)
+        msg = mavlink.MAVLink_scaled_imu_message(round(s.t_s * 1e3), *a, *g, *m, 2000)
+        items.append((s.t_s, msg.pack(mav)))
+    for p in streams.pressure:
+        msg = mavlink.MAVLink_scaled_pressure_message(round(p.t_s * 1e3), p.pressure_pa / 100.0, 0.0, 2000, 0)
+        items.append((p.t_s, msg.pack(mav)))
+    for f in streams.fixes:
+        msg = mavlink.MAVLink_att_pos_mocap_message(round(f.t_s * 1e6), [1.0, 0.0, 0.0, 0.0], *f.position_m)
+        items.append((f.t_s, msg.pack(mav)))
+    for _, raw in sorted(items, key=lambda i: i[0]):
+        wire += raw
+    est = StateEstimator(EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED)))
+    rx = mavlink.MAVLink(None)
+    states = []
+    for msg in rx.parse_buffer(bytes(wire)) or []:
+        assert est.handle_message(msg)
+        if msg.get_type() == "SCALED_IMU":
+            states.append(est.state())
+    assert not est.handle_message(mavlink.MAVLink_heartbeat_message(6, 0, 0, 0, 0, 3))
+    err = errors(streams, states, after_s=streams.motion.still_s)
+    assert math.degrees(rms(err["attitude"])) <= 1.0
+    assert rms(err["position"]) <= 0.02
+
+
+# ---------------------------------------------------------------- helpers against scipy
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(-math.pi, math.pi),
+    st.floats(-1.5, 1.5),
+    st.floats(-math.pi, math.pi),
+)
+def test_quaternion_helpers_agree_with_scipy(roll: float, pitch: float, yaw: float) -> None:
+    q = quat_from_euler(roll, pitch, yaw)
+    r = Rotation.from_euler("ZYX", [yaw, pitch, roll])
+    np.testing.assert_allclose(rotation_from_quat(q), r.as_matrix(), atol=1e-12)
+    back = euler_from_quat(q)
+    np.testing.assert_allclose(rotation_from_quat(quat_from_euler(*back)), r.as_matrix(), atol=1e-9)
