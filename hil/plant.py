@@ -1,0 +1,220 @@
+"""The plant: one OAT-AUV stepped at a fixed rate under ESC and servo PWM commands.
+
+A small stepping object around the pure physics of :mod:`hil.dynamics`,
+:mod:`hil.actuators` and :mod:`hil.disturbances`::
+
+    plant = Plant(load_vehicle(), PlantConfig(dt_s=0.001))
+    state = plant.step(esc_pwm_us=[1600] * 4, servo_pwm_us=[1500] * 4, n_steps=50)
+    state.eta, state.nu, state.t_s
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.actuators import check_pwm, esc_thrust_target, servo_angle_target
+from hil.disturbances import CurrentConfig, Disturbance, WaveConfig, realize
+from hil.dynamics import (
+    N_STATE,
+    PlantConfigError,
+    PlantError,
+    PlantModel,
+    advance,
+    euler_from_quaternion,
+    pack_params,
+    plant_model,
+    quaternion_from_euler,
+)
+from protocol.vehicle import VehicleDescription
+
+__all__ = [
+    "CurrentConfig",
+    "Plant",
+    "PlantConfig",
+    "PlantConfigError",
+    "PlantError",
+    "PlantState",
+    "WaveConfig",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def _frozen(values: ArrayLike, n: int, name: str) -> FloatArray:
+    arr = np.array(values, dtype=np.float64, copy=True)
+    if arr.shape != (n,):
+        raise PlantConfigError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PlantConfigError(f"{name}: values must be finite")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """The plant's truth at ``t_s``: pose, body velocity and what the actuators produce."""
+
+    t_s: float
+    position_m: FloatArray
+    quaternion: FloatArray
+    nu: FloatArray
+    thrust_n: FloatArray = field(default_factory=lambda: np.zeros(4))
+    angle_rad: FloatArray = field(default_factory=lambda: np.zeros(4))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_m", _frozen(self.position_m, 3, "position_m"))
+        q = _frozen(self.quaternion, 4, "quaternion")
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-6:
+            raise PlantConfigError(f"quaternion must be unit, |q| = {norm}")
+        object.__setattr__(self, "quaternion", q)
+        object.__setattr__(self, "nu", _frozen(self.nu, 6, "nu"))
+        object.__setattr__(self, "thrust_n", _frozen(self.thrust_n, 4, "thrust_n"))
+        object.__setattr__(self, "angle_rad", _frozen(self.angle_rad, 4, "angle_rad"))
+
+    @property
+    def euler_rad(self) -> FloatArray:
+        """Roll, pitch, yaw (ZYX convention, rad)."""
+        return euler_from_quaternion(self.quaternion)
+
+    @property
+    def eta(self) -> FloatArray:
+        """Pose [x, y, z, roll, pitch, yaw] in NED (m, rad)."""
+        return np.concatenate([self.position_m, self.euler_rad])
+
+    @classmethod
+    def from_eta(cls, eta: ArrayLike, nu: ArrayLike | None = None, t_s: float = 0.0) -> PlantState:
+        """A state at rest (or at ``nu``) from a pose [x, y, z, roll, pitch, yaw]."""
+        e = np.asarray(eta, dtype=np.float64)
+        if e.shape != (6,):
+            raise PlantConfigError(f"eta: expected shape (6,), got {e.shape}")
+        return cls(
+            t_s=float(t_s),
+            position_m=e[:3],
+            quaternion=quaternion_from_euler(e[3:]),
+            nu=np.zeros(6) if nu is None else np.asarray(nu, dtype=np.float64),
+        )
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """How the plant runs: step, which physics is on, disturbances and their seed."""
+
+    dt_s: float = 0.001
+    neutral_buoyancy: bool = True
+    damping: bool = True
+    restoring: bool = True
+    current: CurrentConfig = field(default_factory=CurrentConfig)
+    waves: WaveConfig = field(default_factory=WaveConfig)
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and 0.0 < self.dt_s <= 0.1):
+            raise PlantConfigError(f"dt_s must be in (0, 0.1] s, got {self.dt_s}")
+
+
+def kernel_inputs(model: PlantModel, disturbance: Disturbance, dt_s: float) -> FloatArray:
+    """The packed kernel parameters of a model with a realised disturbance."""
+    return pack_params(
+        model,
+        dt_s,
+        current_mean_ned_m_s=disturbance.current_mean_ned_m_s,
+        current_amplitude_ned_m_s=disturbance.current_amplitude_ned_m_s,
+        current_omega_rad_s=disturbance.current_omega_rad_s,
+        wave_amplitude=disturbance.wave_amplitude,
+        wave_omega_rad_s=disturbance.wave_omega_rad_s,
+    )
+
+
+class Plant:
+    """One vehicle: holds the state, applies PWM commands, integrates at ``config.dt_s``.
+
+    Out-of-range PWM is clamped and counted (``pwm_clamped``); a NaN ESC pulse means
+    neutral, a NaN servo pulse holds the last valid servo command (``pwm_nan``).
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleDescription,
+        config: PlantConfig = PlantConfig(),
+        initial: PlantState | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.config = config
+        self.model = plant_model(
+            vehicle,
+            neutral_buoyancy=config.neutral_buoyancy,
+            damping=config.damping,
+            restoring=config.restoring,
+        )
+        self.disturbance = realize(config.current, config.waves, config.seed)
+        self._p = kernel_inputs(self.model, self.disturbance, config.dt_s)
+        self._phases = self.disturbance.phases_rad.reshape(1, -1).copy()
+        init = initial if initial is not None else PlantState.from_eta(np.zeros(6))
+        self._x = np.empty((1, N_STATE))
+        self._x[0, :3] = init.position_m
+        self._x[0, 3:7] = init.quaternion
+        self._x[0, 7:] = init.nu
+        self._thrust = init.thrust_n.reshape(1, 4).copy()
+        self._angle = init.angle_rad.reshape(1, 4).copy()
+        self._servo_cmd_us = np.array(
+            [vehicle.servo.pwm_from_angle(i, float(a)) for i, a in enumerate(init.angle_rad)]
+        )
+        self._esc_neutral_us = float(vehicle.esc.pwm_neutral_us)
+        self._t0_s = init.t_s
+        self._k = 0
+        self._nu_dot = np.zeros((1, 6))
+        self._state: PlantState | None = init
+        self.pwm_clamped = 0
+        self.pwm_nan = 0
+
+    @property
+    def t_s(self) -> float:
+        """Current plant time (s)."""
+        return self._t0_s + self._k * self.config.dt_s
+
+    @property
+    def state(self) -> PlantState:
+        """The current state (a frozen copy)."""
+        if self._state is None:
+            x = self._x[0]
+            self._state = PlantState(
+                t_s=self.t_s,
+                position_m=x[:3],
+                quaternion=x[3:7],
+                nu=x[7:],
+                thrust_n=self._thrust[0],
+                angle_rad=self._angle[0],
+            )
+        return self._state
+
+    def step(self, esc_pwm_us: ArrayLike, servo_pwm_us: ArrayLike, n_steps: int = 1) -> PlantState:
+        """Hold the four ESC and four servo pulses for ``n_steps`` steps of ``dt_s``; the new state."""
+        if n_steps < 0:
+            raise PlantConfigError(f"n_steps must be >= 0, got {n_steps}")
+        esc, servo = self.vehicle.esc, self.vehicle.servo
+        e = check_pwm(esc_pwm_us, esc.pwm_min_us, esc.pwm_max_us, self._esc_neutral_us)
+        s = check_pwm(servo_pwm_us, servo.pwm_min_us, servo.pwm_max_us, self._servo_cmd_us)
+        if e.pwm_us.shape != (4,) or s.pwm_us.shape != (4,):
+            raise PlantConfigError("expected 4 ESC and 4 servo pulse widths")
+        self.pwm_clamped += e.n_clamped + s.n_clamped
+        self.pwm_nan += e.n_nan + s.n_nan
+        self._servo_cmd_us = s.pwm_us
+        f_target = esc_thrust_target(esc, e.pwm_us).reshape(1, 4)
+        a_target = servo_angle_target(servo, s.pwm_us).reshape(1, 4)
+        if n_steps:
+            advance(
+                self._x, self._thrust, self._angle, f_target, a_target,
+                self.t_s, n_steps, self._p, self._phases, self._nu_dot,
+            )  # fmt: skip
+            self._k += n_steps
+            self._state = None
+        return self.state
+
+    def body_acceleration(self) -> FloatArray:
+        """The last nu' [u' v' w' p' q' r'] (body-frame derivative; inertial acceleration adds omega x v)."""
+        return self._nu_dot[0].copy()
