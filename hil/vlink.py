@@ -21,12 +21,15 @@ a MAVLink packet of L bytes then fails its CRC with probability 1 - (1 - P)^L.
 Set ``loss_block_bytes`` to a radio's air-frame size (e.g. 64) to lose contiguous
 runs as a SiK radio does when a frame is lost. Lost bytes still use wire time.
 
-Buffers, as on a real UART: a direction holds at most ``buffer_bytes`` not yet
-released; beyond that the relay stops reading the sender, whose ``write()`` then
-blocks once the kernel's pty buffer is full (transmit back-pressure). Bytes released
-while the receiver does not read wait in the receiver's kernel pty buffer and then in
-ours; past ``buffer_bytes`` the oldest are discarded and counted as ``bytes_overrun``
-(a receive overrun), so a sender never blocks forever on an absent reader.
+Buffers. Paced (``baud > 0``), as on a real UART: a direction holds at most
+``buffer_bytes`` not yet released; beyond that the relay stops reading the sender,
+whose ``write()`` then blocks once the kernel's pty buffer is full (transmit
+back-pressure). Bytes released while the receiver does not read wait in the
+receiver's kernel pty buffer and then in ours; past ``buffer_bytes`` the oldest are
+discarded and counted as ``bytes_overrun`` (a receive overrun, no flow control), so a
+sender never blocks forever on an absent reader. Unpaced (``baud == 0``), the relay
+behaves like socat: nothing is ever discarded for want of room, a slow or absent
+reader back-pressures the sender instead.
 
 The relay itself holds both slave sides open, so clients may open, close and reopen
 the devices at will (no EIO/hangup on the masters).
@@ -191,12 +194,18 @@ class _Direction:
 
     @property
     def can_read(self) -> bool:
-        """Whether the transmit buffer has room (else back-pressure on the sender)."""
-        return self.queued_bytes < self.imp.buffer_bytes
+        """Whether the relay may read the sender now (else back-pressure on the sender)."""
+        return self.room() > 0
 
     def room(self) -> int:
-        """How many bytes the transmit buffer can take now."""
-        return max(self.imp.buffer_bytes - self.queued_bytes, 0)
+        """How many bytes the relay can take from the sender now.
+
+        Paced, only the transmit buffer counts (a receiver that does not read overruns,
+        as a UART without flow control does); unpaced, the receive buffer counts too,
+        so a slow reader slows the sender down, as with socat.
+        """
+        used = self.queued_bytes + (len(self.out_buf) if self._tb == 0.0 else 0)
+        return max(self.imp.buffer_bytes - used, 0)
 
     def accept(self, data: bytes, t_read_s: float) -> None:
         """Put bytes read from the sender on the virtual wire (impairments applied here)."""
@@ -257,7 +266,7 @@ class _Direction:
                 self.queue[0] = (data[k:], times[k:])
                 break
         excess = len(self.out_buf) - self.imp.buffer_bytes
-        if excess > 0:
+        if excess > 0 and self._tb > 0.0:
             del self.out_buf[:excess]
             self.bytes_overrun += excess
 
