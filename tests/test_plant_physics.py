@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from hil.batch import BatchPlant
 from hil.disturbances import CurrentConfig, WaveConfig, current_ned, current_ned_rate, realize, wave_wrench
 from hil.dynamics import (
     N_STATE,
@@ -265,3 +266,25 @@ def test_state_from_eta_round_trip() -> None:
     np.testing.assert_array_equal(s.nu, np.arange(6.0))
     with pytest.raises(ValueError):
         s.nu[0] = 1.0  # frozen arrays
+
+
+def test_batch_matches_single_plants(vehicle: VehicleDescription) -> None:
+    cfg = PlantConfig(waves=WaveConfig(amplitude=(1.0, 1.0, 1.0, 0.1, 0.1, 0.1)), seed=11)
+    inits = [PlantState.from_eta([i, 0, 0, 0.1 * i, 0, 0], nu=[0.1 * i, 0, 0, 0, 0, 0]) for i in range(3)]
+    batch = BatchPlant(vehicle, cfg, 3, inits)
+    singles = [Plant(vehicle, dataclasses.replace(cfg, seed=11 + i), inits[i]) for i in range(3)]
+    rng = np.random.default_rng(RNG_SEED)
+    for _ in range(4):
+        esc = rng.uniform(1100, 1900, (3, 4))
+        servo = rng.uniform(500, 2500, (3, 4))
+        batch.step(esc, servo, 100)
+        for i, plant in enumerate(singles):
+            plant.step(esc[i], servo[i], 100)
+    for i, plant in enumerate(singles):
+        b = batch.state(i)
+        np.testing.assert_array_equal(b.nu, plant.state.nu)
+        np.testing.assert_array_equal(b.quaternion, plant.state.quaternion)
+        np.testing.assert_array_equal(b.angle_rad, plant.state.angle_rad)
+        np.testing.assert_array_equal(batch.body_acceleration()[i], plant.body_acceleration())
+    assert batch.t_s == pytest.approx(0.4)
+    np.testing.assert_allclose(batch.eta()[1], singles[1].state.eta)
