@@ -1,0 +1,838 @@
+"""The controllers behind the step contract: FF-AMPC, the MPC baseline and the PID baseline.
+
+- :class:`CascadeMPC` is the paper's cascade (Section III-B, eqs. 6-15): an outer
+  incremental MPC pose -> body velocity on ``eta_{k+1} = eta_k + Gamma1 u_k`` and an inner
+  one body velocity -> wrench on ``u_{k+1} = Phi2 u_k + Gamma2 tau_k``.
+  ``FFAMPC`` recomputes ``Gamma1 = J(eta) dT`` from the measured pose every step
+  (feedforward) and adapts ``Theta_hat = [Phi2_hat Gamma2_hat]`` (eqs. 12-13); the
+  ``mpc`` baseline keeps ``Gamma1 = I dT`` and the biased initial inner model.
+- :class:`PidController`: per-DOF PID with conditional-integration anti-windup; gains from
+  :func:`tune_pid` (seeded batched random search minimising ITAE on the disturbance-free
+  task, against the 1-DOF linear + quadratic damping model of the vehicle).
+
+Model facts come from :mod:`protocol.vehicle` only; docs/controller.md says how each
+matrix is formed and why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import logging
+import math
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from numpy.typing import ArrayLike, NDArray
+
+from groundstation.adaptive import AdaptiveEstimator
+from groundstation.config import ControllerConfig, ControllerConfigError, load_controller_config
+from groundstation.control_types import ControlOutput, Controller, ReferenceWindow, VehicleState
+from groundstation.errors import GroundstationError
+from groundstation.mpc import IncrementalMPC, MpcSolution
+from protocol.vehicle import VehicleDescription, wrench_matrix
+
+__all__ = [
+    "ANGLE_DOFS",
+    "CascadeMPC",
+    "ControllerError",
+    "PidController",
+    "PidGains",
+    "attainable_box",
+    "default_pid_gains_path",
+    "inner_model",
+    "kinematic_matrix",
+    "load_pid_gains",
+    "make_controller",
+    "mass_matrix",
+    "tune_pid",
+    "velocity_limits",
+    "write_pid_gains",
+]
+
+FloatArray = NDArray[np.float64]
+_log = logging.getLogger(__name__)
+
+#: Indices of eta that are angles (roll, pitch, yaw): errors are wrapped to [-pi, pi).
+ANGLE_DOFS = (3, 4, 5)
+#: The DOF subsets of the paper's tasks, by name (DESIGN section 4 / issue 3).
+CASES: dict[str, tuple[int, ...]] = {"1dof": (0,), "4dof": (2, 3, 4, 5), "6dof": (0, 1, 2, 3, 4, 5)}
+#: qp_status codes in ControlOutput.internals (worst of the two loops).
+QP_SOLVED, QP_TERMINAL_RELAXED, QP_INACCURATE, QP_FAILED = 0.0, 1.0, 2.0, 3.0
+# Polygon inscribed in each thruster's 5 N disc for the box LP: 64 sides, so the box is
+# conservative by at most 1 - cos(pi/64) = 0.12 %.
+_DISC_SIDES = 64
+# |cos(pitch)| floor in J(eta) (Euler ZYX is singular at +-90 deg pitch).
+_COS_PITCH_MIN = 1e-3
+
+
+class ControllerError(GroundstationError, ValueError):
+    """A controller was built or stepped with bad arguments (unknown name, DOF, NaN state)."""
+
+
+def _wrap(angle: FloatArray | float) -> FloatArray:
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+# ---------------------------------------------------------------- vehicle model (pure)
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def mass_matrix(vehicle: VehicleDescription) -> FloatArray:
+    """``M = M_RB + M_A`` (6x6) in the body frame at the origin (Fossen 2011, eq. 3.44)."""
+    m = vehicle.mass_kg
+    s = _skew(np.asarray(vehicle.cg_m))
+    m_rb = np.block(
+        [[m * np.eye(3), -m * s], [m * s, np.diag(vehicle.inertia_kg_m2) - m * s @ s]]
+    )
+    return m_rb + np.diag(vehicle.added_mass)
+
+
+def inner_model(
+    vehicle: VehicleDescription,
+    dt_s: float,
+    dofs: Sequence[int],
+    model_error_pct: float = 0.0,
+) -> tuple[FloatArray, FloatArray]:
+    """``(Phi2, Gamma2)``: exact ZOH of ``M u' = -D_lin u + tau`` on ``dofs``, optionally biased.
+
+    The bias scales ``M`` (rigid body and added mass) by ``1 + e`` and ``D_lin`` by
+    ``1 - e`` with ``e = model_error_pct / 100``, so both Phi2 and Gamma2 are off.
+    """
+    idx = np.asarray(dofs)
+    e = model_error_pct / 100.0
+    m = mass_matrix(vehicle)[np.ix_(idx, idx)] * (1.0 + e)
+    d = np.diag(vehicle.linear_damping)[np.ix_(idx, idx)] * (1.0 - e)
+    minv = np.linalg.inv(m)
+    n = len(idx)
+    big = np.zeros((2 * n, 2 * n))
+    big[:n, :n] = -minv @ d
+    big[:n, n:] = minv
+    ex = scipy.linalg.expm(big * dt_s)
+    return ex[:n, :n], ex[:n, n:]
+
+
+def kinematic_matrix(eta: ArrayLike) -> FloatArray:
+    """Fossen's 6x6 ``J(eta)`` (ZYX Euler): ``eta_dot = J(eta) nu``; pitch kept off +-90 deg."""
+    _, _, _, phi, theta, psi = np.asarray(eta, dtype=np.float64)
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    if abs(ct) < _COS_PITCH_MIN:
+        ct = math.copysign(_COS_PITCH_MIN, ct if ct != 0.0 else 1.0)
+    r = np.array(
+        [
+            [cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st],
+            [sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf],
+            [-st, ct * sf, ct * cf],
+        ]
+    )
+    t = np.array(
+        [
+            [1.0, sf * st / ct, cf * st / ct],
+            [0.0, cf, -sf],
+            [0.0, sf / ct, cf / ct],
+        ]
+    )
+    j = np.zeros((6, 6))
+    j[:3, :3] = r
+    j[3:, 3:] = t
+    return j
+
+
+@functools.lru_cache(maxsize=32)
+def _box_cached(
+    positions: tuple[tuple[float, ...], ...],
+    planes: tuple[str, ...],
+    force_max_n: float,
+    dofs: tuple[int, ...],
+) -> tuple[float, ...]:
+    w = wrench_matrix(np.array(positions), planes)  # type: ignore[arg-type]
+    n_thr = len(planes)
+    phis = 2.0 * np.pi * np.arange(_DISC_SIDES) / _DISC_SIDES
+    radius = force_max_n * math.cos(math.pi / _DISC_SIDES)
+    # polygon rows for one thruster's (a_i, b_i): a cos(phi) + b sin(phi) <= r cos(pi/K)
+    poly = np.zeros((n_thr * _DISC_SIDES, 2 * n_thr))
+    for i in range(n_thr):
+        poly[i * _DISC_SIDES : (i + 1) * _DISC_SIDES, 2 * i] = np.cos(phis)
+        poly[i * _DISC_SIDES : (i + 1) * _DISC_SIDES, 2 * i + 1] = np.sin(phis)
+    rhs = np.full(n_thr * _DISC_SIDES, radius)
+    nc = 2 * n_thr
+    # single-DOF maxima, every other wrench component zero
+    e_max = np.zeros(6)
+    for j in dofs:
+        # variables [c (8), t]; max t s.t. W c = t e_j
+        a_eq = np.hstack([w, -np.eye(6)[:, [j]]])
+        res = scipy.optimize.linprog(
+            np.r_[np.zeros(nc), -1.0],
+            A_ub=np.hstack([poly, np.zeros((len(rhs), 1))]),
+            b_ub=rhs,
+            A_eq=a_eq,
+            b_eq=np.zeros(6),
+            bounds=[(None, None)] * (nc + 1),
+            method="highs",
+        )
+        if res.status != 0:
+            raise ControllerError(f"attainable-box LP failed for DOF {j}: {res.message}")
+        e_max[j] = res.x[-1]
+    # largest s with every corner of the box s * e_max (on dofs) attainable at once; by the
+    # symmetry of the attainable set (c -> -c) half the corners suffice.
+    d = len(dofs)
+    corners = [
+        np.array([1.0 if (k >> b) & 1 == 0 else -1.0 for b in range(d)]) for k in range(2 ** max(d - 1, 0))
+    ]
+    nk = len(corners)
+    nvar = nk * nc + 1
+    a_eq = np.zeros((6 * nk, nvar))
+    a_ub = np.zeros((nk * len(rhs), nvar))
+    for k, sign in enumerate(corners):
+        a_eq[6 * k : 6 * k + 6, k * nc : (k + 1) * nc] = w
+        target = np.zeros(6)
+        target[list(dofs)] = sign * e_max[list(dofs)]
+        a_eq[6 * k : 6 * k + 6, -1] = -target
+        a_ub[k * len(rhs) : (k + 1) * len(rhs), k * nc : (k + 1) * nc] = poly
+    res = scipy.optimize.linprog(
+        np.r_[np.zeros(nvar - 1), -1.0],
+        A_ub=a_ub,
+        b_ub=np.tile(rhs, nk),
+        A_eq=a_eq,
+        b_eq=np.zeros(6 * nk),
+        bounds=[(None, None)] * (nvar - 1) + [(0.0, 1.0)],
+        method="highs",
+    )
+    if res.status != 0:
+        raise ControllerError(f"attainable-box LP failed: {res.message}")
+    return tuple(float(v) for v in res.x[-1] * e_max)
+
+
+def attainable_box(vehicle: VehicleDescription, dofs: Sequence[int]) -> FloatArray:
+    """Per-DOF wrench bounds (6,) of the largest scaled box inside the attainable set.
+
+    The box is ``s * e_max`` on ``dofs`` (zero elsewhere): ``e_max[j]`` is the largest
+    ``|tau_j|`` the thrusters reach with every other wrench component zero, ``s`` the
+    largest factor for which all corners are reachable at once (one LP on each thruster's
+    disc of radius ``force_max_n``, taken as an inscribed 64-gon), so every tau in the box
+    is deliverable by the allocation with the uncontrolled DOF at zero.
+    """
+    key = tuple(sorted({int(j) for j in dofs}))
+    if not key or key[0] < 0 or key[-1] > 5:
+        raise ControllerError(f"dofs must be a non-empty subset of 0..5, got {list(dofs)}")
+    pos = tuple(tuple(float(x) for x in p) for p in vehicle.positions_m)
+    return np.array(_box_cached(pos, tuple(vehicle.tilt_planes), float(vehicle.force_max_n), key))
+
+
+def velocity_limits(vehicle: VehicleDescription, tau_max: ArrayLike) -> FloatArray:
+    """Per-DOF speed (6,) at which ``D_lin v + D_quad v^2`` equals ``tau_max`` (inf if undamped)."""
+    tau = np.asarray(tau_max, dtype=np.float64)
+    dl = np.asarray(vehicle.linear_damping)
+    dq = np.asarray(vehicle.quadratic_damping)
+    out = np.full(6, np.inf)
+    for j in range(6):
+        if dq[j] > 0.0:
+            out[j] = (-dl[j] + math.sqrt(dl[j] ** 2 + 4.0 * dq[j] * tau[j])) / (2.0 * dq[j])
+        elif dl[j] > 0.0:
+            out[j] = tau[j] / dl[j]
+    return out
+
+
+# ---------------------------------------------------------------- the cascade
+
+
+def _check_dofs(dofs: Sequence[int]) -> tuple[int, ...]:
+    out = tuple(int(j) for j in dofs)
+    if not out or len(set(out)) != len(out) or any(not 0 <= j <= 5 for j in out):
+        raise ControllerError(f"dofs must be distinct indices in 0..5, got {list(dofs)}")
+    return tuple(sorted(out))
+
+
+def _check_state(state: VehicleState) -> tuple[FloatArray, FloatArray]:
+    eta = np.asarray(state.eta, dtype=np.float64)
+    nu = np.asarray(state.nu, dtype=np.float64)
+    if eta.shape != (6,) or nu.shape != (6,):
+        raise ControllerError(f"state.eta and state.nu must have shape (6,), got {eta.shape}, {nu.shape}")
+    if not (np.all(np.isfinite(eta)) and np.all(np.isfinite(nu))):
+        raise ControllerError("state holds NaN or inf")
+    return eta, nu
+
+
+def _window_rows(window: ReferenceWindow, rows: int) -> tuple[FloatArray, FloatArray | None]:
+    eta = np.asarray(window.eta, dtype=np.float64)
+    if eta.ndim != 2 or eta.shape[1] != 6 or eta.shape[0] < 1:
+        raise ControllerError(f"window.eta must have shape (N, 6), got {eta.shape}")
+    if not np.all(np.isfinite(eta)):
+        raise ControllerError("window.eta holds NaN or inf")
+    if eta.shape[0] < rows:
+        eta = np.vstack([eta, np.repeat(eta[-1:], rows - eta.shape[0], axis=0)])
+    dot = None if window.eta_dot is None else np.asarray(window.eta_dot, dtype=np.float64)
+    return eta[:rows], dot
+
+
+def _status_code(sol: MpcSolution) -> float:
+    if sol.status == "solved":
+        return QP_SOLVED
+    if sol.status.startswith("terminal_relaxed:solved"):
+        return QP_TERMINAL_RELAXED
+    if "solved" in sol.status or "maximum iterations" in sol.status:
+        return QP_INACCURATE
+    return QP_FAILED
+
+
+class CascadeMPC:
+    """The paper's two cascaded incremental MPCs; FF-AMPC or the MPC baseline by its flags."""
+
+    def __init__(
+        self,
+        vehicle: VehicleDescription,
+        dofs: Sequence[int],
+        config: ControllerConfig,
+        *,
+        feedforward: bool,
+        adaptive: bool,
+        model_error_pct: float | None = None,
+    ) -> None:
+        self.dofs = _check_dofs(dofs)
+        self.feedforward = feedforward
+        self.adaptive = adaptive
+        self.config = config
+        self.dt_s = config.control.dt_s
+        self.horizon = config.outer.np
+        self.model_error_pct = config.control.model_error_pct if model_error_pct is None else model_error_pct
+        idx = np.array(self.dofs)
+        self._idx = idx
+        self._angle = np.isin(idx, ANGLE_DOFS)
+        d = len(idx)
+        oc, ic = config.outer, config.inner
+        box6 = attainable_box(vehicle, self.dofs) * ic.tau_fraction
+        self.tau_max = box6[idx]
+        m_diag = np.diag(mass_matrix(vehicle))[idx]
+        v_lim = velocity_limits(vehicle, box6)[idx]
+        self.v_max = np.minimum(oc.velocity_fraction * v_lim, np.asarray(oc.velocity_cap)[idx])
+        self.dv_max_outer = oc.accel_fraction * self.tau_max / m_diag * self.dt_s
+        self.error_scale = np.asarray(oc.error_scale)[idx]
+        # scaled coordinates: pose / error_scale, velocity / v_max, wrench / tau_max
+        self._sy = self.error_scale
+        self._sv = self.v_max
+        self._st = self.tau_max
+        phi2, gamma2 = inner_model(vehicle, self.dt_s, self.dofs, self.model_error_pct)
+        self.phi2_0, self.gamma2_0 = phi2, gamma2
+        phi_s, gamma_s = self._to_scaled(phi2, gamma2)
+        self._phi_s0, self._gamma_s0 = phi_s, gamma_s
+        g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
+        self.outer = IncrementalMPC(
+            np.eye(d),
+            g1,
+            np_horizon=oc.np,
+            nc_horizon=oc.nc,
+            r1=oc.r1,
+            r2=oc.r2,
+            v_min=-1.0,
+            v_max=1.0,
+            dv_max=self.dv_max_outer / self._sv,
+            terminal=oc.terminal,
+            solver=config.solver,
+        )
+        self.inner = IncrementalMPC(
+            phi_s,
+            gamma_s,
+            np_horizon=ic.np,
+            nc_horizon=ic.nc,
+            r1=ic.r1,
+            r2=ic.r2,
+            v_min=-1.0,
+            v_max=1.0,
+            dv_max=ic.delta_tau_fraction,
+            terminal=ic.terminal,
+            solver=config.solver,
+        )
+        ac = config.adaptive
+        lower = np.full((d, 2 * d), -np.inf)
+        upper = np.full((d, 2 * d), np.inf)
+        g0 = np.diag(gamma_s)
+        for i in range(d):
+            lower[i, i], upper[i, i] = ac.phi_min, 1.0
+            lo_g, hi_g = sorted((ac.gamma_min_ratio * g0[i], ac.gamma_max_ratio * g0[i]))
+            lower[i, d + i], upper[i, d + i] = lo_g, hi_g
+        self._theta_bounds = (lower, upper)
+        self.estimator = self._new_estimator()
+        self._started = False
+        self._prev_eta = np.zeros(6)
+        self._prev_nu_s = np.zeros(d)
+        self._prev_dnu_s = np.zeros(d)
+        self._tau_s = np.zeros(d)
+        self._prev_dtau_s = np.zeros(d)
+
+    # -------------------------------------------------------------- helpers
+
+    def _new_estimator(self) -> AdaptiveEstimator:
+        ac = self.config.adaptive
+        return AdaptiveEstimator(
+            np.hstack([self._phi_s0, self._gamma_s0]),
+            lam=ac.lam,
+            alpha=ac.alpha,
+            dead_zone=ac.dead_zone,
+            lower=self._theta_bounds[0],
+            upper=self._theta_bounds[1],
+        )
+
+    def _to_scaled(self, phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray]:
+        sv, st = self._sv, self._st
+        return phi * sv[None, :] / sv[:, None], gamma * st[None, :] / sv[:, None]
+
+    def _from_scaled(self, phi_s: FloatArray, gamma_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        sv, st = self._sv, self._st
+        return phi_s * sv[:, None] / sv[None, :], gamma_s * sv[:, None] / st[None, :]
+
+    def _gamma1_scaled(self, gamma1: FloatArray) -> FloatArray:
+        return gamma1 * self._sv[None, :] / self._sy[:, None]
+
+    @property
+    def theta_hat(self) -> FloatArray:
+        """The inner model estimate ``[Phi2_hat Gamma2_hat]`` in physical units, (d, 2d)."""
+        d = len(self._idx)
+        th = self.estimator.theta_hat
+        phi, gamma = self._from_scaled(th[:, :d], th[:, d:])
+        return np.hstack([phi, gamma])
+
+    def reset(self, state: VehicleState) -> None:
+        """Forget history and the adapted model; start from ``state``."""
+        eta, nu = _check_state(state)
+        d = len(self._idx)
+        self._prev_eta = eta.copy()
+        self._prev_nu_s = nu[self._idx] / self._sv
+        self._prev_dnu_s = np.zeros(d)
+        self._tau_s = np.zeros(d)
+        self._prev_dtau_s = np.zeros(d)
+        self.estimator = self._new_estimator()
+        self.inner.set_model(self._phi_s0, self._gamma_s0)
+        self._started = True
+
+    # -------------------------------------------------------------- the step
+
+    def step(self, state: VehicleState, window: ReferenceWindow) -> ControlOutput:
+        """One control period: outer solve, adaptation, inner solve; the wrench to apply."""
+        eta, nu = _check_state(state)
+        if not self._started:
+            self.reset(state)
+            first = True
+        else:
+            first = False
+        idx, d, dt = self._idx, len(self._idx), self.dt_s
+        ref_eta, _ = _window_rows(window, self.outer.np_horizon + 1)
+        y = eta[idx]
+        ref = ref_eta[1:, idx].copy()
+        ref[:, self._angle] = y[self._angle] + _wrap(ref[:, self._angle] - y[self._angle])
+
+        # ---- outer loop: pose -> body velocity
+        if self.feedforward:
+            jac = kinematic_matrix(eta)
+            gamma1 = jac[np.ix_(idx, idx)] * dt
+            self.outer.set_model(np.eye(d), self._gamma1_scaled(gamma1))
+            dx_o = (jac @ nu)[idx] * dt  # the pose increment the measured velocity gives now
+        elif first:
+            dx_o = nu[idx] * dt
+        else:
+            dx_o = eta[idx] - self._prev_eta[idx]
+            dx_o[self._angle] = _wrap(dx_o[self._angle])
+        nu_s = nu[idx] / self._sv
+        sol_o = self.outer.solve(dx_o / self._sy, y / self._sy, nu_s, ref / self._sy)
+        u_ref_seq_s = sol_o.v  # (Np, d) scaled body velocity
+
+        # ---- adaptation of the inner model (eqs. 12-13), incremental regressor
+        dnu_s = np.zeros(d) if first else nu_s - self._prev_nu_s
+        adapt_gain = 0.0
+        adapt_xx = 0.0
+        x_tilde_norm = 0.0
+        if self.adaptive and not first:
+            regressor = np.concatenate([self._prev_dnu_s, self._prev_dtau_s])
+            st = self.estimator.update(regressor, dnu_s)
+            adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
+            x_tilde_norm = float(np.linalg.norm(st.x_tilde))
+            if st.updated:
+                th = self.estimator.theta_hat
+                self.inner.set_model(th[:, :d], th[:, d:])
+
+        # ---- inner loop: body velocity -> wrench
+        n_in = self.inner.np_horizon
+        if u_ref_seq_s.shape[0] >= n_in:
+            ref_in = u_ref_seq_s[:n_in]
+        else:
+            ref_in = np.vstack([u_ref_seq_s, np.repeat(u_ref_seq_s[-1:], n_in - u_ref_seq_s.shape[0], 0)])
+        sol_i = self.inner.solve(dnu_s, nu_s, self._tau_s, ref_in)
+        dtau_s = sol_i.delta_v[0]
+        tau_s = np.clip(self._tau_s + dtau_s, -1.0, 1.0)
+        dtau_s = tau_s - self._tau_s
+
+        self._prev_eta = eta.copy()
+        self._prev_nu_s = nu_s
+        self._prev_dnu_s = dnu_s
+        self._prev_dtau_s = dtau_s
+        self._tau_s = tau_s
+
+        wrench = np.zeros(6)
+        wrench[idx] = tau_s * self._st
+        u_ref = np.zeros(6)
+        u_ref[idx] = u_ref_seq_s[0] * self._sv
+        internals: dict[str, float | FloatArray] = {
+            "solve_time_us_outer": sol_o.solve_time_us,
+            "solve_time_us_inner": sol_i.solve_time_us,
+            "osqp_time_us_outer": sol_o.osqp_time_us,
+            "osqp_time_us_inner": sol_i.osqp_time_us,
+            "u_ref": u_ref,
+            "theta_hat": self.theta_hat,
+            "qp_status": max(_status_code(sol_o), _status_code(sol_i)),
+            "terminal_gap_outer": sol_o.terminal_gap,
+            "terminal_gap_inner": sol_i.terminal_gap,
+            "adapt_gain": adapt_gain,
+            "adapt_regressor_norm_sq": adapt_xx,
+            "adapt_x_tilde_norm": x_tilde_norm,
+            "tau_saturated": float(np.any(np.abs(tau_s) >= 1.0 - 1e-9)),
+        }
+        return ControlOutput(wrench=wrench, internals=internals)
+
+
+# ---------------------------------------------------------------- PID
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Per-DOF PID gains over all six DOF (SI: N/m, N/(m s), N s/m; N m/rad, ...)."""
+
+    kp: tuple[float, ...]
+    ki: tuple[float, ...]
+    kd: tuple[float, ...]
+    seed: int = 0
+    itae: tuple[float, ...] = (math.nan,) * 6
+
+
+def default_pid_gains_path() -> Path:
+    """The shipped tuned gains (regenerate: see the file's header)."""
+    return Path(str(resources.files("groundstation") / "data" / "pid_gains.toml"))
+
+
+def load_pid_gains(path: str | Path | None = None) -> PidGains:
+    """Read tuned gains from TOML (``[dof.x]`` tables with kp, ki, kd, itae; top-level seed)."""
+    p = Path(path) if path else default_pid_gains_path()
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ControllerConfigError("<pid gains>", str(err), str(p)) from err
+    names = ("x", "y", "z", "roll", "pitch", "yaw")
+    kp, ki, kd, itae = [], [], [], []
+    table = data.get("dof", {})
+    for name in names:
+        row = table.get(name)
+        if not isinstance(row, dict):
+            raise ControllerConfigError(f"dof.{name}", "missing table", str(p))
+        vals = []
+        for key in ("kp", "ki", "kd"):
+            v = row.get(key)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ControllerConfigError(f"dof.{name}.{key}", f"expected a number >= 0, got {v!r}", str(p))
+            vals.append(float(v))
+        kp.append(vals[0])
+        ki.append(vals[1])
+        kd.append(vals[2])
+        itae.append(float(row.get("itae", math.nan)))
+    seed = data.get("seed", 0)
+    return PidGains(tuple(kp), tuple(ki), tuple(kd), int(seed), tuple(itae))
+
+
+class PidController:
+    """Per-DOF PID on the pose error, wrench clamped to the attainable box, anti-windup."""
+
+    def __init__(
+        self,
+        vehicle: VehicleDescription,
+        dofs: Sequence[int],
+        gains: PidGains,
+        config: ControllerConfig,
+    ) -> None:
+        self.dofs = _check_dofs(dofs)
+        self.dt_s = config.control.dt_s
+        self.horizon = 1
+        self._idx = np.array(self.dofs)
+        self._angle = np.isin(self._idx, ANGLE_DOFS)
+        self.tau_max = attainable_box(vehicle, self.dofs)[self._idx]
+        self.kp = np.asarray(gains.kp)[self._idx]
+        self.ki = np.asarray(gains.ki)[self._idx]
+        self.kd = np.asarray(gains.kd)[self._idx]
+        self.integral_limit = config.pid.integral_limit * self.tau_max
+        self._integral = np.zeros(len(self._idx))
+
+    def reset(self, state: VehicleState) -> None:
+        """Clear the integrators."""
+        _check_state(state)
+        self._integral = np.zeros(len(self._idx))
+
+    def step(self, state: VehicleState, window: ReferenceWindow) -> ControlOutput:
+        """One period: ``tau = Kp e + Ki int(e) + Kd de/dt`` per DOF, clamped, conditional integration."""
+        eta, nu = _check_state(state)
+        ref, ref_dot = _window_rows(window, 2)
+        idx = self._idx
+        e = ref[0, idx] - eta[idx]
+        e[self._angle] = _wrap(e[self._angle])
+        if ref_dot is not None:
+            r_dot = ref_dot[0, idx]
+        else:
+            r_dot = (ref[1, idx] - ref[0, idx]) / self.dt_s
+            r_dot[self._angle] = _wrap(ref[1, idx][self._angle] - ref[0, idx][self._angle]) / self.dt_s
+        eta_dot = (kinematic_matrix(eta) @ nu)[idx]
+        e_dot = r_dot - eta_dot
+        raw = self.kp * e + self.ki * self._integral + self.kd * e_dot
+        tau = np.clip(raw, -self.tau_max, self.tau_max)
+        # conditional integration: freeze where saturated and the error pushes further out
+        winding = (np.abs(raw) > self.tau_max) & (np.sign(e) == np.sign(raw))
+        self._integral = np.where(winding, self._integral, self._integral + e * self.dt_s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lim = np.where(self.ki > 0, self.integral_limit / self.ki, np.inf)
+        self._integral = np.clip(self._integral, -lim, lim)
+        wrench = np.zeros(6)
+        wrench[idx] = tau
+        return ControlOutput(
+            wrench=wrench,
+            internals={
+                "solve_time_us_outer": 0.0,
+                "solve_time_us_inner": 0.0,
+                "qp_status": QP_SOLVED,
+                "tau_saturated": float(np.any(np.abs(raw) > self.tau_max)),
+            },
+        )
+
+
+# ---------------------------------------------------------------- PID auto-tuning
+
+
+def _tuning_case(dof: int) -> tuple[int, ...]:
+    """The DOF set of the paper task a DOF is tuned for: x -> 1-DOF, z..yaw -> 4-DOF, y -> 6-DOF."""
+    if dof == 0:
+        return CASES["1dof"]
+    if dof == 1:
+        return CASES["6dof"]
+    return CASES["4dof"]
+
+
+def _pid_itae_batch(
+    kp: FloatArray,
+    ki: FloatArray,
+    kd: FloatArray,
+    *,
+    mass: float,
+    d_lin: float,
+    d_quad: float,
+    tau_max: float,
+    ref: Callable[[float], tuple[float, float]],
+    x0: float,
+    dt_s: float,
+    substeps: int,
+    duration_s: float,
+    integral_limit: float,
+) -> FloatArray:
+    """ITAE of K candidate gain sets at once on ``m x'' = tau - d_lin x' - d_quad |x'| x'``.
+
+    The PID runs at ``dt_s`` exactly as :class:`PidController` (same clamp and conditional
+    integration); the plant is integrated by semi-implicit Euler with ``substeps`` steps.
+    """
+    k = kp.shape[0]
+    x = np.full(k, x0)
+    v = np.zeros(k)
+    integ = np.zeros(k)
+    itae = np.zeros(k)
+    h = dt_s / substeps
+    lim = np.where(ki > 0, integral_limit * tau_max / np.maximum(ki, 1e-300), np.inf)
+    n = int(round(duration_s / dt_s))
+    for step in range(n):
+        t = step * dt_s
+        r, r_dot = ref(t)
+        e = r - x
+        raw = kp * e + ki * integ + kd * (r_dot - v)
+        tau = np.clip(raw, -tau_max, tau_max)
+        winding = (np.abs(raw) > tau_max) & (np.sign(e) == np.sign(raw))
+        integ = np.clip(np.where(winding, integ, integ + e * dt_s), -lim, lim)
+        itae += t * np.abs(e) * dt_s
+        for _ in range(substeps):
+            v = v + h * (tau - d_lin * v - d_quad * np.abs(v) * v) / mass
+            x = x + h * v
+    itae[~np.isfinite(itae)] = np.inf
+    return itae
+
+
+def tune_pid(
+    vehicle: VehicleDescription,
+    config: ControllerConfig,
+    seed: int | None = None,
+    dofs: Sequence[int] = range(6),
+) -> PidGains:
+    """Seeded automatic PID tuning per DOF, minimising ITAE on the disturbance-free task.
+
+    Search space per DOF (dimensionless across DOF): closed-loop natural frequency
+    ``omega``, damping ratio ``zeta`` and integral time ``Ti``, mapped to
+    ``Kp = m omega^2``, ``Kd = max(0, 2 zeta omega m - d_lin)``, ``Ki = Kp / Ti`` with ``m``
+    the DOF's ``M_ii``. Round 0 samples the ranges log-uniformly; each later round samples
+    around the best so far with a log-normal spread that halves each round. Batched
+    random search instead of Nelder-Mead because a whole round is one vectorised
+    simulation. Task: x tracks the sine ``A sin(2 pi t / T)``; every other DOF recovers
+    from the step ``pid_tuning.step`` (the paper's eta0). Same seed, same gains.
+    """
+    tc = config.pid_tuning
+    seed = tc.seed if seed is None else seed
+    rng = np.random.default_rng(seed)
+    m_all = np.diag(mass_matrix(vehicle))
+    kp_out, ki_out, kd_out, itae_out = [0.0] * 6, [0.0] * 6, [0.0] * 6, [math.nan] * 6
+    lo = np.log(np.array([tc.omega_rad_s[0], tc.zeta[0], tc.ti_s[0]]))
+    hi = np.log(np.array([tc.omega_rad_s[1], tc.zeta[1], tc.ti_s[1]]))
+    dt = config.control.dt_s
+    for dof in range(6):
+        sub = rng.spawn(1)[0]  # one stream per DOF: tuning a subset gives the same gains
+        if dof not in set(dofs):
+            continue
+        mass = float(m_all[dof])
+        d_lin = float(vehicle.linear_damping[dof])
+        d_quad = float(vehicle.quadratic_damping[dof])
+        tau_max = float(attainable_box(vehicle, _tuning_case(dof))[dof])
+        if dof == 0:
+            amp, w = tc.sine_amplitude_m, 2.0 * math.pi / tc.sine_period_s
+
+            def ref(t: float, amp: float = amp, w: float = w) -> tuple[float, float]:
+                return amp * math.sin(w * t), amp * w * math.cos(w * t)
+
+            x0 = 0.0
+        else:
+
+            def ref(t: float) -> tuple[float, float]:
+                return 0.0, 0.0
+
+            x0 = tc.step[dof]
+
+        def gains(z: FloatArray, mass: float = mass, d_lin: float = d_lin) -> tuple[FloatArray, ...]:
+            omega, zeta, ti = np.exp(z).T
+            kp = mass * omega**2
+            kd = np.maximum(0.0, 2.0 * zeta * omega * mass - d_lin)
+            return kp, kp / ti, kd
+
+        best_z = None
+        best_cost = math.inf
+        spread = 0.5 * (hi - lo)
+        for rnd in range(tc.rounds):
+            if rnd == 0:
+                z = lo + (hi - lo) * sub.random((tc.samples, 3))
+            else:
+                z = np.clip(best_z + spread * sub.standard_normal((tc.samples, 3)), lo, hi)
+                spread = spread * 0.5
+            kp, ki, kd = gains(z)
+            cost = _pid_itae_batch(
+                kp,
+                ki,
+                kd,
+                mass=mass,
+                d_lin=d_lin,
+                d_quad=d_quad,
+                tau_max=tau_max,
+                ref=ref,
+                x0=x0,
+                dt_s=dt,
+                substeps=tc.substeps,
+                duration_s=tc.duration_s,
+                integral_limit=config.pid.integral_limit,
+            )
+            i = int(np.argmin(cost))
+            if cost[i] < best_cost:
+                best_cost, best_z = float(cost[i]), z[i].copy()
+        assert best_z is not None
+        kp, ki, kd = gains(best_z[None, :])
+        kp_out[dof], ki_out[dof], kd_out[dof] = float(kp[0]), float(ki[0]), float(kd[0])
+        itae_out[dof] = best_cost
+        _log.info("PID %d: kp=%.4g ki=%.4g kd=%.4g ITAE=%.4g", dof, kp[0], ki[0], kd[0], best_cost)
+    return PidGains(tuple(kp_out), tuple(ki_out), tuple(kd_out), int(seed), tuple(itae_out))
+
+
+def write_pid_gains(gains: PidGains, path: str | Path, config_source: str) -> None:
+    """Write tuned gains as TOML with the command that regenerates them."""
+    names = ("x", "y", "z", "roll", "pitch", "yaw")
+    lines = [
+        "# PID gains from groundstation.controllers.tune_pid (seeded batched random search,",
+        "# ITAE on the disturbance-free task against the 1-DOF linear + quadratic damping model).",
+        "# Regenerate with:",
+        f"#   python -m groundstation.controllers --seed {gains.seed} --out groundstation/data/pid_gains.toml",
+        f"# Tuning configuration: {Path(config_source).name} [pid_tuning]",
+        f"seed = {gains.seed}",
+        "",
+    ]
+    for j, name in enumerate(names):
+        lines += [
+            f"[dof.{name}]",
+            f"kp = {gains.kp[j]!r}",
+            f"ki = {gains.ki[j]!r}",
+            f"kd = {gains.kd[j]!r}",
+            f"itae = {gains.itae[j]!r}",
+            "",
+        ]
+    Path(path).write_text("\n".join(lines), encoding="utf-8")
+
+
+# ---------------------------------------------------------------- factory
+
+
+def make_controller(
+    name: str,
+    vehicle: VehicleDescription,
+    dofs: Sequence[int] = CASES["4dof"],
+    config: ControllerConfig | None = None,
+    seed: int | None = None,
+    *,
+    model_error_pct: float | None = None,
+    pid_gains: PidGains | None = None,
+) -> Controller:
+    """Build ``"ffampc"``, ``"mpc"`` or ``"pid"`` on ``dofs`` with the (default) config.
+
+    ``model_error_pct`` overrides ``config.control.model_error_pct`` (the bias of the
+    cascade's initial inner model). ``seed`` only concerns the PID: the shipped gains
+    are used when they were tuned with that seed (or ``seed`` is None), otherwise the
+    tuning runs now with that seed (a few seconds). The MPCs are deterministic.
+    """
+    cfg = config if config is not None else load_controller_config()
+    if name == "ffampc":
+        return CascadeMPC(vehicle, dofs, cfg, feedforward=True, adaptive=True, model_error_pct=model_error_pct)
+    if name == "mpc":
+        return CascadeMPC(vehicle, dofs, cfg, feedforward=False, adaptive=False, model_error_pct=model_error_pct)
+    if name == "pid":
+        gains = pid_gains
+        if gains is None:
+            gains = load_pid_gains(cfg.pid.gains_file or None)
+            if seed is not None and seed != gains.seed:
+                _log.info("PID gains for seed %d not shipped: tuning now", seed)
+                gains = tune_pid(vehicle, cfg, seed, dofs)
+        return PidController(vehicle, dofs, gains, cfg)
+    raise ControllerError(f"unknown controller {name!r}: expected ffampc, mpc or pid")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Regenerate the PID gains file: ``python -m groundstation.controllers --seed 0 --out F``."""
+    from protocol.vehicle import load_vehicle
+
+    parser = argparse.ArgumentParser(description="Tune the PID baseline and write its gains TOML")
+    parser.add_argument("--seed", type=int, default=None, help="tuning seed (default: the config's)")
+    parser.add_argument("--config", default=None, help="controller TOML (default: the shipped one)")
+    parser.add_argument("--vehicle", default=None, help="vehicle TOML (default: the OAT-AUV)")
+    parser.add_argument("--out", default=str(default_pid_gains_path()), help="gains TOML to write")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    cfg = load_controller_config(args.config)
+    vehicle = load_vehicle(args.vehicle)
+    gains = tune_pid(vehicle, cfg, args.seed)
+    write_pid_gains(gains, args.out, cfg.source)
+    _log.info("wrote %s", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
