@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from protocol.generated import oat as mavlink
+from protocol.links import Link, LinkStats
 from protocol.signing import (
     ReplayState,
     SignatureChecker,
@@ -30,7 +31,9 @@ from protocol.signing import (
 
 __all__ = [
     "CodecStats",
+    "EndpointStats",
     "MavCodec",
+    "MavEndpoint",
     "Message",
     "VectorSetpoint",
     "mavlink",
@@ -271,6 +274,54 @@ class MavCodec:
     def close(self) -> None:
         """Flush persistent state; the codec stays usable."""
         self.persist()
+
+
+@dataclass(frozen=True)
+class EndpointStats:
+    """Per-link statistics: the link's bytes and chunks, the codec's packets, gaps, CRC and signatures."""
+
+    link: LinkStats
+    codec: CodecStats
+
+
+class MavEndpoint:
+    """A codec bound to a link: messages in and out, one lock over encode + send.
+
+    The lock keeps sequence numbers in wire order when several threads send (encode
+    and send apart would let two threads swap frames, which the peer counts as loss).
+    """
+
+    def __init__(self, link: Link, codec: MavCodec) -> None:
+        self.link = link
+        self.codec = codec
+        self._lock = threading.Lock()
+
+    def send(self, msg: Message) -> bytes:
+        """Encode and send ``msg``; return the frame sent (for a .tlog)."""
+        with self._lock:
+            frame = self.codec.encode(msg)
+            self.link.send(frame)
+        return frame
+
+    def recv(self, timeout_s: float | None = None) -> list[Message]:
+        """Wait up to ``timeout_s`` for a chunk and return the messages it completed."""
+        return self.codec.decode(self.link.recv(timeout_s))
+
+    @property
+    def stats(self) -> EndpointStats:
+        """Link and codec counters together."""
+        return EndpointStats(self.link.stats, self.codec.stats)
+
+    def close(self) -> None:
+        """Flush signing state and close the link."""
+        self.codec.close()
+        self.link.close()
+
+    def __enter__(self) -> MavEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 @dataclass(frozen=True)

@@ -279,4 +279,3 @@ class SignatureChecker:
             return Verdict.REPLAY, timestamp
         self._state.accept(key, timestamp)
         return Verdict.ACCEPT, timestamp
-

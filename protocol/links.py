@@ -1,0 +1,500 @@
+"""Byte links under one interface: serial (pyserial), TCP, UDP and in-memory pairs.
+
+Shaped after python-can's ``BusABC`` (STYLE.md 1): :class:`Link` owns the public
+``send``/``recv``/``close``, the statistics, the send lock, the context manager and
+the warning for a link never closed; a backend implements ``_send_internal``,
+``_recv_internal`` and ``_close_internal``. :func:`open_link` is one factory over a
+scheme registry (pymavlink's connection-string spelling)::
+
+    /dev/ttyUSB0, /dev/pts/7   serial device (pyserial; a pty path is a serial device)
+    tcp:HOST:PORT              TCP client
+    tcpin:HOST:PORT            TCP server, one peer at a time (a new peer replaces the old)
+    udpin:HOST:PORT            UDP, bound; replies go to the last sender
+    udpout:HOST:PORT           UDP, sending to HOST:PORT
+    memory:NAME                one end of a named in-process pair (first open: end A, second: end B)
+
+A link moves raw chunks; framing, sequence gaps, CRC and signature counters are the
+codec's (:class:`protocol.mavlink_codec.MavCodec`).
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import queue
+import selectors
+import socket
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+
+import serial
+
+from protocol.errors import OatError
+
+__all__ = [
+    "Link",
+    "LinkClosedError",
+    "LinkError",
+    "LinkStats",
+    "MemoryLink",
+    "SerialLink",
+    "TcpLink",
+    "TcpServerLink",
+    "UdpLink",
+    "link_schemes",
+    "open_link",
+    "register_link_scheme",
+]
+
+logger = logging.getLogger(__name__)
+
+_RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
+
+
+class LinkError(OatError, OSError):
+    """A link could not be opened or failed while in use."""
+
+
+class LinkClosedError(LinkError):
+    """The link was closed, locally or by its peer."""
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Bytes and chunks moved by a link; ``dropped_out`` counts sends with no peer to reach."""
+
+    bytes_in: int = 0
+    bytes_out: int = 0
+    chunks_in: int = 0
+    chunks_out: int = 0
+    dropped_out: int = 0
+
+
+class Link(abc.ABC):
+    """A bidirectional byte link. ``send`` is thread-safe; ``recv`` is for one reader."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._closed = False
+        self._send_lock = threading.Lock()
+        self._bytes_in = self._bytes_out = self._chunks_in = self._chunks_out = self._dropped_out = 0
+
+    # ------------------------------------------------------------ public API
+
+    def send(self, data: bytes) -> None:
+        """Send all of ``data``; raises :class:`LinkError` if the link failed or was closed."""
+        if self._closed:
+            raise LinkClosedError(f"{self.name}: link is closed")
+        with self._send_lock:
+            if self._send_internal(data):
+                self._bytes_out += len(data)
+                self._chunks_out += 1
+            else:
+                self._dropped_out += 1
+
+    def recv(self, timeout_s: float | None = None) -> bytes:
+        """The next chunk of received bytes, or ``b""`` after ``timeout_s`` (None: wait forever)."""
+        if self._closed:
+            raise LinkClosedError(f"{self.name}: link is closed")
+        if timeout_s is not None and timeout_s < 0.0:
+            raise ValueError(f"timeout_s must be >= 0 or None, got {timeout_s}")
+        data = self._recv_internal(timeout_s)
+        if data:
+            self._bytes_in += len(data)
+            self._chunks_in += 1
+        return data
+
+    def close(self) -> None:
+        """Release the device or sockets (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._close_internal()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+    @property
+    def stats(self) -> LinkStats:
+        """A frozen snapshot of the counters."""
+        return LinkStats(
+            self._bytes_in, self._bytes_out, self._chunks_in, self._chunks_out, self._dropped_out
+        )
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if not getattr(self, "_closed", True):
+            warnings.warn(
+                f"{type(self).__name__} {self.name!r} was never closed", ResourceWarning, stacklevel=2
+            )
+            try:
+                self.close()
+            except OSError:  # the interpreter may be shutting down
+                pass
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"
+
+    # ------------------------------------------------------------ backends
+
+    @abc.abstractmethod
+    def _send_internal(self, data: bytes) -> bool:
+        """Write all of ``data``; return False if it was dropped for lack of a peer."""
+
+    @abc.abstractmethod
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        """Wait up to ``timeout_s`` for bytes; return what arrived (``b""`` on timeout)."""
+
+    @abc.abstractmethod
+    def _close_internal(self) -> None:
+        """Release the backend's resources."""
+
+
+# ---------------------------------------------------------------- serial
+
+
+class SerialLink(Link):
+    """A serial device through pyserial (a pty slave path such as ``/dev/pts/7`` works)."""
+
+    def __init__(self, path: str, baud: int = 57600) -> None:
+        super().__init__(path)
+        self.baud = baud
+        try:
+            # exclusive: two processes reading one tty would split its bytes between them
+            self._port = serial.Serial(path, baudrate=baud, timeout=0, exclusive=True)
+        except (serial.SerialException, ValueError) as err:
+            self._closed = True
+            raise LinkError(f"{path}: cannot open serial device at {baud} baud: {err}") from err
+        self._timeout_s: float | None = 0.0
+
+    def _send_internal(self, data: bytes) -> bool:
+        try:
+            self._port.write(data)
+        except (serial.SerialException, OSError) as err:
+            raise LinkError(f"{self.name}: write failed: {err}") from err
+        return True
+
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        port = self._port
+        try:
+            if timeout_s != self._timeout_s:  # pyserial reconfigures the tty on every timeout change
+                port.timeout = timeout_s
+                self._timeout_s = timeout_s
+            data = port.read(port.in_waiting or 1)
+            if data:
+                more = port.in_waiting
+                if more:
+                    data += port.read(more)
+            return bytes(data)
+        except (serial.SerialException, OSError) as err:
+            raise LinkClosedError(f"{self.name}: read failed (peer gone?): {err}") from err
+
+    def _close_internal(self) -> None:
+        self._port.close()
+
+
+# ---------------------------------------------------------------- sockets
+
+
+def _host_port(rest: str, scheme: str) -> tuple[str, int]:
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise LinkError(f"{scheme}:{rest}: expected {scheme}:HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise LinkError(f"{scheme}:{rest}: port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise LinkError(f"{scheme}:{rest}: port {port} out of range 0..65535")
+    return host, port
+
+
+def _wait_readable(sock: socket.socket, timeout_s: float | None) -> bool:
+    with selectors.DefaultSelector() as sel:
+        sel.register(sock, selectors.EVENT_READ)
+        return bool(sel.select(timeout_s))
+
+
+class TcpLink(Link):
+    """A TCP client (``tcp:HOST:PORT``); the peer closing the connection closes the link."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float = 5.0) -> None:
+        super().__init__(f"tcp:{host}:{port}")
+        try:
+            self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+        except OSError as err:
+            self._closed = True
+            raise LinkError(f"{self.name}: cannot connect: {err}") from err
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small frames, latency first
+        self._sock.settimeout(None)
+
+    def _send_internal(self, data: bytes) -> bool:
+        try:
+            self._sock.sendall(data)
+        except OSError as err:
+            raise LinkClosedError(f"{self.name}: send failed: {err}") from err
+        return True
+
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        try:
+            if not _wait_readable(self._sock, timeout_s):
+                return b""
+            data = self._sock.recv(_RECV_SIZE)
+        except OSError as err:
+            raise LinkClosedError(f"{self.name}: receive failed: {err}") from err
+        if not data:
+            raise LinkClosedError(f"{self.name}: closed by peer")
+        return data
+
+    def _close_internal(self) -> None:
+        self._sock.close()
+
+
+class TcpServerLink(Link):
+    """A TCP server (``tcpin:HOST:PORT``) talking to one peer at a time; sends with no peer are dropped."""
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__(f"tcpin:{host}:{port}")
+        try:
+            self._server = socket.create_server((host, port), reuse_port=False)
+        except OSError as err:
+            self._closed = True
+            raise LinkError(f"{self.name}: cannot listen: {err}") from err
+        self._peer: socket.socket | None = None
+        self._peer_lock = threading.Lock()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port), useful with port 0."""
+        host, port = self._server.getsockname()[:2]
+        return str(host), int(port)
+
+    def _accept(self) -> None:
+        sock, addr = self._server.accept()
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with self._peer_lock:
+            if self._peer is not None:
+                self._peer.close()
+            self._peer = sock
+        logger.info("%s: peer %s connected", self.name, addr)
+
+    def _send_internal(self, data: bytes) -> bool:
+        with self._peer_lock:
+            peer = self._peer
+            if peer is None:
+                return False
+            try:
+                peer.sendall(data)
+            except OSError as err:
+                logger.info("%s: peer lost on send: %s", self.name, err)
+                peer.close()
+                self._peer = None
+                return False
+        return True
+
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            with selectors.DefaultSelector() as sel:
+                sel.register(self._server, selectors.EVENT_READ, "server")
+                peer = self._peer
+                if peer is not None:
+                    sel.register(peer, selectors.EVENT_READ, "peer")
+                events = sel.select(left)
+            for key, _ in events:
+                if key.data == "server":
+                    self._accept()
+                elif peer is not None:
+                    try:
+                        data = peer.recv(_RECV_SIZE)
+                    except OSError:
+                        data = b""
+                    if data:
+                        return data
+                    with self._peer_lock:
+                        if self._peer is peer:
+                            peer.close()
+                            self._peer = None
+                    logger.info("%s: peer disconnected", self.name)
+            if deadline is not None and time.monotonic() >= deadline:
+                return b""
+
+    def _close_internal(self) -> None:
+        with self._peer_lock:
+            if self._peer is not None:
+                self._peer.close()
+                self._peer = None
+        self._server.close()
+
+
+class UdpLink(Link):
+    """UDP: ``udpin`` binds and answers the last sender, ``udpout`` sends to a fixed address."""
+
+    def __init__(self, host: str, port: int, *, listen: bool) -> None:
+        super().__init__(f"{'udpin' if listen else 'udpout'}:{host}:{port}")
+        try:
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            if listen:
+                self._sock.bind((host, port))
+                self._peer: tuple[str, int] | None = None
+            else:
+                self._sock.bind(("", 0))
+                self._peer = (socket.gethostbyname(host), port)
+        except OSError as err:
+            self._closed = True
+            raise LinkError(f"{self.name}: cannot open: {err}") from err
+        self._listen = listen
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound local (host, port)."""
+        host, port = self._sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def _send_internal(self, data: bytes) -> bool:
+        peer = self._peer
+        if peer is None:
+            return False
+        try:
+            self._sock.sendto(data, peer)
+        except ConnectionRefusedError:  # ICMP port unreachable from an earlier datagram: nobody listens
+            return False
+        except OSError as err:
+            raise LinkError(f"{self.name}: send failed: {err}") from err
+        return True
+
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        try:
+            if not _wait_readable(self._sock, timeout_s):
+                return b""
+            data, addr = self._sock.recvfrom(_RECV_SIZE)
+        except ConnectionRefusedError:
+            return b""
+        except OSError as err:
+            raise LinkError(f"{self.name}: receive failed: {err}") from err
+        if self._listen:
+            self._peer = (addr[0], addr[1])
+        return data
+
+    def _close_internal(self) -> None:
+        self._sock.close()
+
+
+# ---------------------------------------------------------------- memory
+
+
+class MemoryLink(Link):
+    """One end of an in-process pair (tests): what one end sends, the other receives, in order."""
+
+    def __init__(self, name: str, inbox: queue.SimpleQueue[bytes], outbox: queue.SimpleQueue[bytes]) -> None:
+        super().__init__(name)
+        self._inbox = inbox
+        self._outbox = outbox
+        self._on_close: Callable[[], None] | None = None
+
+    @classmethod
+    def pair(cls, name: str = "memory") -> tuple[MemoryLink, MemoryLink]:
+        """Two connected ends ``NAME/a`` and ``NAME/b``."""
+        a_to_b: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        b_to_a: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        return cls(f"{name}/a", b_to_a, a_to_b), cls(f"{name}/b", a_to_b, b_to_a)
+
+    def _send_internal(self, data: bytes) -> bool:
+        self._outbox.put(bytes(data))
+        return True
+
+    def _recv_internal(self, timeout_s: float | None) -> bytes:
+        try:
+            first = self._inbox.get(timeout=timeout_s) if timeout_s != 0.0 else self._inbox.get_nowait()
+        except queue.Empty:
+            return b""
+        chunks = [first]
+        while True:  # hand over everything already queued in one chunk, as a serial read would
+            try:
+                chunks.append(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+    def _close_internal(self) -> None:
+        if self._on_close is not None:
+            self._on_close()
+
+
+_named_memory: dict[str, MemoryLink] = {}  # NAME -> end B, waiting for its second opener
+_named_lock = threading.Lock()
+
+
+def _open_memory(rest: str, baud: int) -> Link:
+    if not rest:
+        raise LinkError("memory:NAME needs a name")
+    with _named_lock:
+        waiting = _named_memory.pop(rest, None)
+        if waiting is not None:
+            return waiting
+        a, b = MemoryLink.pair(f"memory:{rest}")
+        _named_memory[rest] = b
+
+        def forget() -> None:  # end A closed before B was opened: the name is free again
+            with _named_lock:
+                if _named_memory.get(rest) is b:
+                    del _named_memory[rest]
+                    b.close()
+
+        a._on_close = forget
+        return a
+
+
+# ---------------------------------------------------------------- factory
+
+LinkOpener = Callable[[str, int], Link]
+
+_SCHEMES: dict[str, LinkOpener] = {
+    "tcp": lambda rest, baud: TcpLink(*_host_port(rest, "tcp")),
+    "tcpin": lambda rest, baud: TcpServerLink(*_host_port(rest, "tcpin")),
+    "udpin": lambda rest, baud: UdpLink(*_host_port(rest, "udpin"), listen=True),
+    "udpout": lambda rest, baud: UdpLink(*_host_port(rest, "udpout"), listen=False),
+    "memory": _open_memory,
+    "serial": lambda rest, baud: SerialLink(rest, baud),
+}
+
+
+def register_link_scheme(scheme: str, opener: LinkOpener) -> None:
+    """Add a ``scheme:`` to :func:`open_link` (an opener gets the text after the colon and the baud)."""
+    _SCHEMES[scheme] = opener
+
+
+def link_schemes() -> tuple[str, ...]:
+    """The registered schemes, for help texts."""
+    return tuple(sorted(_SCHEMES))
+
+
+def open_link(spec: str, baud: int = 57600) -> Link:
+    """Open a link from a device path or a ``scheme:...`` string (see the module docstring)."""
+    scheme, sep, rest = spec.partition(":")
+    opener = _SCHEMES.get(scheme) if sep else None
+    if opener is not None:
+        return opener(rest, baud)
+    if sep and "/" not in scheme and "\\" not in scheme:
+        raise LinkError(
+            f"{spec!r}: unknown link scheme {scheme!r}; expected a device path or one of "
+            + ", ".join(f"{s}:" for s in link_schemes())
+        )
+    return SerialLink(spec, baud)

@@ -1,0 +1,269 @@
+"""Links back to back on every backend, a real pty for SerialLink, and the factory."""
+
+from __future__ import annotations
+
+import gc
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+
+import protocol.links as links_module
+from protocol.links import (
+    Link,
+    LinkClosedError,
+    LinkError,
+    MemoryLink,
+    SerialLink,
+    TcpServerLink,
+    UdpLink,
+    link_schemes,
+    open_link,
+    register_link_scheme,
+)
+from protocol.mavlink_codec import MavCodec, MavEndpoint, mavlink
+
+Pair = tuple[Link, Link]
+
+
+@pytest.fixture
+def opened() -> Iterator[list[Link]]:
+    """Links a test opens, closed after it."""
+    links: list[Link] = []
+    yield links
+    for link in links:
+        link.close()
+
+
+@pytest.fixture(autouse=True)
+def no_half_open_named_links() -> Iterator[None]:
+    """Fail a test that leaves a ``memory:NAME`` end waiting (python-can's leaked-channel check)."""
+    yield
+    gc.collect()
+    waiting = dict(links_module._named_memory)
+    links_module._named_memory.clear()
+    assert not waiting, f"memory links left waiting for a peer: {sorted(waiting)}"
+
+
+def _memory_pair(opened: list[Link]) -> Pair:
+    a, b = MemoryLink.pair("t")
+    opened += [a, b]
+    return a, b
+
+
+def _named_memory_pair(opened: list[Link]) -> Pair:
+    a, b = open_link("memory:named-test"), open_link("memory:named-test")
+    opened += [a, b]
+    return a, b
+
+
+def _tcp_pair(opened: list[Link]) -> Pair:
+    server = open_link("tcpin:127.0.0.1:0")
+    opened.append(server)
+    assert isinstance(server, TcpServerLink)
+    client = open_link(f"tcp:127.0.0.1:{server.address[1]}")
+    opened.append(client)
+    client.send(b"hello")  # the server learns its peer from the first bytes
+    assert _recv_exactly(server, 5) == b"hello"
+    return client, server
+
+
+def _udp_pair(opened: list[Link]) -> Pair:
+    server = open_link("udpin:127.0.0.1:0")
+    opened.append(server)
+    assert isinstance(server, UdpLink)
+    client = open_link(f"udpout:127.0.0.1:{server.address[1]}")
+    opened.append(client)
+    client.send(b"hello")
+    assert _recv_exactly(server, 5) == b"hello"
+    return client, server
+
+
+PAIRS: dict[str, Callable[[list[Link]], Pair]] = {
+    "memory": _memory_pair,
+    "memory-named": _named_memory_pair,
+    "tcp": _tcp_pair,
+    "udp": _udp_pair,
+}
+
+
+def _recv_exactly(link: Link, n: int, timeout_s: float = 2.0) -> bytes:
+    deadline = time.monotonic() + timeout_s
+    out = b""
+    while len(out) < n and time.monotonic() < deadline:
+        out += link.recv(0.05)
+    return out
+
+
+@pytest.mark.parametrize("kind", sorted(PAIRS))
+def test_back_to_back(kind: str, opened: list[Link]) -> None:
+    a, b = PAIRS[kind](opened)
+    a0, b0 = a.stats, b.stats
+    frames = [bytes([i]) * (i + 1) for i in range(1, 30)]
+    for f in frames:
+        a.send(f)
+    total = sum(map(len, frames))
+    assert _recv_exactly(b, total) == b"".join(frames)
+    b.send(b"answer")
+    assert _recv_exactly(a, 6) == b"answer"
+    assert a.stats.bytes_out - a0.bytes_out == total
+    assert a.stats.chunks_out - a0.chunks_out == len(frames)
+    assert b.stats.bytes_in - b0.bytes_in == total
+    assert b.stats.chunks_in >= 1
+    assert a.recv(0.0) == b""  # nothing left: a zero timeout returns at once
+    t0 = time.monotonic()
+    assert b.recv(0.1) == b""
+    assert 0.05 <= time.monotonic() - t0 < 1.0
+
+
+@pytest.mark.parametrize("kind", ["memory", "tcp"])
+def test_concurrent_sends_never_interleave(kind: str, opened: list[Link]) -> None:
+    a, b = PAIRS[kind](opened)
+    endpoint = MavEndpoint(a, MavCodec(1, 1))
+    chunks0 = a.stats.chunks_out
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3)
+
+    def worker() -> None:
+        for _ in range(100):
+            endpoint.send(hb)
+
+    threads = [threading.Thread(target=worker) for _ in range(4)]
+    for t in threads:
+        t.start()
+    rx = MavCodec(2, 1)
+    got = 0
+    deadline = time.monotonic() + 5.0
+    while got < 400 and time.monotonic() < deadline:
+        got += len(rx.decode(b.recv(0.05)))
+    for t in threads:
+        t.join()
+    assert got == 400
+    # frames intact, and in sequence-number order on the wire (encode + send under one lock)
+    assert rx.stats.crc_errors == 0 and rx.stats.garbage_bytes == 0 and rx.stats.lost == 0
+    assert endpoint.stats.codec.packets_out == 400 and endpoint.stats.link.chunks_out - chunks0 == 400
+
+
+def test_serial_link_on_a_real_pty(opened: list[Link]) -> None:
+    master, slave = os.openpty()
+    try:
+        link = open_link(os.ttyname(slave), 115200)
+        opened.append(link)
+        assert isinstance(link, SerialLink)
+        tx, rx = MavCodec(1, 1), MavCodec(255, 190)
+        frames = b"".join(tx.encode(mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 4, 3)) for _ in range(5))
+        link.send(frames)
+        got = b""
+        while len(got) < len(frames):
+            got += os.read(master, 4096)
+        assert len(rx.decode(got)) == 5
+        os.write(master, b"from the other end")
+        assert _recv_exactly(link, 18) == b"from the other end"
+        assert link.stats.bytes_out == len(frames) and link.stats.bytes_in == 18
+        t0 = time.monotonic()
+        assert link.recv(0.1) == b""
+        assert 0.05 <= time.monotonic() - t0 < 1.0
+    finally:
+        os.close(master)
+    with pytest.raises(LinkClosedError):  # the other end vanished: EIO on the slave
+        link.recv(0.5)
+    link.close()
+    os.close(slave)
+
+
+def test_serial_link_missing_device_is_a_clear_error() -> None:
+    with pytest.raises(LinkError, match="/dev/does-not-exist"):
+        open_link("/dev/does-not-exist")
+
+
+def test_tcp_server_takes_a_new_peer_and_drops_sends_without_one(opened: list[Link]) -> None:
+    server = TcpServerLink("127.0.0.1", 0)
+    opened.append(server)
+    server.send(b"nobody")
+    assert server.stats.dropped_out == 1 and server.stats.bytes_out == 0
+    port = server.address[1]
+    first = open_link(f"tcp:127.0.0.1:{port}")
+    opened.append(first)
+    first.send(b"1")
+    assert _recv_exactly(server, 1) == b"1"
+    first.close()
+    second = open_link(f"tcp:127.0.0.1:{port}")
+    opened.append(second)
+    second.send(b"2")
+    assert _recv_exactly(server, 1) == b"2"
+    server.send(b"back")
+    assert _recv_exactly(second, 4) == b"back"
+
+
+def test_tcp_client_sees_the_peer_close(opened: list[Link]) -> None:
+    client, server = _tcp_pair(opened)
+    server.close()
+    with pytest.raises(LinkClosedError):
+        for _ in range(20):
+            client.recv(0.1)
+
+
+def test_udpin_without_a_peer_drops_and_counts(opened: list[Link]) -> None:
+    link = open_link("udpin:127.0.0.1:0")
+    opened.append(link)
+    link.send(b"x")
+    assert link.stats.dropped_out == 1
+
+
+def test_closed_link_refuses_and_context_manager_closes() -> None:
+    with MemoryLink.pair()[0] as a:
+        assert not a.closed
+    assert a.closed
+    with pytest.raises(LinkClosedError):
+        a.send(b"x")
+    with pytest.raises(LinkClosedError):
+        a.recv(0.0)
+    a.close()  # idempotent
+
+
+def test_never_closed_link_warns() -> None:
+    a, b = MemoryLink.pair("leak")
+    b.close()
+    with pytest.warns(ResourceWarning, match="never closed"):
+        del a
+        gc.collect()
+
+
+def test_named_memory_third_open_gets_a_fresh_pair(opened: list[Link]) -> None:
+    a, b = open_link("memory:x3"), open_link("memory:x3")
+    c = open_link("memory:x3")
+    opened += [a, b, c]
+    a.send(b"to b")
+    assert _recv_exactly(b, 4) == b"to b"
+    assert c.recv(0.0) == b""
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("bogus:1.2.3.4:5", "unknown link scheme 'bogus'.*tcp:.*udpin:"),
+        ("tcp:localhost", "port 'localhost' is not a number|expected tcp:HOST:PORT"),
+        ("udpin:127.0.0.1:70000", "out of range"),
+        ("memory:", "needs a name"),
+    ],
+)
+def test_bad_specs_are_clear_errors(spec: str, match: str) -> None:
+    with pytest.raises(LinkError, match=match):
+        open_link(spec)
+
+
+def test_registry_takes_new_schemes(opened: list[Link]) -> None:
+    made: list[tuple[str, int]] = []
+
+    def opener(rest: str, baud: int) -> Link:
+        made.append((rest, baud))
+        a, b = MemoryLink.pair(rest)
+        b.close()
+        return a
+
+    register_link_scheme("testscheme", opener)
+    link = open_link("testscheme:abc", 9600)
+    opened.append(link)
+    assert made == [("abc", 9600)]
+    assert "testscheme" in link_schemes()
