@@ -1,0 +1,687 @@
+"""The board: the GCS link, the vehicle bus, parameters, safety, mixer and telemetry wired together.
+
+Drivable in-process with an injected clock: :meth:`Board.tick` takes ``now_s`` (seconds
+since boot) and runs whatever the scheduler says is due. The tasks, in the order
+they run within a tick:
+
+=================  =========  ====================================================
+task               rate       does
+=================  =========  ====================================================
+``can_in``         100 Hz     drain the vehicle bus: IMU, pressure, temperature, mag
+``gcs_in``         100 Hz     drain the GCS link: heartbeats, commands, params, setpoints
+``mixer``          100 Hz     setpoint -> PWM, ArrayCommand on the bus
+``failsafe``       10 Hz      GCS / setpoint / sensor timeouts -> neutral and disarm
+``heartbeat``      1 Hz       HEARTBEAT on the link, NodeStatus on the bus
+``params_out``     100 Hz     PARAM_VALUE replies, a few per tick (list requests)
+stream tasks       SR0_*      SCALED_IMU, SCALED_PRESSURE, SYS_STATUS, SERVO_OUTPUT_RAW
+=================  =========  ====================================================
+
+Every input is checked before it changes anything; what is refused is counted
+(:class:`BoardStats`) and, when a person should know, announced by STATUSTEXT
+(rate-limited, so garbage cannot flood the link).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol
+
+from firmware_sim.errors import ParamError
+from firmware_sim.mixer import ActuatorOutputs, OutputLimits, mix, neutral_outputs
+from firmware_sim.params import ParamTable
+from firmware_sim.safety import Failsafe, SafetyConfig, SafetyMonitor
+from firmware_sim.scheduler import Scheduler, SchedulerStats
+from firmware_sim.telemetry import (
+    STREAMS,
+    command_ack,
+    heartbeat,
+    param_value,
+    scaled_imu,
+    scaled_pressure,
+    servo_output_raw,
+    statustext,
+    sys_status,
+)
+from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
+from protocol.signing import SigningConfig
+from protocol.vehicle import VehicleDescription
+
+__all__ = ["Board", "BoardStats", "ByteLink", "SensorState"]
+
+logger = logging.getLogger(__name__)
+
+COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+LOOP_RATE_HZ = 100.0
+FAILSAFE_RATE_HZ = 10.0
+HEARTBEAT_RATE_HZ = 1.0
+MAX_STREAM_RATE_HZ = 50.0  # the fastest stream MAV_CMD_SET_MESSAGE_INTERVAL may ask for
+PARAMS_PER_TICK = 8  # PARAM_VALUEs sent per 100 Hz tick while answering a list request
+MAX_LINK_CHUNKS_PER_TICK = 64  # bounds one tick's work on a flooded link
+MAX_CAN_FRAMES_PER_TICK = 512
+STATUSTEXT_MIN_INTERVAL_S = 1.0  # per kind of complaint
+SETPOINT_TOLERANCE = 1.01  # a setpoint 1 % beyond a limit is clamped; more is refused
+
+# Plausibility bounds of samples from the bus: a sensor reporting beyond the full scale
+# of a typical part is broken, not extreme. MPU-9250 datasheet (InvenSense PS-MPU-9250A-01):
+# accelerometer +-16 g, gyroscope +-2000 deg/s, magnetometer (AK8963) +-4800 uT = 48 gauss.
+ACCEL_MAX_M_S2 = 16.0 * 9.80665
+GYRO_MAX_RAD_S = math.radians(2000.0)
+MAG_MAX_GAUSS = 48.0
+# Bar30 (Blue Robotics, MS5837-30BA) reads 0..30 bar; 300 kPa headroom above that.
+PRESSURE_MAX_PA = 3.3e6
+TEMPERATURE_RANGE_K = (173.15, 423.15)  # -100 .. 150 C
+
+
+class ByteLink(Protocol):
+    """What the board needs of a link (``protocol.links.Link`` has this shape)."""
+
+    def send(self, data: bytes) -> None: ...
+
+    def recv(self, timeout_s: float | None = None) -> bytes: ...
+
+
+class CanPort(Protocol):
+    """What the board needs of the vehicle bus (``protocol.canbus.CanNode`` has this shape)."""
+
+    def send(self, message: Any) -> None: ...
+
+    def recv(self, timeout_s: float | None = None) -> Any: ...
+
+
+@dataclass
+class SensorState:
+    """The latest valid sample of each sensor, in SI units, and when it arrived (board time)."""
+
+    accel_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gyro_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mag_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pressure_pa: float = 0.0
+    temperature_k: float = 293.15
+    imu_t_s: float | None = None
+    pressure_t_s: float | None = None
+    mag_t_s: float | None = None
+
+
+@dataclass(frozen=True)
+class BoardStats:
+    """What the board received, refused and did (all counters since boot)."""
+
+    codec: CodecStats
+    scheduler: SchedulerStats
+    can_frames_in: int
+    can_dropped: int
+    samples_refused: int
+    wrong_source: int
+    wrong_target: int
+    setpoints_accepted: int
+    setpoints_refused: int
+    commands_accepted: int
+    commands_refused: int
+    params_set: int
+    params_refused: int
+    pwm_clamps: int
+    failsafe_disarms: int
+
+    @property
+    def link_dropped(self) -> int:
+        """Frames from the link dropped by the codec or refused by the board's checks."""
+        return self.codec.dropped + self.wrong_source + self.wrong_target + self.setpoints_refused
+
+
+@dataclass
+class _Counters:
+    can_frames_in: int = 0
+    samples_refused: int = 0
+    wrong_source: int = 0
+    wrong_target: int = 0
+    setpoints_accepted: int = 0
+    setpoints_refused: int = 0
+    commands_accepted: int = 0
+    commands_refused: int = 0
+    params_set: int = 0
+    params_refused: int = 0
+    pwm_clamps: int = 0
+    last_text_s: dict[str, float] = field(default_factory=dict)
+
+
+def _finite(values: Any) -> bool:
+    try:
+        return all(math.isfinite(float(v)) for v in values)
+    except (TypeError, ValueError):
+        return False
+
+
+class Board:
+    """The simulated onboard controller; call :meth:`tick` with the board clock.
+
+    ``link`` carries MAVLink to the GCS, ``can`` the DroneCAN vehicle bus. ``sysid``
+    overrides SYSID_THISMAV (which otherwise applies at construction, i.e. at boot).
+    ``can_codec`` converts between bus messages and the board's values (set by the
+    CLI and tests to :mod:`protocol.canbus`; see :class:`CanCodec`).
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleDescription,
+        params: ParamTable,
+        link: ByteLink,
+        can: CanPort | None,
+        *,
+        signing: SigningConfig | None = None,
+        sysid: int | None = None,
+        unix_clock: Callable[[], float] | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.params = params
+        self.link = link
+        self.can = can
+        self.sysid = int(sysid if sysid is not None else params.get_int("SYSID_THISMAV"))
+        kwargs: dict[str, Any] = {} if unix_clock is None else {"clock": unix_clock}
+        self.codec = MavCodec(self.sysid, COMPONENT_ID, signing, **kwargs)
+        self.signed = signing is not None
+        self.sensors = SensorState()
+        self.safety = SafetyMonitor(SafetyConfig.from_params(params))
+        self.limits = OutputLimits.from_params(vehicle, params)
+        self._servo_map = self.limits.servo_map(vehicle)
+        self.outputs: ActuatorOutputs = neutral_outputs(vehicle, self.limits)
+        self.setpoint: Any = None  # the last accepted VectorSetpoint-like message fields
+        self._setpoint_force: tuple[float, ...] | None = None
+        self._setpoint_angle: tuple[float, ...] | None = None
+        self._setpoint_neutral = False
+        self._last_seq: int | None = None
+        self._param_queue: deque[int] = deque()
+        self._n = _Counters()
+        self._now_s = 0.0
+        self._stream_override: dict[str, float] = {}
+        self.sched = Scheduler(LOOP_RATE_HZ)
+        self.sched.add("can_in", LOOP_RATE_HZ, self._task_can_in)
+        self.sched.add("gcs_in", LOOP_RATE_HZ, self._task_gcs_in)
+        self.sched.add("mixer", LOOP_RATE_HZ, self._task_mixer)
+        self.sched.add("failsafe", FAILSAFE_RATE_HZ, self._task_failsafe)
+        self.sched.add("heartbeat", HEARTBEAT_RATE_HZ, self._task_heartbeat)
+        self.sched.add("params_out", LOOP_RATE_HZ, self._task_params_out)
+        self._stream_builders: dict[str, Callable[[float], list[Message]]] = {
+            "SCALED_IMU": self._build_scaled_imu,
+            "SCALED_PRESSURE": self._build_scaled_pressure,
+            "SYS_STATUS": self._build_sys_status,
+            "SERVO_OUTPUT_RAW": self._build_servo_output_raw,
+        }
+        for spec in STREAMS:
+            self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
+        self._can_codec: CanCodec | None = None
+
+    # ================================================================ driving
+
+    def attach_can_codec(self, codec: CanCodec) -> None:
+        """Set the converter between bus messages and board values."""
+        self._can_codec = codec
+
+    def tick(self, now_s: float) -> int:
+        """Run every task due at ``now_s`` (board time, s); return how many ran."""
+        self._now_s = now_s
+        return self.sched.tick(now_s)
+
+    def next_due_s(self) -> float:
+        """Board time at which the next task is due."""
+        return self.sched.next_due_s()
+
+    def shutdown(self, now_s: float) -> None:
+        """Neutral outputs on the bus and a last STATUSTEXT; disarm. For SIGINT/SIGTERM."""
+        self._now_s = now_s
+        self.safety.request_disarm(now_s)
+        self.outputs = neutral_outputs(self.vehicle, self.limits, self.outputs)
+        for _ in range(3):  # a lost frame on the bus must not leave a thruster running
+            self._send_outputs()
+        self._text(mavlink.MAV_SEVERITY_NOTICE, "Board stopping: outputs neutral, disarmed")
+        self.codec.persist()
+
+    @property
+    def armed(self) -> bool:
+        """Whether the board drives the thrusters."""
+        return self.safety.armed
+
+    @property
+    def stats(self) -> BoardStats:
+        """A snapshot of every counter."""
+        n = self._n
+        can_dropped = self._can_codec.dropped() if self._can_codec is not None else 0
+        return BoardStats(
+            codec=self.codec.stats,
+            scheduler=self.sched.stats,
+            can_frames_in=n.can_frames_in,
+            can_dropped=can_dropped,
+            samples_refused=n.samples_refused,
+            wrong_source=n.wrong_source,
+            wrong_target=n.wrong_target,
+            setpoints_accepted=n.setpoints_accepted,
+            setpoints_refused=n.setpoints_refused,
+            commands_accepted=n.commands_accepted,
+            commands_refused=n.commands_refused,
+            params_set=n.params_set,
+            params_refused=n.params_refused,
+            pwm_clamps=n.pwm_clamps,
+            failsafe_disarms=self.safety.failsafe_disarms,
+        )
+
+    # ================================================================ output helpers
+
+    def _send(self, msgs: Message | Sequence[Message]) -> None:
+        items = msgs if isinstance(msgs, Sequence) else [msgs]
+        data = b"".join(self.codec.encode(m) for m in items)
+        try:
+            self.link.send(data)
+        except OSError as err:  # a vanished peer must not stop the board
+            logger.warning("link send failed: %s", err)
+
+    def _text(self, severity: int, text: str, kind: str | None = None) -> None:
+        """STATUSTEXT now; with ``kind``, at most one per STATUSTEXT_MIN_INTERVAL_S of that kind."""
+        if kind is not None:
+            last = self._n.last_text_s.get(kind)
+            if last is not None and self._now_s - last < STATUSTEXT_MIN_INTERVAL_S:
+                return
+            self._n.last_text_s[kind] = self._now_s
+        logger.info("STATUSTEXT %d: %s", severity, text)
+        self._send(statustext(severity, text))
+
+    def _send_outputs(self) -> None:
+        if self.can is None or self._can_codec is None:
+            return
+        try:
+            self.can.send(self._can_codec.actuator_command(self.outputs.by_channel(self.vehicle)))
+        except OSError as err:
+            logger.warning("CAN send failed: %s", err)
+
+    # ================================================================ tasks
+
+    def _task_can_in(self, now_s: float) -> None:
+        if self.can is None or self._can_codec is None:
+            return
+        for _ in range(MAX_CAN_FRAMES_PER_TICK):
+            try:
+                msg = self.can.recv(0.0)
+            except OSError as err:
+                logger.warning("CAN receive failed: %s", err)
+                return
+            if msg is None:
+                return
+            self._n.can_frames_in += 1
+            sample = self._can_codec.sample(msg)
+            if sample is None:
+                continue
+            if not self._accept_sample(sample, now_s):
+                self._n.samples_refused += 1
+
+    def _accept_sample(self, sample: tuple[str, Any], now_s: float) -> bool:
+        kind, value = sample
+        s = self.sensors
+        if kind == "imu":
+            accel, gyro = value
+            if not (_finite(accel) and _finite(gyro) and len(accel) == 3 and len(gyro) == 3):
+                return False
+            if max(abs(a) for a in accel) > ACCEL_MAX_M_S2 or max(abs(g) for g in gyro) > GYRO_MAX_RAD_S:
+                return False
+            s.accel_m_s2 = tuple(float(a) for a in accel)  # type: ignore[assignment]
+            s.gyro_rad_s = tuple(float(g) for g in gyro)  # type: ignore[assignment]
+            s.imu_t_s = now_s
+            self.safety.note_imu(now_s)
+            return True
+        if kind == "pressure":
+            p = float(value)
+            if not (math.isfinite(p) and 0.0 <= p <= PRESSURE_MAX_PA):
+                return False
+            s.pressure_pa = p
+            s.pressure_t_s = now_s
+            self.safety.note_pressure(now_s)
+            return True
+        if kind == "temperature":
+            t = float(value)
+            if not (math.isfinite(t) and TEMPERATURE_RANGE_K[0] <= t <= TEMPERATURE_RANGE_K[1]):
+                return False
+            s.temperature_k = t
+            return True
+        if kind == "mag":
+            if not (_finite(value) and len(value) == 3 and max(abs(m) for m in value) <= MAG_MAX_GAUSS):
+                return False
+            s.mag_gauss = tuple(float(m) for m in value)  # type: ignore[assignment]
+            s.mag_t_s = now_s
+            return True
+        return True  # other bus traffic (ESC status, node status) is not refused
+
+    def _task_gcs_in(self, now_s: float) -> None:
+        for _ in range(MAX_LINK_CHUNKS_PER_TICK):
+            try:
+                data = self.link.recv(0.0)
+            except OSError as err:
+                logger.warning("link receive failed: %s", err)
+                return
+            if not data:
+                return
+            for msg in self.codec.decode(data):
+                self._handle(msg, now_s)
+
+    def _task_mixer(self, now_s: float) -> None:
+        if self.safety.armed and self._setpoint_force is not None and not self._setpoint_neutral:
+            assert self._setpoint_angle is not None
+            res = mix(self.vehicle, self.limits, self._setpoint_force, self._setpoint_angle, self.outputs,
+                      self._servo_map)
+            self._n.pwm_clamps += res.clamped
+            self.outputs = res.outputs
+        else:
+            self.outputs = neutral_outputs(self.vehicle, self.limits, self.outputs)
+        self._send_outputs()
+
+    def _task_failsafe(self, now_s: float) -> None:
+        for ev in self.safety.check(now_s):
+            sev = mavlink.MAV_SEVERITY_CRITICAL if ev.raised else mavlink.MAV_SEVERITY_INFO
+            self._text(sev, ev.text)
+            if ev.disarmed:
+                self._go_neutral()
+            if ev.failsafe is Failsafe.GCS_LOST and ev.raised:
+                self._last_seq = None  # a GCS that comes back may restart its sequence
+
+    def _task_heartbeat(self, now_s: float) -> None:
+        active = bool(self.safety.active - {Failsafe.SETPOINT_STALE})
+        self._send(heartbeat(self.safety.armed, active, self.safety.armed))
+        if self.can is not None and self._can_codec is not None:
+            try:
+                self.can.send(self._can_codec.node_status(now_s, healthy=not active))
+            except OSError as err:
+                logger.warning("CAN send failed: %s", err)
+
+    def _task_params_out(self, now_s: float) -> None:
+        for _ in range(PARAMS_PER_TICK):
+            if not self._param_queue:
+                return
+            self._send_param(self._param_queue.popleft())
+
+    def _stream_task(self, name: str) -> Callable[[float], None]:
+        def run(now_s: float) -> None:
+            self._send(self._stream_builders[name](now_s))
+
+        return run
+
+    def _go_neutral(self) -> None:
+        self.outputs = neutral_outputs(self.vehicle, self.limits, self.outputs)
+        self._send_outputs()
+
+    # ================================================================ telemetry
+
+    def _build_scaled_imu(self, now_s: float) -> list[Message]:
+        s = self.sensors
+        return [scaled_imu(int(now_s * 1000.0), s.accel_m_s2, s.gyro_rad_s, s.mag_gauss)]
+
+    def _build_scaled_pressure(self, now_s: float) -> list[Message]:
+        s = self.sensors
+        return [scaled_pressure(int(now_s * 1000.0), s.pressure_pa, s.temperature_k)]
+
+    def _build_sys_status(self, now_s: float) -> list[Message]:
+        st = self.stats
+        timeout = self.safety.config.sensor_timeout_s
+
+        def fresh(t: float | None) -> bool:
+            return t is not None and now_s - t <= timeout
+
+        healthy = {
+            "gyro": fresh(self.sensors.imu_t_s),
+            "accel": fresh(self.sensors.imu_t_s),
+            "mag": fresh(self.sensors.mag_t_s),
+            "pressure": fresh(self.sensors.pressure_t_s),
+            "motors": self.can is not None,
+        }
+        dropped = st.link_dropped
+        total = dropped + st.codec.packets_in
+        drop_rate = dropped / total if total else 0.0
+        return [
+            sys_status(
+                healthy,
+                st.scheduler.load,
+                drop_rate,
+                dropped,
+                [
+                    st.can_dropped + st.samples_refused,
+                    st.scheduler.overruns,
+                    st.setpoints_refused,
+                    st.pwm_clamps,
+                ],
+            )
+        ]
+
+    def _build_servo_output_raw(self, now_s: float) -> list[Message]:
+        return [servo_output_raw(int(now_s * 1e6), self.outputs.by_channel(self.vehicle))]
+
+    # ================================================================ link input
+
+    def _from_gcs(self, msg: Any) -> bool:
+        if not self.params.get_int("SYSID_ENFORCE"):
+            return True
+        return int(msg.get_srcSystem()) == self.params.get_int("SYSID_MYGCS")
+
+    def _for_me(self, msg: Any, broadcast_ok: bool) -> bool:
+        ts = int(getattr(msg, "target_system", self.sysid))
+        tc = int(getattr(msg, "target_component", 0))
+        sys_ok = ts == self.sysid or (broadcast_ok and ts == 0)
+        return sys_ok and tc in (0, COMPONENT_ID)
+
+    def _handle(self, msg: Any, now_s: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS and self._from_gcs(msg):
+                self.safety.note_gcs_heartbeat(now_s)
+            return
+        handler = self._handlers.get(mtype)
+        if handler is None:
+            return  # a message we have no use for; not an error
+        if not self._from_gcs(msg):
+            self._n.wrong_source += 1
+            return
+        broadcast_ok = mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "TIMESYNC")
+        if mtype != "TIMESYNC" and not self._for_me(msg, broadcast_ok):
+            self._n.wrong_target += 1
+            return
+        handler(self, msg, now_s)
+
+    # ---------------------------------------------------------------- setpoints
+
+    def _on_setpoint(self, msg: Any, now_s: float) -> None:
+        force = list(msg.force_n)
+        angle = list(msg.angle_rad)
+        n = len(self.vehicle.thrusters)
+        reason = None
+        if len(force) != n or len(angle) != n or not (_finite(force) and _finite(angle)):
+            reason = "non-finite value"
+        elif max(abs(f) for f in force) > self.vehicle.force_max_n * SETPOINT_TOLERANCE:
+            reason = f"force beyond {self.vehicle.force_max_n:g} N"
+        elif max(abs(a) for a in angle) > self.vehicle.angle_max_rad * SETPOINT_TOLERANCE:
+            reason = f"angle beyond {self.vehicle.angle_max_rad:.3f} rad"
+        else:
+            seq = int(msg.seq)
+            if self._last_seq is not None and not 1 <= (seq - self._last_seq) & 0xFFFFFFFF <= 0x7FFFFFFF:
+                reason = "old or repeated seq"  # modular: newer means ahead by less than half the space
+        if reason is not None:
+            self._n.setpoints_refused += 1
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"Setpoint refused: {reason}", kind="setpoint")
+            return
+        self._last_seq = int(msg.seq)
+        self._setpoint_force = tuple(float(f) for f in force)
+        self._setpoint_angle = tuple(float(a) for a in angle)
+        self._setpoint_neutral = bool(int(msg.flags) & mavlink.OAT_SETPOINT_FLAGS_NEUTRAL)
+        self.setpoint = msg
+        self._n.setpoints_accepted += 1
+        self.safety.note_setpoint(now_s)
+
+    # ---------------------------------------------------------------- commands
+
+    def _ack(self, msg: Any, result: int) -> None:
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self._n.commands_accepted += 1
+        else:
+            self._n.commands_refused += 1
+        self._send(command_ack(int(msg.command), result, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_command_long(self, msg: Any, now_s: float) -> None:
+        cmd = int(msg.command)
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._cmd_arm_disarm(msg, now_s)
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._cmd_message_interval(msg, now_s)
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            self._cmd_request_message(msg, now_s)
+        else:
+            self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def _cmd_arm_disarm(self, msg: Any, now_s: float) -> None:
+        p1 = float(msg.param1)
+        if p1 == 1.0:
+            res = self.safety.request_arm(now_s)
+            if res.accepted:
+                self._last_seq = None  # a new session: the GCS may restart its setpoint sequence
+                self._setpoint_force = self._setpoint_angle = None
+                self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
+                self._text(mavlink.MAV_SEVERITY_INFO, "Armed")
+            else:
+                self._ack(msg, mavlink.MAV_RESULT_FAILED)
+                self._text(mavlink.MAV_SEVERITY_WARNING, f"Arm refused: {res.reason}")
+        elif p1 == 0.0:
+            was_armed = self.safety.armed
+            self.safety.request_disarm(now_s)
+            self._go_neutral()
+            self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
+            if was_armed:
+                self._text(mavlink.MAV_SEVERITY_INFO, "Disarmed")
+        else:
+            self._ack(msg, mavlink.MAV_RESULT_DENIED)
+            self._text(mavlink.MAV_SEVERITY_WARNING, "ARM_DISARM: param1 must be 0 or 1", kind="arm-param")
+
+    def _stream_name(self, msg_id: float) -> str | None:
+        for spec in STREAMS:
+            if float(spec.msg_id) == msg_id:
+                return spec.name
+        return None
+
+    def _cmd_message_interval(self, msg: Any, now_s: float) -> None:
+        name = self._stream_name(float(msg.param1))
+        interval_us = float(msg.param2)
+        if name is None:
+            self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)
+            return
+        if not math.isfinite(interval_us):
+            self._ack(msg, mavlink.MAV_RESULT_DENIED)
+            return
+        if interval_us == -1.0:
+            rate = 0.0
+        elif interval_us == 0.0:
+            spec = next(s for s in STREAMS if s.name == name)
+            rate = self.params.get(spec.rate_param)
+        elif interval_us > 0.0:
+            rate = 1e6 / interval_us
+        else:
+            self._ack(msg, mavlink.MAV_RESULT_DENIED)
+            return
+        if rate > MAX_STREAM_RATE_HZ:
+            self._ack(msg, mavlink.MAV_RESULT_DENIED)
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"{name}: {rate:g} Hz > {MAX_STREAM_RATE_HZ:g} Hz")
+            return
+        self.sched.set_rate(name, rate, now_s)
+        self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
+
+    def _cmd_request_message(self, msg: Any, now_s: float) -> None:
+        name = self._stream_name(float(msg.param1))
+        if name is None:
+            self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)
+            return
+        self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
+        self._send(self._stream_builders[name](now_s))
+
+    def _on_timesync(self, msg: Any, now_s: float) -> None:
+        if int(msg.tc1) == 0:
+            self._send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), int(msg.ts1)))
+
+    # ---------------------------------------------------------------- parameters
+
+    def _send_param(self, index: int) -> None:
+        name = self.params.name_at(index)
+        spec = self.params.spec(name)
+        self._send(param_value(name, self.params.get(name), spec.kind == "int", self.params.count, index))
+
+    def _on_param_request_list(self, msg: Any, now_s: float) -> None:
+        self._param_queue = deque(range(self.params.count))
+
+    def _on_param_request_read(self, msg: Any, now_s: float) -> None:
+        index = int(msg.param_index)
+        try:
+            if index < 0:
+                index = self.params.index(_param_id(msg.param_id))
+            self.params.name_at(index)  # raises for an index out of range
+            self._send_param(index)
+        except ParamError as err:
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"PARAM_REQUEST_READ: {err}", kind="param-read")
+
+    def _on_param_set(self, msg: Any, now_s: float) -> None:
+        name = _param_id(msg.param_id)
+        if name not in self.params:
+            self._n.params_refused += 1
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET: unknown {name!r}", kind="param-unknown")
+            return
+        value = float(msg.param_value)
+        try:
+            self.params.set(name, value)
+        except ParamError as err:
+            self._n.params_refused += 1
+            self._send_param(self.params.index(name))  # the old value, so the GCS sees the refusal
+            self._text(mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET refused: {err.name} {err.reason}")
+            return
+        except OSError as err:  # the value is set, but could not be persisted
+            logger.error("could not save parameters: %s", err)
+            self._text(mavlink.MAV_SEVERITY_ERROR, "PARAM_SET: could not save to file", kind="param-save")
+        self._n.params_set += 1
+        self._apply_params(name, now_s)
+        self._send_param(self.params.index(name))
+
+    def _apply_params(self, changed: str, now_s: float) -> None:
+        self.safety.config = SafetyConfig.from_params(self.params)
+        self.limits = OutputLimits.from_params(self.vehicle, self.params)
+        self._servo_map = self.limits.servo_map(self.vehicle)
+        for spec in STREAMS:
+            if spec.rate_param == changed:
+                self.sched.set_rate(spec.name, self.params.get(changed), now_s)
+        if changed == "SYSID_THISMAV":
+            self._text(mavlink.MAV_SEVERITY_NOTICE, "SYSID_THISMAV applies at the next start")
+
+    _handlers: ClassVar[dict[str, Callable[[Board, Any, float], None]]] = {
+        "OAT_VECTOR_SETPOINT": _on_setpoint,
+        "COMMAND_LONG": _on_command_long,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "TIMESYNC": _on_timesync,
+    }
+
+
+def _param_id(raw: Any) -> str:
+    if isinstance(raw, bytes | bytearray):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0]
+
+
+class CanCodec(Protocol):
+    """The conversions between vehicle-bus messages and board values."""
+
+    def sample(self, message: Any) -> tuple[str, Any] | None:
+        """``("imu", (accel, gyro))``, ``("pressure", pa)``, ``("temperature", k)``, ``("mag", gauss)``."""
+        ...
+
+    def actuator_command(self, channels: dict[int, int]) -> Any:
+        """The bus message carrying these pulses (us) per output channel."""
+        ...
+
+    def node_status(self, now_s: float, healthy: bool) -> Any:
+        """The board's NodeStatus."""
+        ...
+
+    def dropped(self) -> int:
+        """Frames the bus side dropped (bad CRC, unknown types, incomplete transfers)."""
+        ...
