@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from groundstation.control_types import VehicleState
-from protocol.errors import OatError
+from groundstation.errors import GroundstationError
 
 __all__ = [
     "STANDARD_GRAVITY_M_S2",
@@ -82,11 +82,11 @@ _HPA_TO_PA = 100.0  # SCALED_PRESSURE press_abs in hPa
 _CDEG_TO_DEG = 1e-2  # SCALED_PRESSURE temperature in cdegC
 
 
-class EstimationError(OatError, ValueError):
+class EstimationError(GroundstationError, ValueError):
     """A sensor sample or estimator setting that cannot be used.
 
-    Belongs in ``groundstation/errors.py`` (not ours to edit yet); it subclasses
-    the project root so callers can catch ``OatError``.
+    Belongs in ``groundstation/errors.py`` (another engineer's file): defined here
+    under its root until it moves there.
     """
 
 
@@ -178,7 +178,9 @@ def fix_from_att_pos_mocap(msg: Any, t_s: float | None = None) -> PositionFix:
     t = msg.time_usec * 1e-6 if t_s is None else t_s
     q = np.asarray(msg.q, dtype=np.float64)
     yaw = float(euler_from_quat(q)[2]) if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5 else None
-    return PositionFix(t_s=float(t), position_m=np.array([msg.x, msg.y, msg.z], dtype=np.float64), yaw_rad=yaw)
+    return PositionFix(
+        t_s=float(t), position_m=np.array([msg.x, msg.y, msg.z], dtype=np.float64), yaw_rad=yaw
+    )
 
 
 # ---------------------------------------------------------------- quaternion helpers
@@ -422,8 +424,10 @@ class StateEstimator:
         """Propagate attitude and position with one IMU sample, then correct with it."""
         gyro = np.asarray(sample.gyro_rad_s, dtype=np.float64)
         accel = np.asarray(sample.accel_m_s2, dtype=np.float64)
-        if gyro.shape != (3,) or accel.shape != (3,) or not (
-            math.isfinite(sample.t_s) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))
+        if (
+            gyro.shape != (3,)
+            or accel.shape != (3,)
+            or not (math.isfinite(sample.t_s) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel)))
         ):
             self._stats.invalid += 1
             return
@@ -533,7 +537,7 @@ class StateEstimator:
         """Ages of the streams seen at ``now_s``, NIS averages, rejections and a verdict."""
         c = self.config
         s = self._stats
-        ages = {k: now_s - s.last_t_s[k] for k in ("imu", "pressure", "fix") if k in s.last_t_s}
+        ages: dict[str, float] = {k: now_s - s.last_t_s[k] for k in ("imu", "pressure", "fix") if k in s.last_t_s}
         reasons: list[str] = []
         limits = {"imu": c.imu_timeout_s, "pressure": c.pressure_timeout_s, "fix": c.fix_timeout_s}
         for name, limit in limits.items():
@@ -577,7 +581,9 @@ class StateEstimator:
             rot, _ = Rotation.align_vectors([up_n], [up_b])
         else:
             # horizontal field direction in NED from the declination; body field as measured
-            north_n = np.array([math.cos(self._mag_declination_rad), math.sin(self._mag_declination_rad), 0.0])
+            north_n = np.array(
+                [math.cos(self._mag_declination_rad), math.sin(self._mag_declination_rad), 0.0]
+            )
             m_b = mag - (mag @ up_b) * up_b  # horizontal part in body axes
             if float(m_b @ m_b) == 0.0:
                 rot, _ = Rotation.align_vectors([up_n], [up_b])

@@ -1,0 +1,362 @@
+"""``oat-telemetry``: inspect a captured run (summary, CSV export, PNG plots).
+
+``oat-telemetry summary RUN_DIR [--json]`` rebuilds ``summary.json`` from the
+``.tlog`` and the run log and shows it; ``export RUN_DIR [--out DIR]`` writes one CSV
+per run-log record kind plus ``packets.csv`` (every packet of the ``.tlog``);
+``plot RUN_DIR [--out DIR]`` writes PNGs: tracking against reference per DOF,
+errors, thruster forces and angles, PWM, Theta-tilde norm, link quality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.control_types import DOF_NAMES
+from groundstation.telemetry import (
+    RUNLOG_NAME,
+    TLOG_NAME,
+    RunLogContents,
+    TlogContents,
+    build_summary,
+    field_names,
+    flatten,
+    group_by_kind,
+    iter_messages,
+    read_runlog,
+    read_tlog,
+    tracking_errors,
+    write_summary,
+)
+from protocol.errors import OatError
+
+_log = logging.getLogger(__name__)
+
+_UNITS = ("m", "m", "m", "deg", "deg", "deg")
+
+
+def _load(run_dir: Path) -> tuple[RunLogContents, TlogContents]:
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir}: not a run directory")
+    runlog = (
+        read_runlog(run_dir / RUNLOG_NAME)
+        if (run_dir / RUNLOG_NAME).exists()
+        else RunLogContents([], False, 0)
+    )
+    tlog = read_tlog(run_dir / TLOG_NAME) if (run_dir / TLOG_NAME).exists() else TlogContents([], 0)
+    if not runlog.records and not tlog.records:
+        raise FileNotFoundError(f"{run_dir}: neither {RUNLOG_NAME} nor {TLOG_NAME} holds a record")
+    return runlog, tlog
+
+
+# ---------------------------------------------------------------- summary
+
+
+def cmd_summary(args: argparse.Namespace) -> int:
+    """Rebuild, write and show the summary."""
+    run_dir = Path(args.run_dir)
+    _load(run_dir)
+    summary = build_summary(run_dir, gcs_system_id=args.gcs_system_id)
+    path = write_summary(run_dir, summary)
+    if args.json:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+        return 0
+    print(f"run {run_dir}  (written {path.name})")
+    d = summary["durations"]
+    print(f"  duration: run {d.get('run_s', 0.0):.2f} s, tlog {d.get('tlog_s', 0.0):.2f} s")
+    rmse = summary["rmse"]
+    cells = [f"{k}={v:.4f}" for k, v in rmse.items() if v is not None]
+    print(f"  rmse ({', '.join(summary['rmse_dofs'])}): {' '.join(cells) or 'n/a'}")
+    st = summary["solve_time_us"]
+    if st["n"]:
+        print(f"  solve time: median {st['median']:.0f} us, p99 {st['p99']:.0f} us (n={st['n']})")
+    print(f"  overruns: {summary['overruns']}")
+    link = summary.get("link", {})
+    if link:
+        print(
+            f"  link: rx {link['rx_packets']} pkts / {link['rx_bytes']} B, tx {link['tx_packets']} pkts / "
+            f"{link['tx_bytes']} B, rx lost {link['rx_lost_by_seq']} ({100 * link['rx_loss_ratio']:.2f} %)"
+        )
+    for direction in ("rx", "tx"):
+        msgs = summary["messages"].get(direction, {})
+        if msgs:
+            print(f"  {direction}: " + ", ".join(f"{k} {v}" for k, v in msgs.items()))
+    return 0
+
+
+# ---------------------------------------------------------------- export
+
+
+def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    columns = field_names(rows)
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """One CSV per record kind, plus every packet of the ``.tlog``."""
+    run_dir = Path(args.run_dir)
+    runlog, tlog = _load(run_dir)
+    out = Path(args.out) if args.out else run_dir / "csv"
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for kind, records in sorted(group_by_kind(runlog).items()):
+        path = out / f"{kind}.csv"
+        _write_csv(path, [flatten(r) for r in records])
+        written.append(path)
+    if tlog.records:
+        gcs = args.gcs_system_id if args.gcs_system_id is not None else 255
+        rows = [
+            {
+                "wall_s": f"{r.wall_s:.6f}",
+                "direction": "tx" if r.info.sysid == gcs else "rx",
+                "sysid": r.info.sysid,
+                "compid": r.info.compid,
+                "seq": r.info.seq,
+                "msg_id": r.info.msg_id,
+                "name": r.name,
+                "length": r.info.length,
+                "signed": int(r.info.signed),
+            }
+            for r in tlog.records
+        ]
+        path = out / "packets.csv"
+        _write_csv(path, rows)
+        written.append(path)
+    for path in written:
+        print(path)
+    return 0
+
+
+# ---------------------------------------------------------------- plots
+
+
+def _series(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
+    t = np.array([r["t_s"] for r in records if isinstance(r.get(key), list)], dtype=np.float64)
+    rows = [[math.nan if x is None else x for x in r[key]] for r in records if isinstance(r.get(key), list)]
+    width = max((len(row) for row in rows), default=0)
+    arr = np.full((len(rows), width), math.nan)
+    for i, row in enumerate(rows):
+        arr[i, : len(row)] = row
+    return t, arr
+
+
+def _scalar(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
+    pairs = [(r["t_s"], r[key]) for r in records if isinstance(r.get(key), int | float)]
+    arr = np.array(pairs, dtype=np.float64).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
+def _display(j: int, values: np.ndarray) -> np.ndarray:
+    return np.degrees(values) if j >= 3 else values
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Write the PNGs that the data allows; say which were skipped and why."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(args.run_dir)
+    runlog, tlog = _load(run_dir)
+    out = Path(args.out) if args.out else run_dir / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    groups = group_by_kind(runlog)
+    written: list[Path] = []
+    skipped: list[str] = []
+
+    def save(fig: Any, name: str) -> None:
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=args.dpi)
+        plt.close(fig)
+        written.append(path)
+
+    refs, ests = groups.get("reference", []), groups.get("estimate", [])
+    if refs or ests:
+        fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+        t_r, eta_r = _series(refs, "eta")
+        t_e, eta_e = _series(ests, "eta")
+        for j, ax in enumerate(axes.T.reshape(-1)):
+            if eta_e.size:
+                ax.plot(t_e, _display(j, eta_e[:, j]), label="estimate", lw=1.2)
+            if eta_r.size:
+                ax.plot(t_r, _display(j, eta_r[:, j]), "--", label="reference", lw=1.0)
+            ax.set_ylabel(f"{DOF_NAMES[j]} ({_UNITS[j]})")
+            ax.grid(True, alpha=0.3)
+        axes[0, 0].legend(loc="best")
+        for ax in axes[-1]:
+            ax.set_xlabel("t (s)")
+        fig.suptitle("Tracking against reference")
+        save(fig, "tracking.png")
+    else:
+        skipped.append("tracking.png: no reference or estimate records")
+
+    t_err, err, dofs = tracking_errors(runlog)
+    if err.size:
+        fig, axes = plt.subplots(len(dofs), 1, figsize=(9, 1.6 * len(dofs) + 1), sharex=True, squeeze=False)
+        for ax, j in zip(axes[:, 0], dofs, strict=True):
+            ax.plot(t_err, _display(j, err[:, j]), lw=1.0)
+            ax.set_ylabel(f"e_{DOF_NAMES[j]} ({_UNITS[j]})")
+            ax.grid(True, alpha=0.3)
+        axes[-1, 0].set_xlabel("t (s)")
+        fig.suptitle("Tracking errors (estimate - reference)")
+        save(fig, "errors.png")
+    else:
+        skipped.append("errors.png: needs both reference and estimate records")
+
+    alloc = groups.get("allocation", [])
+    if alloc:
+        t_f, force = _series(alloc, "force_n")
+        t_a, angle = _series(alloc, "angle_rad")
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        for i in range(force.shape[1]):
+            ax1.plot(t_f, force[:, i], label=f"f{i + 1}", lw=1.0)
+        for i in range(angle.shape[1]):
+            ax2.plot(t_a, np.degrees(angle[:, i]), label=f"th{i + 1}", lw=1.0)
+        ax1.set_ylabel("force (N)")
+        ax2.set_ylabel("angle (deg)")
+        ax2.set_xlabel("t (s)")
+        for ax in (ax1, ax2):
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="upper right", ncol=4, fontsize="small")
+        fig.suptitle("Thruster forces and angles")
+        save(fig, "forces_angles.png")
+    else:
+        skipped.append("forces_angles.png: no allocation records")
+
+    servo = [(t, m) for t, m in iter_messages(tlog) if m.get_type() == "SERVO_OUTPUT_RAW"]
+    if servo:
+        t0 = servo[0][0]
+        t = np.array([s[0] - t0 for s in servo])
+        fig, ax = plt.subplots(figsize=(9, 4.5))
+        for ch in range(1, 9):
+            values = np.array([getattr(m, f"servo{ch}_raw") for _, m in servo], dtype=np.float64)
+            if np.any(values):
+                ax.plot(t, values, label=f"ch{ch}", lw=1.0)
+        ax.set_ylabel("PWM (us)")
+        ax.set_xlabel("t since first SERVO_OUTPUT_RAW (s)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", ncol=4, fontsize="small")
+        fig.suptitle("PWM output by the board (SERVO_OUTPUT_RAW)")
+        save(fig, "pwm.png")
+    else:
+        skipped.append("pwm.png: no SERVO_OUTPUT_RAW in the tlog")
+
+    control = groups.get("control", [])
+    t_th, theta = _scalar(control, "theta_tilde_norm")
+    if theta.size:
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        ax.plot(t_th, theta, lw=1.0)
+        ax.set_ylabel("||Theta-tilde||")
+        ax.set_xlabel("t (s)")
+        ax.grid(True, alpha=0.3)
+        fig.suptitle("Adaptive model estimation error")
+        save(fig, "theta_tilde.png")
+    else:
+        skipped.append("theta_tilde.png: no control record with theta_tilde_norm")
+
+    if tlog.records:
+        wall = np.array([r.wall_s for r in tlog.records])
+        t0 = wall[0]
+        gcs = args.gcs_system_id if args.gcs_system_id is not None else 255
+        tx = np.array([r.info.sysid == gcs for r in tlog.records])
+        size = np.array([len(r.raw) for r in tlog.records], dtype=np.float64)
+        edges = np.arange(0.0, max(wall[-1] - t0, 1.0) + 1.0, 1.0)
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+        for mask, label in ((~tx, "rx (board -> GCS)"), (tx, "tx (GCS -> board)")):
+            counts, _ = np.histogram(wall[mask] - t0, edges)
+            nbytes, _ = np.histogram(wall[mask] - t0, edges, weights=size[mask])
+            ax1.step(edges[:-1], counts, where="post", label=label)
+            ax2.step(edges[:-1], nbytes * 10 / 57600 * 100, where="post", label=label)
+        ax1.set_ylabel("packets / s")
+        ax2.set_ylabel("% of 57600 baud")
+        ax2.set_xlabel("t since first packet (s)")
+        for ax in (ax1, ax2):
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="upper right", fontsize="small")
+        link = groups.get("link", [])
+        if link:
+            pairs = [(r["wall_s"], r["lost"]) for r in link if isinstance(r.get("lost"), int | float)]
+            if pairs:
+                w_l, lost = np.array(pairs, dtype=np.float64).T
+                ax3 = ax1.twinx()
+                ax3.plot(w_l - t0, lost, "r:", label="lost (cumulative, reported)")
+                ax3.set_ylabel("lost packets")
+        fig.suptitle("Link quality")
+        save(fig, "link.png")
+    else:
+        skipped.append("link.png: empty tlog")
+
+    for path in written:
+        print(path)
+    for reason in skipped:
+        print(f"skipped {reason}", file=sys.stderr)
+    return 0 if written else 1
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``oat-telemetry`` parser."""
+    parser = argparse.ArgumentParser(prog="oat-telemetry", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("run_dir", metavar="RUN_DIR", help="directory holding telemetry.tlog and run.jsonl")
+        p.add_argument(
+            "--gcs-system-id",
+            type=int,
+            default=None,
+            help="system id of the GCS in the tlog (default: from the run log, else 255)",
+        )
+
+    p = sub.add_parser("summary", help="rebuild and show summary.json")
+    common(p)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.set_defaults(_run=cmd_summary)
+    p = sub.add_parser("export", help="CSV per record kind and per packet")
+    common(p)
+    p.add_argument("--out", help="output directory (default RUN_DIR/csv)")
+    p.set_defaults(_run=cmd_export)
+    p = sub.add_parser("plot", help="PNG plots of tracking, errors, forces/angles, PWM, Theta-tilde, link")
+    common(p)
+    p.add_argument("--out", help="output directory (default RUN_DIR/plots)")
+    p.add_argument("--dpi", type=int, default=110)
+    p.set_defaults(_run=cmd_plot)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``oat-telemetry``."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args._run(args))
+    except (OatError, FileNotFoundError) as err:
+        print(f"oat-telemetry {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
