@@ -14,7 +14,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.actuators import check_pwm, esc_thrust_target, servo_angle_target
 from hil.disturbances import realize
-from hil.dynamics import PlantConfigError, advance, euler_from_quaternion, plant_model
+from hil.dynamics import (
+    B_ANGLE,
+    B_NU_DOT,
+    B_THRUST,
+    B_X,
+    PlantConfigError,
+    advance,
+    euler_from_quaternion,
+    new_buffer,
+    plant_model,
+)
 from hil.plant import PlantConfig, PlantState, kernel_inputs
 from protocol.vehicle import VehicleDescription
 
@@ -58,18 +68,21 @@ class BatchPlant:
                 raise PlantConfigError(f"expected {n_vehicles} initial states, got {len(inits)}")
         if len({s.t_s for s in inits}) != 1:
             raise PlantConfigError("all initial states must share t_s")
-        self._x = np.stack([np.concatenate([s.position_m, s.quaternion, s.nu]) for s in inits])
-        self._thrust = np.stack([s.thrust_n for s in inits]).astype(np.float64)
-        self._angle = np.stack([s.angle_rad for s in inits]).astype(np.float64)
+        self._buf = new_buffer(n_vehicles)
+        self._buf[:, B_X : B_X + 13] = [np.concatenate([s.position_m, s.quaternion, s.nu]) for s in inits]
+        self._buf[:, B_THRUST : B_THRUST + 4] = [s.thrust_n for s in inits]
+        self._buf[:, B_ANGLE : B_ANGLE + 4] = [s.angle_rad for s in inits]
+        self._x = self._buf[:, B_X : B_X + 13]
+        self._thrust = self._buf[:, B_THRUST : B_THRUST + 4]
+        self._angle = self._buf[:, B_ANGLE : B_ANGLE + 4]
         servo = vehicle.servo
         self._servo_cmd_us = np.array(
             [[servo.pwm_from_angle(i, float(a)) for i, a in enumerate(s.angle_rad)] for s in inits]
         )
         self._last_servo_us: FloatArray | None = None
-        self._angle_target = np.zeros((n_vehicles, 4))
+        self._targets = np.zeros((n_vehicles, 8))
         self._t0_s = inits[0].t_s
         self._k = 0
-        self._nu_dot = np.zeros((n_vehicles, 6))
         self.pwm_clamped = 0
         self.pwm_nan = 0
 
@@ -127,18 +140,15 @@ class BatchPlant:
         self.pwm_nan += e.n_nan + s.n_nan
         servo_us = s.pwm_us.reshape(n, 4)
         self._servo_cmd_us = servo_us
-        f_target = esc_thrust_target(esc, e.pwm_us).reshape(n, 4)
+        self._targets[:, :4] = esc_thrust_target(esc, e.pwm_us).reshape(n, 4)
         if self._last_servo_us is None or not np.array_equal(servo_us, self._last_servo_us):
             # the description's map is per-thruster scalar code: evaluate it only when commands change
-            self._angle_target = np.stack([servo_angle_target(servo, row) for row in servo_us])
+            self._targets[:, 4:] = np.stack([servo_angle_target(servo, row) for row in servo_us])
             self._last_servo_us = servo_us
         if n_steps:
-            advance(
-                self._x, self._thrust, self._angle, f_target, self._angle_target,
-                self.t_s, n_steps, self._p, self._phases, self._nu_dot,
-            )  # fmt: skip
+            advance(self._buf, self._targets, self.t_s, n_steps, self._p, self._phases)
             self._k += n_steps
 
     def body_acceleration(self) -> FloatArray:
         """The last nu' of every vehicle, (N, 6)."""
-        return self._nu_dot.copy()
+        return self._buf[:, B_NU_DOT : B_NU_DOT + 6].copy()

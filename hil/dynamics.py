@@ -39,6 +39,11 @@ from protocol.errors import OatError
 from protocol.vehicle import TiltPlane, VehicleDescription, thruster_wrench
 
 __all__ = [
+    "B_ANGLE",
+    "B_NU_DOT",
+    "B_THRUST",
+    "B_X",
+    "N_BUFFER",
     "N_PARAMS",
     "N_PHASES",
     "N_STATE",
@@ -55,6 +60,7 @@ __all__ = [
     "kinetic_energy",
     "mass_matrix",
     "momentum_ned",
+    "new_buffer",
     "pack_params",
     "plant_model",
     "quaternion_from_euler",
@@ -540,28 +546,35 @@ def _rhs_nb(x: FloatArray, tau: FloatArray, t: float, p: FloatArray, ph: FloatAr
     dx[6] = 0.5 * (-qy * pr + qx * qr + qw * rr)
 
 
+# Layout of a vehicle's row in the kernel buffer: state, actuator state, last nu'.
+B_X = 0  # 13, the rigid-body state
+B_THRUST = 13  # 4, thrust produced (N)
+B_ANGLE = 17  # 4, servo angle reached (rad)
+B_NU_DOT = 21  # 6, nu' at the end of the last call
+N_BUFFER = 27
+
+
+def new_buffer(n_vehicles: int) -> FloatArray:
+    """A zeroed kernel buffer for ``n_vehicles`` (identity attitude), shape (N, 27)."""
+    buf = np.zeros((n_vehicles, N_BUFFER))
+    buf[:, B_X + 3] = 1.0
+    return buf
+
+
 @numba.njit(cache=True)
 def advance(
-    x: FloatArray,
-    thrust_n: FloatArray,
-    angle_rad: FloatArray,
-    thrust_target_n: FloatArray,
-    angle_target_rad: FloatArray,
-    t0_s: float,
-    n_steps: int,
-    p: FloatArray,
-    phases: FloatArray,
-    nu_dot_out: FloatArray,
+    buf: FloatArray, targets: FloatArray, t0_s: float, n_steps: int, p: FloatArray, phases: FloatArray
 ) -> None:
     """Advance ``N`` vehicles by ``n_steps`` steps of ``dt`` in place (numba kernel).
 
-    Shapes: ``x`` (N, 13), ``thrust_n``/``angle_rad``/targets (N, 4), ``phases`` (N, 9),
-    ``nu_dot_out`` (N, 6) receives nu' at the final state. Each step: ESC lag and servo
+    ``buf`` (N, 27) holds each vehicle's state, thrust, angle and last nu' (the ``B_*``
+    offsets); ``targets`` (N, 8) the thrust (N) and servo angle (rad) the held commands
+    ask for; ``phases`` (N, 9) the disturbance phases. Each step: ESC lag and servo
     slew/dead band advance over dt (:mod:`hil.actuators`), then one RK4 step of the rigid
     body with the wrench of the new actuator state held; the quaternion is renormalised.
-    Step k starts at ``t0_s + k dt``.
+    Step k starts at ``t0_s + k dt``; nu' is evaluated at the final state.
     """
-    n = x.shape[0]
+    n = buf.shape[0]
     dt = p[_P_DT]
     tau_esc = p[_P_TAU_ESC]
     slew = p[_P_SLEW]
@@ -573,15 +586,15 @@ def advance(
     k4 = np.empty(N_STATE)
     xs = np.empty(N_STATE)
     for i in range(n):
-        xi = x[i]
-        fi = thrust_n[i]
-        ai = angle_rad[i]
+        xi = buf[i, B_X : B_X + N_STATE]
+        fi = buf[i, B_THRUST : B_THRUST + 4]
+        ai = buf[i, B_ANGLE : B_ANGLE + 4]
         ph = phases[i]
         for k in range(n_steps):
             t = t0_s + k * dt
             for j in range(4):
-                fi[j] = esc_lag_step(fi[j], thrust_target_n[i, j], dt, tau_esc)
-                ai[j] = servo_step(ai[j], angle_target_rad[i, j], dt, slew, dead)
+                fi[j] = esc_lag_step(fi[j], targets[i, j], dt, tau_esc)
+                ai[j] = servo_step(ai[j], targets[i, 4 + j], dt, slew, dead)
             _wrench_nb(p, fi, ai, tau)
             _rhs_nb(xi, tau, t, p, ph, k1)
             for j in range(N_STATE):
@@ -601,7 +614,7 @@ def advance(
         _wrench_nb(p, fi, ai, tau)
         _rhs_nb(xi, tau, t0_s + n_steps * dt, p, ph, k1)
         for j in range(6):
-            nu_dot_out[i, j] = k1[7 + j]
+            buf[i, B_NU_DOT + j] = k1[7 + j]
 
 
 def kernel_thruster_wrench(model: PlantModel, thrust_n: ArrayLike, angle_rad: ArrayLike) -> FloatArray:

@@ -19,12 +19,16 @@ from numpy.typing import ArrayLike, NDArray
 from hil.actuators import check_pwm, esc_thrust_target, servo_angle_target
 from hil.disturbances import CurrentConfig, Disturbance, WaveConfig, realize
 from hil.dynamics import (
-    N_STATE,
+    B_ANGLE,
+    B_NU_DOT,
+    B_THRUST,
+    B_X,
     PlantConfigError,
     PlantError,
     PlantModel,
     advance,
     euler_from_quaternion,
+    new_buffer,
     pack_params,
     plant_model,
     quaternion_from_euler,
@@ -140,7 +144,7 @@ class Plant:
     def __init__(
         self,
         vehicle: VehicleDescription,
-        config: PlantConfig = PlantConfig(),
+        config: PlantConfig = PlantConfig(),  # frozen, so safe as a default
         initial: PlantState | None = None,
     ) -> None:
         self.vehicle = vehicle
@@ -155,19 +159,22 @@ class Plant:
         self._p = kernel_inputs(self.model, self.disturbance, config.dt_s)
         self._phases = self.disturbance.phases_rad.reshape(1, -1).copy()
         init = initial if initial is not None else PlantState.from_eta(np.zeros(6))
-        self._x = np.empty((1, N_STATE))
-        self._x[0, :3] = init.position_m
-        self._x[0, 3:7] = init.quaternion
-        self._x[0, 7:] = init.nu
-        self._thrust = init.thrust_n.reshape(1, 4).copy()
-        self._angle = init.angle_rad.reshape(1, 4).copy()
+        self._buf = new_buffer(1)
+        self._buf[0, B_X : B_X + 3] = init.position_m
+        self._buf[0, B_X + 3 : B_X + 7] = init.quaternion
+        self._buf[0, B_X + 7 : B_X + 13] = init.nu
+        self._buf[0, B_THRUST : B_THRUST + 4] = init.thrust_n
+        self._buf[0, B_ANGLE : B_ANGLE + 4] = init.angle_rad
         self._servo_cmd_us = np.array(
             [vehicle.servo.pwm_from_angle(i, float(a)) for i, a in enumerate(init.angle_rad)]
         )
         self._esc_neutral_us = float(vehicle.esc.pwm_neutral_us)
+        self._targets = np.zeros((1, 8))
+        # the last finite command and what it mapped to: held commands skip the maps
+        self._last_cmd: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+        self._last_counts = (0, 0)
         self._t0_s = init.t_s
         self._k = 0
-        self._nu_dot = np.zeros((1, 6))
         self._state: PlantState | None = init
         self.pwm_clamped = 0
         self.pwm_nan = 0
@@ -181,40 +188,62 @@ class Plant:
     def state(self) -> PlantState:
         """The current state (a frozen copy)."""
         if self._state is None:
-            x = self._x[0]
-            self._state = PlantState(
-                t_s=self.t_s,
-                position_m=x[:3],
-                quaternion=x[3:7],
-                nu=x[7:],
-                thrust_n=self._thrust[0],
-                angle_rad=self._angle[0],
-            )
+            self._state = _trusted_state(self.t_s, self._buf[0])
         return self._state
+
+    def _set_targets(self, esc_pwm_us: ArrayLike, servo_pwm_us: ArrayLike) -> None:
+        key = (_as_key(esc_pwm_us), _as_key(servo_pwm_us))
+        if key == self._last_cmd:  # NaN never compares equal, so NaN commands always take the full path
+            self.pwm_clamped += self._last_counts[0]
+            self.pwm_nan += self._last_counts[1]  # inf == inf: a held inf is counted again
+            return
+        if len(key[0]) != 4 or len(key[1]) != 4:
+            raise PlantConfigError("expected 4 ESC and 4 servo pulse widths")
+        esc, servo = self.vehicle.esc, self.vehicle.servo
+        e = check_pwm(key[0], esc.pwm_min_us, esc.pwm_max_us, self._esc_neutral_us)
+        s = check_pwm(key[1], servo.pwm_min_us, servo.pwm_max_us, self._servo_cmd_us)
+        self.pwm_clamped += e.n_clamped + s.n_clamped
+        self.pwm_nan += e.n_nan + s.n_nan
+        self._servo_cmd_us = s.pwm_us
+        self._targets[0, :4] = esc_thrust_target(esc, e.pwm_us)
+        self._targets[0, 4:] = servo_angle_target(servo, s.pwm_us)
+        self._last_cmd = key
+        self._last_counts = (e.n_clamped + s.n_clamped, e.n_nan + s.n_nan)
 
     def step(self, esc_pwm_us: ArrayLike, servo_pwm_us: ArrayLike, n_steps: int = 1) -> PlantState:
         """Hold the four ESC and four servo pulses for ``n_steps`` steps of ``dt_s``; the new state."""
         if n_steps < 0:
             raise PlantConfigError(f"n_steps must be >= 0, got {n_steps}")
-        esc, servo = self.vehicle.esc, self.vehicle.servo
-        e = check_pwm(esc_pwm_us, esc.pwm_min_us, esc.pwm_max_us, self._esc_neutral_us)
-        s = check_pwm(servo_pwm_us, servo.pwm_min_us, servo.pwm_max_us, self._servo_cmd_us)
-        if e.pwm_us.shape != (4,) or s.pwm_us.shape != (4,):
-            raise PlantConfigError("expected 4 ESC and 4 servo pulse widths")
-        self.pwm_clamped += e.n_clamped + s.n_clamped
-        self.pwm_nan += e.n_nan + s.n_nan
-        self._servo_cmd_us = s.pwm_us
-        f_target = esc_thrust_target(esc, e.pwm_us).reshape(1, 4)
-        a_target = servo_angle_target(servo, s.pwm_us).reshape(1, 4)
+        self._set_targets(esc_pwm_us, servo_pwm_us)
         if n_steps:
-            advance(
-                self._x, self._thrust, self._angle, f_target, a_target,
-                self.t_s, n_steps, self._p, self._phases, self._nu_dot,
-            )  # fmt: skip
+            advance(self._buf, self._targets, self.t_s, n_steps, self._p, self._phases)
             self._k += n_steps
             self._state = None
         return self.state
 
     def body_acceleration(self) -> FloatArray:
         """The last nu' [u' v' w' p' q' r'] (body-frame derivative; inertial acceleration adds omega x v)."""
-        return self._nu_dot[0].copy()
+        return self._buf[0, B_NU_DOT : B_NU_DOT + 6].copy()
+
+
+def _as_key(pwm_us: ArrayLike) -> tuple[float, ...]:
+    if isinstance(pwm_us, np.ndarray):
+        return tuple(pwm_us.ravel().tolist())
+    return tuple(map(float, pwm_us))  # type: ignore[arg-type]
+
+
+def _trusted_state(t_s: float, row: FloatArray) -> PlantState:
+    # The kernel's output needs no validation (and this path runs at 1 kHz): build the
+    # frozen state from one read-only copy, bypassing __post_init__.
+    c = row.copy()
+    c.setflags(write=False)
+    st = object.__new__(PlantState)
+    st.__dict__.update(
+        t_s=t_s,
+        position_m=c[B_X : B_X + 3],
+        quaternion=c[B_X + 3 : B_X + 7],
+        nu=c[B_X + 7 : B_X + 13],
+        thrust_n=c[B_THRUST : B_THRUST + 4],
+        angle_rad=c[B_ANGLE : B_ANGLE + 4],
+    )
+    return st

@@ -11,12 +11,16 @@ import pytest
 from hil.batch import BatchPlant
 from hil.disturbances import CurrentConfig, WaveConfig, current_ned, current_ned_rate, realize, wave_wrench
 from hil.dynamics import (
+    B_ANGLE,
+    B_THRUST,
+    B_X,
     N_STATE,
     advance,
     kernel_thruster_wrench,
     kinetic_energy,
     mass_matrix,
     momentum_ned,
+    new_buffer,
     pack_params,
     plant_model,
     quaternion_from_euler,
@@ -201,12 +205,13 @@ def test_rk4_error_falls_16x_when_dt_halves(vehicle: VehicleDescription) -> None
     t_end = 2.0
 
     def run(dt: float) -> np.ndarray:
-        x = x0.copy()
-        advance(
-            x, thrust.copy(), angle.copy(), thrust, angle, 0.0, round(t_end / dt),
-            pack_params(model, dt), np.zeros((1, 9)), np.zeros((1, 6)),
-        )  # fmt: skip
-        return x[0]
+        buf = new_buffer(1)
+        buf[:, B_X : B_X + N_STATE] = x0
+        buf[:, B_THRUST : B_THRUST + 4] = thrust
+        buf[:, B_ANGLE : B_ANGLE + 4] = angle
+        targets = np.concatenate([thrust, angle], axis=1)
+        advance(buf, targets, 0.0, round(t_end / dt), pack_params(model, dt), np.zeros((1, 9)))
+        return buf[0, B_X : B_X + N_STATE]
 
     ref = run(t_end / 10240)
     errors = [float(np.linalg.norm(run(t_end / n) - ref)) for n in (160, 320, 640)]
