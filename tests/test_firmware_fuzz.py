@@ -1,0 +1,218 @@
+"""Bad input: >= 10,000 random and mutated frames into the board's link and bus, signing on.
+
+The board runs in-process (MemoryLink, python-can's virtual bus) on an injected clock,
+one frame per 1 ms tick, so every invariant is checked after every frame:
+
+- no exception escapes ``Board.tick``;
+- every PWM the board outputs (its state and each ArrayCommand on the bus) is inside
+  the configured limits;
+- nothing forged or replayed is obeyed: attacker frames carry marker values the
+  legitimate GCS never uses, and the board never shows them; replayed ARM commands
+  never arm it;
+- what was dropped is counted (codec signature/CRC counters, board refusals).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.board import Board
+from firmware_sim.params import ParamTable, default_param_specs
+from protocol.links import MemoryLink
+from protocol.mavlink_codec import MavCodec, Message, mavlink
+from protocol.signing import SigningConfig
+from protocol.vehicle import VehicleDescription
+
+GCS = (255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+N_FRAMES = 10_000
+KEY = bytes(range(32))
+WRONG_KEY = bytes(range(1, 33))
+FORGED_TIMEOUT = 29.0  # FS_GCS_TIMEOUT only the attacker ever asks for
+FORGED_FORCE = 4.25  # a force only the attacker ever asks for
+
+
+def heartbeat_msg() -> Message:
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+
+
+def arm_msg(sysid: int, arm: bool) -> Message:
+    return mavlink.MAVLink_command_long_message(
+        sysid, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0
+    )
+
+
+def setpoint_msg(sysid: int, seq: int, force: list[float], angle: list[float]) -> Message:
+    return mavlink.MAVLink_oat_vector_setpoint_message(sysid, 1, seq * 50_000, seq, force, angle, 0)
+
+
+def param_set_msg(sysid: int, name: str, value: float) -> Message:
+    return mavlink.MAVLink_param_set_message(sysid, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+
+
+@dataclass
+class Fuzzer:
+    """Frame sources: the legitimate GCS, attackers, and mutations of captured frames."""
+
+    rng: np.random.Generator
+    sysid: int
+    legit: MavCodec = field(init=False)
+    unsigned: MavCodec = field(init=False)
+    wrong_key: MavCodec = field(init=False)
+    wrong_sysid: MavCodec = field(init=False)
+    captured: list[bytes] = field(default_factory=list)
+    kinds: dict[str, int] = field(default_factory=dict)
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        self.legit = MavCodec(*GCS, SigningConfig(KEY))
+        self.unsigned = MavCodec(*GCS)
+        self.wrong_key = MavCodec(*GCS, SigningConfig(WRONG_KEY))
+        self.wrong_sysid = MavCodec(42, 1, SigningConfig(KEY))
+
+    def _count(self, kind: str) -> None:
+        self.kinds[kind] = self.kinds.get(kind, 0) + 1
+
+    def _attack_msg(self) -> Message:
+        r = self.rng.integers(4)
+        if r == 0:
+            return arm_msg(self.sysid, True)
+        if r == 1:
+            return param_set_msg(self.sysid, "FS_GCS_TIMEOUT", FORGED_TIMEOUT)
+        if r == 2:
+            return setpoint_msg(self.sysid, self.seq + 1000, [FORGED_FORCE] * 4, [0.1] * 4)
+        return heartbeat_msg()
+
+    def _wild_setpoint(self) -> Message:
+        self.seq += 1
+        pool = [math.nan, math.inf, -math.inf, 1e38, -1e38, 3e9, 7.0, -6.0]
+        def value(bound: float) -> float:
+            return float(self.rng.choice(pool)) if self.rng.random() < 0.5 else float(self.rng.uniform(-bound, bound))
+
+        force = [value(5.0) for _ in range(4)]
+        angle = [value(1.5) for _ in range(4)]
+        return setpoint_msg(self.sysid, self.seq, force, angle)
+
+    def legit_setpoint(self) -> bytes:
+        self.seq += 1
+        force = [float(f) for f in self.rng.uniform(-5.0, 5.0, 4)]
+        angle = [float(a) for a in self.rng.uniform(-1.5, 1.5, 4)]
+        buf = self.legit.encode(setpoint_msg(self.sysid, self.seq, force, angle))
+        self.captured.append(buf)
+        return buf
+
+    def encode_legit(self, msg: Message) -> bytes:
+        buf = self.legit.encode(msg)
+        self.captured.append(buf)
+        return buf
+
+    def bad_frame(self) -> bytes:
+        """One frame of a random bad kind."""
+        kinds: list[tuple[str, Callable[[], bytes]]] = [
+            ("unsigned", lambda: self.unsigned.encode(self._attack_msg())),
+            ("wrong_key", lambda: self.wrong_key.encode(self._attack_msg())),
+            ("wrong_sysid", lambda: self.wrong_sysid.encode(self._attack_msg())),
+            ("replay", self._replay),
+            ("bitflip", self._bitflip),
+            ("truncated", self._truncated),
+            ("bad_crc", self._bad_crc),
+            ("unknown_id", self._unknown_id),
+            ("random_bytes", lambda: self.rng.bytes(int(self.rng.integers(1, 300)))),
+            ("wild_values", lambda: self.legit.encode(self._wild_setpoint())),
+            ("wild_param", self._wild_param),
+        ]
+        kind, make = kinds[int(self.rng.integers(len(kinds)))]
+        self._count(kind)
+        return make()
+
+    def _wild_param(self) -> bytes:
+        value = float(self.rng.choice([math.nan, math.inf, 1e30, -1.0]))
+        return self.legit.encode(param_set_msg(self.sysid, "FS_SETPT_TIMEOUT", value))
+
+    def _pick_captured(self) -> bytes:
+        if not self.captured:
+            return self.legit.encode(heartbeat_msg())
+        return self.captured[int(self.rng.integers(len(self.captured)))]
+
+    def _replay(self) -> bytes:
+        return self._pick_captured()
+
+    def _bitflip(self) -> bytes:
+        buf = bytearray(self._pick_captured())
+        for _ in range(int(self.rng.integers(1, 9))):
+            i = int(self.rng.integers(len(buf)))
+            buf[i] ^= 1 << int(self.rng.integers(8))
+        return bytes(buf)
+
+    def _truncated(self) -> bytes:
+        buf = self._pick_captured()
+        return buf[: int(self.rng.integers(1, len(buf)))]
+
+    def _bad_crc(self) -> bytes:
+        buf = bytearray(self._pick_captured())
+        n = buf[1]  # MAVLink 2: payload length; CRC follows the 10-byte header and payload
+        buf[10 + n] ^= 0xFF
+        return bytes(buf)
+
+    def _unknown_id(self) -> bytes:
+        payload = self.rng.bytes(int(self.rng.integers(1, 40)))
+        msgid = int(self.rng.integers(60_100, 1 << 24))
+        header = struct.pack("<BBBBBBB", 0xFD, len(payload), 0, 0, 0, *GCS) + msgid.to_bytes(3, "little")
+        return header + payload + self.rng.bytes(2)
+
+
+@pytest.fixture
+def signed_board(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[tuple[Board, MemoryLink]]:
+    board_end, gcs_end = MemoryLink.pair("fw-fuzz")
+    params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
+    board = Board(vehicle, params, board_end, None, signing=SigningConfig(KEY))
+    yield board, gcs_end
+    board_end.close()
+    gcs_end.close()
+
+
+def test_link_fuzz_10k_frames(signed_board: tuple[Board, MemoryLink], vehicle: VehicleDescription) -> None:
+    board, gcs = signed_board
+    fz = Fuzzer(np.random.default_rng(20261212), board.sysid)
+    legit_param_values = [1.5, 2.0, 2.5]
+    t = 0.0
+    sent_bad = 0
+    for k in range(N_FRAMES):
+        if k % 1000 == 0:
+            data = fz.encode_legit(heartbeat_msg())
+        elif k % 997 == 0:
+            data = fz.encode_legit(param_set_msg(board.sysid, "FS_GCS_TIMEOUT", legit_param_values[k % 3]))
+        elif k % 50 == 0:
+            data = fz.legit_setpoint()
+        else:
+            data = fz.bad_frame()
+            sent_bad += 1
+        gcs.send(data)
+        board.tick(t)
+        t = round(t + 0.001, 6)
+        assert board.outputs.within(board.limits)
+        assert board.params.get("FS_GCS_TIMEOUT") != FORGED_TIMEOUT
+        assert math.isfinite(board.params.get("FS_SETPT_TIMEOUT"))
+        sp = board.setpoint
+        assert sp is None or FORGED_FORCE not in list(sp.force_n)
+        assert not board.armed  # no sensors on this bus-less board: nothing may arm it
+    st = board.stats
+    c = st.codec
+    assert sent_bad >= 0.9 * N_FRAMES
+    # Frames share one byte stream: a truncated frame or random bytes before a frame can
+    # swallow its start, so each kind is seen at least half the time, not always.
+    assert c.unsigned_rejected >= 0.5 * fz.kinds["unsigned"]
+    assert c.bad_signature >= 0.5 * fz.kinds["wrong_key"]
+    assert c.replayed >= 0.5 * fz.kinds["replay"]
+    assert st.wrong_source >= 0.5 * fz.kinds["wrong_sysid"]
+    assert c.crc_errors > 0 and c.unknown_ids + c.bad_frames + c.crc_errors > 0
+    assert st.setpoints_refused >= fz.kinds["wild_values"] * 0.5
+    framed_bad = sent_bad - fz.kinds["random_bytes"]  # random bytes count as garbage bytes, not frames
+    assert st.link_dropped + st.params_refused >= 0.8 * framed_bad
+    assert c.garbage_bytes > 0
