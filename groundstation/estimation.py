@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -289,6 +290,8 @@ class EstimatorConfig:
     fix_timeout_s: float = 0.5
     #: largest IMU step integrated (s); longer gaps restart the prediction
     max_imu_dt_s: float = 0.2
+    #: how far back (s) a late camera fix or depth sample is applied at its own time
+    history_s: float = 0.5
     #: fuse the camera's yaw as a heading measurement when a fix carries one
     fuse_fix_yaw: bool = False
     fix_yaw_noise_rad: float = math.radians(2.0)
@@ -336,6 +339,8 @@ class EstimatorHealth:
     gyro_bias_rad_s: FloatArray
     attitude_std_rad: FloatArray
     position_std_m: FloatArray
+    #: measurements older than the replay window, applied at arrival instead
+    late: dict[str, int] = field(default_factory=dict)
 
 
 class StateSource(Protocol):
@@ -355,6 +360,17 @@ class StateSource(Protocol):
 _SENSORS = ("imu", "accel", "mag", "pressure", "depth", "fix", "fix_yaw")
 
 
+@dataclass(frozen=True)
+class _PosEvent:
+    """One position-KF event and the state before it (for replay after a late measurement)."""
+
+    t_s: float
+    kind: str
+    args: tuple[Any, ...]
+    x_before: FloatArray
+    p_before: FloatArray
+
+
 @dataclass
 class _Stats:
     accepted: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_SENSORS, 0))
@@ -362,6 +378,7 @@ class _Stats:
     nis: dict[str, float] = field(default_factory=dict)
     innovation: dict[str, FloatArray] = field(default_factory=dict)
     last_t_s: dict[str, float] = field(default_factory=dict)
+    late: dict[str, int] = field(default_factory=dict)
     invalid: int = 0
 
 
@@ -395,6 +412,7 @@ class StateEstimator:
         self._x = np.zeros(9)
         self._p_pos = np.diag([1e4] * 2 + [1e2] + [1.0] * 3 + [0.1**2] * 3)
         self._position_known = False
+        self._history: deque[_PosEvent] = deque()
         self._t_s = 0.0
 
     # ------------------------------------------------------------ inputs
@@ -456,7 +474,7 @@ class StateEstimator:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
         self._predict_attitude(gyro, dt)
-        self._predict_position(accel, dt)
+        self._predict_position(accel, dt, sample.t_s)
         self._correct_gravity(accel)
         if mag is not None:
             self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
@@ -482,7 +500,7 @@ class StateEstimator:
         var = (c.pressure_noise_pa / (c.water_density_kg_m3 * c.gravity_m_s2)) ** 2
         h = np.zeros((1, 9))
         h[0, 2] = 1.0
-        self._correct_position(h, np.array([depth_m]), np.array([[var]]), "depth")
+        self._position_measurement(sample.t_s, h, np.array([depth_m]), np.array([[var]]), "depth")
 
     def update_fix(self, fix: PositionFix) -> None:
         """Correct position with a pool-camera fix (NED, m)."""
@@ -498,7 +516,7 @@ class StateEstimator:
             self._stats.accepted["fix"] += 1
         else:
             h = np.hstack([np.eye(3), np.zeros((3, 6))])
-            self._correct_position(h, pos, np.eye(3) * self.config.fix_noise_m**2, "fix")
+            self._position_measurement(fix.t_s, h, pos, np.eye(3) * self.config.fix_noise_m**2, "fix")
         if self.config.fuse_fix_yaw and fix.yaw_rad is not None and math.isfinite(fix.yaw_rad):
             if self._q is not None:
                 self._correct_heading(fix.yaw_rad, self.config.fix_yaw_noise_rad**2, "fix_yaw")
@@ -537,7 +555,9 @@ class StateEstimator:
         """Ages of the streams seen at ``now_s``, NIS averages, rejections and a verdict."""
         c = self.config
         s = self._stats
-        ages: dict[str, float] = {k: now_s - s.last_t_s[k] for k in ("imu", "pressure", "fix") if k in s.last_t_s}
+        ages: dict[str, float] = {
+            k: now_s - s.last_t_s[k] for k in ("imu", "pressure", "fix") if k in s.last_t_s
+        }
         reasons: list[str] = []
         limits = {"imu": c.imu_timeout_s, "pressure": c.pressure_timeout_s, "fix": c.fix_timeout_s}
         for name, limit in limits.items():
@@ -563,6 +583,7 @@ class StateEstimator:
             accepted=dict(s.accepted),
             rejected=dict(s.rejected),
             invalid=s.invalid,
+            late=dict(s.late),
             surface_pressure_pa=self._p0_pa,
             gyro_bias_rad_s=self._bias.copy(),
             attitude_std_rad=att_std,
@@ -679,10 +700,52 @@ class StateEstimator:
 
     # ------------------------------------------------------------ position KF
 
-    def _predict_position(self, accel: FloatArray, dt: float) -> None:
+    # Measurements (camera fixes, depth) are stamped with the time they were taken and
+    # may arrive after IMU samples taken later (camera latency, different rates). The
+    # KF keeps a short history of its events with the state before each; a late
+    # measurement rewinds to its time, is applied there, and the later events are
+    # replayed ("retrodiction"), so latency costs no accuracy within the window.
+
+    def _predict_position(self, accel: FloatArray, dt: float, t_s: float) -> None:
         assert self._q is not None
+        f_n = rotation_from_quat(self._q) @ accel + self._g_ned  # a_NED + accel bias (NED)
+        self._history.append(_PosEvent(t_s, "predict", (f_n, dt), self._x.copy(), self._p_pos.copy()))
+        horizon = t_s - self.config.history_s
+        while self._history and self._history[0].t_s < horizon:
+            self._history.popleft()
+        self._propagate_position(f_n, dt)
+
+    def _position_measurement(
+        self, t_s: float, h: FloatArray, z: FloatArray, r: FloatArray, name: str
+    ) -> None:
+        """Apply a position-KF measurement at its own time, replaying later events."""
+        hist = self._history
+        if not hist or t_s >= hist[-1].t_s:
+            hist.append(_PosEvent(t_s, "update", (h, z, r, name), self._x.copy(), self._p_pos.copy()))
+            self._correct_position(h, z, r, name)
+            return
+        if t_s < hist[0].t_s:
+            self._stats.late[name] = self._stats.late.get(name, 0) + 1  # older than the window
+            self._correct_position(h, z, r, name)
+            return
+        idx = next(i for i, e in enumerate(hist) if e.t_s > t_s)
+        later = [hist[i] for i in range(idx, len(hist))]
+        for _ in later:
+            hist.pop()
+        self._x, self._p_pos = later[0].x_before.copy(), later[0].p_before.copy()
+        hist.append(_PosEvent(t_s, "update", (h, z, r, name), self._x.copy(), self._p_pos.copy()))
+        self._correct_position(h, z, r, name)
+        for e in later:
+            hist.append(_PosEvent(e.t_s, e.kind, e.args, self._x.copy(), self._p_pos.copy()))
+            if e.kind == "predict":
+                self._propagate_position(*e.args)
+            else:
+                h_e, z_e, r_e, name_e = e.args
+                self._correct_position(h_e, z_e, r_e, name_e, replay=True)
+
+    def _propagate_position(self, f_n: FloatArray, dt: float) -> None:
         c = self.config
-        a_n = rotation_from_quat(self._q) @ accel + self._g_ned - self._x[6:9]
+        a_n = f_n - self._x[6:9]
         x = self._x
         x[0:3] += x[3:6] * dt + 0.5 * a_n * dt * dt
         x[3:6] += a_n * dt
@@ -694,22 +757,27 @@ class StateEstimator:
         q_d = np.diag([q_v * dt * dt / 3.0] * 3 + [q_v] * 3 + [c.accel_bias_walk_m_s3**2 * dt] * 3)
         self._p_pos = f @ self._p_pos @ f.T + q_d
 
-    def _correct_position(self, h: FloatArray, z: FloatArray, r: FloatArray, name: str) -> None:
+    def _correct_position(
+        self, h: FloatArray, z: FloatArray, r: FloatArray, name: str, replay: bool = False
+    ) -> None:
         p = self._p_pos
         innovation = z - h @ self._x
         s = h @ p @ h.T + r
         s_inv = np.linalg.inv(s)
         nis = float(innovation @ s_inv @ innovation)
-        self._record(name, innovation, nis)
         gate = self.config.gate_1dof if len(z) == 1 else self.config.gate_3dof
+        if not replay:
+            self._record(name, innovation, nis)
         if nis > gate and self._position_known:
-            self._stats.rejected[name] += 1
+            if not replay:
+                self._stats.rejected[name] += 1
             return
         k = p @ h.T @ s_inv
         i_kh = np.eye(9) - k @ h
         self._p_pos = i_kh @ p @ i_kh.T + k @ r @ k.T
         self._x = self._x + k @ innovation
-        self._stats.accepted[name] += 1
+        if not replay:
+            self._stats.accepted[name] += 1
 
     def _record(self, name: str, innovation: FloatArray, nis: float) -> None:
         s = self._stats

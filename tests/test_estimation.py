@@ -128,7 +128,7 @@ def make_streams(
     """Sensor streams with MPU-9250 / Bar30 / camera noise, quantised as SCALED_IMU carries them."""
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration_s, 1.0 / imu_hz)
-    pos, _vel, acc, euler, rates = motion.truth(t)
+    _pos, _vel, acc, euler, rates = motion.truth(t)
     rot = rotations(euler)
     gyro_bias = np.radians([0.3, -0.2, 0.25])  # residual after start-up calibration
     accel_bias = np.array([0.04, -0.03, 0.05])  # ~5 mg
@@ -153,11 +153,18 @@ def make_streams(
     return Streams(t, imu, pressure, fixes, motion)
 
 
-def run(streams: Streams, config: EstimatorConfig | None = None) -> tuple[StateEstimator, list[VehicleState]]:
-    """Feed all streams in time order; one state per IMU sample."""
-    est = StateEstimator(config or EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED)))
+def default_config(**changes: float) -> EstimatorConfig:
+    return EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED), **changes)
+
+
+def run(
+    streams: Streams, config: EstimatorConfig | None = None, fix_latency_s: float = 0.0
+) -> tuple[StateEstimator, list[VehicleState]]:
+    """Feed all streams in arrival order (fixes ``fix_latency_s`` late); one state per IMU sample."""
+    est = StateEstimator(config or default_config())
     events: list[tuple[float, int, object]] = [(s.t_s, 0, s) for s in streams.imu]
-    events += [(s.t_s, 1, s) for s in streams.pressure] + [(s.t_s, 2, s) for s in streams.fixes]
+    events += [(s.t_s, 1, s) for s in streams.pressure]
+    events += [(s.t_s + fix_latency_s, 2, s) for s in streams.fixes]
     events.sort(key=lambda e: (e[0], e[1]))
     states: list[VehicleState] = []
     for _, kind, sample in events:
@@ -222,7 +229,9 @@ def test_depth_rms_within_one_centimetre(nominal: tuple[Streams, StateEstimator,
     assert rms(err["depth"]) <= 0.01
 
 
-def test_position_rms_within_two_centimetres(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+def test_position_rms_within_two_centimetres(
+    nominal: tuple[Streams, StateEstimator, list[VehicleState]],
+) -> None:
     streams, _, states = nominal
     err = errors(streams, states, after_s=streams.motion.still_s)
     assert rms(err["position"]) <= 0.02
@@ -248,6 +257,21 @@ def test_health_is_ok_and_nis_consistent(nominal: tuple[Streams, StateEstimator,
     assert h.accepted["fix"] > 0.99 * 70 * 20 - 2
 
 
+def test_late_camera_fixes_are_applied_at_their_own_time() -> None:
+    """A pool camera's ~100 ms latency: fixes arrive after five newer IMU samples."""
+    streams = make_streams(Motion(), duration_s=30.0, seed=7)
+    _, on_time = run(streams)
+    est, late = run(streams, fix_latency_s=0.1)
+    _, naive = run(streams, default_config(history_s=1e-3), fix_latency_s=0.1)
+    e_on = rms(errors(streams, on_time, after_s=10.0)["position"])
+    e_late = rms(errors(streams, late, after_s=10.0)["position"])
+    e_naive = rms(errors(streams, naive, after_s=10.0)["position"])
+    assert e_late <= 0.02
+    assert e_late < 1.5 * e_on  # retrodiction recovers the on-time accuracy
+    assert e_naive > 3.0 * e_late  # applied at arrival, the same fixes do clearly worse
+    assert est.health(est.state().t_s).late.get("fix", 0) == 0
+
+
 def test_large_roll_through_ninety_degrees() -> None:
     streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=40.0, seed=2)
     _, states = run(streams)
@@ -261,7 +285,9 @@ def test_noise_makes_a_difference() -> None:
     streams = make_streams(Motion(), duration_s=30.0, seed=3)
     rng = np.random.default_rng(9)
     noisy = [
-        ImuSample(s.t_s, s.gyro_rad_s + rng.normal(0, 0.05, 3), s.accel_m_s2 + rng.normal(0, 1.0, 3), s.mag_gauss)
+        ImuSample(
+            s.t_s, s.gyro_rad_s + rng.normal(0, 0.05, 3), s.accel_m_s2 + rng.normal(0, 1.0, 3), s.mag_gauss
+        )
         for s in streams.imu
     ]
     _, states = run(Streams(streams.t_imu, noisy, streams.pressure, streams.fixes, streams.motion))
@@ -290,7 +316,7 @@ def test_staleness_and_garbage_are_reported() -> None:
 
 def test_outlier_fix_is_gated() -> None:
     streams = make_streams(Motion(), duration_s=12.0, seed=5)
-    est, states = run(streams)
+    est, _ = run(streams)
     before = est.state().eta[0:3].copy()
     est.update_fix(PositionFix(est.state().t_s, before + np.array([2.0, 0.0, 0.0])))
     assert est.health(est.state().t_s).rejected["fix"] == 1
@@ -354,7 +380,9 @@ def test_scaled_imu_adapter_units() -> None:
 
 
 def test_pressure_and_fix_adapters() -> None:
-    p = pressure_from_scaled_pressure(_roundtrip(mavlink.MAVLink_scaled_pressure_message(500, 1013.25, 0.0, 2150, 0)))
+    p = pressure_from_scaled_pressure(
+        _roundtrip(mavlink.MAVLink_scaled_pressure_message(500, 1013.25, 0.0, 2150, 0))
+    )
     assert p.pressure_pa == pytest.approx(101_325.0, abs=0.01)
     assert p.temperature_c == pytest.approx(21.5) and p.t_s == pytest.approx(0.5)
     v = fix_from_vision_position_estimate(
@@ -363,7 +391,9 @@ def test_pressure_and_fix_adapters() -> None:
     assert v.t_s == pytest.approx(2.0) and v.yaw_rad == pytest.approx(0.3)
     np.testing.assert_allclose(v.position_m, [1.0, -2.0, 0.5])
     q = quat_from_euler(0.0, 0.0, 0.7)
-    m = fix_from_att_pos_mocap(_roundtrip(mavlink.MAVLink_att_pos_mocap_message(1_500_000, list(q), 3.0, 4.0, 1.0)))
+    m = fix_from_att_pos_mocap(
+        _roundtrip(mavlink.MAVLink_att_pos_mocap_message(1_500_000, list(q), 3.0, 4.0, 1.0))
+    )
     assert m.yaw_rad == pytest.approx(0.7, abs=1e-6)
     np.testing.assert_allclose(m.position_m, [3.0, 4.0, 1.0])
 
@@ -389,7 +419,9 @@ def test_estimator_runs_on_decoded_messages() -> None:
         items.append((f.t_s, msg.pack(mav)))
     for _, raw in sorted(items, key=lambda i: i[0]):
         wire += raw
-    est = StateEstimator(EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED)))
+    est = StateEstimator(
+        EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED))
+    )
     rx = mavlink.MAVLink(None)
     states = []
     for msg in rx.parse_buffer(bytes(wire)) or []:
