@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hil import cli as hil_cli
 from hil.batch import BatchPlant
+from hil.cmd_sim import simulate
 from hil.disturbances import CurrentConfig, WaveConfig, current_ned, current_ned_rate, realize, wave_wrench
 from hil.dynamics import (
     B_ANGLE,
@@ -293,3 +296,19 @@ def test_batch_matches_single_plants(vehicle: VehicleDescription) -> None:
         np.testing.assert_array_equal(batch.body_acceleration()[i], plant.body_acceleration())
     assert batch.t_s == pytest.approx(0.4)
     np.testing.assert_allclose(batch.eta()[1], singles[1].state.eta)
+
+
+def test_open_loop_sim_maneuvers_move_as_scheduled(tmp_path: Path) -> None:
+    surge, _ = simulate("surge", 5.0)
+    final = surge["final_eta"]
+    assert isinstance(final, list) and final[0] > 0.2 and abs(final[1]) < 1e-6
+    assert surge["steps"] == 5000
+    spin, _ = simulate("spin", 5.0)
+    heading = spin["heading_change_deg"]
+    assert isinstance(heading, float) and heading > 30.0  # front +y, rear -y: positive yaw
+    assert isinstance(spin["displacement_m"], float) and spin["displacement_m"] < 0.05
+    assert (
+        hil_cli.main(["sim", "--maneuver", "helix", "--duration", "3", "--json", "--plot", str(tmp_path)])
+        == 0
+    )
+    assert (tmp_path / "sim_helix.png").stat().st_size > 10_000
