@@ -19,6 +19,7 @@ from protocol.errors import OatError
 _SUBCOMMANDS: dict[str, str] = {
     # name: module
     "vlink": "hil.cmd_vlink",
+    "sim": "hil.cmd_sim",
 }
 
 
