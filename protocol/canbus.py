@@ -1,0 +1,663 @@
+"""The vehicle-bus contract (DESIGN section 6): DroneCAN messages over python-can.
+
+Messages are frozen dataclasses with units in their names; each maps to one DSDL
+type of the ``dronecan`` package, which does the serialisation and the multi-frame
+transfers (``Transfer(...).to_frames()`` / ``from_frames()``). The bus I/O is
+python-can's, done here: the ``dronecan`` python-can driver of 1.0.27 is broken
+(DESIGN section 12). :class:`CanNode` sends messages and reassembles received
+transfers, dropping and counting garbage.
+
+Lockstep (DESIGN section 7), see docs/protocol.md: the plant publishes the sample of
+step k with ``RawImu.timestamp_usec`` = the step's simulated time and transfer id
+``k mod 32``; the board answers with the ArrayCommand transfer carrying the *same
+transfer id* as the RawImu transfer it answers (:meth:`Received.answers`).
+
+``IFACE:CHANNEL`` (``virtual:oat0``, ``serial:/dev/pts/5``, ``socketcan:can0``) is parsed
+by :func:`parse_can_spec`, shared by every command through :func:`add_can_arguments`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import struct
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import can
+import dronecan
+from dronecan import uavcan
+
+from protocol.errors import OatError
+from protocol.vehicle import VehicleDescription
+
+__all__ = [
+    "ACCEPTED_INTERFACES",
+    "LOCKSTEP_TRANSFER_ID_MODULO",
+    "ActuatorCommand",
+    "CanMessage",
+    "CanNode",
+    "CanNodeStats",
+    "CanSpec",
+    "CanSpecError",
+    "EscStatus",
+    "MagneticField",
+    "NodeStatus",
+    "RawImu",
+    "Received",
+    "StaticPressure",
+    "StaticTemperature",
+    "add_can_arguments",
+    "bus_from_args",
+    "decode_frames",
+    "encode_frames",
+    "lockstep_transfer_id",
+    "open_bus",
+    "parse_can_spec",
+]
+
+logger = logging.getLogger(__name__)
+
+ACCEPTED_INTERFACES = ("virtual", "serial", "socketcan")
+LOCKSTEP_TRANSFER_ID_MODULO = 32  # DroneCAN transfer ids are 5 bits (DroneCAN spec, tail byte)
+COMMAND_TYPE_PWM = 4  # uavcan.equipment.actuator.Command.COMMAND_TYPE_PWM (DSDL)
+_MAX_ARRAY_COMMANDS = 15  # uavcan.equipment.actuator.ArrayCommand: Command[<=15] (DSDL)
+
+# Transfer priorities as libcanard names them (0 highest .. 31 lowest): HIGH 8, MEDIUM 16, LOW 24.
+PRIORITY_HIGH, PRIORITY_MEDIUM, PRIORITY_LOW = 8, 16, 24
+
+
+class CanSpecError(OatError, ValueError):
+    """A bad ``IFACE:CHANNEL`` string, or a bus that cannot be opened."""
+
+
+class CanMessageError(OatError, ValueError):
+    """A CAN message with values outside its contract (e.g. a non-finite pulse width)."""
+
+
+# ---------------------------------------------------------------- IFACE:CHANNEL
+
+
+@dataclass(frozen=True)
+class CanSpec:
+    """A python-can interface name and channel."""
+
+    interface: str
+    channel: str
+
+    def __str__(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+
+def parse_can_spec(text: str) -> CanSpec:
+    """Parse ``IFACE:CHANNEL`` (``virtual:oat0``, ``serial:/dev/pts/5``, ``socketcan:can0``)."""
+    interface, sep, channel = text.partition(":")
+    if not sep or not channel:
+        raise CanSpecError(
+            f"{text!r}: expected IFACE:CHANNEL with IFACE one of {', '.join(ACCEPTED_INTERFACES)} "
+            "(e.g. virtual:oat0, serial:/dev/pts/5, socketcan:can0)"
+        )
+    if interface not in ACCEPTED_INTERFACES:
+        raise CanSpecError(
+            f"{text!r}: unknown CAN interface {interface!r}; accepted: {', '.join(ACCEPTED_INTERFACES)}"
+        )
+    return CanSpec(interface, channel)
+
+
+def open_bus(spec: CanSpec | str, **kwargs: Any) -> can.BusABC:
+    """Open a python-can bus (``interface=``, never the deprecated ``bustype=``)."""
+    s = parse_can_spec(spec) if isinstance(spec, str) else spec
+    kw = dict(kwargs)
+    if s.interface == "serial":
+        # python-can's serial bus ignores recv()'s timeout and blocks for its own pyserial
+        # timeout (0.1 s by default) per read: keep it short so recv(timeout_s) stays near the ask.
+        kw.setdefault("timeout", 0.005)
+    try:
+        return can.Bus(interface=s.interface, channel=s.channel, **kw)
+    except (can.CanError, OSError, ValueError, ImportError) as err:
+        raise CanSpecError(f"cannot open CAN bus {s}: {err}") from err
+
+
+def _spec_arg(text: str) -> CanSpec:
+    try:
+        return parse_can_spec(text)
+    except CanSpecError as err:  # argparse would replace a ValueError's text by a generic one
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def add_can_arguments(parser: argparse.ArgumentParser, default: str | None = "virtual:oat0") -> None:
+    """Add ``--can IFACE:CHANNEL`` and ``--can-baud`` (serial line speed) to a command's parser."""
+    parser.add_argument(
+        "--can",
+        type=_spec_arg,
+        default=None if default is None else parse_can_spec(default),
+        required=default is None,
+        metavar="IFACE:CHANNEL",
+        help=f"vehicle bus, IFACE one of {', '.join(ACCEPTED_INTERFACES)} (default: {default})",
+    )
+    parser.add_argument(
+        "--can-baud",
+        type=int,
+        default=115200,
+        metavar="N",
+        help="serial line speed for the serial interface (default: 115200)",
+    )
+
+
+def bus_from_args(args: argparse.Namespace) -> can.BusABC:
+    """Open the bus named by :func:`add_can_arguments`' options."""
+    spec: CanSpec = args.can
+    return open_bus(spec, baudrate=args.can_baud) if spec.interface == "serial" else open_bus(spec)
+
+
+# ---------------------------------------------------------------- messages
+
+Vec3 = tuple[float, float, float]
+
+
+def _vec3(values: Sequence[float], what: str) -> Vec3:
+    if len(values) != 3:
+        raise CanMessageError(f"{what}: expected 3 values, got {len(values)}")
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class CanMessage(Protocol):
+    """What every vehicle-bus message dataclass provides."""
+
+    DSDL: ClassVar[Any]
+    PRIORITY: ClassVar[int]
+
+    def to_dsdl(self) -> Any: ...
+
+
+@dataclass(frozen=True)
+class ActuatorCommand:
+    """``uavcan.equipment.actuator.ArrayCommand`` with COMMAND_TYPE_PWM: (actuator id, pulse width us).
+
+    Pulse widths travel as float16 (DSDL): exact to 1 us in 1024..2047 us, to 2 us above.
+    """
+
+    pwm_us: tuple[tuple[int, float], ...]
+
+    DSDL: ClassVar[Any] = uavcan.equipment.actuator.ArrayCommand
+    PRIORITY: ClassVar[int] = PRIORITY_HIGH
+
+    def __post_init__(self) -> None:
+        pairs = tuple((int(i), float(v)) for i, v in self.pwm_us)
+        if len(pairs) > _MAX_ARRAY_COMMANDS:
+            raise CanMessageError(f"at most {_MAX_ARRAY_COMMANDS} commands, got {len(pairs)}")
+        for i, v in pairs:
+            if not 0 <= i <= 255:
+                raise CanMessageError(f"actuator id {i} out of 0..255")
+            if not math.isfinite(v):
+                raise CanMessageError(f"actuator {i}: pulse width {v} is not finite")
+        object.__setattr__(self, "pwm_us", pairs)
+
+    @classmethod
+    def for_thrusters(
+        cls, vehicle: VehicleDescription, esc_pwm_us: Sequence[float], servo_pwm_us: Sequence[float]
+    ) -> ActuatorCommand:
+        """One command for every ESC and servo, on the vehicle description's channels."""
+        n = len(vehicle.thrusters)
+        if len(esc_pwm_us) != n or len(servo_pwm_us) != n:
+            raise CanMessageError(f"expected {n} ESC and {n} servo pulse widths")
+        pairs = [(t.esc_channel, float(p)) for t, p in zip(vehicle.thrusters, esc_pwm_us, strict=True)]
+        pairs += [(t.servo_channel, float(p)) for t, p in zip(vehicle.thrusters, servo_pwm_us, strict=True)]
+        return cls(tuple(pairs))
+
+    def channel(self, actuator_id: int) -> float | None:
+        """The pulse width commanded on one channel, or None if absent."""
+        for i, v in self.pwm_us:
+            if i == actuator_id:
+                return v
+        return None
+
+    def thruster_pwm(self, vehicle: VehicleDescription) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(ESC, servo) pulse widths in thruster order; raises if a channel is missing."""
+        table = dict(self.pwm_us)
+        try:
+            esc = tuple(table[t.esc_channel] for t in vehicle.thrusters)
+            servo = tuple(table[t.servo_channel] for t in vehicle.thrusters)
+        except KeyError as err:
+            raise CanMessageError(f"actuator command lacks channel {err.args[0]}") from err
+        return esc, servo
+
+    def to_dsdl(self) -> Any:
+        cmd = uavcan.equipment.actuator.Command
+        return self.DSDL(
+            commands=[
+                cmd(actuator_id=i, command_type=COMMAND_TYPE_PWM, command_value=v) for i, v in self.pwm_us
+            ]
+        )
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> ActuatorCommand:
+        if any(c.command_type != COMMAND_TYPE_PWM for c in obj.commands):
+            raise CanMessageError("only COMMAND_TYPE_PWM actuator commands are supported")
+        return cls(tuple((int(c.actuator_id), float(c.command_value)) for c in obj.commands))
+
+
+@dataclass(frozen=True)
+class RawImu:
+    """``uavcan.equipment.ahrs.RawIMU``: the latest rates (float16) and integrals (float32).
+
+    ``timestamp_usec`` is the sample's time; in lockstep, the plant step's simulated time.
+    """
+
+    timestamp_usec: int
+    gyro_rad_s: Vec3
+    accel_m_s2: Vec3
+    integration_interval_s: float = 0.0
+    gyro_integral_rad: Vec3 = (0.0, 0.0, 0.0)
+    accel_integral_m_s: Vec3 = (0.0, 0.0, 0.0)
+
+    DSDL: ClassVar[Any] = uavcan.equipment.ahrs.RawIMU
+    PRIORITY: ClassVar[int] = PRIORITY_MEDIUM
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.timestamp_usec < 1 << 56:  # uavcan.Timestamp: uint56
+            raise CanMessageError(f"timestamp_usec {self.timestamp_usec} out of uint56")
+        for name in ("gyro_rad_s", "accel_m_s2", "gyro_integral_rad", "accel_integral_m_s"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+
+    def to_dsdl(self) -> Any:
+        obj = self.DSDL()
+        obj.timestamp.usec = self.timestamp_usec
+        obj.integration_interval = self.integration_interval_s
+        obj.rate_gyro_latest = list(self.gyro_rad_s)
+        obj.accelerometer_latest = list(self.accel_m_s2)
+        obj.rate_gyro_integral = list(self.gyro_integral_rad)
+        obj.accelerometer_integral = list(self.accel_integral_m_s)
+        return obj
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> RawImu:
+        return cls(
+            timestamp_usec=int(obj.timestamp.usec),
+            gyro_rad_s=_vec3(list(obj.rate_gyro_latest), "rate_gyro_latest"),
+            accel_m_s2=_vec3(list(obj.accelerometer_latest), "accelerometer_latest"),
+            integration_interval_s=float(obj.integration_interval),
+            gyro_integral_rad=_vec3(list(obj.rate_gyro_integral), "rate_gyro_integral"),
+            accel_integral_m_s=_vec3(list(obj.accelerometer_integral), "accelerometer_integral"),
+        )
+
+
+@dataclass(frozen=True)
+class StaticPressure:
+    """``uavcan.equipment.air_data.StaticPressure`` (float32 Pa: depth from it in water)."""
+
+    pressure_pa: float
+    variance_pa2: float = 0.0
+
+    DSDL: ClassVar[Any] = uavcan.equipment.air_data.StaticPressure
+    PRIORITY: ClassVar[int] = PRIORITY_MEDIUM
+
+    def to_dsdl(self) -> Any:
+        return self.DSDL(static_pressure=self.pressure_pa, static_pressure_variance=self.variance_pa2)
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> StaticPressure:
+        return cls(float(obj.static_pressure), float(obj.static_pressure_variance))
+
+
+@dataclass(frozen=True)
+class StaticTemperature:
+    """``uavcan.equipment.air_data.StaticTemperature`` (float16 K: about 0.1 K resolution at 290 K)."""
+
+    temperature_k: float
+    variance_k2: float = 0.0
+
+    DSDL: ClassVar[Any] = uavcan.equipment.air_data.StaticTemperature
+    PRIORITY: ClassVar[int] = PRIORITY_MEDIUM
+
+    def to_dsdl(self) -> Any:
+        return self.DSDL(static_temperature=self.temperature_k, static_temperature_variance=self.variance_k2)
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> StaticTemperature:
+        return cls(float(obj.static_temperature), float(obj.static_temperature_variance))
+
+
+@dataclass(frozen=True)
+class MagneticField:
+    """``uavcan.equipment.ahrs.MagneticFieldStrength2``: body-frame field in gauss (float16)."""
+
+    field_ga: Vec3
+    sensor_id: int = 0
+
+    DSDL: ClassVar[Any] = uavcan.equipment.ahrs.MagneticFieldStrength2
+    PRIORITY: ClassVar[int] = PRIORITY_MEDIUM
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "field_ga", _vec3(self.field_ga, "field_ga"))
+
+    def to_dsdl(self) -> Any:
+        return self.DSDL(sensor_id=self.sensor_id, magnetic_field_ga=list(self.field_ga))
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> MagneticField:
+        return cls(_vec3(list(obj.magnetic_field_ga), "magnetic_field_ga"), int(obj.sensor_id))
+
+
+@dataclass(frozen=True)
+class EscStatus:
+    """``uavcan.equipment.esc.Status`` of one ESC."""
+
+    esc_index: int
+    rpm: int = 0
+    voltage_v: float = 0.0
+    current_a: float = 0.0
+    temperature_k: float = 0.0
+    error_count: int = 0
+    power_rating_pct: int = 0
+
+    DSDL: ClassVar[Any] = uavcan.equipment.esc.Status
+    PRIORITY: ClassVar[int] = PRIORITY_MEDIUM
+
+    def to_dsdl(self) -> Any:
+        return self.DSDL(
+            error_count=self.error_count,
+            voltage=self.voltage_v,
+            current=self.current_a,
+            temperature=self.temperature_k,
+            rpm=self.rpm,
+            power_rating_pct=self.power_rating_pct,
+            esc_index=self.esc_index,
+        )
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> EscStatus:
+        return cls(
+            esc_index=int(obj.esc_index),
+            rpm=int(obj.rpm),
+            voltage_v=float(obj.voltage),
+            current_a=float(obj.current),
+            temperature_k=float(obj.temperature),
+            error_count=int(obj.error_count),
+            power_rating_pct=int(obj.power_rating_pct),
+        )
+
+
+@dataclass(frozen=True)
+class NodeStatus:
+    """``uavcan.protocol.NodeStatus``, every node's 1 Hz heartbeat."""
+
+    uptime_s: int
+    health: int = 0
+    mode: int = 0
+    sub_mode: int = 0
+    vendor_status: int = 0
+
+    DSDL: ClassVar[Any] = uavcan.protocol.NodeStatus
+    PRIORITY: ClassVar[int] = PRIORITY_LOW
+
+    HEALTH_OK: ClassVar[int] = 0  # uavcan.protocol.NodeStatus constants (DSDL)
+    HEALTH_WARNING: ClassVar[int] = 1
+    HEALTH_ERROR: ClassVar[int] = 2
+    HEALTH_CRITICAL: ClassVar[int] = 3
+    MODE_OPERATIONAL: ClassVar[int] = 0
+    MODE_INITIALIZATION: ClassVar[int] = 1
+
+    def to_dsdl(self) -> Any:
+        return self.DSDL(
+            uptime_sec=self.uptime_s,
+            health=self.health,
+            mode=self.mode,
+            sub_mode=self.sub_mode,
+            vendor_specific_status_code=self.vendor_status,
+        )
+
+    @classmethod
+    def from_dsdl(cls, obj: Any) -> NodeStatus:
+        return cls(
+            int(obj.uptime_sec), int(obj.health), int(obj.mode), int(obj.sub_mode),
+            int(obj.vendor_specific_status_code),
+        )  # fmt: skip
+
+
+_MESSAGE_TYPES: tuple[type, ...] = (
+    ActuatorCommand,
+    RawImu,
+    StaticPressure,
+    StaticTemperature,
+    MagneticField,
+    EscStatus,
+    NodeStatus,
+)
+
+
+def _dtid(message_type: type) -> int:
+    return int(dronecan.get_dronecan_data_type(message_type.DSDL()).default_dtid)  # type: ignore[attr-defined]
+
+
+_BY_DTID: Mapping[int, Any] = {_dtid(t): t for t in _MESSAGE_TYPES}
+_DTID_OF: Mapping[type, int] = {t: d for d, t in _BY_DTID.items()}
+
+
+def lockstep_transfer_id(step: int) -> int:
+    """The transfer id of every transfer belonging to lockstep step ``step``."""
+    return step % LOCKSTEP_TRANSFER_ID_MODULO
+
+
+# ---------------------------------------------------------------- frames
+
+
+def encode_frames(
+    message: CanMessage, source_node_id: int, transfer_id: int, priority: int | None = None
+) -> list[can.Message]:
+    """The CAN frames of one transfer (dronecan serialises; python-can carries)."""
+    transfer = dronecan.transport.Transfer(
+        transfer_id=transfer_id % LOCKSTEP_TRANSFER_ID_MODULO,
+        source_node_id=source_node_id,
+        payload=message.to_dsdl(),
+        transfer_priority=message.PRIORITY if priority is None else priority,
+    )
+    return [
+        can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
+        for f in transfer.to_frames()
+    ]
+
+
+def decode_frames(frames: Sequence[can.Message]) -> CanMessage:
+    """Decode the complete frames of one transfer (raises on any defect: see :class:`CanNode`)."""
+    transfer = dronecan.transport.Transfer()
+    transfer.from_frames([dronecan.transport.Frame(f.arbitration_id, f.data) for f in frames])
+    cls = _BY_DTID.get(transfer.data_type_id)
+    if cls is None:
+        raise CanMessageError(f"data type id {transfer.data_type_id} is not part of the vehicle-bus contract")
+    result: CanMessage = cls.from_dsdl(transfer.payload)
+    return result
+
+
+# ---------------------------------------------------------------- node
+
+
+@dataclass(frozen=True)
+class Received:
+    """A decoded transfer with its transport facts."""
+
+    message: CanMessage
+    source_node_id: int
+    transfer_id: int
+    priority: int
+    timestamp_s: float
+
+    def answers(self, sample: Received) -> bool:
+        """Whether this transfer answers ``sample`` under the lockstep convention (same transfer id)."""
+        return self.transfer_id == sample.transfer_id
+
+
+@dataclass(frozen=True)
+class CanNodeStats:
+    """A node's counters; every dropped frame or transfer is counted in one field."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    transfers_in: int = 0
+    transfers_out: int = 0
+    bad_frames: int = 0  # error/remote/standard-id/empty frames, driver read errors
+    orphan_frames: int = 0  # continuation frames of a transfer whose start was never seen
+    crc_errors: int = 0  # multi-frame transfer CRC mismatch
+    bad_transfers: int = 0  # toggle/tail defects, payloads that do not unpack
+    unknown_types: int = 0  # data type ids outside the contract (or unknown to dronecan)
+    invalid_values: int = 0  # decoded, but outside the message contract (non-finite PWM, ...)
+    incomplete: int = 0  # transfers started and never finished within the timeout
+    services_ignored: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Everything received and not returned."""
+        return (
+            self.bad_frames + self.orphan_frames + self.crc_errors + self.bad_transfers + self.unknown_types
+            + self.invalid_values + self.incomplete + self.services_ignored
+        )  # fmt: skip
+
+
+class CanNode:
+    """One DroneCAN node on a python-can bus: send messages, receive reassembled transfers.
+
+    Not thread-safe: one thread sends and receives (or lock around it).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_id: int,
+        *,
+        transfer_timeout_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"DroneCAN node id must be in 1..127, got {node_id}")
+        self.bus = bus
+        self.node_id = node_id
+        self._timeout_s = transfer_timeout_s
+        self._clock = clock
+        self._manager = dronecan.transport.TransferManager()
+        self._next_tid: dict[int, int] = {}
+        self._c = dict.fromkeys(CanNodeStats.__dataclass_fields__, 0)
+
+    @property
+    def stats(self) -> CanNodeStats:
+        """A frozen snapshot of the counters."""
+        return CanNodeStats(**self._c)
+
+    def send(
+        self, message: CanMessage, *, transfer_id: int | None = None, priority: int | None = None
+    ) -> int:
+        """Send one message; return its transfer id (the next one of its data type unless given)."""
+        dtid = _DTID_OF[type(message)]
+        tid = (
+            self._next_tid.get(dtid, 0) if transfer_id is None else transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
+        )
+        self._next_tid[dtid] = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
+        frames = encode_frames(message, self.node_id, tid, priority)
+        for f in frames:
+            self.bus.send(f)
+        self._c["frames_out"] += len(frames)
+        self._c["transfers_out"] += 1
+        return tid
+
+    def recv(self, timeout_s: float | None = None) -> CanMessage | None:
+        """The next decoded message within ``timeout_s`` (None: wait forever), or None."""
+        got = self.recv_transfer(timeout_s)
+        return None if got is None else got.message
+
+    def recv_transfer(self, timeout_s: float | None = None) -> Received | None:
+        """Like :meth:`recv`, with the source node, transfer id and priority."""
+        deadline = None if timeout_s is None else self._clock() + timeout_s
+        self._expire()
+        while True:
+            left = None if deadline is None else max(0.0, deadline - self._clock())
+            try:
+                frame = self.bus.recv(left)
+            except (can.CanError, ValueError, struct.error) as err:  # serial-line garbage
+                logger.debug("bus read error: %s", err)
+                self._c["bad_frames"] += 1
+                if deadline is not None and self._clock() >= deadline:
+                    return None
+                continue
+            if frame is None:
+                self._expire()
+                return None
+            got = self._feed(frame)
+            if got is not None:
+                return got
+            # an unfinished transfer: read on until the deadline (a zero timeout drains the queue)
+
+    def _expire(self) -> None:
+        # TransferManager.remove_inactive_transfers deletes from the dict it iterates
+        # (RuntimeError in 1.0.27), so expire stale partial transfers here.
+        now = time.monotonic()
+        stamps = self._manager.active_transfer_timestamps
+        for key, t in list(stamps.items()):
+            if now - t > self._timeout_s:
+                del stamps[key]
+                self._manager.active_transfers.pop(key, None)
+                self._c["incomplete"] += 1
+
+    def _feed(self, msg: can.Message) -> Received | None:
+        c = self._c
+        if msg.is_error_frame or msg.is_remote_frame or not msg.is_extended_id or not msg.data:
+            c["bad_frames"] += 1
+            return None
+        c["frames_in"] += 1
+        frame = dronecan.transport.Frame(msg.arbitration_id, msg.data, ts_real=msg.timestamp)
+        active = frame.transfer_key in self._manager.active_transfers
+        if not frame.start_of_transfer and not active:
+            c["orphan_frames"] += 1
+            return None
+        if frame.start_of_transfer and active:  # a new start abandons the unfinished transfer
+            c["incomplete"] += 1
+        frames = self._manager.receive_frame(frame)
+        if frames is None:
+            return None
+        if msg.arbitration_id & 0x80:  # service frame (DroneCAN CAN id bit 7): not used on our bus
+            c["services_ignored"] += 1
+            return None
+        transfer = dronecan.transport.Transfer()
+        try:
+            transfer.from_frames(frames)
+        except dronecan.transport.TransferError as err:
+            text = str(err)
+            if text.startswith("CRC mismatch"):
+                c["crc_errors"] += 1
+            elif text.startswith("Unrecognised"):
+                c["unknown_types"] += 1
+            else:
+                c["bad_transfers"] += 1
+            return None
+        except (
+            ValueError,
+            IndexError,
+            KeyError,
+            struct.error,
+            OverflowError,
+        ):  # payload bits that do not unpack
+            c["bad_transfers"] += 1
+            return None
+        cls = _BY_DTID.get(transfer.data_type_id)
+        if cls is None:
+            c["unknown_types"] += 1
+            return None
+        try:
+            message = cls.from_dsdl(transfer.payload)
+        except (CanMessageError, ValueError):
+            c["invalid_values"] += 1
+            return None
+        c["transfers_in"] += 1
+        return Received(
+            message=message,
+            source_node_id=int(transfer.source_node_id),
+            transfer_id=int(transfer.transfer_id),
+            priority=int(transfer.transfer_priority),
+            timestamp_s=float(msg.timestamp),
+        )

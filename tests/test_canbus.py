@@ -1,0 +1,374 @@
+"""The vehicle-bus contract: IFACE:CHANNEL, DroneCAN messages, reassembly, garbage, lockstep."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import threading
+import uuid
+from collections.abc import Iterator
+
+import can
+import dronecan
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.canbus import (
+    ACCEPTED_INTERFACES,
+    ActuatorCommand,
+    CanMessage,
+    CanNode,
+    CanSpec,
+    CanSpecError,
+    EscStatus,
+    MagneticField,
+    NodeStatus,
+    RawImu,
+    StaticPressure,
+    StaticTemperature,
+    add_can_arguments,
+    bus_from_args,
+    encode_frames,
+    lockstep_transfer_id,
+    open_bus,
+    parse_can_spec,
+)
+from protocol.vehicle import VehicleDescription
+
+
+@pytest.fixture
+def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    """Two python-can virtual buses on one fresh channel."""
+    channel = f"test-{uuid.uuid4().hex[:8]}"
+    a, b = open_bus(f"virtual:{channel}"), open_bus(f"virtual:{channel}")
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+def f16(x: float) -> float:
+    return float(np.float16(x))
+
+
+# ---------------------------------------------------------------- IFACE:CHANNEL
+
+
+@pytest.mark.parametrize(
+    ("text", "spec"),
+    [
+        ("virtual:oat0", CanSpec("virtual", "oat0")),
+        ("serial:/dev/pts/5", CanSpec("serial", "/dev/pts/5")),
+        ("socketcan:can0", CanSpec("socketcan", "can0")),
+    ],
+)
+def test_parse_can_spec(text: str, spec: CanSpec) -> None:
+    assert parse_can_spec(text) == spec
+    assert str(spec) == text
+
+
+@pytest.mark.parametrize("text", ["vcan0", "pcan:PCAN_USBBUS1", "virtual:", ":can0"])
+def test_bad_can_spec_names_the_accepted_interfaces(text: str) -> None:
+    with pytest.raises(CanSpecError) as err:
+        parse_can_spec(text)
+    for name in ACCEPTED_INTERFACES:
+        assert name in str(err.value)
+
+
+def test_can_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+    parser = argparse.ArgumentParser()
+    add_can_arguments(parser)
+    assert parser.parse_args([]).can == CanSpec("virtual", "oat0")
+    args = parser.parse_args(["--can", "serial:/dev/pts/9", "--can-baud", "1000000"])
+    assert args.can == CanSpec("serial", "/dev/pts/9") and args.can_baud == 1000000
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--can", "kvaser:0"])
+    assert "accepted: virtual, serial, socketcan" in capsys.readouterr().err
+
+
+def test_bus_from_args_opens_virtual() -> None:
+    parser = argparse.ArgumentParser()
+    add_can_arguments(parser)
+    bus = bus_from_args(parser.parse_args(["--can", "virtual:from-args"]))
+    try:
+        assert isinstance(bus, can.BusABC)
+    finally:
+        bus.shutdown()
+
+
+def test_unopenable_bus_is_a_clear_error() -> None:
+    with pytest.raises(CanSpecError, match="cannot open CAN bus serial:/dev/no-such-tty"):
+        open_bus("serial:/dev/no-such-tty")
+
+
+# ---------------------------------------------------------------- messages
+
+
+def _samples() -> list[CanMessage]:
+    return [
+        ActuatorCommand(((0, 1500.0), (1, 1100.0), (4, 500.0), (7, 2500.0))),
+        RawImu(
+            timestamp_usec=123_456_789_012,
+            gyro_rad_s=(0.01, -0.2, 3.0),
+            accel_m_s2=(0.1, -0.3, 9.81),
+            integration_interval_s=0.01,
+            gyro_integral_rad=(1e-4, -2e-3, 3e-2),
+            accel_integral_m_s=(1e-3, -3e-3, 0.0981),
+        ),
+        StaticPressure(112_345.67, 4.0),
+        StaticTemperature(288.15, 0.25),
+        MagneticField((0.21, -0.05, 0.43), sensor_id=2),
+        EscStatus(esc_index=3, rpm=-1200, voltage_v=15.9, current_a=2.5, temperature_k=310.0, error_count=7),
+        NodeStatus(
+            uptime_s=3600,
+            health=NodeStatus.HEALTH_WARNING,
+            mode=NodeStatus.MODE_OPERATIONAL,
+            vendor_status=42,
+        ),
+    ]
+
+
+@pytest.mark.parametrize("message", _samples(), ids=lambda m: type(m).__name__)
+def test_every_message_round_trips(message: CanMessage, buses: tuple[can.BusABC, can.BusABC]) -> None:
+    tx, rx = CanNode(buses[0], 10), CanNode(buses[1], 20)
+    tid = tx.send(message)
+    got = rx.recv_transfer(1.0)
+    assert got is not None
+    assert got.source_node_id == 10 and got.transfer_id == tid
+    assert type(got.message) is type(message)
+    if isinstance(message, StaticPressure):
+        assert got.message == StaticPressure(float(np.float32(message.pressure_pa)), message.variance_pa2)
+    elif isinstance(message, StaticTemperature):
+        assert got.message == StaticTemperature(f16(message.temperature_k), message.variance_k2)
+    elif isinstance(message, RawImu):
+        assert isinstance(got.message, RawImu)
+        assert got.message.timestamp_usec == message.timestamp_usec
+        assert got.message.gyro_rad_s == tuple(f16(v) for v in message.gyro_rad_s)
+        assert got.message.accel_integral_m_s == tuple(
+            float(np.float32(v)) for v in message.accel_integral_m_s
+        )
+    elif isinstance(message, MagneticField):
+        assert got.message == MagneticField(tuple(f16(v) for v in message.field_ga), 2)  # type: ignore[arg-type]
+    elif isinstance(message, EscStatus):
+        assert got.message == EscStatus(3, -1200, f16(15.9), 2.5, 310.0, 7, 0)
+    else:
+        assert got.message == message  # exact in float16: 500, 1100, 1500, 2500 us; integers
+    assert rx.stats.transfers_in == 1 and rx.stats.dropped == 0
+    assert tx.stats.transfers_out == 1 and tx.stats.frames_out == rx.stats.frames_in
+
+
+def test_actuator_command_uses_the_vehicle_channel_map(
+    vehicle: VehicleDescription, buses: tuple[can.BusABC, can.BusABC]
+) -> None:
+    esc = [vehicle.esc.pwm_from_thrust(f) for f in (2.0, -1.0, 0.0, 4.5)]
+    servo = [vehicle.servo.pwm_from_angle(i, a) for i, a in enumerate((0.3, -0.7, 1.2, -1.5))]
+    cmd = ActuatorCommand.for_thrusters(vehicle, esc, servo)
+    assert {i for i, _ in cmd.pwm_us} == {t.esc_channel for t in vehicle.thrusters} | {
+        t.servo_channel for t in vehicle.thrusters
+    }
+    CanNode(buses[0], vehicle.can_node_ids["board"]).send(cmd)
+    got = CanNode(buses[1], vehicle.can_node_ids["actuator"]).recv(1.0)
+    assert isinstance(got, ActuatorCommand)
+    esc_rx, servo_rx = got.thruster_pwm(vehicle)
+    # float16 on the wire: 1 us steps below 2048 us, 2 us above (DSDL saturated float16)
+    np.testing.assert_allclose(esc_rx, esc, atol=0.5)
+    np.testing.assert_allclose(servo_rx, servo, atol=1.0)
+    assert vehicle.esc.pwm_min_us <= min(esc_rx) and max(esc_rx) <= vehicle.esc.pwm_max_us
+
+
+def test_actuator_command_refuses_bad_values() -> None:
+    with pytest.raises(ValueError, match="not finite"):
+        ActuatorCommand(((0, float("nan")),))
+    with pytest.raises(ValueError, match="at most 15"):
+        ActuatorCommand(tuple((i, 1500.0) for i in range(16)))
+
+
+def test_interleaved_multi_frame_transfers_are_reassembled(buses: tuple[can.BusABC, can.BusABC]) -> None:
+    imu_a = RawImu(1000, (0.5, 0.25, 0.125), (1.0, 2.0, 4.0))
+    imu_b = RawImu(2000, (-0.5, -0.25, -0.125), (-1.0, -2.0, -4.0))
+    fa, fb = encode_frames(imu_a, 30, 1), encode_frames(imu_b, 31, 1)
+    assert len(fa) > 1 and len(fa) == len(fb)
+    for x, y in zip(fa, fb, strict=True):
+        buses[0].send(x)
+        buses[0].send(y)
+    rx = CanNode(buses[1], 10)
+    got = [rx.recv_transfer(1.0) for _ in range(2)]
+    assert {(g.source_node_id, g.message) for g in got if g} == {(30, imu_a), (31, imu_b)}
+
+
+# ---------------------------------------------------------------- garbage
+
+
+def test_defects_are_dropped_and_counted(buses: tuple[can.BusABC, can.BusABC]) -> None:
+    bus, rx = buses[0], CanNode(buses[1], 10, transfer_timeout_s=0.0)
+    good = encode_frames(StaticPressure(101_325.0), 31, 0)[0]
+    imu = encode_frames(RawImu(5, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)), 30, 2)
+    # a multi-frame transfer with a corrupted byte: transfer CRC mismatch
+    corrupt = [can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True) for f in imu]
+    corrupt[2].data[0] ^= 0x55
+    for f in corrupt:
+        bus.send(f)
+    bus.send(imu[3])  # a continuation frame whose transfer never started
+    bus.send(can.Message(arbitration_id=0x123, data=b"\x01\xc0", is_extended_id=False))  # 11-bit id
+    bus.send(can.Message(arbitration_id=good.arbitration_id, data=b"", is_extended_id=True))  # empty
+    # a type dronecan knows and the contract does not: uavcan.equipment.gnss.Fix2
+    fix = dronecan.transport.Transfer(
+        transfer_id=0, source_node_id=40, payload=dronecan.uavcan.equipment.gnss.Fix2()
+    )
+    for f in fix.to_frames():
+        bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
+    # NaN pulse width: decodes, refused by the message contract
+    nan_cmd = dronecan.uavcan.equipment.actuator.ArrayCommand(
+        commands=[
+            dronecan.uavcan.equipment.actuator.Command(
+                actuator_id=0, command_type=4, command_value=float("nan")
+            )
+        ]
+    )
+    for f in dronecan.transport.Transfer(transfer_id=0, source_node_id=10, payload=nan_cmd).to_frames():
+        bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
+    bus.send(imu[0])  # started, never finished: expires
+    bus.send(good)
+    got = rx.recv(1.0)
+    assert got == StaticPressure(101_325.0)
+    assert rx.recv(0.0) is None  # drains and expires the unfinished one
+    s = rx.stats
+    assert s.crc_errors == 1
+    assert s.orphan_frames == 1
+    assert s.bad_frames == 2
+    assert s.unknown_types == 1
+    assert s.invalid_values == 1
+    assert s.incomplete == 1
+    assert s.transfers_in == 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 2**29 - 1), st.binary(min_size=0, max_size=8), st.booleans()),
+        max_size=30,
+    )
+)
+def test_random_frames_never_raise(frames: list[tuple[int, bytes, bool]]) -> None:
+    bus_a = can.Bus(interface="virtual", channel="fuzz", receive_own_messages=False)
+    bus_b = can.Bus(interface="virtual", channel="fuzz")
+    try:
+        rx = CanNode(bus_b, 10)
+        for arb, data, ext in frames:
+            bus_a.send(can.Message(arbitration_id=arb if ext else arb & 0x7FF, data=data, is_extended_id=ext))
+        for f in encode_frames(StaticTemperature(300.0), 31, 7):
+            bus_a.send(f)
+        seen = []
+        while (m := rx.recv(0.0)) is not None:
+            seen.append(m)
+        assert StaticTemperature(300.0) in seen or rx.stats.incomplete + rx.stats.bad_transfers > 0
+        s = rx.stats
+        assert s.frames_in + s.bad_frames == len(frames) + 1
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+
+
+# ---------------------------------------------------------------- lockstep
+
+
+def test_lockstep_answer_names_the_sample_step(
+    buses: tuple[can.BusABC, can.BusABC], vehicle: VehicleDescription
+) -> None:
+    plant = CanNode(buses[0], vehicle.can_node_ids["imu"])
+    board = CanNode(buses[1], vehicle.can_node_ids["board"])
+    dt_us = 10_000
+    neutral = ActuatorCommand.for_thrusters(vehicle, [1500.0] * 4, [1500.0] * 4)
+    for k in range(40, 75):  # across the 5-bit transfer-id wrap
+        plant.send(RawImu(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)), transfer_id=lockstep_transfer_id(k))
+        sample = board.recv_transfer(1.0)
+        assert sample is not None and isinstance(sample.message, RawImu)
+        assert sample.message.timestamp_usec == k * dt_us and sample.transfer_id == k % 32
+        if k == 50:  # a stale answer (to step k - 1) first: the plant must not take it
+            board.send(neutral, transfer_id=lockstep_transfer_id(k - 1))
+            stale = plant.recv_transfer(1.0)
+            assert stale is not None and stale.transfer_id != lockstep_transfer_id(k)
+        board.send(neutral, transfer_id=sample.transfer_id)
+        answer = plant.recv_transfer(1.0)
+        assert answer is not None and isinstance(answer.message, ActuatorCommand)
+        assert answer.transfer_id == lockstep_transfer_id(k)
+        assert answer.answers(sample)
+
+
+# ---------------------------------------------------------------- serial over a pty pair
+
+
+class PtyNullModem:
+    """Two pty devices whose masters are copied into each other (a tiny virtual null-modem)."""
+
+    def __init__(self) -> None:
+        self.m1, self.s1 = os.openpty()
+        self.m2, self.s2 = os.openpty()
+        self.paths = (os.ttyname(self.s1), os.ttyname(self.s2))
+        self._stop_r, self._stop_w = os.pipe()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        peer = {self.m1: self.m2, self.m2: self.m1}
+        while True:
+            ready, _, _ = select.select([self.m1, self.m2, self._stop_r], [], [])
+            if self._stop_r in ready:
+                return
+            for fd in ready:
+                try:
+                    os.write(peer[fd], os.read(fd, 4096))
+                except OSError:
+                    return
+
+    def close(self) -> None:
+        os.write(self._stop_w, b"x")
+        self._thread.join(2.0)
+        for fd in (self.m1, self.s1, self.m2, self.s2, self._stop_r, self._stop_w):
+            os.close(fd)
+
+
+def test_serial_interface_over_a_pty_pair() -> None:
+    modem = PtyNullModem()
+    a = open_bus(f"serial:{modem.paths[0]}")
+    b = open_bus(f"serial:{modem.paths[1]}")
+    try:
+        board, plant = CanNode(a, 10), CanNode(b, 30)
+        imu = RawImu(42_000, (0.5, -0.5, 0.25), (0.0, 0.0, 9.8125))
+        plant.send(imu)  # a multi-frame transfer
+        assert board.recv(2.0) == imu
+        cmd = ActuatorCommand(tuple((i, 1500.0 + 10 * i) for i in range(8)))
+        board.send(cmd)
+        assert plant.recv(2.0) == cmd
+        assert board.stats.dropped == 0 and plant.stats.dropped == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+        modem.close()
+
+
+def test_serial_line_garbage_is_counted() -> None:
+    modem = PtyNullModem()
+    bus = open_bus(f"serial:{modem.paths[1]}")
+    try:
+        node = CanNode(bus, 10)
+        os.write(modem.s1, b"\xaa\x00\x00\x00\x00\x09")  # a frame header with DLC 9 (> 8)
+        frames = encode_frames(StaticPressure(99_000.0), 31, 0)
+        tx = open_bus(f"serial:{modem.paths[0]}")
+        try:
+            for f in frames:
+                tx.send(f)
+            got = None
+            for _ in range(20):
+                got = node.recv(0.1)
+                if got is not None:
+                    break
+            assert got == StaticPressure(99_000.0)
+            assert node.stats.bad_frames >= 1
+        finally:
+            tx.shutdown()
+    finally:
+        bus.shutdown()
+        modem.close()
