@@ -185,3 +185,31 @@ def test_send_helpers_write_to_the_internal_sink() -> None:
     assert msg.type == mavlink.MAV_TYPE_SUBMARINE
     assert tx.drain() == b""
     assert tx.stats.packets_out == 1
+
+
+# ---------------------------------------------------------------- link budget
+
+
+def test_budget_frame_sizes_match_encoded_frames() -> None:
+    from protocol.budget import frame_bytes
+    from protocol.signing import SigningConfig
+
+    full = VectorSetpoint(2**63, 2**31, (1.0, 2.0, 3.0, 4.0), (1.0, 2.0, 3.0, 4.0), 9, 9, 3).to_message()
+    hb = mavlink.MAVLink_heartbeat_message(12, 3, 1, 1, 4, 3)  # no trailing zero byte
+    for msg in (full, hb):
+        plain = MavCodec(1, 1).encode(msg)
+        signed = MavCodec(1, 1, SigningConfig(bytes(32))).encode(msg)
+        assert frame_bytes(msg.get_type(), signed=False) == len(plain)
+        assert frame_bytes(msg.get_type(), signed=True) == len(signed)
+
+
+def test_link_budget_figure() -> None:
+    from protocol.budget import link_budget
+
+    b = link_budget({"HEARTBEAT": 1.0, "OAT_VECTOR_SETPOINT": 20.0}, baud=57600, signed=True)
+    assert b.capacity_bytes_per_s == 5760.0  # 10 bits a byte
+    assert b.bytes_per_s == 34 + 20 * 72
+    assert b.fraction == pytest.approx((34 + 1440) / 5760)
+    assert link_budget({"HEARTBEAT": 1.0}, signed=False).bytes_per_s == 21
+    with pytest.raises(ValueError, match="unknown MAVLink message"):
+        link_budget({"NOT_A_MESSAGE": 1.0})
