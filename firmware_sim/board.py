@@ -30,6 +30,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
+import can
+
 from firmware_sim.errors import ParamError
 from firmware_sim.mixer import ActuatorOutputs, OutputLimits, mix, neutral_outputs
 from firmware_sim.params import ParamTable
@@ -46,6 +48,16 @@ from firmware_sim.telemetry import (
     statustext,
     sys_status,
 )
+from protocol.canbus import (
+    ActuatorCommand,
+    CanNode,
+    MagneticField,
+    NodeStatus,
+    RawImu,
+    Received,
+    StaticPressure,
+    StaticTemperature,
+)
 from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
 from protocol.vehicle import VehicleDescription
@@ -61,7 +73,7 @@ HEARTBEAT_RATE_HZ = 1.0
 MAX_STREAM_RATE_HZ = 50.0  # the fastest stream MAV_CMD_SET_MESSAGE_INTERVAL may ask for
 PARAMS_PER_TICK = 8  # PARAM_VALUEs sent per 100 Hz tick while answering a list request
 MAX_LINK_CHUNKS_PER_TICK = 64  # bounds one tick's work on a flooded link
-MAX_CAN_FRAMES_PER_TICK = 512
+MAX_CAN_TRANSFERS_PER_TICK = 256
 STATUSTEXT_MIN_INTERVAL_S = 1.0  # per kind of complaint
 SETPOINT_TOLERANCE = 1.01  # a setpoint 1 % beyond a limit is clamped; more is refused
 
@@ -84,14 +96,6 @@ class ByteLink(Protocol):
     def recv(self, timeout_s: float | None = None) -> bytes: ...
 
 
-class CanPort(Protocol):
-    """What the board needs of the vehicle bus (``protocol.canbus.CanNode`` has this shape)."""
-
-    def send(self, message: Any) -> None: ...
-
-    def recv(self, timeout_s: float | None = None) -> Any: ...
-
-
 @dataclass
 class SensorState:
     """The latest valid sample of each sensor, in SI units, and when it arrived (board time)."""
@@ -112,7 +116,7 @@ class BoardStats:
 
     codec: CodecStats
     scheduler: SchedulerStats
-    can_frames_in: int
+    can_transfers_in: int
     can_dropped: int
     samples_refused: int
     wrong_source: int
@@ -134,7 +138,7 @@ class BoardStats:
 
 @dataclass
 class _Counters:
-    can_frames_in: int = 0
+    can_transfers_in: int = 0
     samples_refused: int = 0
     wrong_source: int = 0
     wrong_target: int = 0
@@ -158,10 +162,9 @@ def _finite(values: Any) -> bool:
 class Board:
     """The simulated onboard controller; call :meth:`tick` with the board clock.
 
-    ``link`` carries MAVLink to the GCS, ``can`` the DroneCAN vehicle bus. ``sysid``
-    overrides SYSID_THISMAV (which otherwise applies at construction, i.e. at boot).
-    ``can_codec`` converts between bus messages and the board's values (set by the
-    CLI and tests to :mod:`protocol.canbus`; see :class:`CanCodec`).
+    ``link`` carries MAVLink to the GCS, ``can`` is the board's DroneCAN node on the
+    vehicle bus (None: no bus, for link-only tests). ``sysid`` overrides SYSID_THISMAV
+    (which otherwise applies at construction, i.e. at boot).
     """
 
     def __init__(
@@ -169,7 +172,7 @@ class Board:
         vehicle: VehicleDescription,
         params: ParamTable,
         link: ByteLink,
-        can: CanPort | None,
+        can: CanNode | None,
         *,
         signing: SigningConfig | None = None,
         sysid: int | None = None,
@@ -212,13 +215,8 @@ class Board:
         }
         for spec in STREAMS:
             self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
-        self._can_codec: CanCodec | None = None
 
     # ================================================================ driving
-
-    def attach_can_codec(self, codec: CanCodec) -> None:
-        """Set the converter between bus messages and board values."""
-        self._can_codec = codec
 
     def tick(self, now_s: float) -> int:
         """Run every task due at ``now_s`` (board time, s); return how many ran."""
@@ -248,11 +246,11 @@ class Board:
     def stats(self) -> BoardStats:
         """A snapshot of every counter."""
         n = self._n
-        can_dropped = self._can_codec.dropped() if self._can_codec is not None else 0
+        can_dropped = self.can.stats.dropped if self.can is not None else 0
         return BoardStats(
             codec=self.codec.stats,
             scheduler=self.sched.stats,
-            can_frames_in=n.can_frames_in,
+            can_transfers_in=n.can_transfers_in,
             can_dropped=can_dropped,
             samples_refused=n.samples_refused,
             wrong_source=n.wrong_source,
@@ -288,68 +286,74 @@ class Board:
         self._send(statustext(severity, text))
 
     def _send_outputs(self) -> None:
-        if self.can is None or self._can_codec is None:
+        if self.can is None:
             return
+        out = self.outputs
         try:
-            self.can.send(self._can_codec.actuator_command(self.outputs.by_channel(self.vehicle)))
-        except OSError as err:
+            self.can.send(ActuatorCommand.for_thrusters(self.vehicle, out.esc_pwm_us, out.servo_pwm_us))
+        except (OSError, can.CanError) as err:
             logger.warning("CAN send failed: %s", err)
 
     # ================================================================ tasks
 
     def _task_can_in(self, now_s: float) -> None:
-        if self.can is None or self._can_codec is None:
+        if self.can is None:
             return
-        for _ in range(MAX_CAN_FRAMES_PER_TICK):
+        for _ in range(MAX_CAN_TRANSFERS_PER_TICK):
             try:
-                msg = self.can.recv(0.0)
-            except OSError as err:
+                got = self.can.recv_transfer(0.0)
+            except (OSError, can.CanError) as err:
                 logger.warning("CAN receive failed: %s", err)
                 return
-            if msg is None:
+            if got is None:
                 return
-            self._n.can_frames_in += 1
-            sample = self._can_codec.sample(msg)
-            if sample is None:
-                continue
-            if not self._accept_sample(sample, now_s):
+            self._n.can_transfers_in += 1
+            if not self._accept_sample(got, now_s):
                 self._n.samples_refused += 1
 
-    def _accept_sample(self, sample: tuple[str, Any], now_s: float) -> bool:
-        kind, value = sample
+    def _accept_sample(self, got: Received, now_s: float) -> bool:
+        """Take a sample from the bus if it comes from its sensor's node and is plausible."""
+        msg = got.message
+        node = got.source_node_id
+        ids = self.vehicle.can_node_ids
         s = self.sensors
-        if kind == "imu":
-            accel, gyro = value
-            if not (_finite(accel) and _finite(gyro) and len(accel) == 3 and len(gyro) == 3):
+        if isinstance(msg, RawImu):
+            if node != ids["imu"] or not (_finite(msg.accel_m_s2) and _finite(msg.gyro_rad_s)):
                 return False
-            if max(abs(a) for a in accel) > ACCEL_MAX_M_S2 or max(abs(g) for g in gyro) > GYRO_MAX_RAD_S:
+            if max(map(abs, msg.accel_m_s2)) > ACCEL_MAX_M_S2:
                 return False
-            s.accel_m_s2 = tuple(float(a) for a in accel)  # type: ignore[assignment]
-            s.gyro_rad_s = tuple(float(g) for g in gyro)  # type: ignore[assignment]
+            if max(map(abs, msg.gyro_rad_s)) > GYRO_MAX_RAD_S:
+                return False
+            s.accel_m_s2 = msg.accel_m_s2
+            s.gyro_rad_s = msg.gyro_rad_s
             s.imu_t_s = now_s
             self.safety.note_imu(now_s)
             return True
-        if kind == "pressure":
-            p = float(value)
-            if not (math.isfinite(p) and 0.0 <= p <= PRESSURE_MAX_PA):
+        if isinstance(msg, StaticPressure):
+            p = msg.pressure_pa
+            if node != ids["baro"] or not (math.isfinite(p) and 0.0 <= p <= PRESSURE_MAX_PA):
                 return False
             s.pressure_pa = p
             s.pressure_t_s = now_s
             self.safety.note_pressure(now_s)
             return True
-        if kind == "temperature":
-            t = float(value)
-            if not (math.isfinite(t) and TEMPERATURE_RANGE_K[0] <= t <= TEMPERATURE_RANGE_K[1]):
+        if isinstance(msg, StaticTemperature):
+            t = msg.temperature_k
+            lo, hi = TEMPERATURE_RANGE_K
+            if node != ids["baro"] or not (math.isfinite(t) and lo <= t <= hi):
                 return False
             s.temperature_k = t
             return True
-        if kind == "mag":
-            if not (_finite(value) and len(value) == 3 and max(abs(m) for m in value) <= MAG_MAX_GAUSS):
+        if isinstance(msg, MagneticField):
+            f = msg.field_ga
+            if node != ids["mag"] or not (_finite(f) and max(map(abs, f)) <= MAG_MAX_GAUSS):
                 return False
-            s.mag_gauss = tuple(float(m) for m in value)  # type: ignore[assignment]
+            s.mag_gauss = f
             s.mag_t_s = now_s
             return True
-        return True  # other bus traffic (ESC status, node status) is not refused
+        if isinstance(msg, ActuatorCommand):
+            return False  # only this board commands the actuators: another commander is refused
+        return True  # ESC status, node status: other bus traffic, not refused
 
     def _task_gcs_in(self, now_s: float) -> None:
         for _ in range(MAX_LINK_CHUNKS_PER_TICK):
@@ -386,10 +390,11 @@ class Board:
     def _task_heartbeat(self, now_s: float) -> None:
         active = bool(self.safety.active - {Failsafe.SETPOINT_STALE})
         self._send(heartbeat(self.safety.armed, active, self.safety.armed))
-        if self.can is not None and self._can_codec is not None:
+        if self.can is not None:
+            health = NodeStatus.HEALTH_WARNING if active else NodeStatus.HEALTH_OK
             try:
-                self.can.send(self._can_codec.node_status(now_s, healthy=not active))
-            except OSError as err:
+                self.can.send(NodeStatus(int(now_s), health, NodeStatus.MODE_OPERATIONAL))
+            except (OSError, can.CanError) as err:
                 logger.warning("CAN send failed: %s", err)
 
     def _task_params_out(self, now_s: float) -> None:
@@ -665,23 +670,3 @@ def _param_id(raw: Any) -> str:
     if isinstance(raw, bytes | bytearray):
         raw = raw.decode("ascii", "replace")
     return str(raw).split("\x00", 1)[0]
-
-
-class CanCodec(Protocol):
-    """The conversions between vehicle-bus messages and board values."""
-
-    def sample(self, message: Any) -> tuple[str, Any] | None:
-        """``("imu", (accel, gyro))``, ``("pressure", pa)``, ``("temperature", k)``, ``("mag", gauss)``."""
-        ...
-
-    def actuator_command(self, channels: dict[int, int]) -> Any:
-        """The bus message carrying these pulses (us) per output channel."""
-        ...
-
-    def node_status(self, now_s: float, healthy: bool) -> Any:
-        """The board's NodeStatus."""
-        ...
-
-    def dropped(self) -> int:
-        """Frames the bus side dropped (bad CRC, unknown types, incomplete transfers)."""
-        ...

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
+import numpy as np
 import pytest
 
 from firmware_sim.board import Board
 from firmware_sim.params import ParamTable, default_param_specs
+from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
 from protocol.links import MemoryLink
 from protocol.mavlink_codec import MavCodec, Message, mavlink
 from protocol.vehicle import VehicleDescription
@@ -29,6 +33,10 @@ def command(target: int, cmd: int, *params: float) -> Message:
 
 def param_set(target: int, name: str, value: float) -> Message:
     return mavlink.MAVLink_param_set_message(target, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+
+
+def setpoint(target: int, seq: int, force_n: list[float], angle_rad: list[float]) -> Message:
+    return mavlink.MAVLink_oat_vector_setpoint_message(target, 1, seq * 50_000, seq, force_n, angle_rad, 0)
 
 
 @dataclass
@@ -56,20 +64,79 @@ class Gcs:
         return [m for m in self.inbox if m.get_type() == name]
 
 
+_channels = itertools.count()
+
+
+@dataclass
+class Plant:
+    """The vehicle side of the bus: sensor nodes that publish, an actuator node that listens."""
+
+    vehicle: VehicleDescription
+    bus_out: can.BusABC
+    bus_in: can.BusABC
+    commands: list[ActuatorCommand] = field(default_factory=list)
+    feeding: bool = True
+
+    def __post_init__(self) -> None:
+        ids = self.vehicle.can_node_ids
+        self.imu = CanNode(self.bus_out, ids["imu"])
+        self.baro = CanNode(self.bus_out, ids["baro"])
+        self.mag = CanNode(self.bus_out, ids["mag"])
+        self.actuator = CanNode(self.bus_in, ids["actuator"])
+
+    def publish(self, t_s: float) -> None:
+        if not self.feeding:
+            return
+        self.imu.send(RawImu(int(t_s * 1e6), (0.01, -0.02, 0.03), (0.0, 0.0, -9.81)))
+        self.baro.send(StaticPressure(111_325.0))
+        self.baro.send(StaticTemperature(290.0))
+        self.mag.send(MagneticField((0.2, 0.0, 0.45)))
+
+    def pump(self) -> list[ActuatorCommand]:
+        new = []
+        while (m := self.actuator.recv(0.0)) is not None:
+            if isinstance(m, ActuatorCommand):
+                new.append(m)
+        self.commands += new
+        return new
+
+
 @pytest.fixture
-def rig(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[tuple[Board, Gcs]]:
-    board_end, gcs_end = MemoryLink.pair("fw-test")
+def rig3(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[tuple[Board, Gcs, Plant]]:
+    board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
+    channel = f"fw-test-{next(_channels)}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    plant = Plant(vehicle, *(can.Bus(interface="virtual", channel=channel) for _ in range(2)))
     params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
-    board = Board(vehicle, params, board_end, None)
+    board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
     gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
-    yield board, gcs
+    yield board, gcs, plant
+    for b in (board_bus, plant.bus_out, plant.bus_in):
+        b.shutdown()
     board_end.close()
     gcs_end.close()
 
 
-def _run(board: Board, t0_s: float, t1_s: float, dt_s: float = 0.01) -> float:
+@pytest.fixture
+def rig(rig3: tuple[Board, Gcs, Plant]) -> tuple[Board, Gcs]:
+    return rig3[0], rig3[1]
+
+
+def _run(
+    board: Board,
+    t0_s: float,
+    t1_s: float,
+    dt_s: float = 0.01,
+    plant: Plant | None = None,
+    gcs: Gcs | None = None,
+) -> float:
+    """Tick the board from t0_s to t1_s; the plant publishes every tick, the GCS beats at 1 Hz."""
     t = t0_s
     while t < t1_s - 1e-12:
+        if plant is not None:
+            plant.publish(t)
+        if gcs is not None and round(t * 100) % 100 == 0:
+            gcs.heartbeat()
         board.tick(t)
         t = round(t + dt_s, 9)
     return t
@@ -150,4 +217,102 @@ def test_arming_refused_without_sensors_with_a_reason(rig: tuple[Board, Gcs]) ->
     assert ack.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and ack.result == mavlink.MAV_RESULT_FAILED
     assert ack.target_system == GCS_SYSID
     assert any(m.text.startswith("Arm refused: IMU") for m in gcs.of_type("STATUSTEXT"))
+    assert not board.armed
+
+
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+
+
+def _arm(board: Board, gcs: Gcs, plant: Plant, t_s: float) -> float:
+    gcs.send(command(board.sysid, ARM, 1))
+    t = _run(board, t_s, t_s + 0.05, plant=plant, gcs=gcs)
+    gcs.pump()
+    return t
+
+
+def test_arms_with_samples_and_mixes_a_setpoint_to_the_curve_pwm(
+    rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription
+) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    (ack,) = gcs.of_type("COMMAND_ACK")
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and board.armed
+    force = [2.0, -1.0, 0.5, -3.0]
+    angle = [0.3, -0.7, 1.2, 0.0]
+    gcs.send(setpoint(board.sysid, 1, force, angle))
+    t = _run(board, t, t + 0.3, plant=plant, gcs=gcs)
+    plant.pump()
+    gcs.pump()
+    want_esc = [round(vehicle.esc.pwm_from_thrust(f)) for f in force]
+    want_servo = [round(vehicle.servo.pwm_from_angle(i, a)) for i, a in enumerate(angle)]
+    esc, servo = plant.commands[-1].thruster_pwm(vehicle)
+    assert [round(e) for e in esc] == want_esc
+    # float16 on the bus: exact to 1 us below 2048 us, 2 us above (DSDL)
+    assert all(abs(s - w) <= (1 if w >= 2048 else 0) for s, w in zip(servo, want_servo, strict=True))
+    raw = gcs.of_type("SERVO_OUTPUT_RAW")[-1]
+    for th, e, sv in zip(vehicle.thrusters, want_esc, want_servo, strict=True):
+        assert getattr(raw, f"servo{th.esc_channel + 1}_raw") == e
+        assert getattr(raw, f"servo{th.servo_channel + 1}_raw") == sv
+    imu = gcs.of_type("SCALED_IMU")[-1]
+    f16 = lambda v: float(np.float16(v))  # noqa: E731 - RawIMU and the mag field are float16 (DSDL)
+    assert (imu.xgyro, imu.zacc, imu.xmag) == (
+        round(f16(0.01) * 1000), round(f16(-9.81) / 9.80665 * 1000), round(f16(0.2) * 1000)
+    )
+    assert gcs.of_type("SCALED_PRESSURE")[-1].press_abs == pytest.approx(1113.25)
+
+
+def test_arm_refused_with_a_reason_when_samples_stop(rig3: tuple[Board, Gcs, Plant]) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    plant.feeding = False
+    t = _run(board, t, t + 1.0, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    (ack,) = gcs.of_type("COMMAND_ACK")
+    assert ack.result == mavlink.MAV_RESULT_FAILED and not board.armed
+    assert any(m.text.startswith("Arm refused: IMU not fresh") for m in gcs.of_type("STATUSTEXT"))
+
+
+def test_gcs_heartbeat_loss_gives_neutral_and_disarm_within_timeout_plus_a_tick(
+    rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription
+) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    assert board.armed
+    last_hb = max(x / 100 for x in range(0, round(t * 100) + 1) if x % 100 == 0 and x / 100 < t)
+    seq = 1
+    neutral_at = None
+    while t < last_hb + 3.0:
+        if round(t * 100) % 5 == 0:  # 20 Hz setpoints keep flowing; only the heartbeats stop
+            seq += 1
+            gcs.send(setpoint(board.sysid, seq, [3.0] * 4, [0.5] * 4))
+        plant.publish(t)
+        board.tick(t)
+        new = plant.pump()
+        neutral = (vehicle.esc.pwm_neutral_us,) * 4
+        if neutral_at is None and seq > 3 and new and new[-1].thruster_pwm(vehicle)[0] == neutral:
+            neutral_at = t
+        t = round(t + 0.01, 9)
+    gcs.pump()
+    assert neutral_at is not None
+    timeout = board.params.get("FS_GCS_TIMEOUT")
+    assert timeout < neutral_at - last_hb <= timeout + 0.1 + 0.011
+    assert not board.armed
+    texts = [m.text for m in gcs.of_type("STATUSTEXT")]
+    assert "Failsafe: GCS heartbeat lost" in texts
+    assert any(x.startswith("Disarmed by failsafe") for x in texts)
+    servo_before = plant.commands[-1].thruster_pwm(vehicle)[1]
+    assert servo_before == tuple(float(round(vehicle.servo.pwm_from_angle(i, 0.5))) for i in range(4))  # held
+
+
+def test_shutdown_sends_neutral(rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    gcs.send(setpoint(board.sysid, 1, [4.0] * 4, [0.0] * 4))
+    t = _run(board, t, t + 0.1, plant=plant, gcs=gcs)
+    assert plant.pump()[-1].thruster_pwm(vehicle)[0][0] > vehicle.esc.pwm_neutral_us
+    board.shutdown(t)
+    assert plant.pump()[-1].thruster_pwm(vehicle)[0] == (vehicle.esc.pwm_neutral_us,) * 4
     assert not board.armed

@@ -1,0 +1,126 @@
+"""``oat-firmware``: the simulated onboard controller as a process.
+
+``oat-firmware --link DEV [--baud 57600] --can IFACE:CHANNEL [--params FILE]
+[--signing-key FILE] [--sysid N]`` runs the board on the wall clock until SIGINT or
+SIGTERM, then sends neutral outputs on the bus and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from protocol.errors import OatError
+
+logger = logging.getLogger("firmware_sim.cli")
+
+MAX_IDLE_WAIT_S = 0.01  # longest sleep between ticks (a stop signal is seen within it)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``oat-firmware`` argument parser."""
+    from protocol.canbus import add_can_arguments
+
+    p = argparse.ArgumentParser(prog="oat-firmware", description=__doc__.splitlines()[0])
+    p.add_argument("--link", required=True, metavar="DEV",
+                   help="GCS link: a serial device (a pty path works) or tcp:/udpin:/udpout: spec")
+    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    add_can_arguments(p, default=None)
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="parameter file (.parm, NAME VALUE); created with the defaults when missing")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes or 64 hex digits, mode 600); without it the link "
+                        "is unsigned")
+    p.add_argument("--sysid", type=int, default=None, metavar="N", help="override SYSID_THISMAV (1..255)")
+    p.add_argument("--vehicle", type=Path, default=None, metavar="FILE",
+                   help="vehicle description TOML (default: the shipped OAT-AUV)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Open the link and the bus, run the board until a stop signal, then go neutral."""
+    from firmware_sim.board import Board
+    from firmware_sim.params import ParamTable, default_param_specs
+    from protocol.canbus import CanNode, bus_from_args
+    from protocol.links import open_link
+    from protocol.signing import SigningConfig, load_key, state_path_for
+    from protocol.vehicle import load_vehicle
+
+    if args.sysid is not None and not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid must be in 1..255, got {args.sysid}")
+    vehicle = load_vehicle(args.vehicle)
+    specs = default_param_specs(vehicle)
+    params = ParamTable.open(specs, args.params) if args.params is not None else ParamTable(specs)
+    sysid = args.sysid if args.sysid is not None else params.get_int("SYSID_THISMAV")
+    signing = None
+    if args.signing_key is not None:
+        key = load_key(args.signing_key)
+        signing = SigningConfig(key=key, state_path=state_path_for(args.signing_key, sysid, 1))
+    else:
+        logger.warning("no --signing-key: the GCS link is unsigned (tests only; DESIGN section 5)")
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    link = open_link(args.link, args.baud)
+    try:
+        bus = bus_from_args(args)
+    except BaseException:
+        link.close()
+        raise
+    try:
+        node = CanNode(bus, vehicle.can_node_ids["board"])
+        board = Board(vehicle, params, link, node, signing=signing, sysid=sysid)
+        t0 = time.monotonic()
+        logger.info("oat-firmware: sysid %d, link %s, bus %s, %s", sysid, args.link, args.can,
+                    "signed" if signing else "UNSIGNED")
+        now = 0.0
+        while not stop.is_set():
+            now = time.monotonic() - t0
+            board.tick(now)
+            wait = board.next_due_s() - (time.monotonic() - t0)
+            if wait > 0.0:
+                stop.wait(min(wait, MAX_IDLE_WAIT_S))
+        board.shutdown(time.monotonic() - t0)
+        st = board.stats
+        logger.info(
+            "stopped: link dropped %d, setpoints %d accepted / %d refused, overruns %d",
+            st.link_dropped, st.setpoints_accepted, st.setpoints_refused, st.scheduler.overruns,
+        )
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+        bus.shutdown()
+        link.close()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``oat-firmware``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return run(args)
+    except (OatError, ValueError, OSError) as err:
+        print(f"oat-firmware: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
