@@ -1,0 +1,272 @@
+"""Thrust allocation: exactness, limits, least squares, paper cases, continuity, slew."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from groundstation.allocation import (
+    Allocation,
+    ThrustAllocator,
+    allocate_once,
+    default_weights,
+    paper_four_dof_allocator,
+    paper_one_dof_allocator,
+)
+from groundstation.errors import AllocationError, GroundstationError
+from protocol.vehicle import VehicleDescription, load_vehicle, wrench_matrix
+
+VEHICLE = load_vehicle()
+F_MAX = VEHICLE.force_max_n
+TH_MAX = VEHICLE.angle_max_rad
+D_M = 2.0 * abs(VEHICLE.thrusters[0].position_m[1])  # width between thrusters 1, 2 (paper's d)
+L_M = 2.0 * abs(VEHICLE.thrusters[2].position_m[0])  # length between thrusters 3, 4 (paper's l)
+
+forces = st.lists(st.floats(-F_MAX, F_MAX), min_size=4, max_size=4).map(np.array)
+angles = st.lists(st.floats(-TH_MAX, TH_MAX), min_size=4, max_size=4).map(np.array)
+FAST = settings(max_examples=150, deadline=None)
+
+
+def check_limits(alloc: Allocation, vehicle: VehicleDescription = VEHICLE) -> None:
+    assert alloc.force_n.shape == (4,) and alloc.angle_rad.shape == (4,)
+    assert np.all(np.abs(alloc.force_n) <= vehicle.force_max_n + 1e-12)
+    assert np.all(np.abs(alloc.angle_rad) <= vehicle.angle_max_rad + 1e-12)
+    np.testing.assert_allclose(alloc.wrench, vehicle.wrench(alloc.force_n, alloc.angle_rad), atol=1e-12)
+
+
+def weighted_residual(tau: np.ndarray, force_n: np.ndarray, angle_rad: np.ndarray) -> float:
+    return float(np.linalg.norm((tau - VEHICLE.wrench(force_n, angle_rad)) * default_weights(VEHICLE)))
+
+
+@FAST
+@given(forces, angles)
+def test_attainable_wrench_is_reproduced_within_limits(force_n: np.ndarray, angle_rad: np.ndarray) -> None:
+    tau = VEHICLE.wrench(force_n, angle_rad)
+    alloc = allocate_once(VEHICLE, tau)
+    check_limits(alloc)
+    np.testing.assert_allclose(alloc.wrench, tau, atol=1e-6)
+    np.testing.assert_allclose(alloc.residual, tau - alloc.wrench, atol=1e-15)
+    assert not alloc.saturated
+    # minimum effort: never more than the representation that generated tau
+    assert np.sum(alloc.force_n**2) <= np.sum(force_n**2) + 1e-6
+
+
+@FAST
+@given(
+    st.lists(st.floats(-60.0, 60.0), min_size=6, max_size=6).map(np.array),
+    st.lists(st.tuples(forces, angles), min_size=1, max_size=20),
+)
+def test_unattainable_wrench_best_residual_within_limits(tau: np.ndarray, candidates: list) -> None:
+    tau = tau * np.array([1, 1, 1, 0.3, 0.3, 0.3])
+    alloc = allocate_once(VEHICLE, tau)
+    check_limits(alloc)
+    np.testing.assert_allclose(alloc.residual, tau - alloc.wrench, atol=1e-12)
+    ours = weighted_residual(tau, alloc.force_n, alloc.angle_rad)
+    for f, th in candidates:
+        # relative 1e-8: the minimum-effort tie break may give up 1e-9 of the least-squares residual
+        assert ours <= weighted_residual(tau, f, th) * (1 + 1e-8) + 1e-9
+    if ours > 1e-5:
+        assert alloc.saturated
+
+
+def _scipy_reference(tau: np.ndarray, least_squares: bool) -> float:
+    """Best effort (attainable) or weighted residual (unattainable) found by SLSQP from 8 starts."""
+    w = wrench_matrix(VEHICLE.positions_m, VEHICLE.tilt_planes)
+    q = default_weights(VEHICLE)
+    cons = [{"type": "ineq", "fun": lambda c, i=i: F_MAX**2 - c[2 * i] ** 2 - c[2 * i + 1] ** 2} for i in range(4)]
+    if least_squares:
+        def obj(c: np.ndarray) -> float:
+            return float(np.sum(((w @ c - tau) * q) ** 2))
+    else:
+        cons.append({"type": "eq", "fun": lambda c: w @ c - tau})
+
+        def obj(c: np.ndarray) -> float:
+            return float(c @ c)
+
+    rng = np.random.default_rng(0)
+    best = math.inf
+    for _ in range(8):
+        res = minimize(obj, rng.uniform(-2, 2, 8), method="SLSQP", constraints=cons, options={"ftol": 1e-12, "maxiter": 500})
+        ok = all(con["fun"](res.x) >= -1e-7 if con["type"] == "ineq" else np.all(np.abs(con["fun"](res.x)) < 1e-7) for con in cons)
+        if ok:
+            best = min(best, float(res.fun))
+    return best
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_minimum_effort_matches_scipy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    tau = VEHICLE.wrench(rng.uniform(-4, 4, 4), rng.uniform(-1.5, 1.5, 4))
+    alloc = allocate_once(VEHICLE, tau)
+    ours = float(np.sum(alloc.force_n**2))
+    ref = _scipy_reference(tau, least_squares=False)
+    assert ours <= ref + 1e-6
+    assert ours >= ref - 1e-3  # SLSQP finds the same optimum: ours is not an impossible value
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_least_squares_matches_scipy(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    tau = rng.uniform(-30, 30, 6) * np.array([1, 1, 1, 0.3, 0.3, 0.3])
+    alloc = allocate_once(VEHICLE, tau)
+    ours = weighted_residual(tau, alloc.force_n, alloc.angle_rad) ** 2
+    ref = _scipy_reference(tau, least_squares=True)
+    assert ours <= ref * (1 + 1e-8) + 1e-9
+    assert alloc.saturated
+
+
+def test_matches_cvxpy_socp_if_available() -> None:
+    cp = pytest.importorskip("cvxpy")
+    w = wrench_matrix(VEHICLE.positions_m, VEHICLE.tilt_planes)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        tau = VEHICLE.wrench(rng.uniform(-5, 5, 4), rng.uniform(-1.5, 1.5, 4))
+        c = cp.Variable(8)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(c)), [w @ c == tau] + [cp.norm(c[2 * i : 2 * i + 2]) <= F_MAX for i in range(4)])
+        prob.solve()
+        alloc = allocate_once(VEHICLE, tau)
+        assert float(np.sum(alloc.force_n**2)) == pytest.approx(prob.value, abs=1e-4)
+
+
+# ------------------------------------------------------------------ paper's reduced cases
+
+
+@FAST
+@given(st.floats(-2 * F_MAX, 2 * F_MAX))
+def test_paper_eq4_one_dof_roll(value: float) -> None:
+    """Eq. 4 read consistently: tau_K = d/2 (f2 - f1), f1 = -f2, th1 = th2 = 0, f3 = f4 = 0."""
+    k_nm = value * D_M / 2.0
+    alloc = paper_one_dof_allocator(VEHICLE, 3).allocate([k_nm])
+    f, th = alloc.force_n, alloc.angle_rad
+    assert not alloc.saturated
+    np.testing.assert_allclose(f[2:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(th[:2], 0.0, atol=1e-9)
+    assert f[0] == pytest.approx(-f[1], abs=1e-9)
+    assert D_M / 2 * (f[1] - f[0]) == pytest.approx(k_nm, abs=1e-9)
+    np.testing.assert_allclose(alloc.wrench, [0, 0, 0, k_nm, 0, 0], atol=1e-9)
+
+
+@FAST
+@given(st.integers(0, 5), st.floats(-1.0, 1.0))
+def test_one_dof_any_dof_only_that_component(dof: int, frac: float) -> None:
+    scale = np.array([2 * F_MAX, 2 * F_MAX, 4 * F_MAX, D_M * F_MAX, L_M * F_MAX, D_M * F_MAX])
+    value = frac * scale[dof] * 0.999
+    alloc = paper_one_dof_allocator(VEHICLE, dof).allocate([value])
+    check_limits(alloc)
+    expected = np.zeros(6)
+    expected[dof] = value
+    np.testing.assert_allclose(alloc.wrench, expected, atol=1e-6)
+    if dof == 0:  # surge (the runner's sine task): X = f1 sin th1 + f2 sin th2, equal shares, 3 and 4 idle
+        f, th = alloc.force_n, alloc.angle_rad
+        np.testing.assert_allclose(f * np.sin(th), [value / 2, value / 2, 0, 0], atol=1e-9)
+        np.testing.assert_allclose(f[2:], 0.0, atol=1e-9)
+
+
+@FAST
+@given(st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-TH_MAX, TH_MAX))
+def test_paper_eq5_four_dof(f1: float, f2: float, f3: float, theta: float) -> None:
+    """Eq. 5 read consistently; the allocator's forces and angles satisfy it."""
+    f4 = -f3
+    z = f1 + f2
+    k = D_M / 2 * (f2 - f1)
+    m = L_M / 2 * (f4 - f3) * math.cos(theta)
+    n = L_M / 2 * (f3 - f4) * math.sin(theta)
+    alloc = paper_four_dof_allocator(VEHICLE).allocate([z, k, m, n])
+    check_limits(alloc)
+    f, th = alloc.force_n, alloc.angle_rad
+    np.testing.assert_allclose(th[:2], 0.0, atol=1e-12)
+    assert th[2] == th[3]
+    assert f[2] == pytest.approx(-f[3], abs=1e-12)
+    np.testing.assert_allclose(
+        [f[0] + f[1], D_M / 2 * (f[1] - f[0]), L_M / 2 * (f[3] - f[2]) * math.cos(th[2]), L_M / 2 * (f[2] - f[3]) * math.sin(th[2])],
+        [z, k, m, n],
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(alloc.wrench, [0, 0, z, k, m, n], atol=1e-6)
+    assert not alloc.saturated
+
+
+# ------------------------------------------------------------------ continuity and slew
+
+
+def test_force_sign_change_does_not_flip_servo() -> None:
+    alloc = ThrustAllocator(VEHICLE)
+    first = alloc.allocate([4.0, 0, 0, 0, 0, 0])
+    second = alloc.allocate([-4.0, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(second.angle_rad[:2], first.angle_rad[:2], atol=1e-12)
+    np.testing.assert_allclose(second.force_n[:2], -first.force_n[:2], atol=1e-9)
+    # and the same with a small vertical component changing sign (hysteresis at the limit)
+    third = alloc.allocate([-4.0, 0, 0.01, 0, 0, 0])
+    fourth = alloc.allocate([-4.0, 0, -0.01, 0, 0, 0])
+    assert np.all(np.abs(np.diff(np.c_[second.angle_rad, third.angle_rad, fourth.angle_rad], axis=1)) < math.radians(5))
+
+
+def test_slew_limit_holds_and_residual_reported() -> None:
+    alloc = ThrustAllocator(VEHICLE)
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    out = alloc.allocate([4.0, 0, 0, 0, 0, 0], dt_s)
+    check_limits(out)
+    assert np.all(np.abs(out.angle_rad) <= step + 1e-12)
+    assert out.saturated
+    np.testing.assert_allclose(out.residual, np.array([4.0, 0, 0, 0, 0, 0]) - out.wrench, atol=1e-12)
+    # better than holding every angle and projecting (the other thrusters compensate)
+    tau = np.array([4.0, 0, 0, 0, 0, 0])
+    naive = allocate_once(VEHICLE, tau)
+    naive_f = np.clip(naive.force_n * np.cos(naive.angle_rad - out.angle_rad), -F_MAX, F_MAX)
+    assert weighted_residual(tau, out.force_n, out.angle_rad) <= weighted_residual(tau, naive_f, out.angle_rad) + 1e-9
+    # after enough steps the request is met exactly
+    for _ in range(int(math.ceil(TH_MAX / step)) + 1):
+        out = alloc.allocate(tau, dt_s)
+    np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
+    assert not out.saturated
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_random_walk_respects_slew_and_never_flips(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    alloc = ThrustAllocator(VEHICLE)
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    tau = np.zeros(6)
+    prev = alloc.angle_rad
+    for _ in range(40):
+        tau = 0.9 * tau + rng.normal(size=6) * np.array([1, 1, 1, 0.3, 0.3, 0.3])
+        out = alloc.allocate(tau, dt_s)
+        check_limits(out)
+        assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)
+        np.testing.assert_allclose(out.residual, tau - out.wrench, atol=1e-12)
+        prev = out.angle_rad
+
+
+def test_reset_and_bad_input() -> None:
+    alloc = ThrustAllocator(VEHICLE)
+    alloc.reset([0.5, -0.5, 0.1, 0.0])
+    np.testing.assert_allclose(alloc.angle_rad, [0.5, -0.5, 0.1, 0.0])
+    with pytest.raises(AllocationError):
+        alloc.allocate([np.nan, 0, 0, 0, 0, 0])
+    with pytest.raises(AllocationError):
+        alloc.allocate([1.0, 2.0])
+    with pytest.raises(AllocationError):
+        alloc.allocate(np.zeros(6), dt_s=-1.0)
+    with pytest.raises(ValueError):
+        ThrustAllocator(VEHICLE, dofs=(0, 0))
+    with pytest.raises(GroundstationError):
+        ThrustAllocator(VEHICLE, weights=[1, 1, 1, 1, 1, 0])
+    with pytest.raises(AllocationError):
+        alloc.reset([0.0, 0.0])
+
+
+def test_free_dofs_are_not_held() -> None:
+    """With hold_others=False only the asked components are met; the rest is used freely."""
+    held = ThrustAllocator(VEHICLE, dofs=(0,)).allocate([3.0])
+    free = ThrustAllocator(VEHICLE, dofs=(0,), hold_others=False).allocate([3.0])
+    assert free.wrench[0] == pytest.approx(3.0, abs=1e-9)
+    assert np.sum(free.force_n**2) <= np.sum(held.force_n**2) + 1e-12
+    np.testing.assert_allclose(free.residual, 0.0, atol=1e-9)
