@@ -1,0 +1,244 @@
+"""Sensor models on the plant's truth: IMU, pressure (+ temperature), magnetometer, pool camera.
+
+Truth as pure functions of the plant state (``imu_truth``, ``pressure_truth``,
+``magnetic_field_truth``), noise from a seeded :class:`SensorSuite` that gives each
+sensor its own random stream (so sampling one sensor more often never changes the
+noise of another). Units: SI, magnetic field in gauss (1 G = 100 uT).
+
+Noise figures and their sources (defaults of :class:`SensorNoise`):
+
+- IMU = InvenSense MPU-9250 (datasheet PS-MPU-9250A-01 rev 1.1, Table 1 and 2):
+  gyro total RMS noise 0.1 deg/s at the 92 Hz DLPF; accelerometer noise density
+  300 ug/sqrt(Hz), x sqrt(92 Hz) = 2.9 mg = 0.028 m/s^2 RMS. Bias random walks are not
+  in that datasheet: 1e-5 rad/s/sqrt(s) and 1e-4 m/s^2/sqrt(s) are typical of MEMS
+  Allan-deviation analyses of this part class (our assumption, stated as such).
+- Pressure = TE MS5837-30BA (the Blue Robotics Bar30; datasheet: RMS resolution
+  0.2 mbar = 20 Pa at OSR 8192, temperature resolution < 0.01 degC).
+- Magnetometer = AK8963 inside the MPU-9250 (0.15 uT/LSB at 16 bit); we take 2 LSB
+  RMS = 0.3 uT = 0.003 G (our assumption). Field: 0.2 G north, 0.45 G down (mid-latitude
+  order of magnitude; set the real site's field in :class:`SensorConfig`).
+- Pool camera: 5 mm RMS per axis, 0.01 rad yaw (the issue's figure; our assumption for yaw).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.dynamics import PlantConfigError, rotation_matrix
+from hil.plant import PlantState
+from protocol.vehicle import VehicleDescription
+
+__all__ = [
+    "ImuSample",
+    "MagSample",
+    "PressureSample",
+    "SensorConfig",
+    "SensorNoise",
+    "SensorSuite",
+    "VisionFix",
+    "imu_truth",
+    "magnetic_field_truth",
+    "pressure_truth",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """Gyro (rad/s) and accelerometer specific force (m/s^2), body frame."""
+
+    t_s: float
+    gyro_rad_s: FloatArray
+    accel_m_s2: FloatArray
+
+
+@dataclass(frozen=True)
+class PressureSample:
+    """Absolute pressure (Pa) and water temperature (K) at the pressure port."""
+
+    t_s: float
+    pressure_pa: float
+    temperature_k: float
+
+
+@dataclass(frozen=True)
+class MagSample:
+    """Magnetic field in the body frame (gauss)."""
+
+    t_s: float
+    field_gauss: FloatArray
+
+
+@dataclass(frozen=True)
+class VisionFix:
+    """A pool-camera fix: NED position (m) and yaw (rad)."""
+
+    t_s: float
+    position_m: FloatArray
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Noise figures, per sample unless stated (sources in the module docstring)."""
+
+    gyro_rad_s: float = math.radians(0.1)  # MPU-9250 total RMS noise, 92 Hz DLPF
+    gyro_bias_walk_rad_s_sqrt_s: float = 1e-5  # assumption (typical MEMS Allan analysis)
+    accel_m_s2: float = 300e-6 * 9.80665 * math.sqrt(92.0)  # MPU-9250 300 ug/sqrt(Hz), 92 Hz
+    accel_bias_walk_m_s2_sqrt_s: float = 1e-4  # assumption (typical MEMS Allan analysis)
+    pressure_pa: float = 20.0  # MS5837-30BA RMS resolution at OSR 8192 (0.2 mbar)
+    temperature_k: float = 0.01  # MS5837-30BA temperature resolution order
+    mag_gauss: float = 0.003  # 2 LSB of the AK8963's 0.15 uT/LSB (assumption)
+    vision_position_m: float = 0.005  # pool camera, the issue's ~5 mm
+    vision_yaw_rad: float = 0.01  # assumption
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (math.isfinite(value) and value >= 0.0):
+                raise PlantConfigError(f"sensor noise {name} must be finite and >= 0, got {value}")
+
+    @classmethod
+    def noiseless(cls) -> SensorNoise:
+        """Every figure zero: the sensors report the truth."""
+        return cls(**{k: 0.0 for k in cls.__dataclass_fields__})
+
+
+def _vec3(values: ArrayLike) -> FloatArray:
+    arr = np.array(values, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise PlantConfigError(f"expected 3 finite values, got {values!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor placement and environment; ``noise`` holds the noise figures."""
+
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    gravity_m_s2: float = 9.81  # same value as the vehicle description's restoring.gravity_m_s2
+    water_density_kg_m3: float = 997.0  # fresh water at 25 degC
+    surface_pressure_pa: float = 101325.0  # standard atmosphere
+    water_temperature_k: float = 293.15  # a 20 degC pool (assumption)
+    field_ned_gauss: FloatArray = field(default_factory=lambda: _vec3([0.2, 0.0, 0.45]))
+    imu_position_m: FloatArray = field(default_factory=lambda: _vec3([0.0, 0.0, 0.0]))
+    pressure_position_m: FloatArray = field(default_factory=lambda: _vec3([0.0, 0.0, 0.0]))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "field_ned_gauss", _vec3(self.field_ned_gauss))
+        object.__setattr__(self, "imu_position_m", _vec3(self.imu_position_m))
+        object.__setattr__(self, "pressure_position_m", _vec3(self.pressure_position_m))
+        for name in ("gravity_m_s2", "water_density_kg_m3", "surface_pressure_pa", "water_temperature_k"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise PlantConfigError(f"{name} must be > 0, got {v}")
+
+    @classmethod
+    def for_vehicle(cls, vehicle: VehicleDescription, **overrides: Any) -> SensorConfig:
+        """A configuration whose gravity is the vehicle description's."""
+        return cls(gravity_m_s2=vehicle.gravity_m_s2, **overrides)
+
+
+# ------------------------------------------------------------------ truth
+
+
+def imu_truth(
+    quaternion: ArrayLike,
+    nu: ArrayLike,
+    nu_dot: ArrayLike,
+    gravity_m_s2: float,
+    imu_position_m: ArrayLike = (0.0, 0.0, 0.0),
+) -> tuple[FloatArray, FloatArray]:
+    """True (gyro rad/s, specific force m/s^2) in the body frame.
+
+    Specific force at the IMU = inertial acceleration of that point minus gravity:
+    ``v' + w x v + w' x r + w x (w x r) - R^T [0, 0, g]`` (``nu'`` is the body-frame
+    derivative, so ``w x v`` turns it into the inertial acceleration). Level and at
+    rest it reads [0, 0, -g].
+    """
+    nu = np.asarray(nu, dtype=np.float64)
+    nu_dot = np.asarray(nu_dot, dtype=np.float64)
+    r = np.asarray(imu_position_m, dtype=np.float64)
+    w = nu[3:]
+    a = nu_dot[:3] + np.cross(w, nu[:3]) + np.cross(nu_dot[3:], r) + np.cross(w, np.cross(w, r))
+    g_body = rotation_matrix(quaternion).T @ np.array([0.0, 0.0, gravity_m_s2])
+    return w.copy(), a - g_body
+
+
+def pressure_truth(
+    depth_m: float, water_density_kg_m3: float, gravity_m_s2: float, surface_pressure_pa: float
+) -> float:
+    """Absolute hydrostatic pressure (Pa) at ``depth_m`` below the surface."""
+    return surface_pressure_pa + water_density_kg_m3 * gravity_m_s2 * depth_m
+
+
+def magnetic_field_truth(quaternion: ArrayLike, field_ned_gauss: ArrayLike) -> FloatArray:
+    """The NED field rotated into the body frame, ``R^T m``."""
+    return rotation_matrix(quaternion).T @ np.asarray(field_ned_gauss, dtype=np.float64)
+
+
+# ------------------------------------------------------------------ sampler
+
+
+class SensorSuite:
+    """Seeded noisy sensors; each call samples one sensor at the state's time."""
+
+    def __init__(self, config: SensorConfig | None = None, seed: int | None = None) -> None:
+        self.config = config if config is not None else SensorConfig()
+        streams = np.random.SeedSequence(seed).spawn(4)
+        self._rng_imu, self._rng_baro, self._rng_mag, self._rng_vision = (
+            np.random.default_rng(s) for s in streams
+        )
+        self.gyro_bias_rad_s = np.zeros(3)
+        self.accel_bias_m_s2 = np.zeros(3)
+        self._imu_t_s: float | None = None
+
+    def imu(self, state: PlantState, nu_dot: ArrayLike) -> ImuSample:
+        """An IMU sample; the biases random-walk over the time since the previous IMU sample."""
+        c, n = self.config, self.config.noise
+        if self._imu_t_s is not None:
+            dt = max(0.0, state.t_s - self._imu_t_s)
+            sq = math.sqrt(dt)
+            self.gyro_bias_rad_s = self.gyro_bias_rad_s + n.gyro_bias_walk_rad_s_sqrt_s * sq * (
+                self._rng_imu.standard_normal(3)
+            )
+            self.accel_bias_m_s2 = self.accel_bias_m_s2 + n.accel_bias_walk_m_s2_sqrt_s * sq * (
+                self._rng_imu.standard_normal(3)
+            )
+        self._imu_t_s = state.t_s
+        gyro, accel = imu_truth(state.quaternion, state.nu, nu_dot, c.gravity_m_s2, c.imu_position_m)
+        gyro = gyro + self.gyro_bias_rad_s + n.gyro_rad_s * self._rng_imu.standard_normal(3)
+        accel = accel + self.accel_bias_m_s2 + n.accel_m_s2 * self._rng_imu.standard_normal(3)
+        return ImuSample(state.t_s, gyro, accel)
+
+    def pressure(self, state: PlantState) -> PressureSample:
+        """A pressure + temperature sample at the pressure port's depth."""
+        c, n = self.config, self.config.noise
+        depth = state.position_m[2] + float((rotation_matrix(state.quaternion) @ c.pressure_position_m)[2])
+        p = pressure_truth(depth, c.water_density_kg_m3, c.gravity_m_s2, c.surface_pressure_pa)
+        noise = self._rng_baro.standard_normal(2)
+        return PressureSample(
+            state.t_s,
+            p + n.pressure_pa * float(noise[0]),
+            c.water_temperature_k + n.temperature_k * float(noise[1]),
+        )
+
+    def mag(self, state: PlantState) -> MagSample:
+        """A magnetometer sample (gauss, body frame)."""
+        c = self.config
+        b = magnetic_field_truth(state.quaternion, c.field_ned_gauss)
+        return MagSample(state.t_s, b + c.noise.mag_gauss * self._rng_mag.standard_normal(3))
+
+    def vision(self, state: PlantState) -> VisionFix:
+        """A pool-camera fix: position and yaw with noise (yaw wrapped to (-pi, pi])."""
+        n = self.config.noise
+        noise = self._rng_vision.standard_normal(4)
+        yaw = float(state.euler_rad[2]) + n.vision_yaw_rad * float(noise[3])
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        return VisionFix(state.t_s, state.position_m + n.vision_position_m * noise[:3], yaw)
