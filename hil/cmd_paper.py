@@ -1,0 +1,67 @@
+"""``oat-hil paper``: the paper's simulation tables and figures, beside its numbers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = "run the paper's experiments offline and write DIR/report.md with tables, figures and its numbers"
+
+
+def _out(text: str) -> None:
+    # A CLI module's output: sys.stdout directly (ruff's T20 exemption covers only cli.py).
+    sys.stdout.write(text + "\n")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``oat-hil paper``."""
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance phases")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="override every scenario's duration (for a quick look; the paper's are 40 s)",
+    )
+    parser.add_argument(
+        "--controllers",
+        default="ffampc,mpc,pid",
+        help="comma-separated subset of ffampc,mpc,pid (default: all three)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the summary (results.json) on stdout")
+    parser.add_argument("--no-progress", action="store_true", help="no progress line even on a terminal")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every scenario, write the report."""
+    from hil.paper import run_paper, summarize, write_report
+    from hil.runner import CONTROLLERS
+
+    ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+    bad = [c for c in ctrls if c not in CONTROLLERS]
+    if bad or not ctrls:
+        sys.stderr.write(f"oat-hil paper: error: --controllers: unknown {', '.join(bad) or '(none)'}\n")
+        return 2
+    progress = None
+    if not args.no_progress and sys.stderr.isatty():
+
+        def progress(label: str, fraction: float) -> None:
+            if fraction >= 1.0 or int(fraction * 1000) % 50 == 0:
+                sys.stderr.write(f"\r{label:<32} {100 * fraction:5.1f} %")
+                if fraction >= 1.0:
+                    sys.stderr.write("\n")
+                sys.stderr.flush()
+
+    runs = run_paper(seed=args.seed, duration_s=args.duration, controllers=ctrls, progress=progress)
+    report = write_report(runs, args.out)
+    if args.json:
+        _out(json.dumps(json.loads((args.out / "results.json").read_text(encoding="utf-8")), indent=2))
+    else:
+        s = summarize(runs)
+        for ch in s["checks"]:
+            _out(f"{'PASS' if ch['pass'] else 'FALLS SHORT'}: {ch['claim']}")
+        _out(f"report: {report}")
+    return 0

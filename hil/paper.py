@@ -1,0 +1,693 @@
+"""The paper's experiments (Section IV), run offline and written up beside the paper's numbers.
+
+:func:`run_paper` runs every scenario with every controller (honest runs: the
+missions, configs and seeds as shipped, nothing tuned toward the paper), and
+:func:`write_report` writes ``report.md``, ``results.json`` and PNG figures of the
+kinds of the paper's Figs. 7-10 plus the Theta-tilde norm.
+
+The paper's numbers below are copied from ``shared/paper/oat-auv-paper.tex``
+(Table III, Table IV, Section IV-B); each carries its source.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.control_types import DOF_NAMES
+from groundstation.metrics import tracking_error
+from groundstation.missions import Mission, load_mission
+from hil.dynamics import plant_model
+from hil.runner import CONTROLLERS, RunOptions, RunResult, run_mission, wave_amplitude_from_pose
+from protocol.vehicle import VehicleDescription, load_vehicle
+
+__all__ = ["PAPER", "PaperRuns", "plot_run", "run_paper", "write_report"]
+
+_log = logging.getLogger(__name__)
+
+LABEL = {"ffampc": "FF-AMPC", "mpc": "MPC", "pid": "PID"}
+
+#: The paper's figures. Sources: [paper] Table III ("RMSE of different methods", m),
+#: Table IV ("Values of different methods in depth-orientation tracking"; PID settling
+#: in the 10 % band, its footnote), Section IV-A-1 text (reductions 69.6 % / 68.5 %,
+#: MPC x4.8), Section IV-B text (pool yaw step: 86.7 % vs 11.1 % converged within 13 s,
+#: RMSE 0.1841 deg "outperforming PID by 68.6 %", oscillation 6.0 deg vs 40.0 deg).
+PAPER: dict[str, Any] = {
+    "table3": {"pid": (0.0471, 0.1488), "mpc": (0.0300, 0.1440), "ffampc": (0.0142, 0.0453)},
+    "table3_reduction_pct": {"vs_pid": 69.6, "vs_mpc": 68.5},
+    "table3_mpc_increase_x": 4.8,
+    "table4": {
+        "settling_time_s": {
+            "pid": (2.65, 38.05, 38.05, 3.7),
+            "mpc": (10.0, 11.85, 11.9, 10.75),
+            "ffampc": (10.1, 10.7, 10.8, 10.5),
+        },
+        "rmse": {
+            "pid": (0.0092, 0.0311, 0.0311, 0.044),
+            "mpc": (0.0006, 0.0052, 0.0048, 0.0202),
+            "ffampc": (0.0005, 0.0118, 0.0096, 0.0121),
+        },
+        "oscillation": {
+            "pid": (0.042, 0.083, 0.083, 0.1131),
+            "mpc": (0.0053, 0.0535, 0.0556, 0.0494),
+            "ffampc": (0.0053, 0.05, 0.044, 0.0285),
+        },
+    },
+    "table4_bands": {"depth_pct": 2.0, "orientation_pct": 5.0},
+    "yaw_step": {
+        "ffampc": {"converged_13s_pct": 86.7, "rmse_deg": 0.1841, "oscillation_deg": 6.0},
+        # PID RMSE derived from "0.1841 deg ... outperforming PID by 68.6 %": 0.1841 / (1 - 0.686)
+        "pid": {"converged_13s_pct": 11.1, "rmse_deg": 0.1841 / (1.0 - 0.686), "oscillation_deg": 40.0},
+    },
+}
+
+#: Time of the pool experiment's convergence figure ([paper] IV-B: "within 13 s").
+YAW_WINDOW_S = 13.0
+
+
+@dataclass
+class PaperRuns:
+    """Every run of the paper's set, keyed by (scenario, controller)."""
+
+    seed: int
+    duration_override_s: float | None
+    runs: dict[tuple[str, str], RunResult] = field(default_factory=dict)
+    missions: dict[str, Mission] = field(default_factory=dict)
+
+
+SCENARIOS: tuple[tuple[str, str, bool], ...] = (
+    # (key, mission, disturbance on)
+    ("sine-free", "sine", False),
+    ("sine-disturbed", "sine", True),
+    ("depth-orientation", "depth-orientation", True),
+    ("yaw-step", "yaw-step", True),
+)
+
+
+def run_paper(
+    seed: int = 0,
+    duration_s: float | None = None,
+    controllers: Sequence[str] = CONTROLLERS,
+    progress: Callable[[str, float], None] | None = None,
+    vehicle: VehicleDescription | None = None,
+) -> PaperRuns:
+    """Run the paper's scenarios with each controller; ``duration_s`` overrides every duration."""
+    veh = vehicle or load_vehicle()
+    out = PaperRuns(seed=seed, duration_override_s=duration_s)
+    for key, mission_name, dist in SCENARIOS:
+        mission = out.missions.setdefault(mission_name, load_mission(mission_name))
+        for c in controllers:
+            label = f"{key}/{c}"
+            cb = None if progress is None else (lambda f, label=label: progress(label, f))
+            options = RunOptions(controller=c, disturbance=dist, seed=seed, duration_s=duration_s)
+            out.runs[(key, c)] = run_mission(mission, options, veh, progress=cb)
+    return out
+
+
+# ---------------------------------------------------------------- derived figures
+
+
+def yaw_step_metrics(result: RunResult) -> dict[str, float]:
+    """The pool experiment's figures for a yaw-step run (definitions in the report)."""
+    rec = result.record
+    e = tracking_error(rec.eta, rec.eta_ref, (5,))[:, 0]
+    step = abs(float(e[0])) or math.pi / 4
+    t = rec.t_s
+    k13 = int(np.searchsorted(t, YAW_WINDOW_S))
+    k13 = min(k13, len(t) - 1)
+    frac = 1.0 - abs(float(e[k13])) / step
+    band = 0.05 * step
+    in_band = np.abs(e[: k13 + 1]) <= band
+    m = result.metrics
+    return {
+        "converged_13s_pct": 100.0 * max(0.0, min(1.0, frac)),
+        "time_in_band_13s_pct": 100.0 * float(np.mean(in_band)),
+        "rmse_deg": math.degrees(m["rmse"]["yaw"]),
+        "rmse_after_settling_deg": math.degrees(m["rmse_after_settling"]["yaw"]),
+        "oscillation_deg": math.degrees(m["oscillation"]["yaw"]),
+        "settling_time_s": m["settling_time_s"]["yaw"]["time_s"],
+        "settling_band": m["settling_time_s"]["yaw"]["band"],
+    }
+
+
+def _reduction_pct(ours: float, theirs: float) -> float:
+    return 100.0 * (1.0 - ours / theirs) if theirs > 0 else math.nan
+
+
+def summarize(runs: PaperRuns) -> dict[str, Any]:
+    """The tables and the must-show checks as one JSON-ready mapping."""
+    r = runs.runs
+    ctrls = sorted({c for _, c in r}, key=CONTROLLERS.index)
+    out: dict[str, Any] = {"seed": runs.seed, "duration_override_s": runs.duration_override_s}
+    t3: dict[str, Any] = {}
+    for c in ctrls:
+        t3[c] = {
+            "free": r[("sine-free", c)].metrics["rmse"]["x"] if ("sine-free", c) in r else math.nan,
+            "disturbed": r[("sine-disturbed", c)].metrics["rmse"]["x"]
+            if ("sine-disturbed", c) in r
+            else math.nan,
+        }
+    out["table3"] = t3
+    if {"ffampc", "mpc", "pid"} <= set(ctrls):
+        ff, mpc, pid = (t3[c]["disturbed"] for c in ("ffampc", "mpc", "pid"))
+        out["table3_reduction_pct"] = {"vs_pid": _reduction_pct(ff, pid), "vs_mpc": _reduction_pct(ff, mpc)}
+        out["table3_mpc_increase_x"] = t3["mpc"]["disturbed"] / t3["mpc"]["free"]
+    dofs4 = ("z", "roll", "pitch", "yaw")
+    t4: dict[str, Any] = {
+        "settling_time_s": {},
+        "settling_band": {},
+        "rmse": {},
+        "rmse_after_settling": {},
+        "oscillation": {},
+        "steady_state_error": {},
+        "settled_within": {},
+    }
+    for c in ctrls:
+        m = r[("depth-orientation", c)].metrics
+        t4["settling_time_s"][c] = [m["settling_time_s"][d]["time_s"] for d in dofs4]
+        t4["settling_band"][c] = [m["settling_time_s"][d]["band"] for d in dofs4]
+        t4["rmse"][c] = [m["rmse"][d] for d in dofs4]
+        t4["rmse_after_settling"][c] = [m["rmse_after_settling"][d] for d in dofs4]
+        t4["oscillation"][c] = [m["oscillation"][d] for d in dofs4]
+        t4["steady_state_error"][c] = [m["steady_state_error"][d] for d in dofs4]
+        t4["settled_within"][c] = {d: m["settled_within"][d] for d in dofs4}
+    out["table4"] = t4
+    out["yaw_step"] = {c: yaw_step_metrics(r[("yaw-step", c)]) for c in ctrls}
+    out["theta_tilde_norm"] = {
+        f"{key}/{c}": r[(key, c)].metrics["theta_tilde_norm"]
+        for key, c in r
+        if c in ("ffampc", "mpc") and r[(key, c)].metrics["theta_tilde_norm"] is not None
+    }
+    out["wall_s"] = {f"{key}/{c}": res.wall_s for (key, c), res in r.items()}
+    out["solve_time_us"] = {f"{key}/{c}": res.metrics["solve_time_us"] for (key, c), res in r.items()}
+    out["checks"] = _checks(out, ctrls)
+    return out
+
+
+def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
+    checks: list[dict[str, Any]] = []
+    if {"ffampc", "mpc", "pid"} <= set(ctrls):
+        t3 = s["table3"]
+        ff = t3["ffampc"]["disturbed"]
+        ok = ff < t3["mpc"]["disturbed"] and ff < t3["pid"]["disturbed"]
+        red = s["table3_reduction_pct"]
+        checks.append(
+            {
+                "claim": "sine with disturbance: FF-AMPC RMSE below MPC's and PID's",
+                "pass": bool(ok),
+                "measured": f"FF-AMPC {ff:.4f} m, MPC {t3['mpc']['disturbed']:.4f} m, "
+                f"PID {t3['pid']['disturbed']:.4f} m; "
+                f"reduction {red['vs_pid']:.1f} % vs PID (paper 69.6 %), {red['vs_mpc']:.1f} % vs MPC "
+                f"(paper 68.5 %)",
+            }
+        )
+    if "ffampc" in ctrls:
+        sw = s["table4"]["settled_within"]["ffampc"]
+        depth_ok = not _isnan(sw["z"]["0.02"])
+        orient = {d: sw[d]["0.05"] for d in ("roll", "pitch", "yaw")}
+        orient_ok = all(not _isnan(v) for v in orient.values())
+        checks.append(
+            {
+                "claim": "depth-orientation, FF-AMPC: depth settles within 2 % of its initial error",
+                "pass": bool(depth_ok),
+                "measured": f"2 % band held from t = {_f(sw['z']['0.02'])} s (NaN: never held to the end); "
+                f"5 % from {_f(sw['z']['0.05'])} s, 10 % from {_f(sw['z']['0.1'])} s",
+            }
+        )
+        checks.append(
+            {
+                "claim": "depth-orientation, FF-AMPC: orientation settles within 5 % of its initial error",
+                "pass": bool(orient_ok),
+                "measured": ", ".join(f"{d} from t = {_f(v)} s" for d, v in orient.items()),
+            }
+        )
+        for key in ("sine-disturbed", "depth-orientation"):
+            th = s["theta_tilde_norm"].get(f"{key}/ffampc")
+            if th is None:
+                continue
+            checks.append(
+                {
+                    "claim": f"{key}, FF-AMPC: the Theta-tilde norm is ultimately bounded (final-quarter max "
+                    "not above the quarter before, finite)",
+                    "pass": bool(th["bounded"]),
+                    "measured": f"initial {_f(th['initial'])}, max {_f(th['max'])}, previous-quarter bound "
+                    f"{_f(th['previous_bound'])}, final-quarter bound {_f(th['final_bound'])}",
+                }
+            )
+    return checks
+
+
+def _isnan(x: Any) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def _f(x: Any, digits: int = 4) -> str:
+    if _isnan(x):
+        return "NaN"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_run(result: RunResult, out_dir: Path) -> list[Path]:
+    """PNGs of one run: tracking per DOF, actuators, and the Theta-tilde norm if recorded."""
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rec = result.record
+    stem = f"{result.mission.name}_{result.options.controller}"
+    dofs = result.mission.dofs
+    paths: list[Path] = []
+    fig, axes = plt.subplots(len(dofs), 1, figsize=(8, 1.9 * len(dofs) + 0.6), sharex=True, squeeze=False)
+    for ax, d in zip(axes[:, 0], dofs, strict=True):
+        ax.plot(rec.t_s, rec.eta_ref[:, d], "k--", lw=1.0, label="reference")
+        ax.plot(rec.t_s, rec.eta[:, d], lw=1.2, label=LABEL.get(result.options.controller, "measured"))
+        ax.set_ylabel(f"{DOF_NAMES[d]} ({'m' if d < 3 else 'rad'})")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle(f"{result.mission.name}, {LABEL.get(result.options.controller, result.options.controller)}")
+    fig.tight_layout()
+    paths.append(out_dir / f"{stem}_tracking.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    axes[0].plot(rec.t_s, rec.force_n)
+    axes[0].set_ylabel("force (N)")
+    axes[1].plot(rec.t_s, np.degrees(rec.angle_rad))
+    axes[1].set_ylabel("tilt (deg)")
+    axes[2].plot(rec.t_s, rec.esc_pwm_us)
+    axes[2].set_ylabel("ESC PWM (us)")
+    axes[2].set_xlabel("t (s)")
+    axes[0].legend(["1 left", "2 right", "3 front", "4 rear"], fontsize=8, ncol=4)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(out_dir / f"{stem}_actuators.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    if np.any(np.isfinite(rec.theta_tilde_norm)):
+        fig, ax = plt.subplots(figsize=(8, 3))
+        ax.plot(rec.t_s, rec.theta_tilde_norm)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("||Theta - Theta_hat||_F")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        paths.append(out_dir / f"{stem}_theta_tilde.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths
+
+
+def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
+    plt = _plt()
+    r = runs.runs
+    ctrls = sorted({c for _, c in r}, key=CONTROLLERS.index)
+    paths: list[Path] = []
+
+    # Fig. 7 kind: sine tracking (a) without, (b) with disturbance
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, key, title in zip(
+        axes,
+        ("sine-free", "sine-disturbed"),
+        ("(a) without disturbance", "(b) with disturbance"),
+        strict=True,
+    ):
+        first = r[(key, ctrls[0])].record
+        ax.plot(first.t_s, first.eta_ref[:, 0], "k--", lw=1.0, label="reference")
+        for c in ctrls:
+            rec = r[(key, c)].record
+            ax.plot(rec.t_s, rec.eta[:, 0], lw=1.1, label=LABEL[c])
+        ax.set_ylabel("x (m)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=4)
+    axes[1].set_xlabel("t (s)")
+    fig.tight_layout()
+    paths.append(out_dir / "fig7_sine_tracking.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. 8 kind: norm of the estimation error
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    for key in ("sine-disturbed", "depth-orientation", "yaw-step"):
+        for c in ("ffampc", "mpc"):
+            if (key, c) in r and np.any(np.isfinite(r[(key, c)].record.theta_tilde_norm)):
+                rec = r[(key, c)].record
+                ax.plot(
+                    rec.t_s,
+                    rec.theta_tilde_norm,
+                    lw=1.1,
+                    ls="-" if c == "ffampc" else ":",
+                    label=f"{key}, {LABEL[c]}",
+                )
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("||Theta - Theta_hat||_F")
+    ax.set_title("Norm of the inner-model estimation error (MPC: its fixed biased model)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "fig8_theta_tilde_norm.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. 9 kind: depth-orientation, every controller
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    for ax, d in zip(axes.ravel(), (2, 3, 4, 5), strict=True):
+        first = r[("depth-orientation", ctrls[0])].record
+        ax.plot(first.t_s, first.eta_ref[:, d], "k--", lw=1.0, label="reference")
+        for c in ctrls:
+            rec = r[("depth-orientation", c)].record
+            ax.plot(rec.t_s, rec.eta[:, d], lw=1.1, label=LABEL[c])
+        ax.set_ylabel(f"{DOF_NAMES[d]} ({'m' if d < 3 else 'rad'})")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[1, 0].set_xlabel("t (s)")
+    axes[1, 1].set_xlabel("t (s)")
+    fig.suptitle("Depth-orientation: (a) depth, (b) roll, pitch, yaw", fontsize=10)
+    fig.tight_layout()
+    paths.append(out_dir / "fig9_depth_orientation.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. 10 kind: yaw step, (b) FF-AMPC, (c) PID (MPC beside)
+    fig, axes = plt.subplots(len(ctrls), 1, figsize=(8, 2.4 * len(ctrls)), sharex=True, squeeze=False)
+    for ax, c in zip(axes[:, 0], ctrls, strict=True):
+        rec = r[("yaw-step", c)].record
+        ax.plot(rec.t_s, np.degrees(rec.eta_ref[:, 5]), "k--", lw=1.0, label="target")
+        ax.plot(rec.t_s, np.degrees(rec.eta[:, 5]), lw=1.2, label=LABEL[c])
+        ax.axvline(YAW_WINDOW_S, color="grey", lw=0.8, ls=":")
+        ax.set_ylabel("yaw (deg)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle("Yaw step 0 -> 45 deg (simulated pool experiment)", fontsize=10)
+    fig.tight_layout()
+    paths.append(out_dir / "fig10_yaw_step.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+# ---------------------------------------------------------------- report
+
+
+def _scenario_text(mission: Mission, runs: PaperRuns, vehicle: VehicleDescription) -> str:
+    model = plant_model(vehicle, neutral_buoyancy=True)
+    d = mission.disturbance
+    amp = wave_amplitude_from_pose(model, d.pose_amplitude, d.period_s)
+    dur = runs.duration_override_s or mission.duration_s
+    ref0, _ = mission.reference(0.0)
+    err0 = mission.initial.eta - ref0
+    lines = [
+        f"- **{mission.name}** ({mission.description}): DOF {', '.join(mission.dof_names)}; "
+        f"{dur:g} s at {mission.control_rate_hz:g} Hz control, 1 kHz plant; seed {runs.seed}.",
+        f"  - initial pose eta(0) = {_vec(mission.initial.eta)}, initial error = {_vec(err0)}; "
+        f"controller reset with {100 * mission.initial.controller_error:g} % extra initial error "
+        f"(eta_c(0) = {_vec(mission.controller_initial_eta())}).",
+        f"  - disturbance (when on): pose amplitude eta_e = {_vec(d.pose_amplitude)} (m, rad), periods "
+        f"{_vec(d.period_s)} s, applied as body wave forces/moments of amplitude {_vec(amp, 3)} (N, N m), "
+        f"seeded phases; constant current {_vec(d.current_ned_m_s)} m/s.",
+        f"  - model bias of the MPC and FF-AMPC initial inner model: {mission.model_error_pct:g} % "
+        "(M x (1 + e), D_lin x (1 - e)).",
+    ]
+    return "\n".join(lines)
+
+
+def _vec(v: Any, digits: int = 4) -> str:
+    return "[" + ", ".join(f"{float(x):.{digits}g}" for x in np.asarray(v).ravel()) + "]"
+
+
+def _table3(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    rows = [
+        "| Method | ours, disturbance-free (m) | paper | ours, with disturbance (m) | paper |",
+        "|---|---|---|---|---|",
+    ]
+    for c in ctrls:
+        p = PAPER["table3"][c]
+        o = s["table3"][c]
+        rows.append(f"| {LABEL[c]} | {_f(o['free'])} | {p[0]} | {_f(o['disturbed'])} | {p[1]} |")
+    if "table3_reduction_pct" in s:
+        red = s["table3_reduction_pct"]
+        rows.append("")
+        rows.append(
+            f"With disturbance, FF-AMPC's RMSE is {_f(red['vs_pid'], 3)} % below PID's (paper 69.6 %) and "
+            f"{_f(red['vs_mpc'], 3)} % below MPC's (paper 68.5 %). MPC's RMSE grows "
+            f"x{_f(s['table3_mpc_increase_x'], 3)} with the disturbance (paper x4.8)."
+        )
+    return rows
+
+
+def _table4(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    t4 = s["table4"]
+    p4 = PAPER["table4"]
+    rows = ["| Metric | Method | Depth (ours / paper) | Roll | Pitch | Yaw |", "|---|---|---|---|---|---|"]
+    for metric, title in (
+        ("settling_time_s", "Settling time (s)"),
+        ("rmse", "RMSE, whole run (m, rad)"),
+        ("rmse_after_settling", "RMSE after settling (m, rad)"),
+        ("oscillation", "Oscillation p-p after settling (m, rad)"),
+    ):
+        for c in ctrls:
+            ours = t4[metric][c]
+            paper = p4["rmse" if metric.startswith("rmse") else metric][c]
+            cells = []
+            for j in range(4):
+                o = _f(ours[j])
+                if metric == "settling_time_s" and t4["settling_band"][c][j] > 0.05:
+                    o += " (10 %)"
+                cells.append(f"{o} / {paper[j]}")
+            rows.append(f"| {title} | {LABEL[c]} | " + " | ".join(cells) + " |")
+    rows.append("")
+    rows.append(
+        "The paper's Table IV gives one RMSE per DOF without its window; its values (0.5 mm for depth "
+        "after a 0.25 m initial error) are only possible after the transient, so both whole-run and "
+        "after-settling RMSE are shown against the same paper value. Settling time: first time after "
+        "which the error stays within 5 % of the initial error (10 % where 5 % is never held, marked, as "
+        "the paper's footnote does for PID)."
+    )
+    return rows
+
+
+def _yaw_table(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    rows = [
+        "| Method | converged at 13 s (ours / paper) | time in 5 % band in 0-13 s | RMSE whole run (deg) | "
+        "RMSE after settling (deg) / paper | oscillation p-p after settling (deg) / paper | settling (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in ctrls:
+        y = s["yaw_step"][c]
+        p = PAPER["yaw_step"].get(c)
+        pc = f"{p['converged_13s_pct']} %" if p else "-"
+        pr = _f(p["rmse_deg"]) if p else "-"
+        po = _f(p["oscillation_deg"]) if p else "-"
+        rows.append(
+            f"| {LABEL[c]} | {_f(y['converged_13s_pct'], 3)} % / {pc} "
+            f"| {_f(y['time_in_band_13s_pct'], 3)} % | {_f(y['rmse_deg'])} "
+            f"| {_f(y['rmse_after_settling_deg'])} / {pr} | {_f(y['oscillation_deg'])} / {po} "
+            f"| {_f(y['settling_time_s'])} |"
+        )
+    rows.append("")
+    rows.append(
+        "Converged at 13 s = 1 - |yaw error(13 s)| / (pi/4), the fraction of the step covered at 13 s (our "
+        'reading of the paper\'s "86.7 % convergence within 13 s"; the paper does not define it). The '
+        'paper\'s PID RMSE is derived from its "outperforming PID by 68.6 %". Ours is a simulation of '
+        "the pool experiment, not the pool."
+    )
+    return rows
+
+
+def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | None = None) -> Path:
+    """Write ``report.md``, ``results.json`` and the figures to ``out_dir``; the report's path."""
+    veh = vehicle or load_vehicle()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = summarize(runs)
+    ctrls = sorted({c for _, c in runs.runs}, key=CONTROLLERS.index)
+    figs = _paper_figures(runs, out_dir)
+    (out_dir / "results.json").write_text(json.dumps(_clean(s), indent=2) + "\n", encoding="utf-8")
+
+    lines = ["# OAT-AUV: the paper's experiments, reproduced offline", ""]
+    lines.append(
+        "Generated by `oat-hil paper`. Every number here comes from one honest run per (scenario, "
+        "controller): shipped missions (`groundstation/data/missions/`), shipped controller config "
+        "(`groundstation/data/controller.toml`), shipped PID gains, the plant of `hil/` "
+        "(6-DOF Fossen model, scaled BlueROV2 coefficients, ESC lag and dead band, servo slew), "
+        "perfect state to the controller. Nothing was tuned toward the paper's numbers."
+    )
+    lines.append("")
+    lines.append('## Checks (the issue\'s "must show")')
+    lines.append("")
+    for ch in s["checks"]:
+        lines.append(f"- **{'PASS' if ch['pass'] else 'FALLS SHORT'}**: {ch['claim']}. {ch['measured']}.")
+    lines.append("")
+    lines.append("## Scenarios")
+    lines.append("")
+    for name in dict.fromkeys(m for _, m, _ in SCENARIOS):
+        lines.append(_scenario_text(runs.missions[name], runs, veh))
+    lines.append(
+        "- The disturbance's pose amplitude becomes a force: A_i = eta_e,i |-M_ii w^2 + j D_lin,ii w| "
+        "(the steady open-loop response of the linearly damped, uncoupled DOF i to that force is a sine "
+        "of peak eta_e,i; quadratic damping makes the true open-loop response somewhat smaller)."
+    )
+    lines.append(
+        "- Sine task: the paper gives no amplitude, period or disturbance size; ours are in "
+        "`sine.toml`. The yaw step is the pool experiment *simulated*, with the simulation's eta_e as "
+        "its disturbance."
+    )
+    lines.append("")
+    lines.append("## Table III: sine tracking RMSE (surge x)")
+    lines.append("")
+    lines.extend(_table3(s, ctrls))
+    lines.append("")
+    lines.append("## Table IV: depth-orientation")
+    lines.append("")
+    lines.extend(_table4(s, ctrls))
+    lines.append("")
+    sw = s["table4"]["settled_within"]
+    lines.append(
+        "Bands held to the end of the run (time from which |e| stays within 2 / 5 / 10 % of the "
+        "initial error; NaN = not held): "
+        + "; ".join(
+            f"{LABEL[c]}: "
+            + ", ".join(
+                f"{d} {_f(sw[c][d]['0.02'])}/{_f(sw[c][d]['0.05'])}/{_f(sw[c][d]['0.1'])} s"
+                for d in ("z", "roll", "pitch", "yaw")
+            )
+            for c in ctrls
+        )
+        + "."
+    )
+    lines.append("")
+    lines.append("## Pool experiment (simulated): yaw step 0 -> pi/4")
+    lines.append("")
+    lines.extend(_yaw_table(s, ctrls))
+    lines.append("")
+    lines.append("## Theta-tilde norm")
+    lines.append("")
+    lines.append(
+        "||Theta - Theta_hat||_F of the inner model [Phi2 Gamma2] in physical units; Theta is the "
+        "plant's velocity dynamics linearised at the measured velocity every control step (Coriolis "
+        "and quadratic damping included, exact ZOH over the control period, `hil/runner.py`). The "
+        "MPC's is its fixed biased model against the same truth."
+    )
+    lines.append("")
+    lines.append("| run | initial | max | bound, previous quarter | bound, final quarter | not growing |")
+    lines.append("|---|---|---|---|---|---|")
+    for k, th in s["theta_tilde_norm"].items():
+        lines.append(
+            f"| {k} | {_f(th['initial'])} | {_f(th['max'])} | {_f(th['previous_bound'])} | "
+            f"{_f(th['final_bound'])} | {th['bounded']} |"
+        )
+    lines.append("")
+    lines.append("## Where ours fall short of the paper")
+    lines.append("")
+    lines.extend(_shortfalls(s, ctrls))
+    lines.append("")
+    lines.append("## Cost")
+    lines.append("")
+    lines.append("| run | wall (s) | QP solve median (us) | QP solve p99 (us) |")
+    lines.append("|---|---|---|---|")
+    for k, w in s["wall_s"].items():
+        st = s["solve_time_us"][k]
+        lines.append(f"| {k} | {w:.2f} | {_f(st['median'])} | {_f(st['p99'])} |")
+    lines.append("")
+    lines.append("## Figures")
+    lines.append("")
+    for p in figs:
+        lines.append(f"![{p.stem}]({p.name})")
+    lines.append("")
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
+def _shortfalls(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    for ch in s["checks"]:
+        if not ch["pass"]:
+            out.append(f"- Not shown: {ch['claim']} ({ch['measured']}).")
+    if "table3_reduction_pct" in s:
+        red = s["table3_reduction_pct"]
+        for k, paper in (("vs_pid", 69.6), ("vs_mpc", 68.5)):
+            if _isnan(red[k]) or red[k] < paper:
+                out.append(
+                    f"- Sine RMSE reduction {k.replace('_', ' ').replace('vs', 'vs.')}: ours "
+                    f"{_f(red[k], 3)} %, paper {paper} %."
+                )
+    t4 = s["table4"]
+    if "ffampc" in ctrls:
+        for metric in ("rmse_after_settling", "oscillation"):
+            paper = PAPER["table4"]["rmse" if metric != "oscillation" else "oscillation"]["ffampc"]
+            worse = [
+                f"{d} {_f(t4[metric]['ffampc'][j])} vs {paper[j]}"
+                for j, d in enumerate(("depth", "roll", "pitch", "yaw"))
+                if _isnan(t4[metric]["ffampc"][j]) or t4[metric]["ffampc"][j] > paper[j]
+            ]
+            if worse:
+                out.append(
+                    f"- Depth-orientation FF-AMPC {metric.replace('_', ' ')} above the paper's: "
+                    + "; ".join(worse)
+                    + "."
+                )
+        if "pid" in ctrls and "mpc" in ctrls:
+            for j, d in enumerate(("depth", "roll", "pitch", "yaw")):
+                ff = t4["rmse_after_settling"]["ffampc"][j]
+                others = [t4["rmse_after_settling"][c][j] for c in ("mpc", "pid")]
+                if _isnan(ff) or any(not _isnan(o) and o < ff for o in others):
+                    out.append(
+                        f"- Depth-orientation {d}: FF-AMPC is not the best after settling "
+                        f"(FF-AMPC {_f(ff)}, MPC {_f(others[0])}, PID {_f(others[1])})."
+                    )
+    y = s["yaw_step"]
+    if "ffampc" in y:
+        p = PAPER["yaw_step"]["ffampc"]
+        if y["ffampc"]["converged_13s_pct"] < p["converged_13s_pct"]:
+            out.append(
+                f"- Yaw step: FF-AMPC covers {_f(y['ffampc']['converged_13s_pct'], 3)} % of the step at 13 s "
+                f"(paper {p['converged_13s_pct']} %)."
+            )
+        if "pid" in y and y["pid"]["rmse_deg"] < y["ffampc"]["rmse_deg"]:
+            out.append(
+                f"- Yaw step: PID's whole-run RMSE ({_f(y['pid']['rmse_deg'])} deg) is below FF-AMPC's "
+                f"({_f(y['ffampc']['rmse_deg'])} deg), unlike the paper."
+            )
+    out.append(
+        "- Hydrodynamic coefficients are a scaled BlueROV2's (the paper gives none), the sine task's "
+        "amplitude/period and every disturbance period are ours, and the pool experiment is simulated: "
+        "agreement in absolute numbers is not expected, only in the ranking and the order of magnitude."
+    )
+    return out
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    if isinstance(x, np.bool_ | bool):
+        return bool(x)
+    if isinstance(x, np.floating | float):
+        return float(x) if math.isfinite(x) else None
+    return x

@@ -1,0 +1,458 @@
+"""The offline experiment: plant, controller, allocation and the force -> PWM map in one process.
+
+One control period of :func:`run_mission`::
+
+    state  = VehicleState(t, eta (angles unwrapped), nu)     # an explicit copy of the truth
+    out    = controller.step(state, mission.window(t, Np, dT))
+    alloc  = allocator.allocate(out.wrench, dT)
+    pwm    = vehicle.esc.pwm_from_thrust(f_i), vehicle.servo.pwm_from_angle(i, th_i)
+    plant.step(esc_pwm, servo_pwm, n_steps = dT / plant_dt)  # 50 steps of 1 ms at 20 Hz
+
+The controller never sees the plant object: it gets a :class:`VehicleState` built from
+the plant's state ("perfect state", DESIGN section 2), the same interface the ground
+station feeds from its estimator. The force -> PWM map is the vehicle description's,
+the same functions the firmware's mixer calls.
+
+Disturbance (the paper's ``eta_e``, a pose amplitude): the plant's wave forces and
+moments ``tau_E,i = A_i sin(w_i t + phase_i)`` (body frame, seeded phases) with
+``A_i = eta_e,i |-(M_ii) w_i^2 + j D_lin,ii w_i|``: the amplitude whose steady response
+on the uncontrolled, linearly damped DOF ``i`` is a pose sine of peak ``eta_e,i``
+(:func:`wave_amplitude_from_pose`). Quadratic damping and coupling are left out of that
+conversion (documented, not tuned).
+
+Theta-tilde: the true inner model is the plant's own dynamics (:mod:`hil.dynamics`,
+Coriolis and quadratic damping included) linearised at the measured velocity by
+central finite differences, restricted to the controlled DOF and discretised over the
+control period the same way the controller discretises its model (exact ZOH,
+:func:`true_inner_model`). ``||Theta_true - Theta_hat||_F`` is recorded every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from groundstation.allocation import ThrustAllocator
+from groundstation.config import ControllerConfig, load_controller_config
+from groundstation.control_types import DOF_NAMES, Controller, VehicleState
+from groundstation.controllers import make_controller
+from groundstation.metrics import (
+    oscillation,
+    percentiles_us,
+    rmse,
+    settling_time,
+    steady_state_error,
+    tracking_error,
+    ultimate_bound,
+)
+from groundstation.missions import Mission
+from hil.disturbances import CurrentConfig, WaveConfig
+from hil.dynamics import PlantModel, coriolis_added, coriolis_rb, mass_matrix, plant_model
+from hil.plant import Plant, PlantConfig, PlantState
+from protocol.vehicle import VehicleDescription, load_vehicle
+
+__all__ = [
+    "CONTROLLERS",
+    "InnerModelLinearizer",
+    "RunOptions",
+    "RunRecord",
+    "RunResult",
+    "compute_metrics",
+    "run_mission",
+    "true_inner_model",
+    "wave_amplitude_from_pose",
+]
+
+FloatArray = NDArray[np.float64]
+_log = logging.getLogger(__name__)
+
+CONTROLLERS: tuple[str, ...] = ("ffampc", "mpc", "pid")
+
+#: Settling bands reported for every DOF (fractions of the settling scale).
+BANDS: tuple[float, ...] = (0.02, 0.05, 0.10)
+
+#: Smallest settling scale (m or rad) for a DOF that starts on a constant reference.
+SCALE_FLOOR: float = 0.05
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run a mission; ``None`` means the mission's own setting."""
+
+    controller: str = "ffampc"
+    disturbance: bool | None = None
+    model_error_pct: float | None = None
+    seed: int = 0
+    duration_s: float | None = None
+    plant_dt_s: float = 0.001
+    theta_tilde: bool = True
+    controller_config: ControllerConfig | None = None
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """Time series at the control rate (row k: the state at ``t_s[k]`` and the command answering it)."""
+
+    t_s: FloatArray
+    eta: FloatArray  # (n, 6) measured pose, roll and yaw unwrapped
+    nu: FloatArray  # (n, 6)
+    eta_ref: FloatArray  # (n, 6)
+    wrench_cmd: FloatArray  # (n, 6) the controller's output
+    wrench_alloc: FloatArray  # (n, 6) what the allocation achieves
+    force_n: FloatArray  # (n, 4)
+    angle_rad: FloatArray  # (n, 4)
+    esc_pwm_us: FloatArray  # (n, 4)
+    servo_pwm_us: FloatArray  # (n, 4)
+    saturated: NDArray[np.bool_]  # (n,)
+    solve_time_us: FloatArray  # (n,) controller's QP time (outer + inner), NaN for PID
+    step_time_us: FloatArray  # (n,) wall time of controller.step + allocate
+    theta_tilde_norm: FloatArray  # (n,) ||Theta_true - Theta_hat||_F, NaN without theta_hat
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A finished run: what was run, the record, the metrics and the wall time."""
+
+    mission: Mission
+    options: RunOptions
+    disturbance_on: bool
+    model_error_pct: float
+    record: RunRecord
+    metrics: Mapping[str, Any]
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        """The metrics plus the run's definition, JSON-ready (NaN becomes null)."""
+        out: dict[str, Any] = {
+            "mission": self.mission.name,
+            "controller": self.options.controller,
+            "dofs": list(self.mission.dof_names),
+            "duration_s": float(self.record.t_s[-1] - self.record.t_s[0]) if len(self.record.t_s) else 0.0,
+            "seed": self.options.seed,
+            "disturbance": self.disturbance_on,
+            "model_error_pct": self.model_error_pct,
+            "control_rate_hz": self.mission.control_rate_hz,
+            "plant_rate_hz": 1.0 / self.options.plant_dt_s,
+            "wall_s": self.wall_s,
+        }
+        out.update(self.metrics)
+        return _json_clean(out)
+
+
+def _json_clean(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _json_clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_clean(x.tolist())
+    if isinstance(x, np.bool_ | bool):
+        return bool(x)
+    if isinstance(x, np.integer | int):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+# ---------------------------------------------------------------- physics helpers
+
+
+def wave_amplitude_from_pose(
+    model: PlantModel, pose_amplitude: Sequence[float] | FloatArray, period_s: Sequence[float] | FloatArray
+) -> FloatArray:
+    """Wave force/moment amplitudes (6,) whose open-loop response per DOF has the given pose peak.
+
+    ``A_i = eta_e,i |-M_ii w^2 + j D_lin,ii w|``, w = 2 pi / period (linear, uncoupled DOF).
+    """
+    m = np.diag(mass_matrix(model))
+    d = model.linear_damping
+    w = 2.0 * math.pi / np.asarray(period_s, dtype=np.float64)
+    return np.asarray(pose_amplitude, dtype=np.float64) * np.hypot(m * w * w, d * w)
+
+
+class InnerModelLinearizer:
+    """The plant's velocity dynamics on ``dofs``, linearised at a velocity and ZOH-discretised.
+
+    ``nu' = M^-1 (tau - C(nu) nu - D(nu) nu)`` (no current, no restoring: the paper's
+    neutral case). ``C = C_RB + C_A`` is linear in ``nu``, so with the precomputed
+    ``T_j = C(e_j)`` the Jacobian of ``C(nu) nu`` is ``C(nu) + [T_1 nu ... T_6 nu]``
+    exactly; that of the diagonal ``D(nu) nu`` is ``D_lin + 2 D_quad |nu|``. The matrices
+    come from :mod:`hil.dynamics` (the plant's own functions), the derivative by hand
+    because finite differences of them cost 2 ms a step, too slow for a 20 Hz record.
+    """
+
+    def __init__(self, model: PlantModel, dofs: Sequence[int], dt_s: float) -> None:
+        self.model = model
+        self.idx = list(dofs)
+        self.dt_s = dt_s
+        eye = np.eye(6)
+        self._t = np.stack([coriolis_rb(model, eye[j]) + coriolis_added(model, eye[j]) for j in range(6)])
+        self._m_inv = np.linalg.inv(mass_matrix(model))
+
+    def continuous(self, nu: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(A_c, B_c) of the full 6-DOF velocity dynamics at ``nu``."""
+        nu = np.asarray(nu, dtype=np.float64)
+        c_nu = np.einsum("j,jik->ik", nu, self._t)
+        j_c = c_nu + np.einsum("jik,k->ij", self._t, nu)
+        j_d = np.diag(self.model.linear_damping + 2.0 * self.model.quadratic_damping * np.abs(nu))
+        a_c: FloatArray = -self._m_inv @ (j_c + j_d)
+        return a_c, self._m_inv
+
+    def __call__(self, nu: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(Phi, Gamma) on the DOF subset over one control period."""
+        a_full, b_full = self.continuous(nu)
+        ix = np.ix_(self.idx, self.idx)
+        k = len(self.idx)
+        block = np.zeros((2 * k, 2 * k))
+        block[:k, :k] = a_full[ix] * self.dt_s
+        block[:k, k:] = b_full[ix] * self.dt_s
+        e = np.asarray(scipy.linalg.expm(block), dtype=np.float64)
+        return e[:k, :k], e[:k, k:]
+
+
+def true_inner_model(
+    model: PlantModel, nu: FloatArray, dofs: Sequence[int], dt_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """One-off :class:`InnerModelLinearizer`: (Phi, Gamma) of the plant at ``nu`` on ``dofs``."""
+    return InnerModelLinearizer(model, dofs, dt_s)(nu)
+
+
+def _theta_tilde_norm(theta_hat: Any, phi: FloatArray, gamma: FloatArray) -> float:
+    th = np.asarray(theta_hat, dtype=np.float64)
+    k = phi.shape[0]
+    if th.shape == (k, 2 * k):
+        true = np.hstack([phi, gamma])
+    elif th.shape == (2 * k, 3 * k):  # Wang's augmented [A B] of the incremental model
+        true = np.hstack([np.block([[phi, np.zeros((k, k))], [phi, np.eye(k)]]), np.vstack([gamma, gamma])])
+    else:
+        return math.nan
+    return float(np.linalg.norm(true - th))
+
+
+class _Unwrapper:
+    """Keeps roll and yaw continuous across +-pi, as a ground station does for its controller."""
+
+    def __init__(self, eta0: FloatArray) -> None:
+        self._prev = np.array(eta0, dtype=np.float64)
+
+    def __call__(self, eta: FloatArray) -> FloatArray:
+        out = np.array(eta, dtype=np.float64)
+        for d in (3, 5):
+            out[d] = self._prev[d] + math.remainder(out[d] - self._prev[d], 2.0 * math.pi)
+        self._prev = out
+        return out
+
+
+# ---------------------------------------------------------------- the run
+
+
+def _controller_config(options: RunOptions, model_error_pct: float) -> ControllerConfig:
+    base = options.controller_config or load_controller_config()
+    return dataclasses.replace(
+        base, control=dataclasses.replace(base.control, model_error_pct=model_error_pct)
+    )
+
+
+def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
+    w = np.asarray(wrench, dtype=np.float64).ravel()
+    if w.shape == (6,):
+        return w
+    out = np.zeros(6)
+    out[list(dofs)] = w
+    return out
+
+
+def run_mission(
+    mission: Mission,
+    options: RunOptions = RunOptions(),
+    vehicle: VehicleDescription | None = None,
+    progress: Callable[[float], None] | None = None,
+    controller: Controller | None = None,
+) -> RunResult:
+    """Run ``mission`` offline with ``options.controller``; ``progress(fraction)`` is called each step.
+
+    ``controller`` replaces the one ``make_controller`` would build (same step contract).
+    """
+    if controller is None and options.controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {options.controller!r}")
+    veh = vehicle or load_vehicle()
+    dist_on = mission.disturbance.enabled if options.disturbance is None else options.disturbance
+    model_error = mission.model_error_pct if options.model_error_pct is None else options.model_error_pct
+    duration = mission.duration_s if options.duration_s is None else options.duration_s
+    dt_ctrl = mission.control_dt_s
+    n_sub = round(dt_ctrl / options.plant_dt_s)
+    if n_sub < 1 or abs(n_sub * options.plant_dt_s - dt_ctrl) > 1e-9:
+        raise ValueError(
+            f"control period {dt_ctrl} s is not a multiple of the plant step {options.plant_dt_s}"
+        )
+    n_steps = round(duration / dt_ctrl)
+
+    model = plant_model(veh, neutral_buoyancy=True)
+    if dist_on:
+        spec = mission.disturbance
+        waves = WaveConfig(
+            amplitude=tuple(wave_amplitude_from_pose(model, spec.pose_amplitude, spec.period_s)),
+            period_s=tuple(spec.period_s),
+        )
+        current = CurrentConfig(mean_ned_m_s=tuple(spec.current_ned_m_s))
+    else:
+        waves, current = WaveConfig(), CurrentConfig()
+    plant = Plant(
+        veh,
+        PlantConfig(
+            dt_s=options.plant_dt_s, neutral_buoyancy=True, current=current, waves=waves, seed=options.seed
+        ),
+        initial=PlantState.from_eta(mission.initial.eta, mission.initial.nu),
+    )
+    dofs = mission.dofs
+    cfg = _controller_config(options, model_error)
+    ctrl = controller or make_controller(options.controller, veh, dofs, cfg, options.seed)
+    if abs(ctrl.dt_s - dt_ctrl) > 1e-12:
+        _log.warning("controller period %.4f s differs from the mission's %.4f s", ctrl.dt_s, dt_ctrl)
+    allocator = ThrustAllocator(veh, dofs)
+    ctrl.reset(VehicleState(t_s=0.0, eta=mission.controller_initial_eta(), nu=np.array(mission.initial.nu)))
+    unwrap = _Unwrapper(mission.initial.eta)
+    linearize = InnerModelLinearizer(model, dofs, dt_ctrl)
+
+    rec: dict[str, FloatArray] = {
+        "eta": np.empty((n_steps, 6)),
+        "nu": np.empty((n_steps, 6)),
+        "wrench_cmd": np.empty((n_steps, 6)),
+        "wrench_alloc": np.empty((n_steps, 6)),
+        "force_n": np.empty((n_steps, 4)),
+        "angle_rad": np.empty((n_steps, 4)),
+        "esc_pwm_us": np.empty((n_steps, 4)),
+        "servo_pwm_us": np.empty((n_steps, 4)),
+        "solve_time_us": np.full(n_steps, math.nan),
+        "step_time_us": np.empty(n_steps),
+        "theta_tilde_norm": np.full(n_steps, math.nan),
+    }
+    saturated = np.zeros(n_steps, dtype=bool)
+    t_grid = dt_ctrl * np.arange(n_steps, dtype=np.float64)
+    esc_map, servo_map = veh.esc, veh.servo
+    wall0 = time.perf_counter()
+    for k in range(n_steps):
+        t = float(t_grid[k])
+        truth = plant.state
+        eta = unwrap(truth.eta)
+        state = VehicleState(t_s=t, eta=eta, nu=np.array(truth.nu))
+        window = mission.window(t, ctrl.horizon, dt_ctrl)
+        c0 = time.perf_counter()
+        out = ctrl.step(state, window)
+        alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
+        rec["step_time_us"][k] = (time.perf_counter() - c0) * 1e6
+        esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
+        servo = [servo_map.pwm_from_angle(i, float(a)) for i, a in enumerate(alloc.angle_rad)]
+        rec["eta"][k] = eta
+        rec["nu"][k] = truth.nu
+        rec["wrench_cmd"][k] = _full_wrench(out.wrench, dofs)
+        rec["wrench_alloc"][k] = alloc.wrench
+        rec["force_n"][k] = alloc.force_n
+        rec["angle_rad"][k] = alloc.angle_rad
+        rec["esc_pwm_us"][k] = esc
+        rec["servo_pwm_us"][k] = servo
+        saturated[k] = alloc.saturated
+        internals = out.internals
+        if "solve_time_us_outer" in internals or "solve_time_us_inner" in internals:
+            rec["solve_time_us"][k] = float(internals.get("solve_time_us_outer", 0.0)) + float(
+                internals.get("solve_time_us_inner", 0.0)
+            )
+        if options.theta_tilde and "theta_hat" in internals:
+            phi, gamma = linearize(np.asarray(truth.nu))
+            rec["theta_tilde_norm"][k] = _theta_tilde_norm(internals["theta_hat"], phi, gamma)
+        plant.step(esc, servo, n_sub)
+        if progress is not None:
+            progress((k + 1) / n_steps)
+    wall = time.perf_counter() - wall0
+    eta_ref, _ = mission.reference(t_grid)
+    record = RunRecord(
+        t_s=t_grid,
+        eta=rec["eta"],
+        nu=rec["nu"],
+        eta_ref=eta_ref,
+        wrench_cmd=rec["wrench_cmd"],
+        wrench_alloc=rec["wrench_alloc"],
+        force_n=rec["force_n"],
+        angle_rad=rec["angle_rad"],
+        esc_pwm_us=rec["esc_pwm_us"],
+        servo_pwm_us=rec["servo_pwm_us"],
+        saturated=saturated,
+        solve_time_us=rec["solve_time_us"],
+        step_time_us=rec["step_time_us"],
+        theta_tilde_norm=rec["theta_tilde_norm"],
+    )
+    metrics = compute_metrics(mission, record)
+    metrics["wall_s"] = wall
+    metrics["real_time_factor"] = duration / wall if wall > 0 else math.inf
+    metrics["pwm_clamped"] = plant.pwm_clamped
+    _log.info("%s/%s: %.1f s simulated in %.2f s wall", mission.name, options.controller, duration, wall)
+    return RunResult(mission, options, bool(dist_on), float(model_error), record, metrics, wall)
+
+
+# ---------------------------------------------------------------- metrics of a run
+
+
+def settling_scale(mission: Mission, eta_ref: FloatArray, error0: float, dof: int) -> float:
+    """What a DOF's settling bands are fractions of: the initial error, else the reference's span."""
+    if abs(error0) >= SCALE_FLOOR:
+        return abs(error0)
+    span = float(np.ptp(eta_ref[:, dof])) if len(eta_ref) else 0.0
+    return max(span, SCALE_FLOOR)
+
+
+def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
+    """The run's metrics per controlled DOF (see :mod:`groundstation.metrics` for definitions)."""
+    t = record.t_s
+    dofs = mission.dofs
+    err = tracking_error(record.eta, record.eta_ref, dofs)
+    per_dof_rmse = np.atleast_1d(rmse(err))
+    out: dict[str, Any] = {
+        "rmse": {DOF_NAMES[d]: float(per_dof_rmse[j]) for j, d in enumerate(dofs)},
+        "settling_time_s": {},
+        "settled_within": {},
+        "settling_scale": {},
+        "oscillation": {},
+        "steady_state_error": {},
+        "rmse_after_settling": {},
+    }
+    # total: RMS over all controlled DOF together (m and rad mixed, as the paper's single figures)
+    out["rmse"]["total"] = float(np.sqrt(np.mean(err * err))) if err.size else math.nan
+    for j, d in enumerate(dofs):
+        name = DOF_NAMES[d]
+        e = err[:, j]
+        scale = settling_scale(mission, record.eta_ref, float(e[0]), d)
+        s = settling_time(t, e, scale, 0.05, 0.10)
+        out["settling_scale"][name] = scale
+        out["settling_time_s"][name] = {"time_s": s.time_s, "band": s.band, "flagged": s.flagged}
+        out["settled_within"][name] = {f"{b:g}": settling_time(t, e, scale, b, None).time_s for b in BANDS}
+        after = s.time_s if s.settled else math.nan
+        out["oscillation"][name] = oscillation(t, e, after)
+        out["steady_state_error"][name] = steady_state_error(t, e)
+        out["rmse_after_settling"][name] = float(rmse(e[t >= after])) if s.settled else math.nan
+    out["saturated_fraction"] = float(np.mean(record.saturated)) if len(record.saturated) else 0.0
+    theta = record.theta_tilde_norm
+    if np.any(np.isfinite(theta)):
+        b = ultimate_bound(t, theta)
+        out["theta_tilde_norm"] = {
+            "max": b.max,
+            "final_bound": b.final_bound,
+            "previous_bound": b.previous_bound,
+            "initial": b.initial,
+            "final_window_fraction": b.tail_fraction,
+            "bounded": b.bounded,
+        }
+    else:
+        out["theta_tilde_norm"] = None
+    out["solve_time_us"] = percentiles_us(record.solve_time_us)
+    out["step_time_us"] = percentiles_us(record.step_time_us)
+    return out
