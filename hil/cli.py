@@ -20,6 +20,8 @@ _SUBCOMMANDS: dict[str, str] = {
     # name: module
     "vlink": "hil.cmd_vlink",
     "sim": "hil.cmd_sim",
+    "run": "hil.cmd_run",
+    "paper": "hil.cmd_paper",
 }
 
 
