@@ -223,7 +223,8 @@ class _ConicFallback:
     the dual optimum lies at infinity. First ``min s`` with ``|B y - t| <= s`` and
     every ``|y_k| <= rho_k`` (a linear objective, so ``s`` comes out to the solver's
     tolerance, ~1e-10, not its square root); then, when ``s`` is not ~0, the
-    minimum effort ``min |y|^2/2`` among the ``y`` with ``|B y - t| <= s (1 + 1e-9)``.
+    minimum effort ``min |y|^2/2`` among the ``y`` with ``|B y - t| <= s (1 + 5e-10)``
+    (kept only if its residual is within ``1e-9`` relative of ``s``).
     """
 
     def __init__(self, p: _Problem) -> None:
@@ -251,15 +252,34 @@ class _ConicFallback:
             a[m + 1 + 3 * k + 2, 2 * k + 1] = -1.0
             b[m + 1 + 3 * k] = p.rho[k]
         self._b = b
+        self._a = a
+        # keep every entry of the B block in the sparsity pattern so that held-angle
+        # re-solves (other B, same shape) can update the data in place
+        pattern = a.copy()
+        pattern[1 : m + 1, :n] = 1.0
+        ls_a = sparse.csc_matrix(pattern)
+        self._ls_idx = (ls_a.indices.copy(), np.repeat(np.arange(n + 1), np.diff(ls_a.indptr)))
+        ls_a.data = a[self._ls_idx]
         self._ls = clarabel.DefaultSolver(
-            sparse.csc_matrix((n + 1, n + 1)), np.r_[np.zeros(n), 1.0], sparse.csc_matrix(a), b.copy(), cones,
-            settings,
+            sparse.csc_matrix((n + 1, n + 1)), np.r_[np.zeros(n), 1.0], ls_a, b.copy(), cones, settings
         )
         # effort: x = y only, residual bound as data
-        a2 = np.delete(a, n, axis=1)
+        eff_a = sparse.csc_matrix(np.delete(pattern, n, axis=1))
+        self._eff_idx = (eff_a.indices.copy(), np.repeat(np.arange(n), np.diff(eff_a.indptr)))
+        eff_a.data = a[self._eff_idx]
         self._effort = clarabel.DefaultSolver(
-            sparse.identity(n, format="csc"), np.zeros(n), sparse.csc_matrix(a2), b.copy(), cones, settings
+            sparse.identity(n, format="csc"), np.zeros(n), eff_a, b.copy(), cones, settings
         )
+        self._current = p.b.copy()
+
+    def use(self, p: _Problem) -> _ConicFallback:
+        """Switch to the matrix of ``p`` (same shape as the one built for); returns self."""
+        if p.b.shape == self._current.shape and not np.array_equal(p.b, self._current):
+            self._a[1 : self._m + 1, : self._n] = p.b
+            self._ls.update(A=self._a[self._ls_idx])
+            self._effort.update(A=self._a[self._eff_idx])
+            self._current = p.b.copy()
+        return self
 
     def least_squares(self, t: FloatArray) -> FloatArray:
         """A ``y`` in the discs minimising ``|B y - t|``."""
@@ -287,7 +307,7 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
 
 
 def _solve(
-    p: _Problem, t: FloatArray, lam0: FloatArray | None, fallback: Callable[[], _ConicFallback] | None
+    p: _Problem, t: FloatArray, lam0: FloatArray | None, fallback: Callable[[], _ConicFallback]
 ) -> tuple[FloatArray, FloatArray | None, bool]:
     """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, lambda, exact).
 
@@ -302,13 +322,13 @@ def _solve(
     y, *_ = _primal(p, lam)
     if float(np.abs(p.b @ y - t).max()) <= 1e-10 * scale:
         return y, lam, True
-    fb = fallback() if fallback is not None else _ConicFallback(p)
+    fb = fallback().use(p)
     y = _project_discs(p, fb.least_squares(t))
     res = float(np.linalg.norm(p.b @ y - t))
     if res <= 1e-8 * scale:
         return y, None, False  # attainable, on the boundary
-    y_eff = _project_discs(p, fb.min_effort(t, res * (1.0 + 1e-9)))
-    if float(np.linalg.norm(p.b @ y_eff - t)) <= res * (1.0 + 1e-7):
+    y_eff = _project_discs(p, fb.min_effort(t, res * (1.0 + 5e-10)))
+    if float(np.linalg.norm(p.b @ y_eff - t)) <= res * (1.0 + 1e-9):
         return y_eff, None, False
     return y, None, False
 
@@ -476,7 +496,7 @@ class ThrustAllocator:
             if not changed:
                 break
             problem = _build_problem(self._w, self.rows, self._q_rows, groups, veh.force_max_n)
-            y, _, _ = _solve(problem, t, None, None)
+            y, _, _ = _solve(problem, t, lam, self._fallback)
         c = (problem.to_c @ y).reshape(-1, 2)
         force = np.zeros(len(veh.thrusters))
         angle = prev.copy()
