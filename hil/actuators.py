@@ -67,6 +67,8 @@ class PwmCheck:
 
 def check_pwm(pwm_us: ArrayLike, lo_us: float, hi_us: float, fallback_us: ArrayLike) -> PwmCheck:
     """Clamp pulse widths to [lo_us, hi_us]; non-finite entries take ``fallback_us`` (counted apart)."""
+    if isinstance(pwm_us, tuple | list) and len(pwm_us) <= 8:
+        return _check_pwm_small(pwm_us, lo_us, hi_us, fallback_us)
     pwm = np.array(pwm_us, dtype=np.float64, copy=True).reshape(-1)
     bad = ~np.isfinite(pwm)
     n_nan = int(bad.sum())
@@ -75,6 +77,24 @@ def check_pwm(pwm_us: ArrayLike, lo_us: float, hi_us: float, fallback_us: ArrayL
     out = np.clip(pwm, lo_us, hi_us)
     n_clamped = int(np.count_nonzero(out != pwm))
     return PwmCheck(out, n_clamped, n_nan)
+
+
+def _check_pwm_small(
+    pwm_us: tuple[float, ...] | list[float], lo_us: float, hi_us: float, fallback_us: ArrayLike
+) -> PwmCheck:
+    # Same rule as the numpy path, in plain Python: for one vehicle's four pulses this is
+    # several times faster than numpy's per-call overhead, and the plant runs it at up to 1 kHz.
+    out = []
+    n_nan = n_clamped = 0
+    for i, raw in enumerate(pwm_us):
+        v = float(raw)
+        if not math.isfinite(v):
+            n_nan += 1
+            v = float(np.broadcast_to(np.asarray(fallback_us, dtype=np.float64), (len(pwm_us),))[i])
+        c = min(max(v, lo_us), hi_us)
+        n_clamped += c != v
+        out.append(c)
+    return PwmCheck(np.array(out), int(n_clamped), n_nan)
 
 
 def esc_thrust_target(esc: EscCurve, pwm_us: FloatArray) -> FloatArray:

@@ -127,3 +127,19 @@ def test_esc_lag_moves_monotonically_towards_target(f: float, target: float, dt:
     out = esc_lag_step(f, target, dt, 0.05)
     assert min(f, target) - 1e-12 <= out <= max(f, target) + 1e-12
     assert abs(target - out) <= abs(target - f) * math.exp(-dt / 0.05) + 1e-12
+
+
+@given(
+    st.lists(
+        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5000, 5000)),
+        min_size=1,
+        max_size=8,
+    )
+)
+def test_check_pwm_small_and_numpy_paths_agree(values: list[float]) -> None:
+    fallback = 1500.0
+    small = check_pwm(values, 1100, 1900, fallback)
+    big = check_pwm(np.array(values, dtype=np.float64), 1100, 1900, fallback)
+    np.testing.assert_array_equal(small.pwm_us, big.pwm_us)
+    assert (small.n_clamped, small.n_nan) == (big.n_clamped, big.n_nan)
+    assert np.all((small.pwm_us >= 1100) & (small.pwm_us <= 1900))
