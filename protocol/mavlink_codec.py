@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from protocol.generated import oat as mavlink
 from protocol.links import Link, LinkStats
 from protocol.signing import (
+    SIGNING_EPOCH_UNIX_S,
+    TIMESTAMP_UNITS_PER_S,
     ReplayState,
     SignatureChecker,
     SigningConfig,
@@ -140,6 +142,7 @@ class MavCodec:
         self._crc = self._garbage = self._bad = self._unknown = 0
         self._unsigned = self._badsig = self._replay = self._accepted_unsigned = 0
         self._state: ReplayState | None = None
+        self._reserved_ts = 0
         if signing is not None:
             self._state = ReplayState.open(signing.state_path, signing.persist_interval_s)
             checker = SignatureChecker(signing, self._state, self._now_ts)
@@ -161,16 +164,17 @@ class MavCodec:
         with self._lock:
             mav = self.mav
             if self._state is not None:
-                now = signing_timestamp(self._clock())
+                # the outgoing timestamp follows the clock (signing spec), never going back
+                now = int((self._clock() - SIGNING_EPOCH_UNIX_S) * TIMESTAMP_UNITS_PER_S)
                 if mav.signing.timestamp < now:
                     mav.signing.timestamp = now
+                if mav.signing.timestamp >= self._reserved_ts:
+                    self._reserved_ts = self._state.reserve_outgoing(mav.signing.timestamp)
             # msg.pack + seq increment is what MAVLink.send does before writing to its file
             buf: bytes = msg.pack(mav)
             mav.seq = (mav.seq + 1) & 0xFF
             self._packets_out += 1
             self._bytes_out += len(buf)
-            if self._state is not None:
-                self._state.note_outgoing(mav.signing.timestamp - 1)
             return buf
 
     def drain(self) -> bytes:
@@ -181,8 +185,8 @@ class MavCodec:
             self._packets_out += len(chunks)
             self._bytes_out += len(buf)
             chunks.clear()
-            if self._state is not None and buf:
-                self._state.note_outgoing(self.mav.signing.timestamp - 1)
+            if self._state is not None and self.mav.signing.timestamp >= self._reserved_ts:
+                self._reserved_ts = self._state.reserve_outgoing(self.mav.signing.timestamp)
             return buf
 
     # ------------------------------------------------------------ receiving

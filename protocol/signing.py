@@ -37,7 +37,10 @@ from protocol.errors import OatError
 __all__ = [
     "ALLOW_UNSIGNED_LINK_MAINTENANCE",
     "KEY_LEN",
+    "OUTGOING_LEASE",
     "SIGNATURE_LEN",
+    "SIGNING_EPOCH_UNIX_S",
+    "TIMESTAMP_UNITS_PER_S",
     "ReplayState",
     "SignatureChecker",
     "SigningConfig",
@@ -58,6 +61,7 @@ SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z, MAVLink 2 signing 
 TIMESTAMP_UNITS_PER_S = 100_000  # 10 us units, MAVLink 2 signing spec
 NEW_STREAM_WINDOW = 60 * TIMESTAMP_UNITS_PER_S  # one minute, MAVLink 2 signing spec
 TIMESTAMP_MAX = (1 << 48) - 1  # 48-bit field, MAVLink 2 signing spec
+OUTGOING_LEASE = 10 * TIMESTAMP_UNITS_PER_S  # ours: 10 s of timestamps reserved per state-file write
 
 # HEARTBEAT (0) and RADIO_STATUS (109), ids from common.xml: what a SiK radio or a
 # not-yet-keyed peer may send unsigned; the signing spec suggests allowing RADIO_STATUS.
@@ -210,11 +214,17 @@ class ReplayState:
         self._dirty = True
         self._maybe_persist()
 
-    def note_outgoing(self, timestamp: int) -> None:
-        """Record our latest outgoing timestamp."""
-        self.outgoing = timestamp
+    def reserve_outgoing(self, timestamp: int) -> int:
+        """Persist a lease of outgoing timestamps above ``timestamp``; return the lease's end.
+
+        Why a lease: writing the file for every signed frame would cost more than the
+        signing; after a crash the sender restarts above the lease, so above every
+        timestamp it sent, while the file is written only once per ``OUTGOING_LEASE``.
+        """
+        self.outgoing = min(timestamp + OUTGOING_LEASE, TIMESTAMP_MAX)
         self._dirty = True
-        self._maybe_persist()
+        self.persist()
+        return self.outgoing
 
     def _maybe_persist(self) -> None:
         if self.path is not None and self.clock() - self._last_persist_s >= self.persist_interval_s:

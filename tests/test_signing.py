@@ -272,3 +272,22 @@ def test_interoperates_with_pymavlink_signing() -> None:
     pm_rx.signing.timestamp = signing_timestamp()
     (msg,) = pm_rx.parse_buffer(MavCodec(1, 1, _cfg()).encode(_hb()))
     assert msg._signed and pm_rx.signing.goodsig_count == 1
+
+
+def test_outgoing_timestamps_are_leased_not_written_per_frame(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    writes = []
+    real_persist = ReplayState.persist
+
+    def counting(self: ReplayState) -> None:
+        writes.append(self.outgoing)
+        real_persist(self)
+
+    monkeypatch.setattr(ReplayState, "persist", counting)
+    state = tmp_path / "gcs.json"
+    gcs = MavCodec(255, 190, _cfg(state_path=state))
+    frames = [gcs.encode(_hb()) for _ in range(1000)]
+    last_ts = int.from_bytes(frames[-1][-12:-6], "little")
+    assert len(writes) == 1  # one lease covers the whole burst
+    assert json.loads(state.read_text())["outgoing"] > last_ts  # the file is ahead of every frame sent
