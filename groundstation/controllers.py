@@ -794,11 +794,13 @@ def make_controller(
     """Build ``"ffampc"``, ``"mpc"`` or ``"pid"`` on ``dofs`` with the (default) config.
 
     ``model_error_pct`` overrides ``config.control.model_error_pct`` (the bias of the
-    cascade's initial inner model). ``seed`` only concerns the PID: the shipped gains
-    are used when they were tuned with that seed (or ``seed`` is None), otherwise the
-    tuning runs now with that seed (a few seconds). The MPCs are deterministic.
+    cascade's initial inner model). ``seed`` is accepted for a uniform factory signature
+    and changes nothing: the MPCs are deterministic, and the PID uses the shipped gains,
+    which were tuned with ``config.pid_tuning.seed`` (when the gains file records another
+    seed, the tuning reruns here with the config's seed, a few seconds).
     """
     cfg = config if config is not None else load_controller_config()
+    del seed
     if name == "ffampc":
         return CascadeMPC(vehicle, dofs, cfg, feedforward=True, adaptive=True, model_error_pct=model_error_pct)
     if name == "mpc":
@@ -807,9 +809,10 @@ def make_controller(
         gains = pid_gains
         if gains is None:
             gains = load_pid_gains(cfg.pid.gains_file or None)
-            if seed is not None and seed != gains.seed:
-                _log.info("PID gains for seed %d not shipped: tuning now", seed)
-                gains = tune_pid(vehicle, cfg, seed, dofs)
+            if gains.seed != cfg.pid_tuning.seed:
+                _log.info("shipped PID gains were tuned with seed %d, config says %d: tuning now",
+                          gains.seed, cfg.pid_tuning.seed)
+                gains = tune_pid(vehicle, cfg, cfg.pid_tuning.seed)
         return PidController(vehicle, dofs, gains, cfg)
     raise ControllerError(f"unknown controller {name!r}: expected ffampc, mpc or pid")
 

@@ -10,9 +10,12 @@ the cost ``(Y - R)' R1 (Y - R) + dV' R2 dV`` over ``Np`` predictions and ``Nc`` 
 is condensed into a QP in ``dV``, with
 
 - the terminal equality ``y_{k+Nc} = r_{k+Nc}`` (eq. 11) as hard equality rows. When no
-  input sequence within the bounds reaches the reference in Nc moves, OSQP reports the QP
-  primal infeasible (in about 25 iterations here); the step is then re-solved with those
-  rows opened (``l = -inf, u = +inf``, same pattern) and flagged ``terminal_relaxed``.
+  input sequence within the bounds reaches the reference in Nc moves (a large error: the
+  paper's 0.25 m / 90 deg initial errors are out of reach in Nc = 8 moves at the vehicle's
+  acceleration limits), those rows are opened (``l = -inf, u = +inf``, same pattern) for
+  that step and the status says ``terminal_relaxed``. Reachability is checked before the
+  solve per DOF (greedy bang-bang moves, exact for decoupled dynamics); if OSQP still finds
+  the QP infeasible (coupled dynamics) the step is re-solved with the rows opened.
   (An exact L1 penalty with slacks keeps the QP always feasible, but measured here it
   needs 3-10x more ADMM iterations, so it was dropped.)
 - input bounds ``v_min <= v_{k-1} + cumsum(dV) <= v_max`` and increment bounds
@@ -32,6 +35,7 @@ import logging
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -42,7 +46,158 @@ from groundstation.config import SolverConfig
 __all__ = ["IncrementalMPC", "MpcSolution", "augmented_model"]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 _log = logging.getLogger(__name__)
+
+
+# The two kernels below run every control period for both loops. They are compiled with
+# numba because the same arithmetic in numpy is some 20 small-array calls per loop, each
+# costing microseconds of interpreter overhead: more than OSQP's own solve here.
+
+
+@numba.njit(cache=True)
+def _condense_kernel(
+    phi: FloatArray,
+    gamma: FloatArray,
+    np_h: int,
+    nc: int,
+    w1: FloatArray,
+    w2: FloatArray,
+    rows_u: IntArray,
+    cols_u: IntArray,
+    theta: FloatArray,
+    s: FloatArray,
+    hess: FloatArray,
+    px: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    n, m = gamma.shape
+    pw = np.eye(n)
+    nxt = np.zeros((n, n))
+    t = np.zeros((n, n))
+    h = np.zeros((np_h, n, m))
+    for q in range(np_h):
+        for i in range(n):
+            for k in range(n):
+                t[i, k] += pw[i, k]  # T_q
+        for i in range(n):
+            for k in range(m):
+                acc = 0.0
+                for p in range(n):
+                    acc += t[i, p] * gamma[p, k]
+                h[q, i, k] = acc
+        for i in range(n):
+            for k in range(n):
+                acc = 0.0
+                for p in range(n):
+                    acc += pw[i, p] * phi[p, k]
+                nxt[i, k] = acc
+        for i in range(n):
+            for k in range(n):
+                pw[i, k] = nxt[i, k]  # Phi^(q+1)
+                s[q, i, k] = t[i, k] + pw[i, k] - (1.0 if i == k else 0.0)  # T_{q+1} - I
+    theta[:, :] = 0.0
+    for j in range(np_h):
+        for lc in range(min(j + 1, nc)):
+            for i in range(n):
+                for k in range(m):
+                    theta[j * n + i, lc * m + k] = h[j - lc, i, k]
+    # Hessian by blocks: B(l1, l2) = sum_{j >= l2} H[j-l1]' W1 H[j-l2]. Only the first block
+    # row is summed; B(l1+1, l2+1) = B(l1, l2) - H[Np-1-l1]' W1 H[Np-1-l2] gives the rest.
+    for l2 in range(nc):
+        for a in range(m):
+            for b in range(m):
+                acc = 0.0
+                for j in range(l2, np_h):
+                    for i in range(n):
+                        acc += h[j, i, a] * w1[i] * h[j - l2, i, b]
+                hess[a, l2 * m + b] = 2.0 * acc
+    for l1 in range(1, nc):
+        for l2 in range(l1, nc):
+            for a in range(m):
+                for b in range(m):
+                    acc = 0.0
+                    for i in range(n):
+                        acc += h[np_h - l1, i, a] * w1[i] * h[np_h - l1 - (l2 - l1), i, b]
+                    hess[l1 * m + a, l2 * m + b] = hess[(l1 - 1) * m + a, (l2 - 1) * m + b] - 2.0 * acc
+    for a in range(nc * m):
+        for b in range(a):
+            hess[a, b] = hess[b, a]
+    for a in range(nc * m):
+        hess[a, a] += 2.0 * w2[a % m]
+    for k in range(rows_u.shape[0]):
+        px[k] = hess[rows_u[k], cols_u[k]]
+
+
+@numba.njit(cache=True)
+def _vectors_kernel(
+    theta: FloatArray,
+    s: FloatArray,
+    dx: FloatArray,
+    y: FloatArray,
+    v_prev: FloatArray,
+    ref: FloatArray,
+    w1: FloatArray,
+    v_min: FloatArray,
+    v_max: FloatArray,
+    dv_max: FloatArray,
+    nc: int,
+    terminal: bool,
+    q: FloatArray,
+    lo: FloatArray,
+    up: FloatArray,
+    flag: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    np_h, n = ref.shape
+    m = v_prev.shape[0]
+    nz = nc * m
+    err = np.empty(np_h * n)
+    for j in range(np_h):
+        for i in range(n):
+            acc = y[i] - ref[j, i]
+            for k in range(n):
+                acc += s[j, i, k] * dx[k]
+            err[j * n + i] = acc
+    for a in range(nz):
+        acc = 0.0
+        for r in range(np_h * n):
+            acc += theta[r, a] * w1[r % n] * err[r]
+        q[a] = 2.0 * acc
+    off = 0
+    feasible = True
+    if terminal:
+        for i in range(n):
+            need = -err[(nc - 1) * n + i]
+            lo[i] = need
+            up[i] = need
+            if n == m:
+                # decoupled reachability of y_{k+Nc}: greedy moves, earliest first
+                v_hi = v_prev[i]
+                v_lo = v_prev[i]
+                reach_hi = 0.0
+                reach_lo = 0.0
+                for lc in range(nc):
+                    g = theta[(nc - 1) * n + i, lc * m + i]
+                    d_hi = max(min(dv_max[i], v_max[i] - v_hi), -dv_max[i])
+                    d_lo = min(max(-dv_max[i], v_min[i] - v_lo), dv_max[i])
+                    v_hi += d_hi
+                    v_lo += d_lo
+                    reach_hi += g * d_hi
+                    reach_lo += g * d_lo
+                hi_r = max(reach_hi, reach_lo)
+                lo_r = min(reach_hi, reach_lo)
+                slack = 1e-9 + 1e-6 * (hi_r - lo_r)
+                if need > hi_r + slack or need < lo_r - slack:
+                    feasible = False
+        off = n
+    flag[0] = 1.0 if feasible else 0.0
+    for step in range(nc):
+        for i in range(m):
+            reach = (step + 1) * dv_max[i]
+            k = off + step * m + i
+            lo[k] = min(max(v_min[i] - v_prev[i], -reach), reach)
+            up[k] = min(max(v_max[i] - v_prev[i], -reach), reach)
+            lo[off + nz + step * m + i] = -dv_max[i]
+            up[off + nz + step * m + i] = dv_max[i]
 
 
 def augmented_model(phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -85,6 +240,7 @@ class IncrementalMPC:
         dv_max: ArrayLike,
         terminal: bool,
         solver: SolverConfig,
+        use_extension: bool = True,
     ) -> None:
         phi_a = np.array(phi, dtype=np.float64)
         gamma_a = np.array(gamma, dtype=np.float64)
@@ -107,33 +263,37 @@ class IncrementalMPC:
         self._nz = nz
         self._nvar = nz
 
-        # Toeplitz block index: block (j, l) of Theta is H[j - l] (index 0 = zero block).
-        j = np.arange(np_horizon)[:, None]
-        lcol = np.arange(nc_horizon)[None, :]
-        self._toe = np.where(j >= lcol, j - lcol + 1, 0)
         self._w1_big = np.tile(self._w1, np_horizon)
-        self._w2_big = np.tile(self._w2, nc_horizon)
         # upper triangle of the dense dV block, in CSC order (column by column)
         cols_u, rows_u = [], []
         for c in range(nz):
             rows_u.extend(range(c + 1))
             cols_u.extend([c] * (c + 1))
-        self._rows_u = np.array(rows_u)
-        self._cols_u = np.array(cols_u)
-        # steps ahead for the cumulative bounds (1..Nc), per input
-        self._steps = np.repeat(np.arange(1, nc_horizon + 1, dtype=np.float64), m)
+        self._rows_u = np.array(rows_u, dtype=np.int64)
+        self._cols_u = np.array(cols_u, dtype=np.int64)
+        # work arrays filled in place by the kernels
+        self._theta = np.zeros((np_horizon * n, nz))
+        self._s = np.zeros((np_horizon, n, n))
+        self._hess = np.zeros((nz, nz))
+        self._px = np.zeros(self._rows_u.shape[0])
+        n_rows = (n if terminal else 0) + 2 * nz
+        self._q = np.zeros(nz)
+        self._lo = np.zeros(n_rows)
+        self._up = np.zeros(n_rows)
+        self._flag = np.ones(1)
+        self._pending_mat = False
 
         self._condense(phi_a, gamma_a)
         p_mat = self._p_matrix()
         a_mat = self._a_matrix()
-        q, lo, up = self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros((np_horizon, n)))
+        self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros((np_horizon, n)))
         self._solver = osqp.OSQP()
         self._solver.setup(
             p_mat,
-            q,
+            self._q.copy(),
             a_mat,
-            lo,
-            up,
+            self._lo.copy(),
+            self._up.copy(),
             eps_abs=solver.eps_abs,
             eps_rel=solver.eps_rel,
             max_iter=solver.max_iter,
@@ -141,54 +301,39 @@ class IncrementalMPC:
             warm_starting=solver.warm_starting,
             verbose=False,
         )
+        self._pending_mat = False
+        # The osqp wrapper's update()/solve() add some 25 us each per call here (keyword
+        # checks, a namespace of every info field, a deprecation warning); its extension
+        # object takes the same data directly. Used when present (osqp 1.x), else the wrapper.
+        ext = getattr(self._solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "solve", "solution", "info")
+        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+        if not use_extension:
+            self._ext = None
 
     # ------------------------------------------------------------ condensing
 
     def _condense(self, phi: FloatArray, gamma: FloatArray) -> None:
-        n, m, nh = self.n, self.m, self.np_horizon
-        if np.array_equal(phi, np.eye(n)):
-            # integrator (outer loop, Phi1 = I): T_q = (q + 1) I in closed form
-            k = np.arange(1, nh + 1, dtype=np.float64)
-            h = k[:, None, None] * gamma[None, :, :]
-            s = np.zeros((nh, n, n))
-            s[:] = np.eye(n)
-            s *= k[:, None, None]
-        else:
-            # powers Phi^0..Phi^Np by doubling (a handful of batched products)
-            pw = np.empty((nh + 1, n, n))
-            pw[0] = np.eye(n)
-            pw[1] = phi
-            have = 2
-            while have < nh + 1:
-                base = pw[have - 1] @ phi  # Phi^have
-                take = min(have, nh + 1 - have)
-                pw[have : have + take] = pw[:take] @ base
-                have += take
-            t = np.cumsum(pw, axis=0)  # T_0..T_Np
-            h = t[:nh] @ gamma  # T_q Gamma, q = 0..Np-1
-            s = t[1:] - np.eye(n)  # S_j = T_j - I, j = 1..Np
-        hpad = np.concatenate([np.zeros((1, n, m)), h], axis=0)
-        theta = hpad[self._toe]  # (Np, Nc, n, m)
-        self._theta = theta.transpose(0, 2, 1, 3).reshape(nh * n, self.nc_horizon * m)
-        self._s = s  # (Np, n, n) free response of dx
-        self._phi = phi
-        self._gamma = gamma
-
-    def _hessian(self) -> FloatArray:
-        th = self._theta
-        return 2.0 * (th.T @ (self._w1_big[:, None] * th)) + np.diag(2.0 * self._w2_big)
+        phi_c = np.ascontiguousarray(phi, dtype=np.float64)
+        gamma_c = np.ascontiguousarray(gamma, dtype=np.float64)
+        _condense_kernel(
+            phi_c, gamma_c, self.np_horizon, self.nc_horizon, self._w1, self._w2,
+            self._rows_u, self._cols_u, self._theta, self._s, self._hess, self._px,
+        )  # fmt: skip
+        self._phi = phi_c
+        self._gamma = gamma_c
+        if self.terminal:
+            k, n = self.nc_horizon - 1, self.n
+            self._term = self._theta[k * n : (k + 1) * n, :]
+        self._pending_mat = True
 
     def _p_matrix(self) -> sp.csc_matrix:
-        data = self._hessian()[self._rows_u, self._cols_u]
+        data = self._px.copy()
         nz = self._nz
         indptr = np.zeros(self._nvar + 1, dtype=np.int64)
         indptr[1 : nz + 1] = np.cumsum(np.arange(1, nz + 1))
         indptr[nz + 1 :] = indptr[nz]
         return sp.csc_matrix((data, self._rows_u.copy(), indptr), shape=(self._nvar, self._nvar))
-
-    def _terminal_block(self) -> FloatArray:
-        n, k = self.n, self.nc_horizon - 1
-        return self._theta[k * n : (k + 1) * n, :]
 
     def _a_matrix(self) -> sp.csc_matrix:
         n, m, nc, nz = self.n, self.m, self.nc_horizon, self._nz
@@ -204,7 +349,7 @@ class IncrementalMPC:
         pattern = dense != 0.0
         if self.terminal:
             pattern[:n, :nz] = True  # the terminal row changes with the model: keep it dense
-            dense[:n, :nz] = self._terminal_block()
+            dense[:n, :nz] = self._term
         rows, cols = np.nonzero(pattern.T)  # column-major order: (col, row) pairs
         cols, rows = rows, cols
         data = dense[rows, cols]
@@ -218,25 +363,11 @@ class IncrementalMPC:
             self._ax_term_cols = cols[sel]
         return mat
 
-    def _vectors(
-        self, dx: FloatArray, y: FloatArray, v_prev: FloatArray, ref: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        n, nc = self.n, self.nc_horizon
-        free = y[None, :] + self._s @ dx  # (Np, n)
-        err = (free - ref).reshape(-1)
-        q = np.zeros(self._nvar)
-        q[: self._nz] = 2.0 * (self._theta.T @ (self._w1_big * err))
-        reach = self._steps * np.tile(self.dv_max, nc)
-        lo_c = np.clip(np.tile(self.v_min - v_prev, nc), -reach, reach)
-        hi_c = np.clip(np.tile(self.v_max - v_prev, nc), -reach, reach)
-        dvm = np.tile(self.dv_max, nc)
-        lo_parts = [lo_c, -dvm]
-        up_parts = [hi_c, dvm]
-        if self.terminal:
-            rhs = ref[nc - 1] - free[nc - 1]
-            lo_parts = [rhs, *lo_parts]
-            up_parts = [rhs, *up_parts]
-        return q, np.concatenate(lo_parts), np.concatenate(up_parts)
+    def _vectors(self, dx: FloatArray, y: FloatArray, v_prev: FloatArray, ref: FloatArray) -> None:
+        _vectors_kernel(
+            self._theta, self._s, dx, y, v_prev, ref, self._w1, self.v_min, self.v_max, self.dv_max,
+            self.nc_horizon, self.terminal, self._q, self._lo, self._up, self._flag,
+        )  # fmt: skip
 
     # ------------------------------------------------------------ public
 
@@ -245,42 +376,63 @@ class IncrementalMPC:
         """``(S, Theta)``: ``Y = 1 y + S dx + Theta dV`` with S of shape (Np, n, n)."""
         return self._s.copy(), self._theta.copy()
 
-    def set_model(self, phi: ArrayLike, gamma: ArrayLike) -> None:
-        """Replace ``Phi, Gamma``: re-condense and update P and A in place (same pattern)."""
-        phi_a = np.asarray(phi, dtype=np.float64)
-        gamma_a = np.asarray(gamma, dtype=np.float64)
-        self._condense(phi_a, gamma_a)
-        px = self._hessian()[self._rows_u, self._cols_u]
-        if self.terminal:
-            self._ax[self._ax_term_pos] = self._terminal_block()[self._ax_term_rows, self._ax_term_cols]
-            self._solver.update(Px=px, Ax=self._ax)
+    def _run(self, lo: FloatArray, up: FloatArray) -> tuple[FloatArray | None, str, float, int]:
+        """Push the changed data into the OSQP workspace and solve (warm-started)."""
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=self._q, l=lo, u=up)
+            if self._pending_mat:
+                ext.update_data_mat(P_x=self._px, P_i=None, A_x=self._sync_ax(), A_i=None)
+            ext.solve()
+            info = ext.info
+            x = np.array(ext.solution.x)
+            status, solve_s, iters = str(info.status), float(info.solve_time), int(info.iter)
         else:
-            self._solver.update(Px=px)
+            if self._pending_mat:
+                self._solver.update(q=self._q, l=lo, u=up, Px=self._px, Ax=self._sync_ax())
+            else:
+                self._solver.update(q=self._q, l=lo, u=up)
+            res = self._solver.solve(raise_error=False)
+            x = None if res.x is None else np.array(res.x)
+            status, solve_s, iters = str(res.info.status), float(res.info.solve_time), int(res.info.iter)
+        self._pending_mat = False
+        return x, status, solve_s * 1e6, iters
+
+    def _sync_ax(self) -> FloatArray | None:
+        if not self.terminal:
+            return None
+        self._ax[self._ax_term_pos] = self._term[self._ax_term_rows, self._ax_term_cols]
+        return self._ax
+
+    def set_model(self, phi: ArrayLike, gamma: ArrayLike) -> None:
+        """Replace ``Phi, Gamma``: re-condense; P and A are updated in place at the next solve."""
+        self._condense(np.asarray(phi, dtype=np.float64), np.asarray(gamma, dtype=np.float64))
 
     def solve(self, dx: ArrayLike, y: ArrayLike, v_prev: ArrayLike, ref: ArrayLike) -> MpcSolution:
         """Optimal moves from the augmented state ``[dx; y]``, the last input and ``ref`` (Np, n)."""
-        dx_a = np.asarray(dx, dtype=np.float64)
-        y_a = np.asarray(y, dtype=np.float64)
-        vp = np.asarray(v_prev, dtype=np.float64)
-        r = np.asarray(ref, dtype=np.float64).reshape(self.np_horizon, self.n)
+        dx_a = np.ascontiguousarray(dx, dtype=np.float64)
+        y_a = np.ascontiguousarray(y, dtype=np.float64)
+        vp = np.ascontiguousarray(v_prev, dtype=np.float64)
+        r = np.ascontiguousarray(ref, dtype=np.float64).reshape(self.np_horizon, self.n)
         t0 = time.perf_counter_ns()
-        q, lo, up = self._vectors(dx_a, y_a, vp, r)
-        self._solver.update(q=q, l=lo, u=up)
-        res = self._solver.solve()
-        status = str(res.info.status)
-        osqp_us = float(res.info.solve_time) * 1e6
-        iters = int(res.info.iter)
-        if self.terminal and status not in _SOLVED:
-            # the terminal equality cannot be met within the bounds: open its rows
-            lo[: self.n] = -np.inf
-            up[: self.n] = np.inf
-            self._solver.update(l=lo, u=up)
-            res = self._solver.solve()
-            status = f"terminal_relaxed:{res.info.status}"
-            osqp_us += float(res.info.solve_time) * 1e6
-            iters += int(res.info.iter)
+        self._vectors(dx_a, y_a, vp, r)
+        relaxed = self.terminal and self._flag[0] == 0.0
+        if relaxed:
+            # eq. 11 is out of reach within the bounds (decoupled check): open its rows
+            self._lo[: self.n] = -_INF
+            self._up[: self.n] = _INF
+        x, status, osqp_us, iters = self._run(self._lo, self._up)
+        if self.terminal and not relaxed and status not in _SOLVED:
+            # coupled case the check missed: open the terminal rows and solve again
+            self._lo[: self.n] = -_INF
+            self._up[: self.n] = _INF
+            x, status, t2, i2 = self._run(self._lo, self._up)
+            relaxed = True
+            osqp_us += t2
+            iters += i2
+        if relaxed:
+            status = f"terminal_relaxed:{status}"
         t1 = time.perf_counter_ns()
-        x = res.x
         if x is None or not np.all(np.isfinite(x)):
             _log.warning("OSQP returned no usable solution (%s): holding the input", status)
             x = np.zeros(self._nvar)
@@ -305,3 +457,4 @@ class IncrementalMPC:
 
 
 _SOLVED = frozenset({"solved", "solved inaccurate"})
+_INF = 1e30  # OSQP_INFTY: bounds at or beyond it are treated as infinite

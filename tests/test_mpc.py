@@ -1,0 +1,185 @@
+"""The incremental MPC core: condensing, the analytic optimum, the terminal constraint, bounds."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from groundstation.config import load_controller_config
+from groundstation.mpc import IncrementalMPC, augmented_model
+
+SOLVER = load_controller_config().solver
+
+
+def _plant(seed: int, n: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    phi = 0.9 * np.eye(n) + 0.02 * rng.standard_normal((n, n))
+    gamma = 0.1 * np.eye(n) + 0.01 * rng.standard_normal((n, n))
+    return phi, gamma
+
+
+def _wang_matrices(phi: np.ndarray, gamma: np.ndarray, np_h: int, nc: int) -> tuple[np.ndarray, np.ndarray]:
+    """F and Phi of Wang (2009) eq. 1.11, from explicit powers of the augmented A."""
+    a, b, c = augmented_model(phi, gamma)
+    n = phi.shape[0]
+    m = gamma.shape[1]
+    f = np.vstack([c @ np.linalg.matrix_power(a, j) for j in range(1, np_h + 1)])
+    th = np.zeros((np_h * n, nc * m))
+    for j in range(1, np_h + 1):
+        for k in range(nc):
+            if j - 1 - k >= 0:
+                th[(j - 1) * n : j * n, k * m : (k + 1) * m] = c @ np.linalg.matrix_power(a, j - 1 - k) @ b
+    return f, th
+
+
+def _mpc(phi: np.ndarray, gamma: np.ndarray, **kw: object) -> IncrementalMPC:
+    args: dict[str, object] = dict(
+        np_horizon=20, nc_horizon=5, r1=1.0, r2=0.1, v_min=-1e6, v_max=1e6, dv_max=1e6, terminal=False
+    )
+    args.update(kw)
+    return IncrementalMPC(phi, gamma, solver=SOLVER, **args)  # type: ignore[arg-type]
+
+
+def test_augmented_model_is_wangs_form() -> None:
+    phi, gamma = _plant(0)
+    a, b, c = augmented_model(phi, gamma)
+    n = phi.shape[0]
+    assert np.allclose(a[:n, :n], phi) and np.allclose(a[n:, :n], phi)
+    assert np.allclose(a[n:, n:], np.eye(n)) and np.allclose(a[:n, n:], 0.0)
+    assert np.allclose(b, np.vstack([gamma, gamma]))
+    assert np.allclose(c, np.hstack([np.zeros((n, n)), np.eye(n)]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_condensed_prediction_matches_explicit_powers(seed: int) -> None:
+    phi, gamma = _plant(seed)
+    mpc = _mpc(phi, gamma)
+    f, th = _wang_matrices(phi, gamma, 20, 5)
+    s, theta = mpc.prediction_matrices
+    assert np.allclose(theta, th, atol=1e-12)
+    n = phi.shape[0]
+    f_free = np.concatenate([np.hstack([s[j], np.eye(n)]) for j in range(20)])
+    assert np.allclose(f_free, f, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_unconstrained_mpc_equals_the_analytic_solution(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    phi, gamma = _plant(seed)
+    r1, r2 = 2.0, 0.3
+    # tight tolerances: the comparison is about the formulation, not OSQP's default accuracy
+    tight = replace(SOLVER, eps_abs=1e-10, eps_rel=1e-10, max_iter=100_000, polishing=True)
+    mpc = IncrementalMPC(
+        phi, gamma, np_horizon=20, nc_horizon=5, r1=r1, r2=r2, v_min=-1e6, v_max=1e6, dv_max=1e6,
+        terminal=False, solver=tight,
+    )  # fmt: skip
+    f, th = _wang_matrices(phi, gamma, 20, 5)
+    for _ in range(3):
+        dx, y = 0.1 * rng.standard_normal(4), rng.standard_normal(4)
+        ref = rng.standard_normal((20, 4))
+        sol = mpc.solve(dx, y, np.zeros(4), ref)
+        xa = np.concatenate([dx, y])
+        # Wang eq. 1.13: dU = (Phi' R1 Phi + R2)^-1 Phi' R1 (R - F x)
+        du = np.linalg.solve(r1 * th.T @ th + r2 * np.eye(20), r1 * th.T @ (ref.reshape(-1) - f @ xa))
+        assert sol.status == "solved"
+        assert np.allclose(sol.delta_v.reshape(-1), du, atol=1e-6 * max(1.0, np.abs(du).max()))
+        assert np.allclose(sol.y_pred.reshape(-1), f @ xa + th @ du, atol=1e-6)
+
+
+def test_set_model_updates_in_place_and_matches_a_fresh_setup() -> None:
+    rng = np.random.default_rng(7)
+    phi, gamma = _plant(5)
+    phi2, gamma2 = _plant(6)
+    kw = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True)
+    moved = _mpc(phi, gamma, **kw)
+    dx, y, ref = 0.01 * rng.standard_normal(4), 0.1 * rng.standard_normal(4), np.zeros((20, 4))
+    moved.solve(dx, y, np.zeros(4), ref)
+    moved.set_model(phi2, gamma2)
+    a = moved.solve(dx, y, np.zeros(4), ref)
+    b = _mpc(phi2, gamma2, **kw).solve(dx, y, np.zeros(4), ref)
+    assert np.allclose(a.delta_v, b.delta_v, atol=1e-4)
+    # a model whose entries become exactly zero keeps the pattern (pre-allocated entries)
+    moved.set_model(np.diag(np.diag(phi2)), np.diag(np.diag(gamma2)))
+    c = moved.solve(dx, y, np.zeros(4), ref)
+    d = _mpc(np.diag(np.diag(phi2)), np.diag(np.diag(gamma2)), **kw).solve(dx, y, np.zeros(4), ref)
+    assert np.allclose(c.delta_v, d.delta_v, atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [8, 9, 10])
+def test_terminal_constraint_holds_when_reachable(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    phi, gamma = _plant(seed)
+    mpc = _mpc(phi, gamma, v_min=-5.0, v_max=5.0, dv_max=2.0, terminal=True, nc_horizon=5)
+    for _ in range(5):
+        y = 0.2 * rng.standard_normal(4)
+        ref = np.tile(y + 0.05 * rng.standard_normal(4), (20, 1))
+        sol = mpc.solve(np.zeros(4), y, np.zeros(4), ref)
+        assert sol.status == "solved"
+        # y_{k+Nc} from the plant itself, not from the solver's prediction
+        x, v = np.zeros(4), np.zeros(4)
+        yy, xprev = y.copy(), y - x
+        for dv in sol.delta_v:
+            v = v + dv
+            x_next = phi @ (yy - xprev) + gamma @ dv  # incremental plant: dx+ = Phi dx + Gamma dv
+            xprev, yy = yy, yy + x_next
+        assert np.allclose(yy, ref[4], atol=1e-4)
+        assert sol.terminal_gap < 1e-4
+    # without the constraint the same problem does not land on the reference
+    free = _mpc(phi, gamma, v_min=-5.0, v_max=5.0, dv_max=2.0, terminal=False, nc_horizon=5)
+    sol = free.solve(np.zeros(4), y, np.zeros(4), ref)
+    assert np.max(np.abs(sol.y_pred[4] - ref[4])) > 1e-3
+
+
+def test_unreachable_terminal_is_relaxed_and_bounds_still_hold() -> None:
+    phi, gamma = _plant(11)
+    mpc = _mpc(phi, gamma, v_min=-0.5, v_max=0.5, dv_max=0.1, terminal=True, nc_horizon=5)
+    v_prev = np.array([0.45, -0.45, 0.0, 0.2])
+    sol = mpc.solve(np.zeros(4), np.zeros(4), v_prev, np.full((20, 4), 10.0))
+    assert sol.status.startswith("terminal_relaxed")
+    assert np.all(np.abs(sol.delta_v) <= 0.1 + 1e-9)
+    assert np.all(sol.v <= 0.5 + 1e-4) and np.all(sol.v >= -0.5 - 1e-4)
+    assert sol.terminal_gap > 1.0
+    # and the next, reachable, step is exact again
+    sol = mpc.solve(np.zeros(4), np.zeros(4), np.zeros(4), np.full((20, 4), 1e-3))
+    assert sol.status == "solved" and sol.terminal_gap < 1e-5
+
+
+def test_input_and_increment_bounds_hold_from_outside_the_box() -> None:
+    phi, gamma = _plant(12)
+    mpc = _mpc(phi, gamma, v_min=-1.0, v_max=1.0, dv_max=0.2, terminal=False)
+    # previous input above the bound (a measured velocity in the outer loop): come back at dv_max
+    sol = mpc.solve(np.zeros(4), np.zeros(4), np.array([1.5, 0.0, 0.0, 0.0]), np.full((20, 4), 5.0))
+    assert np.all(np.abs(sol.delta_v) <= 0.2 + 1e-9)
+    assert sol.delta_v[0, 0] == pytest.approx(-0.2, abs=1e-4)
+    assert np.all(sol.v[3:, 1:] <= 1.0 + 1e-4)
+
+
+def test_extension_fast_path_equals_the_wrapper() -> None:
+    rng = np.random.default_rng(13)
+    phi, gamma = _plant(13)
+    kw = dict(v_min=-1.0, v_max=1.0, dv_max=0.3, terminal=True)
+    fast = _mpc(phi, gamma, **kw)
+    slow = IncrementalMPC(
+        phi, gamma, np_horizon=20, nc_horizon=5, r1=1.0, r2=0.1, solver=SOLVER, use_extension=False, **kw
+    )
+    assert fast._ext is not None and slow._ext is None
+    for _ in range(3):
+        phi2 = phi + 0.01 * rng.standard_normal((4, 4))
+        fast.set_model(phi2, gamma)
+        slow.set_model(phi2, gamma)
+        args = (0.01 * rng.standard_normal(4), 0.05 * rng.standard_normal(4), np.zeros(4), np.zeros((20, 4)))
+        a, b = fast.solve(*args), slow.solve(*args)
+        assert a.status == b.status
+        assert np.allclose(a.delta_v, b.delta_v, atol=1e-6)
+
+
+def test_bad_dimensions_are_refused() -> None:
+    phi, gamma = _plant(0)
+    with pytest.raises(ValueError, match="phi must be"):
+        _mpc(phi[:3, :3], gamma)
+    with pytest.raises(ValueError, match="nc <= np"):
+        _mpc(phi, gamma, nc_horizon=30)
+    with pytest.raises(ValueError, match="v_min < v_max"):
+        _mpc(phi, gamma, v_min=1.0, v_max=-1.0)
