@@ -1,0 +1,181 @@
+"""``oat-gcs``: the ground station against a real or simulated board.
+
+``oat-gcs --connect DEV_OR_URL [--baud N] --mission NAME_OR_FILE [--controller C]
+[--rate HZ] [--camera URL] [--run-dir DIR] [--signing-key FILE] [--param NAME=VALUE ...]``
+waits for the board, checks its parameters, arms, runs the mission, then commands
+neutral and disarms. Exit 0 on success, 2 on an error before or during the run,
+3 when the link is lost, 130 on Ctrl-C; the run directory is written in every case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from protocol.errors import OatError
+
+_log = logging.getLogger("groundstation.cli")
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip().upper(), float(value)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a number") from err
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``oat-gcs`` argument parser."""
+    p = argparse.ArgumentParser(prog="oat-gcs", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--connect",
+        required=True,
+        metavar="DEV_OR_URL",
+        help="board link: a serial device (a pty path works) or tcp:/udpin:/udpout:/memory: spec",
+    )
+    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument(
+        "--mission",
+        default="sine",
+        metavar="NAME_OR_FILE",
+        help="built-in mission name or a mission TOML/JSON file (default: sine)",
+    )
+    p.add_argument("--controller", default="ffampc", choices=("ffampc", "mpc", "pid"))
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="control rate (default: the mission's, 20 Hz for the built-ins)",
+    )
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="override the mission duration")
+    p.add_argument(
+        "--camera",
+        default=None,
+        metavar="URL",
+        help="pool camera link (e.g. udpin:127.0.0.1:14560): ATT_POS_MOCAP / VISION_POSITION_ESTIMATE",
+    )
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where the .tlog, run log and summary go (default: runs/<UTC time>-<mission>)",
+    )
+    p.add_argument("--sysid", type=int, default=255, help="our MAVLink system id (default 255)")
+    p.add_argument("--target-system", type=int, default=1, help="the board's system id (default 1)")
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing key (32 bytes or 64 hex digits); without it the link is unsigned",
+    )
+    p.add_argument("--vehicle", type=Path, default=None, metavar="FILE", help="vehicle description TOML")
+    p.add_argument(
+        "--param",
+        type=_param,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a board parameter before arming (repeatable)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the board's first HEARTBEAT (default 10 s)",
+    )
+    p.add_argument(
+        "--link-timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="board silence that ends a run as link loss (default 3 s)",
+    )
+    p.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the estimator (sensors, surface pressure, camera)",
+    )
+    p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p  # fmt: skip
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``oat-gcs``."""
+    os.environ.setdefault("MAVLINK20", "1")  # DESIGN section 12, before anything imports mavutil
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    from groundstation.loop import EXIT_ERROR, GcsOptions, run_gcs
+
+    run_dir = args.run_dir
+    if run_dir is None:
+        stem = Path(args.mission).stem
+        run_dir = Path("runs") / f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{stem}"
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        options = GcsOptions(
+            connect=args.connect,
+            run_dir=run_dir,
+            mission=args.mission,
+            controller=args.controller,
+            baud=args.baud,
+            rate_hz=args.rate,
+            duration_s=args.duration,
+            camera=args.camera,
+            sysid=args.sysid,
+            target_system=args.target_system,
+            signing_key=args.signing_key,
+            vehicle_path=args.vehicle,
+            params=dict(args.param),
+            heartbeat_timeout_s=args.heartbeat_timeout,
+            link_timeout_s=args.link_timeout,
+            ready_timeout_s=args.ready_timeout,
+            status=not args.no_status,
+        )
+        result = run_gcs(options, stop=stop)
+    except (OatError, OSError, ValueError) as err:
+        print(f"oat-gcs: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    if args.json:
+        print(json.dumps(result.summary, indent=2, sort_keys=True))
+    if result.exit_code != 0:
+        print(f"oat-gcs: {result.reason} (logs in {result.run_dir})", file=sys.stderr)
+    else:
+        print(f"oat-gcs: {result.reason}; logs in {result.run_dir}", file=sys.stderr)
+    return result.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,816 @@
+"""The ground station's control loop over the wireless link (``oat-gcs``).
+
+Sequence of a run (:func:`run_gcs`):
+
+1. open the board link (:func:`protocol.links.open_link`) and, if given, the pool
+   camera's link; every packet both ways goes to the run's ``.tlog``;
+2. wait for the board's HEARTBEAT (a clear timeout message names the link);
+3. read the parameters the GCS relies on (water density for depth, the GCS system
+   id, the failsafe and stream settings), set those that must change, and check
+   the board's echo;
+4. wait until the estimator is ready (attitude, surface pressure, a camera fix
+   when a camera is configured), then arm (COMMAND_LONG, ACK checked);
+5. run the mission at a fixed rate (default: the mission's, 20 Hz): estimate ->
+   controller -> allocation -> OAT_VECTOR_SETPOINT stamped with the board time of
+   the state it answers; overruns counted; everything logged;
+6. at the end, on a stop request (Ctrl-C) or on link loss: neutral setpoint and
+   disarm where the link still works; the logs and ``summary.json`` are always written.
+
+Timestamps of the board (``time_boot_ms``) and of the camera (``time_usec``) are
+mapped onto the GCS monotonic clock by :class:`ClockMapper`, so the estimator sees
+one time base.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from groundstation.control_types import ControlOutput, VehicleState
+from groundstation.errors import GroundstationError
+from groundstation.estimation import EstimatorConfig, StateEstimator
+from groundstation.status import StatusLine, format_status
+from groundstation.telemetry import RunCapture, TlogWriter
+from protocol.links import Link, LinkError, open_link
+from protocol.mavlink_codec import MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
+from protocol.signing import SigningConfig, load_key, state_path_for
+from protocol.vehicle import VehicleDescription, load_vehicle
+
+__all__ = [
+    "EXIT_ERROR",
+    "EXIT_INTERRUPTED",
+    "EXIT_LINK_LOST",
+    "EXIT_OK",
+    "ClockMapper",
+    "GcsError",
+    "GcsLink",
+    "GcsOptions",
+    "GcsResult",
+    "LinkLostError",
+    "run_gcs",
+]
+
+_log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+EXIT_LINK_LOST = 3
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
+
+GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+BOARD_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+
+_SENSOR_TYPES = frozenset(
+    {"SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU", "SCALED_PRESSURE", "SCALED_PRESSURE2"}
+)
+_FIX_TYPES = frozenset({"ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE"})
+
+
+class GcsError(GroundstationError, RuntimeError):
+    """The ground station cannot start or continue a run (with the reason a person needs).
+
+    Belongs in ``groundstation/errors.py`` (another engineer's file).
+    """
+
+
+class LinkLostError(GcsError):
+    """The board stopped answering during a run."""
+
+
+# ---------------------------------------------------------------- options and result
+
+
+@dataclass(frozen=True)
+class GcsOptions:
+    """Everything ``oat-gcs`` is told on its command line, validated once."""
+
+    connect: str
+    run_dir: Path
+    mission: str = "sine"
+    controller: str = "ffampc"
+    baud: int = 57600
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    camera: str | None = None
+    sysid: int = 255
+    target_system: int = 1
+    signing_key: Path | None = None
+    vehicle_path: Path | None = None
+    params: Mapping[str, float] = field(default_factory=dict)
+    heartbeat_timeout_s: float = 10.0
+    ready_timeout_s: float = 10.0
+    link_timeout_s: float = 3.0
+    command_timeout_s: float = 1.0
+    command_retries: int = 3
+    status: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
+            raise GcsError("system ids must be in 1..255")
+        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 100.0):
+            raise GcsError(f"--rate must be in 0.5..100 Hz, got {self.rate_hz}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
+            raise GcsError(f"--duration must be > 0 s, got {self.duration_s}")
+        for name in ("heartbeat_timeout_s", "ready_timeout_s", "link_timeout_s", "command_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise GcsError(f"{name} must be > 0, got {value}")
+
+
+@dataclass(frozen=True)
+class GcsResult:
+    """How a run ended: the exit code, why, and the summary written to the run directory."""
+
+    exit_code: int
+    reason: str
+    run_dir: Path
+    summary: Mapping[str, Any]
+
+
+# ---------------------------------------------------------------- clocks
+
+
+class ClockMapper:
+    """Map a remote clock (board boot time, camera time) onto the local monotonic clock.
+
+    The offset ``local - remote`` is tracked as the minimum over recent samples (the
+    least-delayed packet is the best estimate), allowed to grow slowly for clock drift
+    (``drift_s_per_s``) and reset when the remote clock jumps (a reboot).
+    Hand-written because pymavlink's TIMESYNC support lives in mavutil/MAVProxy, not
+    in a reusable form, and a min filter over the packets we receive anyway needs no
+    extra traffic on a 57600-baud link.
+    """
+
+    def __init__(self, drift_s_per_s: float = 1e-4, reboot_back_s: float = 0.5) -> None:
+        self._offset: float | None = None
+        self._last_local: float | None = None
+        self._last_remote: float | None = None
+        self._drift = drift_s_per_s
+        self._reboot_back_s = reboot_back_s
+        self.resets = 0
+
+    def to_local(self, remote_s: float, local_s: float) -> float:
+        """The local time of a remote timestamp received at ``local_s``."""
+        sample = local_s - remote_s
+        if self._offset is None or self._last_local is None or self._last_remote is None:
+            self._offset = sample
+        elif remote_s < self._last_remote - self._reboot_back_s:
+            self._offset = sample  # the remote clock went back: the peer restarted
+            self.resets += 1
+        else:
+            grown = self._offset + self._drift * max(local_s - self._last_local, 0.0)
+            self._offset = min(grown, sample)
+        self._last_local = local_s
+        self._last_remote = remote_s
+        return remote_s + self._offset
+
+    def to_remote(self, local_s: float) -> float:
+        """The remote time of a local instant (inverse of :meth:`to_local`)."""
+        if self._offset is None:
+            raise GcsError("no remote timestamp seen yet")
+        return local_s - self._offset
+
+
+def _message_time_s(msg: Any) -> float | None:
+    for name, scale in (("time_boot_ms", 1e-3), ("time_usec", 1e-6), ("usec", 1e-6)):
+        value = getattr(msg, name, None)
+        if value is not None:
+            return float(value) * scale
+    return None
+
+
+# ---------------------------------------------------------------- the link
+
+
+class GcsLink:
+    """The board link as the GCS uses it: a receive thread, a sender, a ``.tlog``, waits.
+
+    Sensor and camera messages are handed to ``on_sensor(msg, local_t_s)`` with their
+    timestamp on the local clock; heartbeats, acks, parameter values and status texts
+    are kept for :meth:`wait_for` and friends.
+    """
+
+    def __init__(
+        self,
+        endpoint: MavEndpoint,
+        tlog: TlogWriter,
+        target_system: int,
+        on_sensor: Callable[[Any, float], None],
+        *,
+        on_text: Callable[[int, str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "board",
+    ) -> None:
+        self.endpoint = endpoint
+        self.tlog = tlog
+        self.target_system = target_system
+        self._on_sensor = on_sensor
+        self._on_text = on_text
+        self._clock = clock
+        self.name = name
+        self._cond = threading.Condition()
+        self.last_heartbeat_s: float | None = None
+        self.board_armed: bool | None = None
+        self.params: dict[str, float] = {}
+        self.acks: dict[int, list[int]] = {}
+        self.texts: list[tuple[int, str]] = []
+        self.received: dict[str, int] = {}
+        self.error: BaseException | None = None
+        self.clocks: dict[tuple[int, int], ClockMapper] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"gcs-rx-{name}", daemon=True)
+
+    def start(self) -> None:
+        """Start the receive thread."""
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the receive thread (the endpoint is closed by its owner)."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+    # ------------------------------------------------------------ sending
+
+    def send(self, msg: Message) -> None:
+        """Encode, send and log one message."""
+        frame = self.endpoint.send(msg)
+        self.tlog.write(frame, "tx")
+
+    def heartbeat(self) -> None:
+        """Our HEARTBEAT (MAV_TYPE_GCS): the board's failsafe watches for it."""
+        self.send(
+            mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+        )
+
+    # ------------------------------------------------------------ receiving
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msgs = self.endpoint.recv(0.05)
+            except LinkError as err:
+                if not self._stop.is_set():
+                    _log.error("%s link failed: %s", self.name, err)
+                    with self._cond:
+                        self.error = err
+                        self._cond.notify_all()
+                return
+            now = self._clock()
+            for msg in msgs:
+                self.tlog.write(msg.get_msgbuf(), "rx")
+                self._dispatch(msg, now)
+
+    def local_time(self, msg: Any, now_s: float) -> float:
+        """The message's own timestamp on the local clock (its arrival time when it has none)."""
+        remote = _message_time_s(msg)
+        if remote is None:
+            return now_s
+        key = (int(msg.get_srcSystem()), int(msg.get_srcComponent()))
+        mapper = self.clocks.get(key)
+        if mapper is None:
+            mapper = self.clocks[key] = ClockMapper()
+        return mapper.to_local(remote, now_s)
+
+    def _dispatch(self, msg: Any, now_s: float) -> None:
+        kind = msg.get_type()
+        self.received[kind] = self.received.get(kind, 0) + 1
+        if kind in _SENSOR_TYPES or kind in _FIX_TYPES:
+            self._on_sensor(msg, self.local_time(msg, now_s))
+            return
+        from_board = int(msg.get_srcSystem()) == self.target_system
+        with self._cond:
+            if kind == "HEARTBEAT" and from_board and msg.type != mavlink.MAV_TYPE_GCS:
+                self.last_heartbeat_s = now_s
+                self.board_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif kind == "COMMAND_ACK" and from_board:
+                self.acks.setdefault(int(msg.command), []).append(int(msg.result))
+            elif kind == "PARAM_VALUE" and from_board:
+                name = (
+                    msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+                )
+                self.params[name.split("\x00", 1)[0]] = float(msg.param_value)
+            elif kind == "STATUSTEXT":
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+                text = text.split("\x00", 1)[0]
+                self.texts.append((int(msg.severity), text))
+                _log.info("%s STATUSTEXT %d: %s", self.name, msg.severity, text)
+                if self._on_text is not None:
+                    self._on_text(int(msg.severity), text)
+            else:
+                return
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------ waiting
+
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait until ``predicate()`` (checked under the lock) or ``timeout_s``; raise if the link failed."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not predicate():
+                if self.error is not None:
+                    raise LinkLostError(f"{self.name} link failed: {self.error}") from self.error
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return False
+                self._cond.wait(min(left, 0.1))
+        return True
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the board's last HEARTBEAT (inf before the first)."""
+        with self._cond:
+            last = self.last_heartbeat_s
+        return math.inf if last is None else self._clock() - last
+
+    def command(self, command: int, params: Sequence[float], timeout_s: float, retries: int) -> int:
+        """COMMAND_LONG with retries (confirmation field counting up); return the ACK result."""
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            with self._cond:
+                before = len(self.acks.get(command, []))
+
+            def answered(before: int = before) -> bool:
+                return len(self.acks.get(command, [])) > before
+
+            msg = mavlink.MAVLink_command_long_message(
+                self.target_system, BOARD_COMPONENT_ID, command, attempt, *p
+            )
+            self.send(msg)
+            if self.wait_for(answered, timeout_s):
+                with self._cond:
+                    return self.acks[command][-1]
+        raise GcsError(f"no COMMAND_ACK for command {command} after {retries} tries of {timeout_s:.1f} s")
+
+    def read_param(self, name: str, timeout_s: float, retries: int) -> float:
+        """PARAM_REQUEST_READ by name; the value from PARAM_VALUE."""
+        for _ in range(retries):
+            with self._cond:
+                self.params.pop(name, None)
+            self.send(
+                mavlink.MAVLink_param_request_read_message(
+                    self.target_system, BOARD_COMPONENT_ID, name.encode(), -1
+                )
+            )
+            if self.wait_for(lambda: name in self.params, timeout_s):
+                with self._cond:
+                    return self.params[name]
+        raise GcsError(f"the board did not report parameter {name} ({retries} tries of {timeout_s:.1f} s)")
+
+    def set_param(self, name: str, value: float, timeout_s: float, retries: int) -> float:
+        """PARAM_SET and wait for the echo; raise when the board keeps another value."""
+        for _ in range(retries):
+            with self._cond:
+                self.params.pop(name, None)
+            self.send(
+                mavlink.MAVLink_param_set_message(
+                    self.target_system,
+                    BOARD_COMPONENT_ID,
+                    name.encode(),
+                    float(value),
+                    mavlink.MAV_PARAM_TYPE_REAL32,
+                )
+            )
+            if self.wait_for(lambda: name in self.params, timeout_s):
+                with self._cond:
+                    got = self.params[name]
+                if math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-6):
+                    return got
+                reason = next((t for _, t in reversed(self.texts) if name in t), "no reason given")
+                raise GcsError(f"the board refused {name} = {value:g} (kept {got:g}): {reason}")
+        raise GcsError(f"no PARAM_VALUE echo for {name} ({retries} tries of {timeout_s:.1f} s)")
+
+
+# ---------------------------------------------------------------- helpers
+
+
+class _Unwrap:
+    """Continuous Euler angles: each new angle is taken within pi of the previous one."""
+
+    def __init__(self) -> None:
+        self._prev: FloatArray | None = None
+
+    def __call__(self, eta: FloatArray) -> FloatArray:
+        out = np.array(eta, dtype=np.float64)
+        if self._prev is not None:
+            d = out[3:6] - self._prev[3:6]
+            out[3:6] = self._prev[3:6] + (d + math.pi) % (2 * math.pi) - math.pi
+        self._prev = out
+        return out
+
+
+def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
+    w = np.asarray(wrench, dtype=np.float64).ravel()
+    if w.shape == (6,):
+        return w
+    out = np.zeros(6)
+    out[list(dofs)] = w
+    return out
+
+
+def _solve_time_us(output: ControlOutput) -> float | None:
+    parts = [
+        float(v) for k, v in output.internals.items() if k.startswith("solve_time_us") and np.ndim(v) == 0
+    ]
+    return sum(parts) if parts else None
+
+
+def _scalar_internals(output: ControlOutput) -> dict[str, Any]:
+    """Internals worth a column in the run log (scalars, and small vectors as lists)."""
+    out: dict[str, Any] = {}
+    for key, value in output.internals.items():
+        arr = np.asarray(value)
+        if arr.ndim == 0 or arr.size <= 36:
+            out[key] = value
+    return out
+
+
+def _open_endpoint(spec: str, baud: int, codec: MavCodec, what: str) -> MavEndpoint:
+    try:
+        link: Link = open_link(spec, baud)
+    except (LinkError, OSError) as err:
+        raise GcsError(f"cannot open the {what} link {spec!r}: {err}") from err
+    return MavEndpoint(link, codec)
+
+
+# ---------------------------------------------------------------- the run
+
+
+class _Run:
+    """The state of one ``oat-gcs`` run (kept apart from :func:`run_gcs` for clarity)."""
+
+    def __init__(self, options: GcsOptions, stop: threading.Event, clock: Callable[[], float]) -> None:
+        from groundstation.allocation import ThrustAllocator
+        from groundstation.controllers import make_controller
+        from groundstation.missions import load_mission
+
+        self.options = options
+        self.stop = stop
+        self.clock = clock
+        self.vehicle: VehicleDescription = load_vehicle(options.vehicle_path)
+        self.mission = load_mission(options.mission)
+        self.rate_hz = options.rate_hz if options.rate_hz is not None else self.mission.control_rate_hz
+        self.dt_s = 1.0 / self.rate_hz
+        self.duration_s = options.duration_s if options.duration_s is not None else self.mission.duration_s
+        self.controller = make_controller(options.controller, self.vehicle, self.mission.dofs)
+        if abs(self.controller.dt_s - self.dt_s) > 1e-9:
+            _log.warning(
+                "controller period %.4f s differs from the loop's %.4f s (mission rate %.1f Hz)",
+                self.controller.dt_s,
+                self.dt_s,
+                self.mission.control_rate_hz,
+            )
+        self.allocator = ThrustAllocator(self.vehicle, self.mission.dofs)
+        self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
+        self.log = self.capture.log
+        self.est_lock = threading.Lock()
+        self.estimator = StateEstimator(EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2))
+        self.t0_local: float | None = None
+        self.board: GcsLink | None = None
+        self.camera: GcsLink | None = None
+        self._endpoints: list[MavEndpoint] = []
+        self.setpoints_sent = 0
+        self.overruns = 0
+        self.skipped_ticks = 0
+        self.armed = False
+        self.status = StatusLine(enabled=None if options.status else False)
+
+    # ------------------------------------------------------------ plumbing
+
+    def run_time(self, local_s: float) -> float:
+        return local_s - self.t0_local if self.t0_local is not None else 0.0
+
+    def on_sensor(self, msg: Any, local_t_s: float) -> None:
+        with self.est_lock:
+            self.estimator.handle_message(msg, local_t_s)
+
+    def on_text(self, severity: int, text: str) -> None:
+        self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
+
+    def open(self) -> None:
+        o = self.options
+        signing = None
+        if o.signing_key is not None:
+            key = load_key(o.signing_key)
+            signing = SigningConfig(
+                key=key, state_path=state_path_for(o.signing_key, o.sysid, GCS_COMPONENT_ID)
+            )
+        else:
+            _log.warning("no --signing-key: the board link is unsigned (tests only; DESIGN section 5)")
+        ep = _open_endpoint(o.connect, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID, signing), "board")
+        self._endpoints.append(ep)
+        self.board = GcsLink(
+            ep, self.capture.tlog, o.target_system, self.on_sensor, on_text=self.on_text, clock=self.clock
+        )
+        self.board.start()
+        if o.camera is not None:
+            cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
+            self._endpoints.append(cam)
+            self.camera = GcsLink(cam, self.capture.tlog, 0, self.on_sensor, clock=self.clock, name="camera")
+            self.camera.start()
+
+    def close(self) -> None:
+        for link in (self.board, self.camera):
+            if link is not None:
+                link.close()
+        for ep in self._endpoints:
+            with contextlib.suppress(LinkError, OSError):
+                ep.close()
+        self.status.close()
+
+    # ------------------------------------------------------------ phases
+
+    def wait_heartbeat(self) -> None:
+        assert self.board is not None
+        o = self.options
+        deadline = time.monotonic() + o.heartbeat_timeout_s
+        while time.monotonic() < deadline:
+            self.board.heartbeat()  # the board may wait for ours before it talks
+            if self.board.wait_for(
+                lambda: self.board is not None and self.board.last_heartbeat_s is not None, 1.0
+            ):
+                self.log.event(0.0, "board_heartbeat", system=o.target_system)
+                return
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+        raise GcsError(
+            f"no HEARTBEAT from system {o.target_system} on {o.connect} within {o.heartbeat_timeout_s:g} s: "
+            f"is oat-firmware (or the vehicle) running on the other end, at {o.baud} baud, "
+            f"with the same signing key?"
+        )
+
+    def check_params(self) -> dict[str, float]:
+        """Read what the GCS relies on; set what must change; return the values in force."""
+        assert self.board is not None
+        o = self.options
+        t, n = o.command_timeout_s, o.command_retries
+        wanted: dict[str, float] = {}
+        values: dict[str, float] = {}
+        for name in ("WATER_DENSITY", "SYSID_MYGCS", "FS_GCS_ENABLE", "FS_SETPT_TIMEOUT", "SR0_RAW_SENS"):
+            values[name] = self.board.read_param(name, t, n)
+        if int(values["SYSID_MYGCS"]) != o.sysid:
+            wanted["SYSID_MYGCS"] = float(o.sysid)
+        if values["FS_GCS_ENABLE"] != 1.0:
+            wanted["FS_GCS_ENABLE"] = 1.0  # never fly without the GCS failsafe
+        min_timeout = max(3.0 * self.dt_s, 0.3)
+        if values["FS_SETPT_TIMEOUT"] < min_timeout:
+            wanted["FS_SETPT_TIMEOUT"] = min_timeout  # three missed setpoints, not one, trip it
+        if values["SR0_RAW_SENS"] <= 0.0:
+            wanted["SR0_RAW_SENS"] = 20.0  # no sensor stream, no estimate
+        wanted.update({k: float(v) for k, v in o.params.items()})
+        for name, value in wanted.items():
+            values[name] = self.board.set_param(name, value, t, n)
+            self.log.event(0.0, "param_set", param=name, value=value)
+        self.log.event(0.0, "params", **{k.lower(): v for k, v in values.items()})
+        return values
+
+    def wait_ready(self) -> None:
+        o = self.options
+        deadline = time.monotonic() + o.ready_timeout_s
+        while time.monotonic() < deadline:
+            with self.est_lock:
+                h = self.estimator.health(self.clock())
+                ready = self.estimator.initialised and h.surface_pressure_pa is not None
+                if o.camera is not None:
+                    ready = ready and h.accepted.get("fix", 0) > 0
+            if ready:
+                return
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            assert self.board is not None
+            self.board.heartbeat()
+            time.sleep(0.1)
+        with self.est_lock:
+            reasons = self.estimator.health(self.clock()).reasons
+        raise GcsError(
+            f"estimator not ready after {o.ready_timeout_s:g} s: {'; '.join(reasons) or 'no data'}"
+        )
+
+    def arm(self, arm: bool) -> int:
+        assert self.board is not None
+        o = self.options
+        result = self.board.command(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0 if arm else 0.0],
+            o.command_timeout_s,
+            o.command_retries,
+        )
+        return result
+
+    def send_setpoint(self, seq: int, state_t_s: float, force_n: Sequence[float] | FloatArray,
+                      angle_rad: Sequence[float] | FloatArray,
+                      neutral: bool = False) -> None:  # fmt: skip
+        assert self.board is not None
+        board_clock = next(iter(self.board.clocks.values()), None)
+        board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
+        sp = VectorSetpoint(
+            time_usec=max(round(board_t * 1e6), 0),
+            seq=seq & 0xFFFFFFFF,
+            force_n=tuple(float(f) for f in force_n),  # type: ignore[arg-type]
+            angle_rad=tuple(float(a) for a in angle_rad),  # type: ignore[arg-type]
+            target_system=self.options.target_system,
+            target_component=0,
+            flags=mavlink.OAT_SETPOINT_FLAGS_NEUTRAL if neutral else 0,
+        )
+        self.board.send(sp.to_message())
+        self.setpoints_sent += 1
+
+    def control_loop(self) -> str:
+        """The fixed-rate loop; returns why it ended ("completed")."""
+        assert self.board is not None
+        o = self.options
+        dofs = self.mission.dofs
+        unwrap = _Unwrap()
+        with self.est_lock:
+            first = self.estimator.state()
+        state0 = VehicleState(first.t_s, unwrap(first.eta), first.nu)
+        self.controller.reset(VehicleState(0.0, state0.eta, state0.nu))
+        self.allocator.reset()
+        n_steps = max(round(self.duration_s / self.dt_s), 1)
+        self.t0_local = self.clock()
+        self.log.event(0.0, "mission_start", mission=self.mission.name, controller=o.controller,
+                       rate_hz=self.rate_hz, duration_s=self.duration_s, dofs=list(dofs))  # fmt: skip
+        next_beat = self.t0_local
+        k = 0
+        while k < n_steps:
+            deadline = self.t0_local + k * self.dt_s
+            now = self.clock()
+            if deadline > now:
+                if self.stop.wait(deadline - now):
+                    raise KeyboardInterrupt
+            elif self.stop.is_set():
+                raise KeyboardInterrupt
+            tick_start = self.clock()
+            if tick_start >= next_beat:
+                self.board.heartbeat()
+                next_beat += 1.0
+            age = self.board.heartbeat_age_s()
+            if age > o.link_timeout_s or self.board.error is not None:
+                raise LinkLostError(
+                    f"no HEARTBEAT from the board for {age:.1f} s (limit {o.link_timeout_s:g} s)"
+                )
+            t = k * self.dt_s
+            with self.est_lock:
+                est = self.estimator.state()
+                health = self.estimator.health(tick_start)
+            imu_age = health.age_s.get("imu", math.inf)
+            if imu_age > o.link_timeout_s:
+                raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
+            state = VehicleState(t, unwrap(est.eta), est.nu)
+            window = self.mission.window(t, self.controller.horizon, self.dt_s)
+            c0 = time.perf_counter()
+            out = self.controller.step(state, window)
+            c1 = time.perf_counter()
+            alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
+            c2 = time.perf_counter()
+            self.send_setpoint(k, est.t_s, alloc.force_n, alloc.angle_rad)
+            done = self.clock()
+            overrun = done - tick_start > self.dt_s
+            self.overruns += int(overrun)
+            self.log.reference(
+                t, window.eta[0], window.eta_dot[0] if window.eta_dot is not None else None, dofs
+            )
+            self.log.estimate(state, data_t_s=self.run_time(est.t_s), ok=health.ok, nis=health.nis,
+                              age_s=health.age_s)  # fmt: skip
+            logged = ControlOutput(out.wrench, _scalar_internals(out))
+            self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
+                             overrun=overrun)  # fmt: skip
+            self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
+                                saturated=alloc.saturated, wrench=alloc.wrench, seq=k)  # fmt: skip
+            if k % max(round(self.rate_hz), 1) == 0:
+                self.log_link(t)
+            self.status.update(
+                format_status(t, state, window.eta[0], dofs=dofs,
+                              link={"sp": self.setpoints_sent, "ovr": self.overruns},
+                              extra={"lost": self.board.endpoint.codec.stats.lost}),
+            )  # fmt: skip
+            k += 1
+            behind = int((self.clock() - self.t0_local) / self.dt_s) - k
+            if behind > 0:  # more than a whole period late: skip the missed ticks, keep the grid
+                self.skipped_ticks += behind
+                k += behind
+        return "completed"
+
+    def log_link(self, t: float) -> None:
+        assert self.board is not None
+        st = self.board.endpoint.stats
+        c = st.codec
+        self.log.link(
+            t,
+            rx_packets=c.packets_in,
+            tx_packets=c.packets_out,
+            rx_bytes=c.bytes_in,
+            tx_bytes=c.bytes_out,
+            lost=c.lost,
+            crc_errors=c.crc_errors,
+            dropped=c.dropped,
+            signature_failures=c.signature_failures,
+            heartbeat_age_s=self.board.heartbeat_age_s(),
+            overruns=self.overruns,
+            skipped_ticks=self.skipped_ticks,
+            setpoints_sent=self.setpoints_sent,
+        )
+
+    def safe_stop(self, link_lost: bool = False) -> list[str]:
+        """Neutral and disarm where the link still works; return what could not be done.
+
+        After a link loss, one disarm attempt only: the board's own failsafe
+        (FS_GCS_TIMEOUT) neutralises and disarms it if the link is really gone.
+        """
+        problems: list[str] = []
+        if self.board is None or self.board.error is not None:
+            return ["board link closed: neutral/disarm not sent (the board's failsafe takes over)"]
+        with self.est_lock:
+            t_state = self.estimator.state().t_s if self.estimator.initialised else self.clock()
+        try:
+            for _ in range(3):  # a lost frame must not leave thrusters running
+                self.send_setpoint(self.setpoints_sent + 1_000_000, t_state, [0.0] * 4,
+                                   list(self.allocator.angle_rad), neutral=True)  # fmt: skip
+            if self.armed or self.board.board_armed:
+                o = self.options
+                result = self.board.command(
+                    mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                    [0.0],
+                    o.command_timeout_s,
+                    1 if link_lost else o.command_retries,
+                )
+                if result != mavlink.MAV_RESULT_ACCEPTED:
+                    problems.append(f"disarm answered {result}")
+                else:
+                    self.armed = False
+        except (GcsError, LinkError, OSError) as err:
+            problems.append(f"disarm failed: {err} (the board's failsafe takes over)")
+        return problems
+
+
+def run_gcs(
+    options: GcsOptions,
+    *,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> GcsResult:
+    """One ``oat-gcs`` run; returns the exit code and the summary (logs are always written).
+
+    Set ``stop`` (the CLI does on SIGINT) to end the run early: neutral, disarm, exit 130.
+    """
+    stop = stop if stop is not None else threading.Event()
+    run = _Run(options, stop, clock)
+    run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
+                  mission=options.mission, controller=options.controller)  # fmt: skip
+    code, reason = EXIT_OK, "completed"
+    try:
+        run.open()
+        run.wait_heartbeat()
+        run.check_params()
+        run.wait_ready()
+        result = run.arm(True)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            assert run.board is not None
+            why = next((t for _, t in reversed(run.board.texts) if "rm" in t), "no reason given")
+            raise GcsError(f"the board refused to arm (result {result}): {why}")
+        run.armed = True
+        run.log.event(0.0, "armed")
+        reason = run.control_loop()
+    except KeyboardInterrupt:
+        code, reason = EXIT_INTERRUPTED, "interrupted"
+    except LinkLostError as err:
+        code, reason = EXIT_LINK_LOST, f"link lost: {err}"
+    except GcsError as err:
+        code, reason = EXIT_ERROR, str(err)
+    except Exception as err:  # a bug: recorded in the logs, re-raised after the safe stop below
+        code, reason = EXIT_ERROR, f"internal error: {err!r}"
+        raise
+    finally:
+        problems = run.safe_stop(link_lost=code == EXIT_LINK_LOST) if run.board is not None else []
+        t_end = run.run_time(run.clock())
+        for p in problems:
+            _log.warning("%s", p)
+        run.log.event(t_end, "run_end", exit_code=code, reason=reason, problems=problems,
+                      setpoints_sent=run.setpoints_sent, overruns=run.overruns)  # fmt: skip
+        if run.board is not None:
+            run.log_link(t_end)
+        run.close()
+        summary = run.capture.close(
+            exit_code=code,
+            reason=reason,
+            setpoints_sent=run.setpoints_sent,
+            skipped_ticks=run.skipped_ticks,
+            mission=run.mission.name,
+            controller=options.controller,
+            rate_hz=run.rate_hz,
+        )
+    if code == EXIT_OK:
+        _log.info("run complete: %s", options.run_dir)
+    else:
+        _log.warning("run ended (%d): %s", code, reason)
+    return GcsResult(code, reason, Path(options.run_dir), summary)

@@ -1,0 +1,228 @@
+"""oat-gcs against the real simulated board (firmware_sim.Board) on a bench: in-process, wall clock.
+
+The board runs in a thread on a MemoryLink to the GCS and a python-can virtual bus to
+a "bench" that publishes the sensors of a vehicle held still at 0.5 m depth (DroneCAN
+RawImu, StaticPressure, StaticTemperature, MagneticField) and collects the actuator
+commands. No mocks: the board's parameters, arming, failsafe and setpoint checks are
+the firmware's own.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim.board import Board
+from firmware_sim.params import ParamTable, default_param_specs
+from groundstation.loop import (
+    EXIT_ERROR,
+    EXIT_INTERRUPTED,
+    EXIT_LINK_LOST,
+    EXIT_OK,
+    ClockMapper,
+    GcsOptions,
+    run_gcs,
+)
+from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME, read_runlog, read_tlog
+from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
+from protocol.links import open_link
+from protocol.vehicle import VehicleDescription
+
+G = 9.80665
+P_SURFACE = 101_325.0
+RHO = 997.0  # the board's WATER_DENSITY default
+
+_names = itertools.count()
+
+
+@dataclass
+class Bench:
+    """The board on a thread, a bench publishing still-vehicle sensors, and what came back."""
+
+    board: Board
+    link_name: str
+    stop: threading.Event = field(default_factory=threading.Event)
+    feeding: threading.Event = field(default_factory=threading.Event)
+    ticking: threading.Event = field(default_factory=threading.Event)
+    commands: list[ActuatorCommand] = field(default_factory=list)
+    armed_seen: bool = False
+
+
+@pytest.fixture
+def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
+    name = f"gcs-test-{next(_names)}"
+    board_link = open_link(f"memory:{name}")  # end A; the GCS opens end B
+    channel = f"gcs-bus-{next(_names)}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
+    params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
+    board = Board(vehicle, params, board_link, CanNode(buses[0], vehicle.can_node_ids["board"]))
+    b = Bench(board, name)
+    b.feeding.set()
+    b.ticking.set()
+    ids = vehicle.can_node_ids
+    imu, baro, mag = (CanNode(buses[1], ids[k]) for k in ("imu", "baro", "mag"))
+    actuator = CanNode(buses[2], ids["actuator"])
+    rng = np.random.default_rng(0)
+    depth = 0.5
+
+    def run() -> None:
+        t0 = time.monotonic()
+        while not b.stop.is_set():
+            now = time.monotonic() - t0
+            if b.feeding.is_set():
+                gyro = tuple(rng.normal(0.0, 1e-3, 3))
+                acc = tuple(np.array([0.0, 0.0, -G]) + rng.normal(0.0, 0.02, 3))
+                imu.send(RawImu(int(now * 1e6), gyro, acc))
+                baro.send(StaticPressure(P_SURFACE + RHO * G * depth + rng.normal(0.0, 20.0)))
+                baro.send(StaticTemperature(290.0))
+                mag.send(MagneticField((0.2, 0.0, 0.45)))
+            if b.ticking.is_set():
+                board.tick(now)
+                b.armed_seen |= board.armed
+            while (m := actuator.recv(0.0)) is not None:
+                if isinstance(m, ActuatorCommand):
+                    b.commands.append(m)
+            time.sleep(0.005)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    yield b
+    b.stop.set()
+    thread.join(timeout=5)
+    for bus in buses:
+        bus.shutdown()
+    board_link.close()
+
+
+def options(bench: Bench, tmp_path: Path, **changes: object) -> GcsOptions:
+    base: dict[str, object] = {
+        "connect": f"memory:{bench.link_name}",
+        "run_dir": tmp_path / "run",
+        "mission": "depth-orientation",
+        "controller": "pid",
+        "duration_s": 1.5,
+        "heartbeat_timeout_s": 5.0,
+        "ready_timeout_s": 5.0,
+        "link_timeout_s": 1.5,
+        "status": False,
+    }
+    base.update(changes)
+    return GcsOptions(**base)  # type: ignore[arg-type]
+
+
+@pytest.mark.integration
+def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Path) -> None:
+    result = run_gcs(options(bench, tmp_path, params={"FS_SETPT_TIMEOUT": 0.8}))
+    assert result.exit_code == EXIT_OK, result.reason
+    board = bench.board
+    stats = board.stats
+    n_ticks = round(1.5 * 20)
+    # every control tick sent one setpoint; the board accepted them (plus the neutral ones at the end)
+    assert result.summary["setpoints_sent"] >= n_ticks
+    assert stats.setpoints_accepted >= n_ticks - result.summary["skipped_ticks"]
+    assert stats.setpoints_refused == 0
+    assert bench.armed_seen and not board.armed  # armed for the run, disarmed after
+    assert board.params.get("FS_SETPT_TIMEOUT") == pytest.approx(0.8)
+    # logs: a .tlog both ways, a run log of every tick, a summary
+    s = result.summary
+    assert s["messages"]["tx"]["OAT_VECTOR_SETPOINT"] == s["setpoints_sent"]
+    assert s["messages"]["tx"]["COMMAND_LONG"] >= 2 and s["messages"]["rx"]["COMMAND_ACK"] >= 2
+    assert s["messages"]["rx"]["SCALED_IMU"] > 20 and s["messages"]["rx"]["HEARTBEAT"] >= 1
+    assert s["records"]["control"] >= n_ticks - s["skipped_ticks"]
+    assert s["rmse"]["z"] is not None and s["exit_code"] == 0
+    # the estimate is of a still vehicle at the surface pressure taken at start
+    est = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("estimate")
+    assert abs(est[-1]["eta"][2]) < 0.02 and abs(est[-1]["eta"][3]) < math.radians(2.0)
+    # setpoints carry the board time of the state they answer: increasing, close to the board clock
+    from protocol.mavlink_codec import mavlink
+
+    parser = mavlink.MAVLink(None)
+    stamps = [
+        m.time_usec
+        for r in read_tlog(result.run_dir / TLOG_NAME).records
+        if r.name == "OAT_VECTOR_SETPOINT"
+        for m in (parser.parse_buffer(r.raw) or [])
+        if not m.flags
+    ]
+    assert stamps == sorted(stamps) and stamps[-1] > 0
+    assert abs(stamps[-1] * 1e-6 - board._now_s) < 1.0
+
+
+@pytest.mark.integration
+def test_no_heartbeat_is_a_clear_error(tmp_path: Path) -> None:
+    name = f"gcs-silent-{next(_names)}"
+    peer = open_link(f"memory:{name}")
+    try:
+        opts = GcsOptions(
+            connect=f"memory:{name}", run_dir=tmp_path / "run", heartbeat_timeout_s=1.0, status=False
+        )
+        t0 = time.monotonic()
+        result = run_gcs(opts)
+    finally:
+        peer.close()
+    assert result.exit_code == EXIT_ERROR
+    assert "no HEARTBEAT from system 1" in result.reason and "within 1 s" in result.reason
+    assert time.monotonic() - t0 < 5.0
+    assert (tmp_path / "run" / "summary.json").exists()
+    assert read_runlog(tmp_path / "run" / RUNLOG_NAME).of_kind("event")[-1]["name"] == "run_end"
+
+
+@pytest.mark.integration
+def test_link_loss_mid_run_ends_with_logs(bench: Bench, tmp_path: Path) -> None:
+    def silence() -> None:
+        time.sleep(0.5)
+        while not bench.armed_seen:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        bench.ticking.clear()  # the board stops answering (power loss, radio out of range)
+
+    threading.Thread(target=silence, daemon=True).start()
+    result = run_gcs(options(bench, tmp_path, duration_s=20.0))
+    assert result.exit_code == EXIT_LINK_LOST, result.reason
+    assert "link lost" in result.reason
+    events = [r["name"] for r in read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")]
+    assert events[-1] == "run_end" and "armed" in events
+    assert result.summary["records"]["control"] > 0
+
+
+@pytest.mark.integration
+def test_stop_request_commands_neutral_and_disarms(bench: Bench, tmp_path: Path) -> None:
+    stop = threading.Event()
+
+    def press_ctrl_c() -> None:
+        while not bench.armed_seen:
+            time.sleep(0.02)
+        time.sleep(0.4)
+        stop.set()
+
+    threading.Thread(target=press_ctrl_c, daemon=True).start()
+    result = run_gcs(options(bench, tmp_path, duration_s=20.0), stop=stop)
+    assert result.exit_code == EXIT_INTERRUPTED
+    time.sleep(0.1)
+    assert not bench.board.armed
+    assert bench.board.stats.setpoints_accepted > 0
+    assert result.summary["messages"]["tx"]["COMMAND_LONG"] >= 2  # arm, then disarm
+
+
+def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> None:
+    m = ClockMapper(drift_s_per_s=0.0)
+    rng = np.random.default_rng(1)
+    offset = 1000.0
+    for k in range(200):
+        remote = 0.05 * k
+        delay = 0.002 + rng.exponential(0.01)
+        m.to_local(remote, remote + offset + delay)
+    assert m.to_local(10.0, 10.0 + offset + 0.05) == pytest.approx(10.0 + offset, abs=0.004)
+    assert m.to_remote(10.0 + offset) == pytest.approx(10.0, abs=0.004)
+    m.to_local(0.0, 2000.0)  # the peer rebooted: its clock restarts at 0
+    assert m.resets == 1
+    assert m.to_local(0.1, 2000.1) == pytest.approx(2000.1)
