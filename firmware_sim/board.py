@@ -49,6 +49,7 @@ from firmware_sim.telemetry import (
     sys_status,
 )
 from protocol.canbus import (
+    LOCKSTEP_TRANSFER_ID_MODULO,
     ActuatorCommand,
     CanNode,
     MagneticField,
@@ -57,12 +58,13 @@ from protocol.canbus import (
     Received,
     StaticPressure,
     StaticTemperature,
+    encode_frames,
 )
 from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
 from protocol.vehicle import VehicleDescription
 
-__all__ = ["Board", "BoardStats", "ByteLink", "SensorState"]
+__all__ = ["ActuatorSender", "Board", "BoardStats", "ByteLink", "SensorState"]
 
 logger = logging.getLogger(__name__)
 
@@ -94,6 +96,52 @@ class ByteLink(Protocol):
     def send(self, data: bytes) -> None: ...
 
     def recv(self, timeout_s: float | None = None) -> bytes: ...
+
+
+class ActuatorSender:
+    """Sends the ArrayCommand of the board's outputs, re-using the encoding of repeated pulses.
+
+    Why not ``CanNode.send`` every tick: dronecan's pure-Python DSDL serialisation costs
+    about 1.5 ms per 8-channel ArrayCommand on this machine, and the pulses only change
+    when a setpoint arrives (20 Hz) while the bus wants them at 100 Hz. So each distinct
+    command is encoded once by :func:`protocol.canbus.encode_frames`; a repeat only gets
+    the new transfer id written into each frame's tail byte (DroneCAN transport: the low
+    5 bits; the transfer CRC covers the payload only). Tests check it against a fresh encode.
+    """
+
+    def __init__(self, node: CanNode, vehicle: VehicleDescription) -> None:
+        self.node = node
+        self.vehicle = vehicle
+        self._key: tuple[tuple[int, ...], tuple[int, ...]] | None = None
+        self._frames: list[can.Message] = []
+        self._tid = 0
+        self.transfers_out = 0
+        self.encodes = 0
+
+    def frames(self, outputs: ActuatorOutputs, transfer_id: int) -> list[can.Message]:
+        """The frames of the ArrayCommand carrying ``outputs`` with ``transfer_id``."""
+        key = (outputs.esc_pwm_us, outputs.servo_pwm_us)
+        tid = transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
+        if key != self._key:
+            msg = ActuatorCommand.for_thrusters(self.vehicle, outputs.esc_pwm_us, outputs.servo_pwm_us)
+            self._frames = encode_frames(msg, self.node.node_id, 0)
+            self._key = key
+            self.encodes += 1
+        out = []
+        for f in self._frames:
+            data = bytearray(f.data)
+            data[-1] = (data[-1] & 0xE0) | tid
+            out.append(can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=True))
+        return out
+
+    def send(self, outputs: ActuatorOutputs, transfer_id: int | None = None) -> int:
+        """Send ``outputs`` (next transfer id unless given); return the transfer id used."""
+        tid = self._tid if transfer_id is None else transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
+        self._tid = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
+        for f in self.frames(outputs, tid):
+            self.node.bus.send(f)
+        self.transfers_out += 1
+        return tid
 
 
 @dataclass
@@ -182,6 +230,7 @@ class Board:
         self.params = params
         self.link = link
         self.can = can
+        self._actuators = ActuatorSender(can, vehicle) if can is not None else None
         self.sysid = int(sysid if sysid is not None else params.get_int("SYSID_THISMAV"))
         kwargs: dict[str, Any] = {} if unix_clock is None else {"clock": unix_clock}
         self.codec = MavCodec(self.sysid, COMPONENT_ID, signing, **kwargs)
@@ -286,11 +335,10 @@ class Board:
         self._send(statustext(severity, text))
 
     def _send_outputs(self) -> None:
-        if self.can is None:
+        if self._actuators is None:
             return
-        out = self.outputs
         try:
-            self.can.send(ActuatorCommand.for_thrusters(self.vehicle, out.esc_pwm_us, out.servo_pwm_us))
+            self._actuators.send(self.outputs)
         except (OSError, can.CanError) as err:
             logger.warning("CAN send failed: %s", err)
 

@@ -102,9 +102,11 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
         # DESIGN section 11: setpoints stopping for longer than 1 s is a failsafe.
         ParamSpec("FS_SETPT_TIMEOUT", "float", 1.0, 0.1, 30.0, "setpoint timeout while armed", "s"),
         ParamSpec("FS_SENS_TIMEOUT", "float", 0.5, 0.05, 10.0, "IMU / pressure sample timeout", "s"),
-        # Stream rates (ArduPilot SRn_ groups): RAW_SENS = SCALED_IMU + SCALED_PRESSURE,
-        # EXT_STAT = SYS_STATUS, RC_CHAN = SERVO_OUTPUT_RAW. See docs/firmware.md for the budget.
-        ParamSpec("SR0_RAW_SENS", "float", 20.0, 0.0, 50.0, "SCALED_IMU and SCALED_PRESSURE rate", "Hz"),
+        # Stream rates (ArduPilot SRn_ groups): RAW_SENS = SCALED_IMU, EXT_STAT = SYS_STATUS,
+        # RC_CHAN = SERVO_OUTPUT_RAW; PRESSURE (ours: ArduPilot puts it in RAW_SENS) = SCALED_PRESSURE,
+        # apart so that depth can run slower than the IMU. Budget: docs/firmware.md.
+        ParamSpec("SR0_RAW_SENS", "float", 20.0, 0.0, 50.0, "SCALED_IMU rate", "Hz"),
+        ParamSpec("SR0_PRESSURE", "float", 10.0, 0.0, 50.0, "SCALED_PRESSURE rate", "Hz"),
         ParamSpec("SR0_EXT_STAT", "float", 1.0, 0.0, 10.0, "SYS_STATUS rate", "Hz"),
         ParamSpec("SR0_RC_CHAN", "float", 5.0, 0.0, 50.0, "SERVO_OUTPUT_RAW rate", "Hz"),
         ParamSpec("MOT_PWM_MIN", "int", esc.pwm_min_us, 1000, esc.pwm_neutral_us, "lowest ESC pulse", "us"),

@@ -51,7 +51,7 @@ class StreamSpec:
 
 STREAMS: tuple[StreamSpec, ...] = (
     StreamSpec("SCALED_IMU", mavlink.MAVLINK_MSG_ID_SCALED_IMU, "SR0_RAW_SENS"),
-    StreamSpec("SCALED_PRESSURE", mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE, "SR0_RAW_SENS"),
+    StreamSpec("SCALED_PRESSURE", mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE, "SR0_PRESSURE"),
     StreamSpec("SYS_STATUS", mavlink.MAVLINK_MSG_ID_SYS_STATUS, "SR0_EXT_STAT"),
     StreamSpec("SERVO_OUTPUT_RAW", mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "SR0_RC_CHAN"),
 )

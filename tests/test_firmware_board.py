@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from firmware_sim.board import Board
+from firmware_sim.harness import SensorFeeder
 from firmware_sim.params import ParamTable, default_param_specs
-from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
+from protocol.canbus import ActuatorCommand, CanNode
 from protocol.links import MemoryLink
 from protocol.mavlink_codec import MavCodec, Message, mavlink
 from protocol.vehicle import VehicleDescription
@@ -78,19 +79,12 @@ class Plant:
     feeding: bool = True
 
     def __post_init__(self) -> None:
-        ids = self.vehicle.can_node_ids
-        self.imu = CanNode(self.bus_out, ids["imu"])
-        self.baro = CanNode(self.bus_out, ids["baro"])
-        self.mag = CanNode(self.bus_out, ids["mag"])
-        self.actuator = CanNode(self.bus_in, ids["actuator"])
+        self.sensors = SensorFeeder(self.bus_out, self.vehicle)
+        self.actuator = CanNode(self.bus_in, self.vehicle.can_node_ids["actuator"])
 
     def publish(self, t_s: float) -> None:
-        if not self.feeding:
-            return
-        self.imu.send(RawImu(int(t_s * 1e6), (0.01, -0.02, 0.03), (0.0, 0.0, -9.81)))
-        self.baro.send(StaticPressure(111_325.0))
-        self.baro.send(StaticTemperature(290.0))
-        self.mag.send(MagneticField((0.2, 0.0, 0.45)))
+        self.sensors.enabled = self.feeding
+        self.sensors.publish()
 
     def pump(self) -> list[ActuatorCommand]:
         new = []

@@ -93,7 +93,9 @@ class Fuzzer:
         self.seq += 1
         pool = [math.nan, math.inf, -math.inf, 1e38, -1e38, 3e9, 7.0, -6.0]
         def value(bound: float) -> float:
-            return float(self.rng.choice(pool)) if self.rng.random() < 0.5 else float(self.rng.uniform(-bound, bound))
+            if self.rng.random() < 0.5:
+                return float(self.rng.choice(pool))
+            return float(self.rng.uniform(-bound, bound))
 
         force = [value(5.0) for _ in range(4)]
         angle = [value(1.5) for _ in range(4)]
