@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -63,7 +64,7 @@ class ProgressBar:
         self.label = label
         self.stream = stream
         self.min_interval_s = min_interval_s
-        self._last = 0.0
+        self._last = -math.inf
         self._start = time.perf_counter()
 
     def __call__(self, fraction: float) -> None:

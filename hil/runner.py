@@ -114,7 +114,8 @@ class RunRecord:
     servo_pwm_us: FloatArray  # (n, 4)
     saturated: NDArray[np.bool_]  # (n,)
     solve_time_us: FloatArray  # (n,) controller's QP time (outer + inner), NaN for PID
-    step_time_us: FloatArray  # (n,) wall time of controller.step + allocate
+    step_time_us: FloatArray  # (n,) wall time of controller.step
+    allocation_time_us: FloatArray  # (n,) wall time of allocator.allocate
     theta_tilde_norm: FloatArray  # (n,) ||Theta_true - Theta_hat||_F, NaN without theta_hat
 
 
@@ -197,7 +198,7 @@ class InnerModelLinearizer:
         self.dt_s = dt_s
         eye = np.eye(6)
         self._t = np.stack([coriolis_rb(model, eye[j]) + coriolis_added(model, eye[j]) for j in range(6)])
-        self._m_inv = np.linalg.inv(mass_matrix(model))
+        self._m_inv: FloatArray = np.asarray(np.linalg.inv(mass_matrix(model)), dtype=np.float64)
 
     def continuous(self, nu: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(A_c, B_c) of the full 6-DOF velocity dynamics at ``nu``."""
@@ -206,7 +207,8 @@ class InnerModelLinearizer:
         j_c = c_nu + np.einsum("jik,k->ij", self._t, nu)
         j_d = np.diag(self.model.linear_damping + 2.0 * self.model.quadratic_damping * np.abs(nu))
         a_c: FloatArray = -self._m_inv @ (j_c + j_d)
-        return a_c, self._m_inv
+        b_c: FloatArray = self._m_inv
+        return a_c, b_c
 
     def __call__(self, nu: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(Phi, Gamma) on the DOF subset over one control period."""
@@ -335,6 +337,7 @@ def run_mission(
         "servo_pwm_us": np.empty((n_steps, 4)),
         "solve_time_us": np.full(n_steps, math.nan),
         "step_time_us": np.empty(n_steps),
+        "allocation_time_us": np.empty(n_steps),
         "theta_tilde_norm": np.full(n_steps, math.nan),
     }
     saturated = np.zeros(n_steps, dtype=bool)
@@ -349,8 +352,11 @@ def run_mission(
         window = mission.window(t, ctrl.horizon, dt_ctrl)
         c0 = time.perf_counter()
         out = ctrl.step(state, window)
+        c1 = time.perf_counter()
         alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
-        rec["step_time_us"][k] = (time.perf_counter() - c0) * 1e6
+        c2 = time.perf_counter()
+        rec["step_time_us"][k] = (c1 - c0) * 1e6
+        rec["allocation_time_us"][k] = (c2 - c1) * 1e6
         esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
         servo = [servo_map.pwm_from_angle(i, float(a)) for i, a in enumerate(alloc.angle_rad)]
         rec["eta"][k] = eta
@@ -389,6 +395,7 @@ def run_mission(
         saturated=saturated,
         solve_time_us=rec["solve_time_us"],
         step_time_us=rec["step_time_us"],
+        allocation_time_us=rec["allocation_time_us"],
         theta_tilde_norm=rec["theta_tilde_norm"],
     )
     metrics = compute_metrics(mission, record)
@@ -455,4 +462,5 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         out["theta_tilde_norm"] = None
     out["solve_time_us"] = percentiles_us(record.solve_time_us)
     out["step_time_us"] = percentiles_us(record.step_time_us)
+    out["allocation_time_us"] = percentiles_us(record.allocation_time_us)
     return out

@@ -1,0 +1,240 @@
+"""The offline runner: its physics helpers, one closed-loop run per kind, the CLI and the report."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
+from groundstation.controllers import inner_model
+from groundstation.missions import load_mission
+from hil.cli import main as hil_main
+from hil.cmd_run import ProgressBar
+from hil.dynamics import plant_model, quaternion_from_euler, reference_rhs
+from hil.paper import PAPER, run_paper, write_report, yaw_step_metrics
+from hil.plant import Plant, PlantConfig, PlantState, WaveConfig
+from hil.runner import (
+    InnerModelLinearizer,
+    RunOptions,
+    RunRecord,
+    RunResult,
+    _Unwrapper,
+    compute_metrics,
+    run_mission,
+    wave_amplitude_from_pose,
+)
+from protocol.vehicle import VehicleDescription
+
+
+def test_linearisation_matches_finite_differences_of_the_plant(vehicle: VehicleDescription) -> None:
+    model = plant_model(vehicle)
+    lin = InnerModelLinearizer(model, range(6), 0.05)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        nu = rng.normal(scale=[0.2, 0.2, 0.2, 0.5, 0.5, 0.5])
+        x = np.concatenate([np.zeros(3), quaternion_from_euler(rng.normal(scale=0.3, size=3)), nu])
+        a, b = lin.continuous(nu)
+        h = 1e-6
+        fd = np.empty((6, 6))
+        for j in range(6):
+            xp, xm = x.copy(), x.copy()
+            xp[7 + j] += h
+            xm[7 + j] -= h
+            f = [reference_rhs(model, z, np.zeros(6), np.zeros(3), np.zeros(3))[7:] for z in (xp, xm)]
+            fd[:, j] = (f[0] - f[1]) / (2 * h)
+        np.testing.assert_allclose(a, fd, atol=1e-6)
+        tau = rng.normal(size=6)
+        x0 = np.concatenate([np.zeros(3), [1.0, 0, 0, 0], np.zeros(6)])
+        direct = reference_rhs(model, x0, tau, np.zeros(3), np.zeros(3))[7:]
+        np.testing.assert_allclose(b @ tau, direct, atol=1e-9)
+
+
+def test_true_model_at_rest_is_the_controllers_unbiased_model(vehicle: VehicleDescription) -> None:
+    # At nu = 0 Coriolis and quadratic damping vanish: the truth is the ZOH of M u' = -D_lin u + tau,
+    # which is what the controller's inner model is with zero bias (independent code paths).
+    model = plant_model(vehicle)
+    for dofs in ((0,), (2, 3, 4, 5), (0, 1, 2, 3, 4, 5)):
+        phi, gamma = InnerModelLinearizer(model, dofs, 0.05)(np.zeros(6))
+        phi_c, gamma_c = inner_model(vehicle, 0.05, dofs, 0.0)
+        np.testing.assert_allclose(phi, phi_c, atol=1e-12)
+        np.testing.assert_allclose(gamma, gamma_c, atol=1e-12)
+        phi_b, _ = inner_model(vehicle, 0.05, dofs, 20.0)
+        assert np.linalg.norm(phi_b - phi) > 1e-4  # the bias is visible
+
+
+@pytest.mark.parametrize(("dof", "lo", "hi"), [(3, 0.85, 1.15), (2, 0.5, 1.05)])
+def test_wave_amplitude_reproduces_the_pose_peak_open_loop(
+    vehicle: VehicleDescription, dof: int, lo: float, hi: float
+) -> None:
+    """Roll (no linear damping, weak quadratic) gives about eta_e; depth less (quadratic damping)."""
+    model = plant_model(vehicle)
+    eta_e = np.zeros(6)
+    eta_e[dof] = 0.05
+    period = np.full(6, 5.0)
+    amp = wave_amplitude_from_pose(model, eta_e, period)
+    assert np.count_nonzero(amp) == 1 and amp[dof] > 0
+    plant = Plant(vehicle, PlantConfig(waves=WaveConfig(tuple(amp), tuple(period)), seed=None),
+                  PlantState.from_eta([0, 0, 1.0, 0, 0, 0]))
+    neutral = [vehicle.esc.pwm_neutral_us] * 4
+    servo = [vehicle.servo.pwm_from_angle(i, 0.0) for i in range(4)]
+    t, y = [], []
+    for _ in range(1200):  # 60 s
+        s = plant.step(neutral, servo, 50)
+        t.append(s.t_s)
+        y.append(s.eta[dof])
+    t_a, y_a = np.array(t), np.array(y)
+    tail = t_a > 30.0  # after the start-up transient; remove the drift a pure inertia keeps
+    coef = np.polyfit(t_a[tail], y_a[tail], 1)
+    resid = y_a[tail] - np.polyval(coef, t_a[tail])
+    peak = 0.5 * (resid.max() - resid.min())
+    assert lo * 0.05 <= peak <= hi * 0.05
+
+
+def test_unwrapper_keeps_angles_continuous() -> None:
+    u = _Unwrapper(np.zeros(6))
+    yaws = np.linspace(0.0, 4 * math.pi, 200)
+    out = [u(np.array([0, 0, 0, 0, 0, math.remainder(a, 2 * math.pi)]))[5] for a in yaws]
+    np.testing.assert_allclose(out, yaws, atol=1e-9)
+
+
+def test_progress_bar_throttles_and_finishes() -> None:
+    buf = io.StringIO()
+    bar = ProgressBar("x", stream=buf, min_interval_s=3600.0)
+    for i in range(1, 1001):
+        bar(i / 1000)
+    text = buf.getvalue()
+    assert text.count("\r") == 2 and text.endswith("\n") and "100.0 %" in text
+
+
+def _synthetic_yaw(tau_s: float) -> RunResult:
+    mission = load_mission("yaw-step")
+    t = np.arange(0.0, 30.0, 0.05)
+    eta_ref, _ = mission.reference(t)
+    eta = eta_ref.copy()
+    eta[:, 5] = math.pi / 4 * (1.0 - np.exp(-t / tau_s))
+    n = len(t)
+    z4, z6 = np.zeros((n, 4)), np.zeros((n, 6))
+    rec = RunRecord(t, eta, z6, eta_ref, z6, z6, z4, z4, z4, z4, np.zeros(n, bool),
+                    np.full(n, np.nan), np.zeros(n), np.zeros(n), np.full(n, np.nan))
+    return RunResult(mission, RunOptions(), True, 0.0, rec, compute_metrics(mission, rec), 0.0)
+
+
+def test_yaw_step_metrics_on_a_known_first_order_response() -> None:
+    tau = 4.0
+    y = yaw_step_metrics(_synthetic_yaw(tau))
+    k = round(13.0 / 0.05)
+    expected = 100.0 * (1.0 - math.exp(-k * 0.05 / tau))
+    assert y["converged_13s_pct"] == pytest.approx(expected, rel=1e-9)
+    # 5 % band of the pi/4 step entered at -tau ln(0.05), to the control grid
+    assert y["settling_time_s"] == pytest.approx(-tau * math.log(0.05), abs=0.05)
+    in_band = 100.0 * (13.0 - y["settling_time_s"] + 0.05) / 13.05
+    assert y["time_in_band_13s_pct"] == pytest.approx(in_band, abs=1.0)
+    assert y["oscillation_deg"] < 0.05 * 45.0
+
+
+class _Spy:
+    """Wraps a real controller and records what the runner hands it."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner = inner
+        self.dt_s = inner.dt_s  # type: ignore[attr-defined]
+        self.dofs = inner.dofs  # type: ignore[attr-defined]
+        self.horizon = inner.horizon  # type: ignore[attr-defined]
+        self.seen: list[tuple[type, type]] = []
+
+    def reset(self, state: VehicleState) -> None:
+        self.inner.reset(state)  # type: ignore[attr-defined]
+
+    def step(self, state: VehicleState, window: ReferenceWindow) -> ControlOutput:
+        self.seen.append((type(state), type(window)))
+        out: ControlOutput = self.inner.step(state, window)  # type: ignore[attr-defined]
+        return out
+
+
+@pytest.mark.slow
+def test_depth_orientation_ffampc_40s_run(vehicle: VehicleDescription) -> None:
+    from groundstation.controllers import make_controller
+
+    mission = load_mission("depth-orientation")
+    spy = _Spy(make_controller("ffampc", vehicle, mission.dofs, None, 0, model_error_pct=20.0))
+    res = run_mission(mission, RunOptions(controller="ffampc"), vehicle, controller=spy)
+    rec = res.record
+    assert len(rec.t_s) == 800 and rec.t_s[1] - rec.t_s[0] == pytest.approx(0.05)
+    assert {s for s in spy.seen} == {(VehicleState, ReferenceWindow)}  # never the plant
+    # the firmware's force -> PWM map, inside the limits
+    k = 400
+    np.testing.assert_allclose(rec.esc_pwm_us[k], [vehicle.esc.pwm_from_thrust(f) for f in rec.force_n[k]])
+    assert rec.esc_pwm_us.min() >= vehicle.esc.pwm_min_us and rec.esc_pwm_us.max() <= vehicle.esc.pwm_max_us
+    j = res.to_json()
+    keys = ("rmse", "settling_time_s", "oscillation", "steady_state_error", "theta_tilde_norm")
+    keys += ("solve_time_us",)
+    assert set(keys) <= set(j)
+    assert set(j["rmse"]) == {"z", "roll", "pitch", "yaw", "total"}
+    assert {"time_s", "band", "flagged"} <= set(j["settling_time_s"]["yaw"])
+    assert j["theta_tilde_norm"]["max"] >= j["theta_tilde_norm"]["final_bound"] > 0.0
+    assert j["solve_time_us"]["median"] > 0.0 and j["solve_time_us"]["p99"] >= j["solve_time_us"]["median"]
+    # closed loop: every error ends well below where it started
+    e0 = np.abs(mission.initial.eta - mission.reference(0.0)[0])[list(mission.dofs)]
+    final = np.array([j["steady_state_error"][d] for d in ("z", "roll", "pitch", "yaw")])
+    assert np.all(final < 0.5 * e0)
+    json.dumps(j)  # JSON-clean (NaN -> null)
+
+
+# Stated tracking bounds for the composite maneuvers (docs/paper-reproduction.md):
+# after a 10 s start-up, every position error within 0.10 m and every angle error within 0.10 rad.
+COMPOSITE_POS_M = 0.10
+COMPOSITE_ANGLE_RAD = 0.10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["helix", "spiral"])
+def test_helix_and_spiral_tracked_in_six_dof(vehicle: VehicleDescription, name: str) -> None:
+    mission = load_mission(name)
+    res = run_mission(mission, RunOptions(controller="ffampc", duration_s=30.0), vehicle)
+    rec = res.record
+    from groundstation.metrics import tracking_error
+
+    err = tracking_error(rec.eta, rec.eta_ref)
+    late = rec.t_s >= 10.0
+    max_err = np.abs(err[late]).max(axis=0)
+    assert np.all(max_err[:3] <= COMPOSITE_POS_M), max_err
+    assert np.all(max_err[3:] <= COMPOSITE_ANGLE_RAD), max_err
+    # and it really moved: the reference sweeps at least 60 deg of heading and 1 m of path
+    assert np.ptp(rec.eta[:, 5]) > math.radians(60)
+    assert np.sum(np.linalg.norm(np.diff(rec.eta[:, :3], axis=0), axis=1)) > 1.0
+
+
+def test_cli_run_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert hil_main(["run", "sine", "--controller", "pid", "--duration", "2", "--json", "--disturbance"]) == 0
+    j = json.loads(capsys.readouterr().out)
+    assert j["mission"] == "sine" and j["controller"] == "pid" and j["disturbance"] is True
+    assert j["duration_s"] == pytest.approx(1.95) and set(j["rmse"]) == {"x", "total"}
+
+
+def test_cli_run_refuses_a_bad_mission_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "m.toml"
+    bad.write_text('[mission]\nname = "m"\ndofs = ["x"]\nduration_s = -3\n[initial]\neta = [0,0,0,0,0,0]\n'
+                   '[trajectory]\nkind = "sine"\n', encoding="utf-8")
+    assert hil_main(["run", str(bad), "--controller", "pid"]) == 2
+    err = capsys.readouterr().err
+    assert "mission.duration_s: must be > 0" in err and str(bad) in err
+
+
+@pytest.mark.slow
+def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> None:
+    runs = run_paper(seed=1, duration_s=2.0)
+    path = write_report(runs, tmp_path)
+    text = path.read_text(encoding="utf-8")
+    for needle in ("Table III", "Table IV", "yaw step", "Theta-tilde", "Where ours fall short",
+                   str(PAPER["table3"]["mpc"][1]), "69.6", "68.5", "86.7", "0.25", "0.05"):
+        assert needle in text, needle
+    for fig in ("fig7_sine_tracking", "fig8_theta_tilde_norm", "fig9_depth_orientation", "fig10_yaw_step"):
+        assert (tmp_path / f"{fig}.png").stat().st_size > 5000
+        assert f"({fig}.png)" in text
+    res = json.loads((tmp_path / "results.json").read_text(encoding="utf-8"))
+    assert set(res["table3"]) == {"ffampc", "mpc", "pid"} and res["checks"]
