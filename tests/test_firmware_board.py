@@ -310,3 +310,25 @@ def test_shutdown_sends_neutral(rig3: tuple[Board, Gcs, Plant], vehicle: Vehicle
     board.shutdown(t)
     assert plant.pump()[-1].thruster_pwm(vehicle)[0] == (vehicle.esc.pwm_neutral_us,) * 4
     assert not board.armed
+
+
+def test_actuator_sender_matches_a_fresh_encode_for_every_transfer_id(vehicle: VehicleDescription) -> None:
+    from firmware_sim.board import ActuatorSender
+    from firmware_sim.mixer import ActuatorOutputs
+    from protocol.canbus import encode_frames
+
+    bus = can.Bus(interface="virtual", channel=f"fw-test-{next(_channels)}")
+    try:
+        node = CanNode(bus, vehicle.can_node_ids["board"])
+        sender = ActuatorSender(node, vehicle)
+        outs = [ActuatorOutputs((1500, 1600, 1400, 1550), (500, 1499, 2048, 2500)),
+                ActuatorOutputs((1100, 1900, 1500, 1500), (1500, 1500, 1500, 1500))]
+        for out in outs:
+            msg = ActuatorCommand.for_thrusters(vehicle, out.esc_pwm_us, out.servo_pwm_us)
+            for tid in range(40):
+                got = [(f.arbitration_id, bytes(f.data)) for f in sender.frames(out, tid)]
+                want = [(f.arbitration_id, bytes(f.data)) for f in encode_frames(msg, node.node_id, tid)]
+                assert got == want
+        assert sender.encodes == 2
+    finally:
+        bus.shutdown()
