@@ -19,6 +19,7 @@ from protocol.errors import OatError
 _SUBCOMMANDS: dict[str, str] = {
     # name: module
     "vlink": "hil.cmd_vlink",
+    "regions": "hil.cmd_regions",
     "sim": "hil.cmd_sim",
     "run": "hil.cmd_run",
     "paper": "hil.cmd_paper",
