@@ -20,6 +20,7 @@ _SUBCOMMANDS: dict[str, str] = {
     # name: module
     "vlink": "hil.cmd_vlink",
     "regions": "hil.cmd_regions",
+    "plant": "hil.cmd_plant",
     "sim": "hil.cmd_sim",
     "run": "hil.cmd_run",
     "paper": "hil.cmd_paper",

@@ -1,0 +1,125 @@
+"""``oat-hil plant``: the plant as the vehicle on the bus (actuator commands in, sensor samples out)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from dataclasses import asdict
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+HELP = "the plant on the vehicle bus: PWM in, IMU/pressure/mag/ESC status out, camera fixes to the GCS"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``oat-hil plant``."""
+    from protocol.canbus import add_can_arguments
+
+    add_can_arguments(parser, default=None)
+    parser.add_argument(
+        "--vision", default=None, metavar="URL", help="send camera fixes here, e.g. udpout:127.0.0.1:14551"
+    )
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", help="the plant is the clock")
+    mode.add_argument(
+        "--realtime", dest="lockstep", action="store_false", help="paced by the wall clock (default)"
+    )
+    parser.set_defaults(lockstep=False)
+    parser.add_argument(
+        "--mission", default=None, metavar="NAME_OR_FILE", help="initial state, duration and disturbance"
+    )
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="plant seconds to run")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the sensor noise and disturbances")
+    parser.add_argument("--log", type=Path, default=None, metavar="FILE", help="truth log, JSON lines")
+    parser.add_argument(
+        "--lockstep-timeout", type=float, default=2.0, metavar="S", help="wall-clock wait for the board"
+    )
+    parser.add_argument("--vehicle", type=Path, default=None, metavar="TOML", help="vehicle description")
+    parser.add_argument("--json", action="store_true", help="print the final statistics as JSON")
+
+
+def _emit(text: str) -> None:
+    # A CLI module's output (ruff's T20 exemption covers cli.py / *_cli.py, not hil/cmd_*.py).
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def scenario_from_mission(name_or_path: str, vehicle: Any, seed: int | None) -> tuple[Any, Any, float]:
+    """(PlantConfig, initial PlantState, duration_s) of a mission: where it starts, what the world does.
+
+    The mission file is groundstation data; its parser and the offline runner's
+    pose-amplitude -> wave-force conversion are reused, not copied (one piece of code per fact).
+    """
+    from groundstation.missions import load_mission
+    from hil.disturbances import CurrentConfig, WaveConfig
+    from hil.dynamics import plant_model
+    from hil.plant import PlantConfig, PlantState
+    from hil.runner import wave_amplitude_from_pose
+
+    mission = load_mission(name_or_path)
+    waves, current = WaveConfig(), CurrentConfig()
+    if mission.disturbance.enabled:
+        spec = mission.disturbance
+        model = plant_model(vehicle, neutral_buoyancy=True)
+        waves = WaveConfig(
+            amplitude=tuple(wave_amplitude_from_pose(model, spec.pose_amplitude, spec.period_s)),
+            period_s=tuple(spec.period_s),
+        )
+        current = CurrentConfig(mean_ned_m_s=tuple(spec.current_ned_m_s))
+    config = PlantConfig(dt_s=0.001, neutral_buoyancy=True, current=current, waves=waves, seed=seed)
+    initial = PlantState.from_eta(mission.initial.eta, mission.initial.nu)
+    return config, initial, mission.duration_s
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the plant node until its duration has passed or SIGINT/SIGTERM."""
+    from hil.plant import PlantConfig
+    from hil.plant_node import PlantNode, PlantNodeConfig, open_truth_log
+    from protocol.canbus import bus_from_args
+    from protocol.links import open_link
+    from protocol.vehicle import load_vehicle
+
+    vehicle = load_vehicle(args.vehicle)
+    plant_config, initial, duration_s = PlantConfig(dt_s=0.001, seed=args.seed), None, None
+    if args.mission is not None:
+        plant_config, initial, duration_s = scenario_from_mission(args.mission, vehicle, args.seed)
+    if args.duration is not None:
+        duration_s = args.duration
+    config = PlantNodeConfig(lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+    bus = bus_from_args(args)
+    vision = open_link(args.vision) if args.vision is not None else None
+    truth = open_truth_log(args.log) if args.log is not None else None
+    try:
+        node = PlantNode(
+            vehicle, bus, config, plant_config=plant_config, initial=initial, vision=vision, truth_log=truth,
+            seed=args.seed,
+        )  # fmt: skip
+        mode = "lockstep" if args.lockstep else "real time"
+        _emit(f"plant: {vehicle.name} on {args.can} ({mode}), camera fixes to {args.vision or 'nowhere'}")
+        stats = node.run(duration_s, stop)
+    finally:
+        for signum, handler in old.items():
+            signal.signal(signum, handler)
+        bus.shutdown()
+        if vision is not None:
+            vision.close()
+        if truth is not None:
+            truth.close()
+    if args.json:
+        _emit(json.dumps(asdict(stats)))
+    else:
+        _emit(
+            f"plant: {stats.plant_time_s:.3f} s plant time, {stats.lockstep_steps} IMU steps, "
+            f"{stats.commands_applied} commands, {stats.late_events} late, bus dropped {stats.bus.dropped}"
+        )
+    return 0

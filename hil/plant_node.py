@@ -1,0 +1,477 @@
+"""The plant as the vehicle on the bus: PWM in, sensor samples out, in real time or in lockstep.
+
+:class:`PlantNode` wraps a :class:`hil.plant.Plant` (stepped at 1 kHz) and the sensor
+models of :mod:`hil.sensors` behind the vehicle bus contract of :mod:`protocol.canbus`:
+
+- in: ``ArrayCommand`` PWM from the board node (channels from the vehicle description;
+  a command may address a subset of channels, the others keep their last value);
+- out: ``RawIMU`` 100 Hz, ``StaticPressure`` + ``StaticTemperature`` 50 Hz,
+  ``MagneticFieldStrength2`` 50 Hz, ``esc.Status`` 10 Hz (one per ESC), ``NodeStatus``
+  1 Hz from each of the plant's nodes (actuator, imu, baro, mag ids of the vehicle
+  description), and pool-camera fixes (``VISION_POSITION_ESTIMATE``) 20 Hz over a
+  :mod:`protocol.links` link (``udpout:127.0.0.1:PORT``) to the ground station;
+- a truth log (JSON lines, one per IMU sample) for the harness to measure against.
+
+Every sample is stamped with plant time (``RawImu.timestamp_usec``, the fix's ``usec``).
+When several streams are due at one step, the IMU goes last: a board that runs its
+control tick on the IMU sample has that step's pressure and field already.
+
+Real time (``lockstep=False``): the plant time follows the wall clock from the start;
+commands take effect at the plant step their arrival time falls in; a publication
+later than one plant step behind its wall time counts as late (``late_events``,
+``max_lateness_s``); the physics never skips steps.
+
+Lockstep (DESIGN section 7, the convention of :mod:`protocol.canbus` / docs/protocol.md):
+the IMU sample of lockstep step k (plant time ``k / imu_rate_hz``) goes out with transfer
+id ``k mod 32``; the plant does not integrate past it until an ``ArrayCommand`` from the
+board with the same transfer id has arrived, then holds that command for the next IMU
+period. Commands that do not answer k (another transfer id) still update the held PWM
+but do not release the step (``unanswering_commands``). No answer within
+``lockstep_timeout_s`` of wall clock raises :class:`LockstepTimeoutError` naming the
+silent board node.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import can
+import numpy as np
+
+from hil.dynamics import PlantError
+from hil.plant import Plant, PlantConfig, PlantState
+from hil.sensors import SensorConfig, SensorSuite
+from protocol.canbus import (
+    ActuatorCommand,
+    CanMessage,
+    CanNode,
+    CanNodeStats,
+    EscStatus,
+    MagneticField,
+    NodeStatus,
+    RawImu,
+    Received,
+    StaticPressure,
+    StaticTemperature,
+    lockstep_transfer_id,
+)
+from protocol.links import Link
+from protocol.vehicle import VehicleDescription
+
+__all__ = [
+    "LockstepTimeoutError",
+    "PlantNode",
+    "PlantNodeConfig",
+    "PlantNodeError",
+    "PlantNodeStats",
+]
+
+_log = logging.getLogger(__name__)
+
+# The supply the ESC curve of the vehicle description was measured at ([T200] in
+# protocol/data/oat_auv.toml: Blue Robotics T200 chart at 12 V); reported in esc.Status.
+ESC_SUPPLY_V = 12.0
+
+
+class PlantNodeError(PlantError, RuntimeError):
+    """The plant node cannot run (bad configuration, a bus that fails)."""
+
+
+class PlantNodeConfigError(PlantError, ValueError):
+    """A plant node option is out of range."""
+
+
+class LockstepTimeoutError(PlantError, TimeoutError):
+    """In lockstep a peer stayed silent past the wall-clock timeout."""
+
+    def __init__(self, peer: str, waited_s: float, what: str) -> None:
+        self.peer = peer
+        self.waited_s = waited_s
+        super().__init__(
+            f"lockstep: no {what} from the {peer} for {waited_s:.2f} s (wall clock); is it running?"
+        )
+
+
+@dataclass(frozen=True)
+class PlantNodeConfig:
+    """Rates, mode and timeouts of the plant node (rates in Hz of plant time)."""
+
+    lockstep: bool = True
+    step_hz: float = 1000.0
+    imu_hz: float = 100.0
+    pressure_hz: float = 50.0
+    mag_hz: float = 50.0
+    esc_status_hz: float = 10.0
+    node_status_hz: float = 1.0
+    vision_hz: float = 20.0
+    lockstep_timeout_s: float = 2.0
+    camera_system_id: int = 1
+    camera_component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (MAVLink common.xml)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.step_hz) and self.step_hz > 0.0):
+            raise PlantNodeConfigError(f"step_hz must be > 0, got {self.step_hz}")
+        for name in ("imu_hz", "pressure_hz", "mag_hz", "esc_status_hz", "node_status_hz", "vision_hz"):
+            rate = getattr(self, name)
+            if rate == 0.0:
+                continue
+            period = self.step_hz / rate
+            if not (rate > 0.0 and abs(period - round(period)) < 1e-9 and round(period) >= 1):
+                raise PlantNodeConfigError(
+                    f"{name} = {rate} must divide step_hz = {self.step_hz} (or be 0: off)"
+                )
+        if self.imu_hz <= 0.0:
+            raise PlantNodeConfigError("imu_hz must be > 0: the IMU sample is the lockstep step")
+        if not self.lockstep_timeout_s > 0.0:
+            raise PlantNodeConfigError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
+
+    @property
+    def dt_s(self) -> float:
+        """The plant step."""
+        return 1.0 / self.step_hz
+
+    def period_steps(self, rate_hz: float) -> int:
+        """Plant steps between two publications at ``rate_hz`` (0: never)."""
+        return 0 if rate_hz == 0.0 else round(self.step_hz / rate_hz)
+
+
+@dataclass(frozen=True)
+class PlantNodeStats:
+    """What the plant node did and what it dropped."""
+
+    plant_steps: int
+    plant_time_s: float
+    lockstep_steps: int
+    published: dict[str, int]
+    commands_applied: int
+    unanswering_commands: int
+    foreign_commands: int
+    other_messages: int
+    send_errors: int
+    late_events: int
+    max_lateness_s: float
+    pwm_clamped: int
+    pwm_nan: int
+    bus: CanNodeStats = field(default_factory=CanNodeStats)
+
+
+class PlantNode:
+    """The plant on the vehicle bus; drive it with :meth:`run` (or :meth:`step_lockstep` in tests)."""
+
+    def __init__(
+        self,
+        vehicle: VehicleDescription,
+        bus: can.BusABC,
+        config: PlantNodeConfig | None = None,
+        *,
+        plant_config: PlantConfig | None = None,
+        initial: PlantState | None = None,
+        sensors: SensorSuite | None = None,
+        seed: int | None = None,
+        vision: Link | None = None,
+        truth_log: IO[str] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.vehicle = vehicle
+        self.config = config if config is not None else PlantNodeConfig()
+        pc = plant_config if plant_config is not None else PlantConfig(dt_s=self.config.dt_s)
+        if abs(pc.dt_s - self.config.dt_s) > 1e-12:
+            raise PlantNodeConfigError(f"plant dt_s {pc.dt_s} differs from 1/step_hz = {self.config.dt_s}")
+        self.plant = Plant(vehicle, pc, initial)
+        self.sensors = (
+            sensors if sensors is not None else SensorSuite(SensorConfig.for_vehicle(vehicle), seed)
+        )
+        self._vision = vision
+        self._codec: Any = None
+        self._truth = truth_log
+        self._clock = clock
+        ids = vehicle.can_node_ids
+        self.board_node_id = int(ids["board"])
+        self._rx = CanNode(bus, int(ids["actuator"]))
+        self._nodes = {
+            "actuator": self._rx,
+            "imu": CanNode(bus, int(ids["imu"])),
+            "baro": CanNode(bus, int(ids["baro"])),
+            "mag": CanNode(bus, int(ids["mag"])),
+        }
+        self._esc_index = {t.esc_channel: i for i, t in enumerate(vehicle.thrusters)}
+        self._servo_index = {t.servo_channel: i for i, t in enumerate(vehicle.thrusters)}
+        self._esc_pwm_us = np.full(len(vehicle.thrusters), float(vehicle.esc.pwm_neutral_us))
+        self._servo_pwm_us = np.array(
+            [vehicle.servo.pwm_from_angle(i, float(a)) for i, a in enumerate(self.plant.state.angle_rad)]
+        )
+        c = self.config
+        self._periods = {
+            "imu": c.period_steps(c.imu_hz),
+            "pressure": c.period_steps(c.pressure_hz),
+            "mag": c.period_steps(c.mag_hz),
+            "esc_status": c.period_steps(c.esc_status_hz),
+            "node_status": c.period_steps(c.node_status_hz),
+            "vision": c.period_steps(c.vision_hz) if vision is not None else 0,
+        }
+        self._n = 0  # plant steps done
+        self._published = dict.fromkeys(self._periods, 0)
+        self._c = {
+            "commands_applied": 0,
+            "unanswering_commands": 0,
+            "foreign_commands": 0,
+            "other_messages": 0,
+            "send_errors": 0,
+            "late_events": 0,
+        }
+        self._max_late_s = 0.0
+        self._t0_wall_s: float | None = None
+        self._stop: threading.Event | None = None
+        if vision is not None:
+            from protocol.mavlink_codec import MavCodec
+
+            self._codec = MavCodec(c.camera_system_id, c.camera_component_id)
+
+    # ------------------------------------------------------------ queries
+
+    @property
+    def lockstep_step(self) -> int:
+        """Index k of the next IMU sample (the lockstep step)."""
+        imu = self._periods["imu"]
+        return -(-self._n // imu)
+
+    def stats(self) -> PlantNodeStats:
+        """A snapshot of the counters."""
+        return PlantNodeStats(
+            plant_steps=self._n,
+            plant_time_s=self.plant.t_s,
+            lockstep_steps=self._n // self._periods["imu"],
+            published=dict(self._published),
+            max_lateness_s=self._max_late_s,
+            pwm_clamped=self.plant.pwm_clamped,
+            pwm_nan=self.plant.pwm_nan,
+            bus=self._rx.stats,
+            **self._c,
+        )
+
+    # ------------------------------------------------------------ running
+
+    def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> PlantNodeStats:
+        """Run until ``duration_s`` of plant time has passed or ``stop`` is set."""
+        n_end = None if duration_s is None else round(duration_s * self.config.step_hz)
+        self._stop = stop
+        while (n_end is None or self._n < n_end) and not (stop is not None and stop.is_set()):
+            if self.config.lockstep:
+                self.step_lockstep(n_end)
+            else:
+                self._step_realtime(n_end, stop)
+        return self.stats()
+
+    def step_lockstep(self, n_end: int | None = None) -> None:
+        """Publish what is due; after an IMU sample wait for its answer; integrate to the next event."""
+        k_imu = self._publish_due()
+        if k_imu is not None:
+            self._wait_answer(k_imu)
+        target = self._next_event_step()
+        if n_end is not None:
+            target = min(target, n_end)
+        self._advance_to(target)
+
+    def _wait_answer(self, k: int) -> None:
+        tid = lockstep_transfer_id(k)
+        timeout_s = self.config.lockstep_timeout_s
+        t_start = self._clock()
+        deadline = t_start + timeout_s
+        while self._stop is None or not self._stop.is_set():
+            left = deadline - self._clock()
+            if left <= 0.0:
+                raise LockstepTimeoutError(
+                    f"board (CAN node {self.board_node_id})",
+                    self._clock() - t_start,
+                    f"ArrayCommand answering lockstep step {k} (transfer id {tid})",
+                )
+            # Short waits so a stop request is seen within 50 ms.
+            got = self._rx.recv_transfer(min(left, 0.05))
+            if got is not None and self._handle(got, answer_tid=tid):
+                return
+
+    def _step_realtime(self, n_end: int | None, stop: threading.Event | None) -> None:
+        dt_s = self.config.dt_s
+        if self._t0_wall_s is None:
+            self._t0_wall_s = self._clock() - self._n * dt_s
+        t0 = self._t0_wall_s
+        self._publish_due()
+        target = self._next_event_step()
+        if n_end is not None:
+            target = min(target, n_end)
+        due_wall_s = t0 + target * dt_s
+        while not (stop is not None and stop.is_set()):
+            left = due_wall_s - self._clock()
+            if left <= 0.0:
+                break
+            # Short waits so a stop request is seen within 50 ms.
+            got = self._rx.recv_transfer(min(left, 0.05))
+            if got is None:
+                continue
+            # The command acts from the plant step its arrival falls in.
+            n_now = min(max(math.floor((self._clock() - t0) / dt_s), self._n), target)
+            self._advance_to(n_now)
+            self._handle(got, answer_tid=None)
+        self._advance_to(target)
+        late_s = self._clock() - due_wall_s
+        if late_s > dt_s:
+            self._c["late_events"] += 1
+        self._max_late_s = max(self._max_late_s, late_s)
+
+    # ------------------------------------------------------------ internals
+
+    def _handle(self, got: Received, answer_tid: int | None) -> bool:
+        """Apply a received transfer; True when it is the lockstep answer awaited."""
+        msg = got.message
+        if not isinstance(msg, ActuatorCommand):
+            self._c["other_messages"] += 1
+            return False
+        if got.source_node_id != self.board_node_id:
+            self._c["foreign_commands"] += 1
+            return False
+        for channel, pwm_us in msg.pwm_us:
+            if channel in self._esc_index:
+                self._esc_pwm_us[self._esc_index[channel]] = pwm_us
+            elif channel in self._servo_index:
+                self._servo_pwm_us[self._servo_index[channel]] = pwm_us
+        self._c["commands_applied"] += 1
+        if answer_tid is None:
+            return False
+        if got.transfer_id == answer_tid:
+            return True
+        self._c["unanswering_commands"] += 1
+        return False
+
+    def _advance_to(self, n_target: int) -> None:
+        if n_target > self._n:
+            self.plant.step(self._esc_pwm_us, self._servo_pwm_us, n_target - self._n)
+            self._n = n_target
+
+    def _next_event_step(self) -> int:
+        n = self._n
+        return min(n + p - n % p for p in self._periods.values() if p)
+
+    def _due(self, name: str) -> bool:
+        p = self._periods[name]
+        return p > 0 and self._n % p == 0
+
+    def _send(self, node: str, message: CanMessage, transfer_id: int | None = None) -> None:
+        try:
+            self._nodes[node].send(message, transfer_id=transfer_id)
+        except (can.CanError, OSError, ValueError) as err:
+            self._c["send_errors"] += 1
+            _log.warning("plant node: cannot send %s: %s", type(message).__name__, err)
+
+    def _publish_due(self) -> int | None:
+        """Publish every stream due at the current step; the lockstep step k if the IMU went out."""
+        n = self._n
+        t_s = self.plant.t_s
+        state = self.plant.state
+        if self._due("node_status"):
+            uptime_s = int(t_s)
+            for node in self._nodes:
+                self._send(node, NodeStatus(uptime_s=uptime_s))
+            self._published["node_status"] += 1
+        if self._due("esc_status"):
+            for i in range(len(self.vehicle.thrusters)):
+                self._send("actuator", self._esc_status(i, state))
+            self._published["esc_status"] += 1
+        if self._due("pressure"):
+            pressure_pa, temperature_k = self._pressure(state)
+            self._send("baro", StaticPressure(pressure_pa=pressure_pa))
+            self._send("baro", StaticTemperature(temperature_k=temperature_k))
+            self._published["pressure"] += 1
+        if self._due("mag"):
+            self._send("mag", MagneticField(field_ga=self._mag(state)))
+            self._published["mag"] += 1
+        if self._due("vision"):
+            self._send_vision(state)
+            self._published["vision"] += 1
+        if not self._due("imu"):
+            return None
+        k = n // self._periods["imu"]
+        gyro, accel = self._imu(state)
+        self._send(
+            "imu",
+            RawImu(timestamp_usec=round(t_s * 1e6), gyro_rad_s=gyro, accel_m_s2=accel),
+            transfer_id=lockstep_transfer_id(k),
+        )
+        self._published["imu"] += 1
+        self._log_truth(k, state)
+        return k
+
+    # ------------------------------------------------------------ samples
+
+    def _esc_status(self, i: int, state: PlantState) -> EscStatus:
+        """What an ESC reports: load from the thrust reached; rpm and current are not modelled (0)."""
+        thrust = self.vehicle.esc.thrust_n
+        peak_n = float(thrust[-1]) if state.thrust_n[i] >= 0.0 else -float(thrust[0])
+        load = abs(float(state.thrust_n[i])) / peak_n if peak_n > 0.0 else 0.0
+        return EscStatus(
+            esc_index=i,
+            voltage_v=ESC_SUPPLY_V,
+            temperature_k=self.sensors.config.water_temperature_k,
+            power_rating_pct=min(round(100.0 * load), 100),
+        )
+
+    def _pressure(self, state: PlantState) -> tuple[float, float]:
+        sample = self.sensors.pressure(state)
+        return sample.pressure_pa, sample.temperature_k
+
+    def _mag(self, state: PlantState) -> tuple[float, float, float]:
+        b = self.sensors.mag(state).field_gauss
+        return float(b[0]), float(b[1]), float(b[2])
+
+    def _imu(self, state: PlantState) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        sample = self.sensors.imu(state, self.plant.body_acceleration())
+        g, a = sample.gyro_rad_s, sample.accel_m_s2
+        return (float(g[0]), float(g[1]), float(g[2])), (float(a[0]), float(a[1]), float(a[2]))
+
+    def _send_vision(self, state: PlantState) -> None:
+        if self._vision is None or self._codec is None:
+            return
+        fix = self.sensors.vision(state)
+        x, y, z = (float(v) for v in fix.position_m)
+        # The camera sees position and yaw only: roll and pitch unknown (NaN), and the
+        # covariance unknown (NaN first element, as the MAVLink message definition asks).
+        msg = self._codec.mav.vision_position_estimate_encode(
+            round(fix.t_s * 1e6), x, y, z, math.nan, math.nan, fix.yaw_rad, [math.nan] + [0.0] * 20
+        )
+        try:
+            self._vision.send(self._codec.encode(msg))
+        except OSError as err:
+            self._c["send_errors"] += 1
+            _log.warning("plant node: cannot send a camera fix: %s", err)
+
+    def _log_truth(self, k: int, state: PlantState) -> None:
+        if self._truth is None:
+            return
+        record: dict[str, Any] = {
+            "k": k,
+            "t_s": state.t_s,
+            "position_m": state.position_m.tolist(),
+            "quaternion": state.quaternion.tolist(),
+            "euler_rad": state.euler_rad.tolist(),
+            "nu": state.nu.tolist(),
+            "thrust_n": state.thrust_n.tolist(),
+            "angle_rad": state.angle_rad.tolist(),
+            "esc_pwm_us": self._esc_pwm_us.tolist(),
+            "servo_pwm_us": self._servo_pwm_us.tolist(),
+        }
+        if not self.config.lockstep and self._t0_wall_s is not None:
+            record["wall_s"] = self._clock() - self._t0_wall_s
+        self._truth.write(json.dumps(record) + "\n")
+        self._truth.flush()
+
+
+def open_truth_log(path: Path) -> IO[str]:
+    """Open the truth log for writing (line-buffered JSON lines)."""
+    return path.open("w", encoding="utf-8", buffering=1)

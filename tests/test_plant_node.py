@@ -1,0 +1,360 @@
+"""The plant on the vehicle bus: rates, lockstep convention, determinism, timeouts, bad input, camera fixes."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+
+import can
+import numpy as np
+import pytest
+
+from hil.plant import Plant, PlantConfig
+from hil.plant_node import LockstepTimeoutError, PlantNode, PlantNodeConfig, PlantNodeConfigError
+from hil.vlink import Impairments, VirtualNullModem
+from protocol.canbus import (
+    ActuatorCommand,
+    CanNode,
+    EscStatus,
+    MagneticField,
+    NodeStatus,
+    RawImu,
+    Received,
+    StaticPressure,
+    StaticTemperature,
+    open_bus,
+)
+from protocol.links import UdpLink
+from protocol.mavlink_codec import MavCodec
+from protocol.vehicle import VehicleDescription
+
+CommandFor = Callable[[int], ActuatorCommand | None]
+
+
+class Board:
+    """A test peer on a real bus: records every transfer and answers each RawImu (same transfer id)."""
+
+    def __init__(
+        self, bus: can.BusABC, node_id: int, command_for: CommandFor | None, delay_s: float = 0.0
+    ) -> None:
+        self.node = CanNode(bus, node_id)
+        self.command_for = command_for
+        self.delay_s = delay_s
+        self.received: list[Received] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Board:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def of(self, kind: type) -> list[Received]:
+        return [r for r in self.received if isinstance(r.message, kind)]
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            got = self.node.recv_transfer(0.05)
+            if got is None:
+                continue
+            self.received.append(got)
+            if isinstance(got.message, RawImu) and self.command_for is not None:
+                k = round(got.message.timestamp_usec / 10_000)
+                command = self.command_for(k)
+                if command is None:  # this board has stopped answering
+                    continue
+                if self.delay_s:
+                    time.sleep(self.delay_s)
+                self.node.send(command, transfer_id=got.transfer_id)
+
+
+@pytest.fixture
+def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    """Two ends of a fresh python-can virtual bus."""
+    channel = f"plant-{uuid.uuid4().hex[:8]}"
+    a = open_bus(f"virtual:{channel}")
+    b = open_bus(f"virtual:{channel}")
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+def _command(vehicle: VehicleDescription, k: int) -> ActuatorCommand:
+    """A command that changes every step (integers: exact through the float16 of ArrayCommand)."""
+    esc = [1550 + (k * 7 + 40 * i) % 300 for i in range(4)]
+    servo = [1300 + (k * 11 + 90 * i) % 400 for i in range(4)]
+    return ActuatorCommand.for_thrusters(vehicle, esc, servo)
+
+
+def test_lockstep_publishes_every_stream_at_its_rate(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=1)
+    with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
+        stats = node.run(1.0)
+        time.sleep(0.1)
+    assert stats.plant_steps == 1000 and stats.lockstep_steps == 100
+    imu = board.of(RawImu)
+    assert [r.message.timestamp_usec for r in imu] == [10_000 * k for k in range(100)]
+    assert [r.transfer_id for r in imu] == [k % 32 for k in range(100)]
+    assert all(r.source_node_id == vehicle.can_node_ids["imu"] for r in imu)
+    assert len(board.of(StaticPressure)) == len(board.of(StaticTemperature)) == 50
+    assert len(board.of(MagneticField)) == 50
+    esc = board.of(EscStatus)
+    assert len(esc) == 10 * 4 and {r.message.esc_index for r in esc} == {0, 1, 2, 3}
+    status = board.of(NodeStatus)
+    assert sorted(r.source_node_id for r in status) == sorted(
+        vehicle.can_node_ids[n] for n in ("actuator", "imu", "baro", "mag")
+    )
+    assert stats.commands_applied == 100 and stats.unanswering_commands == 0
+    # At rest and level the accelerometer reads about -g on z (specific force).
+    az = np.array([r.message.accel_m_s2[2] for r in imu[:5]])
+    assert np.all(np.abs(az + vehicle.gravity_m_s2) < 0.2)
+
+
+def test_lockstep_equals_the_offline_plant_bit_for_bit(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    log = io.StringIO()
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=2, truth_log=log)
+    with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)):
+        node.run(0.5)
+    offline = Plant(vehicle, PlantConfig(dt_s=0.001, seed=2))
+    for k in range(50):
+        esc, servo = _command(vehicle, k).thruster_pwm(vehicle)
+        offline.step(esc, servo, 10)
+    assert np.array_equal(node.plant.state.position_m, offline.state.position_m)
+    assert np.array_equal(node.plant.state.nu, offline.state.nu)
+    assert np.any(offline.state.nu != 0.0)
+    records = [json.loads(line) for line in log.getvalue().splitlines()]
+    assert [r["k"] for r in records] == list(range(50))
+    assert records[3]["t_s"] == pytest.approx(0.03)
+    # The PWM logged at sample k is the command held over the period that ended there.
+    assert records[3]["esc_pwm_us"] == list(_command(vehicle, 2).thruster_pwm(vehicle)[0])
+
+
+def _lockstep_run(vehicle: VehicleDescription, seed: int) -> tuple[str, list[tuple]]:
+    channel = f"det-{uuid.uuid4().hex[:8]}"
+    plant_bus, board_bus = open_bus(f"virtual:{channel}"), open_bus(f"virtual:{channel}")
+    log = io.StringIO()
+    try:
+        node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=seed, truth_log=log)
+        with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
+            node.run(0.3)
+            time.sleep(0.05)
+        samples = [
+            (type(r.message).__name__, r.source_node_id, r.transfer_id, r.message) for r in board.received
+        ]
+    finally:
+        plant_bus.shutdown()
+        board_bus.shutdown()
+    return log.getvalue(), samples
+
+
+def test_same_seed_same_run(vehicle: VehicleDescription) -> None:
+    log_a, samples_a = _lockstep_run(vehicle, 7)
+    log_b, samples_b = _lockstep_run(vehicle, 7)
+    _, samples_c = _lockstep_run(vehicle, 8)
+    assert log_a == log_b
+    assert samples_a == samples_b
+    imu_a = [s for s in samples_a if s[0] == "RawImu"]
+    imu_c = [s for s in samples_c if s[0] == "RawImu"]
+    assert len(imu_a) == len(imu_c) == 30
+    assert imu_a != imu_c  # the noise follows the seed
+
+
+def test_silent_board_is_a_clear_error_not_a_hang(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, _ = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.3))
+    t0 = time.monotonic()
+    with pytest.raises(LockstepTimeoutError, match=r"step 0 .*board \(CAN node 10\)") as info:
+        node.run(1.0)
+    elapsed_s = time.monotonic() - t0
+    assert 0.3 <= elapsed_s < 2.0
+    assert info.value.waited_s >= 0.3
+    assert node.stats().plant_steps == 0  # never integrated past the unanswered sample
+
+
+def test_board_that_stops_answering_mid_run(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.3))
+
+    def command_for(k: int) -> ActuatorCommand | None:
+        return _command(vehicle, k) if k < 20 else None
+
+    with Board(board_bus, vehicle.can_node_ids["board"], command_for):
+        with pytest.raises(LockstepTimeoutError, match="step 20"):
+            node.run(1.0)
+    assert node.stats().plant_steps == 200
+
+
+def test_a_command_that_does_not_answer_does_not_release_the_step(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=3.0))
+    board = CanNode(board_bus, vehicle.can_node_ids["board"])
+    result: dict[str, float] = {}
+
+    def step() -> None:
+        t0 = time.monotonic()
+        node.step_lockstep()
+        result["elapsed_s"] = time.monotonic() - t0
+
+    t = threading.Thread(target=step)
+    t.start()
+    time.sleep(0.05)
+    board.send(_command(vehicle, 0), transfer_id=5)  # not the answer to step 0 (transfer id 0)
+    time.sleep(0.25)
+    assert t.is_alive() and node.stats().plant_steps == 0
+    board.send(_command(vehicle, 0), transfer_id=0)
+    t.join(5.0)
+    assert result["elapsed_s"] >= 0.3
+    s = node.stats()
+    assert s.plant_steps == 10 and s.unanswering_commands == 1 and s.commands_applied == 2
+
+
+def test_foreign_commands_and_garbage_are_counted_and_ignored(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=3)
+    intruder = CanNode(board_bus, 99)
+    rng = np.random.default_rng(4)
+    full = ActuatorCommand.for_thrusters(vehicle, [1900] * 4, [2500] * 4)
+    for _ in range(3):
+        intruder.send(full)
+    for _ in range(200):
+        board_bus.send(
+            can.Message(
+                arbitration_id=int(rng.integers(0, 1 << 29)),
+                data=rng.integers(0, 256, int(rng.integers(0, 9)), dtype=np.uint8).tobytes(),
+                is_extended_id=bool(rng.integers(0, 2)),
+            )
+        )
+    neutral = ActuatorCommand.for_thrusters(vehicle, [1500] * 4, [1500] * 4)
+    with Board(board_bus, vehicle.can_node_ids["board"], lambda k: neutral):
+        stats = node.run(0.2)
+    assert stats.foreign_commands == 3
+    assert stats.bus.dropped > 0
+    assert stats.lockstep_steps == 20
+    assert np.all(node.plant.state.thrust_n == 0.0)  # the intruder's full thrust was never applied
+
+
+def test_realtime_follows_the_wall_clock_and_applies_commands(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False), seed=5)
+    board = CanNode(board_bus, vehicle.can_node_ids["board"])
+    forward = ActuatorCommand.for_thrusters(vehicle, [1800] * 4, [1500] * 4)
+    received: list[Received] = []
+    done = threading.Event()
+
+    def peer() -> None:
+        sent = False
+        while not done.is_set():
+            got = board.recv_transfer(0.02)
+            if got is not None:
+                received.append(got)
+            if not sent and len(received) > 10:
+                board.send(forward)  # asynchronously, as a real-time board does
+                sent = True
+
+    t = threading.Thread(target=peer)
+    t.start()
+    t0 = time.monotonic()
+    stats = node.run(0.6)
+    elapsed_s = time.monotonic() - t0
+    done.set()
+    t.join()
+    assert elapsed_s >= 0.6 - 0.011  # the first samples go out at t = 0
+    assert stats.lockstep_steps == 60 and stats.published["imu"] == 60
+    assert stats.commands_applied == 1
+    assert np.all(node.plant.state.thrust_n > 0.0)
+    assert stats.late_events >= 0 and math.isfinite(stats.max_lateness_s)
+    assert sum(isinstance(r.message, RawImu) for r in received) >= 55
+
+
+def test_camera_fixes_over_udp_at_20_hz(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    gcs = UdpLink("127.0.0.1", 0, listen=True)
+    host, port = gcs.address
+    from protocol.links import open_link
+
+    vision = open_link(f"udpout:{host}:{port}")
+    log = io.StringIO()
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=6, vision=vision, truth_log=log)
+    forward = ActuatorCommand.for_thrusters(vehicle, [1750] * 4, [2000, 2000, 1500, 1500])
+    with Board(board_bus, vehicle.can_node_ids["board"], lambda k: forward):
+        node.run(1.0)
+    codec = MavCodec(255, 190)
+    msgs = []
+    while True:
+        data = gcs.recv(0.2)
+        if not data:
+            break
+        msgs += [m for m in codec.decode(data) if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    vision.close()
+    gcs.close()
+    assert len(msgs) == 20
+    assert [m.usec for m in msgs] == [50_000 * i for i in range(20)]
+    assert {(m.get_srcSystem(), m.get_srcComponent()) for m in msgs} == {(1, 197)}
+    truth = {round(r["t_s"] * 1000): r for r in map(json.loads, log.getvalue().splitlines())}
+    err = np.array([np.subtract([m.x, m.y, m.z], truth[round(m.usec / 1000)]["position_m"]) for m in msgs])
+    assert np.all(np.abs(err) < 5 * 0.005)  # 5 sigma of the camera's 5 mm
+    assert np.std(err) > 0.0  # noisy, not the truth copied
+    assert truth[950]["position_m"][0] > truth[0]["position_m"][0]  # it moved, and the fixes followed
+    assert msgs[-1].x > msgs[0].x
+
+
+def test_over_a_serial_can_line_through_the_virtual_null_modem(vehicle: VehicleDescription) -> None:
+    with VirtualNullModem(Impairments(baud=0)) as modem:
+        plant_bus = open_bus(f"serial:{modem.path_a}")
+        board_bus = open_bus(f"serial:{modem.path_b}")
+        try:
+            node = PlantNode(
+                vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=2.0), seed=9
+            )
+            with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
+                stats = node.run(0.2)
+                time.sleep(0.1)
+        finally:
+            plant_bus.shutdown()
+            board_bus.shutdown()
+    assert stats.lockstep_steps == 20 and stats.commands_applied == 20
+    assert len(board.of(RawImu)) == 20
+
+
+def test_rates_must_divide_the_step_rate() -> None:
+    with pytest.raises(PlantNodeConfigError, match="imu_hz"):
+        PlantNodeConfig(imu_hz=300.0)
+    with pytest.raises(PlantNodeConfigError, match="lockstep_timeout_s"):
+        PlantNodeConfig(lockstep_timeout_s=0.0)
+
+
+def test_mission_sets_start_pose_and_disturbance(vehicle: VehicleDescription) -> None:
+    from hil.cmd_plant import scenario_from_mission
+
+    config, initial, duration_s = scenario_from_mission("depth-orientation", vehicle, 3)
+    assert initial.position_m[2] == pytest.approx(1.25)
+    assert initial.euler_rad[2] == pytest.approx(-math.pi / 2)
+    assert duration_s == pytest.approx(40.0)
+    assert any(a > 0.0 for a in config.waves.amplitude)
+
+
+def test_cli_names_the_silent_board(tmp_path) -> None:
+    with VirtualNullModem() as modem:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{modem.path_a}", "--lockstep",
+             "--lockstep-timeout", "0.5", "--log", str(tmp_path / "truth.jsonl")],
+            capture_output=True, text=True, timeout=60, env=env,
+        )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "board (CAN node 10)" in proc.stderr and "lockstep" in proc.stderr
+    lines = (tmp_path / "truth.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["k"] == 0
