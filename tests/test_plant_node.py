@@ -1,4 +1,4 @@
-"""The plant on the vehicle bus: rates, lockstep convention, determinism, timeouts, bad input, camera fixes."""
+"""The plant on the vehicle bus: rates, lockstep, determinism, timeouts, bad input, camera fixes."""
 
 from __future__ import annotations
 
