@@ -178,6 +178,7 @@ class Plant:
         self._state: PlantState | None = init
         self.pwm_clamped = 0
         self.pwm_nan = 0
+        advance(self._buf, self._targets, init.t_s, 0, self._p, self._phases)  # nu' at the initial state
 
     @property
     def t_s(self) -> float:
@@ -216,9 +217,10 @@ class Plant:
             raise PlantConfigError(f"n_steps must be >= 0, got {n_steps}")
         self._set_targets(esc_pwm_us, servo_pwm_us)
         if n_steps:
-            advance(self._buf, self._targets, self.t_s, n_steps, self._p, self._phases)
+            t_s = self._t0_s + self._k * self.config.dt_s
+            advance(self._buf, self._targets, t_s, n_steps, self._p, self._phases)
             self._k += n_steps
-            self._state = None
+            self._state = _trusted_state(self._t0_s + self._k * self.config.dt_s, self._buf[0])
         return self.state
 
     def body_acceleration(self) -> FloatArray:

@@ -143,3 +143,11 @@ def test_check_pwm_small_and_numpy_paths_agree(values: list[float]) -> None:
     np.testing.assert_array_equal(small.pwm_us, big.pwm_us)
     assert (small.n_clamped, small.n_nan) == (big.n_clamped, big.n_nan)
     assert np.all((small.pwm_us >= 1100) & (small.pwm_us <= 1900))
+
+
+def test_body_acceleration_is_valid_before_the_first_step(vehicle: VehicleDescription) -> None:
+    init = PlantState(0.0, np.zeros(3), [1.0, 0.0, 0.0, 0.0], np.zeros(6), thrust_n=[2.0, 2.0, 0.0, 0.0])
+    plant = Plant(vehicle, PlantConfig(), init)
+    nu_dot = plant.body_acceleration()
+    assert nu_dot[2] > 0.0  # thrust along +z (angle 0) pushes down
+    np.testing.assert_allclose(nu_dot[2], 4.0 / (vehicle.mass_kg + vehicle.added_mass[2]), rtol=1e-12)
