@@ -576,6 +576,9 @@ class _Run:
 
     def wait_ready(self) -> None:
         o = self.options
+        if o.camera is None and any(d in (0, 1) for d in self.mission.dofs):
+            _log.warning("mission %s controls x/y but no --camera is given: x, y are dead-reckoned and drift",
+                         self.mission.name)  # fmt: skip
         deadline = time.monotonic() + o.ready_timeout_s
         while time.monotonic() < deadline:
             with self.est_lock:

@@ -258,16 +258,27 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     control = groups.get("control", [])
     t_th, theta = _scalar(control, "theta_tilde_norm")
+    t_xt, x_tilde = _scalar(control, "adapt_x_tilde_norm")
     if theta.size:
         fig, ax = plt.subplots(figsize=(9, 3.5))
         ax.plot(t_th, theta, lw=1.0)
         ax.set_ylabel("||Theta-tilde||")
         ax.set_xlabel("t (s)")
         ax.grid(True, alpha=0.3)
-        fig.suptitle("Adaptive model estimation error")
+        fig.suptitle("Adaptive model estimation error (against the true model)")
         save(fig, "theta_tilde.png")
+    elif x_tilde.size:
+        # online (oat-gcs) the true model is unknown: the adaptive law's own prediction error instead
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        ax.plot(t_xt, x_tilde, lw=1.0)
+        ax.set_ylabel("||x-tilde||")
+        ax.set_xlabel("t (s)")
+        ax.grid(True, alpha=0.3)
+        fig.suptitle("Adaptive model prediction error (Theta-tilde needs the true model: offline runs only)")
+        save(fig, "adaptation.png")
+        skipped.append("theta_tilde.png: no theta_tilde_norm (online run); adaptation.png written instead")
     else:
-        skipped.append("theta_tilde.png: no control record with theta_tilde_norm")
+        skipped.append("theta_tilde.png: no control record with theta_tilde_norm or adapt_x_tilde_norm")
 
     if tlog.records:
         wall = np.array([r.wall_s for r in tlog.records])

@@ -9,6 +9,7 @@ the firmware's own.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import threading
@@ -59,6 +60,13 @@ class Bench:
 
 @pytest.fixture
 def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
+    with running_bench(vehicle, tmp_path) as b:
+        yield b
+
+
+@contextlib.contextmanager
+def running_bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
+    """Start the board and the bench; stop and release everything on exit."""
     name = f"gcs-test-{next(_names)}"
     board_link = open_link(f"memory:{name}")  # end A; the GCS opens end B
     channel = f"gcs-bus-{next(_names)}"
@@ -95,12 +103,14 @@ def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
-    yield b
-    b.stop.set()
-    thread.join(timeout=5)
-    for bus in buses:
-        bus.shutdown()
-    board_link.close()
+    try:
+        yield b
+    finally:
+        b.stop.set()
+        thread.join(timeout=5)
+        for bus in buses:
+            bus.shutdown()
+        board_link.close()
 
 
 def options(bench: Bench, tmp_path: Path, **changes: object) -> GcsOptions:
