@@ -56,6 +56,7 @@ __all__ = [
     "coriolis_rb",
     "damping_matrix",
     "euler_from_quaternion",
+    "kernel_rhs",
     "kernel_thruster_wrench",
     "kinetic_energy",
     "mass_matrix",
@@ -625,3 +626,17 @@ def kernel_thruster_wrench(model: PlantModel, thrust_n: ArrayLike, angle_rad: Ar
         p, np.asarray(thrust_n, dtype=np.float64).copy(), np.asarray(angle_rad, dtype=np.float64).copy(), tau
     )
     return tau
+
+
+def kernel_rhs(p: FloatArray, x: ArrayLike, tau: ArrayLike, t_s: float, phases: ArrayLike) -> FloatArray:
+    """The kernel's state derivative for a packed ``p`` (exposed for tests against :func:`reference_rhs`)."""
+    dx = np.empty(N_STATE)
+    _rhs_nb(
+        np.asarray(x, dtype=np.float64).copy(),
+        np.asarray(tau, dtype=np.float64).copy(),
+        float(t_s),
+        p,
+        np.asarray(phases, dtype=np.float64).copy(),
+        dx,
+    )
+    return dx

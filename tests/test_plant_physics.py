@@ -19,6 +19,7 @@ from hil.dynamics import (
     B_X,
     N_STATE,
     advance,
+    kernel_rhs,
     kernel_thruster_wrench,
     kinetic_energy,
     mass_matrix,
@@ -31,7 +32,7 @@ from hil.dynamics import (
     reference_step,
     rotation_matrix,
 )
-from hil.plant import Plant, PlantConfig, PlantConfigError, PlantState
+from hil.plant import Plant, PlantConfig, PlantConfigError, PlantState, kernel_inputs
 from protocol.vehicle import VehicleDescription, thruster_wrench
 
 RNG_SEED = 20261212
@@ -312,3 +313,19 @@ def test_open_loop_sim_maneuvers_move_as_scheduled(tmp_path: Path) -> None:
         == 0
     )
     assert (tmp_path / "sim_helix.png").stat().st_size > 10_000
+
+
+def test_kernel_rhs_matches_reference_on_random_states(offset_vehicle: VehicleDescription) -> None:
+    model = plant_model(offset_vehicle, neutral_buoyancy=False)
+    rng = np.random.default_rng(RNG_SEED)
+    for _ in range(100):
+        cur = CurrentConfig(tuple(rng.normal(0, 0.2, 3)), tuple(rng.normal(0, 0.1, 3)), rng.uniform(1, 10))
+        wav = WaveConfig(tuple(rng.normal(0, 1, 6)), tuple(rng.uniform(1, 10, 6)))
+        d = realize(cur, wav, int(rng.integers(1 << 30)))
+        p = kernel_inputs(model, d, 1e-3)
+        q = rng.normal(size=4)
+        x = np.concatenate([rng.normal(size=3), q / np.linalg.norm(q), rng.normal(0, 1, 6)])
+        tau = rng.normal(0, 5, 6)
+        t = float(rng.uniform(0, 100))
+        expected = reference_rhs(model, x, tau + wave_wrench(d, t), current_ned(d, t), current_ned_rate(d, t))
+        np.testing.assert_allclose(kernel_rhs(p, x, tau, t, d.phases_rad), expected, rtol=1e-10, atol=1e-10)
