@@ -1,8 +1,9 @@
 """6-DOF rigid-body dynamics of the OAT-AUV (Fossen 2011), as pure functions.
 
 ``M nu' + C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r + g(q) = tau_E + tau + M_A nu_c'``
-(Fossen 2011, "Handbook of Marine Craft Hydrodynamics and Motion Control", eq. 10.1
-with the relative-velocity form of Sec. 10.3; ``nu_r = nu - [R^T v_c; 0]``), with
+(Fossen 2011, "Handbook of Marine Craft Hydrodynamics and Motion Control": the 6-DOF
+underwater-vehicle model with the ocean current entering through the relative velocity
+``nu_r = nu - [R^T v_c; 0]``, chapter on environmental forces), with
 quaternion kinematics ``p' = R(q) v``, ``q' = 1/2 q (x) [0, omega]`` and fixed-step RK4.
 
 Two implementations of the same model live here:
@@ -138,7 +139,7 @@ def plant_model(
     m = vehicle.mass_kg
     rg = np.array(vehicle.cg_m, dtype=np.float64)
     s = skew(rg)
-    inertia = np.diag(vehicle.inertia_kg_m2) - m * s @ s  # Fossen 2011 eq. 3.37, parallel axes
+    inertia = np.diag(vehicle.inertia_kg_m2) - m * s @ s  # parallel-axis theorem (Fossen 2011, Ch. 3)
     weight = vehicle.weight_n if restoring else 0.0
     buoyancy = (weight if neutral_buoyancy else vehicle.buoyancy_n) if restoring else 0.0
     zeros = np.zeros(6)
@@ -164,7 +165,7 @@ def plant_model(
 
 
 def mass_matrix(model: PlantModel) -> FloatArray:
-    """M = M_RB + M_A (Fossen 2011 eqs. 3.44 and 6.40 with a diagonal M_A), 6 x 6."""
+    """M = M_RB + M_A (Fossen 2011, Ch. 3 and 6, diagonal M_A), 6 x 6."""
     m = model.mass_kg
     s = skew(model.cg_m)
     m_rb = np.block([[m * np.eye(3), -m * s], [m * s, model.inertia_origin_kg_m2]])
@@ -172,7 +173,7 @@ def mass_matrix(model: PlantModel) -> FloatArray:
 
 
 def coriolis_rb(model: PlantModel, nu: ArrayLike) -> FloatArray:
-    """C_RB(nu), the linear-velocity-independent form (Fossen 2011 eq. 3.60)."""
+    """C_RB(nu), the linear-velocity-independent form (Fossen 2011, Ch. 3)."""
     nu = np.asarray(nu, dtype=np.float64)
     m = model.mass_kg
     sw = skew(nu[3:])
@@ -186,7 +187,7 @@ def coriolis_rb(model: PlantModel, nu: ArrayLike) -> FloatArray:
 
 
 def coriolis_added(model: PlantModel, nu_r: ArrayLike) -> FloatArray:
-    """C_A(nu_r) for a diagonal added mass (Fossen 2011 eq. 6.43), Munk moment included."""
+    """C_A(nu_r) for a diagonal added mass (Fossen 2011, Ch. 6), Munk moment included."""
     nu_r = np.asarray(nu_r, dtype=np.float64)
     a = model.added_mass[:3] * nu_r[:3]
     b = model.added_mass[3:] * nu_r[3:]
@@ -200,7 +201,7 @@ def damping_matrix(model: PlantModel, nu_r: ArrayLike) -> FloatArray:
 
 
 def rotation_matrix(q: ArrayLike) -> FloatArray:
-    """R(q), body -> NED, for a unit quaternion [w, x, y, z] (Fossen 2011 eq. 2.72)."""
+    """R(q), body -> NED, for a unit quaternion [w, x, y, z] (Fossen 2011, Ch. 2)."""
     w, x, y, z = np.asarray(q, dtype=np.float64)
     return np.array(
         [
@@ -212,14 +213,14 @@ def rotation_matrix(q: ArrayLike) -> FloatArray:
 
 
 def quaternion_rate(q: ArrayLike, omega_rad_s: ArrayLike) -> FloatArray:
-    """q' = T(q) omega = 1/2 [-eps^T; eta I + S(eps)] omega (Fossen 2011 eq. 2.86)."""
+    """q' = T(q) omega = 1/2 [-eps^T; eta I + S(eps)] omega (Fossen 2011, Ch. 2)."""
     q = np.asarray(q, dtype=np.float64)
     t = 0.5 * np.vstack([-q[1:][None, :], q[0] * np.eye(3) + skew(q[1:])])
     return t @ np.asarray(omega_rad_s, dtype=np.float64)
 
 
 def restoring_forces(model: PlantModel, q: ArrayLike) -> FloatArray:
-    """g(q): weight at CG and buoyancy at CB in the body frame (Fossen 2011 eq. 4.6)."""
+    """g(q): weight at CG and buoyancy at CB in the body frame (Fossen 2011, Ch. 4)."""
     rt = rotation_matrix(q).T
     f_g = rt @ np.array([0.0, 0.0, model.weight_n])
     f_b = rt @ np.array([0.0, 0.0, -model.buoyancy_n])
