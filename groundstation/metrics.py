@@ -14,7 +14,8 @@ Definitions (the paper names the metrics but not their formulas; ours):
   never held, the 10 % band is used and the result flagged (the paper's Table IV
   footnote does the same for its PID);
 - oscillation: the peak-to-peak of ``e`` after the settling time (whole run if unsettled);
-- steady-state error: the mean of ``|e|`` over the run's final ``tail_fraction``.
+- steady-state error: the mean of ``|e|`` over the run's final ``tail_fraction`` (20 %);
+  ``steady_state_max`` its maximum there.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ __all__ = [
     "rmse",
     "settling_time",
     "steady_state_error",
+    "steady_state_max",
     "tracking_error",
     "ultimate_bound",
     "wrap_angle",
@@ -128,14 +130,23 @@ def oscillation(t_s: ArrayLike, error: ArrayLike, after_s: float = math.nan) -> 
     return float(sel.max() - sel.min())
 
 
-def steady_state_error(t_s: ArrayLike, error: ArrayLike, tail_fraction: float = 0.2) -> float:
-    """Mean ``|error|`` over the final ``tail_fraction`` of the run's time span."""
+def _tail(t_s: ArrayLike, error: ArrayLike, tail_fraction: float) -> FloatArray:
     if not 0.0 < tail_fraction <= 1.0:
         raise ValueError(f"tail_fraction must be in (0, 1], got {tail_fraction}")
     t = np.asarray(t_s, dtype=np.float64)
     e = np.abs(np.asarray(error, dtype=np.float64))
     start = t[-1] - tail_fraction * (t[-1] - t[0])
-    return float(np.mean(e[t >= start]))
+    return np.asarray(e[t >= start])
+
+
+def steady_state_error(t_s: ArrayLike, error: ArrayLike, tail_fraction: float = 0.2) -> float:
+    """Mean ``|error|`` over the final ``tail_fraction`` of the run's time span."""
+    return float(np.mean(_tail(t_s, error, tail_fraction)))
+
+
+def steady_state_max(t_s: ArrayLike, error: ArrayLike, tail_fraction: float = 0.2) -> float:
+    """Max ``|error|`` over the final ``tail_fraction`` of the run (what "stays within x %" checks)."""
+    return float(np.max(_tail(t_s, error, tail_fraction)))
 
 
 @dataclass(frozen=True)
@@ -144,8 +155,9 @@ class UltimateBound:
 
     ``final_bound`` is the maximum over the last ``tail_fraction``; ``previous_bound``
     the maximum over the window of the same length just before it. "Ultimately
-    bounded" in the run's sense: ``final_bound <= previous_bound`` (not growing) and
-    finite.
+    bounded" in the run's sense: finite, and ``final_bound`` not above
+    ``previous_bound`` by more than ``growth_tolerance`` (5 %: a level signal's
+    windowed maxima fluctuate by a few percent; a growing one exceeds that).
     """
 
     max: float
@@ -153,11 +165,14 @@ class UltimateBound:
     previous_bound: float
     initial: float
     tail_fraction: float
+    growth_tolerance: float = 0.05
 
     @property
     def bounded(self) -> bool:
-        """Finite and not growing over the final window."""
-        return math.isfinite(self.final_bound) and self.final_bound <= self.previous_bound * (1.0 + 1e-9)
+        """Finite and not growing (beyond ``growth_tolerance``) over the final window."""
+        return math.isfinite(self.final_bound) and self.final_bound <= self.previous_bound * (
+            1.0 + self.growth_tolerance
+        )
 
 
 def ultimate_bound(t_s: ArrayLike, norm: ArrayLike, tail_fraction: float = 0.25) -> UltimateBound:

@@ -178,6 +178,9 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         t4["oscillation"][c] = [m["oscillation"][d] for d in dofs4]
         t4["steady_state_error"][c] = [m["steady_state_error"][d] for d in dofs4]
         t4["settled_within"][c] = {d: m["settled_within"][d] for d in dofs4}
+        t4.setdefault("steady_state_max_pct", {})[c] = [
+            100.0 * m["steady_state_max"][d] / m["settling_scale"][d] for d in dofs4
+        ]
     out["table4"] = t4
     out["yaw_step"] = {c: yaw_step_metrics(r[("yaw-step", c)]) for c in ctrls}
     out["theta_tilde_norm"] = {
@@ -187,6 +190,10 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
     }
     out["wall_s"] = {f"{key}/{c}": res.wall_s for (key, c), res in r.items()}
     out["solve_time_us"] = {f"{key}/{c}": res.metrics["solve_time_us"] for (key, c), res in r.items()}
+    out["step_time_us"] = {f"{key}/{c}": res.metrics["step_time_us"] for (key, c), res in r.items()}
+    out["allocation_time_us"] = {
+        f"{key}/{c}": res.metrics["allocation_time_us"] for (key, c), res in r.items()
+    }
     out["checks"] = _checks(out, ctrls)
     return out
 
@@ -210,22 +217,27 @@ def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
         )
     if "ffampc" in ctrls:
         sw = s["table4"]["settled_within"]["ffampc"]
-        depth_ok = not _isnan(sw["z"]["0.02"])
-        orient = {d: sw[d]["0.05"] for d in ("roll", "pitch", "yaw")}
-        orient_ok = all(not _isnan(v) for v in orient.values())
+        pct = dict(
+            zip(("z", "roll", "pitch", "yaw"), s["table4"]["steady_state_max_pct"]["ffampc"], strict=True)
+        )
         checks.append(
             {
-                "claim": "depth-orientation, FF-AMPC: depth settles within 2 % of its initial error",
-                "pass": bool(depth_ok),
-                "measured": f"2 % band held from t = {_f(sw['z']['0.02'])} s (NaN: never held to the end); "
-                f"5 % from {_f(sw['z']['0.05'])} s, 10 % from {_f(sw['z']['0.1'])} s",
+                "claim": "depth-orientation, FF-AMPC: depth stays within 2 % of its initial error over "
+                "the last 20 % of the run",
+                "pass": bool(pct["z"] <= 2.0),
+                "measured": f"max |depth error| there = {_f(pct['z'], 3)} % of 0.25 m; the 2 % band is held "
+                f"from t = {_f(sw['z']['0.02'])} s (5 % from {_f(sw['z']['0.05'])} s)",
             }
         )
         checks.append(
             {
-                "claim": "depth-orientation, FF-AMPC: orientation settles within 5 % of its initial error",
-                "pass": bool(orient_ok),
-                "measured": ", ".join(f"{d} from t = {_f(v)} s" for d, v in orient.items()),
+                "claim": "depth-orientation, FF-AMPC: roll, pitch and yaw stay within 5 % of their initial "
+                "errors over the last 20 % of the run",
+                "pass": bool(all(pct[d] <= 5.0 for d in ("roll", "pitch", "yaw"))),
+                "measured": ", ".join(
+                    f"{d} max {_f(pct[d], 3)} % (5 % band held from t = {_f(sw[d]['0.05'])} s)"
+                    for d in ("roll", "pitch", "yaw")
+                ),
             }
         )
         for key in ("sine-disturbed", "depth-orientation"):
@@ -605,11 +617,22 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("")
     lines.append("## Cost")
     lines.append("")
-    lines.append("| run | wall (s) | QP solve median (us) | QP solve p99 (us) |")
-    lines.append("|---|---|---|---|")
+    lines.append(
+        "| run | wall (s) | QP solve median / p99 (us) | controller step median / p99 (us) "
+        "| allocation median / p99 (us) |"
+    )
+    lines.append("|---|---|---|---|---|")
     for k, w in s["wall_s"].items():
-        st = s["solve_time_us"][k]
-        lines.append(f"| {k} | {w:.2f} | {_f(st['median'])} | {_f(st['p99'])} |")
+        st, cs, al = s["solve_time_us"][k], s["step_time_us"][k], s["allocation_time_us"][k]
+        lines.append(
+            f"| {k} | {w:.2f} | {_f(st['median'])} / {_f(st['p99'])} | {_f(cs['median'])} / {_f(cs['p99'])} "
+            f"| {_f(al['median'])} / {_f(al['p99'])} |"
+        )
+    lines.append("")
+    lines.append(
+        "Wall time of the whole run (plant at 1 kHz, controller and allocation at 20 Hz, Theta-tilde "
+        "bookkeeping), on a 2-core machine shared with other jobs: noisy. PID reports no QP (0)."
+    )
     lines.append("")
     lines.append("## Figures")
     lines.append("")
@@ -634,6 +657,30 @@ def _shortfalls(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
                     f"- Sine RMSE reduction {k.replace('_', ' ').replace('vs', 'vs.')}: ours "
                     f"{_f(red[k], 3)} %, paper {paper} %."
                 )
+    if {"ffampc", "mpc", "pid"} <= set(ctrls):
+        free = {c: s["table3"][c]["free"] for c in ("ffampc", "mpc", "pid")}
+        best = min(free, key=lambda c: free[c])
+        if best != "ffampc":
+            out.append(
+                f"- Sine, disturbance-free: {LABEL[best]} has the lowest RMSE ({_f(free[best])} m; FF-AMPC "
+                f"{_f(free['ffampc'])} m); the paper has FF-AMPC best in both columns."
+            )
+        if s["table3_mpc_increase_x"] < 2.0:
+            out.append(
+                "- Our sine disturbance hardly hurts: MPC's RMSE changes "
+                f"x{_f(s['table3_mpc_increase_x'], 3)} (paper x4.8); the paper does not give its "
+                "disturbance, ours (sine.toml) is rejected well by all three controllers, so the "
+                "reductions are small."
+            )
+    for key, th in s["theta_tilde_norm"].items():
+        if key.endswith("/ffampc") and th["final_bound"] > th["initial"]:
+            out.append(
+                f"- {key}: the adapted model ends further from the plant's linearisation than the biased "
+                f"initial one (Theta-tilde {_f(th['initial'])} -> final bound {_f(th['final_bound'])}). The "
+                "adaptive law fits the one-step prediction of the measured velocity increments, which also "
+                "carry the thruster lag, servo slew, allocation saturation and the disturbance; our Theta is "
+                "the rigid body's alone. Bounded, as the paper says, but not converging to the truth."
+            )
     t4 = s["table4"]
     if "ffampc" in ctrls:
         for metric in ("rmse_after_settling", "oscillation"):

@@ -51,6 +51,7 @@ from groundstation.metrics import (
     rmse,
     settling_time,
     steady_state_error,
+    steady_state_max,
     tracking_error,
     ultimate_bound,
 )
@@ -430,6 +431,7 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         "settling_scale": {},
         "oscillation": {},
         "steady_state_error": {},
+        "steady_state_max": {},
         "rmse_after_settling": {},
     }
     # total: RMS over all controlled DOF together (m and rad mixed, as the paper's single figures)
@@ -445,6 +447,7 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         after = s.time_s if s.settled else math.nan
         out["oscillation"][name] = oscillation(t, e, after)
         out["steady_state_error"][name] = steady_state_error(t, e)
+        out["steady_state_max"][name] = steady_state_max(t, e)
         out["rmse_after_settling"][name] = float(rmse(e[t >= after])) if s.settled else math.nan
     out["saturated_fraction"] = float(np.mean(record.saturated)) if len(record.saturated) else 0.0
     theta = record.theta_tilde_norm

@@ -15,6 +15,7 @@ from groundstation.metrics import (
     rmse,
     settling_time,
     steady_state_error,
+    steady_state_max,
     tracking_error,
     ultimate_bound,
     wrap_angle,
@@ -87,6 +88,8 @@ def test_steady_state_error_uses_the_tail_only() -> None:
     t = np.linspace(0.0, 10.0, 1001)
     e = np.where(t >= 8.0, -0.01, 5.0)
     assert steady_state_error(t, e, 0.2) == pytest.approx(0.01)
+    e2 = np.where(t >= 8.0, 0.01 * np.sin(7 * t), 5.0)
+    assert steady_state_max(t, e2, 0.2) == pytest.approx(0.01, rel=1e-3)
     with pytest.raises(ValueError):
         steady_state_error(t, e, 0.0)
 
@@ -98,6 +101,8 @@ def test_ultimate_bound_tells_decay_from_growth() -> None:
     assert b.bounded and b.max == pytest.approx(4.0, abs=1e-9) and b.final_bound < 1.2
     growing = 0.1 * t
     assert not ultimate_bound(t, growing).bounded
+    level = 2.0 + 0.02 * np.random.default_rng(0).uniform(size=t.size)  # flat, noisy: bounded
+    assert ultimate_bound(t, level).bounded
 
 
 def test_percentiles_ignore_nan() -> None:
