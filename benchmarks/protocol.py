@@ -7,9 +7,10 @@ rounds each (the machine is shared; expect noise):
 - MAVLink encode / decode / sign / verify: :class:`protocol.mavlink_codec.MavCodec`
   against the generated ``MAVLink`` class used bare (``send`` to a file object,
   ``parse_buffer``). Target: ours costs at most 20 % more (``cost_ratio <= 1.2``).
-- DroneCAN: transfers and frames per second through ``dronecan`` DSDL
-  (:func:`protocol.canbus.encode_frames` / :func:`~protocol.canbus.decode_frames`) and
-  through :class:`~protocol.canbus.CanNode` on a python-can virtual bus.
+- DroneCAN: transfers and frames per second of :func:`protocol.canbus.encode_frames` /
+  :func:`~protocol.canbus.decode_frames` (struct fast path for the 50-100 Hz types),
+  against ``dronecan``'s own DSDL serialisation of the same message in the same run,
+  and through :class:`~protocol.canbus.CanNode` on a python-can virtual bus.
 - Firmware tick (hook :func:`firmware_tick`): median and p99 of
   ``firmware_sim.board.Board.tick`` at 100 Hz with sensor samples on the bus and
   20 Hz signed setpoints, when ``firmware_sim`` provides the board. Target <= 1 ms.
@@ -28,11 +29,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import dronecan
+
 from protocol.budget import link_budget
 from protocol.canbus import (
     ActuatorCommand,
     CanNode,
     MagneticField,
+    NodeStatus,
     RawImu,
     StaticPressure,
     StaticTemperature,
@@ -173,6 +177,7 @@ def bench_dronecan(n: int, repeat: int) -> dict[str, Any]:
         "ArrayCommand_8ch": ActuatorCommand.for_thrusters(vehicle, [1600.0] * 4, [1500.0] * 4),
         "RawIMU": RawImu(10_000, (0.01, -0.02, 0.03), (0.1, 0.2, 9.81), 0.01),
         "StaticPressure": StaticPressure(111_325.0),
+        "NodeStatus": NodeStatus(3600),  # bit fields: dronecan DSDL both ways (the reference path)
     }
     out: dict[str, Any] = {}
     for name, msg in cases.items():
@@ -186,14 +191,36 @@ def bench_dronecan(n: int, repeat: int) -> dict[str, Any]:
             for _ in range(n):
                 decode_frames(frames)
 
+        def enc_dsdl(msg: Any = msg) -> None:
+            for i in range(n):
+                dronecan.transport.Transfer(
+                    transfer_id=i % 32,
+                    source_node_id=10,
+                    payload=msg.to_dsdl(),
+                    transfer_priority=msg.PRIORITY,
+                ).to_frames()
+
+        dframes = [dronecan.transport.Frame(f.arbitration_id, f.data) for f in frames]
+
+        def dec_dsdl(msg: Any = msg, dframes: Any = dframes) -> None:
+            for _ in range(n):
+                t = dronecan.transport.Transfer()
+                t.from_frames(dframes)
+                type(msg).from_dsdl(t.payload)
+
         enc_rate = _rate(enc, n, repeat)
         dec_rate = _rate(dec, n, repeat)
+        enc_ref = _rate(enc_dsdl, n, max(1, repeat // 2))
+        dec_ref = _rate(dec_dsdl, n, max(1, repeat // 2))
         out[name] = {
             "frames_per_transfer": len(frames),
             "encode_transfers_per_s": round(enc_rate),
             "encode_frames_per_s": round(enc_rate * len(frames)),
             "decode_transfers_per_s": round(dec_rate),
             "decode_frames_per_s": round(dec_rate * len(frames)),
+            "dronecan_dsdl_encode_transfers_per_s": round(enc_ref),
+            "dronecan_dsdl_decode_transfers_per_s": round(dec_ref),
+            "speedup_vs_dronecan_dsdl": [round(enc_rate / enc_ref, 1), round(dec_rate / dec_ref, 1)],
         }
 
     channel = f"bench-{uuid.uuid4().hex[:8]}"

@@ -19,6 +19,7 @@ by :func:`parse_can_spec`, shared by every command through :func:`add_can_argume
 from __future__ import annotations
 
 import argparse
+import binascii
 import logging
 import math
 import struct
@@ -450,30 +451,246 @@ def lockstep_transfer_id(step: int) -> int:
 # ---------------------------------------------------------------- frames
 
 
+# ---------------------------------------------------------------- fast serialisation
+#
+# Why hand-written: dronecan's pure-Python DSDL costs 0.5 to 0.8 ms per ArrayCommand or
+# RawIMU transfer on this machine (benchmarks/protocol.py), more than the board's whole
+# 1 ms budget per 100 Hz tick. The five types that flow at 50-100 Hz have byte-aligned
+# layouts (little-endian fields, tail-array optimisation on the last array, DroneCAN /
+# UAVCAN v0 serialisation), so struct does them; float16 rounding copies libuavcan's
+# (as dronecan does). tests/test_canbus.py checks every frame against dronecan's for
+# random values. EscStatus and NodeStatus (bit fields, <= 10 Hz) stay on dronecan.
+
+_F16_MAX = 65504.0  # saturated float16 range (DSDL)
+_F32_MAX = 3.4028234663852886e38  # saturated float32 range (DSDL)
+_U32 = struct.Struct("<I")
+_F32 = struct.Struct("<f")
+
+
+def _f16_bits(x: float) -> int:
+    """float16 bits of ``x`` as libuavcan / dronecan make them (saturating, NaN -> 0x7FFF)."""
+    if x != x:
+        return 0x7FFF
+    if x > _F16_MAX:
+        x = _F16_MAX
+    elif x < -_F16_MAX:
+        x = -_F16_MAX
+    u = _U32.unpack(_F32.pack(x))[0]
+    sign = u & 0x80000000
+    u ^= sign
+    u &= 0xFFFFF000
+    f = _F32.unpack(_U32.pack(u))[0] * 1.925929944387236e-34  # magic: float32 with bits 15 << 23 (2**-112)
+    u = _U32.unpack(_F32.pack(f))[0] + 0x1000
+    if u > 0x0F800000:  # f16 infinity: 31 << 23
+        u = 0x0F800000
+    return ((u >> 13) & 0xFFFF) | (sign >> 16)
+
+
+_F16_FROM_BITS = struct.Struct("<e")
+
+
+def _f16(bits: int) -> float:
+    return float(_F16_FROM_BITS.unpack(_U16.pack(bits))[0])
+
+
+_U16 = struct.Struct("<H")
+
+
+def _f32_sat(x: float) -> float:
+    if x > _F32_MAX:
+        return _F32_MAX
+    if x < -_F32_MAX:
+        return -_F32_MAX
+    return x
+
+
+_CMD = struct.Struct("<BBH")
+_IMU = struct.Struct("<f3H3f3H3f")  # after the 7-byte uint56 timestamp
+_PRESSURE = struct.Struct("<fH")
+_TEMPERATURE = struct.Struct("<HH")
+_MAG = struct.Struct("<B3H")
+
+
+def _pack_actuator(m: ActuatorCommand) -> bytes:
+    return b"".join(_CMD.pack(i, COMMAND_TYPE_PWM, _f16_bits(v)) for i, v in m.pwm_us)
+
+
+def _unpack_actuator(p: bytes) -> ActuatorCommand:
+    if len(p) % _CMD.size:
+        raise ValueError(f"ArrayCommand payload of {len(p)} bytes")
+    pairs = []
+    for actuator_id, kind, bits in _CMD.iter_unpack(p):
+        if kind != COMMAND_TYPE_PWM:
+            raise CanMessageError("only COMMAND_TYPE_PWM actuator commands are supported")
+        pairs.append((actuator_id, _f16(bits)))
+    return ActuatorCommand(tuple(pairs))
+
+
+def _pack_imu(m: RawImu) -> bytes:
+    g, a = m.gyro_rad_s, m.accel_m_s2
+    gi, ai = m.gyro_integral_rad, m.accel_integral_m_s
+    return m.timestamp_usec.to_bytes(7, "little") + _IMU.pack(
+        _f32_sat(m.integration_interval_s),
+        _f16_bits(g[0]), _f16_bits(g[1]), _f16_bits(g[2]),
+        _f32_sat(gi[0]), _f32_sat(gi[1]), _f32_sat(gi[2]),
+        _f16_bits(a[0]), _f16_bits(a[1]), _f16_bits(a[2]),
+        _f32_sat(ai[0]), _f32_sat(ai[1]), _f32_sat(ai[2]),
+    )  # fmt: skip
+
+
+def _unpack_imu(p: bytes) -> RawImu:
+    if len(p) < 7 + _IMU.size or (len(p) - 7 - _IMU.size) % 2:  # + float16 covariance[<=36], ignored
+        raise ValueError(f"RawIMU payload of {len(p)} bytes")
+    dt, g0, g1, g2, gi0, gi1, gi2, a0, a1, a2, ai0, ai1, ai2 = _IMU.unpack_from(p, 7)
+    return RawImu(
+        timestamp_usec=int.from_bytes(p[:7], "little"),
+        gyro_rad_s=(_f16(g0), _f16(g1), _f16(g2)),
+        accel_m_s2=(_f16(a0), _f16(a1), _f16(a2)),
+        integration_interval_s=dt,
+        gyro_integral_rad=(gi0, gi1, gi2),
+        accel_integral_m_s=(ai0, ai1, ai2),
+    )
+
+
+def _pack_pressure(m: StaticPressure) -> bytes:
+    return _PRESSURE.pack(_f32_sat(m.pressure_pa), _f16_bits(m.variance_pa2))
+
+
+def _unpack_pressure(p: bytes) -> StaticPressure:
+    pressure, var = _PRESSURE.unpack(p)
+    return StaticPressure(pressure, _f16(var))
+
+
+def _pack_temperature(m: StaticTemperature) -> bytes:
+    return _TEMPERATURE.pack(_f16_bits(m.temperature_k), _f16_bits(m.variance_k2))
+
+
+def _unpack_temperature(p: bytes) -> StaticTemperature:
+    t, var = _TEMPERATURE.unpack(p)
+    return StaticTemperature(_f16(t), _f16(var))
+
+
+def _pack_mag(m: MagneticField) -> bytes:
+    f = m.field_ga
+    return _MAG.pack(m.sensor_id, _f16_bits(f[0]), _f16_bits(f[1]), _f16_bits(f[2]))
+
+
+def _unpack_mag(p: bytes) -> MagneticField:
+    if len(p) < _MAG.size or (len(p) - _MAG.size) % 2:  # + float16 covariance[<=9], ignored
+        raise ValueError(f"MagneticFieldStrength2 payload of {len(p)} bytes")
+    sensor, x, y, z = _MAG.unpack_from(p)
+    return MagneticField((_f16(x), _f16(y), _f16(z)), sensor)
+
+
+@dataclass(frozen=True)
+class _Fast:
+    dtid: int
+    base_crc: int
+    pack: Callable[[Any], bytes]
+    unpack: Callable[[bytes], Any]
+
+
+def _fast(message_type: type, pack: Callable[[Any], bytes], unpack: Callable[[bytes], Any]) -> _Fast:
+    dt = dronecan.get_dronecan_data_type(message_type.DSDL())  # type: ignore[attr-defined]
+    return _Fast(int(dt.default_dtid), int(dt.base_crc), pack, unpack)
+
+
+_FAST: Mapping[type, _Fast] = {
+    ActuatorCommand: _fast(ActuatorCommand, _pack_actuator, _unpack_actuator),
+    RawImu: _fast(RawImu, _pack_imu, _unpack_imu),
+    StaticPressure: _fast(StaticPressure, _pack_pressure, _unpack_pressure),
+    StaticTemperature: _fast(StaticTemperature, _pack_temperature, _unpack_temperature),
+    MagneticField: _fast(MagneticField, _pack_mag, _unpack_mag),
+}
+_FAST_BY_DTID: Mapping[int, _Fast] = {f.dtid: f for f in _FAST.values()}
+
+
+class _TransferDefect(Exception):
+    """A reassembled transfer that breaks the framing rules (``kind``: crc or tail)."""
+
+    def __init__(self, kind: str, text: str) -> None:
+        super().__init__(text)
+        self.kind = kind
+
+
+def _split(payload: bytes, base_crc: int, transfer_id: int) -> list[bytes]:
+    """Frame data of a classic-CAN transfer: 7 payload bytes + a tail byte per frame."""
+    tid = transfer_id & 0x1F
+    if len(payload) <= 7:
+        return [payload + bytes((0xC0 | tid,))]
+    crc = binascii.crc_hqx(payload, base_crc)  # CRC-16-CCITT seeded with the type's CRC (DroneCAN)
+    data = bytes((crc & 0xFF, crc >> 8)) + payload
+    out = []
+    toggle = 0
+    n = len(data)
+    for start in range(0, n, 7):
+        tail = (0x80 if start == 0 else 0) | (0x40 if start + 7 >= n else 0) | toggle | tid
+        out.append(data[start : start + 7] + bytes((tail,)))
+        toggle ^= 0x20
+    return out
+
+
+def _join(datas: Sequence[bytes | bytearray], base_crc: int) -> bytes:
+    """Payload of a transfer's frame data, with the checks of dronecan's ``from_frames``."""
+    tid = datas[0][-1] & 0x1F
+    last = len(datas) - 1
+    toggle = 0
+    for i, d in enumerate(datas):
+        tail = d[-1]
+        if (tail & 0x1F) != tid:
+            raise _TransferDefect("tail", "transfer id changes within the transfer")
+        if bool(tail & 0x80) != (i == 0) or bool(tail & 0x40) != (i == last) or (tail & 0x20) != toggle:
+            raise _TransferDefect("tail", f"start/end/toggle bits wrong on frame {i}")
+        toggle ^= 0x20
+    payload = b"".join(bytes(d[:-1]) for d in datas)
+    if last == 0:
+        return payload
+    if binascii.crc_hqx(payload[2:], base_crc) != payload[0] | payload[1] << 8:
+        raise _TransferDefect("crc", "transfer CRC mismatch")
+    return payload[2:]
+
+
 def encode_frames(
     message: CanMessage, source_node_id: int, transfer_id: int, priority: int | None = None
 ) -> list[can.Message]:
-    """The CAN frames of one transfer (dronecan serialises; python-can carries)."""
-    transfer = dronecan.transport.Transfer(
-        transfer_id=transfer_id % LOCKSTEP_TRANSFER_ID_MODULO,
-        source_node_id=source_node_id,
-        payload=message.to_dsdl(),
-        transfer_priority=message.PRIORITY if priority is None else priority,
-    )
+    """The CAN frames of one transfer (python-can messages, 29-bit ids)."""
+    prio = message.PRIORITY if priority is None else priority
+    fast = _FAST.get(type(message))
+    if fast is None:
+        transfer = dronecan.transport.Transfer(
+            transfer_id=transfer_id % LOCKSTEP_TRANSFER_ID_MODULO,
+            source_node_id=source_node_id,
+            payload=message.to_dsdl(),
+            transfer_priority=prio,
+        )
+        return [
+            can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
+            for f in transfer.to_frames()
+        ]
+    can_id = (prio & 0x1F) << 24 | fast.dtid << 8 | (source_node_id & 0x7F)  # message frame (DroneCAN)
     return [
-        can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
-        for f in transfer.to_frames()
+        can.Message(arbitration_id=can_id, data=d, is_extended_id=True)
+        for d in _split(fast.pack(message), fast.base_crc, transfer_id)
     ]
 
 
 def decode_frames(frames: Sequence[can.Message]) -> CanMessage:
     """Decode the complete frames of one transfer (raises on any defect: see :class:`CanNode`)."""
+    arb = frames[0].arbitration_id
+    fast = _FAST_BY_DTID.get((arb >> 8) & 0xFFFF) if arb & 0x7F and not arb & 0x80 else None
+    if fast is not None:
+        try:
+            payload = _join([f.data for f in frames], fast.base_crc)
+        except _TransferDefect as err:
+            raise CanMessageError(str(err)) from err
+        result: CanMessage = fast.unpack(payload)
+        return result
     transfer = dronecan.transport.Transfer()
     transfer.from_frames([dronecan.transport.Frame(f.arbitration_id, f.data) for f in frames])
     cls = _BY_DTID.get(transfer.data_type_id)
     if cls is None:
         raise CanMessageError(f"data type id {transfer.data_type_id} is not part of the vehicle-bus contract")
-    result: CanMessage = cls.from_dsdl(transfer.payload)
+    result = cls.from_dsdl(transfer.payload)
     return result
 
 
@@ -623,6 +840,10 @@ class CanNode:
         if msg.arbitration_id & 0x80:  # service frame (DroneCAN CAN id bit 7): not used on our bus
             c["services_ignored"] += 1
             return None
+        arb = msg.arbitration_id
+        fast = _FAST_BY_DTID.get((arb >> 8) & 0xFFFF) if arb & 0x7F else None  # not anonymous
+        if fast is not None:
+            return self._feed_fast(fast, frames, msg)
         transfer = dronecan.transport.Transfer()
         try:
             transfer.from_frames(frames)
@@ -659,5 +880,30 @@ class CanNode:
             source_node_id=int(transfer.source_node_id),
             transfer_id=int(transfer.transfer_id),
             priority=int(transfer.transfer_priority),
+            timestamp_s=float(msg.timestamp),
+        )
+
+    def _feed_fast(self, fast: _Fast, frames: list[Any], msg: can.Message) -> Received | None:
+        c = self._c
+        try:
+            payload = _join([f.bytes for f in frames], fast.base_crc)
+        except _TransferDefect as err:
+            c["crc_errors" if err.kind == "crc" else "bad_transfers"] += 1
+            return None
+        try:
+            message = fast.unpack(payload)
+        except CanMessageError:
+            c["invalid_values"] += 1
+            return None
+        except (ValueError, struct.error):
+            c["bad_transfers"] += 1
+            return None
+        c["transfers_in"] += 1
+        arb = msg.arbitration_id
+        return Received(
+            message=message,
+            source_node_id=arb & 0x7F,
+            transfer_id=frames[0].bytes[-1] & 0x1F,
+            priority=(arb >> 24) & 0x1F,
             timestamp_s=float(msg.timestamp),
         )

@@ -372,3 +372,80 @@ def test_serial_line_garbage_is_counted() -> None:
     finally:
         bus.shutdown()
         modem.close()
+
+
+# ---------------------------------------------------------------- fast path = dronecan, frame for frame
+
+
+def _reference_frames(message: CanMessage, node: int, tid: int) -> list[tuple[int, bytes]]:
+    t = dronecan.transport.Transfer(
+        transfer_id=tid, source_node_id=node, payload=message.to_dsdl(), transfer_priority=message.PRIORITY
+    )
+    return [(f.message_id, bytes(f.bytes)) for f in t.to_frames()]
+
+
+def _reference_decode(frames: list[can.Message]) -> CanMessage:
+    t = dronecan.transport.Transfer()
+    t.from_frames([dronecan.transport.Frame(f.arbitration_id, f.data) for f in frames])
+    return type_by_name[t.payload._type.full_name].from_dsdl(t.payload)  # type: ignore[no-any-return]
+
+
+type_by_name = {
+    "uavcan.equipment.actuator.ArrayCommand": ActuatorCommand,
+    "uavcan.equipment.ahrs.RawIMU": RawImu,
+    "uavcan.equipment.air_data.StaticPressure": StaticPressure,
+    "uavcan.equipment.air_data.StaticTemperature": StaticTemperature,
+    "uavcan.equipment.ahrs.MagneticFieldStrength2": MagneticField,
+}
+
+any_float = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-70000, 70000),
+    st.floats(-1e-4, 1e-4),
+    st.sampled_from([1500.5, 2049.0, 65519.0, 65520.0, 6.1e-5, 5.96e-8, 3.5e38, -3.5e38]),
+)
+vec3 = st.tuples(any_float, any_float, any_float)
+finite_pwm = st.floats(-1e5, 1e5)
+
+
+def _same(a: object, b: object) -> bool:
+    """Equality where NaN equals NaN (floats, tuples and dataclasses of them)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return (a != a and b != b) or a == b
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if hasattr(a, "__dataclass_fields__") and type(a) is type(b):
+        return all(_same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)  # type: ignore[attr-defined]
+    return a == b
+
+
+messages = st.one_of(
+    st.builds(
+        lambda pairs: ActuatorCommand(tuple(pairs)),
+        st.lists(st.tuples(st.integers(0, 255), finite_pwm), max_size=15),
+    ),
+    st.builds(
+        RawImu,
+        st.integers(0, 2**56 - 1),
+        vec3,
+        vec3,
+        any_float,
+        vec3,
+        vec3,
+    ),  # fmt: skip
+    st.builds(StaticPressure, any_float, any_float),
+    st.builds(StaticTemperature, any_float, any_float),
+    st.builds(MagneticField, vec3, st.integers(0, 255)),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(message=messages, node=st.integers(1, 127), tid=st.integers(0, 31))
+def test_fast_serialisation_matches_dronecan_frame_for_frame(
+    message: CanMessage, node: int, tid: int
+) -> None:
+    ours = encode_frames(message, node, tid)
+    assert [(f.arbitration_id, bytes(f.data)) for f in ours] == _reference_frames(message, node, tid)
+    from protocol.canbus import decode_frames
+
+    assert _same(decode_frames(ours), _reference_decode(ours))
