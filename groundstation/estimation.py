@@ -264,7 +264,8 @@ class EstimatorConfig:
     gravity_m_s2: float = STANDARD_GRAVITY_M_S2
     #: water density (kg/m^3): fresh water at 25 deg C, 997.05 (CRC Handbook); sea water ~1025
     water_density_kg_m3: float = 997.05
-    #: surface (atmospheric) pressure in Pa; None: the mean of the first pressure samples
+    #: surface (atmospheric) pressure in Pa; None: the mean of the first pressure samples,
+    #: less rho g z of the camera's depth when a fix came first (else the vehicle is at the surface)
     surface_pressure_pa: float | None = None
     surface_samples: int = 10
     #: magnetic field in NED (gauss); only its horizontal direction is used (declination)
@@ -491,7 +492,11 @@ class StateEstimator:
         self._stats.last_t_s["pressure"] = sample.t_s
         c = self.config
         if self._p0_pa is None:
-            self._p0_samples.append(p)
+            # Surface pressure at start: when the camera already sees the vehicle, referenced
+            # to its depth (the vehicle need not start at the surface), else the vehicle is
+            # taken to be at the surface.
+            z0 = self._x[2] if self._position_known else 0.0
+            self._p0_samples.append(p - c.water_density_kg_m3 * c.gravity_m_s2 * z0)
             if len(self._p0_samples) >= c.surface_samples:
                 self._p0_pa = float(np.mean(self._p0_samples))
                 _log.info("surface pressure taken: %.1f Pa", self._p0_pa)

@@ -335,6 +335,23 @@ def test_surface_pressure_parameter_and_density() -> None:
         est.set_surface_pressure(-1.0)
 
 
+def test_surface_pressure_is_referenced_to_the_camera_when_starting_submerged() -> None:
+    est = StateEstimator(default_config())
+    depth = 1.25
+    est.update_imu(ImuSample(0.0, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+    est.update_fix(PositionFix(0.0, np.array([0.3, -0.2, depth])))
+    for k in range(100):
+        t = 0.02 * (k + 1)
+        est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+        est.update_pressure(PressureSample(t, P0 + RHO * G * depth))
+        if k % 2 == 0:
+            est.update_fix(PositionFix(t, np.array([0.3, -0.2, depth])))
+    h = est.health(est.state().t_s)
+    assert h.surface_pressure_pa == pytest.approx(P0, abs=1.0)
+    assert h.rejected["depth"] == 0 and h.accepted["depth"] > 80
+    assert est.state().eta[2] == pytest.approx(depth, abs=0.005)
+
+
 def test_bad_config_is_refused() -> None:
     with pytest.raises(EstimationError, match="water_density"):
         EstimatorConfig(water_density_kg_m3=0.0)
