@@ -46,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dt", type=float, default=0.001, metavar="S", help="plant step (default 1 ms)")
     parser.add_argument("--command-rate", type=float, default=50.0, metavar="HZ", help="schedule update rate")
     parser.add_argument("--vehicle", type=Path, default=None, help="vehicle description TOML")
+    parser.add_argument(
+        "--current", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D"),
+        help="constant current in NED (m/s)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument(
         "--plot", type=Path, default=None, metavar="DIR", help="write a PNG of the run to DIR"
@@ -55,28 +59,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def simulate(
     maneuver: str, duration_s: float, dt_s: float = 0.001, command_rate_hz: float = 50.0,
     vehicle_path: Path | None = None, progress: Callable[[float], None] | None = None,
+    current_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> tuple[dict[str, object], dict[str, FloatArray]]:  # fmt: skip
     """Run a maneuver open loop; return the summary and the sampled trajectory.
 
     The wall time (and real-time factor) excludes loading the compiled kernel.
     """
-    from hil.plant import Plant, PlantConfig
+    from hil.plant import CurrentConfig, Plant, PlantConfig
     from protocol.vehicle import load_vehicle
 
     vehicle = load_vehicle(vehicle_path)
     Plant(vehicle, PlantConfig(dt_s=dt_s)).step(
         [vehicle.esc.pwm_neutral_us] * 4, [1500.0] * 4, 1
     )  # load kernel
-    plant = Plant(vehicle, PlantConfig(dt_s=dt_s))
+    plant = Plant(vehicle, PlantConfig(dt_s=dt_s, current=CurrentConfig(mean_ned_m_s=current_ned_m_s)))
     schedule = MANEUVERS[maneuver]
     hold = max(1, round(1.0 / (command_rate_hz * dt_s)))
     n_chunks = max(1, round(duration_s / (hold * dt_s)))
     rows = [np.concatenate([[plant.t_s], plant.state.eta, plant.state.nu, plant.state.thrust_n])]
+    last: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    esc: list[float] = []
+    servo: list[float] = []
     t_wall = time.perf_counter()
     for k in range(n_chunks):
         force_n, angle_rad = schedule(plant.t_s)
-        esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in force_n]
-        servo = [vehicle.servo.pwm_from_angle(i, float(a)) for i, a in enumerate(angle_rad)]
+        key = (tuple(force_n), tuple(angle_rad))
+        if key != last:  # the firmware's maps, run only when the schedule changes
+            esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in force_n]
+            servo = [vehicle.servo.pwm_from_angle(i, float(a)) for i, a in enumerate(angle_rad)]
+            last = key
         s = plant.step(esc, servo, hold)
         rows.append(np.concatenate([[s.t_s], s.eta, s.nu, s.thrust_n]))
         if progress is not None and k % 50 == 0:
@@ -94,6 +105,7 @@ def simulate(
     sim_s = float(traj["t_s"][-1] - traj["t_s"][0])
     summary: dict[str, object] = {
         "maneuver": maneuver,
+        "current_ned_m_s": list(current_ned_m_s),
         "sim_time_s": round(sim_s, 6),
         "steps": n_chunks * hold,
         "distance_m": round(float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))), 4),
@@ -161,7 +173,9 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.write(f"\rsim {args.maneuver}: {100.0 * frac:5.1f} %")
             sys.stderr.flush()
 
-    summary, traj = simulate(args.maneuver, args.duration, args.dt, args.command_rate, args.vehicle, progress)
+    summary, traj = simulate(
+        args.maneuver, args.duration, args.dt, args.command_rate, args.vehicle, progress, tuple(args.current)
+    )
     if progress is not None:
         sys.stderr.write("\n")
     if args.plot is not None:
