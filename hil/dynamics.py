@@ -379,7 +379,9 @@ _P_CAMP = 95  # 3, current amplitude NED
 _P_CW = 98  # current angular frequency
 _P_WAMP = 99  # 6, wave amplitudes
 _P_WW = 105  # 6, wave angular frequencies
-N_PARAMS = 111
+_P_HAS_CSIN = 111  # 1.0 when any current amplitude is non-zero
+_P_HAS_WAVES = 112  # 1.0 when any wave amplitude is non-zero
+N_PARAMS = 113
 
 
 def pack_params(
@@ -415,6 +417,8 @@ def pack_params(
     p[_P_CW] = current_omega_rad_s
     p[_P_WAMP : _P_WAMP + 6] = wave_amplitude
     p[_P_WW : _P_WW + 6] = wave_omega_rad_s
+    p[_P_HAS_CSIN] = float(np.any(p[_P_CAMP : _P_CAMP + 3] != 0.0))
+    p[_P_HAS_WAVES] = float(np.any(p[_P_WAMP : _P_WAMP + 6] != 0.0))
     return p
 
 
@@ -458,13 +462,16 @@ def _rhs_nb(x: FloatArray, tau: FloatArray, t: float, p: FloatArray, ph: FloatAr
     r21 = 2.0 * (qy * qz + qw * qx)
     r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
     # current (hil.disturbances.current_ned / current_ned_rate), in body: nu_c = R^T v_c
-    cw = p[_P_CW]
-    vcn0 = p[_P_C0] + p[_P_CAMP] * math.sin(cw * t + ph[0])
-    vcn1 = p[_P_C0 + 1] + p[_P_CAMP + 1] * math.sin(cw * t + ph[1])
-    vcn2 = p[_P_C0 + 2] + p[_P_CAMP + 2] * math.sin(cw * t + ph[2])
-    dcn0 = p[_P_CAMP] * cw * math.cos(cw * t + ph[0])
-    dcn1 = p[_P_CAMP + 1] * cw * math.cos(cw * t + ph[1])
-    dcn2 = p[_P_CAMP + 2] * cw * math.cos(cw * t + ph[2])
+    vcn0, vcn1, vcn2 = p[_P_C0], p[_P_C0 + 1], p[_P_C0 + 2]
+    dcn0 = dcn1 = dcn2 = 0.0
+    if p[_P_HAS_CSIN] != 0.0:  # skip six transcendentals per stage when the sinusoid is off
+        cw = p[_P_CW]
+        vcn0 += p[_P_CAMP] * math.sin(cw * t + ph[0])
+        vcn1 += p[_P_CAMP + 1] * math.sin(cw * t + ph[1])
+        vcn2 += p[_P_CAMP + 2] * math.sin(cw * t + ph[2])
+        dcn0 = p[_P_CAMP] * cw * math.cos(cw * t + ph[0])
+        dcn1 = p[_P_CAMP + 1] * cw * math.cos(cw * t + ph[1])
+        dcn2 = p[_P_CAMP + 2] * cw * math.cos(cw * t + ph[2])
     vcb0 = r00 * vcn0 + r10 * vcn1 + r20 * vcn2
     vcb1 = r01 * vcn0 + r11 * vcn1 + r21 * vcn2
     vcb2 = r02 * vcn0 + r12 * vcn1 + r22 * vcn2
@@ -529,12 +536,20 @@ def _rhs_nb(x: FloatArray, tau: FloatArray, t: float, p: FloatArray, ph: FloatAr
     g4 = -((gz * wt - bz * bu) * r20 - (gx * wt - bx * bu) * r22)
     g5 = -((gx * wt - bx * bu) * r21 - (gy * wt - by * bu) * r20)
     # waves (hil.disturbances.wave_wrench)
-    f0 = tau[0] - c0 - d0 - g0 + ma[0] * dcb0 + p[_P_WAMP] * math.sin(p[_P_WW] * t + ph[3])
-    f1 = tau[1] - c1 - d1 - g1 + ma[1] * dcb1 + p[_P_WAMP + 1] * math.sin(p[_P_WW + 1] * t + ph[4])
-    f2 = tau[2] - c2 - d2 - g2 + ma[2] * dcb2 + p[_P_WAMP + 2] * math.sin(p[_P_WW + 2] * t + ph[5])
-    f3 = tau[3] - c3 - d3 - g3 + p[_P_WAMP + 3] * math.sin(p[_P_WW + 3] * t + ph[6])
-    f4 = tau[4] - c4 - d4 - g4 + p[_P_WAMP + 4] * math.sin(p[_P_WW + 4] * t + ph[7])
-    f5 = tau[5] - c5 - d5 - g5 + p[_P_WAMP + 5] * math.sin(p[_P_WW + 5] * t + ph[8])
+    e0 = e1 = e2 = e3 = e4 = e5 = 0.0
+    if p[_P_HAS_WAVES] != 0.0:
+        e0 = p[_P_WAMP] * math.sin(p[_P_WW] * t + ph[3])
+        e1 = p[_P_WAMP + 1] * math.sin(p[_P_WW + 1] * t + ph[4])
+        e2 = p[_P_WAMP + 2] * math.sin(p[_P_WW + 2] * t + ph[5])
+        e3 = p[_P_WAMP + 3] * math.sin(p[_P_WW + 3] * t + ph[6])
+        e4 = p[_P_WAMP + 4] * math.sin(p[_P_WW + 4] * t + ph[7])
+        e5 = p[_P_WAMP + 5] * math.sin(p[_P_WW + 5] * t + ph[8])
+    f0 = tau[0] - c0 - d0 - g0 + ma[0] * dcb0 + e0
+    f1 = tau[1] - c1 - d1 - g1 + ma[1] * dcb1 + e1
+    f2 = tau[2] - c2 - d2 - g2 + ma[2] * dcb2 + e2
+    f3 = tau[3] - c3 - d3 - g3 + e3
+    f4 = tau[4] - c4 - d4 - g4 + e4
+    f5 = tau[5] - c5 - d5 - g5 + e5
     for j in range(6):
         k = _P_MINV + 6 * j
         dx[7 + j] = p[k] * f0 + p[k + 1] * f1 + p[k + 2] * f2 + p[k + 3] * f3 + p[k + 4] * f4 + p[k + 5] * f5
