@@ -468,9 +468,9 @@ _F32 = struct.Struct("<f")
 
 
 def _f16_bits(x: float) -> int:
-    """float16 bits of ``x`` as libuavcan / dronecan make them (saturating, NaN -> 0x7FFF)."""
-    if x != x:
-        return 0x7FFF
+    """float16 bits of ``x`` as libuavcan / dronecan make them (saturating; NaN -> 0x7FFF with its sign)."""
+    if x != x:  # NaN keeps its sign bit
+        return 0xFFFF if math.copysign(1.0, x) < 0.0 else 0x7FFF
     if x > _F16_MAX:
         x = _F16_MAX
     elif x < -_F16_MAX:

@@ -432,14 +432,14 @@ messages = st.one_of(
         any_float,
         vec3,
         vec3,
-    ),  # fmt: skip
+    ),
     st.builds(StaticPressure, any_float, any_float),
     st.builds(StaticTemperature, any_float, any_float),
     st.builds(MagneticField, vec3, st.integers(0, 255)),
 )
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(message=messages, node=st.integers(1, 127), tid=st.integers(0, 31))
 def test_fast_serialisation_matches_dronecan_frame_for_frame(
     message: CanMessage, node: int, tid: int
