@@ -124,6 +124,9 @@ class _Problem:
     b: FloatArray  # (m, 2 nb)
     rho: FloatArray  # (nb,)
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
+    bt: FloatArray  # (2 nb, m) contiguous B'
+    b3: FloatArray  # (m, nb, 2)
+    gram: FloatArray  # (nb, m, m): B_k B_k' per block
 
 
 def _build_problem(
@@ -143,63 +146,59 @@ def _build_problem(
         # every member's vector has norm |z_k| = |y_k| / sqrt(n_k) <= f_max
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
-    return _Problem(b=b, rho=rho, to_c=s)
+    b3 = b.reshape(b.shape[0], len(groups), 2)
+    gram = np.einsum("mkj,nkj->kmn", b3, b3)
+    return _Problem(b=b, rho=rho, to_c=s, bt=np.ascontiguousarray(b.T), b3=b3, gram=gram)
 
 
-def _dual_value(
-    lam: FloatArray, t: FloatArray, nv: FloatArray, rho: FloatArray, eps: float
-) -> float:
+def _dual_value(lam: FloatArray, t: FloatArray, nv: FloatArray, rho: FloatArray, eps: float) -> float:
     huber = np.where(nv <= rho, 0.5 * nv**2, rho * nv - 0.5 * rho**2)
     return float(lam @ t - 0.5 * eps * (lam @ lam) - huber.sum())
 
 
 def _primal(p: _Problem, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """``y(lambda)``: each block of ``B' lambda`` projected on its disc; also v, |v|, the scale."""
-    nb = p.rho.size
-    v = (p.b.T @ lam).reshape(nb, 2)
-    nv = np.sqrt((v * v).sum(axis=1))
-    sat = nv > p.rho
-    k = np.where(sat, p.rho / np.where(sat, nv, 1.0), 1.0)
+    v = (p.bt @ lam).reshape(-1, 2)
+    nv = np.sqrt(np.einsum("ij,ij->i", v, v))
+    k = np.minimum(1.0, p.rho / np.maximum(nv, 1e-300))
     return (v * k[:, None]).ravel(), v, nv, k
 
 
 def _newton(p: _Problem, t: FloatArray, lam: FloatArray, eps: float, tol: float) -> FloatArray:
     """Maximise the dual ``lambda't - eps|lambda|^2/2 - sum Huber`` by regularised semismooth Newton.
 
-    The generalised Hessian is singular when several discs are saturated (each then
-    adds curvature of rank 1 only), hence the Levenberg-Marquardt term ``mu I`` with
-    ``mu`` proportional to the gradient norm (superlinear convergence is kept).
+    The generalised Hessian ``sum_k B_k J_k B_k'`` (``J_k = I`` inside the disc,
+    ``(rho/|v|)(I - u u')`` outside) is singular when several discs are saturated,
+    hence the Levenberg-Marquardt term ``mu I`` with ``mu`` proportional to the
+    gradient norm (superlinear convergence is kept). A full step is taken when it
+    shrinks the gradient, else Armijo backtracking on the concave dual.
     """
     m = p.b.shape[0]
-    nb = p.rho.size
     b, rho = p.b, p.rho
-    b3 = b.reshape(m, nb, 2)
     eye = np.eye(m)
+    y, v, nv, k = _primal(p, lam)
+    grad = t - eps * lam - b @ y
+    gnorm = float(np.sqrt(grad @ grad))
     history: list[float] = []
     for it in range(_MAX_NEWTON):
-        y, v, nv, k = _primal(p, lam)
-        grad = t - eps * lam - b @ y
-        gnorm = float(np.sqrt(grad @ grad))
         if gnorm <= tol or float(np.abs(lam).max(initial=0.0)) > _LAMBDA_MAX:
             break
-        if it >= 4 and gnorm > 0.5 * history[-2]:
+        if it >= 3 and gnorm > 0.25 * history[-1]:
             break  # not converging fast: unattainable or on the boundary, the caller falls back
         history.append(gnorm)
-        jac = np.zeros((nb, 2, 2))
-        jac[:, 0, 0] = k
-        jac[:, 1, 1] = k
+        h = np.tensordot(k, p.gram, axes=1)
         sat = k < 1.0
         if sat.any():
             u = v[sat] / nv[sat, None]
-            jac[sat] -= k[sat, None, None] * (u[:, :, None] * u[:, None, :])
-        bj = np.einsum("mkj,kji->mki", b3, jac).reshape(m, 2 * nb)
-        h = bj @ b.T + (eps + min(1e-2, gnorm)) * eye
+            wv = np.einsum("mkj,kj->mk", p.b3[:, sat, :], u)
+            h -= (wv * k[sat]) @ wv.T
+        h += (eps + min(1e-2, gnorm)) * eye
         d = np.linalg.solve(h, grad)
         lam_new = lam + d
-        y_new, _, nv_new, _ = _primal(p, lam_new)
+        y_new, v_new, nv_new, k_new = _primal(p, lam_new)
         grad_new = t - eps * lam_new - b @ y_new
-        if float(np.sqrt(grad_new @ grad_new)) > 0.9 * gnorm:
-            # no fast progress on the gradient: Armijo backtracking on the (concave) dual
+        gnorm_new = float(np.sqrt(grad_new @ grad_new))
+        if gnorm_new > 0.9 * gnorm:
             g0 = _dual_value(lam, t, nv, rho, eps)
             slope = float(grad @ d)
             step = 1.0
@@ -208,10 +207,12 @@ def _newton(p: _Problem, t: FloatArray, lam: FloatArray, eps: float, tol: float)
                     break
                 step *= 0.5
                 lam_new = lam + step * d
-                _, _, nv_new, _ = _primal(p, lam_new)
+                y_new, v_new, nv_new, k_new = _primal(p, lam_new)
             else:
                 break  # no ascent left within rounding
-        lam = lam_new
+            grad_new = t - eps * lam_new - b @ y_new
+            gnorm_new = float(np.sqrt(grad_new @ grad_new))
+        lam, v, nv, k, grad, gnorm = lam_new, v_new, nv_new, k_new, grad_new, gnorm_new
     return lam
 
 
@@ -411,7 +412,11 @@ class ThrustAllocator:
         if groups is None:
             groups = [ThrusterGroup(((i, 1.0),)) for i in range(n_thr)]
         seen = [i for g in groups for i, _ in g.members]
-        if len(seen) != len(set(seen)) or not all(0 <= i < n_thr for i in seen) or any(not g.members for g in groups):
+        if (
+            len(seen) != len(set(seen))
+            or not all(0 <= i < n_thr for i in seen)
+            or any(not g.members for g in groups)
+        ):
             raise AllocationError("each thruster may belong to at most one non-empty group")
         self.groups = tuple(groups)
         self.flip_margin_rad = float(flip_margin_rad)
@@ -500,7 +505,7 @@ class ThrustAllocator:
         c = (problem.to_c @ y).reshape(-1, 2)
         force = np.zeros(len(veh.thrusters))
         angle = prev.copy()
-        for k, g in enumerate(groups):
+        for g in groups:
             lead, lead_sign = g.members[0]
             if g.angle_rad is not None:
                 theta = g.angle_rad

@@ -14,15 +14,24 @@ HELP = "attainable force/moment regions (paper Fig. 5), their circularity next t
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``oat-hil regions``."""
-    parser.add_argument("--vehicle", type=Path, default=None, help="vehicle description TOML (default: the OAT-AUV)")
+    parser.add_argument(
+        "--vehicle", type=Path, default=None, help="vehicle description TOML (default: the OAT-AUV)"
+    )
     parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
-    parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write Fig. 5-like PNGs into DIR")
+    parser.add_argument(
+        "--plot", type=Path, default=None, metavar="DIR", help="write Fig. 5-like PNGs into DIR"
+    )
     parser.add_argument(
         "--aurora-tilt-deg",
         type=float,
         default=45.0,
         help="inclination of the fixed-tilt (AURORA-like) comparison thrusters (default 45)",
     )
+
+
+def _out(text: str) -> None:
+    # CLI output; sys.stdout directly because ruff's T20 exemption covers only cli.py
+    sys.stdout.write(text + "\n")
 
 
 def _figures(region: Any) -> dict[str, float]:
@@ -51,7 +60,13 @@ def _plot(out_dir: Path, oat: dict[str, Any], aurora: dict[str, Any], paper: dic
         for ax in (axes.flat[idx], ax1):
             a = aurora[name].boundary
             o = reg.boundary
-            ax.fill(a[:, 0], a[:, 1], color="tab:blue", alpha=0.35, label=f"AURORA-like ({aurora[name].circularity:.3f})")
+            ax.fill(
+                a[:, 0],
+                a[:, 1],
+                color="tab:blue",
+                alpha=0.35,
+                label=f"AURORA-like ({aurora[name].circularity:.3f})",
+            )
             ax.plot(a[:, 0], a[:, 1], color="tab:blue", lw=1.0)
             ax.fill(o[:, 0], o[:, 1], color="tab:red", alpha=0.35, label=f"OAT-AUV ({reg.circularity:.3f})")
             ax.plot(o[:, 0], o[:, 1], color="tab:red", lw=1.0)
@@ -105,19 +120,22 @@ def run(args: argparse.Namespace) -> int:
                 ],
                 "planes": {name: _figures(r) for name, r in aurora.items()},
             },
-            "units": {"force_planes": "area N^2, perimeter N", "moment_planes": "area (N m)^2, perimeter N m"},
+            "units": {
+                "force_planes": "area N^2, perimeter N",
+                "moment_planes": "area (N m)^2, perimeter N m",
+            },
             "plots": [str(p) for p in written],
         }
         json.dump(doc, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(f"Attainable regions of {vehicle.name} (exact, from the geometry) beside the paper's Table II")
-    print(f"{'plane':8s} {'ours':>7s} {'paper':>6s} {'area':>10s} {'perimeter':>10s}   {'AURORA-like':>11s}")
+    _out(f"Attainable regions of {vehicle.name} (exact, from the geometry) beside the paper's Table II")
+    _out(f"{'plane':8s} {'ours':>7s} {'paper':>6s} {'area':>10s} {'perimeter':>10s}   {'AURORA-like':>11s}")
     for name, r in oat.items():
-        print(
+        _out(
             f"{name:8s} {r.circularity:7.4f} {paper[name]:6.2f} {r.area:10.4f} {r.perimeter:10.4f}"
             f"   {aurora[name].circularity:11.4f}"
         )
     for p in written:
-        print(f"wrote {p}")
+        _out(f"wrote {p}")
     return 0

@@ -19,6 +19,7 @@ Circularity is Cox's ``4 pi A / P^2`` (1 for a disc, pi/4 for a square).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -100,7 +101,9 @@ def fixed_generators(thrusters: Sequence[FixedThruster], force_max_n: float) -> 
     return out
 
 
-def aurora_like_configuration(vehicle: VehicleDescription, tilt_rad: float = math.radians(45.0)) -> list[FixedThruster]:
+def aurora_like_configuration(
+    vehicle: VehicleDescription, tilt_rad: float = math.radians(45.0)
+) -> list[FixedThruster]:
     """A fixed-tilt ("tilted propulsion") comparison of the AURORA kind (paper ref. [bak2022ras]).
 
     Four fixed thrusters at the corners of the OAT-AUV's own thruster footprint
@@ -115,7 +118,9 @@ def aurora_like_configuration(vehicle: VehicleDescription, tilt_rad: float = mat
     out = []
     for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
         psi = math.atan2(-sy, sx)  # +-45, +-135 deg, across the corner's radius: the vectored layout
-        e = np.array([math.cos(tilt_rad) * math.cos(psi), math.cos(tilt_rad) * math.sin(psi), math.sin(tilt_rad)])
+        e = np.array(
+            [math.cos(tilt_rad) * math.cos(psi), math.cos(tilt_rad) * math.sin(psi), math.sin(tilt_rad)]
+        )
         out.append(FixedThruster(position_m=np.array([sx * half_l, sy * half_d, 0.0]), direction=e))
     return out
 
@@ -160,7 +165,9 @@ def _h_and_dh(mats: Sequence[FloatArray], phi: FloatArray) -> tuple[FloatArray, 
 def _integrals(mats: Sequence[FloatArray], edges: FloatArray, nodes: int, sub: int) -> tuple[float, float]:
     """(perimeter, area) by composite Gauss-Legendre between the breakpoints."""
     x, w = np.polynomial.legendre.leggauss(nodes)
-    cuts = np.concatenate([np.linspace(lo, hi, sub + 1)[:-1] for lo, hi in zip(edges[:-1], edges[1:], strict=True)])
+    cuts = np.concatenate(
+        [np.linspace(lo, hi, sub + 1)[:-1] for lo, hi in itertools.pairwise(edges)]
+    )
     cuts = np.append(cuts, edges[-1])
     half = 0.5 * np.diff(cuts)  # (n_int,)
     mid = 0.5 * (cuts[:-1] + cuts[1:])

@@ -78,8 +78,11 @@ def _scipy_reference(tau: np.ndarray, least_squares: bool) -> float:
     """Best effort (attainable) or weighted residual (unattainable) found by SLSQP from 8 starts."""
     w = wrench_matrix(VEHICLE.positions_m, VEHICLE.tilt_planes)
     q = default_weights(VEHICLE)
-    cons = [{"type": "ineq", "fun": lambda c, i=i: F_MAX**2 - c[2 * i] ** 2 - c[2 * i + 1] ** 2} for i in range(4)]
+    cons = [
+        {"type": "ineq", "fun": lambda c, i=i: F_MAX**2 - c[2 * i] ** 2 - c[2 * i + 1] ** 2} for i in range(4)
+    ]
     if least_squares:
+
         def obj(c: np.ndarray) -> float:
             return float(np.sum(((w @ c - tau) * q) ** 2))
     else:
@@ -91,8 +94,17 @@ def _scipy_reference(tau: np.ndarray, least_squares: bool) -> float:
     rng = np.random.default_rng(0)
     best = math.inf
     for _ in range(8):
-        res = minimize(obj, rng.uniform(-2, 2, 8), method="SLSQP", constraints=cons, options={"ftol": 1e-12, "maxiter": 500})
-        ok = all(con["fun"](res.x) >= -1e-7 if con["type"] == "ineq" else np.all(np.abs(con["fun"](res.x)) < 1e-7) for con in cons)
+        res = minimize(
+            obj,
+            rng.uniform(-2, 2, 8),
+            method="SLSQP",
+            constraints=cons,
+            options={"ftol": 1e-12, "maxiter": 500},
+        )
+        ok = all(
+            con["fun"](res.x) >= -1e-7 if con["type"] == "ineq" else np.all(np.abs(con["fun"](res.x)) < 1e-7)
+            for con in cons
+        )
         if ok:
             best = min(best, float(res.fun))
     return best
@@ -127,7 +139,10 @@ def test_matches_cvxpy_socp_if_available() -> None:
     for _ in range(5):
         tau = VEHICLE.wrench(rng.uniform(-5, 5, 4), rng.uniform(-1.5, 1.5, 4))
         c = cp.Variable(8)
-        prob = cp.Problem(cp.Minimize(cp.sum_squares(c)), [w @ c == tau] + [cp.norm(c[2 * i : 2 * i + 2]) <= F_MAX for i in range(4)])
+        prob = cp.Problem(
+            cp.Minimize(cp.sum_squares(c)),
+            [w @ c == tau] + [cp.norm(c[2 * i : 2 * i + 2]) <= F_MAX for i in range(4)],
+        )
         prob.solve()
         alloc = allocate_once(VEHICLE, tau)
         assert float(np.sum(alloc.force_n**2)) == pytest.approx(prob.value, abs=1e-4)
@@ -168,7 +183,9 @@ def test_one_dof_any_dof_only_that_component(dof: int, frac: float) -> None:
 
 
 @FAST
-@given(st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-TH_MAX, TH_MAX))
+@given(
+    st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-F_MAX, F_MAX), st.floats(-TH_MAX, TH_MAX)
+)
 def test_paper_eq5_four_dof(f1: float, f2: float, f3: float, theta: float) -> None:
     """Eq. 5 read consistently; the allocator's forces and angles satisfy it."""
     f4 = -f3
@@ -183,7 +200,12 @@ def test_paper_eq5_four_dof(f1: float, f2: float, f3: float, theta: float) -> No
     assert th[2] == th[3]
     assert f[2] == pytest.approx(-f[3], abs=1e-12)
     np.testing.assert_allclose(
-        [f[0] + f[1], D_M / 2 * (f[1] - f[0]), L_M / 2 * (f[3] - f[2]) * math.cos(th[2]), L_M / 2 * (f[2] - f[3]) * math.sin(th[2])],
+        [
+            f[0] + f[1],
+            D_M / 2 * (f[1] - f[0]),
+            L_M / 2 * (f[3] - f[2]) * math.cos(th[2]),
+            L_M / 2 * (f[2] - f[3]) * math.sin(th[2]),
+        ],
         [z, k, m, n],
         atol=1e-6,
     )
@@ -203,7 +225,9 @@ def test_force_sign_change_does_not_flip_servo() -> None:
     # and the same with a small vertical component changing sign (hysteresis at the limit)
     third = alloc.allocate([-4.0, 0, 0.01, 0, 0, 0])
     fourth = alloc.allocate([-4.0, 0, -0.01, 0, 0, 0])
-    assert np.all(np.abs(np.diff(np.c_[second.angle_rad, third.angle_rad, fourth.angle_rad], axis=1)) < math.radians(5))
+    assert np.all(
+        np.abs(np.diff(np.c_[second.angle_rad, third.angle_rad, fourth.angle_rad], axis=1)) < math.radians(5)
+    )
 
 
 def test_slew_limit_holds_and_residual_reported() -> None:
@@ -219,9 +243,12 @@ def test_slew_limit_holds_and_residual_reported() -> None:
     tau = np.array([4.0, 0, 0, 0, 0, 0])
     naive = allocate_once(VEHICLE, tau)
     naive_f = np.clip(naive.force_n * np.cos(naive.angle_rad - out.angle_rad), -F_MAX, F_MAX)
-    assert weighted_residual(tau, out.force_n, out.angle_rad) <= weighted_residual(tau, naive_f, out.angle_rad) + 1e-9
+    assert (
+        weighted_residual(tau, out.force_n, out.angle_rad)
+        <= weighted_residual(tau, naive_f, out.angle_rad) + 1e-9
+    )
     # after enough steps the request is met exactly
-    for _ in range(int(math.ceil(TH_MAX / step)) + 1):
+    for _ in range(math.ceil(TH_MAX / step) + 1):
         out = alloc.allocate(tau, dt_s)
     np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
     assert not out.saturated

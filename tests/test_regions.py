@@ -48,7 +48,10 @@ def test_fx_fy_is_the_square_of_fig5a() -> None:
     [
         ("Fy-Fz", stadium(2 * F, 4 * F)),  # thrusters 3, 4: discs in (Y, Z); 1, 2: Z segments
         ("Fx-Fz", stadium(2 * F, 4 * F)),
-        ("Mx-My", ((2 * D_M * F) * (2 * L_M * F), 2 * (2 * D_M * F + 2 * L_M * F))),  # K from 1, 2; M from 3, 4
+        (
+            "Mx-My",
+            ((2 * D_M * F) * (2 * L_M * F), 2 * (2 * D_M * F + 2 * L_M * F)),
+        ),  # K from 1, 2; M from 3, 4
         ("My-Mz", stadium(L_M * F, 2 * D_M * F)),  # 3, 4: discs radius l/2 F in (M, N); 1, 2: N segments
         ("Mx-Mz", stadium(D_M * F, 2 * L_M * F)),
     ],
@@ -60,7 +63,9 @@ def test_closed_forms(plane: str, expected: tuple[float, float]) -> None:
     assert r.rel_error < 1e-9
 
 
-def _sampled_hull(generators: list[np.ndarray], plane: tuple[int, int], n_dir: int = 2000, n_disc: int = 2000) -> tuple[float, float]:
+def _sampled_hull(
+    generators: list[np.ndarray], plane: tuple[int, int], n_dir: int = 2000, n_disc: int = 2000
+) -> tuple[float, float]:
     """Inner polygon by brute force: per direction, each generator's best sampled disc point."""
     ang = np.linspace(0, 2 * np.pi, n_disc, endpoint=False)
     disc = np.stack([np.cos(ang), np.sin(ang)])  # unit-circle samples (the boundary suffices)
@@ -79,7 +84,11 @@ def _sampled_hull(generators: list[np.ndarray], plane: tuple[int, int], n_dir: i
 @pytest.mark.parametrize("plane", list(PLANES))
 @pytest.mark.parametrize("config", ["oat", "aurora"])
 def test_exact_agrees_with_sampled_hull(plane: str, config: str) -> None:
-    gens = disc_generators(VEHICLE) if config == "oat" else fixed_generators(aurora_like_configuration(VEHICLE), F)
+    gens = (
+        disc_generators(VEHICLE)
+        if config == "oat"
+        else fixed_generators(aurora_like_configuration(VEHICLE), F)
+    )
     exact = planar_region(gens, plane)
     area, per = _sampled_hull(gens, PLANES[plane])
     assert area <= exact.area * (1 + 1e-12)  # an inscribed polygon never exceeds the exact region
@@ -118,6 +127,7 @@ def test_cli_json_reports_all_planes_beside_paper(capsys: pytest.CaptureFixture[
     assert len(doc["aurora_like"]["thrusters"]) == 4
 
 
+@pytest.mark.slow
 def test_cli_plot_writes_pngs(tmp_path: pytest.TempPathFactory, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["regions", "--plot", str(tmp_path)]) == 0
     out = capsys.readouterr().out
