@@ -20,11 +20,21 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
 from firmware_sim.board import Board
 from firmware_sim.params import ParamTable, default_param_specs
+from protocol.canbus import (
+    ActuatorCommand,
+    CanNode,
+    MagneticField,
+    RawImu,
+    StaticPressure,
+    StaticTemperature,
+    encode_frames,
+)
 from protocol.links import MemoryLink
 from protocol.mavlink_codec import MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
@@ -36,6 +46,7 @@ KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
 FORGED_TIMEOUT = 29.0  # FS_GCS_TIMEOUT only the attacker ever asks for
 FORGED_FORCE = 4.25  # a force only the attacker ever asks for
+MARKER_GYRO = 1.25  # a gyro rate only a stranger node on the bus ever reports
 
 
 def heartbeat_msg() -> Message:
@@ -92,6 +103,7 @@ class Fuzzer:
     def _wild_setpoint(self) -> Message:
         self.seq += 1
         pool = [math.nan, math.inf, -math.inf, 1e38, -1e38, 3e9, 7.0, -6.0]
+
         def value(bound: float) -> float:
             if self.rng.random() < 0.5:
                 return float(self.rng.choice(pool))
@@ -169,25 +181,143 @@ class Fuzzer:
         return header + payload + self.rng.bytes(2)
 
 
+class BusFuzzer:
+    """Bad vehicle-bus input: a pool of pre-encoded bad transfers (dronecan encodes slowly), mutated."""
+
+    def __init__(self, rng: np.random.Generator, vehicle: VehicleDescription) -> None:
+        self.rng = rng
+        self.kinds: dict[str, int] = {}
+        ids = vehicle.can_node_ids
+        wild = [math.nan, math.inf, -math.inf, 1e30, -1e30]
+        pool: list[tuple[str, list[can.Message]]] = []
+        for i, w in enumerate(wild):
+            pool.append(
+                ("wild_imu", encode_frames(RawImu(0, (w, 0.0, 0.0), (0.0, 0.0, -9.8)), ids["imu"], i))
+            )
+            pool.append(
+                ("wild_imu", encode_frames(RawImu(0, (0.0, 0.0, 0.0), (0.0, w, -9.8)), ids["imu"], i))
+            )
+            pool.append(("wild_pressure", encode_frames(StaticPressure(w), ids["baro"], i)))
+            pool.append(("wild_temperature", encode_frames(StaticTemperature(w), ids["baro"], i)))
+            pool.append(("wild_mag", encode_frames(MagneticField((0.0, w, 0.0)), ids["mag"], i)))
+        pool.append(("wild_pressure", encode_frames(StaticPressure(-5.0), ids["baro"], 7)))
+        for tid in range(4):  # a stranger's samples, with a marker value, and a stranger commanding actuators
+            pool.append(
+                ("wrong_node", encode_frames(RawImu(0, (MARKER_GYRO, 0.0, 0.0), (0.0, 0.0, -9.8)), 99, tid))
+            )
+            pool.append(
+                (
+                    "forged_actuator",
+                    encode_frames(ActuatorCommand.for_thrusters(vehicle, [3000.0] * 4, [100.0] * 4), 77, tid),
+                )
+            )
+        self.pool = pool
+        self.good = [
+            encode_frames(RawImu(0, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81)), ids["imu"], tid) for tid in range(32)
+        ]
+        self.good_baro = [encode_frames(StaticPressure(101_325.0), ids["baro"], tid) for tid in range(32)]
+
+    def _count(self, kind: str) -> None:
+        self.kinds[kind] = self.kinds.get(kind, 0) + 1
+
+    def frames(self) -> list[can.Message]:
+        """The frames of one bad input: a pooled transfer, possibly mutated, or raw junk."""
+        r = int(self.rng.integers(6))
+        if r == 0:
+            self._count("random_frame")
+            n = int(self.rng.integers(0, 9))
+            return [
+                can.Message(
+                    arbitration_id=int(self.rng.integers(1 << 29)),
+                    data=self.rng.bytes(n),
+                    is_extended_id=bool(self.rng.random() < 0.9),
+                )
+            ]
+        kind, frames = self.pool[int(self.rng.integers(len(self.pool)))]
+        if r == 1 and len(frames) > 1:
+            self._count("truncated_transfer")
+            return frames[: int(self.rng.integers(1, len(frames)))]
+        if r == 2:
+            self._count("bitflip_transfer")
+            out = []
+            for f in frames:
+                data = bytearray(f.data)
+                if data and self.rng.random() < 0.5:
+                    data[int(self.rng.integers(len(data)))] ^= 1 << int(self.rng.integers(8))
+                out.append(
+                    can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=True)
+                )
+            return out
+        self._count(kind)
+        return frames
+
+
 @pytest.fixture
-def signed_board(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[tuple[Board, MemoryLink]]:
+def fuzz_rig(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> Iterator[tuple[Board, MemoryLink, can.BusABC, CanNode]]:
     board_end, gcs_end = MemoryLink.pair("fw-fuzz")
+    buses = [can.Bus(interface="virtual", channel="fw-fuzz") for _ in range(3)]
     params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
-    board = Board(vehicle, params, board_end, None, signing=SigningConfig(KEY))
-    yield board, gcs_end
+    board = Board(
+        vehicle,
+        params,
+        board_end,
+        CanNode(buses[0], vehicle.can_node_ids["board"]),
+        signing=SigningConfig(KEY),
+    )
+    yield board, gcs_end, buses[1], CanNode(buses[2], vehicle.can_node_ids["actuator"])
+    for b in buses:
+        b.shutdown()
     board_end.close()
     gcs_end.close()
 
 
-def test_link_fuzz_10k_frames(signed_board: tuple[Board, MemoryLink], vehicle: VehicleDescription) -> None:
-    board, gcs = signed_board
-    fz = Fuzzer(np.random.default_rng(20261212), board.sysid)
+@pytest.mark.slow  # about 10 s on this shared 2-core machine (the budget is < 20 s)
+def test_fuzz_link_and_bus(
+    fuzz_rig: tuple[Board, MemoryLink, can.BusABC, CanNode], vehicle: VehicleDescription
+) -> None:
+    board, gcs, plant_bus, monitor = fuzz_rig
+    rng = np.random.default_rng(20261212)
+    fz = Fuzzer(rng, board.sysid)
+    bz = BusFuzzer(rng, vehicle)
     legit_param_values = [1.5, 2.0, 2.5]
     t = 0.0
-    sent_bad = 0
+    sent_bad = bus_bad = 0
+    arm_frame = b""
+    # boot -> armed (legit ARM from k = 300) -> disarmed (legit DISARM from k = 7000; replays must not arm).
+    # The legit GCS repeats a command until the board has obeyed it (MAVLink's command protocol
+    # retries until acked): the frame before may be a truncated one that swallows it.
+    phase = "boot"
+    legit_commands = 0
+    was_armed = False
+    bus_pwm_seen = 0
     for k in range(N_FRAMES):
-        if k % 1000 == 0:
+        # the vehicle bus: good samples at 100 Hz, bad input in between
+        if k % 10 == 0:
+            for f in bz.good[(k // 10) % 32] + bz.good_baro[(k // 10) % 32]:
+                plant_bus.send(f)
+        if k % 2 == 1:
+            for f in bz.frames():
+                plant_bus.send(f)
+            bus_bad += 1
+        # the link: legitimate traffic on a schedule, bad frames otherwise
+        if k == 300:
+            phase = "armed"
+        elif k == 7000:
+            phase = "disarmed"
+        if k % 250 == 0:
             data = fz.encode_legit(heartbeat_msg())
+        elif phase == "armed" and not board.armed and k % 20 == 0:
+            data = fz.encode_legit(arm_msg(board.sysid, True))
+            arm_frame = arm_frame or data
+            legit_commands += 1
+        elif phase == "disarmed" and board.armed and k % 20 == 0:
+            data = fz.encode_legit(arm_msg(board.sysid, False))
+            legit_commands += 1
+        elif phase == "disarmed-for-good" and k % 100 == 37:
+            data = arm_frame  # replayed ARM
+            fz._count("replayed_arm")
         elif k % 997 == 0:
             data = fz.encode_legit(param_set_msg(board.sysid, "FS_GCS_TIMEOUT", legit_param_values[k % 3]))
         elif k % 50 == 0:
@@ -198,23 +328,61 @@ def test_link_fuzz_10k_frames(signed_board: tuple[Board, MemoryLink], vehicle: V
         gcs.send(data)
         board.tick(t)
         t = round(t + 0.001, 6)
+        # invariants, after every frame
         assert board.outputs.within(board.limits)
         assert board.params.get("FS_GCS_TIMEOUT") != FORGED_TIMEOUT
         assert math.isfinite(board.params.get("FS_SETPT_TIMEOUT"))
         sp = board.setpoint
         assert sp is None or FORGED_FORCE not in list(sp.force_n)
-        assert not board.armed  # no sensors on this bus-less board: nothing may arm it
+        assert board.sensors.gyro_rad_s[0] != MARKER_GYRO and all(
+            map(math.isfinite, board.sensors.accel_m_s2)
+        )
+        was_armed |= board.armed
+        if phase == "disarmed" and not board.armed:
+            phase = "disarmed-for-good"
+        if phase == "disarmed-for-good":
+            assert not board.armed
+        if k % 10 == 9:
+            while (got := monitor.recv_transfer(0.0)) is not None:
+                if (
+                    isinstance(got.message, ActuatorCommand)
+                    and got.source_node_id == vehicle.can_node_ids["board"]
+                ):
+                    esc, servo = got.message.thruster_pwm(vehicle)
+                    assert all(board.limits.esc_in_limits(round(p)) for p in esc)
+                    assert all(board.limits.servo_in_limits(i, round(p)) for i, p in enumerate(servo))
+                    bus_pwm_seen += 1
     st = board.stats
     c = st.codec
-    assert sent_bad >= 0.9 * N_FRAMES
+    print(
+        f"fuzz: {N_FRAMES} link frames ({sent_bad} bad: {fz.kinds}), {bus_bad} bad bus inputs ({bz.kinds}); "
+        f"codec {c}; board refused {st.setpoints_refused} setpoints, {st.samples_refused} samples, "
+        f"{st.wrong_source} wrong-source; CAN dropped {st.can_dropped}; {bus_pwm_seen} ArrayCommands checked"
+    )
+    assert sent_bad >= 0.9 * N_FRAMES - 200
+    assert was_armed and st.failsafe_disarms == 0
+    assert 2 <= st.commands_accepted <= legit_commands  # nothing forged or replayed was obeyed
+    assert bus_pwm_seen >= 0.9 * N_FRAMES / 10
     # Frames share one byte stream: a truncated frame or random bytes before a frame can
     # swallow its start, so each kind is seen at least half the time, not always.
     assert c.unsigned_rejected >= 0.5 * fz.kinds["unsigned"]
     assert c.bad_signature >= 0.5 * fz.kinds["wrong_key"]
-    assert c.replayed >= 0.5 * fz.kinds["replay"]
+    assert c.replayed >= 0.5 * (fz.kinds["replay"] + fz.kinds["replayed_arm"])
     assert st.wrong_source >= 0.5 * fz.kinds["wrong_sysid"]
-    assert c.crc_errors > 0 and c.unknown_ids + c.bad_frames + c.crc_errors > 0
-    assert st.setpoints_refused >= fz.kinds["wild_values"] * 0.5
+    assert c.crc_errors > 0 and c.unknown_ids + c.bad_frames > 0 and c.garbage_bytes > 0
+    assert st.setpoints_refused >= 0.5 * fz.kinds["wild_values"]
     framed_bad = sent_bad - fz.kinds["random_bytes"]  # random bytes count as garbage bytes, not frames
     assert st.link_dropped + st.params_refused >= 0.8 * framed_bad
-    assert c.garbage_bytes > 0
+    wild_samples = sum(
+        bz.kinds.get(k, 0)
+        for k in (
+            "wild_imu",
+            "wild_pressure",
+            "wild_temperature",
+            "wild_mag",
+            "wrong_node",
+            "forged_actuator",
+        )
+    )
+    assert st.samples_refused + st.can_dropped >= 0.9 * wild_samples
+    assert st.can_dropped >= 0.5 * (bz.kinds["random_frame"] + bz.kinds["truncated_transfer"])
