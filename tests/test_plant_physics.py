@@ -329,3 +329,14 @@ def test_kernel_rhs_matches_reference_on_random_states(offset_vehicle: VehicleDe
         t = float(rng.uniform(0, 100))
         expected = reference_rhs(model, x, tau + wave_wrench(d, t), current_ned(d, t), current_ned_rate(d, t))
         np.testing.assert_allclose(kernel_rhs(p, x, tau, t, d.phases_rad), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_batch_broadcasts_one_command_row_and_counts_clamps(vehicle: VehicleDescription) -> None:
+    batch = BatchPlant(vehicle, PlantConfig(), 5)
+    batch.step([2000, 1700, 1500, 1500], [2500, 2500, 1500, 1500], 500)  # one row for all, one ESC clamped
+    assert batch.pwm_clamped == 5
+    nu = batch.nu
+    np.testing.assert_array_equal(nu, np.broadcast_to(nu[0], nu.shape))
+    assert nu[0, 0] > 0.0 and batch.thrust_n.shape == (5, 4)
+    with pytest.raises(PlantConfigError):
+        BatchPlant(vehicle, PlantConfig(), 0)
