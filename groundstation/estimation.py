@@ -409,6 +409,8 @@ class StateEstimator:
         self._p_att = np.diag([c.attitude_init_rad**2] * 3 + [c.gyro_bias_init_rad_s**2] * 3)
         self._last_imu_t: float | None = None
         self._omega = np.zeros(3)
+        self._last_gyro: FloatArray | None = None
+        self._last_f_ned: FloatArray | None = None
         # position KF: [p(3), v(3), accel bias NED (3)]
         self._x = np.zeros(9)
         self._p_pos = np.diag([1e4] * 2 + [1e2] + [1.0] * 3 + [0.1**2] * 3)
@@ -467,6 +469,9 @@ class StateEstimator:
             self._last_imu_t = sample.t_s
             self._t_s = sample.t_s
             self._omega = gyro - self._bias
+            self._last_gyro = gyro
+            assert self._q is not None
+            self._last_f_ned = rotation_from_quat(self._q) @ accel
             return
         assert self._last_imu_t is not None
         dt = sample.t_s - self._last_imu_t
@@ -474,8 +479,16 @@ class StateEstimator:
         if dt > self.config.max_imu_dt_s:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
-        self._predict_attitude(gyro, dt)
-        self._predict_position(accel, dt, sample.t_s)
+        # Trapezoidal integration over [t_prev, t]: the telemetry IMU stream is a point
+        # sample at 20 Hz or so, and the mean of the two ends halves the error of the
+        # rectangle rule on a rotating vehicle.
+        gyro_mid = 0.5 * (gyro + self._last_gyro) if self._last_gyro is not None else gyro
+        self._last_gyro = gyro
+        self._predict_attitude(gyro_mid, dt)
+        f_ned = rotation_from_quat(self._q) @ accel
+        f_mid = 0.5 * (f_ned + self._last_f_ned) if self._last_f_ned is not None else f_ned
+        self._last_f_ned = f_ned
+        self._predict_position(f_mid, dt, sample.t_s)
         self._correct_gravity(accel)
         if mag is not None:
             self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
@@ -711,9 +724,9 @@ class StateEstimator:
     # measurement rewinds to its time, is applied there, and the later events are
     # replayed ("retrodiction"), so latency costs no accuracy within the window.
 
-    def _predict_position(self, accel: FloatArray, dt: float, t_s: float) -> None:
-        assert self._q is not None
-        f_n = rotation_from_quat(self._q) @ accel + self._g_ned  # a_NED + accel bias (NED)
+    def _predict_position(self, f_ned: FloatArray, dt: float, t_s: float) -> None:
+        """Predict with the specific force in NED (the vehicle's accel bias still in it)."""
+        f_n = f_ned + self._g_ned  # a_NED + accel bias (NED)
         self._history.append(_PosEvent(t_s, "predict", (f_n, dt), self._x.copy(), self._p_pos.copy()))
         horizon = t_s - self.config.history_s
         while self._history and self._history[0].t_s < horizon:

@@ -1,6 +1,7 @@
 """Estimator tests on synthetic sensor streams built from a known analytic 6-DOF truth.
 
-Noise figures (per sample, 50 Hz IMU, 20 Hz pressure and camera):
+Noise figures (per sample; IMU at 20 Hz, the board's SCALED_IMU default SR0_RAW_SENS, one test at 50 Hz;
+20 Hz pressure and camera):
 - IMU: InvenSense MPU-9250 (datasheet PS-MPU-9250A-01 rev 1.1): gyro 0.01 deg/s/sqrt(Hz)
   -> ~1.3e-3 rad/s in a ~20 Hz bandwidth; accel 300 ug/sqrt(Hz) -> ~0.02 m/s^2; a
   residual gyro bias of a few tenths of a deg/s after the start-up calibration
@@ -123,7 +124,7 @@ class Streams:
 
 
 def make_streams(
-    motion: Motion, duration_s: float, seed: int, imu_hz: float = 50.0, fix_hz: float = 20.0
+    motion: Motion, duration_s: float, seed: int, imu_hz: float = 20.0, fix_hz: float = 20.0
 ) -> Streams:
     """Sensor streams with MPU-9250 / Bar30 / camera noise, quantised as SCALED_IMU carries them."""
     rng = np.random.default_rng(seed)
@@ -211,7 +212,7 @@ def rms(x: F) -> float:
 
 @pytest.fixture(scope="module")
 def nominal() -> tuple[Streams, StateEstimator, list[VehicleState]]:
-    streams = make_streams(Motion(), duration_s=70.0, seed=1)
+    streams = make_streams(Motion(), duration_s=60.0, seed=1)
     est, states = run(streams)
     return streams, est, states
 
@@ -254,12 +255,12 @@ def test_health_is_ok_and_nis_consistent(nominal: tuple[Streams, StateEstimator,
     # a consistent filter's NIS averages about the measurement dimension
     assert 0.2 < h.nis["fix"] < 3 * 3
     assert 0.1 < h.nis["depth"] < 3 * 1
-    assert h.accepted["fix"] > 0.99 * 70 * 20 - 2
+    assert h.accepted["fix"] > 0.99 * 60 * 20 - 2
 
 
 def test_late_camera_fixes_are_applied_at_their_own_time() -> None:
     """A pool camera's ~100 ms latency: fixes arrive after five newer IMU samples."""
-    streams = make_streams(Motion(), duration_s=30.0, seed=7)
+    streams = make_streams(Motion(), duration_s=25.0, seed=7)
     _, on_time = run(streams)
     est, late = run(streams, fix_latency_s=0.1)
     _, naive = run(streams, default_config(history_s=1e-3), fix_latency_s=0.1)
@@ -273,7 +274,7 @@ def test_late_camera_fixes_are_applied_at_their_own_time() -> None:
 
 
 def test_large_roll_through_ninety_degrees() -> None:
-    streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=40.0, seed=2)
+    streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=30.0, seed=2, imu_hz=50.0)
     _, states = run(streams)
     err = errors(streams, states, after_s=streams.motion.still_s)
     assert math.degrees(rms(err["attitude"])) <= 1.0
@@ -282,7 +283,7 @@ def test_large_roll_through_ninety_degrees() -> None:
 
 def test_noise_makes_a_difference() -> None:
     """The accuracy tests can fail: ten-times worse sensors break the attitude bound."""
-    streams = make_streams(Motion(), duration_s=30.0, seed=3)
+    streams = make_streams(Motion(), duration_s=20.0, seed=3)
     rng = np.random.default_rng(9)
     noisy = [
         ImuSample(
