@@ -245,6 +245,8 @@ class Board:
         self._setpoint_angle: tuple[float, ...] | None = None
         self._setpoint_neutral = False
         self._last_seq: int | None = None
+        self._mixed_key: tuple[Any, ...] | None = None
+        self._mixed_outputs: ActuatorOutputs | None = None
         self._param_queue: deque[int] = deque()
         self._n = _Counters()
         self._now_s = 0.0
@@ -418,10 +420,14 @@ class Board:
     def _task_mixer(self, now_s: float) -> None:
         if self.safety.armed and self._setpoint_force is not None and not self._setpoint_neutral:
             assert self._setpoint_angle is not None
-            res = mix(self.vehicle, self.limits, self._setpoint_force, self._setpoint_angle, self.outputs,
-                      self._servo_map)
-            self._n.pwm_clamps += res.clamped
-            self.outputs = res.outputs
+            # mix is pure: re-run it only when the setpoint or the limits changed (20 Hz, not 100 Hz)
+            key = (self._setpoint_force, self._setpoint_angle, self.limits)
+            if key != self._mixed_key or self.outputs != self._mixed_outputs:
+                res = mix(self.vehicle, self.limits, self._setpoint_force, self._setpoint_angle, self.outputs,
+                          self._servo_map)
+                self._n.pwm_clamps += res.clamped
+                self.outputs = self._mixed_outputs = res.outputs
+                self._mixed_key = key
         else:
             self.outputs = neutral_outputs(self.vehicle, self.limits, self.outputs)
         self._send_outputs()
