@@ -192,7 +192,7 @@ def _newton(p: _Problem, t: FloatArray, lam: FloatArray, eps: float, tol: float)
             u = v[sat] / nv[sat, None]
             wv = np.einsum("mkj,kj->mk", p.b3[:, sat, :], u)
             h -= (wv * k[sat]) @ wv.T
-        h += (eps + min(1e-2, gnorm)) * eye
+        h += (eps + 1e-3 * min(1.0, gnorm)) * eye
         d = np.linalg.solve(h, grad)
         lam_new = lam + d
         y_new, v_new, nv_new, k_new = _primal(p, lam_new)
@@ -319,7 +319,7 @@ def _solve(
     m = p.b.shape[0]
     scale = 1.0 + float(np.abs(t).max(initial=0.0))
     lam = np.zeros(m) if lam0 is None or lam0.shape != (m,) else lam0
-    lam = _newton(p, t, lam, 0.0, 1e-12 * scale)
+    lam = _newton(p, t, lam, 0.0, 1e-11 * scale)
     y, *_ = _primal(p, lam)
     if float(np.abs(p.b @ y - t).max()) <= 1e-10 * scale:
         return y, lam, True
