@@ -166,6 +166,12 @@ def plot(traj: dict[str, FloatArray], maneuver: str, out_dir: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``oat-hil sim``."""
+    from hil.dynamics import PlantConfigError
+
+    if not (math.isfinite(args.duration) and args.duration > 0.0):
+        raise PlantConfigError(f"--duration must be > 0 s, got {args.duration}")
+    if not (math.isfinite(args.command_rate) and args.command_rate > 0.0):
+        raise PlantConfigError(f"--command-rate must be > 0 Hz, got {args.command_rate}")
     progress = None
     if sys.stderr.isatty():
 

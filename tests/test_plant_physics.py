@@ -340,3 +340,8 @@ def test_batch_broadcasts_one_command_row_and_counts_clamps(vehicle: VehicleDesc
     assert nu[0, 0] > 0.0 and batch.thrust_n.shape == (5, 4)
     with pytest.raises(PlantConfigError):
         BatchPlant(vehicle, PlantConfig(), 0)
+
+
+def test_sim_refuses_bad_duration(capsys: pytest.CaptureFixture[str]) -> None:
+    assert hil_cli.main(["sim", "--duration", "-1"]) == 2
+    assert "--duration" in capsys.readouterr().err
