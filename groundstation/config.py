@@ -87,6 +87,7 @@ class AdaptiveConfig:
     gamma_max_ratio: float
     phi_min: float
     dead_zone: float
+    structure: str = "diagonal"
 
 
 @dataclass(frozen=True)
@@ -206,6 +207,12 @@ class _Reader:
             raise self.fail(name, f"expected a string, got {value!r}")
         return value
 
+    def choice(self, name: str, options: tuple[str, ...]) -> str:
+        value = self.string(name)
+        if value not in options:
+            raise self.fail(name, f"must be one of {', '.join(options)}, got {value!r}")
+        return value
+
     def vector(self, name: str, length: int, *, positive: bool = False) -> tuple[float, ...]:
         value = self.raw(name)
         if not isinstance(value, list) or not all(
@@ -272,6 +279,7 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
         gamma_max_ratio=g_max,
         phi_min=a.number("phi_min", lo=0.0, hi=1.0),
         dead_zone=a.number("dead_zone", lo=0.0),
+        structure=a.choice("structure", ("diagonal", "full")),
     )
     step = t.vector("step", 6, positive=True)
     return ControllerConfig(

@@ -354,9 +354,22 @@ class CascadeMPC:
             solver=config.solver,
         )
         ac = config.adaptive
-        lower = np.full((d, 2 * d), -np.inf)
-        upper = np.full((d, 2 * d), np.inf)
-        g0 = np.diag(gamma_s)
+        # Regressor scaling of the adaptive law: velocity increments divided by the change one
+        # full wrench increment gives (|Gamma_s,ii| x delta_tau_fraction), wrench increments by
+        # delta_tau_fraction, so both halves of X are O(1) at full excitation (in plain scaled
+        # units the velocity half is ~1e-2 and Phi would hardly adapt).
+        self._rb = ic.delta_tau_fraction
+        self._ra = np.abs(np.diag(gamma_s)) * self._rb
+        # Structure: "diagonal" keeps Phi2_hat and Gamma2_hat diagonal (M and D_lin of this
+        # vehicle are diagonal, so the cross terms are structurally zero; on the plant they
+        # only pick up allocation residuals and actuator lag). A projection onto a subspace
+        # holding the truth, so the Lyapunov decrease of eq. 12 is kept.
+        fill = 0.0 if ac.structure == "diagonal" else np.inf
+        lower = np.full((d, 2 * d), -fill)
+        upper = np.full((d, 2 * d), fill)
+        phi_r0, gamma_r0 = self._to_regression(phi_s, gamma_s)
+        self._theta_r0 = np.hstack([phi_r0, gamma_r0])
+        g0 = np.diag(gamma_r0)
         for i in range(d):
             lower[i, i], upper[i, i] = ac.phi_min, 1.0
             lo_g, hi_g = sorted((ac.gamma_min_ratio * g0[i], ac.gamma_max_ratio * g0[i]))
@@ -375,7 +388,7 @@ class CascadeMPC:
     def _new_estimator(self) -> AdaptiveEstimator:
         ac = self.config.adaptive
         return AdaptiveEstimator(
-            np.hstack([self._phi_s0, self._gamma_s0]),
+            self._theta_r0,
             lam=ac.lam,
             alpha=ac.alpha,
             dead_zone=ac.dead_zone,
@@ -391,16 +404,37 @@ class CascadeMPC:
         sv, st = self._sv, self._st
         return phi_s * sv[:, None] / sv[None, :], gamma_s * sv[:, None] / st[None, :]
 
+    def _to_regression(self, phi_s: FloatArray, gamma_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        ra, rb = self._ra, self._rb
+        return phi_s * ra[None, :] / ra[:, None], gamma_s * rb / ra[:, None]
+
+    def _from_regression(self, theta_r: FloatArray) -> tuple[FloatArray, FloatArray]:
+        d, ra, rb = len(self._idx), self._ra, self._rb
+        return theta_r[:, :d] * ra[:, None] / ra[None, :], theta_r[:, d:] * ra[:, None] / rb
+
     def _gamma1_scaled(self, gamma1: FloatArray) -> FloatArray:
         return gamma1 * self._sv[None, :] / self._sy[:, None]
 
     @property
     def theta_hat(self) -> FloatArray:
         """The inner model estimate ``[Phi2_hat Gamma2_hat]`` in physical units, (d, 2d)."""
-        d = len(self._idx)
-        th = self.estimator.theta_hat
-        phi, gamma = self._from_scaled(th[:, :d], th[:, d:])
+        phi_s, gamma_s = self._from_regression(self.estimator.theta_hat)
+        phi, gamma = self._from_scaled(phi_s, gamma_s)
         return np.hstack([phi, gamma])
+
+    def normalised_theta(self, phi: ArrayLike, gamma: ArrayLike) -> FloatArray:
+        """A physical ``[Phi2 Gamma2]`` in the adaptive law's own coordinates, (d, 2d)."""
+        phi_s, gamma_s = self._to_scaled(np.asarray(phi, dtype=np.float64), np.asarray(gamma, dtype=np.float64))
+        return np.hstack(self._to_regression(phi_s, gamma_s))
+
+    def theta_tilde_norm(self, phi_true: ArrayLike, gamma_true: ArrayLike) -> float:
+        """``||Theta - Theta_hat||_F`` in the law's coordinates: the norm eq. 12 never increases.
+
+        The plain Frobenius norm of the physical ``[Phi2 Gamma2]`` mixes units (its entries
+        span 1e-3 to 1) and is not monotone; this one is dimensionless and is what the
+        Lyapunov argument of docs/controller.md bounds.
+        """
+        return float(np.linalg.norm(self.normalised_theta(phi_true, gamma_true) - self.estimator.theta_hat))
 
     def reset(self, state: VehicleState) -> None:
         """Forget history and the adapted model; start from ``state``."""
@@ -452,13 +486,12 @@ class CascadeMPC:
         adapt_xx = 0.0
         x_tilde_norm = 0.0
         if self.adaptive and not first:
-            regressor = np.concatenate([self._prev_dnu_s, self._prev_dtau_s])
-            st = self.estimator.update(regressor, dnu_s)
+            regressor = np.concatenate([self._prev_dnu_s / self._ra, self._prev_dtau_s / self._rb])
+            st = self.estimator.update(regressor, dnu_s / self._ra)
             adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
             x_tilde_norm = float(np.linalg.norm(st.x_tilde))
             if st.updated:
-                th = self.estimator.theta_hat
-                self.inner.set_model(th[:, :d], th[:, d:])
+                self.inner.set_model(*self._from_regression(self.estimator.theta_hat))
 
         # ---- inner loop: body velocity -> wrench
         n_in = self.inner.np_horizon
@@ -488,6 +521,7 @@ class CascadeMPC:
             "osqp_time_us_inner": sol_i.osqp_time_us,
             "u_ref": u_ref,
             "theta_hat": self.theta_hat,
+            "theta_hat_normalised": self.estimator.theta_hat.copy(),
             "qp_status": max(_status_code(sol_o), _status_code(sol_i)),
             "terminal_gap_outer": sol_o.terminal_gap,
             "terminal_gap_inner": sol_i.terminal_gap,

@@ -1,0 +1,340 @@
+"""FF-AMPC, the MPC and PID baselines, their model facts, configuration and tuning."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from groundstation.allocation import ThrustAllocator
+from groundstation.config import (
+    ControllerConfig,
+    ControllerConfigError,
+    default_config_path,
+    load_controller_config,
+    parse_controller_config,
+)
+from groundstation.control_types import ReferenceWindow, VehicleState
+from groundstation.controllers import (
+    CASES,
+    CascadeMPC,
+    ControllerError,
+    PidController,
+    attainable_box,
+    inner_model,
+    kinematic_matrix,
+    load_pid_gains,
+    make_controller,
+    mass_matrix,
+    tune_pid,
+    velocity_limits,
+)
+from protocol.vehicle import VehicleDescription
+
+
+@pytest.fixture(scope="module")
+def config() -> ControllerConfig:
+    return load_controller_config()
+
+
+def _raw_config() -> dict:
+    return tomllib.loads(default_config_path().read_text(encoding="utf-8"))
+
+
+def _window(t_s: float, eta_ref: np.ndarray, horizon: int, dt_s: float) -> ReferenceWindow:
+    ts = t_s + dt_s * np.arange(horizon + 1)
+    return ReferenceWindow(ts, np.tile(eta_ref, (horizon + 1, 1)))
+
+
+# ------------------------------------------------------------------ configuration
+
+
+def test_default_config_loads_with_documented_values(config: ControllerConfig) -> None:
+    assert config.control.rate_hz == 20.0
+    assert config.outer.nc <= config.outer.np and config.inner.nc <= config.inner.np
+    assert 0.0 <= config.adaptive.alpha <= 2.0 and config.adaptive.lam > 0.0
+    assert config.solver.eps_abs < 1e-3 and config.solver.warm_starting
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value", "reason"),
+    [
+        ("outer", "nc", 50, "must be <= np"),
+        ("inner", "np", 0, "must be in"),
+        ("adaptive", "alpha", 2.5, "must be <= 2.0"),
+        ("adaptive", "lambda", 0.0, "must be > 0.0"),
+        ("outer", "r1", "big", "expected a number"),
+        ("solver", "eps_abs", 0.1, "must be <= 0.01"),
+        ("pid_tuning", "omega_rad_s", [5.0, 1.0], "low < high"),
+        ("outer", "error_scale", [0.1, 0.1], "expected 6 values"),
+        ("control", "rate_hz", math.inf, "must be finite"),
+        ("solver", "polishing", 1, "expected true or false"),
+    ],
+)
+def test_bad_values_are_refused_with_key_and_reason(table: str, key: str, value: object, reason: str) -> None:
+    data = _raw_config()
+    data[table][key] = value
+    with pytest.raises(ControllerConfigError, match=reason) as err:
+        parse_controller_config(data, "test.toml")
+    assert err.value.key == f"{table}.{key}"
+    assert isinstance(err.value, ValueError)
+
+
+def test_missing_key_is_named() -> None:
+    data = _raw_config()
+    del data["inner"]["r2"]
+    with pytest.raises(ControllerConfigError, match=r"inner\.r2: missing"):
+        parse_controller_config(data)
+
+
+# ------------------------------------------------------------------ model facts
+
+
+def test_mass_matrix_is_rigid_body_plus_added_mass(vehicle: VehicleDescription) -> None:
+    m = mass_matrix(vehicle)
+    assert np.allclose(m, m.T)
+    assert m[0, 0] == pytest.approx(vehicle.mass_kg + vehicle.added_mass[0])
+    assert m[5, 5] == pytest.approx(vehicle.inertia_kg_m2[2] + vehicle.added_mass[5])
+
+
+def test_kinematic_matrix_matches_rotation_finite_differences() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        eta = np.r_[rng.standard_normal(3), rng.uniform(-1.2, 1.2, 3)]
+        nu = rng.standard_normal(6)
+        j = kinematic_matrix(eta)
+        rot = Rotation.from_euler("ZYX", eta[[5, 4, 3]])
+        assert np.allclose(j[:3, :3], rot.as_matrix(), atol=1e-12)
+        h = 1e-7
+        nxt = rot * Rotation.from_rotvec(nu[3:] * h)  # body rates act on the right
+        ypr = nxt.as_euler("ZYX")
+        rates = (ypr[::-1] - eta[3:]) / h
+        assert np.allclose(j[3:, 3:] @ nu[3:], rates, atol=1e-5)
+    assert np.allclose(kinematic_matrix(np.zeros(6)), np.eye(6))
+
+
+def test_inner_model_is_the_zoh_of_m_and_linear_damping(vehicle: VehicleDescription) -> None:
+    dt = 0.05
+    phi, gamma = inner_model(vehicle, dt, range(6))
+    m = np.diag(mass_matrix(vehicle))
+    d = np.asarray(vehicle.linear_damping)
+    for j in range(6):
+        a = d[j] / m[j]
+        assert phi[j, j] == pytest.approx(math.exp(-a * dt))
+        expected = (1 - math.exp(-a * dt)) / d[j] if d[j] > 0 else dt / m[j]
+        assert gamma[j, j] == pytest.approx(expected)
+    phi_b, gamma_b = inner_model(vehicle, dt, range(6), model_error_pct=20.0)
+    assert np.all(np.diag(gamma_b) < np.diag(gamma))  # heavier model: less acceleration per N
+    assert np.all(np.diag(phi_b) >= np.diag(phi) - 1e-15)  # less damping: Phi closer to 1
+
+
+@pytest.mark.parametrize("case", ["1dof", "4dof", "6dof"])
+def test_attainable_box_corners_are_delivered_by_the_allocation(vehicle: VehicleDescription, case: str) -> None:
+    dofs = CASES[case]
+    box = attainable_box(vehicle, dofs)
+    assert np.all(box[list(dofs)] > 0.0)
+    assert np.all(np.delete(box, list(dofs)) == 0.0)
+    alloc = ThrustAllocator(vehicle, range(6))
+    for k in range(2 ** len(dofs)):
+        sign = np.array([1.0 if (k >> b) & 1 else -1.0 for b in range(len(dofs))])
+        tau = np.zeros(6)
+        tau[list(dofs)] = sign * box[list(dofs)] * 0.999
+        out = alloc.allocate(tau)
+        assert np.allclose(out.wrench, tau, atol=1e-6), (case, sign)
+    # and the box is tight: 3 % larger and some corner is out of reach
+    missed = 0
+    for k in range(2 ** len(dofs)):
+        sign = np.array([1.0 if (k >> b) & 1 else -1.0 for b in range(len(dofs))])
+        tau = np.zeros(6)
+        tau[list(dofs)] = sign * box[list(dofs)] * 1.03
+        missed += not np.allclose(alloc.allocate(tau).wrench, tau, atol=1e-6)
+    assert missed > 0
+
+
+def test_single_dof_surge_box_is_two_thrusters_at_full_force(vehicle: VehicleDescription) -> None:
+    # surge comes only from thrusters 1-2 (DESIGN section 3): 2 x 5 N, less the polygon's 0.12 %
+    assert attainable_box(vehicle, (0,))[0] == pytest.approx(2 * vehicle.force_max_n, rel=2e-3)
+
+
+def test_velocity_limits_balance_damping_and_the_bound(vehicle: VehicleDescription) -> None:
+    box = attainable_box(vehicle, CASES["6dof"])
+    v = velocity_limits(vehicle, box)
+    dl, dq = np.asarray(vehicle.linear_damping), np.asarray(vehicle.quadratic_damping)
+    assert np.allclose(dl * v + dq * v * v, box)
+
+
+# ------------------------------------------------------------------ the step contract
+
+
+@pytest.mark.parametrize("name", ["ffampc", "mpc", "pid"])
+@pytest.mark.parametrize("case", ["1dof", "4dof", "6dof"])
+def test_step_contract(vehicle: VehicleDescription, config: ControllerConfig, name: str, case: str) -> None:
+    dofs = CASES[case]
+    ctrl = make_controller(name, vehicle, dofs, config, seed=0)
+    assert ctrl.dt_s == pytest.approx(0.05) and tuple(ctrl.dofs) == dofs
+    state = VehicleState(0.0, np.array([0.1, -0.1, 1.1, 0.2, -0.1, 0.3]), np.zeros(6))
+    ctrl.reset(state)
+    out = ctrl.step(state, _window(0.0, np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), ctrl.horizon, ctrl.dt_s))
+    assert out.wrench.shape == (6,)
+    others = [j for j in range(6) if j not in dofs]
+    assert np.all(out.wrench[others] == 0.0)
+    box = attainable_box(vehicle, dofs)
+    assert np.all(np.abs(out.wrench) <= box + 1e-9)
+    assert np.any(out.wrench != 0.0)
+    for key in ("solve_time_us_outer", "solve_time_us_inner", "qp_status"):
+        assert key in out.internals
+    if name != "pid":
+        assert out.internals["theta_hat"].shape == (len(dofs), 2 * len(dofs))
+        assert out.internals["u_ref"].shape == (6,)
+        assert out.internals["qp_status"] in (0.0, 1.0)
+
+
+def test_bad_inputs_are_refused(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+    with pytest.raises(ControllerError, match="unknown controller"):
+        make_controller("lqr", vehicle, (2,), config)
+    with pytest.raises(ControllerError, match="dofs"):
+        make_controller("mpc", vehicle, (2, 7), config)
+    ctrl = make_controller("ffampc", vehicle, (2,), config)
+    bad = VehicleState(0.0, np.array([0, 0, math.nan, 0, 0, 0.0]), np.zeros(6))
+    with pytest.raises(ControllerError, match="NaN"):
+        ctrl.step(bad, _window(0.0, np.zeros(6), ctrl.horizon, ctrl.dt_s))
+
+
+# ------------------------------------------------------------------ closed loop on a known linear plant
+
+
+def _linear_closed_loop(
+    ctrl: CascadeMPC, phi: np.ndarray, gamma: np.ndarray, eta0: np.ndarray, eta_ref: np.ndarray, steps: int
+) -> tuple[np.ndarray, list[float]]:
+    """nu+ = Phi nu + Gamma tau on the controller's DOF, eta+ = eta + dT J(eta) nu (numpy, in the test)."""
+    idx = list(ctrl.dofs)
+    eta, nu = eta0.astype(float).copy(), np.zeros(6)
+    ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
+    tilde = []
+    truth = ctrl.normalised_theta(phi, gamma)
+    for k in range(steps):
+        out = ctrl.step(VehicleState(k * ctrl.dt_s, eta.copy(), nu.copy()),
+                        _window(k * ctrl.dt_s, eta_ref, ctrl.horizon, ctrl.dt_s))  # fmt: skip
+        tilde.append(float(np.linalg.norm(truth - out.internals["theta_hat_normalised"])))
+        assert tilde[-1] == pytest.approx(ctrl.theta_tilde_norm(phi, gamma))
+        eta = eta + ctrl.dt_s * (kinematic_matrix(eta) @ nu)
+        nu_sub = phi @ nu[idx] + gamma @ out.wrench[idx]
+        nu[idx] = nu_sub
+    return eta, tilde
+
+
+@pytest.mark.parametrize("name", ["ffampc", "mpc"])
+def test_cascade_tracks_depth_orientation_on_a_linear_plant(
+    vehicle: VehicleDescription, config: ControllerConfig, name: str
+) -> None:
+    dofs = CASES["4dof"]
+    ctrl = make_controller(name, vehicle, dofs, config, model_error_pct=20.0)
+    assert isinstance(ctrl, CascadeMPC)
+    phi, gamma = inner_model(vehicle, ctrl.dt_s, dofs)  # the true model: unbiased
+    eta_ref = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    eta0 = np.array([0.0, 0.0, 1.25, math.pi / 6, -math.pi / 6, -math.pi / 2])  # paper's eta0
+    eta, tilde = _linear_closed_loop(ctrl, phi, gamma, eta0, eta_ref, 300)
+    err = np.abs(eta - eta_ref)[list(dofs)]
+    assert err[0] < 0.02 * 0.25 and np.all(err[1:] < 0.05 * np.array([math.pi / 6, math.pi / 6, math.pi / 2]))
+    if name == "ffampc":
+        assert np.all(np.diff(tilde) <= 1e-12)  # eq. 12 with eq. 13 enforced: never grows
+        assert tilde[-1] < 0.7 * tilde[0]  # the biased model is being learnt
+    else:
+        assert tilde[-1] == pytest.approx(tilde[0])  # fixed model
+
+
+def test_ffampc_feedforward_uses_j_of_eta(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+    """At 90 deg yaw a body-x velocity moves the vehicle along north-east y: only FF knows."""
+    ff = make_controller("ffampc", vehicle, (0, 1, 5), config)
+    fixed = make_controller("mpc", vehicle, (0, 1, 5), config)
+    state = VehicleState(0.0, np.array([0.0, 0.0, 0.0, 0.0, 0.0, math.pi / 2]), np.zeros(6))
+    target = np.array([0.0, 0.3, 0.0, 0.0, 0.0, math.pi / 2])  # go east = body +x at this heading
+    u_ff = ff.step(state, _window(0.0, target, ff.horizon, ff.dt_s)).internals["u_ref"]
+    u_mpc = fixed.step(state, _window(0.0, target, fixed.horizon, fixed.dt_s)).internals["u_ref"]
+    assert u_ff[0] > 0.0 and abs(u_ff[1]) < 0.1 * u_ff[0]
+    assert u_mpc[1] > 0.0 and abs(u_mpc[0]) < 0.1 * u_mpc[1]
+
+
+# ------------------------------------------------------------------ PID
+
+
+def _small_tuning(config: ControllerConfig) -> ControllerConfig:
+    tc = dataclasses.replace(config.pid_tuning, samples=24, rounds=3, duration_s=12.0, substeps=5)
+    return dataclasses.replace(config, pid_tuning=tc)
+
+
+def test_pid_tuning_is_reproducible_from_a_seed(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+    cfg = _small_tuning(config)
+    a = tune_pid(vehicle, cfg, seed=3, dofs=(2, 5))
+    b = tune_pid(vehicle, cfg, seed=3, dofs=(2, 5))
+    c = tune_pid(vehicle, cfg, seed=4, dofs=(2, 5))
+    assert a == b
+    assert (a.kp[2], a.kd[2]) != (c.kp[2], c.kd[2])
+    assert a.kp[2] > 0.0 and a.kp[5] > 0.0 and a.kp[0] == 0.0  # only the asked DOF
+
+
+def test_shipped_gains_are_what_the_documented_tuning_gives(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    shipped = load_pid_gains()
+    assert shipped.seed == config.pid_tuning.seed
+    tuned = tune_pid(vehicle, config, seed=shipped.seed, dofs=(3,))  # one DOF: its own stream
+    assert tuned.kp[3] == pytest.approx(shipped.kp[3], rel=1e-12)
+    assert tuned.ki[3] == pytest.approx(shipped.ki[3], rel=1e-12)
+    assert tuned.kd[3] == pytest.approx(shipped.kd[3], rel=1e-12)
+
+
+def test_pid_anti_windup_freezes_the_integrator(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+    pid = make_controller("pid", vehicle, (2,), config)
+    assert isinstance(pid, PidController)
+    far = VehicleState(0.0, np.array([0, 0, 5.0, 0, 0, 0.0]), np.zeros(6))
+    pid.reset(far)
+    for k in range(100):  # 5 s at the bound
+        out = pid.step(far, _window(k * 0.05, np.array([0, 0, 1.0, 0, 0, 0.0]), 1, 0.05))
+    assert out.wrench[2] == pytest.approx(-pid.tau_max[0])
+    assert abs(pid._integral[0]) < 1e-12  # never integrated while pushing further into saturation
+    near = VehicleState(0.0, np.array([0, 0, 1.001, 0, 0, 0.0]), np.zeros(6))
+    out = pid.step(near, _window(5.0, np.array([0, 0, 1.0, 0, 0, 0.0]), 1, 0.05))
+    assert abs(out.wrench[2]) < pid.tau_max[0]  # out of saturation at once: no wound-up integral
+
+
+def test_bad_gains_file_is_refused(tmp_path: Path) -> None:
+    p = tmp_path / "g.toml"
+    p.write_text("seed = 0\n[dof.x]\nkp = -1.0\nki = 0\nkd = 0\n", encoding="utf-8")
+    with pytest.raises(ControllerConfigError, match=r"dof\.x\.kp"):
+        load_pid_gains(p)
+
+
+# ------------------------------------------------------------------ on the real plant
+
+
+def test_ffampc_closed_loop_depth_orientation_on_the_plant(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """FF-AMPC + allocation + PWM maps + the hil plant, 15 s, no disturbance, 20 % model error."""
+    from hil.plant import Plant, PlantConfig, PlantState
+
+    dofs = CASES["4dof"]
+    eta_ref = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    eta0 = np.array([0.0, 0.0, 1.25, math.pi / 6, -math.pi / 6, -math.pi / 2])
+    plant = Plant(vehicle, PlantConfig(dt_s=0.001), initial=PlantState.from_eta(eta0))
+    ctrl = make_controller("ffampc", vehicle, dofs, config, model_error_pct=20.0)
+    alloc = ThrustAllocator(vehicle, dofs)
+    ctrl.reset(VehicleState(0.0, eta0, np.zeros(6)))
+    state = plant.state
+    for k in range(300):
+        t = k * ctrl.dt_s
+        out = ctrl.step(VehicleState(t, state.eta, np.array(state.nu)), _window(t, eta_ref, ctrl.horizon, ctrl.dt_s))
+        a = alloc.allocate(out.wrench, ctrl.dt_s)
+        esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in a.force_n]
+        servo = [vehicle.servo.pwm_from_angle(i, float(x)) for i, x in enumerate(a.angle_rad)]
+        state = plant.step(esc, servo, 50)
+    err = np.abs(state.eta - eta_ref)
+    err[3:] = np.abs((state.eta[3:] - eta_ref[3:] + np.pi) % (2 * np.pi) - np.pi)
+    assert err[2] < 0.02 * 0.25  # depth within 2 % of the initial error
+    assert np.all(err[3:] < 0.05 * np.array([math.pi / 6, math.pi / 6, math.pi / 2]))  # orientation 5 %
