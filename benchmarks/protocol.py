@@ -14,12 +14,15 @@ rounds each (the machine is shared; expect noise):
 - Firmware tick (hook :func:`firmware_tick`): median and p99 of
   ``firmware_sim.board.Board.tick`` at 100 Hz with sensor samples on the bus and
   20 Hz signed setpoints, when ``firmware_sim`` provides the board. Target <= 1 ms.
+  Wall-clock figures include preemption by other processes; the ``cpu_*`` figures
+  (thread CPU time) are the tick's own work.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -286,6 +289,7 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                 board.sysid, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
             )
             times_us: list[float] = []
+            cpu_us: list[float] = []  # thread CPU time: the tick's own work, without preemption
             warmup = 50
             seq = 0
             for k in range(n_ticks + warmup):
@@ -304,16 +308,20 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                         int(t * 1e6), seq, (1.0, -1.0, 0.5, -0.5), (0.2, -0.2, 0.4, -0.4), board.sysid, 1
                     )
                     gcs_end.send(gcs.encode(sp.to_message()))
+                c0 = time.thread_time()
                 t0 = time.perf_counter()
                 board.tick(t)
                 elapsed = time.perf_counter() - t0
+                cpu = time.thread_time() - c0
                 if k >= warmup:
                     times_us.append(elapsed * 1e6)
+                    cpu_us.append(cpu * 1e6)
                 while actuator.recv(0.0) is not None:
                     pass
                 while data := gcs_end.recv(0.0):
                     gcs.decode(data)
             times_us.sort()
+            cpu_us.sort()
             median = statistics.median(times_us)
             p99 = times_us[min(len(times_us) - 1, int(0.99 * len(times_us)))]
             return {
@@ -322,8 +330,12 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                 "ticks": len(times_us),
                 "armed": bool(board.armed),
                 "median_us": round(median, 1),
+                "p90_us": round(times_us[int(0.90 * len(times_us))], 1),
+                "p95_us": round(times_us[int(0.95 * len(times_us))], 1),
                 "p99_us": round(p99, 1),
                 "max_us": round(times_us[-1], 1),
+                "cpu_median_us": round(statistics.median(cpu_us), 1),
+                "cpu_p99_us": round(cpu_us[min(len(cpu_us) - 1, int(0.99 * len(cpu_us)))], 1),
                 "target_us": TICK_TARGET_US,
                 "within_target": p99 <= TICK_TARGET_US,
             }
@@ -364,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     n = 2000 if args.quick else 20000
     repeat = 2 if args.quick else args.repeat
     result = {
+        "load_average_1_5_15_min": [round(x, 2) for x in os.getloadavg()],  # a shared machine: context
         "mavlink": bench_mavlink(n, repeat),
         "dronecan": bench_dronecan(max(50, n // 40), repeat),
         "firmware_tick": firmware_tick(100 if args.quick else 1000),
