@@ -12,6 +12,10 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -33,7 +37,8 @@ from groundstation.loop import (
     GcsOptions,
     run_gcs,
 )
-from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME, read_runlog, read_tlog
+from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME, build_summary, read_runlog, read_tlog
+from hil.vlink import Impairments, VirtualNullModem
 from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
 from protocol.links import open_link
 from protocol.vehicle import VehicleDescription
@@ -65,10 +70,16 @@ def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
 
 
 @contextlib.contextmanager
-def running_bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
-    """Start the board and the bench; stop and release everything on exit."""
+def running_bench(
+    vehicle: VehicleDescription, tmp_path: Path, board_link_spec: str | None = None
+) -> Iterator[Bench]:
+    """Start the board and the bench; stop and release everything on exit.
+
+    The board's link is ``board_link_spec`` (e.g. a pty path), by default one end of a
+    named MemoryLink whose other end the GCS opens as ``memory:NAME``.
+    """
     name = f"gcs-test-{next(_names)}"
-    board_link = open_link(f"memory:{name}")  # end A; the GCS opens end B
+    board_link = open_link(board_link_spec or f"memory:{name}")
     channel = f"gcs-bus-{next(_names)}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
@@ -221,6 +232,59 @@ def test_stop_request_commands_neutral_and_disarms(bench: Bench, tmp_path: Path)
     assert not bench.board.armed
     assert bench.board.stats.setpoints_accepted > 0
     assert result.summary["messages"]["tx"]["COMMAND_LONG"] >= 2  # arm, then disarm
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """The real process over a real serial device (a pty null-modem), killed without warning."""
+    run_dir = tmp_path / "run"
+    with (
+        VirtualNullModem(Impairments(baud=57600)) as modem,
+        running_bench(vehicle, tmp_path, modem.path_a) as b,
+    ):
+        cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
+        cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
+        cmd += ["--run-dir", str(run_dir), "--no-status"]
+        stderr = (tmp_path / "gcs.stderr").open("wb")
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=stderr, env={**os.environ, "MAVLINK20": "1"}
+        )
+        try:
+            deadline = time.monotonic() + 40.0
+            while time.monotonic() < deadline and proc.poll() is None:
+                log = run_dir / RUNLOG_NAME
+                if log.exists() and len(read_runlog(log).of_kind("control")) >= 20:
+                    break
+                time.sleep(0.1)
+            assert proc.poll() is None, (tmp_path / "gcs.stderr").read_text()
+            assert b.board.armed
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+            killed_at = time.monotonic()
+            while b.board.armed and time.monotonic() - killed_at < 5.0:
+                time.sleep(0.05)
+            # the board's failsafe (FS_GCS_TIMEOUT 1 s, or the setpoint timeout) disarmed it
+            assert not b.board.armed
+            assert time.monotonic() - killed_at < 3.0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+    tlog = read_tlog(run_dir / TLOG_NAME)
+    runlog = read_runlog(run_dir / RUNLOG_NAME)
+    assert runlog.corrupt == 0 and len(runlog.of_kind("control")) >= 20
+    names = {r.name for r in tlog.records}
+    assert {"HEARTBEAT", "SCALED_IMU", "OAT_VECTOR_SETPOINT", "COMMAND_ACK"} <= names
+    assert all(r.info.length == len(r.raw) for r in tlog.records)
+    times = [r.wall_s for r in tlog.records]
+    assert times == sorted(times)
+    assert not (run_dir / "summary.json").exists()  # never reached: rebuilt from the files instead
+    summary = build_summary(run_dir)
+    assert summary["messages"]["tx"]["OAT_VECTOR_SETPOINT"] >= 20
 
 
 def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> None:
