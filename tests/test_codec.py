@@ -213,3 +213,29 @@ def test_link_budget_figure() -> None:
     assert link_budget({"HEARTBEAT": 1.0}, signed=False).bytes_per_s == 21
     with pytest.raises(ValueError, match="unknown MAVLink message"):
         link_budget({"NOT_A_MESSAGE": 1.0})
+
+
+# ---------------------------------------------------------------- interoperability
+
+
+def test_frames_interoperate_with_bare_pymavlink_common() -> None:
+    """Our frames parse in pymavlink's own common dialect and theirs in our codec."""
+    from pymavlink.dialects.v20 import common
+
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            self.data += b
+
+    theirs = common.MAVLink(Sink(), 1, 1)
+    (hb,) = theirs.parse_buffer(MavCodec(7, 1).encode(_heartbeat()))
+    assert hb.get_type() == "HEARTBEAT" and hb.get_srcSystem() == 7
+    # our setpoint is unknown to common: pymavlink reports it as such, it does not fail
+    (unknown,) = theirs.parse_buffer(MavCodec(7, 1).encode(_setpoint().to_message()))
+    assert unknown.get_type() == "UNKNOWN_52900"
+    sink = Sink()
+    tx = common.MAVLink(sink, 9, 1)
+    tx.servo_output_raw_send(1, 0, 1500, 1600, 1400, 1500, 1500, 1500, 1500, 1500)
+    (msg,) = MavCodec(1, 1).decode(sink.data)
+    assert msg.get_type() == "SERVO_OUTPUT_RAW" and msg.servo2_raw == 1600

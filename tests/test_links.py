@@ -267,3 +267,25 @@ def test_registry_takes_new_schemes(opened: list[Link]) -> None:
     opened.append(link)
     assert made == [("abc", 9600)]
     assert "testscheme" in link_schemes()
+
+
+def test_mavutil_reads_our_frames_from_a_pty(opened: list[Link]) -> None:
+    """A plain pymavlink ``mavutil`` serial connection on one end, our codec on the other."""
+    from pymavlink import mavutil
+
+    master, slave = os.openpty()
+    conn = mavutil.mavlink_connection(os.ttyname(slave), baud=57600)
+    try:
+        codec = MavCodec(1, 1)
+        hb = mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 4, 3
+        )
+        for _ in range(3):
+            os.write(master, codec.encode(hb))
+        msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0)
+        assert msg is not None and msg.type == mavlink.MAV_TYPE_SUBMARINE
+        assert conn.WIRE_PROTOCOL_VERSION == "2.0"
+    finally:
+        conn.close()
+        os.close(master)
+        os.close(slave)
