@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from typing import Any, ClassVar, Protocol
 
 import can
 
-from firmware_sim.errors import ParamError
+from firmware_sim.errors import FirmwareError, LockstepTimeoutError, ParamError
 from firmware_sim.mixer import ActuatorOutputs, OutputLimits, mix, neutral_outputs
 from firmware_sim.params import ParamTable
 from firmware_sim.safety import Failsafe, SafetyConfig, SafetyMonitor
@@ -64,7 +65,7 @@ from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
 from protocol.vehicle import VehicleDescription
 
-__all__ = ["ActuatorSender", "Board", "BoardStats", "ByteLink", "SensorState"]
+__all__ = ["ActuatorSender", "Board", "BoardStats", "ByteLink", "LockstepConfig", "SensorState"]
 
 logger = logging.getLogger(__name__)
 
@@ -142,6 +143,26 @@ class ActuatorSender:
             self.node.bus.send(f)
         self.transfers_out += 1
         return tid
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    """Lockstep (DESIGN section 7): control rate on plant time, wall-clock timeout for silent peers."""
+
+    control_rate_hz: float = 20.0  # the GCS loop rate (DESIGN section 4)
+    timeout_s: float = 5.0
+    poll_s: float = 0.05  # longest single wait, so a stop request is seen
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.control_rate_hz) and self.control_rate_hz > 0.0):
+            raise FirmwareError(f"lockstep control rate must be > 0 Hz, got {self.control_rate_hz}")
+        if not (math.isfinite(self.timeout_s) and self.timeout_s > 0.0):
+            raise FirmwareError(f"lockstep timeout must be > 0 s, got {self.timeout_s}")
+
+    def is_control_tick(self, t_s: float) -> bool:
+        """Whether plant time ``t_s`` is on the control grid (multiples of 1 / control_rate_hz)."""
+        x = t_s * self.control_rate_hz
+        return abs(x - round(x)) < 1e-6
 
 
 @dataclass
@@ -225,6 +246,7 @@ class Board:
         signing: SigningConfig | None = None,
         sysid: int | None = None,
         unix_clock: Callable[[], float] | None = None,
+        lockstep: LockstepConfig | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.params = params
@@ -266,6 +288,9 @@ class Board:
         }
         for spec in STREAMS:
             self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
+        self.lockstep = lockstep
+        if lockstep is not None:
+            self.sched.set_rate("mixer", 0.0)  # in lockstep the mixer answers each plant sample instead
 
     # ================================================================ driving
 
@@ -315,6 +340,102 @@ class Board:
             pwm_clamps=n.pwm_clamps,
             failsafe_disarms=self.safety.failsafe_disarms,
         )
+
+    # ================================================================ lockstep
+
+    def lockstep_step(
+        self,
+        wall_clock: Callable[[], float] = time.monotonic,
+        should_stop: Callable[[], bool] = lambda: False,
+    ) -> float | None:
+        """One lockstep step (DESIGN section 7); return its plant time, None if stopped.
+
+        Waits for the plant's RawIMU of step k (the transfer that closes the step), runs
+        the tasks due at that plant time (telemetry included), and on a control tick
+        while armed waits for the GCS setpoint answering it (``time_usec`` >= the sample
+        time, flag LOCKSTEP). Then it mixes and answers step k with one ArrayCommand with
+        the sample's transfer id. A peer silent for ``timeout_s`` of wall time raises
+        :class:`LockstepTimeoutError` naming it.
+        """
+        cfg = self.lockstep
+        if cfg is None or self.can is None or self._actuators is None:
+            raise FirmwareError("lockstep_step needs a board with lockstep=LockstepConfig(...) and a bus")
+        sample = self._wait_for_sample(cfg, wall_clock, should_stop)
+        if sample is None:
+            return None
+        assert isinstance(sample.message, RawImu)
+        now_s = sample.message.timestamp_usec / 1e6
+        self.tick(now_s)  # can_in drains what came with the sample, gcs_in, failsafe, streams
+        if self.safety.armed and cfg.is_control_tick(now_s):
+            if not self._wait_for_setpoint(cfg, sample.message.timestamp_usec, wall_clock, should_stop):
+                return None
+        self._task_mixer_compute()
+        try:
+            self._actuators.send(self.outputs, transfer_id=sample.transfer_id)
+        except (OSError, can.CanError) as err:
+            logger.warning("CAN send failed: %s", err)
+        return now_s
+
+    def _wait_for_sample(
+        self, cfg: LockstepConfig, wall_clock: Callable[[], float], should_stop: Callable[[], bool]
+    ) -> Received | None:
+        assert self.can is not None
+        start = wall_clock()
+        imu_node = self.vehicle.can_node_ids["imu"]
+        while True:
+            if should_stop():
+                return None
+            waited = wall_clock() - start
+            if waited > cfg.timeout_s:
+                raise LockstepTimeoutError("plant", waited, "IMU sample (RawIMU) on the vehicle bus")
+            try:
+                got = self.can.recv_transfer(min(cfg.poll_s, max(0.0, cfg.timeout_s - waited)))
+            except (OSError, can.CanError) as err:
+                logger.warning("CAN receive failed: %s", err)
+                continue
+            if got is None:
+                continue
+            self._n.can_transfers_in += 1
+            accepted = self._accept_sample(got, self._now_s)
+            if not accepted:
+                self._n.samples_refused += 1
+            elif isinstance(got.message, RawImu) and got.source_node_id == imu_node:
+                # The board's clock is the plant's. Samples between two steps were stamped with
+                # the previous step's time (never newer than they are); the IMU gets its own.
+                self.sensors.imu_t_s = got.message.timestamp_usec / 1e6
+                self.safety.note_imu(self.sensors.imu_t_s)
+                return got
+
+    def _wait_for_setpoint(
+        self,
+        cfg: LockstepConfig,
+        time_usec: int,
+        wall_clock: Callable[[], float],
+        should_stop: Callable[[], bool],
+    ) -> bool:
+        start = wall_clock()
+        while True:
+            sp = self.setpoint
+            if (
+                sp is not None
+                and int(sp.flags) & mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP
+                and int(sp.time_usec) >= time_usec
+            ):
+                return True
+            if not self.safety.armed:
+                return True  # disarmed while waiting (a disarm command): neutral needs no setpoint
+            if should_stop():
+                return False
+            waited = wall_clock() - start
+            if waited > cfg.timeout_s:
+                raise LockstepTimeoutError("GCS", waited, f"setpoint answering t = {time_usec} us")
+            try:
+                data = self.link.recv(min(cfg.poll_s, max(0.0, cfg.timeout_s - waited)))
+            except OSError as err:
+                logger.warning("link receive failed: %s", err)
+                continue
+            for msg in self.codec.decode(data) if data else ():
+                self._handle(msg, self._now_s)
 
     # ================================================================ output helpers
 
@@ -418,6 +539,10 @@ class Board:
                 self._handle(msg, now_s)
 
     def _task_mixer(self, now_s: float) -> None:
+        self._task_mixer_compute()
+        self._send_outputs()
+
+    def _task_mixer_compute(self) -> None:
         if self.safety.armed and self._setpoint_force is not None and not self._setpoint_neutral:
             assert self._setpoint_angle is not None
             # mix is pure: re-run it only when the setpoint or the limits changed (20 Hz, not 100 Hz)
@@ -430,7 +555,6 @@ class Board:
                 self._mixed_key = key
         else:
             self.outputs = neutral_outputs(self.vehicle, self.limits, self.outputs)
-        self._send_outputs()
 
     def _task_failsafe(self, now_s: float) -> None:
         for ev in self.safety.check(now_s):
@@ -571,6 +695,10 @@ class Board:
         self.setpoint = msg
         self._n.setpoints_accepted += 1
         self.safety.note_setpoint(now_s)
+        if self.lockstep is not None and self._from_gcs(msg):
+            # lockstep: the GCS's heartbeats run on its wall clock, the board on plant time; a
+            # setpoint answering a plant step is the better proof that the GCS is alive
+            self.safety.note_gcs_heartbeat(now_s)
 
     # ---------------------------------------------------------------- commands
 

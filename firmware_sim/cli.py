@@ -1,8 +1,10 @@
 """``oat-firmware``: the simulated onboard controller as a process.
 
 ``oat-firmware --link DEV [--baud 57600] --can IFACE:CHANNEL [--params FILE]
-[--signing-key FILE] [--sysid N]`` runs the board on the wall clock until SIGINT or
-SIGTERM, then sends neutral outputs on the bus and exits 0.
+[--signing-key FILE] [--sysid N] [--lockstep]`` runs the board on the wall clock (or,
+with ``--lockstep``, on the plant's sample clock) until SIGINT or SIGTERM, then sends
+neutral outputs on the bus and exits 0. In lockstep, a peer silent past
+``--lockstep-timeout`` is an error (exit 2, neutral outputs sent first).
 """
 
 from __future__ import annotations
@@ -41,13 +43,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=None, metavar="N", help="override SYSID_THISMAV (1..255)")
     p.add_argument("--vehicle", type=Path, default=None, metavar="FILE",
                    help="vehicle description TOML (default: the shipped OAT-AUV)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="lockstep (DESIGN section 7): the plant's samples are the clock; answer each, and on "
+                        "control ticks while armed wait for the GCS setpoint answering it")
+    p.add_argument("--control-hz", type=float, default=20.0, help="lockstep control rate in Hz (default 20)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="lockstep: wall-clock seconds a silent plant or GCS is waited for (default 5)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Open the link and the bus, run the board until a stop signal, then go neutral."""
-    from firmware_sim.board import Board
+    from firmware_sim.board import Board, LockstepConfig
+    from firmware_sim.errors import LockstepTimeoutError
     from firmware_sim.params import ParamTable, default_param_specs
     from protocol.canbus import CanNode, bus_from_args
     from protocol.links import open_link
@@ -82,18 +91,29 @@ def run(args: argparse.Namespace) -> int:
         raise
     try:
         node = CanNode(bus, vehicle.can_node_ids["board"])
-        board = Board(vehicle, params, link, node, signing=signing, sysid=sysid)
+        lockstep = LockstepConfig(args.control_hz, args.lockstep_timeout) if args.lockstep else None
+        board = Board(vehicle, params, link, node, signing=signing, sysid=sysid, lockstep=lockstep)
         t0 = time.monotonic()
-        logger.info("oat-firmware: sysid %d, link %s, bus %s, %s", sysid, args.link, args.can,
-                    "signed" if signing else "UNSIGNED")
+        logger.info("oat-firmware: sysid %d, link %s, bus %s, %s%s", sysid, args.link, args.can,
+                    "signed" if signing else "UNSIGNED", ", lockstep" if lockstep else "")
         now = 0.0
-        while not stop.is_set():
-            now = time.monotonic() - t0
-            board.tick(now)
-            wait = board.next_due_s() - (time.monotonic() - t0)
-            if wait > 0.0:
-                stop.wait(min(wait, MAX_IDLE_WAIT_S))
-        board.shutdown(time.monotonic() - t0)
+        if lockstep is not None:
+            try:
+                while not stop.is_set():
+                    t = board.lockstep_step(should_stop=stop.is_set)
+                    now = now if t is None else t
+            except LockstepTimeoutError:
+                board.shutdown(now)
+                raise
+            board.shutdown(now)
+        else:
+            while not stop.is_set():
+                now = time.monotonic() - t0
+                board.tick(now)
+                wait = board.next_due_s() - (time.monotonic() - t0)
+                if wait > 0.0:
+                    stop.wait(min(wait, MAX_IDLE_WAIT_S))
+            board.shutdown(time.monotonic() - t0)
         st = board.stats
         logger.info(
             "stopped: link dropped %d, setpoints %d accepted / %d refused, overruns %d",

@@ -1,0 +1,140 @@
+"""Lockstep (DESIGN section 7): the board answers each plant sample, waits for the GCS on control ticks."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from firmware_sim.board import Board, LockstepConfig
+from firmware_sim.errors import LockstepTimeoutError
+from firmware_sim.params import ParamTable, default_param_specs
+from protocol.canbus import ActuatorCommand, CanNode, RawImu, StaticPressure, lockstep_transfer_id
+from protocol.links import MemoryLink
+from protocol.mavlink_codec import MavCodec, mavlink
+from protocol.vehicle import VehicleDescription
+
+_n = itertools.count()
+STEP_US = 10_000  # the plant publishes IMU at 100 Hz
+
+
+class LockstepRig:
+    def __init__(self, vehicle: VehicleDescription, tmp_path: Path, timeout_s: float = 0.3) -> None:
+        self.vehicle = vehicle
+        self.board_end, self.gcs_end = MemoryLink.pair(f"ls-{next(_n)}")
+        channel = f"ls-{next(_n)}"
+        self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
+        ids = vehicle.can_node_ids
+        params = ParamTable(default_param_specs(vehicle))
+        self.board = Board(vehicle, params, self.board_end, CanNode(self.buses[0], ids["board"]),
+                           lockstep=LockstepConfig(20.0, timeout_s, 0.01))
+        self.imu = CanNode(self.buses[1], ids["imu"])
+        self.baro = CanNode(self.buses[1], ids["baro"])
+        self.actuator = CanNode(self.buses[2], ids["actuator"])
+        self.gcs = MavCodec(255, 190)
+        self.k = 0
+
+    def publish_step(self) -> tuple[int, int]:
+        """The plant's samples of step k (RawIMU last); returns (k, time_usec)."""
+        k, t_us = self.k, self.k * STEP_US
+        tid = lockstep_transfer_id(k)
+        self.baro.send(StaticPressure(101_325.0), transfer_id=tid)
+        self.imu.send(RawImu(t_us, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81)), transfer_id=tid)
+        self.k += 1
+        return k, t_us
+
+    def answer(self) -> tuple[ActuatorCommand, int]:
+        """The board's one ActuatorCommand of this step (the plant's own samples are skipped)."""
+        cmds = []
+        while (got := self.actuator.recv_transfer(0.0)) is not None:
+            if isinstance(got.message, ActuatorCommand):
+                cmds.append(got)
+        assert len(cmds) == 1, f"one command per step, got {len(cmds)}"
+        return cmds[0].message, cmds[0].transfer_id  # type: ignore[return-value]
+
+    def gcs_send(self, msg: mavlink.MAVLink_message) -> None:
+        self.gcs_end.send(self.gcs.encode(msg))
+
+    def close(self) -> None:
+        for b in self.buses:
+            b.shutdown()
+        self.board_end.close()
+        self.gcs_end.close()
+
+
+@pytest.fixture
+def rig(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[LockstepRig]:
+    r = LockstepRig(vehicle, tmp_path)
+    yield r
+    r.close()
+
+
+def _setpoint(t_us: int, seq: int, force: float) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_oat_vector_setpoint_message(
+        1, 1, t_us, seq, [force] * 4, [0.0] * 4, mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP)
+
+
+def test_each_sample_is_answered_with_its_transfer_id_on_plant_time(rig: LockstepRig) -> None:
+    for _ in range(40):  # across the 5-bit transfer-id wrap
+        k, t_us = rig.publish_step()
+        assert rig.board.lockstep_step() == pytest.approx(t_us / 1e6)
+        cmd, tid = rig.answer()
+        assert tid == lockstep_transfer_id(k)
+        assert cmd.thruster_pwm(rig.vehicle)[0] == (rig.vehicle.esc.pwm_neutral_us,) * 4  # disarmed
+
+
+def test_armed_control_ticks_wait_for_the_answering_setpoint(
+    rig: LockstepRig, vehicle: VehicleDescription
+) -> None:
+    rig.gcs_send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3))
+    for _ in range(3):
+        rig.publish_step()
+        rig.board.lockstep_step()
+        rig.answer()
+    rig.gcs_send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                      1, 0, 0, 0, 0, 0, 0))
+    rig.publish_step()
+    rig.board.lockstep_step()
+    rig.answer()
+    assert rig.board.armed
+    seq = 0
+    for _ in range(20):
+        k, t_us = rig.publish_step()
+        if t_us % 50_000 == 0:  # control tick at 20 Hz: the GCS answers this sample's time
+            seq += 1
+            rig.gcs_send(_setpoint(t_us, seq, 1.0 + 0.1 * seq))
+        rig.board.lockstep_step()
+        cmd, tid = rig.answer()
+        assert tid == lockstep_transfer_id(k)
+        if t_us % 50_000 == 0:
+            want = round(vehicle.esc.pwm_from_thrust(1.0 + 0.1 * seq))
+            assert cmd.thruster_pwm(vehicle)[0] == (float(want),) * 4
+    assert rig.board.armed
+
+
+def test_silent_gcs_on_a_control_tick_is_a_clear_timeout_error(rig: LockstepRig) -> None:
+    rig.gcs_send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3))
+    rig.publish_step()
+    rig.board.lockstep_step()
+    rig.gcs_send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                      1, 0, 0, 0, 0, 0, 0))
+    while True:
+        _, t_us = rig.publish_step()
+        if t_us % 50_000 == 0 and rig.board.armed:
+            break
+        rig.board.lockstep_step()
+    t0 = time.monotonic()
+    with pytest.raises(LockstepTimeoutError, match="GCS"):
+        rig.board.lockstep_step()
+    assert 0.3 <= time.monotonic() - t0 < 2.0  # the configured wall-clock timeout, not a hang
+
+
+def test_silent_plant_is_a_clear_timeout_error(rig: LockstepRig) -> None:
+    t0 = time.monotonic()
+    with pytest.raises(LockstepTimeoutError, match="plant"):
+        rig.board.lockstep_step()
+    assert time.monotonic() - t0 < 2.0
