@@ -11,18 +11,17 @@ and, when ``tau`` is not attainable, the ``c`` in the discs minimising the weigh
 residual ``||Q (W c - tau)||`` (then the smallest effort among those), flagged
 ``saturated``.
 
-Solver (why not a generic one): the problem has 8 unknowns and at most 6
-equations. Its penalised form ``min ||c||^2/2 + ||Q(Wc - tau)||^2 / (2 eps)`` over
-the discs has a smooth, strongly concave dual in the 6 multipliers whose
-maximiser gives ``c_i`` as the projection of ``(W'Q lambda)_i`` on disc ``i``
-(a Huber function per thruster). A semismooth Newton method with Armijo line
-search solves it in a handful of 6x6 solves, warm-started from the previous call;
-with ``eps = 1e-10`` the residual of an attainable wrench is ``eps |lambda|``
-(< 1e-8 N here) and an unattainable one gets its least-squares residual to
-``O(eps f_max^2)``. That is exact to far better than the 1e-6 the tests ask and
-about 10x faster than OSQP or Clarabel through Python (and needs no polygon
-approximation of the discs). ``tests/test_allocation.py`` checks it against scipy's
-SLSQP and against random feasible candidates.
+Solver (why not a generic one): 8 unknowns, at most 6 equations, 4 discs. Fast
+path: the exact dual ``max lambda't - sum_k Huber((B' lambda)_k)`` (each ``c_k`` the
+projection of ``(B' lambda)_k`` on its disc) by regularised semismooth Newton,
+warm-started from the previous call: 2-4 6x6 solves, residual ~1e-12, for every
+request strictly inside the attainable set. Requests outside it (or exactly on its
+boundary, where the dual optimum is at infinity) go to Clarabel as two small
+second-order cone programs updated in place: least residual, then least effort at
+that residual. A polygon approximation of the discs for OSQP would misreport
+requests near the rim; a penalised dual converges like ``sqrt(eps)`` on the
+boundary (tried). ``tests/test_allocation.py`` checks the results against scipy
+SLSQP, cvxpy and random feasible candidates.
 
 Force/angle back: ``c_i`` has one representation with ``|th| < 90 deg`` unless it is
 horizontal (then ``+-90 deg``): the one nearest the previous angle is taken, and a
@@ -69,8 +68,6 @@ _log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: Penalty of the residual in the solved problem (see the module docstring).
-_EPS = 1e-10
 #: A request whose weighted residual exceeds this (N) is flagged ``saturated``.
 _SATURATION_TOL = 1e-6
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
@@ -119,7 +116,10 @@ def default_weights(vehicle: VehicleDescription) -> FloatArray:
 
 @dataclass(frozen=True)
 class _Problem:
-    """The scaled problem ``min |y|^2/2 + |B y - t|^2/(2 eps)``, ``|y_k| <= rho_k``."""
+    """The scaled problem: ``min |y|^2`` s.t. ``B y = t``, ``|y_k| <= rho_k`` (else least squares).
+
+    ``B = Q W[rows] S`` with ``S`` the group map scaled so that ``|y|^2`` is the effort.
+    """
 
     b: FloatArray  # (m, 2 nb)
     rho: FloatArray  # (nb,)
@@ -323,6 +323,7 @@ def _solve(
     y, *_ = _primal(p, lam)
     if float(np.abs(p.b @ y - t).max()) <= 1e-10 * scale:
         return y, lam, True
+    _log.debug("allocation fast path did not converge (|t| = %.3g): cone-program fallback", scale - 1.0)
     fb = fallback().use(p)
     y = _project_discs(p, fb.least_squares(t))
     res = float(np.linalg.norm(p.b @ y - t))

@@ -165,9 +165,7 @@ def _h_and_dh(mats: Sequence[FloatArray], phi: FloatArray) -> tuple[FloatArray, 
 def _integrals(mats: Sequence[FloatArray], edges: FloatArray, nodes: int, sub: int) -> tuple[float, float]:
     """(perimeter, area) by composite Gauss-Legendre between the breakpoints."""
     x, w = np.polynomial.legendre.leggauss(nodes)
-    cuts = np.concatenate(
-        [np.linspace(lo, hi, sub + 1)[:-1] for lo, hi in itertools.pairwise(edges)]
-    )
+    cuts = np.concatenate([np.linspace(lo, hi, sub + 1)[:-1] for lo, hi in itertools.pairwise(edges)])
     cuts = np.append(cuts, edges[-1])
     half = 0.5 * np.diff(cuts)  # (n_int,)
     mid = 0.5 * (cuts[:-1] + cuts[1:])

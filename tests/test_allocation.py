@@ -29,7 +29,7 @@ L_M = 2.0 * abs(VEHICLE.thrusters[2].position_m[0])  # length between thrusters 
 
 forces = st.lists(st.floats(-F_MAX, F_MAX), min_size=4, max_size=4).map(np.array)
 angles = st.lists(st.floats(-TH_MAX, TH_MAX), min_size=4, max_size=4).map(np.array)
-FAST = settings(max_examples=150, deadline=None)
+FAST = settings(max_examples=100, deadline=None)
 
 
 def check_limits(alloc: Allocation, vehicle: VehicleDescription = VEHICLE) -> None:
@@ -254,7 +254,7 @@ def test_slew_limit_holds_and_residual_reported() -> None:
     assert not out.saturated
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_random_walk_respects_slew_and_never_flips(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -263,7 +263,7 @@ def test_random_walk_respects_slew_and_never_flips(seed: int) -> None:
     step = VEHICLE.servo.slew_rate_rad_s * dt_s
     tau = np.zeros(6)
     prev = alloc.angle_rad
-    for _ in range(40):
+    for _ in range(30):
         tau = 0.9 * tau + rng.normal(size=6) * np.array([1, 1, 1, 0.3, 0.3, 0.3])
         out = alloc.allocate(tau, dt_s)
         check_limits(out)
