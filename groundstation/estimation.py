@@ -239,6 +239,17 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatA
     return np.array([w, x, y, z])
 
 
+def _constant(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
+
+
+_I3 = _constant(np.eye(3))
+_I6 = _constant(np.eye(6))
+_I9 = _constant(np.eye(9))
+_H_FIX = _constant(np.hstack([np.eye(3), np.zeros((3, 6))]))
+
+
 def _skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -529,12 +540,11 @@ class StateEstimator:
         self._stats.last_t_s["fix"] = fix.t_s
         if not self._position_known:
             self._x[0:3] = pos
-            self._p_pos[0:3, 0:3] = np.eye(3) * self.config.fix_noise_m**2
+            self._p_pos[0:3, 0:3] = _I3 * self.config.fix_noise_m**2
             self._position_known = True
             self._stats.accepted["fix"] += 1
         else:
-            h = np.hstack([np.eye(3), np.zeros((3, 6))])
-            self._position_measurement(fix.t_s, h, pos, np.eye(3) * self.config.fix_noise_m**2, "fix")
+            self._position_measurement(fix.t_s, _H_FIX, pos, _I3 * self.config.fix_noise_m**2, "fix")
         if self.config.fuse_fix_yaw and fix.yaw_rad is not None and math.isfinite(fix.yaw_rad):
             if self._q is not None:
                 self._correct_heading(fix.yaw_rad, self.config.fix_yaw_noise_rad**2, "fix_yaw")
@@ -640,9 +650,9 @@ class StateEstimator:
         omega = gyro - self._bias
         self._q = _quat_mul(self._q, _quat_exp(omega * dt))
         self._q /= np.linalg.norm(self._q)
-        phi = np.eye(6)
+        phi = _I6.copy()
         phi[0:3, 0:3] -= _skew(omega) * dt
-        phi[0:3, 3:6] = -np.eye(3) * dt
+        phi[0:3, 3:6] = -_I3 * dt
         q_d = np.diag([c.gyro_noise_rad_s**2 * dt] * 3 + [c.gyro_bias_walk_rad_s2**2 * dt] * 3)
         self._p_att = phi @ self._p_att @ phi.T + q_d
 
@@ -668,7 +678,7 @@ class StateEstimator:
             self._stats.rejected[name] += 1
             return False
         k = p @ h.T @ s_inv
-        i_kh = np.eye(6) - k @ h
+        i_kh = _I6 - k @ h
         self._p_att = i_kh @ p @ i_kh.T + k @ r @ k.T  # Joseph form: stays symmetric positive
         self._apply_attitude_correction(k @ innovation)
         self._stats.accepted[name] += 1
@@ -689,7 +699,7 @@ class StateEstimator:
         h = np.hstack([_skew(predicted), np.zeros((3, 3))])
         dyn = norm - c.gravity_m_s2
         sigma = math.hypot(c.accel_noise_m_s2, 2.0 * dyn) / c.gravity_m_s2
-        self._attitude_update(h, measured - predicted, np.eye(3) * sigma**2, c.gate_3dof, "accel")
+        self._attitude_update(h, measured - predicted, _I3 * sigma**2, c.gate_3dof, "accel")
 
     def _mag_heading(self, mag: FloatArray) -> float:
         """Tilt-compensated heading (rad) of the measured field, minus the declination."""
@@ -767,10 +777,10 @@ class StateEstimator:
         x = self._x
         x[0:3] += x[3:6] * dt + 0.5 * a_n * dt * dt
         x[3:6] += a_n * dt
-        f = np.eye(9)
-        f[0:3, 3:6] = np.eye(3) * dt
-        f[0:3, 6:9] = -np.eye(3) * 0.5 * dt * dt
-        f[3:6, 6:9] = -np.eye(3) * dt
+        f = _I9.copy()
+        f[0:3, 3:6] = _I3 * dt
+        f[0:3, 6:9] = -_I3 * 0.5 * dt * dt
+        f[3:6, 6:9] = -_I3 * dt
         q_v = (c.accel_noise_m_s2**2 + c.velocity_walk_m_s2**2) * dt
         q_d = np.diag([q_v * dt * dt / 3.0] * 3 + [q_v] * 3 + [c.accel_bias_walk_m_s3**2 * dt] * 3)
         self._p_pos = f @ self._p_pos @ f.T + q_d
@@ -791,7 +801,7 @@ class StateEstimator:
                 self._stats.rejected[name] += 1
             return
         k = p @ h.T @ s_inv
-        i_kh = np.eye(9) - k @ h
+        i_kh = _I9 - k @ h
         self._p_pos = i_kh @ p @ i_kh.T + k @ r @ k.T
         self._x = self._x + k @ innovation
         if not replay:
