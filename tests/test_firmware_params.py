@@ -82,3 +82,10 @@ def test_file_with_unknown_or_bad_entries_warns_and_a_broken_line_raises(
     path.write_text("FS_GCS_TIMEOUT three\n")
     with pytest.raises(ParamFileError, match=r"p.parm:1"):
         ParamTable.open(default_param_specs(vehicle), path)
+
+
+def test_docs_list_every_parameter_in_index_order(vehicle: VehicleDescription) -> None:
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "firmware.md").read_text(encoding="utf-8")
+    rows = [line for line in doc.splitlines() if line.startswith("| ") and "| `" in line and line[2].isdigit()]
+    documented = [row.split("`")[1] for row in rows]
+    assert documented == [s.name for s in default_param_specs(vehicle)]
