@@ -86,6 +86,6 @@ def test_file_with_unknown_or_bad_entries_warns_and_a_broken_line_raises(
 
 def test_docs_list_every_parameter_in_index_order(vehicle: VehicleDescription) -> None:
     doc = (Path(__file__).resolve().parents[1] / "docs" / "firmware.md").read_text(encoding="utf-8")
-    rows = [line for line in doc.splitlines() if line.startswith("| ") and "| `" in line and line[2].isdigit()]
+    rows = [ln for ln in doc.splitlines() if ln.startswith("| ") and "| `" in ln and ln[2].isdigit()]
     documented = [row.split("`")[1] for row in rows]
     assert documented == [s.name for s in default_param_specs(vehicle)]
