@@ -174,6 +174,7 @@ class Plant:
         self._last_cmd: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._last_counts = (0, 0)
         self._t0_s = init.t_s
+        self._dt_s = config.dt_s
         self._k = 0
         self._state: PlantState | None = init
         self.pwm_clamped = 0
@@ -192,12 +193,7 @@ class Plant:
             self._state = _trusted_state(self.t_s, self._buf[0])
         return self._state
 
-    def _set_targets(self, esc_pwm_us: ArrayLike, servo_pwm_us: ArrayLike) -> None:
-        key = (_as_key(esc_pwm_us), _as_key(servo_pwm_us))
-        if key == self._last_cmd:  # NaN never compares equal, so NaN commands always take the full path
-            self.pwm_clamped += self._last_counts[0]
-            self.pwm_nan += self._last_counts[1]  # inf == inf: a held inf is counted again
-            return
+    def _set_targets(self, key: tuple[tuple[float, ...], tuple[float, ...]]) -> None:
         if len(key[0]) != 4 or len(key[1]) != 4:
             raise PlantConfigError("expected 4 ESC and 4 servo pulse widths")
         esc, servo = self.vehicle.esc, self.vehicle.servo
@@ -215,12 +211,17 @@ class Plant:
         """Hold the four ESC and four servo pulses for ``n_steps`` steps of ``dt_s``; the new state."""
         if n_steps < 0:
             raise PlantConfigError(f"n_steps must be >= 0, got {n_steps}")
-        self._set_targets(esc_pwm_us, servo_pwm_us)
+        key = (_as_key(esc_pwm_us), _as_key(servo_pwm_us))
+        if key == self._last_cmd:  # NaN never compares equal, so NaN commands always take the full path
+            self.pwm_clamped += self._last_counts[0]
+            self.pwm_nan += self._last_counts[1]  # inf == inf: a held inf is counted again
+        else:
+            self._set_targets(key)
         if n_steps:
-            t_s = self._t0_s + self._k * self.config.dt_s
+            t_s = self._t0_s + self._k * self._dt_s
             advance(self._buf, self._targets, t_s, n_steps, self._p, self._phases)
             self._k += n_steps
-            self._state = _trusted_state(self._t0_s + self._k * self.config.dt_s, self._buf[0])
+            self._state = _trusted_state(self._t0_s + self._k * self._dt_s, self._buf[0])
         return self.state
 
     def body_acceleration(self) -> FloatArray:
