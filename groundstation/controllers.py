@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numba
 import numpy as np
 import scipy.linalg
 import scipy.optimize
@@ -121,32 +122,37 @@ def inner_model(
     return ex[:n, :n], ex[:n, n:]
 
 
-def kinematic_matrix(eta: ArrayLike) -> FloatArray:
-    """Fossen's 6x6 ``J(eta)`` (ZYX Euler): ``eta_dot = J(eta) nu``; pitch kept off +-90 deg."""
-    _, _, _, phi, theta, psi = np.asarray(eta, dtype=np.float64)
+@numba.njit(cache=True)
+def _kinematic_kernel(phi: float, theta: float, psi: float, out: FloatArray) -> None:  # pragma: no cover
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
     if abs(ct) < _COS_PITCH_MIN:
-        ct = math.copysign(_COS_PITCH_MIN, ct if ct != 0.0 else 1.0)
-    r = np.array(
-        [
-            [cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st],
-            [sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf],
-            [-st, ct * sf, ct * cf],
-        ]
-    )
-    t = np.array(
-        [
-            [1.0, sf * st / ct, cf * st / ct],
-            [0.0, cf, -sf],
-            [0.0, sf / ct, cf / ct],
-        ]
-    )
-    j = np.zeros((6, 6))
-    j[:3, :3] = r
-    j[3:, 3:] = t
-    return j
+        ct = _COS_PITCH_MIN if ct >= 0.0 else -_COS_PITCH_MIN
+    out[0, 0] = cp * ct
+    out[0, 1] = -sp * cf + cp * st * sf
+    out[0, 2] = sp * sf + cp * cf * st
+    out[1, 0] = sp * ct
+    out[1, 1] = cp * cf + sf * st * sp
+    out[1, 2] = -cp * sf + st * sp * cf
+    out[2, 0] = -st
+    out[2, 1] = ct * sf
+    out[2, 2] = ct * cf
+    out[3, 3] = 1.0
+    out[3, 4] = sf * st / ct
+    out[3, 5] = cf * st / ct
+    out[4, 4] = cf
+    out[4, 5] = -sf
+    out[5, 4] = sf / ct
+    out[5, 5] = cf / ct
+
+
+def kinematic_matrix(eta: ArrayLike) -> FloatArray:
+    """Fossen's 6x6 ``J(eta)`` (ZYX Euler, eq. 2.40): ``eta_dot = J(eta) nu``; pitch kept off +-90 deg."""
+    e = np.asarray(eta, dtype=np.float64)
+    out = np.zeros((6, 6))
+    _kinematic_kernel(float(e[3]), float(e[4]), float(e[5]), out)
+    return out
 
 
 @functools.lru_cache(maxsize=32)
@@ -259,7 +265,7 @@ def _check_state(state: VehicleState) -> tuple[FloatArray, FloatArray]:
     nu = np.asarray(state.nu, dtype=np.float64)
     if eta.shape != (6,) or nu.shape != (6,):
         raise ControllerError(f"state.eta and state.nu must have shape (6,), got {eta.shape}, {nu.shape}")
-    if not (np.all(np.isfinite(eta)) and np.all(np.isfinite(nu))):
+    if not math.isfinite(float(eta.sum()) + float(nu.sum())):  # NaN and inf propagate into the sum
         raise ControllerError("state holds NaN or inf")
     return eta, nu
 
@@ -268,7 +274,7 @@ def _window_rows(window: ReferenceWindow, rows: int) -> tuple[FloatArray, FloatA
     eta = np.asarray(window.eta, dtype=np.float64)
     if eta.ndim != 2 or eta.shape[1] != 6 or eta.shape[0] < 1:
         raise ControllerError(f"window.eta must have shape (N, 6), got {eta.shape}")
-    if not np.all(np.isfinite(eta)):
+    if not math.isfinite(float(eta.sum())):
         raise ControllerError("window.eta holds NaN or inf")
     if eta.shape[0] < rows:
         eta = np.vstack([eta, np.repeat(eta[-1:], rows - eta.shape[0], axis=0)])
@@ -375,6 +381,15 @@ class CascadeMPC:
             lo_g, hi_g = sorted((ac.gamma_min_ratio * g0[i], ac.gamma_max_ratio * g0[i]))
             lower[i, d + i], upper[i, d + i] = lo_g, hi_g
         self._theta_bounds = (lower, upper)
+        # elementwise conversions of [Phi Gamma]: regression -> scaled -> physical units
+        ra, sv, st = self._ra, self._sv, self._st
+        self._conv_rs = np.hstack([ra[:, None] / ra[None, :], np.repeat(ra[:, None] / self._rb, d, axis=1)])
+        self._conv_sp = np.hstack([sv[:, None] / sv[None, :], sv[:, None] / st[None, :]])
+        self._conv_rp = self._conv_rs * self._conv_sp
+        self._ix = np.ix_(idx, idx)
+        self._g1_conv = self.dt_s * sv[None, :] / self._sy[:, None]
+        self._eye_d = np.eye(d)
+        self._has_angle = bool(np.any(self._angle))
         self.estimator = self._new_estimator()
         self._started = False
         self._prev_eta = np.zeros(6)
@@ -418,9 +433,7 @@ class CascadeMPC:
     @property
     def theta_hat(self) -> FloatArray:
         """The inner model estimate ``[Phi2_hat Gamma2_hat]`` in physical units, (d, 2d)."""
-        phi_s, gamma_s = self._from_regression(self.estimator.theta_hat)
-        phi, gamma = self._from_scaled(phi_s, gamma_s)
-        return np.hstack([phi, gamma])
+        return self.estimator.theta_hat * self._conv_rp
 
     def normalised_theta(self, phi: ArrayLike, gamma: ArrayLike) -> FloatArray:
         """A physical ``[Phi2 Gamma2]`` in the adaptive law's own coordinates, (d, 2d)."""
@@ -462,14 +475,15 @@ class CascadeMPC:
         idx, d, dt = self._idx, len(self._idx), self.dt_s
         ref_eta, _ = _window_rows(window, self.outer.np_horizon + 1)
         y = eta[idx]
-        ref = ref_eta[1:, idx].copy()
-        ref[:, self._angle] = y[self._angle] + _wrap(ref[:, self._angle] - y[self._angle])
+        ref = ref_eta[1:, idx]
+        if self._has_angle:
+            ang = self._angle
+            ref[:, ang] = y[ang] + _wrap(ref[:, ang] - y[ang])
 
         # ---- outer loop: pose -> body velocity
         if self.feedforward:
             jac = kinematic_matrix(eta)
-            gamma1 = jac[np.ix_(idx, idx)] * dt
-            self.outer.set_model(np.eye(d), self._gamma1_scaled(gamma1))
+            self.outer.set_model(self._eye_d, jac[self._ix] * self._g1_conv)  # Gamma1 = J(eta) dT
             dx_o = (jac @ nu)[idx] * dt  # the pose increment the measured velocity gives now
         elif first:
             dx_o = nu[idx] * dt
@@ -491,7 +505,8 @@ class CascadeMPC:
             adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
             x_tilde_norm = float(np.linalg.norm(st.x_tilde))
             if st.updated:
-                self.inner.set_model(*self._from_regression(self.estimator.theta_hat))
+                th_s = self.estimator.theta_hat * self._conv_rs
+                self.inner.set_model(th_s[:, :d], th_s[:, d:])
 
         # ---- inner loop: body velocity -> wrench
         n_in = self.inner.np_horizon
@@ -520,7 +535,7 @@ class CascadeMPC:
             "osqp_time_us_outer": sol_o.osqp_time_us,
             "osqp_time_us_inner": sol_i.osqp_time_us,
             "u_ref": u_ref,
-            "theta_hat": self.theta_hat,
+            "theta_hat": self.estimator.theta_hat * self._conv_rp,
             "theta_hat_normalised": self.estimator.theta_hat.copy(),
             "qp_status": max(_status_code(sol_o), _status_code(sol_i)),
             "terminal_gap_outer": sol_o.terminal_gap,

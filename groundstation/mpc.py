@@ -200,6 +200,46 @@ def _vectors_kernel(
             up[off + nz + step * m + i] = dv_max[i]
 
 
+@numba.njit(cache=True)
+def _post_kernel(
+    x: FloatArray,
+    v_prev: FloatArray,
+    dv_max: FloatArray,
+    theta: FloatArray,
+    s: FloatArray,
+    dx: FloatArray,
+    y: FloatArray,
+    ref: FloatArray,
+    nc: int,
+    dv: FloatArray,
+    v: FloatArray,
+    y_pred: FloatArray,
+) -> float:  # pragma: no cover - compiled
+    np_h, n = ref.shape
+    m = v_prev.shape[0]
+    for k in range(nc):
+        for i in range(m):
+            dv[k, i] = min(max(x[k * m + i], -dv_max[i]), dv_max[i])
+    for i in range(m):
+        acc = v_prev[i]
+        for k in range(np_h):
+            if k < nc:
+                acc += dv[k, i]
+            v[k, i] = acc
+    gap = 0.0
+    for j in range(np_h):
+        for i in range(n):
+            acc = y[i]
+            for k in range(n):
+                acc += s[j, i, k] * dx[k]
+            for c in range(nc * m):
+                acc += theta[j * n + i, c] * dv[c // m, c % m]
+            y_pred[j, i] = acc
+            if j == nc - 1:
+                gap = max(gap, abs(acc - ref[j, i]))
+    return gap
+
+
 def augmented_model(phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Wang's augmented (A, B, C) of ``x+ = Phi x + Gamma v``, ``y = x`` (paper eq. 8)."""
     n, m = gamma.shape
@@ -436,14 +476,12 @@ class IncrementalMPC:
         if x is None or not np.all(np.isfinite(x)):
             _log.warning("OSQP returned no usable solution (%s): holding the input", status)
             x = np.zeros(self._nvar)
-        dv = np.clip(x[: self._nz].reshape(self.nc_horizon, self.m), -self.dv_max, self.dv_max)
+        dv = np.empty((self.nc_horizon, self.m))
         v = np.empty((self.np_horizon, self.m))
-        v[: self.nc_horizon] = vp + np.cumsum(dv, axis=0)
-        v[self.nc_horizon :] = v[self.nc_horizon - 1]
-        y_pred = (y_a[None, :] + self._s @ dx_a) + (self._theta @ dv.reshape(-1)).reshape(
-            self.np_horizon, self.n
+        y_pred = np.empty((self.np_horizon, self.n))
+        gap = _post_kernel(
+            x, vp, self.dv_max, self._theta, self._s, dx_a, y_a, r, self.nc_horizon, dv, v, y_pred
         )
-        gap = float(np.max(np.abs(y_pred[self.nc_horizon - 1] - r[self.nc_horizon - 1])))
         return MpcSolution(
             delta_v=dv,
             v=v,
