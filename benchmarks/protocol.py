@@ -1,8 +1,8 @@
 """Protocol speed: our codec layer against bare pymavlink, DroneCAN frame rates, the board tick.
 
 ``python -m benchmarks.protocol --json``. Every ratio is measured against a baseline
-run in the same process and interleaved with it (A B A B ...), best of ``--repeat``
-rounds each (the machine is shared; expect noise):
+run in the same process and interleaved with it (A B A B ...), best thread-CPU time of
+``--repeat`` short rounds each (the machine is shared; expect noise):
 
 - MAVLink encode / decode / sign / verify: :class:`protocol.mavlink_codec.MavCodec`
   against the generated ``MAVLink`` class used bare (``send`` to a file object,
@@ -70,16 +70,21 @@ def _messages() -> list[Message]:
     ]
 
 
+# Thread CPU time, best of many short rounds: on a shared 2-core machine the wall clock
+# of a long round mostly measures who else was running.
+_clock = time.thread_time
+
+
 def _pair(a: Callable[[], None], b: Callable[[], None], repeat: int) -> tuple[float, float]:
-    """Best time of ``a`` and of ``b``, run interleaved."""
+    """Best time of ``a`` and of ``b``, run interleaved (A B A B ...)."""
     ta = tb = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = _clock()
         a()
-        ta = min(ta, time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        ta = min(ta, _clock() - t0)
+        t0 = _clock()
         b()
-        tb = min(tb, time.perf_counter() - t0)
+        tb = min(tb, _clock() - t0)
     return ta, tb
 
 
@@ -167,9 +172,9 @@ def bench_mavlink(n: int, repeat: int) -> dict[str, Any]:
 def _rate(fn: Callable[[], None], n: int, repeat: int) -> float:
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = _clock()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, _clock() - t0)
     return n / best
 
 
@@ -371,14 +376,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", action="store_true", help="print JSON on stdout")
     parser.add_argument("--quick", action="store_true", help="fewer messages and rounds (a smoke run)")
-    parser.add_argument("--repeat", type=int, default=7, help="rounds per case; the best is kept")
+    parser.add_argument("--repeat", type=int, default=30, help="rounds per case; the best is kept")
     args = parser.parse_args(argv)
-    n = 2000 if args.quick else 20000
-    repeat = 2 if args.quick else args.repeat
+    n = 2000 if args.quick else 4000
+    repeat = 3 if args.quick else args.repeat
     result = {
         "load_average_1_5_15_min": [round(x, 2) for x in os.getloadavg()],  # a shared machine: context
         "mavlink": bench_mavlink(n, repeat),
-        "dronecan": bench_dronecan(max(50, n // 40), repeat),
+        "dronecan": bench_dronecan(200, max(3, repeat // 5)),
         "firmware_tick": firmware_tick(100 if args.quick else 1000),
         "link_budget": budget_example(),
     }
