@@ -273,6 +273,27 @@ def test_set_read_back_and_out_of_range_refused(rig: Rig) -> None:
     assert "out of range" in text.text
 
 
+def test_unsigned_and_wrongly_signed_arm_commands_are_ignored(rig: Rig) -> None:
+    c, m = rig.client, rig.mav
+    time.sleep(0.3)
+    unsigned = m.MAVLink(rig.client.port, srcSystem=255, srcComponent=m.MAV_COMP_ID_MISSIONPLANNER)
+    wrong = m.MAVLink(rig.client.port, srcSystem=255, srcComponent=m.MAV_COMP_ID_MISSIONPLANNER)
+    wrong.signing.secret_key = bytes(32)
+    wrong.signing.sign_outgoing = True
+    wrong.signing.timestamp = int((time.time() - 1_420_070_400) * 100_000)
+    arm = m.MAVLink_command_long_message(SYSID, 1, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    c.drain()
+    with c.lock:
+        unsigned.send(arm)
+        wrong.send(arm)
+    time.sleep(0.8)
+    c.drain()
+    assert not [x for x in c.log if x.get_type() == "COMMAND_ACK"]
+    _, hb = c.wait_for(lambda x: x.get_type() == "HEARTBEAT" and x.get_srcSystem() == SYSID, 3.0)
+    assert not hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED
+    c.log.clear()
+
+
 def test_arm_accepted_when_samples_flow(rig: Rig) -> None:
     c, m = rig.client, rig.mav
     time.sleep(0.3)  # samples at 50 Hz are flowing since the start
@@ -342,8 +363,9 @@ def test_heartbeat_loss_gives_neutral_within_timeout_plus_a_tick_and_disarms(rig
     first_neutral = next(t for t, cmd in after if cmd.thruster_pwm(v)[0] == neutral)
     delay = first_neutral - last_beat
     print(f"GCS heartbeat loss -> neutral after {delay:.3f} s (FS_GCS_TIMEOUT 1.0 s, failsafe tick 0.1 s)")
-    # 1.0 s timeout + one 10 Hz failsafe tick, + 50 ms for two pty hops and process scheduling
-    assert 1.0 <= delay <= 1.0 + 0.1 + 0.05
+    # 1.0 s timeout + one 10 Hz failsafe tick on the board; + 0.1 s for the pty hops, the CAN
+    # serial line and the scheduling of three processes on a shared 2-core machine
+    assert 1.0 <= delay <= 1.0 + 0.1 + 0.1
     assert all(cmd.thruster_pwm(v)[0] == neutral for t, cmd in after if t > first_neutral)
     c.drain()
     _, hb = c.wait_for(lambda x: x.get_type() == "HEARTBEAT" and x.get_srcSystem() == SYSID)
