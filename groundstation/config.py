@@ -99,6 +99,8 @@ class SolverConfig:
     max_iter: int
     polishing: bool
     warm_starting: bool
+    check_termination: int = 10
+    adaptive_rho_interval: int = 10
 
 
 @dataclass(frozen=True)
@@ -296,6 +298,8 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             max_iter=s.integer("max_iter", lo=10, hi=1_000_000),
             polishing=s.boolean("polishing"),
             warm_starting=s.boolean("warm_starting"),
+            check_termination=s.integer("check_termination", lo=1, hi=10_000),
+            adaptive_rho_interval=s.integer("adaptive_rho_interval", lo=0, hi=10_000),
         ),
         pid=PidConfig(
             gains_file=p.string("gains_file"),

@@ -339,6 +339,8 @@ class IncrementalMPC:
             max_iter=solver.max_iter,
             polishing=solver.polishing,
             warm_starting=solver.warm_starting,
+            check_termination=solver.check_termination,
+            adaptive_rho_interval=solver.adaptive_rho_interval,
             verbose=False,
         )
         self._pending_mat = False
