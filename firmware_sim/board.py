@@ -198,6 +198,7 @@ class BoardStats:
     params_refused: int
     pwm_clamps: int
     failsafe_disarms: int
+    input_errors: int
 
     @property
     def link_dropped(self) -> int:
@@ -218,6 +219,7 @@ class _Counters:
     params_set: int = 0
     params_refused: int = 0
     pwm_clamps: int = 0
+    input_errors: int = 0
     last_text_s: dict[str, float] = field(default_factory=dict)
 
 
@@ -272,7 +274,6 @@ class Board:
         self._param_queue: deque[int] = deque()
         self._n = _Counters()
         self._now_s = 0.0
-        self._stream_override: dict[str, float] = {}
         self.sched = Scheduler(LOOP_RATE_HZ)
         self.sched.add("can_in", LOOP_RATE_HZ, self._task_can_in)
         self.sched.add("gcs_in", LOOP_RATE_HZ, self._task_gcs_in)
@@ -339,6 +340,7 @@ class Board:
             params_refused=n.params_refused,
             pwm_clamps=n.pwm_clamps,
             failsafe_disarms=self.safety.failsafe_disarms,
+            input_errors=n.input_errors,
         )
 
     # ================================================================ lockstep
@@ -396,7 +398,7 @@ class Board:
             if got is None:
                 continue
             self._n.can_transfers_in += 1
-            accepted = self._accept_sample(got, self._now_s)
+            accepted = self._safe_accept(got, self._now_s)
             if not accepted:
                 self._n.samples_refused += 1
             elif isinstance(got.message, RawImu) and got.source_node_id == imu_node:
@@ -435,7 +437,7 @@ class Board:
                 logger.warning("link receive failed: %s", err)
                 continue
             for msg in self.codec.decode(data) if data else ():
-                self._handle(msg, self._now_s)
+                self._safe_handle(msg, self._now_s)
 
     # ================================================================ output helpers
 
@@ -479,8 +481,27 @@ class Board:
             if got is None:
                 return
             self._n.can_transfers_in += 1
-            if not self._accept_sample(got, now_s):
+            if not self._safe_accept(got, now_s):
                 self._n.samples_refused += 1
+
+    # Input handling must never stop the board: a message that trips a bug in a handler is
+    # counted (``input_errors``) and logged with its traceback, and the board keeps running.
+    _INPUT_BUGS = (ValueError, TypeError, AttributeError, KeyError, IndexError, OverflowError)
+
+    def _safe_accept(self, got: Received, now_s: float) -> bool:
+        try:
+            return self._accept_sample(got, now_s)
+        except self._INPUT_BUGS:
+            self._n.input_errors += 1
+            logger.exception("bus sample %r could not be handled", got)
+            return False
+
+    def _safe_handle(self, msg: Any, now_s: float) -> None:
+        try:
+            self._handle(msg, now_s)
+        except self._INPUT_BUGS:
+            self._n.input_errors += 1
+            logger.exception("link message %s could not be handled", msg.get_type())
 
     def _accept_sample(self, got: Received, now_s: float) -> bool:
         """Take a sample from the bus if it comes from its sensor's node and is plausible."""
@@ -536,7 +557,7 @@ class Board:
             if not data:
                 return
             for msg in self.codec.decode(data):
-                self._handle(msg, now_s)
+                self._safe_handle(msg, now_s)
 
     def _task_mixer(self, now_s: float) -> None:
         self._task_mixer_compute()

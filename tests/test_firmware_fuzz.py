@@ -360,7 +360,7 @@ def test_fuzz_link_and_bus(
         f"{st.wrong_source} wrong-source; CAN dropped {st.can_dropped}; {bus_pwm_seen} ArrayCommands checked"
     )
     assert sent_bad >= 0.9 * N_FRAMES - 200
-    assert was_armed and st.failsafe_disarms == 0
+    assert was_armed and st.failsafe_disarms == 0 and st.input_errors == 0
     assert 2 <= st.commands_accepted <= legit_commands  # nothing forged or replayed was obeyed
     assert bus_pwm_seen >= 0.9 * N_FRAMES / 10
     # Frames share one byte stream: a truncated frame or random bytes before a frame can
