@@ -599,9 +599,28 @@ class _Run:
             f"estimator not ready after {o.ready_timeout_s:g} s: {'; '.join(reasons) or 'no data'}"
         )
 
+    def warm_up(self) -> float:
+        """One controller step and allocation before arming (JIT compilation, solver set-up).
+
+        The first call of a numba kernel or an OSQP set-up can take most of a second;
+        done in the first control period it would skip ticks. Returns its wall time (s).
+        """
+        with self.est_lock:
+            est = self.estimator.state()
+        state = VehicleState(0.0, est.eta, est.nu)
+        t0 = time.perf_counter()
+        self.controller.reset(state)
+        out = self.controller.step(state, self.mission.window(0.0, self.controller.horizon, self.dt_s))
+        self.allocator.allocate(_full_wrench(out.wrench, self.mission.dofs), self.dt_s)
+        elapsed = time.perf_counter() - t0
+        self.allocator.reset()
+        self.log.event(0.0, "warm_up", wall_s_taken=elapsed)
+        return elapsed
+
     def arm(self, arm: bool) -> int:
         assert self.board is not None
         o = self.options
+        self.board.heartbeat()  # fresh: the board arms only with a live GCS
         result = self.board.command(
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
             [1.0 if arm else 0.0],
@@ -614,7 +633,7 @@ class _Run:
                       angle_rad: Sequence[float] | FloatArray,
                       neutral: bool = False) -> None:  # fmt: skip
         assert self.board is not None
-        board_clock = next(iter(self.board.clocks.values()), None)
+        board_clock = self.board.clocks.get((self.options.target_system, BOARD_COMPONENT_ID))
         board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
         sp = VectorSetpoint(
             time_usec=max(round(board_t * 1e6), 0),
@@ -636,14 +655,15 @@ class _Run:
         unwrap = _Unwrap()
         with self.est_lock:
             first = self.estimator.state()
-        state0 = VehicleState(first.t_s, unwrap(first.eta), first.nu)
-        self.controller.reset(VehicleState(0.0, state0.eta, state0.nu))
+        state0 = VehicleState(0.0, unwrap(first.eta), first.nu)
+        self.controller.reset(state0)
         self.allocator.reset()
         n_steps = max(round(self.duration_s / self.dt_s), 1)
         self.t0_local = self.clock()
         self.log.event(0.0, "mission_start", mission=self.mission.name, controller=o.controller,
                        rate_hz=self.rate_hz, duration_s=self.duration_s, dofs=list(dofs))  # fmt: skip
         next_beat = self.t0_local
+        last_ok = True
         k = 0
         while k < n_steps:
             deadline = self.t0_local + k * self.dt_s
@@ -684,7 +704,15 @@ class _Run:
                 t, window.eta[0], window.eta_dot[0] if window.eta_dot is not None else None, dofs
             )
             self.log.estimate(state, data_t_s=self.run_time(est.t_s), ok=health.ok, nis=health.nis,
-                              age_s=health.age_s)  # fmt: skip
+                              age_s=health.age_s, innovation=health.innovation,
+                              reasons=list(health.reasons) or None)  # fmt: skip
+            if health.ok != last_ok:
+                last_ok = health.ok
+                self.log.event(
+                    t, "estimator_ok" if health.ok else "estimator_degraded", reasons=list(health.reasons)
+                )
+                if not health.ok:
+                    _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
             logged = ControlOutput(out.wrench, _scalar_internals(out))
             self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
                              overrun=overrun)  # fmt: skip
@@ -776,6 +804,7 @@ def run_gcs(
         run.wait_heartbeat()
         run.check_params()
         run.wait_ready()
+        run.warm_up()
         result = run.arm(True)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             assert run.board is not None
