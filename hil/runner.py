@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from groundstation.allocation import ThrustAllocator
 from groundstation.config import ControllerConfig, load_controller_config
@@ -59,7 +60,7 @@ from groundstation.missions import Mission
 from hil.disturbances import CurrentConfig, WaveConfig
 from hil.dynamics import PlantModel, coriolis_added, coriolis_rb, mass_matrix, plant_model
 from hil.plant import Plant, PlantConfig, PlantState
-from protocol.vehicle import VehicleDescription, load_vehicle
+from protocol.vehicle import EscCurve, ServoMap, VehicleDescription, load_vehicle
 
 __all__ = [
     "CONTROLLERS",
@@ -275,6 +276,63 @@ def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
     return out
 
 
+def _loop(
+    n_steps: int,
+    t_grid: FloatArray,
+    plant: Plant,
+    unwrap: _Unwrapper,
+    mission: Mission,
+    ctrl: Controller,
+    allocator: ThrustAllocator,
+    dofs: Sequence[int],
+    dt_ctrl: float,
+    esc_map: EscCurve,
+    servo_map: ServoMap,
+    rec: dict[str, FloatArray],
+    saturated: NDArray[np.bool_],
+    options: RunOptions,
+    linearize: InnerModelLinearizer,
+    n_sub: int,
+    progress: Callable[[float], None] | None,
+) -> None:
+    """The control loop of :func:`run_mission`, filling ``rec`` and ``saturated`` in place."""
+    for k in range(n_steps):
+        t = float(t_grid[k])
+        truth = plant.state
+        eta = unwrap(truth.eta)
+        state = VehicleState(t_s=t, eta=eta, nu=np.array(truth.nu))
+        window = mission.window(t, ctrl.horizon, dt_ctrl)
+        c0 = time.perf_counter()
+        out = ctrl.step(state, window)
+        c1 = time.perf_counter()
+        alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
+        c2 = time.perf_counter()
+        rec["step_time_us"][k] = (c1 - c0) * 1e6
+        rec["allocation_time_us"][k] = (c2 - c1) * 1e6
+        esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
+        servo = [servo_map.pwm_from_angle(i, float(a)) for i, a in enumerate(alloc.angle_rad)]
+        rec["eta"][k] = eta
+        rec["nu"][k] = truth.nu
+        rec["wrench_cmd"][k] = _full_wrench(out.wrench, dofs)
+        rec["wrench_alloc"][k] = alloc.wrench
+        rec["force_n"][k] = alloc.force_n
+        rec["angle_rad"][k] = alloc.angle_rad
+        rec["esc_pwm_us"][k] = esc
+        rec["servo_pwm_us"][k] = servo
+        saturated[k] = alloc.saturated
+        internals = out.internals
+        if "solve_time_us_outer" in internals or "solve_time_us_inner" in internals:
+            rec["solve_time_us"][k] = float(internals.get("solve_time_us_outer", 0.0)) + float(
+                internals.get("solve_time_us_inner", 0.0)
+            )
+        if options.theta_tilde and "theta_hat" in internals:
+            phi, gamma = linearize(np.asarray(truth.nu))
+            rec["theta_tilde_norm"][k] = _theta_tilde_norm(internals["theta_hat"], phi, gamma)
+        plant.step(esc, servo, n_sub)
+        if progress is not None:
+            progress((k + 1) / n_steps)
+
+
 def run_mission(
     mission: Mission,
     options: RunOptions = RunOptions(),
@@ -344,43 +402,15 @@ def run_mission(
     saturated = np.zeros(n_steps, dtype=bool)
     t_grid = dt_ctrl * np.arange(n_steps, dtype=np.float64)
     esc_map, servo_map = veh.esc, veh.servo
-    wall0 = time.perf_counter()
-    for k in range(n_steps):
-        t = float(t_grid[k])
-        truth = plant.state
-        eta = unwrap(truth.eta)
-        state = VehicleState(t_s=t, eta=eta, nu=np.array(truth.nu))
-        window = mission.window(t, ctrl.horizon, dt_ctrl)
-        c0 = time.perf_counter()
-        out = ctrl.step(state, window)
-        c1 = time.perf_counter()
-        alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
-        c2 = time.perf_counter()
-        rec["step_time_us"][k] = (c1 - c0) * 1e6
-        rec["allocation_time_us"][k] = (c2 - c1) * 1e6
-        esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
-        servo = [servo_map.pwm_from_angle(i, float(a)) for i, a in enumerate(alloc.angle_rad)]
-        rec["eta"][k] = eta
-        rec["nu"][k] = truth.nu
-        rec["wrench_cmd"][k] = _full_wrench(out.wrench, dofs)
-        rec["wrench_alloc"][k] = alloc.wrench
-        rec["force_n"][k] = alloc.force_n
-        rec["angle_rad"][k] = alloc.angle_rad
-        rec["esc_pwm_us"][k] = esc
-        rec["servo_pwm_us"][k] = servo
-        saturated[k] = alloc.saturated
-        internals = out.internals
-        if "solve_time_us_outer" in internals or "solve_time_us_inner" in internals:
-            rec["solve_time_us"][k] = float(internals.get("solve_time_us_outer", 0.0)) + float(
-                internals.get("solve_time_us_inner", 0.0)
-            )
-        if options.theta_tilde and "theta_hat" in internals:
-            phi, gamma = linearize(np.asarray(truth.nu))
-            rec["theta_tilde_norm"][k] = _theta_tilde_norm(internals["theta_hat"], phi, gamma)
-        plant.step(esc, servo, n_sub)
-        if progress is not None:
-            progress((k + 1) / n_steps)
-    wall = time.perf_counter() - wall0
+    # One BLAS thread: every matrix here is at most 16 x 16, and OpenBLAS's worker threads on a
+    # shared 2-core machine turn a 40 us LAPACK call (expm, solve) into 2-15 ms (measured).
+    with threadpool_limits(limits=1, user_api="blas"):
+        wall0 = time.perf_counter()
+        _loop(
+            n_steps, t_grid, plant, unwrap, mission, ctrl, allocator, dofs, dt_ctrl, esc_map, servo_map,
+            rec, saturated, options, linearize, n_sub, progress,
+        )  # fmt: skip
+        wall = time.perf_counter() - wall0
     eta_ref, _ = mission.reference(t_grid)
     record = RunRecord(
         t_s=t_grid,
@@ -401,6 +431,10 @@ def run_mission(
     )
     metrics = compute_metrics(mission, record)
     metrics["wall_s"] = wall
+    # what the loop itself costs beyond controller.step and allocate (plant, PWM map, reference, record)
+    metrics["loop_overhead_s"] = wall - 1e-6 * float(
+        np.sum(record.step_time_us) + np.sum(record.allocation_time_us)
+    )
     metrics["real_time_factor"] = duration / wall if wall > 0 else math.inf
     metrics["pwm_clamped"] = plant.pwm_clamped
     _log.info("%s/%s: %.1f s simulated in %.2f s wall", mission.name, options.controller, duration, wall)
