@@ -98,6 +98,7 @@ class Impairments:
     ber: float = 0.0
     loss_block_bytes: int = 1
     buffer_bytes: int = 4096
+    stall_s: float = 1.0
 
     def __post_init__(self) -> None:
         if isinstance(self.baud, bool) or not isinstance(self.baud, int) or self.baud < 0:
@@ -114,6 +115,8 @@ class Impairments:
             raise VlinkConfigError(f"loss_block_bytes must be >= 1, got {self.loss_block_bytes}")
         if self.buffer_bytes < 1:
             raise VlinkConfigError(f"buffer_bytes must be >= 1, got {self.buffer_bytes}")
+        if not (math.isfinite(self.stall_s) and self.stall_s > 0.0):
+            raise VlinkConfigError(f"stall_s must be finite and > 0, got {self.stall_s}")
 
     @property
     def byte_time_s(self) -> float:
@@ -191,20 +194,36 @@ class _Direction:
         self.bytes_dropped = 0
         self.bits_flipped = 0
         self.bytes_overrun = 0
+        self._last_drain_s = time.monotonic()
 
-    @property
-    def can_read(self) -> bool:
+    def stalled(self, now_s: float) -> bool:
+        """Unpaced only: the receive buffer is full and the receiver has read nothing for ``stall_s``."""
+        return (
+            self._tb == 0.0
+            and len(self.out_buf) >= self.imp.buffer_bytes
+            and now_s - self._last_drain_s > self.imp.stall_s
+        )
+
+    def stall_deadline_s(self) -> float | None:
+        """When a full, unpaced receive buffer will count as stalled; None if it is not full."""
+        if self._tb > 0.0 or len(self.out_buf) < self.imp.buffer_bytes:
+            return None
+        return self._last_drain_s + self.imp.stall_s
+
+    def can_read(self, now_s: float) -> bool:
         """Whether the relay may read the sender now (else back-pressure on the sender)."""
-        return self.room() > 0
+        return self.room(now_s) > 0
 
-    def room(self) -> int:
+    def room(self, now_s: float) -> int:
         """How many bytes the relay can take from the sender now.
 
         Paced, only the transmit buffer counts (a receiver that does not read overruns,
         as a UART without flow control does); unpaced, the receive buffer counts too,
-        so a slow reader slows the sender down, as with socat.
+        so a slow reader slows the sender down, as with socat -- until the receiver has
+        read nothing for ``stall_s``: an absent reader must not block the sender forever.
         """
-        used = self.queued_bytes + (len(self.out_buf) if self._tb == 0.0 else 0)
+        counts_rx = self._tb == 0.0 and not self.stalled(now_s)
+        used = self.queued_bytes + (len(self.out_buf) if counts_rx else 0)
         return max(self.imp.buffer_bytes - used, 0)
 
     def accept(self, data: bytes, t_read_s: float) -> None:
@@ -266,7 +285,7 @@ class _Direction:
                 self.queue[0] = (data[k:], times[k:])
                 break
         excess = len(self.out_buf) - self.imp.buffer_bytes
-        if excess > 0 and self._tb > 0.0:
+        if excess > 0 and (self._tb > 0.0 or self.stalled(now_s)):
             del self.out_buf[:excess]
             self.bytes_overrun += excess
 
@@ -287,6 +306,8 @@ class _Direction:
                 raise
             self.bytes_relayed += n
             del self.out_buf[:n]
+            self._last_drain_s = time.monotonic()
+        self._last_drain_s = time.monotonic()
         return False
 
     def stats(self) -> DirectionStats:
@@ -496,11 +517,13 @@ class VirtualNullModem:
                         d.release(now)
                         blocked[d.dst_fd] = d.flush()
                 for fd in by_src:
-                    ev = selectors.EVENT_READ if by_src[fd].can_read else 0
+                    ev = selectors.EVENT_READ if by_src[fd].can_read(now) else 0
                     if blocked.get(fd):
                         ev |= selectors.EVENT_WRITE
                     want(fd, ev)
                 due = [t for t in (d.next_release_s() for d in dirs) if t is not None]
+                # A full unpaced receive buffer is re-examined when it would count as stalled.
+                due += [t for t in (d.stall_deadline_s() for d in dirs) if t is not None and t > now]
                 timeout = max(min(due) - time.monotonic(), 0.0) if due else None
                 for key, mask in sel.select(timeout):
                     fd = key.fd
@@ -512,8 +535,11 @@ class VirtualNullModem:
                         continue
                     if mask & selectors.EVENT_READ and fd in by_src:
                         d = by_src[fd]
+                        room = d.room(time.monotonic())
+                        if room == 0:
+                            continue
                         try:
-                            data = os.read(fd, min(_READ_CHUNK, d.room()))
+                            data = os.read(fd, min(_READ_CHUNK, room))
                         except BlockingIOError:
                             continue
                         except OSError as err:

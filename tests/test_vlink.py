@@ -251,7 +251,7 @@ def test_paced_absent_reader_overruns_instead_of_blocking_the_sender(no_leaks: N
 def test_unpaced_absent_reader_back_pressures_and_loses_nothing(no_leaks: None) -> None:
     total = 300_000
     payload = np.random.default_rng(3).integers(0, 256, total, dtype=np.uint8).tobytes()
-    with VirtualNullModem(Impairments(baud=0, buffer_bytes=4096)) as modem:
+    with VirtualNullModem(Impairments(baud=0, buffer_bytes=4096, stall_s=5.0)) as modem:
         # B is open but not read (pyserial flushes the input buffer when it opens a port).
         pb = serial.Serial(modem.paths[1], timeout=0.2)
         pa = serial.Serial(modem.paths[0], timeout=0.2, write_timeout=0.5)
@@ -266,6 +266,26 @@ def test_unpaced_absent_reader_back_pressures_and_loses_nothing(no_leaks: None) 
     assert s.bytes_overrun == 0
     assert got == payload[: len(got)]
     assert len(got) == accepted
+
+
+def test_unpaced_reader_that_never_reads_stops_blocking_the_sender(no_leaks: None) -> None:
+    total = 300_000
+    stall_s = 0.2
+    with VirtualNullModem(Impairments(baud=0, stall_s=stall_s)) as modem:
+        pb = serial.Serial(modem.paths[1], timeout=0.2)  # open, never read: a dead peer
+        pa = serial.Serial(modem.paths[0], timeout=0.2, write_timeout=10.0)
+        t0 = time.monotonic()
+        pa.write(bytes(total))  # raises SerialTimeoutException if the sender stayed blocked
+        elapsed_s = time.monotonic() - t0
+        deadline = time.monotonic() + 5.0
+        while modem.stats()["a_to_b"].bytes_in < total and time.monotonic() < deadline:
+            time.sleep(0.01)
+        s = modem.stats()["a_to_b"]
+        pa.close()
+        pb.close()
+    assert elapsed_s >= stall_s  # it did wait for the reader first
+    assert s.bytes_in == total and s.bytes_overrun > 0
+    assert s.bytes_relayed + s.bytes_overrun + s.bytes_pending == total
 
 
 def test_pyserial_request_response_both_ends(no_leaks: None) -> None:
