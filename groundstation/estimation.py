@@ -304,6 +304,8 @@ class EstimatorConfig:
     max_imu_dt_s: float = 0.2
     #: how far back (s) a late camera fix or depth sample is applied at its own time
     history_s: float = 0.5
+    #: camera fixes expected: their absence makes the health not ok (False: depth-only runs)
+    require_fix: bool = True
     #: fuse the camera's yaw as a heading measurement when a fix carries one
     fuse_fix_yaw: bool = False
     fix_yaw_noise_rad: float = math.radians(2.0)
@@ -587,7 +589,9 @@ class StateEstimator:
             k: now_s - s.last_t_s[k] for k in ("imu", "pressure", "fix") if k in s.last_t_s
         }
         reasons: list[str] = []
-        limits = {"imu": c.imu_timeout_s, "pressure": c.pressure_timeout_s, "fix": c.fix_timeout_s}
+        limits = {"imu": c.imu_timeout_s, "pressure": c.pressure_timeout_s}
+        if c.require_fix or "fix" in s.last_t_s:
+            limits["fix"] = c.fix_timeout_s
         for name, limit in limits.items():
             age = ages.get(name, math.inf)
             if age > limit:

@@ -24,6 +24,7 @@ one time base.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -474,7 +475,9 @@ class _Run:
         self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
         self.log = self.capture.log
         self.est_lock = threading.Lock()
-        self.estimator = StateEstimator(EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2))
+        self.estimator = StateEstimator(
+            EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2, require_fix=options.camera is not None)
+        )
         self.t0_local: float | None = None
         self.board: GcsLink | None = None
         self.camera: GcsLink | None = None
@@ -572,6 +575,11 @@ class _Run:
             values[name] = self.board.set_param(name, value, t, n)
             self.log.event(0.0, "param_set", param=name, value=value)
         self.log.event(0.0, "params", **{k.lower(): v for k, v in values.items()})
+        density = values["WATER_DENSITY"]
+        with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
+            config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
+            self.estimator = StateEstimator(config)
+        self.log.event(0.0, "estimator_config", **dataclasses.asdict(config))
         return values
 
     def wait_ready(self) -> None:

@@ -142,7 +142,7 @@ def options(bench: Bench, tmp_path: Path, **changes: object) -> GcsOptions:
 
 @pytest.mark.integration
 def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Path) -> None:
-    result = run_gcs(options(bench, tmp_path, params={"FS_SETPT_TIMEOUT": 0.8}))
+    result = run_gcs(options(bench, tmp_path, params={"FS_SETPT_TIMEOUT": 0.8, "WATER_DENSITY": 1000.0}))
     assert result.exit_code == EXIT_OK, result.reason
     board = bench.board
     stats = board.stats
@@ -160,6 +160,11 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     assert s["messages"]["rx"]["SCALED_IMU"] > 20 and s["messages"]["rx"]["HEARTBEAT"] >= 1
     assert s["records"]["control"] >= n_ticks - s["skipped_ticks"]
     assert s["rmse"]["z"] is not None and s["exit_code"] == 0
+    # the estimator uses the board's water density, and stays healthy without a camera it was not given
+    events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
+    config = next(e for e in events if e["name"] == "estimator_config")
+    assert config["water_density_kg_m3"] == 1000.0 and not config["require_fix"]
+    assert not [e for e in events if e["name"] == "estimator_degraded"]
     # the estimate is of a still vehicle at the surface pressure taken at start
     est = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("estimate")
     assert abs(est[-1]["eta"][2]) < 0.02 and abs(est[-1]["eta"][3]) < math.radians(2.0)
