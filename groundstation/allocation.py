@@ -11,17 +11,15 @@ and, when ``tau`` is not attainable, the ``c`` in the discs minimising the weigh
 residual ``||Q (W c - tau)||`` (then the smallest effort among those), flagged
 ``saturated``.
 
-Solver (why not a generic one): 8 unknowns, at most 6 equations, 4 discs. Fast
-path: the exact dual ``max lambda't - sum_k Huber((B' lambda)_k)`` (each ``c_k`` the
-projection of ``(B' lambda)_k`` on its disc) by regularised semismooth Newton,
-warm-started from the previous call: 2-4 6x6 solves, residual ~1e-12, for every
-request strictly inside the attainable set. Requests outside it (or exactly on its
-boundary, where the dual optimum is at infinity) go to Clarabel as two small
-second-order cone programs updated in place: least residual, then least effort at
-that residual. A polygon approximation of the discs for OSQP would misreport
-requests near the rim; a penalised dual converges like ``sqrt(eps)`` on the
-boundary (tried). ``tests/test_allocation.py`` checks the results against scipy
-SLSQP, cvxpy and random feasible candidates.
+Solver: the discs make it a second-order cone program, solved by Clarabel (an
+interior-point SOCP solver, exact on the discs) as up to three small programs
+built once and updated in place: minimum effort with ``B y = t``; if that is
+infeasible, the least residual; then the least effort at that residual. Measured
+against the alternatives (``docs/attainable-regions.md``): a hand-written
+semismooth Newton on the dual was 3-9x slower from Python and needed this
+fallback anyway for requests on the boundary of the attainable set; a polygon
+for OSQP misreports requests near the rim. ``tests/test_allocation.py`` checks the
+results against scipy SLSQP, cvxpy and random feasible candidates.
 
 Force/angle back: ``c_i`` has one representation with ``|th| < 90 deg`` unless it is
 horizontal (then ``+-90 deg``): the one nearest the previous angle is taken, and a
@@ -45,8 +43,9 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -72,9 +71,6 @@ FloatArray = NDArray[np.float64]
 _SATURATION_TOL = 1e-6
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
-_MAX_NEWTON = 25
-#: Dual multipliers beyond this mean the request is (nearly) unattainable: stop Newton.
-_LAMBDA_MAX = 1e6
 
 
 @dataclass(frozen=True)
@@ -124,9 +120,6 @@ class _Problem:
     b: FloatArray  # (m, 2 nb)
     rho: FloatArray  # (nb,)
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
-    bt: FloatArray  # (2 nb, m) contiguous B'
-    b3: FloatArray  # (m, nb, 2)
-    gram: FloatArray  # (nb, m, m): B_k B_k' per block
 
 
 def _build_problem(
@@ -146,90 +139,26 @@ def _build_problem(
         # every member's vector has norm |z_k| = |y_k| / sqrt(n_k) <= f_max
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
-    b3 = b.reshape(b.shape[0], len(groups), 2)
-    gram = np.einsum("mkj,nkj->kmn", b3, b3)
-    return _Problem(b=b, rho=rho, to_c=s, bt=np.ascontiguousarray(b.T), b3=b3, gram=gram)
+    return _Problem(b=b, rho=rho, to_c=s)
 
 
-def _dual_value(lam: FloatArray, t: FloatArray, nv: FloatArray, rho: FloatArray, eps: float) -> float:
-    huber = np.where(nv <= rho, 0.5 * nv**2, rho * nv - 0.5 * rho**2)
-    return float(lam @ t - 0.5 * eps * (lam @ lam) - huber.sum())
+class _ConeSolver:
+    """The allocation as three small second-order cone programs for Clarabel (interior point).
 
+    1. ``min |y|^2/2`` s.t. ``B y = t``, ``(rho_k, y_k)`` in the Lorentz cone: the
+       minimum-effort allocation; Clarabel reports ``PrimalInfeasible`` when ``t`` is
+       out of reach.
+    2. ``min s`` s.t. ``|B y - t| <= s`` and the discs: the least residual (a linear
+       objective, so ``s`` is exact to the solver's tolerance, not its square root).
+    3. ``min |y|^2/2`` s.t. ``|B y - t| <= bound`` and the discs: minimum effort among
+       the least-squares solutions.
 
-def _primal(p: _Problem, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """``y(lambda)``: each block of ``B' lambda`` projected on its disc; also v, |v|, the scale."""
-    v = (p.bt @ lam).reshape(-1, 2)
-    nv = np.sqrt(np.einsum("ij,ij->i", v, v))
-    k = np.minimum(1.0, p.rho / np.maximum(nv, 1e-300))
-    return (v * k[:, None]).ravel(), v, nv, k
-
-
-def _newton(p: _Problem, t: FloatArray, lam: FloatArray, eps: float, tol: float) -> FloatArray:
-    """Maximise the dual ``lambda't - eps|lambda|^2/2 - sum Huber`` by regularised semismooth Newton.
-
-    The generalised Hessian ``sum_k B_k J_k B_k'`` (``J_k = I`` inside the disc,
-    ``(rho/|v|)(I - u u')`` outside) is singular when several discs are saturated,
-    hence the Levenberg-Marquardt term ``mu I`` with ``mu`` proportional to the
-    gradient norm (superlinear convergence is kept). A full step is taken when it
-    shrinks the gradient, else Armijo backtracking on the concave dual.
-    """
-    m = p.b.shape[0]
-    b, rho = p.b, p.rho
-    eye = np.eye(m)
-    y, v, nv, k = _primal(p, lam)
-    grad = t - eps * lam - b @ y
-    gnorm = float(np.sqrt(grad @ grad))
-    history: list[float] = []
-    for it in range(_MAX_NEWTON):
-        if gnorm <= tol or float(np.abs(lam).max(initial=0.0)) > _LAMBDA_MAX:
-            break
-        if it >= 3 and gnorm > 0.25 * history[-1]:
-            break  # not converging fast: unattainable or on the boundary, the caller falls back
-        history.append(gnorm)
-        h = np.tensordot(k, p.gram, axes=1)
-        sat = k < 1.0
-        if sat.any():
-            u = v[sat] / nv[sat, None]
-            wv = np.einsum("mkj,kj->mk", p.b3[:, sat, :], u)
-            h -= (wv * k[sat]) @ wv.T
-        h += (eps + 1e-3 * min(1.0, gnorm)) * eye
-        d = np.linalg.solve(h, grad)
-        lam_new = lam + d
-        y_new, v_new, nv_new, k_new = _primal(p, lam_new)
-        grad_new = t - eps * lam_new - b @ y_new
-        gnorm_new = float(np.sqrt(grad_new @ grad_new))
-        if gnorm_new > 0.9 * gnorm:
-            g0 = _dual_value(lam, t, nv, rho, eps)
-            slope = float(grad @ d)
-            step = 1.0
-            for _ls in range(30):
-                if _dual_value(lam_new, t, nv_new, rho, eps) >= g0 + 1e-4 * step * slope:
-                    break
-                step *= 0.5
-                lam_new = lam + step * d
-                y_new, v_new, nv_new, k_new = _primal(p, lam_new)
-            else:
-                break  # no ascent left within rounding
-            grad_new = t - eps * lam_new - b @ y_new
-            gnorm_new = float(np.sqrt(grad_new @ grad_new))
-        lam, v, nv, k, grad, gnorm = lam_new, v_new, nv_new, k_new, grad_new, gnorm_new
-    return lam
-
-
-class _ConicFallback:
-    """The allocation as second-order cone programs for Clarabel (interior point).
-
-    Used when the Newton fast path does not reach an exact solution: the request is
-    unattainable, or attainable only on the boundary of the attainable set, where
-    the dual optimum lies at infinity. First ``min s`` with ``|B y - t| <= s`` and
-    every ``|y_k| <= rho_k`` (a linear objective, so ``s`` comes out to the solver's
-    tolerance, ~1e-10, not its square root); then, when ``s`` is not ~0, the
-    minimum effort ``min |y|^2/2`` among the ``y`` with ``|B y - t| <= s (1 + 5e-10)``
-    (kept only if its residual is within ``1e-9`` relative of ``s``).
+    The three are built once; their data are updated in place (the B block is kept
+    dense in the sparsity pattern so held-angle re-solves can change it).
     """
 
     def __init__(self, p: _Problem) -> None:
-        import clarabel  # imported here: only the fallback needs it
+        import clarabel  # imported here: importing the module stays light
         from scipy import sparse
 
         m, n = p.b.shape
@@ -237,69 +166,87 @@ class _ConicFallback:
         self._n, self._m = n, m
         settings = clarabel.DefaultSettings()
         settings.verbose = False
-        settings.tol_gap_abs = 1e-12
-        settings.tol_gap_rel = 1e-12
-        settings.tol_feas = 1e-12
+        settings.tol_gap_abs = 1e-10
+        settings.tol_gap_rel = 1e-10
+        settings.tol_feas = 1e-10
         settings.presolve_enable = False
-        cones = [clarabel.SecondOrderConeT(m + 1)] + [clarabel.SecondOrderConeT(3) for _ in range(nb)]
-        rows = m + 1 + 3 * nb
-        # x = [y, s]; slack = b - A x: (s, t - B y) then (rho_k, y_k)
-        a = np.zeros((rows, n + 1))
+        discs = [clarabel.SecondOrderConeT(3) for _ in range(nb)]
+        # x = [y, s]; slack = b - A x: rows (s, t - B y), then (rho_k, y_k) per disc
+        a = np.zeros((m + 1 + 3 * nb, n + 1))
         a[0, n] = -1.0
         a[1 : m + 1, :n] = p.b
-        b = np.zeros(rows)
+        b = np.zeros(m + 1 + 3 * nb)
         for k in range(nb):
             a[m + 1 + 3 * k + 1, 2 * k] = -1.0
             a[m + 1 + 3 * k + 2, 2 * k + 1] = -1.0
             b[m + 1 + 3 * k] = p.rho[k]
-        self._b = b
-        self._a = a
-        # keep every entry of the B block in the sparsity pattern so that held-angle
-        # re-solves (other B, same shape) can update the data in place
+        self._a, self._b = a, b
         pattern = a.copy()
         pattern[1 : m + 1, :n] = 1.0
-        ls_a = sparse.csc_matrix(pattern)
-        self._ls_idx = (ls_a.indices.copy(), np.repeat(np.arange(n + 1), np.diff(ls_a.indptr)))
-        ls_a.data = a[self._ls_idx]
+
+        def matrix(rows: slice, cols: slice) -> tuple[Any, tuple[FloatArray, FloatArray]]:
+            csc = sparse.csc_matrix(pattern[rows, cols])
+            r0 = rows.start or 0
+            idx = (csc.indices + r0, np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr)))
+            csc.data = a[idx]
+            return csc, idx
+
+        eq_a, self._eq_idx = matrix(slice(1, None), slice(0, n))
+        self._eq = clarabel.DefaultSolver(
+            sparse.identity(n, format="csc"), np.zeros(n), eq_a, b[1:].copy(),
+            [clarabel.ZeroConeT(m), *discs], settings,
+        )  # fmt: skip
+        cones = [clarabel.SecondOrderConeT(m + 1), *discs]
+        ls_a, self._ls_idx = matrix(slice(0, None), slice(0, n + 1))
         self._ls = clarabel.DefaultSolver(
             sparse.csc_matrix((n + 1, n + 1)), np.r_[np.zeros(n), 1.0], ls_a, b.copy(), cones, settings
         )
-        # effort: x = y only, residual bound as data
-        eff_a = sparse.csc_matrix(np.delete(pattern, n, axis=1))
-        self._eff_idx = (eff_a.indices.copy(), np.repeat(np.arange(n), np.diff(eff_a.indptr)))
-        eff_a.data = a[self._eff_idx]
-        self._effort = clarabel.DefaultSolver(
+        eff_a, self._eff_idx = matrix(slice(0, None), slice(0, n))
+        self._eff = clarabel.DefaultSolver(
             sparse.identity(n, format="csc"), np.zeros(n), eff_a, b.copy(), cones, settings
         )
         self._current = p.b.copy()
+        self._solved = clarabel.SolverStatus.Solved
+        self._almost = clarabel.SolverStatus.AlmostSolved
 
-    def use(self, p: _Problem) -> _ConicFallback:
+    def use(self, p: _Problem) -> _ConeSolver:
         """Switch to the matrix of ``p`` (same shape as the one built for); returns self."""
-        if p.b.shape == self._current.shape and not np.array_equal(p.b, self._current):
+        if not np.array_equal(p.b, self._current):
             self._a[1 : self._m + 1, : self._n] = p.b
+            self._eq.update(A=self._a[self._eq_idx])
             self._ls.update(A=self._a[self._ls_idx])
-            self._effort.update(A=self._a[self._eff_idx])
+            self._eff.update(A=self._a[self._eff_idx])
             self._current = p.b.copy()
         return self
 
+    def min_effort_exact(self, t: FloatArray) -> FloatArray | None:
+        """Program 1: the minimum-effort ``y`` with ``B y = t``, or None if out of reach."""
+        b = self._b[1:].copy()
+        b[: self._m] = t
+        self._eq.update(b=b)
+        sol = self._eq.solve()
+        if sol.status not in (self._solved, self._almost):
+            return None
+        return np.asarray(sol.x, dtype=np.float64)
+
     def least_squares(self, t: FloatArray) -> FloatArray:
-        """A ``y`` in the discs minimising ``|B y - t|``."""
+        """Program 2: a ``y`` in the discs minimising ``|B y - t|``."""
         b = self._b.copy()
         b[1 : self._m + 1] = t
         self._ls.update(b=b)
         return np.asarray(self._ls.solve().x, dtype=np.float64)[: self._n]
 
     def min_effort(self, t: FloatArray, bound: float) -> FloatArray:
-        """The smallest ``y`` in the discs with ``|B y - t| <= bound``."""
+        """Program 3: the smallest ``y`` in the discs with ``|B y - t| <= bound``."""
         b = self._b.copy()
         b[0] = bound
         b[1 : self._m + 1] = t
-        self._effort.update(b=b)
-        return np.asarray(self._effort.solve().x, dtype=np.float64)
+        self._eff.update(b=b)
+        return np.asarray(self._eff.solve().x, dtype=np.float64)
 
 
 def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
-    """Clip each block of ``y`` into its disc (removes the interior point's last 1e-9)."""
+    """Clip each block of ``y`` into its disc (removes an interior point's last 1e-10)."""
     yb = y.reshape(-1, 2).copy()
     n = np.sqrt((yb * yb).sum(axis=1))
     over = n > p.rho
@@ -307,32 +254,24 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
     return yb.ravel()
 
 
-def _solve(
-    p: _Problem, t: FloatArray, lam0: FloatArray | None, fallback: Callable[[], _ConicFallback]
-) -> tuple[FloatArray, FloatArray | None, bool]:
-    """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, lambda, exact).
-
-    Fast path: the exact dual (``eps = 0``) by Newton, warm-started; it converges in
-    a few steps for every request strictly inside the attainable set. Otherwise the
-    conic fallback decides.
-    """
-    m = p.b.shape[0]
+def _solve(p: _Problem, t: FloatArray, solver: _ConeSolver) -> tuple[FloatArray, bool]:
+    """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable)."""
     scale = 1.0 + float(np.abs(t).max(initial=0.0))
-    lam = np.zeros(m) if lam0 is None or lam0.shape != (m,) else lam0
-    lam = _newton(p, t, lam, 0.0, 1e-11 * scale)
-    y, *_ = _primal(p, lam)
-    if float(np.abs(p.b @ y - t).max()) <= 1e-10 * scale:
-        return y, lam, True
-    _log.debug("allocation fast path did not converge (|t| = %.3g): cone-program fallback", scale - 1.0)
-    fb = fallback().use(p)
-    y = _project_discs(p, fb.least_squares(t))
+    cones = solver.use(p)
+    y_exact = cones.min_effort_exact(t)
+    if y_exact is not None:
+        y = _project_discs(p, y_exact)
+        if float(np.abs(p.b @ y - t).max()) <= 1e-9 * scale:
+            return y, True
+    y = _project_discs(p, cones.least_squares(t))
     res = float(np.linalg.norm(p.b @ y - t))
     if res <= 1e-8 * scale:
-        return y, None, False  # attainable, on the boundary
-    y_eff = _project_discs(p, fb.min_effort(t, res * (1.0 + 5e-10)))
+        return y, True  # attainable, on the boundary of the attainable set
+    _log.debug("allocation: request out of reach by %.3g (weighted)", res)
+    y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10)))
     if float(np.linalg.norm(p.b @ y_eff - t)) <= res * (1.0 + 1e-9):
-        return y_eff, None, False
-    return y, None, False
+        return y_eff, False
+    return y, False
 
 
 # ------------------------------------------------------------------ angles
@@ -360,7 +299,10 @@ def _target_angle(a: float, b: float, prev: float, limit: float, margin: float) 
         return prev
     phi = _fold(math.atan2(a, b))
     # the representation continuous with prev: phi or phi -+ pi, whichever is nearest
-    cont = min((phi, phi - math.pi, phi + math.pi), key=lambda x: abs(x - prev))
+    cont = phi
+    for alt in (phi - math.pi, phi + math.pi):
+        if abs(alt - prev) < abs(cont - prev):
+            cont = alt
     if abs(cont) <= limit + 1e-12:
         return max(-limit, min(limit, cont))
     if abs(cont) - limit <= margin and abs(prev) >= limit - margin:
@@ -368,13 +310,16 @@ def _target_angle(a: float, b: float, prev: float, limit: float, margin: float) 
     return max(-limit, min(limit, phi))
 
 
-def _reach(g: ThrusterGroup, lo: FloatArray, hi: FloatArray) -> tuple[float, float]:
+def _reach(g: ThrusterGroup, lo: Sequence[float], hi: Sequence[float]) -> tuple[float, float]:
     """The tilt interval every member of ``g`` can reach this step (the leader's if they disagree)."""
-    g_lo = max(float(lo[i]) for i, _ in g.members)
-    g_hi = min(float(hi[i]) for i, _ in g.members)
+    if len(g.members) == 1:
+        i = g.members[0][0]
+        return lo[i], hi[i]
+    g_lo = max(lo[i] for i, _ in g.members)
+    g_hi = min(hi[i] for i, _ in g.members)
     if g_lo > g_hi:
         lead = g.members[0][0]
-        return float(lo[lead]), float(hi[lead])
+        return lo[lead], hi[lead]
     return g_lo, g_hi
 
 
@@ -382,7 +327,7 @@ def _reach(g: ThrusterGroup, lo: FloatArray, hi: FloatArray) -> tuple[float, flo
 
 
 class ThrustAllocator:
-    """Stateful allocator for the control loop: remembers angles (continuity, slew) and the dual.
+    """Stateful allocator for the control loop: remembers the last angles (continuity, slew).
 
     ``dofs`` are the wrench components asked for (indices into [X, Y, Z, K, M, N]);
     the others are held at zero (``hold_others=True``) or left free. ``weights``
@@ -422,16 +367,13 @@ class ThrustAllocator:
         self.groups = tuple(groups)
         self.flip_margin_rad = float(flip_margin_rad)
         self._w = wrench_matrix(vehicle.positions_m, vehicle.tilt_planes)
-        self._q_rows = q[list(self.rows)]
+        self._row_idx = np.array(self.rows)
+        self._free_idx = np.array([j for j in range(6) if j not in self.dofs], dtype=int)
+        self._q_rows = q[self._row_idx]
         self._base = _build_problem(self._w, self.rows, self._q_rows, self.groups, vehicle.force_max_n)
         self._angle = np.zeros(n_thr)
-        self._lam: FloatArray | None = None
-        self._conic: _ConicFallback | None = None
-
-    def _fallback(self) -> _ConicFallback:
-        if self._conic is None:
-            self._conic = _ConicFallback(self._base)
-        return self._conic
+        # built now, not on the first call: the control loop should not see the setup
+        self._cones = _ConeSolver(self._base)
 
     @property
     def angle_rad(self) -> FloatArray:
@@ -446,7 +388,6 @@ class ThrustAllocator:
             raise AllocationError(f"angle_rad must be {n_thr} finite numbers")
         lim = self.vehicle.angle_max_rad
         self._angle = np.clip(a, -lim, lim)
-        self._lam = None
 
     def _requested(self, tau: ArrayLike) -> FloatArray:
         t = np.asarray(tau, dtype=np.float64).ravel()
@@ -469,66 +410,61 @@ class ThrustAllocator:
             raise AllocationError(f"dt_s must be > 0, got {dt_s}")
         veh = self.vehicle
         lim = veh.angle_max_rad
-        prev = self._angle
-        if dt_s is None:
-            lo = np.full(prev.shape, -lim)
-            hi = np.full(prev.shape, lim)
-        else:
-            step = veh.servo.slew_rate_rad_s * dt_s
-            lo = np.maximum(prev - step, -lim)
-            hi = np.minimum(prev + step, lim)
-        t = full[list(self.rows)] * self._q_rows
+        f_max = veh.force_max_n
+        prev = self._angle.tolist()
+        step = math.inf if dt_s is None else veh.servo.slew_rate_rad_s * dt_s
+        lo = [max(p - step, -lim) for p in prev]
+        hi = [min(p + step, lim) for p in prev]
+        t = full[self._row_idx] * self._q_rows
         groups = list(self.groups)
         problem = self._base
-        y, lam, _ = _solve(problem, t, self._lam, self._fallback)
-        self._lam = lam
-        held: set[int] = set()
+        solver = self._cones
+        y, _ = _solve(problem, t, solver)
+        thetas: dict[int, float] = {}
         for _pass in range(len(groups) + 1):
-            c = (problem.to_c @ y).reshape(-1, 2)
+            c = (problem.to_c @ y).reshape(-1, 2).tolist()
             changed = False
             for k, g in enumerate(groups):
-                if g.angle_rad is not None or k in held:
+                if g.angle_rad is not None:
                     continue
                 lead, lead_sign = g.members[0]
-                a, b = lead_sign * c[lead]
-                want = _target_angle(a, b, float(prev[lead]), lim, self.flip_margin_rad)
+                a, b = lead_sign * c[lead][0], lead_sign * c[lead][1]
+                want = _target_angle(a, b, prev[lead], lim, self.flip_margin_rad)
                 g_lo, g_hi = _reach(g, lo, hi)
                 reach = min(max(want, g_lo), g_hi)
-                exact_ok = reach == want and _same_line(math.atan2(a, b), want)
-                if not exact_ok and math.hypot(a, b) >= _ZERO_FORCE_N:
+                thetas[k] = reach
+                if math.hypot(a, b) >= _ZERO_FORCE_N and not (
+                    reach == want and _same_line(math.atan2(a, b), want)
+                ):
+                    # cannot point along the wanted vector this step: hold the reachable
+                    # angle and solve again so the other thrusters make up what they can
                     groups[k] = ThrusterGroup(g.members, reach)
-                    held.add(k)
                     changed = True
             if not changed:
                 break
-            problem = _build_problem(self._w, self.rows, self._q_rows, groups, veh.force_max_n)
-            y, _, _ = _solve(problem, t, lam, self._fallback)
-        c = (problem.to_c @ y).reshape(-1, 2)
-        force = np.zeros(len(veh.thrusters))
-        angle = prev.copy()
-        for g in groups:
+            problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max)
+            y, _ = _solve(problem, t, solver)
+        c = (problem.to_c @ y).reshape(-1, 2).tolist()
+        force = [0.0] * len(prev)
+        angle = list(prev)
+        for k, g in enumerate(groups):
             lead, lead_sign = g.members[0]
-            if g.angle_rad is not None:
-                theta = g.angle_rad
-            else:
-                a, b = lead_sign * c[lead]
-                g_lo, g_hi = _reach(g, lo, hi)
-                theta = _target_angle(a, b, float(prev[lead]), lim, self.flip_margin_rad)
-                theta = min(max(theta, g_lo), g_hi)
-            e = np.array([math.sin(theta), math.cos(theta)])
-            f_lead = float(lead_sign * c[lead] @ e)
+            theta = g.angle_rad if g.angle_rad is not None else thetas[k]
+            # the signed force along the chosen tilt: the projection of the wanted vector
+            f_lead = lead_sign * (c[lead][0] * math.sin(theta) + c[lead][1] * math.cos(theta))
             for i, sign in g.members:
                 angle[i] = theta
-                force[i] = float(np.clip(sign * f_lead, -veh.force_max_n, veh.force_max_n))
-        achieved = veh.wrench(force, angle)
+                force[i] = min(max(sign * f_lead, -f_max), f_max)
+        force_n = np.array(force)
+        angle_rad = np.array(angle)
+        achieved = veh.wrench(force_n, angle_rad)
         residual = full - achieved
         if not self.hold_others:
-            free = [j for j in range(6) if j not in self.dofs]
-            residual[free] = 0.0
+            residual[self._free_idx] = 0.0
         saturated = bool(np.linalg.norm(residual * self.weights) > _SATURATION_TOL)
-        self._angle = angle
+        self._angle = angle_rad.copy()
         return Allocation(
-            force_n=force, angle_rad=angle.copy(), wrench=achieved, residual=residual, saturated=saturated
+            force_n=force_n, angle_rad=angle_rad, wrench=achieved, residual=residual, saturated=saturated
         )
 
 
