@@ -68,6 +68,16 @@ PAPER: dict[str, Any] = {
     },
 }
 
+#: Which of the paper's figures each of ours is the kind of (labels in the paper's source).
+FIGURE_KINDS: dict[str, str] = {
+    "fig_sine_tracking": "sine tracking, (a) without, (b) with disturbance: the paper's fig:simu_trajectory",
+    "fig_theta_tilde_norm": "norm of the estimation error: the paper's fig:norm",
+    "fig_depth_orientation": "depth, orientation: the paper's fig:simu_depth_orientation (all controllers)",
+    "fig_yaw_step": "yaw step FF-AMPC, PID (and MPC): the paper's fig:trajectory_tracking (b, c), simulated",
+    "fig_combined_motion": "surge-roll and sway-pitch: the paper's fig:combined_motion (b), (c), simulated",
+    "fig_helix_spiral": "helix and spiral (the abstract's composite trajectories), simulated",
+}
+
 #: Time of the pool experiment's convergence figure ([paper] IV-B: "within 13 s").
 YAW_WINDOW_S = 13.0
 
@@ -90,6 +100,11 @@ SCENARIOS: tuple[tuple[str, str, bool], ...] = (
     ("yaw-step", "yaw-step", True),
 )
 
+#: Composite maneuvers, FF-AMPC only, no disturbance: the paper's pool combined motions
+#: (surge-roll, sway-pitch) simulated, and the helix and spiral of its abstract.
+COMPOSITES: tuple[str, ...] = ("surge-roll", "sway-pitch", "helix", "spiral")
+COMPOSITE_CONTROLLER = "ffampc"
+
 
 def run_paper(
     seed: int = 0,
@@ -108,6 +123,15 @@ def run_paper(
             cb = None if progress is None else (lambda f, label=label: progress(label, f))
             options = RunOptions(controller=c, disturbance=dist, seed=seed, duration_s=duration_s)
             out.runs[(key, c)] = run_mission(mission, options, veh, progress=cb)
+    if COMPOSITE_CONTROLLER in controllers:
+        for name in COMPOSITES:
+            mission = out.missions.setdefault(name, load_mission(name))
+            label = f"{name}/{COMPOSITE_CONTROLLER}"
+            cb = None if progress is None else (lambda f, label=label: progress(label, f))
+            options = RunOptions(
+                controller=COMPOSITE_CONTROLLER, disturbance=False, seed=seed, duration_s=duration_s
+            )
+            out.runs[(name, COMPOSITE_CONTROLLER)] = run_mission(mission, options, veh, progress=cb)
     return out
 
 
@@ -194,8 +218,27 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
     out["allocation_time_us"] = {
         f"{key}/{c}": res.metrics["allocation_time_us"] for (key, c), res in r.items()
     }
+    out["composites"] = {
+        name: {
+            "rmse": r[(name, COMPOSITE_CONTROLLER)].metrics["rmse"],
+            "max_abs_error_after_10s": _max_error_after(r[(name, COMPOSITE_CONTROLLER)], 10.0),
+            "saturated_fraction": r[(name, COMPOSITE_CONTROLLER)].metrics["saturated_fraction"],
+        }
+        for name in COMPOSITES
+        if (name, COMPOSITE_CONTROLLER) in r
+    }
     out["checks"] = _checks(out, ctrls)
     return out
+
+
+def _max_error_after(result: RunResult, t0_s: float) -> dict[str, float]:
+    rec = result.record
+    e = tracking_error(rec.eta, rec.eta_ref, result.mission.dofs)
+    late = rec.t_s >= t0_s
+    if not np.any(late):
+        return {DOF_NAMES[d]: math.nan for d in result.mission.dofs}
+    m = np.abs(e[late]).max(axis=0)
+    return {DOF_NAMES[d]: float(m[j]) for j, d in enumerate(result.mission.dofs)}
 
 
 def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
@@ -356,7 +399,7 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     axes[0].legend(fontsize=8, ncol=4)
     axes[1].set_xlabel("t (s)")
     fig.tight_layout()
-    paths.append(out_dir / "fig7_sine_tracking.png")
+    paths.append(out_dir / "fig_sine_tracking.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -379,7 +422,7 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    paths.append(out_dir / "fig8_theta_tilde_norm.png")
+    paths.append(out_dir / "fig_theta_tilde_norm.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -398,7 +441,7 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     axes[1, 1].set_xlabel("t (s)")
     fig.suptitle("Depth-orientation: (a) depth, (b) roll, pitch, yaw", fontsize=10)
     fig.tight_layout()
-    paths.append(out_dir / "fig9_depth_orientation.png")
+    paths.append(out_dir / "fig_depth_orientation.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
@@ -415,9 +458,47 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle("Yaw step 0 -> 45 deg (simulated pool experiment)", fontsize=10)
     fig.tight_layout()
-    paths.append(out_dir / "fig10_yaw_step.png")
+    paths.append(out_dir / "fig_yaw_step.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
+
+    # combined motion kind: linear distance (left axis) and angle (right axis), simulated
+    if ("surge-roll", COMPOSITE_CONTROLLER) in r and ("sway-pitch", COMPOSITE_CONTROLLER) in r:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+        for ax, name, lin, ang in zip(axes, ("surge-roll", "sway-pitch"), (0, 1), (3, 4), strict=True):
+            rec = r[(name, COMPOSITE_CONTROLLER)].record
+            ax.plot(rec.t_s, rec.eta_ref[:, lin], "k--", lw=0.9)
+            ax.plot(rec.t_s, rec.eta[:, lin], "C0", lw=1.2, label=f"{DOF_NAMES[lin]} (m)")
+            ax.set_ylabel(f"{DOF_NAMES[lin]} (m)", color="C0")
+            ax2 = ax.twinx()
+            ax2.plot(rec.t_s, np.degrees(rec.eta_ref[:, ang]), "k:", lw=0.9)
+            ax2.plot(rec.t_s, np.degrees(rec.eta[:, ang]), "C3", lw=1.2)
+            ax2.set_ylabel(f"{DOF_NAMES[ang]} (deg)", color="C3")
+            ax.set_xlabel("t (s)")
+            ax.set_title(f"{name} (FF-AMPC, simulated; dashed: reference)", fontsize=9)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        paths.append(out_dir / "fig_combined_motion.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    if ("helix", COMPOSITE_CONTROLLER) in r and ("spiral", COMPOSITE_CONTROLLER) in r:
+        fig = plt.figure(figsize=(11, 4.2))
+        for i, name in enumerate(("helix", "spiral")):
+            rec = r[(name, COMPOSITE_CONTROLLER)].record
+            ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+            ax.plot(
+                rec.eta_ref[:, 1], rec.eta_ref[:, 0], -rec.eta_ref[:, 2], "k--", lw=0.9, label="reference"
+            )
+            ax.plot(rec.eta[:, 1], rec.eta[:, 0], -rec.eta[:, 2], "C0", lw=1.2, label="FF-AMPC")
+            ax.set_xlabel("east y (m)")
+            ax.set_ylabel("north x (m)")
+            ax.set_zlabel("up -z (m)")
+            ax.set_title(name, fontsize=9)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(out_dir / "fig_helix_spiral.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
     return paths
 
 
@@ -556,6 +637,14 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("")
     for name in dict.fromkeys(m for _, m, _ in SCENARIOS):
         lines.append(_scenario_text(runs.missions[name], runs, veh))
+    for name in COMPOSITES:
+        if name in runs.missions:
+            m = runs.missions[name]
+            dur = runs.duration_override_s or m.duration_s
+            lines.append(
+                f"- **{name}** ({m.description}): all six DOF, FF-AMPC only, no disturbance, "
+                f"model bias {m.model_error_pct:g} %, {dur:g} s."
+            )
     lines.append(
         "- The disturbance's pose amplitude becomes a force: A_i = eta_e,i |-M_ii w^2 + j D_lin,ii w| "
         "(the steady open-loop response of the linearly damped, uncoupled DOF i to that force is a sine "
@@ -594,6 +683,27 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("")
     lines.extend(_yaw_table(s, ctrls))
     lines.append("")
+    if s["composites"]:
+        lines.append("## Composite maneuvers (beyond the paper's simulations), FF-AMPC, all six DOF")
+        lines.append("")
+        lines.append(
+            "| mission | RMSE x, y, z (m) | RMSE roll, pitch, yaw (rad) | max abs error after 10 s "
+            "(x y z m; roll pitch yaw rad) | allocation saturated |"
+        )
+        lines.append("|---|---|---|---|---|")
+        for name, c in s["composites"].items():
+            rm, mx = c["rmse"], c["max_abs_error_after_10s"]
+            lines.append(
+                f"| {name} | {', '.join(_f(rm[d], 3) for d in ('x', 'y', 'z'))} "
+                f"| {', '.join(_f(rm[d], 3) for d in ('roll', 'pitch', 'yaw'))} "
+                f"| {' '.join(_f(mx[d], 3) for d in DOF_NAMES)} | {100 * c['saturated_fraction']:.0f} % |"
+            )
+        lines.append("")
+        lines.append(
+            "The pool's surge-roll and sway-pitch runs of the paper are open-ended demonstrations "
+            "(no numbers); these are simulated closed-loop versions."
+        )
+        lines.append("")
     lines.append("## Theta-tilde norm")
     lines.append("")
     lines.append(
@@ -637,7 +747,10 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("## Figures")
     lines.append("")
     for p in figs:
-        lines.append(f"![{p.stem}]({p.name})")
+        lines.append(f"- {FIGURE_KINDS.get(p.stem, p.stem)}")
+        lines.append("")
+        lines.append(f"  ![{p.stem}]({p.name})")
+        lines.append("")
     lines.append("")
     path = out_dir / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")

@@ -240,8 +240,11 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     for needle in ("Table III", "Table IV", "yaw step", "Theta-tilde", "Where ours fall short",
                    str(PAPER["table3"]["mpc"][1]), "69.6", "68.5", "86.7", "0.25", "0.05"):
         assert needle in text, needle
-    for fig in ("fig7_sine_tracking", "fig8_theta_tilde_norm", "fig9_depth_orientation", "fig10_yaw_step"):
+    figs = ("sine_tracking", "theta_tilde_norm", "depth_orientation", "yaw_step")
+    figs += ("combined_motion", "helix_spiral")
+    for fig in (f"fig_{f}" for f in figs):
         assert (tmp_path / f"{fig}.png").stat().st_size > 5000
         assert f"({fig}.png)" in text
     res = json.loads((tmp_path / "results.json").read_text(encoding="utf-8"))
     assert set(res["table3"]) == {"ffampc", "mpc", "pid"} and res["checks"]
+    assert set(res["composites"]) == {"surge-roll", "sway-pitch", "helix", "spiral"}
