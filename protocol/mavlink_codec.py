@@ -208,44 +208,59 @@ class MavCodec:
     def decode(self, data: bytes | bytearray) -> list[Message]:
         """Parse a chunk of received bytes; return the accepted messages (never raises on bad bytes)."""
         self._bytes_in += len(data)
-        try:
-            msgs = self.mav.parse_buffer(data)
-        except mavlink.MAVError:  # robust_parsing turns these into BAD_DATA; kept as a backstop
-            self._bad += 1
-            return []
-        if not msgs:
-            return []
+        mav = self.mav
         out: list[Message] = []
         last = self._last_seq
-        for m in msgs:
-            h = m._header
-            if h.msgId < 0:
-                self._drop(m)
-                continue
-            key = h.srcSystem << 8 | h.srcComponent
-            prev = last.get(key)
-            if prev is not None:
-                gap = (h.seq - prev - 1) & 0xFF
-                if gap and gap != 0xFF:  # 0xFF: a duplicate of the previous frame, not 255 lost
-                    self._lost[key] = self._lost.get(key, 0) + gap
-            last[key] = h.seq
-            out.append(m)
+        try:
+            # parse_buffer's loop, written out so that a damaged frame can be rescanned
+            m = mav.parse_char(data)
+            while m is not None:
+                h = m._header
+                if h.msgId < 0:
+                    if self._drop(m):
+                        self._rescan(m)
+                else:
+                    key = h.srcSystem << 8 | h.srcComponent
+                    prev = last.get(key)
+                    if prev is not None:
+                        gap = (h.seq - prev - 1) & 0xFF
+                        if gap and gap != 0xFF:  # 0xFF: a duplicate of the previous frame, not 255 lost
+                            self._lost[key] = self._lost.get(key, 0) + gap
+                    last[key] = h.seq
+                    out.append(m)
+                m = mav.parse_char(b"")
+        except mavlink.MAVError:  # robust_parsing turns these into BAD_DATA; kept as a backstop
+            self._bad += 1
         self._packets_in += len(out)
         return out
 
-    def _drop(self, m: Message) -> None:
+    def _rescan(self, m: Message) -> None:
+        """Put a refused frame's bytes after its start marker back in front of the parser.
+
+        Why: pymavlink consumes the whole length a damaged header announced, so a good
+        frame behind a corrupted length byte would be swallowed with it. Rescanning from
+        the byte after the marker finds it again; each rescan drops at least one byte.
+        """
+        mav = self.mav
+        mav.buf = bytearray(m.get_msgbuf()[1:]) + mav.buf[mav.buf_index :]
+        mav.buf_index = 0
+
+    def _drop(self, m: Message) -> bool:
+        """Count a dropped frame; True when its bytes should be rescanned."""
         if m._header.msgId == _UNKNOWN:
             self._unknown += 1
-            return
+            return False
         reason = str(getattr(m, "reason", ""))
         if reason == "Bad prefix":
             self._garbage += len(m.get_msgbuf())
-        elif reason.startswith("invalid MAVLink CRC"):
+            return False
+        if reason.startswith("invalid MAVLink CRC"):
             self._crc += 1
-        elif reason == "Invalid signature":
-            pass  # counted by _allow_unsigned
-        else:
-            self._bad += 1
+            return True
+        if reason == "Invalid signature":
+            return False  # counted by _allow_unsigned; the frame itself was intact
+        self._bad += 1
+        return True
 
     # ------------------------------------------------------------ state
 

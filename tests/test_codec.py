@@ -112,10 +112,21 @@ def test_garbage_crc_and_unknown_ids_are_counted_not_raised() -> None:
     got = rx.decode(stream)
     assert len(got) == 2
     s = rx.stats
-    assert s.garbage_bytes == len(junk)
+    # the refused frame's bytes after its marker are rescanned and, holding no frame, are garbage too
+    assert s.garbage_bytes == len(junk) + len(bad_crc) - 1
     assert s.crc_errors == 1
     assert s.unknown_ids == 1
     assert s.packets_in == 2 and s.bytes_in == len(stream)
+
+
+def test_a_good_frame_behind_a_corrupted_length_byte_is_recovered() -> None:
+    tx, rx = MavCodec(1, 1), MavCodec(2, 1)
+    damaged = bytearray(tx.encode(_setpoint(1).to_message()))
+    damaged[1] = 200  # announces 200 payload bytes: the parser swallows what follows
+    good = [tx.encode(_setpoint(i).to_message()) for i in range(2, 6)]
+    got = rx.decode(bytes(damaged) + b"".join(good) + bytes(300))
+    assert [m.seq for m in got] == [2, 3, 4, 5]
+    assert rx.stats.crc_errors == 1
 
 
 def test_every_single_bit_flip_of_a_setpoint_is_refused() -> None:
