@@ -118,7 +118,9 @@ def cvxpy_twin(ctrl: CascadeMPC) -> CascadeMPC:
     return ctrl
 
 
-def time_steps(ctrl: CascadeMPC, seq: list[tuple[VehicleState, ReferenceWindow]]) -> tuple[np.ndarray, np.ndarray]:
+def time_steps(
+    ctrl: CascadeMPC, seq: list[tuple[VehicleState, ReferenceWindow]]
+) -> tuple[np.ndarray, np.ndarray]:
     """Wall time of each ``step`` (us) and the wrenches it returned."""
     ctrl.reset(seq[0][0])
     times = np.empty(len(seq))
@@ -156,7 +158,10 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
             "mission": mission_name,
             "dofs": list(dofs),
             "ffampc_step_us": {"median": float(np.median(t_ours)), "p99": float(np.percentile(t_ours, 99))},
-            "osqp_solve_us_per_qp": {"median": float(np.median(osqp_us)), "p99": float(np.percentile(osqp_us, 99))},
+            "osqp_solve_us_per_qp": {
+                "median": float(np.median(osqp_us)),
+                "p99": float(np.percentile(osqp_us, 99)),
+            },
             "steps_with_terminal_relaxed": int(relaxed),
         }
         try:
@@ -166,7 +171,10 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
             sub = seq[:cvxpy_steps]
             time_steps(twin, sub[:5])
             t_cvx, w_cvx = time_steps(twin, sub)
-            entry["cvxpy_step_us"] = {"median": float(np.median(t_cvx)), "p99": float(np.percentile(t_cvx, 99))}
+            entry["cvxpy_step_us"] = {
+                "median": float(np.median(t_cvx)),
+                "p99": float(np.percentile(t_cvx, 99)),
+            }
             entry["speedup_vs_cvxpy"] = float(np.median(t_cvx) / np.median(t_ours))
             entry["max_wrench_difference"] = float(np.max(np.abs(w_cvx - w_ours[: len(sub)])))
         except ImportError:
@@ -189,8 +197,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res, indent=2))
     else:
         for case, e in res["cases"].items():
-            print(f"{case}: FF-AMPC step median {e['ffampc_step_us']['median']:.0f} us, "
-                  f"p99 {e['ffampc_step_us']['p99']:.0f} us; cvxpy x{e.get('speedup_vs_cvxpy', math.nan):.1f}")
+            print(
+                f"{case}: FF-AMPC step median {e['ffampc_step_us']['median']:.0f} us, "
+                f"p99 {e['ffampc_step_us']['p99']:.0f} us; cvxpy x{e.get('speedup_vs_cvxpy', math.nan):.1f}"
+            )
     return 0
 
 

@@ -242,23 +242,27 @@ def _loop(r: _Reader, outer: bool) -> LoopConfig:
     nc = r.integer("nc", lo=1, hi=200)
     if nc > np_:
         raise r.fail("nc", f"must be <= np ({np_}), got {nc}")
-    common = {
-        "np": np_,
-        "nc": nc,
-        "r1": r.number("r1", lo=0.0, lo_open=True),
-        "r2": r.number("r2", lo=0.0, lo_open=True),
-        "terminal": r.boolean("terminal"),
-    }
+    r1 = r.number("r1", lo=0.0, lo_open=True)
+    r2 = r.number("r2", lo=0.0, lo_open=True)
+    terminal = r.boolean("terminal")
     if outer:
         return LoopConfig(
-            **common,
+            np=np_,
+            nc=nc,
+            r1=r1,
+            r2=r2,
+            terminal=terminal,
             error_scale=r.vector("error_scale", 6, positive=True),
             velocity_fraction=r.number("velocity_fraction", lo=0.0, hi=1.0, lo_open=True),
             velocity_cap=r.vector("velocity_cap", 6, positive=True),
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
         )
     return LoopConfig(
-        **common,
+        np=np_,
+        nc=nc,
+        r1=r1,
+        r2=r2,
+        terminal=terminal,
         delta_tau_fraction=r.number("delta_tau_fraction", lo=0.0, hi=2.0, lo_open=True),
         tau_fraction=r.number("tau_fraction", lo=0.0, hi=1.0, lo_open=True),
     )

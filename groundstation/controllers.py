@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from groundstation.adaptive import AdaptiveEstimator
 from groundstation.config import ControllerConfig, ControllerConfigError, load_controller_config
-from groundstation.control_types import ControlOutput, Controller, ReferenceWindow, VehicleState
+from groundstation.control_types import Controller, ControlOutput, ReferenceWindow, VehicleState
 from groundstation.errors import GroundstationError
 from groundstation.mpc import IncrementalMPC, MpcSolution
 from protocol.vehicle import VehicleDescription, wrench_matrix
@@ -92,9 +92,7 @@ def mass_matrix(vehicle: VehicleDescription) -> FloatArray:
     """``M = M_RB + M_A`` (6x6) in the body frame at the origin (Fossen 2011, eq. 3.44)."""
     m = vehicle.mass_kg
     s = _skew(np.asarray(vehicle.cg_m))
-    m_rb = np.block(
-        [[m * np.eye(3), -m * s], [m * s, np.diag(vehicle.inertia_kg_m2) - m * s @ s]]
-    )
+    m_rb = np.block([[m * np.eye(3), -m * s], [m * s, np.diag(vehicle.inertia_kg_m2) - m * s @ s]])
     return m_rb + np.diag(vehicle.added_mass)
 
 
@@ -305,7 +303,7 @@ class CascadeMPC:
         adaptive: bool,
         model_error_pct: float | None = None,
     ) -> None:
-        self.dofs = _check_dofs(dofs)
+        self.dofs: Sequence[int] = _check_dofs(dofs)
         self.feedforward = feedforward
         self.adaptive = adaptive
         self.config = config
@@ -437,7 +435,9 @@ class CascadeMPC:
 
     def normalised_theta(self, phi: ArrayLike, gamma: ArrayLike) -> FloatArray:
         """A physical ``[Phi2 Gamma2]`` in the adaptive law's own coordinates, (d, 2d)."""
-        phi_s, gamma_s = self._to_scaled(np.asarray(phi, dtype=np.float64), np.asarray(gamma, dtype=np.float64))
+        phi_s, gamma_s = self._to_scaled(
+            np.asarray(phi, dtype=np.float64), np.asarray(gamma, dtype=np.float64)
+        )
         return np.hstack(self._to_regression(phi_s, gamma_s))
 
     def theta_tilde_norm(self, phi_true: ArrayLike, gamma_true: ArrayLike) -> float:
@@ -605,7 +605,7 @@ class PidController:
         gains: PidGains,
         config: ControllerConfig,
     ) -> None:
-        self.dofs = _check_dofs(dofs)
+        self.dofs: Sequence[int] = _check_dofs(dofs)
         self.dt_s = config.control.dt_s
         self.horizon = 1
         self._idx = np.array(self.dofs)
@@ -697,7 +697,7 @@ def _pid_itae_batch(
     itae = np.zeros(k)
     h = dt_s / substeps
     lim = np.where(ki > 0, integral_limit * tau_max / np.maximum(ki, 1e-300), np.inf)
-    n = int(round(duration_s / dt_s))
+    n = round(duration_s / dt_s)
     for step in range(n):
         t = step * dt_s
         r, r_dot = ref(t)
@@ -747,19 +747,13 @@ def tune_pid(
         d_lin = float(vehicle.linear_damping[dof])
         d_quad = float(vehicle.quadratic_damping[dof])
         tau_max = float(attainable_box(vehicle, _tuning_case(dof))[dof])
-        if dof == 0:
-            amp, w = tc.sine_amplitude_m, 2.0 * math.pi / tc.sine_period_s
+        # x: the sine task from rest at 0; every other DOF: back to 0 from the step
+        amp = tc.sine_amplitude_m if dof == 0 else 0.0
+        w = 2.0 * math.pi / tc.sine_period_s
+        x0 = 0.0 if dof == 0 else tc.step[dof]
 
-            def ref(t: float, amp: float = amp, w: float = w) -> tuple[float, float]:
-                return amp * math.sin(w * t), amp * w * math.cos(w * t)
-
-            x0 = 0.0
-        else:
-
-            def ref(t: float) -> tuple[float, float]:
-                return 0.0, 0.0
-
-            x0 = tc.step[dof]
+        def ref(t: float, amp: float = amp, w: float = w) -> tuple[float, float]:
+            return amp * math.sin(w * t), amp * w * math.cos(w * t)
 
         def gains(z: FloatArray, mass: float = mass, d_lin: float = d_lin) -> tuple[FloatArray, ...]:
             omega, zeta, ti = np.exp(z).T
@@ -810,7 +804,8 @@ def write_pid_gains(gains: PidGains, path: str | Path, config_source: str) -> No
         "# PID gains from groundstation.controllers.tune_pid (seeded batched random search,",
         "# ITAE on the disturbance-free task against the 1-DOF linear + quadratic damping model).",
         "# Regenerate with:",
-        f"#   python -m groundstation.controllers --seed {gains.seed} --out groundstation/data/pid_gains.toml",
+        "#   python -m groundstation.controllers "
+        f"--seed {gains.seed} --out groundstation/data/pid_gains.toml",
         f"# Tuning configuration: {Path(config_source).name} [pid_tuning]",
         f"seed = {gains.seed}",
         "",
@@ -851,16 +846,23 @@ def make_controller(
     cfg = config if config is not None else load_controller_config()
     del seed
     if name == "ffampc":
-        return CascadeMPC(vehicle, dofs, cfg, feedforward=True, adaptive=True, model_error_pct=model_error_pct)
+        return CascadeMPC(
+            vehicle, dofs, cfg, feedforward=True, adaptive=True, model_error_pct=model_error_pct
+        )
     if name == "mpc":
-        return CascadeMPC(vehicle, dofs, cfg, feedforward=False, adaptive=False, model_error_pct=model_error_pct)
+        return CascadeMPC(
+            vehicle, dofs, cfg, feedforward=False, adaptive=False, model_error_pct=model_error_pct
+        )
     if name == "pid":
         gains = pid_gains
         if gains is None:
             gains = load_pid_gains(cfg.pid.gains_file or None)
             if gains.seed != cfg.pid_tuning.seed:
-                _log.info("shipped PID gains were tuned with seed %d, config says %d: tuning now",
-                          gains.seed, cfg.pid_tuning.seed)
+                _log.info(
+                    "shipped PID gains were tuned with seed %d, config says %d: tuning now",
+                    gains.seed,
+                    cfg.pid_tuning.seed,
+                )
                 gains = tune_pid(vehicle, cfg, cfg.pid_tuning.seed)
         return PidController(vehicle, dofs, gains, cfg)
     raise ControllerError(f"unknown controller {name!r}: expected ffampc, mpc or pid")
@@ -887,4 +889,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

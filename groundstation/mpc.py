@@ -242,7 +242,7 @@ def _post_kernel(
 
 def augmented_model(phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Wang's augmented (A, B, C) of ``x+ = Phi x + Gamma v``, ``y = x`` (paper eq. 8)."""
-    n, m = gamma.shape
+    n = gamma.shape[0]
     a = np.block([[phi, np.zeros((n, n))], [phi, np.eye(n)]])
     b = np.vstack([gamma, gamma])
     c = np.hstack([np.zeros((n, n)), np.eye(n)])
@@ -305,7 +305,8 @@ class IncrementalMPC:
 
         self._w1_big = np.tile(self._w1, np_horizon)
         # upper triangle of the dense dV block, in CSC order (column by column)
-        cols_u, rows_u = [], []
+        cols_u: list[int] = []
+        rows_u: list[int] = []
         for c in range(nz):
             rows_u.extend(range(c + 1))
             cols_u.extend([c] * (c + 1))
@@ -427,7 +428,7 @@ class IncrementalMPC:
                 ext.update_data_mat(P_x=self._px, P_i=None, A_x=self._sync_ax(), A_i=None)
             ext.solve()
             info = ext.info
-            x = np.array(ext.solution.x)
+            x: FloatArray | None = np.array(ext.solution.x)
             status, solve_s, iters = str(info.status), float(info.solve_time), int(info.iter)
         else:
             if self._pending_mat:

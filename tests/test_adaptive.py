@@ -81,7 +81,9 @@ def test_without_normalisation_the_same_gain_diverges() -> None:
     alpha=st.floats(0.0, 2.0),
     scale=st.floats(1e-3, 1e3),
 )
-def test_lyapunov_decrease_for_any_gain_and_regressor(seed: int, lam: float, alpha: float, scale: float) -> None:
+def test_lyapunov_decrease_for_any_gain_and_regressor(
+    seed: int, lam: float, alpha: float, scale: float
+) -> None:
     rng = np.random.default_rng(seed)
     theta = rng.standard_normal((3, 5))
     est = AdaptiveEstimator(rng.standard_normal((3, 5)), lam=lam, alpha=alpha)

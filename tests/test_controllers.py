@@ -134,7 +134,9 @@ def test_inner_model_is_the_zoh_of_m_and_linear_damping(vehicle: VehicleDescript
 
 
 @pytest.mark.parametrize("case", ["1dof", "4dof", "6dof"])
-def test_attainable_box_corners_are_delivered_by_the_allocation(vehicle: VehicleDescription, case: str) -> None:
+def test_attainable_box_corners_are_delivered_by_the_allocation(
+    vehicle: VehicleDescription, case: str
+) -> None:
     dofs = CASES[case]
     box = attainable_box(vehicle, dofs)
     assert np.all(box[list(dofs)] > 0.0)
@@ -268,7 +270,9 @@ def _small_tuning(config: ControllerConfig) -> ControllerConfig:
     return dataclasses.replace(config, pid_tuning=tc)
 
 
-def test_pid_tuning_is_reproducible_from_a_seed(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+def test_pid_tuning_is_reproducible_from_a_seed(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
     cfg = _small_tuning(config)
     a = tune_pid(vehicle, cfg, seed=3, dofs=(2, 5))
     b = tune_pid(vehicle, cfg, seed=3, dofs=(2, 5))
@@ -289,7 +293,9 @@ def test_shipped_gains_are_what_the_documented_tuning_gives(
     assert tuned.kd[3] == pytest.approx(shipped.kd[3], rel=1e-12)
 
 
-def test_pid_anti_windup_freezes_the_integrator(vehicle: VehicleDescription, config: ControllerConfig) -> None:
+def test_pid_anti_windup_freezes_the_integrator(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
     pid = make_controller("pid", vehicle, (2,), config)
     assert isinstance(pid, PidController)
     far = VehicleState(0.0, np.array([0, 0, 5.0, 0, 0, 0.0]), np.zeros(6))
@@ -329,7 +335,9 @@ def test_ffampc_closed_loop_depth_orientation_on_the_plant(
     state = plant.state
     for k in range(300):
         t = k * ctrl.dt_s
-        out = ctrl.step(VehicleState(t, state.eta, np.array(state.nu)), _window(t, eta_ref, ctrl.horizon, ctrl.dt_s))
+        out = ctrl.step(
+            VehicleState(t, state.eta, np.array(state.nu)), _window(t, eta_ref, ctrl.horizon, ctrl.dt_s)
+        )
         a = alloc.allocate(out.wrench, ctrl.dt_s)
         esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in a.force_n]
         servo = [vehicle.servo.pwm_from_angle(i, float(x)) for i, x in enumerate(a.angle_rad)]
