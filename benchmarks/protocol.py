@@ -340,6 +340,7 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                 "p99_us": round(p99, 1),
                 "max_us": round(times_us[-1], 1),
                 "cpu_median_us": round(statistics.median(cpu_us), 1),
+                "cpu_p95_us": round(cpu_us[int(0.95 * len(cpu_us))], 1),
                 "cpu_p99_us": round(cpu_us[min(len(cpu_us) - 1, int(0.99 * len(cpu_us)))], 1),
                 "target_us": TICK_TARGET_US,
                 "within_target": p99 <= TICK_TARGET_US,
