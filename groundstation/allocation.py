@@ -71,6 +71,8 @@ FloatArray = NDArray[np.float64]
 _SATURATION_TOL = 1e-6
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
+#: Requests beyond this multiple of the attainable size are scaled down before solving.
+_FAR = 1e3
 
 
 @dataclass(frozen=True)
@@ -120,6 +122,7 @@ class _Problem:
     b: FloatArray  # (m, 2 nb)
     rho: FloatArray  # (nb,)
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
+    reach: float  # an upper bound on |B y| over the discs
 
 
 def _build_problem(
@@ -139,7 +142,8 @@ def _build_problem(
         # every member's vector has norm |z_k| = |y_k| / sqrt(n_k) <= f_max
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
-    return _Problem(b=b, rho=rho, to_c=s)
+    reach = sum(float(np.linalg.norm(b[:, 2 * k : 2 * k + 2], 2)) * rho[k] for k in range(len(groups)))
+    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12))
 
 
 class _ConeSolver:
@@ -256,6 +260,13 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
 
 def _solve(p: _Problem, t: FloatArray, solver: _ConeSolver) -> tuple[FloatArray, bool]:
     """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable)."""
+    t_max = float(np.abs(t).max(initial=0.0))
+    t_norm = t_max * float(np.linalg.norm(t / t_max)) if t_max > 0.0 else 0.0
+    if t_norm > _FAR * p.reach:
+        # the interior-point solver loses accuracy on absurd requests: aim at the same
+        # direction from 1e3 x the attainable size instead
+        _log.warning("allocation: request %.3g times the attainable size, scaled down", t_norm / p.reach)
+        t = t * (_FAR * p.reach / t_norm)
     scale = 1.0 + float(np.abs(t).max(initial=0.0))
     cones = solver.use(p)
     y_exact = cones.min_effort_exact(t)
@@ -271,6 +282,9 @@ def _solve(p: _Problem, t: FloatArray, solver: _ConeSolver) -> tuple[FloatArray,
     y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10)))
     if float(np.linalg.norm(p.b @ y_eff - t)) <= res * (1.0 + 1e-9):
         return y_eff, False
+    if not np.all(np.isfinite(y)):
+        _log.warning("allocation: the cone solver returned no finite solution; zero thrust")
+        return np.zeros_like(y), False
     return y, False
 
 
@@ -461,7 +475,9 @@ class ThrustAllocator:
         residual = full - achieved
         if not self.hold_others:
             residual[self._free_idx] = 0.0
-        saturated = bool(np.linalg.norm(residual * self.weights) > _SATURATION_TOL)
+        rw = np.abs(residual * self.weights)
+        rw_max = float(rw.max())
+        saturated = rw_max > 0.0 and rw_max * float(np.linalg.norm(rw / rw_max)) > _SATURATION_TOL
         self._angle = angle_rad.copy()
         return Allocation(
             force_n=force_n, angle_rad=angle_rad, wrench=achieved, residual=residual, saturated=saturated

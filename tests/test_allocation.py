@@ -297,3 +297,18 @@ def test_free_dofs_are_not_held() -> None:
     assert free.wrench[0] == pytest.approx(3.0, abs=1e-9)
     assert np.sum(free.force_n**2) <= np.sum(held.force_n**2) + 1e-12
     np.testing.assert_allclose(free.residual, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-300, 1e6, 1e300])
+def test_extreme_requests_stay_finite_and_within_limits(scale: float) -> None:
+    alloc = ThrustAllocator(VEHICLE)
+    alloc.reset([0.3, -0.2, 0.1, 0.0])
+    out = alloc.allocate(np.array([1.0, 0.3, -0.2, 0.1, 0.05, -0.02]) * scale)
+    assert np.all(np.isfinite(out.force_n)) and np.all(np.isfinite(out.angle_rad))
+    check_limits(out)
+    if scale < 1e-200:  # nothing asked: no thrust, the servos stay where they are
+        np.testing.assert_allclose(out.force_n, 0.0, atol=1e-12)
+        np.testing.assert_allclose(out.angle_rad, [0.3, -0.2, 0.1, 0.0])
+    if scale >= 1e6:  # far out of reach: every thruster gives what it has
+        assert out.saturated
+        np.testing.assert_allclose(np.abs(out.force_n), F_MAX, rtol=1e-4)
