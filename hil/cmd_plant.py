@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lockstep-timeout", type=float, default=2.0, metavar="S", help="wall-clock wait for the board"
     )
+    parser.add_argument(
+        "--lockstep-resend", type=float, default=0.5, metavar="S", help="resend an unanswered sample (0: off)"
+    )
     parser.add_argument("--vehicle", type=Path, default=None, metavar="TOML", help="vehicle description")
     parser.add_argument("--json", action="store_true", help="print the final statistics as JSON")
 
@@ -89,7 +92,11 @@ def run(args: argparse.Namespace) -> int:
         plant_config, initial, duration_s = scenario_from_mission(args.mission, vehicle, args.seed)
     if args.duration is not None:
         duration_s = args.duration
-    config = PlantNodeConfig(lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout)
+    config = PlantNodeConfig(
+        lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_resend_s=args.lockstep_resend,
+    )
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -26,7 +26,10 @@ the IMU sample of lockstep step k (plant time ``k / imu_rate_hz``) goes out with
 id ``k mod 32``; the plant does not integrate past it until an ``ArrayCommand`` from the
 board with the same transfer id has arrived, then holds that command for the next IMU
 period. Commands that do not answer k (another transfer id) still update the held PWM
-but do not release the step (``unanswering_commands``). No answer within
+but do not release the step (``unanswering_commands``). While it waits, the plant sends
+the same IMU sample again every ``lockstep_resend_s`` (0.5 s; ``samples_resent``), so a
+board that opened its port after the sample went out (pyserial flushes input on open)
+still gets it: process start order does not matter. No answer within
 ``lockstep_timeout_s`` of wall clock raises :class:`LockstepTimeoutError` naming the
 silent board node.
 """
@@ -36,6 +39,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -113,6 +117,7 @@ class PlantNodeConfig:
     node_status_hz: float = 1.0
     vision_hz: float = 20.0
     lockstep_timeout_s: float = 2.0
+    lockstep_resend_s: float = 0.5
     camera_system_id: int = 1
     camera_component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (MAVLink common.xml)
 
@@ -132,6 +137,10 @@ class PlantNodeConfig:
             raise PlantNodeConfigError("imu_hz must be > 0: the IMU sample is the lockstep step")
         if not self.lockstep_timeout_s > 0.0:
             raise PlantNodeConfigError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
+        if not (math.isfinite(self.lockstep_resend_s) and self.lockstep_resend_s >= 0.0):
+            raise PlantNodeConfigError(
+                f"lockstep_resend_s must be >= 0 (0: off), got {self.lockstep_resend_s}"
+            )
 
     @property
     def dt_s(self) -> float:
@@ -151,6 +160,7 @@ class PlantNodeStats:
     plant_time_s: float
     lockstep_steps: int
     published: dict[str, int]
+    samples_resent: int
     commands_applied: int
     unanswering_commands: int
     foreign_commands: int
@@ -226,10 +236,13 @@ class PlantNode:
             "other_messages": 0,
             "send_errors": 0,
             "late_events": 0,
+            "samples_resent": 0,
         }
         self._max_late_s = 0.0
         self._t0_wall_s: float | None = None
         self._stop: threading.Event | None = None
+        self._fileno = _bus_fileno(bus)
+        self._last_imu: RawImu | None = None
         if vision is not None:
             from protocol.mavlink_codec import MavCodec
 
@@ -285,8 +298,17 @@ class PlantNode:
         timeout_s = self.config.lockstep_timeout_s
         t_start = self._clock()
         deadline = t_start + timeout_s
+        resend_s = self.config.lockstep_resend_s
+        next_resend = t_start + resend_s if resend_s > 0.0 else math.inf
         while self._stop is None or not self._stop.is_set():
-            left = deadline - self._clock()
+            now = self._clock()
+            if now >= next_resend and self._last_imu is not None:
+                # The same sample again (same transfer id, same values): one sent before
+                # the board opened its port is lost to it (pyserial flushes input on open).
+                self._send("imu", self._last_imu, transfer_id=tid)
+                self._c["samples_resent"] += 1
+                next_resend += resend_s
+            left = deadline - now
             if left <= 0.0:
                 raise LockstepTimeoutError(
                     f"board (CAN node {self.board_node_id})",
@@ -294,7 +316,7 @@ class PlantNode:
                     f"ArrayCommand answering lockstep step {k} (transfer id {tid})",
                 )
             # Short waits so a stop request is seen within 50 ms.
-            got = self._rx.recv_transfer(min(left, 0.05))
+            got = self._recv(min(left, 0.05, max(next_resend - now, 0.0)))
             if got is not None and self._handle(got, answer_tid=tid):
                 return
 
@@ -313,7 +335,7 @@ class PlantNode:
             if left <= 0.0:
                 break
             # Short waits so a stop request is seen within 50 ms.
-            got = self._rx.recv_transfer(min(left, 0.05))
+            got = self._recv(min(left, 0.05))
             if got is None:
                 continue
             # The command acts from the plant step its arrival falls in.
@@ -327,6 +349,19 @@ class PlantNode:
         self._max_late_s = max(self._max_late_s, late_s)
 
     # ------------------------------------------------------------ internals
+
+    def _recv(self, timeout_s: float) -> Received | None:
+        """The next transfer within about ``timeout_s``.
+
+        python-can's serial bus ignores ``recv``'s timeout and blocks for its pyserial
+        timeout per read when the line is idle, which made real-time publications
+        late; where the bus has a file descriptor (serial, socketcan) wait on it with
+        ``select`` first and only then read.
+        """
+        if self._fileno is None:
+            return self._rx.recv_transfer(timeout_s)
+        readable, _, _ = select.select([self._fileno], [], [], max(timeout_s, 0.0))
+        return self._rx.recv_transfer(0.0) if readable else None
 
     def _handle(self, got: Received, answer_tid: int | None) -> bool:
         """Apply a received transfer; True when it is the lockstep answer awaited."""
@@ -399,11 +434,8 @@ class PlantNode:
             return None
         k = n // self._periods["imu"]
         gyro, accel = self._imu(state)
-        self._send(
-            "imu",
-            RawImu(timestamp_usec=round(t_s * 1e6), gyro_rad_s=gyro, accel_m_s2=accel),
-            transfer_id=lockstep_transfer_id(k),
-        )
+        self._last_imu = RawImu(timestamp_usec=round(t_s * 1e6), gyro_rad_s=gyro, accel_m_s2=accel)
+        self._send("imu", self._last_imu, transfer_id=lockstep_transfer_id(k))
         self._published["imu"] += 1
         self._log_truth(k, state)
         return k
@@ -470,6 +502,14 @@ class PlantNode:
             record["wall_s"] = self._clock() - self._t0_wall_s
         self._truth.write(json.dumps(record) + "\n")
         self._truth.flush()
+
+
+def _bus_fileno(bus: can.BusABC) -> int | None:
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError, ValueError):  # the virtual bus has none
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def open_truth_log(path: Path) -> IO[str]:

@@ -221,6 +221,29 @@ def test_a_command_that_does_not_answer_does_not_release_the_step(vehicle: Vehic
     assert s.plant_steps == 10 and s.unanswering_commands == 1 and s.commands_applied == 2
 
 
+def test_a_sample_sent_before_the_board_listened_is_sent_again(vehicle: VehicleDescription) -> None:
+    channel = f"late-{uuid.uuid4().hex[:8]}"
+    plant_bus = open_bus(f"virtual:{channel}")
+    node = PlantNode(
+        vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=5.0, lockstep_resend_s=0.2)
+    )
+    result: dict[str, object] = {}
+    t = threading.Thread(target=lambda: result.setdefault("stats", node.run(0.1)))
+    t.start()
+    time.sleep(0.3)  # step 0's sample went out to nobody (a virtual bus keeps nothing for late joiners)
+    board_bus = open_bus(f"virtual:{channel}")
+    try:
+        with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
+            t.join(10.0)
+    finally:
+        plant_bus.shutdown()
+        board_bus.shutdown()
+    stats = result["stats"]
+    assert stats.lockstep_steps == 10 and stats.samples_resent >= 1
+    first = board.of(RawImu)[0].message
+    assert first.timestamp_usec == 0  # the resent sample is step 0's
+
+
 def test_foreign_commands_and_garbage_are_counted_and_ignored(vehicle: VehicleDescription, buses) -> None:
     plant_bus, board_bus = buses
     node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=3)
@@ -346,6 +369,7 @@ def test_mission_sets_start_pose_and_disturbance(vehicle: VehicleDescription) ->
     assert any(a > 0.0 for a in config.waves.amplitude)
 
 
+@pytest.mark.integration
 def test_cli_names_the_silent_board(tmp_path) -> None:
     with VirtualNullModem() as modem:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -358,3 +382,33 @@ def test_cli_names_the_silent_board(tmp_path) -> None:
     assert "board (CAN node 10)" in proc.stderr and "lockstep" in proc.stderr
     lines = (tmp_path / "truth.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["k"] == 0
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_lockstep_against_the_real_firmware_process(tmp_path) -> None:
+    """oat-firmware --lockstep answers every sample of oat-hil plant --lockstep (two OS processes)."""
+    with VirtualNullModem() as can_link, VirtualNullModem() as radio:
+        firmware = subprocess.Popen(
+            ["oat-firmware", "--link", radio.path_b, "--can", f"serial:{can_link.path_b}", "--lockstep",
+             "--params", str(tmp_path / "board.parm"), "--lockstep-timeout", "20"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            plant = subprocess.run(
+                [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{can_link.path_a}", "--lockstep",
+                 "--duration", "1", "--lockstep-timeout", "20", "--json", "--log", str(tmp_path / "t.jsonl")],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+        finally:
+            firmware.terminate()
+            firmware.communicate(timeout=10)
+    assert plant.returncode == 0, plant.stderr
+    stats = json.loads(plant.stdout.strip().splitlines()[-1])
+    assert stats["lockstep_steps"] == 100
+    assert stats["commands_applied"] >= 100 and stats["foreign_commands"] == 0
+    truth = [json.loads(line) for line in (tmp_path / "t.jsonl").read_text().splitlines()]
+    assert len(truth) == 100
+    # Disarmed board: neutral ESCs throughout, so the vehicle stays put.
+    assert all(r["esc_pwm_us"] == [1500.0] * 4 for r in truth[1:])
+    assert max(abs(x) for x in truth[-1]["position_m"]) < 1e-6
