@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -40,6 +41,50 @@ class AdaptiveStep:
     normalised_norm_sq: float  # X_n'X_n actually used: always <= (2 - alpha) / lambda
     gain: float  # lambda_eff
     updated: bool  # False inside the dead zone
+
+
+@numba.njit(cache=True)
+def _update_kernel(
+    theta: FloatArray,
+    x: FloatArray,
+    measured: FloatArray,
+    lam: float,
+    bound: float,
+    dead_zone: float,
+    lower: FloatArray,
+    upper: FloatArray,
+    x_tilde: FloatArray,
+    out: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """Eq. 12 in place; ``out`` = [X'X, X_n'X_n, gain, updated]. Compiled: it runs every step."""
+    n, p = theta.shape
+    xx = 0.0
+    for j in range(p):
+        xx += x[j] * x[j]
+    big = 0.0
+    for i in range(n):
+        acc = measured[i]
+        for j in range(p):
+            acc -= theta[i, j] * x[j]
+        x_tilde[i] = acc
+        big = max(big, abs(acc))
+    out[0] = xx
+    out[1] = 0.0
+    out[2] = 0.0
+    out[3] = 0.0
+    if xx == 0.0 or not math.isfinite(xx) or not math.isfinite(big):
+        return
+    scale = min(1.0, bound / xx)  # normalisation: X_n'X_n = scale X'X <= bound
+    out[1] = scale * xx
+    if big <= dead_zone:
+        return
+    gain = lam * scale
+    for i in range(n):
+        for j in range(p):
+            v = theta[i, j] + gain * x_tilde[i] * x[j]
+            theta[i, j] = min(max(v, lower[i, j]), upper[i, j])  # projection (box)
+    out[2] = gain
+    out[3] = 1.0
 
 
 class AdaptiveEstimator:
@@ -67,8 +112,11 @@ class AdaptiveEstimator:
         self.bound = (2.0 - self.alpha) / self.lam
         self.dead_zone = float(dead_zone)
         shape = self.theta_hat.shape
-        self._lower = None if lower is None else np.broadcast_to(np.asarray(lower, float), shape)
-        self._upper = None if upper is None else np.broadcast_to(np.asarray(upper, float), shape)
+        lo = -np.inf if lower is None else np.asarray(lower, dtype=np.float64)
+        hi = np.inf if upper is None else np.asarray(upper, dtype=np.float64)
+        self._lower = np.ascontiguousarray(np.broadcast_to(lo, shape), dtype=np.float64)
+        self._upper = np.ascontiguousarray(np.broadcast_to(hi, shape), dtype=np.float64)
+        self._out = np.zeros(4)
 
     def predict(self, regressor: ArrayLike) -> FloatArray:
         """``Theta_hat X``: the model's one-step prediction."""
@@ -76,16 +124,11 @@ class AdaptiveEstimator:
 
     def update(self, regressor: ArrayLike, measured: ArrayLike) -> AdaptiveStep:
         """One step of eq. 12 from the regressor ``X_k`` and the measured ``x_{k+1}``."""
-        x = np.asarray(regressor, dtype=np.float64)
-        x_tilde = np.asarray(measured, dtype=np.float64) - self.theta_hat @ x
-        xx = float(x @ x)
-        if xx == 0.0 or not math.isfinite(xx) or not np.all(np.isfinite(x_tilde)):
-            return AdaptiveStep(x_tilde, xx, 0.0, 0.0, False)
-        scale = min(1.0, self.bound / xx)  # normalisation: X_n'X_n = scale X'X <= bound
-        gain = self.lam * scale
-        if float(np.max(np.abs(x_tilde))) <= self.dead_zone:
-            return AdaptiveStep(x_tilde, xx, scale * xx, 0.0, False)
-        self.theta_hat += gain * np.outer(x_tilde, x)
-        if self._lower is not None or self._upper is not None:
-            np.clip(self.theta_hat, self._lower, self._upper, out=self.theta_hat)
-        return AdaptiveStep(x_tilde, xx, scale * xx, gain, True)
+        x = np.ascontiguousarray(regressor, dtype=np.float64)
+        y = np.ascontiguousarray(measured, dtype=np.float64)
+        x_tilde = np.empty(self.theta_hat.shape[0])
+        out = self._out
+        _update_kernel(
+            self.theta_hat, x, y, self.lam, self.bound, self.dead_zone, self._lower, self._upper, x_tilde, out
+        )
+        return AdaptiveStep(x_tilde, float(out[0]), float(out[1]), float(out[2]), bool(out[3]))

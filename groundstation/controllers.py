@@ -153,6 +153,62 @@ def kinematic_matrix(eta: ArrayLike) -> FloatArray:
     return out
 
 
+@numba.njit(cache=True)
+def _prepare_kernel(
+    eta: FloatArray,
+    nu: FloatArray,
+    ref_eta: FloatArray,
+    prev_eta: FloatArray,
+    prev_nu_s: FloatArray,
+    idx: NDArray[np.int64],
+    angle: NDArray[np.bool_],
+    sy: FloatArray,
+    sv: FloatArray,
+    dt: float,
+    feedforward: bool,
+    first: bool,
+    g1_conv: FloatArray,
+    y_s: FloatArray,
+    ref_s: FloatArray,
+    dx_s: FloatArray,
+    nu_s: FloatArray,
+    dnu_s: FloatArray,
+    gamma1_s: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """The step's glue in one call: scaled outputs, wrapped reference, pose increment, Gamma1."""
+    two_pi = 2.0 * math.pi
+    jac = np.zeros((6, 6))
+    if feedforward:
+        _kinematic_kernel(eta[3], eta[4], eta[5], jac)
+    d = idx.shape[0]
+    np_h = ref_s.shape[0]
+    for a in range(d):
+        i = idx[a]
+        y = eta[i]
+        y_s[a] = y / sy[a]
+        for j in range(np_h):
+            r = ref_eta[j + 1, i]
+            if angle[a]:
+                r = y + ((r - y + math.pi) % two_pi - math.pi)
+            ref_s[j, a] = r / sy[a]
+        nu_s[a] = nu[i] / sv[a]
+        dnu_s[a] = 0.0 if first else nu_s[a] - prev_nu_s[a]
+        if feedforward:
+            acc = 0.0
+            for k in range(6):
+                acc += jac[i, k] * nu[k]
+            dx = acc * dt  # the pose increment the measured velocity gives now
+            for b in range(d):
+                gamma1_s[a, b] = jac[i, idx[b]] * g1_conv[a, b]  # Gamma1 = J(eta) dT, scaled
+        elif first:
+            dx = nu[i] * dt
+        else:
+            dx = eta[i] - prev_eta[i]
+            if angle[a]:
+                dx = (dx + math.pi) % two_pi - math.pi
+        dx_s[a] = dx / sy[a]
+
+
 @functools.lru_cache(maxsize=32)
 def _box_cached(
     positions: tuple[tuple[float, ...], ...],
@@ -387,6 +443,8 @@ class CascadeMPC:
         self._ix = np.ix_(idx, idx)
         self._g1_conv = self.dt_s * sv[None, :] / self._sy[:, None]
         self._eye_d = np.eye(d)
+        self._gamma1_buf = np.zeros((d, d))
+        self._idx = np.ascontiguousarray(idx, dtype=np.int64)
         self._has_angle = bool(np.any(self._angle))
         self.estimator = self._new_estimator()
         self._started = False
@@ -472,30 +530,23 @@ class CascadeMPC:
             first = True
         else:
             first = False
-        idx, d, dt = self._idx, len(self._idx), self.dt_s
+        idx, d = self._idx, len(self._idx)
         ref_eta, _ = _window_rows(window, self.outer.np_horizon + 1)
-        y = eta[idx]
-        ref = ref_eta[1:, idx]
-        if self._has_angle:
-            ang = self._angle
-            ref[:, ang] = y[ang] + _wrap(ref[:, ang] - y[ang])
+        y_s, dx_s, nu_s, dnu_s = np.empty(d), np.empty(d), np.empty(d), np.empty(d)
+        ref_s = np.empty((self.outer.np_horizon, d))
+        gamma1_s = self._gamma1_buf
+        _prepare_kernel(
+            eta, nu, ref_eta, self._prev_eta, self._prev_nu_s, idx, self._angle, self._sy, self._sv,
+            self.dt_s, self.feedforward, first, self._g1_conv, y_s, ref_s, dx_s, nu_s, dnu_s, gamma1_s,
+        )  # fmt: skip
 
         # ---- outer loop: pose -> body velocity
         if self.feedforward:
-            jac = kinematic_matrix(eta)
-            self.outer.set_model(self._eye_d, jac[self._ix] * self._g1_conv)  # Gamma1 = J(eta) dT
-            dx_o = (jac @ nu)[idx] * dt  # the pose increment the measured velocity gives now
-        elif first:
-            dx_o = nu[idx] * dt
-        else:
-            dx_o = eta[idx] - self._prev_eta[idx]
-            dx_o[self._angle] = _wrap(dx_o[self._angle])
-        nu_s = nu[idx] / self._sv
-        sol_o = self.outer.solve(dx_o / self._sy, y / self._sy, nu_s, ref / self._sy)
+            self.outer.set_model(self._eye_d, gamma1_s)  # Gamma1 = J(eta) dT from the measured pose
+        sol_o = self.outer.solve(dx_s, y_s, nu_s, ref_s)
         u_ref_seq_s = sol_o.v  # (Np, d) scaled body velocity
 
         # ---- adaptation of the inner model (eqs. 12-13), incremental regressor
-        dnu_s = np.zeros(d) if first else nu_s - self._prev_nu_s
         adapt_gain = 0.0
         adapt_xx = 0.0
         x_tilde_norm = 0.0
@@ -503,7 +554,7 @@ class CascadeMPC:
             regressor = np.concatenate([self._prev_dnu_s / self._ra, self._prev_dtau_s / self._rb])
             st = self.estimator.update(regressor, dnu_s / self._ra)
             adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
-            x_tilde_norm = float(np.linalg.norm(st.x_tilde))
+            x_tilde_norm = math.sqrt(float(st.x_tilde @ st.x_tilde))
             if st.updated:
                 th_s = self.estimator.theta_hat * self._conv_rs
                 self.inner.set_model(th_s[:, :d], th_s[:, d:])
