@@ -371,6 +371,8 @@ class ThrustAllocator:
         n_thr = len(vehicle.thrusters)
         if groups is None:
             groups = [ThrusterGroup(((i, 1.0),)) for i in range(n_thr)]
+        if any(abs(abs(sign) - 1.0) > 1e-12 for g in groups for _, sign in g.members):
+            raise AllocationError("group signs must be +1 or -1")
         seen = [i for g in groups for i, _ in g.members]
         if (
             len(seen) != len(set(seen))
@@ -479,6 +481,8 @@ class ThrustAllocator:
         rw_max = float(rw.max())
         saturated = rw_max > 0.0 and rw_max * float(np.linalg.norm(rw / rw_max)) > _SATURATION_TOL
         self._angle = angle_rad.copy()
+        for arr in (force_n, angle_rad, achieved, residual):
+            arr.setflags(write=False)
         return Allocation(
             force_n=force_n, angle_rad=angle_rad, wrench=achieved, residual=residual, saturated=saturated
         )
