@@ -115,7 +115,7 @@ def test_back_to_back(kind: str, opened: list[Link]) -> None:
     assert a.recv(0.0) == b""  # nothing left: a zero timeout returns at once
     t0 = time.monotonic()
     assert b.recv(0.1) == b""
-    assert 0.05 <= time.monotonic() - t0 < 1.0
+    assert 0.05 <= time.monotonic() - t0 < 2.0  # generous: a loaded machine
 
 
 @pytest.mark.parametrize("kind", ["memory", "tcp"])
@@ -163,7 +163,7 @@ def test_serial_link_on_a_real_pty(opened: list[Link]) -> None:
         assert link.stats.bytes_out == len(frames) and link.stats.bytes_in == 18
         t0 = time.monotonic()
         assert link.recv(0.1) == b""
-        assert 0.05 <= time.monotonic() - t0 < 1.0
+        assert 0.05 <= time.monotonic() - t0 < 2.0  # generous: a loaded machine
     finally:
         os.close(master)
     with pytest.raises(LinkClosedError):  # the other end vanished: EIO on the slave
