@@ -19,7 +19,8 @@ control tick on the IMU sample has that step's pressure and field already.
 Real time (``lockstep=False``): the plant time follows the wall clock from the start;
 commands take effect at the plant step their arrival time falls in; a publication
 later than one plant step behind its wall time counts as late (``late_events``,
-``max_lateness_s``); the physics never skips steps.
+``max_lateness_s``); the physics never skips steps. When the board's commands stop for
+``command_timeout_s`` (0.5 s) the ESCs go neutral (``command_timeouts``), servos hold.
 
 Lockstep (DESIGN section 7, the convention of :mod:`protocol.canbus` / docs/protocol.md):
 the IMU sample of lockstep step k (plant time ``k / imu_rate_hz``) goes out with transfer
@@ -118,6 +119,9 @@ class PlantNodeConfig:
     vision_hz: float = 20.0
     lockstep_timeout_s: float = 2.0
     lockstep_resend_s: float = 0.5
+    # Real time only: ESCs go neutral when the board's commands stop for this long, as an ESC
+    # stops when its pulses stop (ours, not from a datasheet; 0: hold the last command forever).
+    command_timeout_s: float = 0.5
     camera_system_id: int = 1
     camera_component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (MAVLink common.xml)
 
@@ -137,6 +141,10 @@ class PlantNodeConfig:
             raise PlantNodeConfigError("imu_hz must be > 0: the IMU sample is the lockstep step")
         if not self.lockstep_timeout_s > 0.0:
             raise PlantNodeConfigError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
+        if not (math.isfinite(self.command_timeout_s) and self.command_timeout_s >= 0.0):
+            raise PlantNodeConfigError(
+                f"command_timeout_s must be >= 0 (0: off), got {self.command_timeout_s}"
+            )
         if not (math.isfinite(self.lockstep_resend_s) and self.lockstep_resend_s >= 0.0):
             raise PlantNodeConfigError(
                 f"lockstep_resend_s must be >= 0 (0: off), got {self.lockstep_resend_s}"
@@ -161,6 +169,7 @@ class PlantNodeStats:
     lockstep_steps: int
     published: dict[str, int]
     samples_resent: int
+    command_timeouts: int
     commands_applied: int
     unanswering_commands: int
     foreign_commands: int
@@ -237,7 +246,9 @@ class PlantNode:
             "send_errors": 0,
             "late_events": 0,
             "samples_resent": 0,
+            "command_timeouts": 0,
         }
+        self._last_command_s: float | None = None  # wall clock of the last board command
         self._max_late_s = 0.0
         self._t0_wall_s: float | None = None
         self._stop: threading.Event | None = None
@@ -325,6 +336,7 @@ class PlantNode:
         if self._t0_wall_s is None:
             self._t0_wall_s = self._clock() - self._n * dt_s
         t0 = self._t0_wall_s
+        self._check_command_timeout()
         self._publish_due()
         target = self._next_event_step()
         if n_end is not None:
@@ -349,6 +361,15 @@ class PlantNode:
         self._max_late_s = max(self._max_late_s, late_s)
 
     # ------------------------------------------------------------ internals
+
+    def _check_command_timeout(self) -> None:
+        timeout_s = self.config.command_timeout_s
+        last = self._last_command_s
+        if timeout_s > 0.0 and last is not None and self._clock() - last > timeout_s:
+            self._esc_pwm_us[:] = float(self.vehicle.esc.pwm_neutral_us)
+            self._c["command_timeouts"] += 1
+            self._last_command_s = None  # counted once per silence
+            _log.warning("plant node: no command from the board for %.2f s: ESCs neutral", timeout_s)
 
     def _recv(self, timeout_s: float) -> Received | None:
         """The next transfer within about ``timeout_s``.
@@ -378,6 +399,7 @@ class PlantNode:
             elif channel in self._servo_index:
                 self._servo_pwm_us[self._servo_index[channel]] = pwm_us
         self._c["commands_applied"] += 1
+        self._last_command_s = self._clock()
         if answer_tid is None:
             return False
         if got.transfer_id == answer_tid:

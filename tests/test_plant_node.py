@@ -271,7 +271,7 @@ def test_foreign_commands_and_garbage_are_counted_and_ignored(vehicle: VehicleDe
 
 def test_realtime_follows_the_wall_clock_and_applies_commands(vehicle: VehicleDescription, buses) -> None:
     plant_bus, board_bus = buses
-    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False), seed=5)
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False, command_timeout_s=0.0), seed=5)
     board = CanNode(board_bus, vehicle.can_node_ids["board"])
     forward = ActuatorCommand.for_thrusters(vehicle, [1800] * 4, [1500] * 4)
     received: list[Received] = []
@@ -300,6 +300,30 @@ def test_realtime_follows_the_wall_clock_and_applies_commands(vehicle: VehicleDe
     assert np.all(node.plant.state.thrust_n > 0.0)
     assert stats.late_events >= 0 and math.isfinite(stats.max_lateness_s)
     assert sum(isinstance(r.message, RawImu) for r in received) >= 55
+
+
+def test_realtime_escs_go_neutral_when_the_board_falls_silent(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False, command_timeout_s=0.2), seed=5)
+    board = CanNode(board_bus, vehicle.can_node_ids["board"])
+    board.send(ActuatorCommand.for_thrusters(vehicle, [1800] * 4, [2000] * 4))  # then silence
+    stats = node.run(0.6)
+    assert stats.commands_applied == 1 and stats.command_timeouts == 1
+    # ESC lag 0.05 s: 0.3 s after going neutral the thrust is gone; the servos held their angle.
+    assert np.all(np.abs(node.plant.state.thrust_n) < 0.01)
+    assert np.all(node.plant.state.angle_rad > 0.5)
+
+
+def test_out_of_range_pwm_is_clamped_and_counted(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=5)
+    wild = ActuatorCommand.for_thrusters(vehicle, [3000, 0, 1900, 1100], [9000, 10, 1500, 1500])
+    with Board(board_bus, vehicle.can_node_ids["board"], lambda k: wild):
+        stats = node.run(0.3)
+    assert stats.pwm_clamped > 0
+    f = node.plant.state.thrust_n
+    assert np.all(f <= vehicle.esc.thrust_n[-1] + 1e-9) and np.all(f >= vehicle.esc.thrust_n[0] - 1e-9)
+    assert np.all(np.abs(node.plant.state.angle_rad) <= vehicle.angle_max_rad + 1e-9)
 
 
 def test_camera_fixes_over_udp_at_20_hz(vehicle: VehicleDescription, buses) -> None:
