@@ -28,7 +28,10 @@ direction just beyond the +-90 deg limit on the side the servo already is (withi
 ``dt_s`` the servo slew ``vehicle.servo.slew_rate_rad_s`` is respected: a thruster
 that cannot reach its angle this step is held at the reachable angle (its force
 free along that direction) and the allocation is solved again so the other
-thrusters make up what they can; the rest is reported as the residual.
+thrusters make up what they can; the rest is reported as the residual. The same
+mechanism keeps a vehicle description with ``angle_max_rad < 90 deg`` (where a
+thruster no longer reaches its whole disc) within its limits: directions beyond the
+limit are held at it and solved again (feasible, not necessarily optimal).
 
 Reduced cases (paper eqs. 4, 5): ``dofs`` picks the requested wrench components;
 the others are *held at zero* (a surge-only controller must not yaw the vehicle
