@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -312,3 +313,15 @@ def test_extreme_requests_stay_finite_and_within_limits(scale: float) -> None:
     if scale >= 1e6:  # far out of reach: every thruster gives what it has
         assert out.saturated
         np.testing.assert_allclose(np.abs(out.force_n), F_MAX, rtol=1e-4)
+
+
+def test_smaller_tilt_limit_is_respected() -> None:
+    """A description with |th| <= 1 rad: the disc is no longer reachable, the limits still hold."""
+    narrow = dataclasses.replace(VEHICLE, angle_max_rad=1.0)
+    alloc = ThrustAllocator(narrow)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        tau = rng.normal(size=6) * np.array([3, 3, 3, 0.5, 0.5, 0.5])
+        out = alloc.allocate(tau, 0.05)
+        check_limits(out, narrow)
+        np.testing.assert_allclose(out.residual, tau - out.wrench, atol=1e-12)
