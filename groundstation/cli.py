@@ -113,6 +113,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="how long to wait for the estimator (sensors, surface pressure, camera)",
     )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="DESIGN section 7: answer every control tick of a board run with --lockstep "
+        "(the plant is the clock)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="lockstep: wall-clock seconds without a sample from the board that end the run",
+    )
     p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
@@ -160,6 +173,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             link_timeout_s=args.link_timeout,
             ready_timeout_s=args.ready_timeout,
             status=not args.no_status,
+            lockstep=args.lockstep,
+            lockstep_timeout_s=args.lockstep_timeout,
         )
         result = run_gcs(options, stop=stop)
     except (OatError, OSError, ValueError) as err:

@@ -77,6 +77,7 @@ _SENSOR_TYPES = frozenset(
     {"SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU", "SCALED_PRESSURE", "SCALED_PRESSURE2"}
 )
 _FIX_TYPES = frozenset({"ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE"})
+_IMU_TYPES = frozenset({"SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU"})
 
 
 class GcsError(GroundstationError, RuntimeError):
@@ -116,6 +117,9 @@ class GcsOptions:
     command_timeout_s: float = 1.0
     command_retries: int = 3
     status: bool = True
+    #: DESIGN section 7: answer every control tick of a board running ``--lockstep``
+    lockstep: bool = False
+    lockstep_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -124,7 +128,13 @@ class GcsOptions:
             raise GcsError(f"--rate must be in 0.5..100 Hz, got {self.rate_hz}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
             raise GcsError(f"--duration must be > 0 s, got {self.duration_s}")
-        for name in ("heartbeat_timeout_s", "ready_timeout_s", "link_timeout_s", "command_timeout_s"):
+        for name in (
+            "heartbeat_timeout_s",
+            "ready_timeout_s",
+            "link_timeout_s",
+            "command_timeout_s",
+            "lockstep_timeout_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise GcsError(f"{name} must be > 0, got {value}")
@@ -213,8 +223,10 @@ class GcsLink:
         on_text: Callable[[int, str], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "board",
+        remote_time: bool = False,
     ) -> None:
         self.endpoint = endpoint
+        self.remote_time = remote_time
         self.tlog = tlog
         self.target_system = target_system
         self._on_sensor = on_sensor
@@ -278,6 +290,8 @@ class GcsLink:
         remote = _message_time_s(msg)
         if remote is None:
             return now_s
+        if self.remote_time:
+            return remote  # lockstep: the plant's time is the time base of every stream
         key = (int(msg.get_srcSystem()), int(msg.get_srcComponent()))
         mapper = self.clocks.get(key)
         if mapper is None:
@@ -487,15 +501,23 @@ class _Run:
         self.skipped_ticks = 0
         self.armed = False
         self.status = StatusLine(enabled=None if options.status else False)
+        self.imu_cond = threading.Condition()
+        self.unwrap = _Unwrap()
+        self.last_setpoint_usec = 0
+        self._next_beat_s = -math.inf
+        self._last_ok = True
 
     # ------------------------------------------------------------ plumbing
 
     def run_time(self, local_s: float) -> float:
         return local_s - self.t0_local if self.t0_local is not None else 0.0
 
-    def on_sensor(self, msg: Any, local_t_s: float) -> None:
+    def on_sensor(self, msg: Any, t_s: float) -> None:
         with self.est_lock:
-            self.estimator.handle_message(msg, local_t_s)
+            self.estimator.handle_message(msg, t_s)
+        if self.options.lockstep and msg.get_type() in _IMU_TYPES:
+            with self.imu_cond:
+                self.imu_cond.notify_all()
 
     def on_text(self, severity: int, text: str) -> None:
         self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
@@ -513,13 +535,22 @@ class _Run:
         ep = _open_endpoint(o.connect, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID, signing), "board")
         self._endpoints.append(ep)
         self.board = GcsLink(
-            ep, self.capture.tlog, o.target_system, self.on_sensor, on_text=self.on_text, clock=self.clock
-        )
+            ep, self.capture.tlog, o.target_system, self.on_sensor, on_text=self.on_text, clock=self.clock,
+            remote_time=o.lockstep,
+        )  # fmt: skip
         self.board.start()
         if o.camera is not None:
             cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
             self._endpoints.append(cam)
-            self.camera = GcsLink(cam, self.capture.tlog, 0, self.on_sensor, clock=self.clock, name="camera")
+            self.camera = GcsLink(
+                cam,
+                self.capture.tlog,
+                0,
+                self.on_sensor,
+                clock=self.clock,
+                name="camera",
+                remote_time=o.lockstep,
+            )
             self.camera.start()
 
     def close(self) -> None:
@@ -637,41 +668,69 @@ class _Run:
         )
         return result
 
-    def send_setpoint(self, seq: int, state_t_s: float, force_n: Sequence[float] | FloatArray,
-                      angle_rad: Sequence[float] | FloatArray,
-                      neutral: bool = False) -> None:  # fmt: skip
+    def send_setpoint(self, state_t_s: float, force_n: Sequence[float] | FloatArray,
+                      angle_rad: Sequence[float] | FloatArray, neutral: bool = False,
+                      time_usec: int | None = None) -> int:  # fmt: skip
+        """OAT_VECTOR_SETPOINT stamped with the board time of ``state_t_s`` (or ``time_usec``); its seq."""
         assert self.board is not None
-        board_clock = self.board.clocks.get((self.options.target_system, BOARD_COMPONENT_ID))
-        board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
+        if time_usec is None:
+            board_clock = self.board.clocks.get((self.options.target_system, BOARD_COMPONENT_ID))
+            board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
+            time_usec = max(round(board_t * 1e6), 0)
+        flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL if neutral else 0
+        if self.options.lockstep:
+            flags |= mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP
         sp = VectorSetpoint(
-            time_usec=max(round(board_t * 1e6), 0),
-            seq=seq & 0xFFFFFFFF,
+            time_usec=time_usec,
+            seq=self.setpoints_sent & 0xFFFFFFFF,  # one more for every setpoint sent, neutral ones too
             force_n=tuple(float(f) for f in force_n),  # type: ignore[arg-type]
             angle_rad=tuple(float(a) for a in angle_rad),  # type: ignore[arg-type]
             target_system=self.options.target_system,
             target_component=0,
-            flags=mavlink.OAT_SETPOINT_FLAGS_NEUTRAL if neutral else 0,
+            flags=flags,
         )
         self.board.send(sp.to_message())
         self.setpoints_sent += 1
+        self.last_setpoint_usec = time_usec
+        return sp.seq
 
     def control_loop(self) -> str:
-        """The fixed-rate loop; returns why it ended ("completed")."""
+        """Run the mission; returns why it ended ("completed")."""
         assert self.board is not None
         o = self.options
-        dofs = self.mission.dofs
-        unwrap = _Unwrap()
+        self.unwrap = _Unwrap()
         with self.est_lock:
             first = self.estimator.state()
-        state0 = VehicleState(0.0, unwrap(first.eta), first.nu)
-        self.controller.reset(state0)
+        self.controller.reset(VehicleState(0.0, self.unwrap(first.eta), first.nu))
         self.allocator.reset()
         n_steps = max(round(self.duration_s / self.dt_s), 1)
         self.t0_local = self.clock()
         self.log.event(0.0, "mission_start", mission=self.mission.name, controller=o.controller,
-                       rate_hz=self.rate_hz, duration_s=self.duration_s, dofs=list(dofs))  # fmt: skip
-        next_beat = self.t0_local
-        last_ok = True
+                       rate_hz=self.rate_hz, duration_s=self.duration_s, dofs=list(self.mission.dofs),
+                       lockstep=o.lockstep)  # fmt: skip
+        if o.lockstep:
+            self._lockstep_loop(n_steps)
+        else:
+            self._realtime_loop(n_steps)
+        return "completed"
+
+    def _beat(self) -> None:
+        """Our 1 Hz heartbeat (wall clock) and the board's liveness check."""
+        assert self.board is not None
+        now = self.clock()
+        if now >= self._next_beat_s:
+            self.board.heartbeat()
+            self._next_beat_s = now + 1.0
+        if self.board.error is not None:
+            raise LinkLostError(f"board link failed: {self.board.error}")
+        age = self.board.heartbeat_age_s()
+        limit = self.options.lockstep_timeout_s if self.options.lockstep else self.options.link_timeout_s
+        if age > limit:
+            raise LinkLostError(f"no HEARTBEAT from the board for {age:.1f} s (limit {limit:g} s)")
+
+    def _realtime_loop(self, n_steps: int) -> None:
+        """Fixed rate on the wall clock: whole missed periods are skipped, the grid kept."""
+        assert self.t0_local is not None
         k = 0
         while k < n_steps:
             deadline = self.t0_local + k * self.dt_s
@@ -682,63 +741,100 @@ class _Run:
             elif self.stop.is_set():
                 raise KeyboardInterrupt
             tick_start = self.clock()
-            if tick_start >= next_beat:
-                self.board.heartbeat()
-                next_beat += 1.0
-            age = self.board.heartbeat_age_s()
-            if age > o.link_timeout_s or self.board.error is not None:
-                raise LinkLostError(
-                    f"no HEARTBEAT from the board for {age:.1f} s (limit {o.link_timeout_s:g} s)"
-                )
-            t = k * self.dt_s
+            self._beat()
             with self.est_lock:
                 est = self.estimator.state()
                 health = self.estimator.health(tick_start)
             imu_age = health.age_s.get("imu", math.inf)
-            if imu_age > o.link_timeout_s:
+            if imu_age > self.options.link_timeout_s:
                 raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
-            state = VehicleState(t, unwrap(est.eta), est.nu)
-            window = self.mission.window(t, self.controller.horizon, self.dt_s)
-            c0 = time.perf_counter()
-            out = self.controller.step(state, window)
-            c1 = time.perf_counter()
-            alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
-            c2 = time.perf_counter()
-            self.send_setpoint(k, est.t_s, alloc.force_n, alloc.angle_rad)
-            done = self.clock()
-            overrun = done - tick_start > self.dt_s
-            self.overruns += int(overrun)
-            self.log.reference(
-                t, window.eta[0], window.eta_dot[0] if window.eta_dot is not None else None, dofs
-            )
-            self.log.estimate(state, data_t_s=self.run_time(est.t_s), ok=health.ok, nis=health.nis,
-                              age_s=health.age_s, innovation=health.innovation,
-                              reasons=list(health.reasons) or None)  # fmt: skip
-            if health.ok != last_ok:
-                last_ok = health.ok
-                self.log.event(
-                    t, "estimator_ok" if health.ok else "estimator_degraded", reasons=list(health.reasons)
-                )
-                if not health.ok:
-                    _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
-            logged = ControlOutput(out.wrench, _scalar_internals(out))
-            self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
-                             overrun=overrun)  # fmt: skip
-            self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
-                                saturated=alloc.saturated, wrench=alloc.wrench, seq=k)  # fmt: skip
-            if k % max(round(self.rate_hz), 1) == 0:
-                self.log_link(t)
-            self.status.update(
-                format_status(t, state, window.eta[0], dofs=dofs,
-                              link={"sp": self.setpoints_sent, "ovr": self.overruns},
-                              extra={"lost": self.board.endpoint.codec.stats.lost}),
-            )  # fmt: skip
+            self._step(k, k * self.dt_s, est, health, tick_start, time_usec=None)
             k += 1
             behind = int((self.clock() - self.t0_local) / self.dt_s) - k
             if behind > 0:  # more than a whole period late: skip the missed ticks, keep the grid
                 self.skipped_ticks += behind
                 k += behind
-        return "completed"
+
+    def _lockstep_loop(self, n_steps: int) -> None:
+        """DESIGN section 7: the plant is the clock; answer each control tick of the board.
+
+        The board (``oat-firmware --lockstep``), armed, waits on every control tick
+        (multiples of the control period in plant time) for a setpoint flagged LOCKSTEP
+        with ``time_usec`` >= that tick. Each new IMU sample (plant time t) is answered
+        for the tick ``g = ceil(t / dT)`` if that tick is not answered yet; the setpoint
+        carries ``g dT`` (>= the state's own time t, equal when the stream is on the grid).
+        """
+        assert self.board is not None
+        dt = self.dt_s
+        answered: int | None = None
+        g0: int | None = None
+        k = 0
+        while k < n_steps:
+            wait_start = self.clock()
+            while True:
+                if self.stop.is_set():
+                    raise KeyboardInterrupt
+                self._beat()
+                with self.est_lock:
+                    est = self.estimator.state()
+                g = math.ceil(est.t_s / dt - 1e-6)
+                if answered is None or g > answered:
+                    break
+                waited = self.clock() - wait_start
+                if waited > self.options.lockstep_timeout_s:
+                    raise LinkLostError(f"lockstep: no sensor sample from the board for {waited:.1f} s")
+                with self.imu_cond:
+                    self.imu_cond.wait(0.05)
+            if g0 is None:
+                g0 = g
+            tick_start = self.clock()
+            with self.est_lock:
+                health = self.estimator.health(est.t_s)
+            self._step(k, (g - g0) * dt, est, health, tick_start, time_usec=round(g * dt * 1e6))
+            answered = g
+            k += 1
+
+    def _step(self, k: int, t: float, est: VehicleState, health: Any, tick_start: float,
+              time_usec: int | None) -> None:  # fmt: skip
+        """One control period: controller, allocation, setpoint, logs, status line."""
+        assert self.board is not None
+        dofs = self.mission.dofs
+        state = VehicleState(t, self.unwrap(est.eta), est.nu)
+        window = self.mission.window(t, self.controller.horizon, self.dt_s)
+        c0 = time.perf_counter()
+        out = self.controller.step(state, window)
+        c1 = time.perf_counter()
+        alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
+        c2 = time.perf_counter()
+        seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
+        done = self.clock()
+        overrun = done - tick_start > self.dt_s
+        self.overruns += int(overrun)
+        eta_dot = window.eta_dot[0] if window.eta_dot is not None else None
+        self.log.reference(t, window.eta[0], eta_dot, dofs)
+        data_t = est.t_s if self.options.lockstep else self.run_time(est.t_s)
+        self.log.estimate(state, data_t_s=data_t, ok=health.ok, nis=health.nis, age_s=health.age_s,
+                          innovation=health.innovation, reasons=list(health.reasons) or None)  # fmt: skip
+        if health.ok != self._last_ok:
+            self._last_ok = health.ok
+            self.log.event(
+                t, "estimator_ok" if health.ok else "estimator_degraded", reasons=list(health.reasons)
+            )
+            if not health.ok:
+                _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
+        logged = ControlOutput(out.wrench, _scalar_internals(out))
+        self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
+                         overrun=overrun)  # fmt: skip
+        self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
+                            saturated=alloc.saturated, wrench=alloc.wrench, seq=seq,
+                            time_usec=self.last_setpoint_usec)  # fmt: skip
+        if k % max(round(self.rate_hz), 1) == 0:
+            self.log_link(t)
+        self.status.update(
+            format_status(t, state, window.eta[0], dofs=dofs,
+                          link={"sp": self.setpoints_sent, "ovr": self.overruns},
+                          extra={"lost": self.board.endpoint.codec.stats.lost}),
+        )  # fmt: skip
 
     def log_link(self, t: float) -> None:
         assert self.board is not None
@@ -773,8 +869,11 @@ class _Run:
             t_state = self.estimator.state().t_s if self.estimator.initialised else self.clock()
         try:
             for _ in range(3):  # a lost frame must not leave thrusters running
-                self.send_setpoint(self.setpoints_sent + 1_000_000, t_state, [0.0] * 4,
-                                   list(self.allocator.angle_rad), neutral=True)  # fmt: skip
+                next_tick = (
+                    self.last_setpoint_usec + round(self.dt_s * 1e6) if self.options.lockstep else None
+                )
+                self.send_setpoint(t_state, [0.0] * 4, list(self.allocator.angle_rad), neutral=True,
+                                   time_usec=next_tick)  # fmt: skip
             if self.armed or self.board.board_armed:
                 o = self.options
                 result = self.board.command(

@@ -26,7 +26,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.board import Board
+from firmware_sim.board import Board, LockstepConfig
 from firmware_sim.params import ParamTable, default_param_specs
 from groundstation.loop import (
     EXIT_ERROR,
@@ -61,6 +61,7 @@ class Bench:
     ticking: threading.Event = field(default_factory=threading.Event)
     commands: list[ActuatorCommand] = field(default_factory=list)
     armed_seen: bool = False
+    error: BaseException | None = None
 
 
 @pytest.fixture
@@ -71,19 +72,24 @@ def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
 
 @contextlib.contextmanager
 def running_bench(
-    vehicle: VehicleDescription, tmp_path: Path, board_link_spec: str | None = None
+    vehicle: VehicleDescription, tmp_path: Path, board_link_spec: str | None = None, lockstep: bool = False
 ) -> Iterator[Bench]:
     """Start the board and the bench; stop and release everything on exit.
 
     The board's link is ``board_link_spec`` (e.g. a pty path), by default one end of a
-    named MemoryLink whose other end the GCS opens as ``memory:NAME``.
+    named MemoryLink whose other end the GCS opens as ``memory:NAME``. With ``lockstep``
+    the bench is the clock: it publishes plant step k (10 ms) and the board answers it
+    with ``Board.lockstep_step``, waiting for the GCS on control ticks while armed.
     """
     name = f"gcs-test-{next(_names)}"
     board_link = open_link(board_link_spec or f"memory:{name}")
     channel = f"gcs-bus-{next(_names)}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
-    board = Board(vehicle, params, board_link, CanNode(buses[0], vehicle.can_node_ids["board"]))
+    config = LockstepConfig(20.0, timeout_s=5.0) if lockstep else None
+    board = Board(
+        vehicle, params, board_link, CanNode(buses[0], vehicle.can_node_ids["board"]), lockstep=config
+    )
     b = Bench(board, name)
     b.feeding.set()
     b.ticking.set()
@@ -93,24 +99,43 @@ def running_bench(
     rng = np.random.default_rng(0)
     depth = 0.5
 
+    def publish(t_s: float) -> None:
+        gyro = tuple(rng.normal(0.0, 1e-3, 3))
+        acc = tuple(np.array([0.0, 0.0, -G]) + rng.normal(0.0, 0.02, 3))
+        baro.send(StaticPressure(P_SURFACE + RHO * G * depth + rng.normal(0.0, 20.0)))
+        baro.send(StaticTemperature(290.0))
+        mag.send(MagneticField((0.2, 0.0, 0.45)))
+        imu.send(RawImu(round(t_s * 1e6), gyro, acc))  # last: it closes the step
+
+    def drain() -> None:
+        while (m := actuator.recv(0.0)) is not None:
+            if isinstance(m, ActuatorCommand):
+                b.commands.append(m)
+
     def run() -> None:
         t0 = time.monotonic()
-        while not b.stop.is_set():
-            now = time.monotonic() - t0
-            if b.feeding.is_set():
-                gyro = tuple(rng.normal(0.0, 1e-3, 3))
-                acc = tuple(np.array([0.0, 0.0, -G]) + rng.normal(0.0, 0.02, 3))
-                imu.send(RawImu(int(now * 1e6), gyro, acc))
-                baro.send(StaticPressure(P_SURFACE + RHO * G * depth + rng.normal(0.0, 20.0)))
-                baro.send(StaticTemperature(290.0))
-                mag.send(MagneticField((0.2, 0.0, 0.45)))
-            if b.ticking.is_set():
-                board.tick(now)
-                b.armed_seen |= board.armed
-            while (m := actuator.recv(0.0)) is not None:
-                if isinstance(m, ActuatorCommand):
-                    b.commands.append(m)
-            time.sleep(0.005)
+        step = 0
+        try:
+            while not b.stop.is_set():
+                if lockstep:
+                    publish(step * 0.01)
+                    step += 1
+                    if board.lockstep_step(should_stop=b.stop.is_set) is None:
+                        return
+                    b.armed_seen |= board.armed
+                    drain()
+                    time.sleep(0.001)  # the plant's own work; lets the GCS threads run
+                    continue
+                now = time.monotonic() - t0
+                if b.feeding.is_set():
+                    publish(now)
+                if b.ticking.is_set():
+                    board.tick(now)
+                    b.armed_seen |= board.armed
+                drain()
+                time.sleep(0.005)
+        except Exception as err:  # the test asserts on it: a lockstep timeout must not pass silently
+            b.error = err
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
@@ -290,6 +315,34 @@ def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe
     assert not (run_dir / "summary.json").exists()  # never reached: rebuilt from the files instead
     summary = build_summary(run_dir)
     assert summary["messages"]["tx"]["OAT_VECTOR_SETPOINT"] >= 20
+
+
+@pytest.mark.integration
+def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, tmp_path: Path) -> None:
+    with running_bench(vehicle, tmp_path, lockstep=True) as b:
+        result = run_gcs(options(b, tmp_path, lockstep=True, duration_s=1.5))
+        time.sleep(0.1)
+        assert b.error is None, b.error
+        assert not b.board.armed
+    assert result.exit_code == EXIT_OK, result.reason
+    allocation = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("allocation")
+    stamps = [r["time_usec"] for r in allocation]
+    assert len(stamps) == 30
+    # one setpoint per control tick of the plant's clock, none missed, none twice
+    assert all(s % 50_000 == 0 for s in stamps)
+    assert [b_ - a for a, b_ in itertools.pairwise(stamps)] == [50_000] * 29
+    times = [r["t_s"] for r in allocation]
+    assert times == pytest.approx([0.05 * k for k in range(30)])
+    from protocol.mavlink_codec import mavlink
+
+    parser = mavlink.MAVLink(None)
+    flags = [
+        m.flags
+        for r in read_tlog(result.run_dir / TLOG_NAME).records
+        if r.name == "OAT_VECTOR_SETPOINT"
+        for m in (parser.parse_buffer(r.raw) or [])
+    ]
+    assert flags and all(f & mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP for f in flags)
 
 
 def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> None:
