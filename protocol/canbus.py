@@ -32,7 +32,7 @@ import can
 import dronecan
 from dronecan import uavcan
 
-from protocol.errors import OatError
+from protocol.errors import CanMessageError, CanSpecError
 from protocol.vehicle import VehicleDescription
 
 __all__ = [
@@ -69,14 +69,6 @@ _MAX_ARRAY_COMMANDS = 15  # uavcan.equipment.actuator.ArrayCommand: Command[<=15
 
 # Transfer priorities as libcanard names them (0 highest .. 31 lowest): HIGH 8, MEDIUM 16, LOW 24.
 PRIORITY_HIGH, PRIORITY_MEDIUM, PRIORITY_LOW = 8, 16, 24
-
-
-class CanSpecError(OatError, ValueError):
-    """A bad ``IFACE:CHANNEL`` string, or a bus that cannot be opened."""
-
-
-class CanMessageError(OatError, ValueError):
-    """A CAN message with values outside its contract (e.g. a non-finite pulse width)."""
 
 
 # ---------------------------------------------------------------- IFACE:CHANNEL

@@ -7,7 +7,15 @@ callers can catch either (the python-can ``CanError`` pattern).
 
 from __future__ import annotations
 
-__all__ = ["OatError", "VehicleDescriptionError"]
+__all__ = [
+    "CanMessageError",
+    "CanSpecError",
+    "LinkClosedError",
+    "LinkError",
+    "OatError",
+    "SigningError",
+    "VehicleDescriptionError",
+]
 
 
 class OatError(Exception):
@@ -23,3 +31,23 @@ class VehicleDescriptionError(OatError, ValueError):
         self.path = path
         where = f"{path}: " if path else ""
         super().__init__(f"{where}{key}: {reason}")
+
+
+class LinkError(OatError, OSError):
+    """A link could not be opened or failed while in use."""
+
+
+class LinkClosedError(LinkError):
+    """The link was closed, locally or by its peer."""
+
+
+class SigningError(OatError, ValueError):
+    """A signing key or signing state file is unusable (length, permissions, format)."""
+
+
+class CanSpecError(OatError, ValueError):
+    """A bad ``IFACE:CHANNEL`` string, or a bus that cannot be opened."""
+
+
+class CanMessageError(OatError, ValueError):
+    """A CAN message with values outside its contract (e.g. a non-finite pulse width)."""

@@ -33,7 +33,7 @@ from types import TracebackType
 
 import serial
 
-from protocol.errors import OatError
+from protocol.errors import LinkClosedError, LinkError
 
 __all__ = [
     "Link",
@@ -53,14 +53,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
-
-
-class LinkError(OatError, OSError):
-    """A link could not be opened or failed while in use."""
-
-
-class LinkClosedError(LinkError):
-    """The link was closed, locally or by its peer."""
 
 
 @dataclass(frozen=True)

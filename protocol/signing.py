@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol.errors import OatError
+from protocol.errors import SigningError
 
 __all__ = [
     "ALLOW_UNSIGNED_LINK_MAINTENANCE",
@@ -68,10 +68,6 @@ OUTGOING_LEASE = 10 * TIMESTAMP_UNITS_PER_S  # ours: 10 s of timestamps reserved
 ALLOW_UNSIGNED_LINK_MAINTENANCE: frozenset[int] = frozenset({0, 109})
 
 _STATE_VERSION = 1
-
-
-class SigningError(OatError, ValueError):
-    """A signing key or signing state file is unusable (length, permissions, format)."""
 
 
 def signing_timestamp(unix_s: float | None = None) -> int:
