@@ -212,6 +212,11 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         for key, c in r
         if c in ("ffampc", "mpc") and r[(key, c)].metrics["theta_tilde_norm"] is not None
     }
+    out["theta_tilde_rel"] = {
+        f"{key}/{c}": r[(key, c)].metrics.get("theta_tilde_rel")
+        for key, c in r
+        if c in ("ffampc", "mpc") and r[(key, c)].metrics.get("theta_tilde_rel") is not None
+    }
     out["wall_s"] = {f"{key}/{c}": res.wall_s for (key, c), res in r.items()}
     out["solve_time_us"] = {f"{key}/{c}": res.metrics["solve_time_us"] for (key, c), res in r.items()}
     out["step_time_us"] = {f"{key}/{c}": res.metrics["step_time_us"] for (key, c), res in r.items()}
@@ -404,23 +409,22 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     plt.close(fig)
 
     # Fig. 8 kind: norm of the estimation error
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True)
     for key in ("sine-disturbed", "depth-orientation", "yaw-step"):
         for c in ("ffampc", "mpc"):
             if (key, c) in r and np.any(np.isfinite(r[(key, c)].record.theta_tilde_norm)):
                 rec = r[(key, c)].record
-                ax.plot(
-                    rec.t_s,
-                    rec.theta_tilde_norm,
-                    lw=1.1,
-                    ls="-" if c == "ffampc" else ":",
-                    label=f"{key}, {LABEL[c]}",
-                )
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("||Theta - Theta_hat||_F")
-    ax.set_title("Norm of the inner-model estimation error (MPC: its fixed biased model)", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+                style = {"lw": 1.1, "ls": "-" if c == "ffampc" else ":", "label": f"{key}, {LABEL[c]}"}
+                axes[0].plot(rec.t_s, rec.theta_tilde_norm, **style)
+                if rec.theta_tilde_rel is not None:
+                    axes[1].plot(rec.t_s, rec.theta_tilde_rel, **style)
+    axes[0].set_ylabel("||Theta - Theta_hat||_F")
+    axes[1].set_ylabel("relative (per block)")
+    axes[1].set_xlabel("t (s)")
+    axes[0].set_title("Inner-model estimation error (MPC: its fixed biased model)", fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
     fig.tight_layout()
     paths.append(out_dir / "fig_theta_tilde_norm.png")
     fig.savefig(paths[-1], dpi=120)
@@ -713,13 +717,23 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
         "MPC's is its fixed biased model against the same truth."
     )
     lines.append("")
-    lines.append("| run | initial | max | bound, previous quarter | bound, final quarter | not growing |")
-    lines.append("|---|---|---|---|---|---|")
+    lines.append(
+        "| run | initial | max | bound, previous quarter | bound, final quarter | not growing "
+        "| relative: initial / final bound |"
+    )
+    lines.append("|---|---|---|---|---|---|---|")
     for k, th in s["theta_tilde_norm"].items():
+        rel = s["theta_tilde_rel"].get(k)
+        rel_txt = f"{_f(rel['initial'])} / {_f(rel['final_bound'])}" if rel else "-"
         lines.append(
             f"| {k} | {_f(th['initial'])} | {_f(th['max'])} | {_f(th['previous_bound'])} | "
-            f"{_f(th['final_bound'])} | {th['bounded']} |"
+            f"{_f(th['final_bound'])} | {th['bounded']} | {rel_txt} |"
         )
+    lines.append("")
+    lines.append(
+        "Relative = sqrt((||Phi~||/||Phi||)^2 + (||Gamma~||/||Gamma||)^2): the input matrix's entries "
+        "(about dT/M) are some 500 times smaller than the state matrix's, so the plain norm sees Phi only."
+    )
     lines.append("")
     lines.append("## Where ours fall short of the paper")
     lines.append("")

@@ -119,6 +119,9 @@ class RunRecord:
     step_time_us: FloatArray  # (n,) wall time of controller.step
     allocation_time_us: FloatArray  # (n,) wall time of allocator.allocate
     theta_tilde_norm: FloatArray  # (n,) ||Theta_true - Theta_hat||_F, NaN without theta_hat
+    #: (n,) sqrt((||Phi~|| / ||Phi||)^2 + (||Gamma~|| / ||Gamma||)^2): Gamma's entries (~dT/M) are
+    #: 500x smaller than Phi's, so the plain norm sees Phi only
+    theta_tilde_rel: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -231,16 +234,19 @@ def true_inner_model(
     return InnerModelLinearizer(model, dofs, dt_s)(nu)
 
 
-def _theta_tilde_norm(theta_hat: Any, phi: FloatArray, gamma: FloatArray) -> float:
+def _theta_tilde(theta_hat: Any, phi: FloatArray, gamma: FloatArray) -> tuple[float, float]:
+    """``||Theta - Theta_hat||_F`` and its block-relative form (each block over its true norm)."""
     th = np.asarray(theta_hat, dtype=np.float64)
     k = phi.shape[0]
     if th.shape == (k, 2 * k):
-        true = np.hstack([phi, gamma])
-    elif th.shape == (2 * k, 3 * k):  # Wang's augmented [A B] of the incremental model
+        d_phi = np.linalg.norm(phi - th[:, :k])
+        d_gamma = np.linalg.norm(gamma - th[:, k:])
+        rel = math.hypot(d_phi / np.linalg.norm(phi), d_gamma / np.linalg.norm(gamma))
+        return float(math.hypot(d_phi, d_gamma)), float(rel)
+    if th.shape == (2 * k, 3 * k):  # Wang's augmented [A B] of the incremental model
         true = np.hstack([np.block([[phi, np.zeros((k, k))], [phi, np.eye(k)]]), np.vstack([gamma, gamma])])
-    else:
-        return math.nan
-    return float(np.linalg.norm(true - th))
+        return float(np.linalg.norm(true - th)), math.nan
+    return math.nan, math.nan
 
 
 class _Unwrapper:
@@ -327,7 +333,9 @@ def _loop(
             )
         if options.theta_tilde and "theta_hat" in internals:
             phi, gamma = linearize(np.asarray(truth.nu))
-            rec["theta_tilde_norm"][k] = _theta_tilde_norm(internals["theta_hat"], phi, gamma)
+            rec["theta_tilde_norm"][k], rec["theta_tilde_rel"][k] = _theta_tilde(
+                internals["theta_hat"], phi, gamma
+            )
         plant.step(esc, servo, n_sub)
         if progress is not None:
             progress((k + 1) / n_steps)
@@ -398,6 +406,7 @@ def run_mission(
         "step_time_us": np.empty(n_steps),
         "allocation_time_us": np.empty(n_steps),
         "theta_tilde_norm": np.full(n_steps, math.nan),
+        "theta_tilde_rel": np.full(n_steps, math.nan),
     }
     saturated = np.zeros(n_steps, dtype=bool)
     t_grid = dt_ctrl * np.arange(n_steps, dtype=np.float64)
@@ -428,6 +437,7 @@ def run_mission(
         step_time_us=rec["step_time_us"],
         allocation_time_us=rec["allocation_time_us"],
         theta_tilde_norm=rec["theta_tilde_norm"],
+        theta_tilde_rel=rec["theta_tilde_rel"],
     )
     metrics = compute_metrics(mission, record)
     metrics["wall_s"] = wall
@@ -484,19 +494,22 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         out["steady_state_max"][name] = steady_state_max(t, e)
         out["rmse_after_settling"][name] = float(rmse(e[t >= after])) if s.settled else math.nan
     out["saturated_fraction"] = float(np.mean(record.saturated)) if len(record.saturated) else 0.0
-    theta = record.theta_tilde_norm
-    if np.any(np.isfinite(theta)):
-        b = ultimate_bound(t, theta)
-        out["theta_tilde_norm"] = {
-            "max": b.max,
-            "final_bound": b.final_bound,
-            "previous_bound": b.previous_bound,
-            "initial": b.initial,
-            "final_window_fraction": b.tail_fraction,
-            "bounded": b.bounded,
-        }
-    else:
-        out["theta_tilde_norm"] = None
+    for key, series in (
+        ("theta_tilde_norm", record.theta_tilde_norm),
+        ("theta_tilde_rel", record.theta_tilde_rel),
+    ):
+        if series is not None and np.any(np.isfinite(series)):
+            b = ultimate_bound(t, series)
+            out[key] = {
+                "max": b.max,
+                "final_bound": b.final_bound,
+                "previous_bound": b.previous_bound,
+                "initial": b.initial,
+                "final_window_fraction": b.tail_fraction,
+                "bounded": b.bounded,
+            }
+        else:
+            out[key] = None
     out["solve_time_us"] = percentiles_us(record.solve_time_us)
     out["step_time_us"] = percentiles_us(record.step_time_us)
     out["allocation_time_us"] = percentiles_us(record.allocation_time_us)
