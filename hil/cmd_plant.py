@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -103,25 +104,26 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     old = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
-    bus = bus_from_args(args)
-    vision = open_link(args.vision) if args.vision is not None else None
-    truth = open_truth_log(args.log) if args.log is not None else None
     try:
-        node = PlantNode(
-            vehicle, bus, config, plant_config=plant_config, initial=initial, vision=vision, truth_log=truth,
-            seed=args.seed,
-        )  # fmt: skip
-        mode = "lockstep" if args.lockstep else "real time"
-        _emit(f"plant: {vehicle.name} on {args.can} ({mode}), camera fixes to {args.vision or 'nowhere'}")
-        stats = node.run(duration_s, stop)
+        with contextlib.ExitStack() as stack:
+            bus = bus_from_args(args)
+            stack.callback(bus.shutdown)
+            vision = open_link(args.vision) if args.vision is not None else None
+            if vision is not None:
+                stack.callback(vision.close)
+            truth = open_truth_log(args.log) if args.log is not None else None
+            if truth is not None:
+                stack.enter_context(truth)
+            node = PlantNode(
+                vehicle, bus, config, plant_config=plant_config, initial=initial, vision=vision,
+                truth_log=truth, seed=args.seed,
+            )  # fmt: skip
+            mode = "lockstep" if args.lockstep else "real time"
+            _emit(f"plant: {vehicle.name} on {args.can} ({mode}), camera fixes to {args.vision or 'nowhere'}")
+            stats = node.run(duration_s, stop)
     finally:
         for signum, handler in old.items():
             signal.signal(signum, handler)
-        bus.shutdown()
-        if vision is not None:
-            vision.close()
-        if truth is not None:
-            truth.close()
     if args.json:
         _emit(json.dumps(asdict(stats)))
     else:

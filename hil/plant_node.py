@@ -297,14 +297,15 @@ class PlantNode:
     def step_lockstep(self, n_end: int | None = None) -> None:
         """Publish what is due; after an IMU sample wait for its answer; integrate to the next event."""
         k_imu = self._publish_due()
-        if k_imu is not None:
-            self._wait_answer(k_imu)
+        if k_imu is not None and not self._wait_answer(k_imu):
+            return  # stopped while waiting: never integrate past an unanswered sample
         target = self._next_event_step()
         if n_end is not None:
             target = min(target, n_end)
         self._advance_to(target)
 
-    def _wait_answer(self, k: int) -> None:
+    def _wait_answer(self, k: int) -> bool:
+        """Wait for the board's answer to step k; False if stopped first."""
         tid = lockstep_transfer_id(k)
         timeout_s = self.config.lockstep_timeout_s
         t_start = self._clock()
@@ -329,7 +330,8 @@ class PlantNode:
             # Short waits so a stop request is seen within 50 ms.
             got = self._recv(min(left, 0.05, max(next_resend - now, 0.0)))
             if got is not None and self._handle(got, answer_tid=tid):
-                return
+                return True
+        return False
 
     def _step_realtime(self, n_end: int | None, stop: threading.Event | None) -> None:
         dt_s = self.config.dt_s

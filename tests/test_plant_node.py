@@ -394,6 +394,7 @@ def test_mission_sets_start_pose_and_disturbance(vehicle: VehicleDescription) ->
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_cli_names_the_silent_board(tmp_path) -> None:
     with VirtualNullModem() as modem:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -436,3 +437,30 @@ def test_lockstep_against_the_real_firmware_process(tmp_path) -> None:
     # Disarmed board: neutral ESCs throughout, so the vehicle stays put.
     assert all(r["esc_pwm_us"] == [1500.0] * 4 for r in truth[1:])
     assert max(abs(x) for x in truth[-1]["position_m"]) < 1e-6
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_cli_sigterm_while_waiting_stops_without_integrating(tmp_path) -> None:
+    with VirtualNullModem() as modem:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{modem.path_a}", "--lockstep",
+             "--lockstep-timeout", "60", "--json"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            assert proc.stdout is not None
+            assert proc.stdout.readline().startswith("plant: ")  # running, waiting for the board
+            time.sleep(0.3)
+            t0 = time.monotonic()
+            proc.terminate()
+            out, err = proc.communicate(timeout=10)
+            stop_s = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert proc.returncode == 0, err
+    assert stop_s < 2.0
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["plant_steps"] == 0 and stats["published"]["imu"] == 1

@@ -110,6 +110,7 @@ def test_pacing_spaces_every_byte(no_leaks: None) -> None:
     baud = 9600
     with VirtualNullModem(Impairments(baud=baud)) as modem:
         pa, pb = _ports(modem)
+        t_write = time.monotonic()
         pa.write(b"x" * 40)
         arrivals = []
         for _ in range(40):
@@ -117,9 +118,9 @@ def test_pacing_spaces_every_byte(no_leaks: None) -> None:
             arrivals.append(time.monotonic())
         pa.close()
         pb.close()
-    # Byte k cannot be out before k byte times after byte 0.
-    span_s = arrivals[-1] - arrivals[0]
-    assert span_s >= 39 * byte_time_s(baud) * 0.999
+    # Byte j cannot be seen before (j + 1) byte times after the write (seen = after release).
+    tb = byte_time_s(baud)
+    assert all(t - t_write >= (j + 1) * tb for j, t in enumerate(arrivals))
 
 
 def test_latency_delays_every_byte(no_leaks: None) -> None:
