@@ -63,13 +63,16 @@ from hil.plant import Plant, PlantConfig, PlantState
 from protocol.vehicle import EscCurve, ServoMap, VehicleDescription, load_vehicle
 
 __all__ = [
+    "BANDS",
     "CONTROLLERS",
     "InnerModelLinearizer",
     "RunOptions",
     "RunRecord",
     "RunResult",
     "compute_metrics",
+    "plant_setup",
     "run_mission",
+    "settling_scale",
     "true_inner_model",
     "wave_amplitude_from_pose",
 ]
@@ -282,6 +285,31 @@ def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
     return out
 
 
+def plant_setup(
+    mission: Mission,
+    vehicle: VehicleDescription,
+    disturbance_on: bool,
+    seed: int | None,
+    dt_s: float = 0.001,
+) -> tuple[PlantConfig, PlantState]:
+    """The plant configuration and initial state of a mission (neutral buoyancy, the paper's case).
+
+    With ``disturbance_on`` the mission's pose-amplitude disturbance becomes wave forces
+    (:func:`wave_amplitude_from_pose`) and its constant current the plant's mean current.
+    """
+    waves, current = WaveConfig(), CurrentConfig()
+    if disturbance_on:
+        spec = mission.disturbance
+        model = plant_model(vehicle, neutral_buoyancy=True)
+        waves = WaveConfig(
+            amplitude=tuple(wave_amplitude_from_pose(model, spec.pose_amplitude, spec.period_s)),
+            period_s=tuple(spec.period_s),
+        )
+        current = CurrentConfig(mean_ned_m_s=tuple(spec.current_ned_m_s))
+    config = PlantConfig(dt_s=dt_s, neutral_buoyancy=True, current=current, waves=waves, seed=seed)
+    return config, PlantState.from_eta(mission.initial.eta, mission.initial.nu)
+
+
 def _loop(
     n_steps: int,
     t_grid: FloatArray,
@@ -367,22 +395,8 @@ def run_mission(
     n_steps = round(duration / dt_ctrl)
 
     model = plant_model(veh, neutral_buoyancy=True)
-    if dist_on:
-        spec = mission.disturbance
-        waves = WaveConfig(
-            amplitude=tuple(wave_amplitude_from_pose(model, spec.pose_amplitude, spec.period_s)),
-            period_s=tuple(spec.period_s),
-        )
-        current = CurrentConfig(mean_ned_m_s=tuple(spec.current_ned_m_s))
-    else:
-        waves, current = WaveConfig(), CurrentConfig()
-    plant = Plant(
-        veh,
-        PlantConfig(
-            dt_s=options.plant_dt_s, neutral_buoyancy=True, current=current, waves=waves, seed=options.seed
-        ),
-        initial=PlantState.from_eta(mission.initial.eta, mission.initial.nu),
-    )
+    plant_cfg, initial = plant_setup(mission, veh, dist_on, options.seed, options.plant_dt_s)
+    plant = Plant(veh, plant_cfg, initial=initial)
     dofs = mission.dofs
     cfg = _controller_config(options, model_error)
     ctrl = controller or make_controller(options.controller, veh, dofs, cfg, options.seed)

@@ -216,11 +216,14 @@ def test_helix_and_spiral_tracked_in_six_dof(vehicle: VehicleDescription, name: 
     assert np.sum(np.linalg.norm(np.diff(rec.eta[:, :3], axis=0), axis=1)) > 1.0
 
 
-def test_cli_run_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert hil_main(["run", "sine", "--controller", "pid", "--duration", "2", "--json", "--disturbance"]) == 0
+def test_cli_run_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["run", "sine", "--controller", "pid", "--duration", "2", "--json", "--disturbance"]
+    assert hil_main([*argv, "--plot", str(tmp_path)]) == 0
     j = json.loads(capsys.readouterr().out)
     assert j["mission"] == "sine" and j["controller"] == "pid" and j["disturbance"] is True
     assert j["duration_s"] == pytest.approx(1.95) and set(j["rmse"]) == {"x", "total"}
+    assert {Path(f).name for f in j["figures"]} == {"sine_pid_tracking.png", "sine_pid_actuators.png"}
+    assert all(Path(f).stat().st_size > 5000 for f in j["figures"])
 
 
 def test_cli_run_refuses_a_bad_mission_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
