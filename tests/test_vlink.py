@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -17,6 +18,8 @@ import can
 import numpy as np
 import pytest
 import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.vlink import Impairments, VirtualNullModem, VlinkConfigError, VlinkError, byte_time_s
 
@@ -446,3 +449,42 @@ def test_cli_prints_paths_writes_file_relays_and_reports_on_sigterm(tmp_path: Pa
     assert stats["a_to_b"]["bytes_relayed"] == 10
     assert not paths_file.exists()
     assert not (tmp_path / "a").is_symlink()
+
+
+def _damage(imp: Impairments, seed: int, payload: bytes, cuts: list[int]) -> tuple[bytes, int, int]:
+    """The relay's impairment stage alone (no ptys): bytes out, bytes dropped, bits flipped."""
+    from hil.vlink import _Direction
+
+    d = _Direction("a_to_b", -1, -1, imp, np.random.SeedSequence(seed))
+    bounds = [0, *sorted(c for c in cuts if 0 < c < len(payload)), len(payload)]
+    for lo, hi in itertools.pairwise(bounds):
+        d.accept(payload[lo:hi], 0.0)
+    d.release(math.inf)
+    return bytes(d.out_buf), d.bytes_dropped, d.bits_flipped
+
+
+@given(
+    payload=st.binary(min_size=1, max_size=600),
+    cuts=st.lists(st.integers(0, 600), max_size=20),
+    block=st.integers(1, 40),
+    loss=st.sampled_from([0.0, 0.1, 0.5, 1.0]),
+    ber=st.sampled_from([0.0, 0.01, 0.5]),
+    seed=st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=150, deadline=None)
+def test_damage_depends_on_stream_position_not_on_chunking(
+    payload: bytes, cuts: list[int], block: int, loss: float, ber: float, seed: int
+) -> None:
+    imp = Impairments(loss=loss, ber=ber, loss_block_bytes=block, buffer_bytes=1 << 20)
+    whole = _damage(imp, seed, payload, [])
+    assert _damage(imp, seed, payload, cuts) == whole
+    out, dropped, flipped = whole
+    assert len(out) + dropped == len(payload)
+    assert dropped % block in (0, len(payload) % block)  # whole blocks (the last may be short)
+    if loss == 1.0:
+        assert out == b""
+    if loss == 0.0 and ber == 0.0:
+        assert out == payload
+    if loss == 0.0:
+        diff = np.unpackbits(np.frombuffer(out, np.uint8) ^ np.frombuffer(payload, np.uint8)).sum()
+        assert diff == flipped
