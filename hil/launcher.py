@@ -1,0 +1,807 @@
+"""The whole split system as three OS processes over virtual links (``oat-hil up``).
+
+:class:`SplitSystem` builds the links, starts the processes through their own
+commands and stops them again:
+
+- the wireless link: a :class:`hil.vlink.VirtualNullModem` (pty pair) with the
+  radio's baud pacing and impairments, GCS on end A, board on end B;
+- the vehicle bus: a second, unimpaired and unpaced pty pair carrying python-can's
+  ``serial`` interface (no vcan on these machines, DESIGN section 6), board on A,
+  plant on B;
+- the pool camera: MAVLink over UDP on loopback, plant -> GCS;
+- ``oat-hil plant``, ``oat-firmware`` and ``oat-gcs`` as ``sys.executable -m ...``
+  children, each in its own process group (``start_new_session``), stdout and stderr
+  into the log directory.
+
+On every exit path (the GCS finishing, a child dying, a wall-clock timeout, Ctrl-C)
+:meth:`SplitSystem.stop` sends SIGTERM to each process group, SIGKILL after a grace
+period, and stops both null-modems. :func:`run_up` does one whole run and returns the
+summary written to ``summary.json`` in the log directory: the tracking error against the
+plant's truth and as the GCS saw it, wall and simulated time, link statistics, exit codes.
+
+Time alignment: in real time the three processes run on their own clocks and no
+message carries plant time to the GCS, so the truth log (plant time) is matched to
+the GCS's run log (mission time) by a fitted offset (least squares over the pose,
+:func:`fit_time_offset`), as docs/groundstation.md did for its FIL figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME
+from hil.vlink import Impairments, VirtualNullModem
+from protocol.errors import OatError
+
+__all__ = [
+    "LauncherError",
+    "Progress",
+    "RunLogTail",
+    "SplitSystem",
+    "UpConfig",
+    "fit_time_offset",
+    "gcs_supports_lockstep",
+    "read_truth",
+    "run_up",
+    "truth_metrics",
+]
+
+_log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+PROCESS_NAMES: tuple[str, ...] = ("plant", "firmware", "gcs")
+GCS_RUN_SUBDIR = "gcs"
+TRUTH_NAME = "truth.jsonl"
+SUMMARY_NAME = "summary.json"
+
+# The board's GCS-heartbeat failsafe timeout set for the run. oat-gcs sends HEARTBEAT at
+# exactly 1 Hz during its loop while the board's default FS_GCS_TIMEOUT is 1.0 s, so the
+# failsafe tripped about 1 s after arming in every real-time run (measured: "Disarmed by
+# failsafe: GCS heartbeat lost" at t = 1.06 s). 2.5 s tolerates two late heartbeats; a GCS
+# that really stops still trips the setpoint failsafe (FS_SETPT_TIMEOUT, 1.0 s) first.
+GCS_HEARTBEAT_TIMEOUT_S = 2.5
+
+# Settling bands of the paper's depth-orientation task (Section IV-A-2: depth within 2 %,
+# orientation within 5 % of the initial error).
+PAPER_BANDS: dict[str, float] = {"z": 0.02, "roll": 0.05, "pitch": 0.05, "yaw": 0.05}
+
+
+# Errors live here: hil/ has no errors module (hil/vlink.py does the same).
+class LauncherError(OatError, RuntimeError):
+    """The split system could not be started, or a part of it failed during the run."""
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    """One ``oat-hil up`` run, validated once."""
+
+    log_dir: Path
+    mission: str = "helix"
+    controller: str = "ffampc"
+    duration_s: float | None = None
+    lockstep: bool = False
+    baud: int = 57600
+    pacing: bool = True
+    latency_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    loss_block_bytes: int = 1
+    ber: float = 0.0
+    seed: int = 0
+    signing: bool = True
+    camera: bool = True
+    grace_s: float = 3.0
+    timeout_s: float | None = None
+    plot: bool = True
+    gcs_args: tuple[str, ...] = ()
+    firmware_args: tuple[str, ...] = ()
+    plant_args: tuple[str, ...] = ()
+    python: str = sys.executable
+
+    def __post_init__(self) -> None:
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
+            raise LauncherError(f"--duration must be > 0 s, got {self.duration_s}")
+        if self.baud <= 0:
+            raise LauncherError(f"--baud must be > 0, got {self.baud} (use --no-pacing for full speed)")
+        if not self.grace_s > 0.0:
+            raise LauncherError(f"grace_s must be > 0, got {self.grace_s}")
+        if self.timeout_s is not None and not self.timeout_s > 0.0:
+            raise LauncherError(f"timeout_s must be > 0, got {self.timeout_s}")
+        self.radio_impairments()  # validates the impairment values (VlinkConfigError)
+
+    def radio_impairments(self) -> Impairments:
+        """What the wireless link's null-modem does (the bus is never impaired)."""
+        return Impairments(
+            baud=self.baud if self.pacing else 0,
+            latency_s=self.latency_s,
+            jitter_s=self.jitter_s,
+            loss=self.loss,
+            ber=self.ber,
+            loss_block_bytes=self.loss_block_bytes,
+        )
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the GCS's run log says so far (for the live status line)."""
+
+    mission_t_s: float
+    wall_s: float
+    realtime_factor: float | None
+    tracking_error: float | None
+    lost: int
+    crc_errors: int
+    setpoints_sent: int
+    ended: bool
+
+
+def gcs_supports_lockstep(python: str = sys.executable) -> bool:
+    """Whether ``oat-gcs`` has a ``--lockstep`` option (asked through its own ``--help``)."""
+    out = subprocess.run(
+        [python, "-m", "groundstation.cli", "--help"], capture_output=True, text=True, timeout=60, check=False
+    )
+    return "--lockstep" in out.stdout
+
+
+def _free_udp_port() -> int:
+    # The kernel picks a free port; another process could take it before the GCS binds it
+    # (a small race, acceptable on a test machine).
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class RunLogTail:
+    """Reads a JSON-lines file as it grows (a torn last line is kept for the next read)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._pos = 0
+        self._partial = b""
+
+    def read(self) -> list[dict[str, Any]]:
+        """The complete records appended since the last call."""
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._pos)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self._pos += len(data)
+        data = self._partial + data
+        lines = data.split(b"\n")
+        self._partial = lines.pop()
+        out = []
+        for line in lines:
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(rec, dict):
+                out.append(rec)
+        return out
+
+
+class _ProgressTracker:
+    """Folds GCS run-log records into a :class:`Progress`."""
+
+    def __init__(self, path: Path) -> None:
+        self.tail = RunLogTail(path)
+        self.t_s = 0.0
+        self.wall_start: float | None = None
+        self.wall_last: float | None = None
+        self.ref: list[float] | None = None
+        self.error: float | None = None
+        self.link: dict[str, Any] = {}
+        self.ended = False
+        self.dofs: list[int] = list(range(6))
+
+    def update(self) -> Progress:
+        for rec in self.tail.read():
+            kind = rec.get("kind")
+            if kind == "event" and rec.get("name") == "mission_start":
+                self.wall_start = rec.get("wall_s")
+                self.dofs = [int(d) for d in rec.get("dofs") or self.dofs]
+            elif kind == "event" and rec.get("name") == "run_end":
+                self.ended = True
+            elif kind == "reference":
+                self.ref = rec.get("eta")
+            elif kind == "estimate" and self.ref is not None and rec.get("eta") is not None:
+                self.t_s = float(rec.get("t_s") or 0.0)
+                self.wall_last = rec.get("wall_s")
+                est = [math.nan if v is None else float(v) for v in rec["eta"]]
+                ref = [math.nan if v is None else float(v) for v in self.ref]
+                err = [_wrap(est[d] - ref[d]) if d >= 3 else est[d] - ref[d] for d in self.dofs]
+                self.error = math.sqrt(sum(e * e for e in err) / len(err)) if err else None
+            elif kind == "link":
+                self.link = rec
+        wall = (
+            (self.wall_last - self.wall_start)
+            if self.wall_start is not None and self.wall_last is not None
+            else 0.0
+        )
+        return Progress(
+            mission_t_s=self.t_s,
+            wall_s=wall,
+            realtime_factor=self.t_s / wall if wall > 0.0 else None,
+            tracking_error=self.error,
+            lost=int(self.link.get("lost") or 0),
+            crc_errors=int(self.link.get("crc_errors") or 0),
+            setpoints_sent=int(self.link.get("setpoints_sent") or 0),
+            ended=self.ended,
+        )
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass
+class _Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen[bytes]
+    stdout_path: Path
+    stderr_path: Path
+    files: list[IO[bytes]] = field(default_factory=list)
+    started_s: float = 0.0
+    returncode: int | None = None
+    killed: bool = False
+    restarts: int = 0
+
+
+class SplitSystem:
+    """The three processes and two null-modems of one run; use as a context manager.
+
+    ``start()`` brings everything up (plant, board, then GCS); ``wait()`` returns
+    when the GCS has exited (or raises when another child died or the timeout
+    passed); ``stop()`` ends whatever still runs (idempotent). Tests reach the
+    children through :meth:`kill`, :meth:`restart`, :meth:`pid` and the paths.
+    """
+
+    def __init__(self, config: UpConfig) -> None:
+        self.config = config
+        self.log_dir = Path(config.log_dir)
+        self.gcs_dir = self.log_dir / GCS_RUN_SUBDIR
+        self.truth_path = self.log_dir / TRUTH_NAME
+        self.key_path = self.log_dir / "signing.key"
+        self.radio: VirtualNullModem | None = None
+        self.bus: VirtualNullModem | None = None
+        self.camera_port: int | None = None
+        self.children: dict[str, _Child] = {}
+        self.started_wall_s: float | None = None
+        self.stopped_wall_s: float | None = None
+        self._stopped = False
+
+    # ------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> SplitSystem:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> SplitSystem:
+        """Create the links and start the three processes."""
+        c = self.config
+        if c.lockstep and not gcs_supports_lockstep(c.python):
+            raise LauncherError(
+                "lockstep: oat-gcs has no --lockstep mode (its loop runs on the wall clock and never "
+                "sets OAT_SETPOINT_FLAGS_LOCKSTEP, so a lockstep board would wait for a setpoint that "
+                "never comes); run in real time (--realtime)"
+            )
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.started_wall_s = time.monotonic()
+        try:
+            if c.signing:
+                from protocol.signing import write_key
+
+                write_key(self.key_path, overwrite=True)
+            self.radio = VirtualNullModem(c.radio_impairments(), seed=c.seed).start()
+            self.bus = VirtualNullModem(Impairments(baud=0), seed=c.seed).start()
+            self.camera_port = _free_udp_port() if c.camera else None
+            if c.lockstep:
+                # The plant is the clock: it first, then the board that answers it, then the GCS.
+                self._spawn("plant")
+                self._wait_started("plant", "plant:")
+                self._spawn("firmware")
+                self._spawn("gcs")
+            else:
+                # Real time: the plant last, once the GCS has the board's parameters and waits
+                # for sensor data, so the vehicle drifts unpowered for as short a time as the
+                # GCS's own start allows (its warm-up) before the mission begins.
+                self._spawn("firmware")
+                self._spawn("gcs")
+                self._wait_gcs_event("params")
+                self._spawn("plant")
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def argv(self, name: str) -> list[str]:
+        """The command line of one child (``sys.executable -m <its module> ...``)."""
+        c = self.config
+        assert self.radio is not None and self.bus is not None
+        gcs_dev, board_dev = self.radio.paths
+        board_bus, plant_bus = self.bus.paths
+        key = ["--signing-key", str(self.key_path)] if c.signing else []
+        mode = ["--lockstep"] if c.lockstep else []
+        if name == "plant":
+            argv = [c.python, "-m", "hil.cli", "plant", "--can", f"serial:{plant_bus}",
+                    "--mission", c.mission, "--seed", str(c.seed), "--log", str(self.truth_path), "--json",
+                    *(mode or ["--realtime"]), *c.plant_args]  # fmt: skip
+            if self.camera_port is not None:
+                argv += ["--vision", f"udpout:127.0.0.1:{self.camera_port}"]
+            return argv
+        if name == "firmware":
+            return [c.python, "-m", "firmware_sim.cli", "--link", board_dev, "--baud", str(c.baud),
+                    "--can", f"serial:{board_bus}", "--params", str(self.log_dir / "board.parm"),
+                    *key, *mode, *c.firmware_args]  # fmt: skip
+        if name == "gcs":
+            argv = [c.python, "-m", "groundstation.cli", "--connect", gcs_dev, "--baud", str(c.baud),
+                    "--mission", c.mission, "--controller", c.controller, "--run-dir", str(self.gcs_dir),
+                    "--no-status", "--json", *key, *mode,
+                    "--param", f"FS_GCS_TIMEOUT={GCS_HEARTBEAT_TIMEOUT_S:g}", *c.gcs_args]  # fmt: skip
+            if c.duration_s is not None:
+                argv += ["--duration", f"{c.duration_s:g}"]
+            if self.camera_port is not None:
+                argv += ["--camera", f"udpin:127.0.0.1:{self.camera_port}"]
+            return argv
+        raise LauncherError(f"unknown process {name!r}; one of {', '.join(PROCESS_NAMES)}")
+
+    def _spawn(self, name: str) -> _Child:
+        argv = self.argv(name)
+        old = self.children.get(name)
+        suffix = "" if old is None else f".{old.restarts + 1}"
+        out_path = self.log_dir / f"{name}{suffix}.stdout"
+        err_path = self.log_dir / f"{name}{suffix}.stderr"
+        out = out_path.open("wb")
+        err = err_path.open("wb")
+        env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+        try:
+            proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True
+            )
+        except OSError as e:
+            out.close()
+            err.close()
+            raise LauncherError(f"cannot start {name}: {e}") from e
+        child = _Child(name, argv, proc, out_path, err_path, [out, err], time.monotonic())
+        if old is not None:
+            child.restarts = old.restarts + 1
+        self.children[name] = child
+        _log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
+        return child
+
+    def _wait_started(self, name: str, marker: str, timeout_s: float = 30.0) -> None:
+        """Wait until a child printed ``marker`` on stdout (its bus is open), or fail."""
+        child = self.children[name]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if marker.encode() in child.stdout_path.read_bytes():
+                return
+            if child.proc.poll() is not None:
+                raise LauncherError(f"{name} exited with {child.proc.returncode} at start: {self.tail(name)}")
+            time.sleep(0.02)
+        raise LauncherError(f"{name} did not start within {timeout_s:g} s: {self.tail(name)}")
+
+    def _wait_gcs_event(self, event: str, timeout_s: float = 60.0) -> None:
+        """Wait until the GCS's run log holds ``event`` (or the GCS exits: then fail)."""
+        tail = RunLogTail(self.gcs_dir / RUNLOG_NAME)
+        gcs = self.children["gcs"]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(r.get("kind") == "event" and r.get("name") == event for r in tail.read()):
+                return
+            if gcs.proc.poll() is not None:
+                raise LauncherError(f"oat-gcs exited with {gcs.proc.returncode} at start: {self.tail('gcs')}")
+            for name in ("firmware", "plant"):
+                ch = self.children.get(name)
+                if ch is not None and ch.proc.poll() is not None:
+                    raise LauncherError(
+                        f"{name} exited with {ch.proc.returncode} at start: {self.tail(name)}"
+                    )
+            time.sleep(0.05)
+        raise LauncherError(f"oat-gcs logged no {event!r} event within {timeout_s:g} s: {self.tail('gcs')}")
+
+    def tail(self, name: str, n_chars: int = 600) -> str:
+        """The end of a child's stderr (for error messages)."""
+        child = self.children.get(name)
+        if child is None:
+            return ""
+        try:
+            text = child.stderr_path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+        return text[-n_chars:].strip()
+
+    def pid(self, name: str) -> int:
+        """The pid of a running child."""
+        return self.children[name].proc.pid
+
+    def poll(self) -> dict[str, int | None]:
+        """Exit code of each child (None: running)."""
+        return {n: c.proc.poll() for n, c in self.children.items()}
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Send ``sig`` to a child's process group (tests: a crash, a kill -9)."""
+        child = self.children[name]
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.proc.pid, sig)
+        child.killed = True
+
+    def restart(self, name: str, down_s: float = 0.0, sig: int = signal.SIGTERM) -> None:
+        """Stop a child (``sig``, then SIGKILL after the grace period), wait ``down_s``, start it again."""
+        self._terminate(self.children[name], sig)
+        time.sleep(down_s)
+        self._spawn(name)
+
+    def wait(
+        self,
+        progress: Callable[[Progress], None] | None = None,
+        poll_s: float = 0.2,
+    ) -> int:
+        """Wait for the GCS to exit; return its exit code.
+
+        Raises :class:`LauncherError` when the plant or the board dies first, or when
+        the wall-clock timeout (default: 3 x the mission duration + 60 s) passes.
+        """
+        c = self.config
+        tracker = _ProgressTracker(self.gcs_dir / RUNLOG_NAME)
+        timeout_s = c.timeout_s
+        if timeout_s is None:
+            duration = c.duration_s if c.duration_s is not None else _mission_duration(c.mission)
+            timeout_s = 3.0 * duration + 60.0
+        deadline = time.monotonic() + timeout_s
+        gcs = self.children["gcs"]
+        while True:
+            code = gcs.proc.poll()
+            if progress is not None:
+                progress(tracker.update())
+            if code is not None:
+                return code
+            for name in ("plant", "firmware"):
+                child = self.children[name]
+                rc = child.proc.poll()
+                if rc is not None and not child.killed:
+                    raise LauncherError(f"{name} exited with {rc} during the run: {self.tail(name)}")
+            for modem in (self.radio, self.bus):
+                if modem is not None:
+                    modem.check()
+            if time.monotonic() > deadline:
+                raise LauncherError(f"the run did not end within {timeout_s:g} s of wall clock")
+            time.sleep(poll_s)
+
+    def _terminate(self, child: _Child, sig: int = signal.SIGTERM) -> None:
+        if child.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.proc.pid, sig)
+            try:
+                child.proc.wait(self.config.grace_s)
+            except subprocess.TimeoutExpired:
+                _log.warning("%s did not stop within %.1f s of %s: SIGKILL", child.name, self.config.grace_s,
+                             signal.Signals(sig).name)  # fmt: skip
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(child.proc.pid, signal.SIGKILL)
+                child.killed = True
+                child.proc.wait()
+        # Any grandchild left in the group goes too.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(child.proc.pid, signal.SIGKILL)
+        child.returncode = child.proc.returncode
+        for f in child.files:
+            f.close()
+
+    def stop(self) -> None:
+        """SIGTERM every child still running (GCS, board, plant), SIGKILL after the grace; stop the links."""
+        if self._stopped:
+            return
+        self._stopped = True
+        for name in ("gcs", "firmware", "plant"):
+            child = self.children.get(name)
+            if child is not None:
+                self._terminate(child)
+        for modem in (self.radio, self.bus):
+            if modem is not None:
+                modem.stop()
+        self.stopped_wall_s = time.monotonic()
+
+    # ------------------------------------------------------------ results
+
+    def link_stats(self) -> dict[str, Any]:
+        """Per-direction byte counters of both null-modems (``gcs_to_board`` ...)."""
+        out: dict[str, Any] = {}
+        if self.radio is not None:
+            s = self.radio.stats()
+            out["radio"] = {"gcs_to_board": asdict(s["a_to_b"]), "board_to_gcs": asdict(s["b_to_a"]),
+                            "impairments": asdict(self.config.radio_impairments())}  # fmt: skip
+        if self.bus is not None:
+            s = self.bus.stats()
+            out["bus"] = {"board_to_plant": asdict(s["a_to_b"]), "plant_to_board": asdict(s["b_to_a"])}
+        return out
+
+    def plant_stats(self) -> dict[str, Any] | None:
+        """The plant's final statistics (its ``--json`` line), None when it did not print them."""
+        child = self.children.get("plant")
+        if child is None:
+            return None
+        for line in reversed(child.stdout_path.read_text(encoding="utf-8", errors="replace").splitlines()):
+            with contextlib.suppress(json.JSONDecodeError):
+                data = json.loads(line)
+                if isinstance(data, dict):
+                    return data
+        return None
+
+    def gcs_summary(self) -> dict[str, Any]:
+        """The GCS's own ``summary.json`` (empty when it wrote none)."""
+        path = self.gcs_dir / "summary.json"
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+
+def _mission_duration(mission: str) -> float:
+    from groundstation.missions import load_mission
+
+    return float(load_mission(mission).duration_s)
+
+
+# ---------------------------------------------------------------- truth and alignment
+
+
+@dataclass(frozen=True)
+class Truth:
+    """The plant's truth log as arrays (one row per IMU sample)."""
+
+    t_s: FloatArray
+    eta: FloatArray  # (n, 6): NED position and Euler angles (roll, yaw unwrapped)
+    esc_pwm_us: FloatArray  # (n, 4)
+    wall_s: FloatArray  # (n,) plant wall clock since its start (NaN in lockstep)
+
+
+def read_truth(path: Path) -> Truth:
+    """Load a truth log written by ``oat-hil plant --log`` (a torn last line is skipped)."""
+    recs = RunLogTail(path).read()
+    if not recs:
+        raise LauncherError(f"{path}: no truth records")
+    t = np.array([r["t_s"] for r in recs], dtype=np.float64)
+    eta = np.array([list(r["position_m"]) + list(r["euler_rad"]) for r in recs], dtype=np.float64)
+    eta[:, 3:] = np.unwrap(eta[:, 3:], axis=0)
+    pwm = np.array([r["esc_pwm_us"] for r in recs], dtype=np.float64)
+    wall = np.array([r.get("wall_s", math.nan) for r in recs], dtype=np.float64)
+    return Truth(t, eta, pwm, wall)
+
+
+def _records(path: Path, kind: str) -> tuple[FloatArray, FloatArray]:
+    recs = [r for r in RunLogTail(path).read() if r.get("kind") == kind and r.get("eta") is not None]
+    t = np.array([float(r["t_s"]) for r in recs], dtype=np.float64)
+    eta = np.array([[math.nan if v is None else v for v in r["eta"]] for r in recs], dtype=np.float64)
+    return t, eta.reshape(len(recs), 6)
+
+
+def _truth_at(truth: Truth, t_s: FloatArray) -> FloatArray:
+    return np.stack([np.interp(t_s, truth.t_s, truth.eta[:, j]) for j in range(6)], axis=1)
+
+
+def fit_time_offset(truth: Truth, t_est: FloatArray, eta_est: FloatArray, dofs: Sequence[int]) -> float:
+    """Plant time minus GCS mission time that best lines the estimates up with the truth.
+
+    A grid over every offset the runs allow (10 ms steps, then 1 ms around the best):
+    the mean squared pose difference over ``dofs`` is minimised. Written by hand because
+    the cost is piecewise linear in the offset with local minima (periodic waves), where
+    a bounded scalar minimiser (scipy) finds the nearest one, not the best.
+    """
+    ok = np.all(np.isfinite(eta_est[:, list(dofs)]), axis=1)
+    t_e, y = t_est[ok], eta_est[ok]
+    if t_e.size < 2:
+        raise LauncherError("too few estimates to line the GCS log up with the truth")
+    y = y.copy()
+    y[:, 3:] = np.unwrap(y[:, 3:], axis=0)
+    lo, hi = truth.t_s[0] - t_e[0], truth.t_s[-1] - t_e[-1]
+    if hi < lo:
+        hi = lo
+
+    def cost(offsets: FloatArray) -> FloatArray:
+        out = np.empty(offsets.size)
+        for i, off in enumerate(offsets):
+            e = _truth_at(truth, t_e + off) - y
+            cols = [_wrap_arr(e[:, d]) if d >= 3 else e[:, d] for d in dofs]
+            out[i] = float(np.mean(np.square(cols)))
+        return out
+
+    grid = np.arange(lo, hi + 0.01, 0.01)
+    best = float(grid[int(np.argmin(cost(grid)))])
+    fine = np.arange(best - 0.01, best + 0.0105, 0.001)
+    return float(fine[int(np.argmin(cost(fine)))])
+
+
+def _wrap_arr(a: FloatArray) -> FloatArray:
+    return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def truth_metrics(
+    truth: Truth, runlog: Path, mission_name: str, offset_s: float | None = None
+) -> dict[str, Any]:
+    """RMSE and settling of the plant's truth against the GCS's reference, per controlled DOF.
+
+    The truth is sampled at each reference time plus ``offset_s`` (fitted when None).
+    Settling bands are fractions of the initial error (``hil.runner.settling_scale``).
+    """
+    from groundstation.control_types import DOF_NAMES
+    from groundstation.metrics import rmse, settling_time, tracking_error
+    from groundstation.missions import load_mission
+    from hil.runner import BANDS, settling_scale
+
+    mission = load_mission(mission_name)
+    dofs = list(mission.dofs)
+    t_ref, eta_ref = _records(runlog, "reference")
+    t_est, eta_est = _records(runlog, "estimate")
+    if t_ref.size < 2:
+        raise LauncherError(f"{runlog}: fewer than two reference records")
+    if offset_s is None:
+        offset_s = fit_time_offset(truth, t_est, eta_est, dofs)
+    inside = (t_ref + offset_s >= truth.t_s[0]) & (t_ref + offset_s <= truth.t_s[-1])
+    t = t_ref[inside]
+    eta_true = _truth_at(truth, t + offset_s)
+    err = tracking_error(eta_true, eta_ref[inside], dofs)
+    per = np.atleast_1d(rmse(err))
+    out: dict[str, Any] = {
+        "time_offset_s": offset_s,
+        "samples": int(t.size),
+        "rmse": {DOF_NAMES[d]: float(per[j]) for j, d in enumerate(dofs)},
+        "settled_within": {},
+        "settling_scale": {},
+        "final_abs_error": {},
+    }
+    out["rmse"]["total"] = float(np.sqrt(np.mean(err * err))) if err.size else math.nan
+    for j, d in enumerate(dofs):
+        name = DOF_NAMES[d]
+        e = err[:, j]
+        scale = settling_scale(mission, eta_ref[inside], float(e[0]), d)
+        out["settling_scale"][name] = scale
+        out["settled_within"][name] = {f"{b:g}": settling_time(t, e, scale, b, None).time_s for b in BANDS}
+        out["final_abs_error"][name] = float(abs(e[-1]))
+    return out
+
+
+# ---------------------------------------------------------------- one run
+
+
+def _plot(run_dir: Path, out_dir: Path) -> list[str]:
+    """``oat-telemetry plot`` on the GCS's run directory; its chatter goes to the log, not stdout."""
+    from groundstation import telemetry_cli
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = telemetry_cli.main(["plot", str(run_dir), "--out", str(out_dir)])
+    _log.info("oat-telemetry plot (exit %d): %s", code, buf.getvalue().strip())
+    return sorted(str(p) for p in out_dir.glob("*.png"))
+
+
+def _json_clean(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, Mapping):
+        return {str(k): _json_clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_clean(v) for v in x]
+    if isinstance(x, np.floating | np.integer):
+        return _json_clean(x.item())
+    return x
+
+
+def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> dict[str, Any]:
+    """The run's summary: tracking error (truth and estimate), times, links, exit codes."""
+    c = system.config
+    gcs = system.gcs_summary()
+    plant = system.plant_stats() or {}
+    start, end = system.started_wall_s, system.stopped_wall_s
+    wall_s = (end - start) if start is not None and end is not None else math.nan
+    sim_s = float(plant.get("plant_time_s", math.nan))
+    summary: dict[str, Any] = {
+        "mission": c.mission,
+        "controller": c.controller,
+        "mode": "lockstep" if c.lockstep else "realtime",
+        "seed": c.seed,
+        "log_dir": str(system.log_dir),
+        "gcs_run_dir": str(system.gcs_dir),
+        "wall_s": wall_s,
+        "sim_s": sim_s,
+        "realtime_factor": sim_s / wall_s if wall_s and wall_s > 0 else math.nan,
+        "exit_codes": {n: ch.returncode for n, ch in system.children.items()},
+        "gcs_exit_code": gcs_code,
+        "gcs_reason": gcs.get("reason"),
+        "error": error,
+    }
+    durations = gcs.get("durations") or {}
+    summary["mission_sim_s"] = durations.get("run_s")
+    runlog = system.gcs_dir / RUNLOG_NAME
+    walls = [r["wall_s"] for r in RunLogTail(runlog).read()
+             if r.get("kind") == "event" and r.get("name") in ("mission_start", "run_end")]  # fmt: skip
+    mission_wall = (walls[-1] - walls[0]) if len(walls) >= 2 else math.nan
+    summary["mission_wall_s"] = mission_wall
+    ms = summary["mission_sim_s"]
+    summary["mission_realtime_factor"] = ms / mission_wall if ms and mission_wall > 0 else math.nan
+    summary["rmse_estimate"] = gcs.get("rmse")
+    summary["rmse"] = None
+    try:
+        truth = read_truth(system.truth_path)
+        tm = truth_metrics(truth, runlog, c.mission)
+        summary["rmse"] = tm["rmse"]
+        summary["truth"] = tm
+    except (LauncherError, OSError, ValueError, KeyError) as err:
+        summary["truth_error"] = str(err)
+    link = system.link_stats()
+    link["gcs_codec"] = gcs.get("link_reported") or {}
+    link["gcs_tlog"] = gcs.get("link") or {}
+    summary["link"] = link
+    summary["plant"] = {k: plant.get(k) for k in ("plant_steps", "lockstep_steps", "commands_applied",
+                                                   "late_events", "max_lateness_s", "published")}  # fmt: skip
+    summary["overruns"] = gcs.get("overruns")
+    summary["skipped_ticks"] = gcs.get("skipped_ticks")
+    cleaned: dict[str, Any] = _json_clean(summary)
+    return cleaned
+
+
+def run_up(
+    config: UpConfig,
+    progress: Callable[[Progress], None] | None = None,
+    on_started: Callable[[SplitSystem], None] | None = None,
+) -> dict[str, Any]:
+    """One whole run of the split system; returns the summary (also written to ``summary.json``).
+
+    ``on_started`` is called once everything runs (tests use it to inject faults).
+    """
+    system = SplitSystem(config)
+    gcs_code: int | None = None
+    error: str | None = None
+    try:
+        system.start()
+        if on_started is not None:
+            on_started(system)
+        gcs_code = system.wait(progress)
+    except LauncherError as err:
+        error = str(err)
+        _log.error("%s", err)
+    finally:
+        system.stop()
+    summary = summarise(system, gcs_code, error)
+    if config.plot and (system.gcs_dir / RUNLOG_NAME).exists():
+        try:
+            summary["plots"] = _plot(system.gcs_dir, system.log_dir / "plots")
+        except (OatError, OSError, ValueError) as err:
+            summary["plot_error"] = str(err)
+    summary["tlog"] = str(system.gcs_dir / TLOG_NAME)
+    path = Path(config.log_dir) / SUMMARY_NAME
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return summary
+
+
+def with_overrides(config: UpConfig, **changes: Any) -> UpConfig:
+    """A copy of ``config`` with ``changes`` (tests and the benchmark)."""
+    return replace(config, **changes)
