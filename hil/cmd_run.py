@@ -55,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON on stdout")
     parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG figures to DIR")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    parser.add_argument(
+        "--no-theta-tilde",
+        action="store_true",
+        help="skip the per-step Theta-tilde bookkeeping (about 0.15 ms a step)",
+    )
 
 
 class ProgressBar:
@@ -135,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         model_error_pct=args.model_error,
         seed=args.seed,
         duration_s=args.duration,
+        theta_tilde=not args.no_theta_tilde,
     )
     progress = None
     if not args.no_progress and sys.stderr.isatty():
