@@ -1,5 +1,9 @@
 """FF-AMPC step time, 4-DOF and 6-DOF, against the same controller as parametrised cvxpy problems.
 
+Also reported, as a yardstick of the machine's load in the same run: one public
+``update(q) + solve()`` of the step's own inner QP (DESIGN section 10 quotes ~35 us for
+that on a quiet machine), and the step time as a multiple of it.
+
 ``python -m benchmarks.controller --json``. One step = both loops: the outer
 re-condensing with ``Gamma1 = J(eta) dT``, the adaptation, the inner re-condensing and
 both OSQP solves (warm-started, in-place matrix updates). The inputs are recorded from a
@@ -154,7 +158,19 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
             o = ours.step(state, window)
             osqp_us += [float(o.internals["osqp_time_us_outer"]), float(o.internals["osqp_time_us_inner"])]
             relaxed += o.internals["qp_status"] == 1.0
+        # machine-load yardstick: DESIGN section 10's "update(q) + solve() from Python" on
+        # this step's own inner QP (public wrapper, no matrix update), ~35 us on a quiet machine
+        qp = ours.inner._solver
+        q0 = np.array(ours.inner._q)
+        yard = []
+        for k in range(300):
+            t0 = time.perf_counter_ns()
+            qp.update(q=q0 * (1.0 + 1e-3 * (k % 7)))
+            qp.solve(raise_error=False)
+            yard.append((time.perf_counter_ns() - t0) / 1e3)
         entry: dict[str, Any] = {
+            "osqp_update_q_solve_us": float(np.median(yard)),
+            "step_over_update_q_solve": float(np.median(t_ours) / np.median(yard)),
             "mission": mission_name,
             "dofs": list(dofs),
             "ffampc_step_us": {"median": float(np.median(t_ours)), "p99": float(np.percentile(t_ours, 99))},
