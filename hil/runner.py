@@ -21,10 +21,13 @@ on the uncontrolled, linearly damped DOF ``i`` is a pose sine of peak ``eta_e,i`
 conversion (documented, not tuned).
 
 Theta-tilde: the true inner model is the plant's own dynamics (:mod:`hil.dynamics`,
-Coriolis and quadratic damping included) linearised at the measured velocity by
-central finite differences, restricted to the controlled DOF and discretised over the
-control period the same way the controller discretises its model (exact ZOH,
-:func:`true_inner_model`). ``||Theta_true - Theta_hat||_F`` is recorded every step.
+Coriolis and quadratic damping included) linearised at the measured velocity (analytic
+Jacobian, checked against finite differences of the plant in the tests), restricted to
+the controlled DOF and discretised over the control period the way the controller
+discretises its model (exact ZOH, :class:`InnerModelLinearizer`).
+``||Theta_true - Theta_hat||_F`` and a block-relative form are recorded every step.
+
+The loop runs with one BLAS thread (threadpoolctl): see :func:`run_mission`.
 """
 
 from __future__ import annotations
