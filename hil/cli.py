@@ -24,6 +24,7 @@ _SUBCOMMANDS: dict[str, str] = {
     "sim": "hil.cmd_sim",
     "run": "hil.cmd_run",
     "paper": "hil.cmd_paper",
+    "up": "hil.cmd_up",
 }
 
 

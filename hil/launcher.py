@@ -786,6 +786,8 @@ def run_up(
     except LauncherError as err:
         error = str(err)
         _log.error("%s", err)
+    except KeyboardInterrupt:
+        error = "interrupted"
     finally:
         system.stop()
     summary = summarise(system, gcs_code, error)
