@@ -376,6 +376,41 @@ def test_over_a_serial_can_line_through_the_virtual_null_modem(vehicle: VehicleD
     assert len(board.of(RawImu)) == 20
 
 
+def test_survives_bit_errors_on_the_serial_can_line(vehicle: VehicleDescription) -> None:
+    # Board -> plant direction corrupted (1e-3 per bit: about one frame in seven is hit).
+    clean, noisy = Impairments(baud=0), Impairments(baud=0, ber=1e-3)
+    with VirtualNullModem(clean, impairments_b_to_a=noisy, seed=4) as modem:
+        plant_bus = open_bus(f"serial:{modem.path_a}")
+        board_bus = open_bus(f"serial:{modem.path_b}")
+        try:
+            node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False, command_timeout_s=0.0))
+            board = CanNode(board_bus, vehicle.can_node_ids["board"])
+            done = threading.Event()
+
+            def commander() -> None:
+                while not done.is_set():
+                    board.send(ActuatorCommand.for_thrusters(vehicle, [1700] * 4, [1500] * 4))
+                    time.sleep(0.005)
+
+            t = threading.Thread(target=commander)
+            t.start()
+            try:
+                stats = node.run(1.0)
+            finally:
+                done.set()
+                t.join()
+            flipped = modem.stats()["b_to_a"].bits_flipped
+        finally:
+            plant_bus.shutdown()
+            board_bus.shutdown()
+    assert flipped > 0
+    assert stats.plant_steps == 1000  # it kept running
+    assert stats.commands_applied > 20
+    assert stats.bus.dropped + stats.foreign_commands + stats.other_messages > 0  # damage seen and counted
+    f = node.plant.state.thrust_n
+    assert np.all(f <= vehicle.esc.thrust_n[-1] + 1e-9) and np.all(f >= vehicle.esc.thrust_n[0] - 1e-9)
+
+
 def test_rates_must_divide_the_step_rate() -> None:
     with pytest.raises(PlantNodeConfigError, match="imu_hz"):
         PlantNodeConfig(imu_hz=300.0)
