@@ -347,9 +347,7 @@ class _Reader:
         value = self.raw(name, ... if default is None else default)
         return self._check_number(name, value, positive=positive, nonneg=nonneg, allow_inf=allow_inf)
 
-    def _check_number(
-        self, name: str, value: Any, *, positive: bool, nonneg: bool, allow_inf: bool
-    ) -> float:
+    def _check_number(self, name: str, value: Any, *, positive: bool, nonneg: bool, allow_inf: bool) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(name, f"expected a number, got {value!r}")
         x = float(value)
@@ -436,8 +434,16 @@ def _parse_trajectory(r: _Reader) -> SineTrajectory | HelixTrajectory | Setpoint
         )
     if kind == "helix":
         r.check_keys(
-            ("kind", "center_m", "radius_m", "radius_rate_m_s", "period_s", "heave_rate_m_s", "roll_rad",
-             "pitch_rad")
+            (
+                "kind",
+                "center_m",
+                "radius_m",
+                "radius_rate_m_s",
+                "period_s",
+                "heave_rate_m_s",
+                "roll_rad",
+                "pitch_rad",
+            )
         )
         pitch = r.number("pitch_rad", 0.0)
         if abs(pitch) >= math.pi / 2:
@@ -461,8 +467,10 @@ def _parse_trajectory(r: _Reader) -> SineTrajectory | HelixTrajectory | Setpoint
         if not isinstance(row, list) or len(row) != 7:
             raise r.fail(f"points[{i}]", f"expected 7 numbers [t_s, x, y, z, roll, pitch, yaw], got {row!r}")
         rows.append(
-            [r._check_number(f"points[{i}][{j}]", v, positive=False, nonneg=j == 0, allow_inf=False)
-             for j, v in enumerate(row)]
+            [
+                r._check_number(f"points[{i}][{j}]", v, positive=False, nonneg=j == 0, allow_inf=False)
+                for j, v in enumerate(row)
+            ]
         )
     arr = np.array(rows)
     if np.any(np.diff(arr[:, 0]) <= 0.0):

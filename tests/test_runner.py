@@ -78,8 +78,11 @@ def test_wave_amplitude_reproduces_the_pose_peak_open_loop(
     period = np.full(6, 5.0)
     amp = wave_amplitude_from_pose(model, eta_e, period)
     assert np.count_nonzero(amp) == 1 and amp[dof] > 0
-    plant = Plant(vehicle, PlantConfig(waves=WaveConfig(tuple(amp), tuple(period)), seed=None),
-                  PlantState.from_eta([0, 0, 1.0, 0, 0, 0]))
+    plant = Plant(
+        vehicle,
+        PlantConfig(waves=WaveConfig(tuple(amp), tuple(period)), seed=None),
+        PlantState.from_eta([0, 0, 1.0, 0, 0, 0]),
+    )
     neutral = [vehicle.esc.pwm_neutral_us] * 4
     servo = [vehicle.servo.pwm_from_angle(i, 0.0) for i in range(4)]
     t, y = [], []
@@ -119,8 +122,23 @@ def _synthetic_yaw(tau_s: float) -> RunResult:
     eta[:, 5] = math.pi / 4 * (1.0 - np.exp(-t / tau_s))
     n = len(t)
     z4, z6 = np.zeros((n, 4)), np.zeros((n, 6))
-    rec = RunRecord(t, eta, z6, eta_ref, z6, z6, z4, z4, z4, z4, np.zeros(n, bool),
-                    np.full(n, np.nan), np.zeros(n), np.zeros(n), np.full(n, np.nan))
+    rec = RunRecord(
+        t,
+        eta,
+        z6,
+        eta_ref,
+        z6,
+        z6,
+        z4,
+        z4,
+        z4,
+        z4,
+        np.zeros(n, bool),
+        np.full(n, np.nan),
+        np.zeros(n),
+        np.zeros(n),
+        np.full(n, np.nan),
+    )
     return RunResult(mission, RunOptions(), True, 0.0, rec, compute_metrics(mission, rec), 0.0)
 
 
@@ -228,8 +246,11 @@ def test_cli_run_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 def test_cli_run_refuses_a_bad_mission_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "m.toml"
-    bad.write_text('[mission]\nname = "m"\ndofs = ["x"]\nduration_s = -3\n[initial]\neta = [0,0,0,0,0,0]\n'
-                   '[trajectory]\nkind = "sine"\n', encoding="utf-8")
+    bad.write_text(
+        '[mission]\nname = "m"\ndofs = ["x"]\nduration_s = -3\n[initial]\neta = [0,0,0,0,0,0]\n'
+        '[trajectory]\nkind = "sine"\n',
+        encoding="utf-8",
+    )
     assert hil_main(["run", str(bad), "--controller", "pid"]) == 2
     err = capsys.readouterr().err
     assert "mission.duration_s: must be > 0" in err and str(bad) in err
@@ -240,8 +261,19 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     runs = run_paper(seed=1, duration_s=2.0)
     path = write_report(runs, tmp_path)
     text = path.read_text(encoding="utf-8")
-    for needle in ("Table III", "Table IV", "yaw step", "Theta-tilde", "Where ours fall short",
-                   str(PAPER["table3"]["mpc"][1]), "69.6", "68.5", "86.7", "0.25", "0.05"):
+    for needle in (
+        "Table III",
+        "Table IV",
+        "yaw step",
+        "Theta-tilde",
+        "Where ours fall short",
+        str(PAPER["table3"]["mpc"][1]),
+        "69.6",
+        "68.5",
+        "86.7",
+        "0.25",
+        "0.05",
+    ):
         assert needle in text, needle
     figs = ("sine_tracking", "theta_tilde_norm", "depth_orientation", "yaw_step")
     figs += ("combined_motion", "helix_spiral")
