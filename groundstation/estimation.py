@@ -275,8 +275,8 @@ class EstimatorConfig:
     gravity_m_s2: float = STANDARD_GRAVITY_M_S2
     #: water density (kg/m^3): fresh water at 25 deg C, 997.05 (CRC Handbook); sea water ~1025
     water_density_kg_m3: float = 997.05
-    #: surface (atmospheric) pressure in Pa; None: the mean of the first pressure samples,
-    #: less rho g z of the camera's depth when a fix came first (else the vehicle is at the surface)
+    #: surface (atmospheric) pressure in Pa; None: the mean of the first pressure samples less
+    #: rho g z of the camera's depth (after the first fix when ``require_fix``; else at the surface)
     surface_pressure_pa: float | None = None
     surface_samples: int = 10
     #: magnetic field in NED (gauss); only its horizontal direction is used (declination)
@@ -304,8 +304,9 @@ class EstimatorConfig:
     max_imu_dt_s: float = 0.2
     #: how far back (s) a late camera fix or depth sample is applied at its own time
     history_s: float = 0.5
-    #: camera fixes expected: their absence makes the health not ok (False: depth-only runs)
-    require_fix: bool = True
+    #: camera fixes expected: p0 waits for the first fix, and no fix makes the health not ok
+    #: (False: fixes are used and watched once they come; p0 assumes the surface until then)
+    require_fix: bool = False
     #: fuse the camera's yaw as a heading measurement when a fix carries one
     fuse_fix_yaw: bool = False
     fix_yaw_noise_rad: float = math.radians(2.0)
@@ -518,9 +519,12 @@ class StateEstimator:
         self._stats.last_t_s["pressure"] = sample.t_s
         c = self.config
         if self._p0_pa is None:
-            # Surface pressure at start: when the camera already sees the vehicle, referenced
-            # to its depth (the vehicle need not start at the surface), else the vehicle is
-            # taken to be at the surface.
+            # Surface pressure at start: when the camera sees the vehicle, referenced to its
+            # depth (the vehicle need not start at the surface); with a camera expected
+            # (require_fix) nothing is taken before its first fix; without one the vehicle
+            # is taken to be at the surface.
+            if c.require_fix and not self._position_known:
+                return
             z0 = self._x[2] if self._position_known else 0.0
             self._p0_samples.append(p - c.water_density_kg_m3 * c.gravity_m_s2 * z0)
             if len(self._p0_samples) >= c.surface_samples:
@@ -544,6 +548,8 @@ class StateEstimator:
             self._x[0:3] = pos
             self._p_pos[0:3, 0:3] = _I3 * self.config.fix_noise_m**2
             self._position_known = True
+            if self._p0_pa is None:
+                self._p0_samples.clear()  # taken as at the surface: referenced to the camera instead
             self._stats.accepted["fix"] += 1
         else:
             self._position_measurement(fix.t_s, _H_FIX, pos, _I3 * self.config.fix_noise_m**2, "fix")

@@ -340,6 +340,8 @@ def test_surface_pressure_is_referenced_to_the_camera_when_starting_submerged() 
     est = StateEstimator(default_config())
     depth = 1.25
     est.update_imu(ImuSample(0.0, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+    for k in range(5):  # pressure before the first camera fix (the camera link is the faster one, or not)
+        est.update_pressure(PressureSample(-0.1 + 0.01 * k, P0 + RHO * G * depth))
     est.update_fix(PositionFix(0.0, np.array([0.3, -0.2, depth])))
     for k in range(100):
         t = 0.02 * (k + 1)
