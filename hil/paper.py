@@ -90,6 +90,8 @@ class PaperRuns:
     duration_override_s: float | None
     runs: dict[tuple[str, str], RunResult] = field(default_factory=dict)
     missions: dict[str, Mission] = field(default_factory=dict)
+    #: sine-with-disturbance RMSE (m) per controller over ``seed, seed + 1, ...`` (disturbance phases)
+    sine_seed_rmse: dict[str, list[float]] = field(default_factory=dict)
 
 
 SCENARIOS: tuple[tuple[str, str, bool], ...] = (
@@ -112,8 +114,13 @@ def run_paper(
     controllers: Sequence[str] = CONTROLLERS,
     progress: Callable[[str, float], None] | None = None,
     vehicle: VehicleDescription | None = None,
+    sine_seeds: int = 5,
 ) -> PaperRuns:
-    """Run the paper's scenarios with each controller; ``duration_s`` overrides every duration."""
+    """Run the paper's scenarios with each controller; ``duration_s`` overrides every duration.
+
+    The disturbed sine task is also repeated for ``sine_seeds - 1`` further seeds (other
+    disturbance phases), so Table III's ranking is not one draw's.
+    """
     veh = vehicle or load_vehicle()
     out = PaperRuns(seed=seed, duration_override_s=duration_s)
     for key, mission_name, dist in SCENARIOS:
@@ -123,6 +130,14 @@ def run_paper(
             cb = None if progress is None else (lambda f, label=label: progress(label, f))
             options = RunOptions(controller=c, disturbance=dist, seed=seed, duration_s=duration_s)
             out.runs[(key, c)] = run_mission(mission, options, veh, progress=cb)
+    sine = out.missions["sine"]
+    for c in controllers:
+        rmses = [float(out.runs[("sine-disturbed", c)].metrics["rmse"]["x"])]
+        for extra in range(1, sine_seeds):
+            options = RunOptions(controller=c, disturbance=True, seed=seed + extra, duration_s=duration_s)
+            res = run_mission(sine, options, veh)
+            rmses.append(float(res.metrics["rmse"]["x"]))
+        out.sine_seed_rmse[c] = rmses
     if COMPOSITE_CONTROLLER in controllers:
         for name in COMPOSITES:
             mission = out.missions.setdefault(name, load_mission(name))
@@ -183,6 +198,22 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         ff, mpc, pid = (t3[c]["disturbed"] for c in ("ffampc", "mpc", "pid"))
         out["table3_reduction_pct"] = {"vs_pid": _reduction_pct(ff, pid), "vs_mpc": _reduction_pct(ff, mpc)}
         out["table3_mpc_increase_x"] = t3["mpc"]["disturbed"] / t3["mpc"]["free"]
+    if runs.sine_seed_rmse:
+        seeds = {c: np.asarray(v) for c, v in runs.sine_seed_rmse.items()}
+        n = min(len(v) for v in seeds.values())
+        out["table3_seeds"] = {
+            "seeds": list(range(runs.seed, runs.seed + n)),
+            "rmse": {c: v[:n].tolist() for c, v in seeds.items()},
+            "mean": {c: float(v[:n].mean()) for c, v in seeds.items()},
+            "std": {c: float(v[:n].std(ddof=1)) if n > 1 else 0.0 for c, v in seeds.items()},
+        }
+        if {"ffampc", "mpc", "pid"} <= set(seeds):
+            best = [min(("ffampc", "mpc", "pid"), key=lambda c: float(seeds[c][k])) for k in range(n)]
+            out["table3_seeds"]["ffampc_best_count"] = sum(b == "ffampc" for b in best)
+            out["table3_seeds"]["mean_reduction_pct"] = {
+                "vs_pid": _reduction_pct(float(seeds["ffampc"][:n].mean()), float(seeds["pid"][:n].mean())),
+                "vs_mpc": _reduction_pct(float(seeds["ffampc"][:n].mean()), float(seeds["mpc"][:n].mean())),
+            }
     dofs4 = ("z", "roll", "pitch", "yaw")
     t4: dict[str, Any] = {
         "settling_time_s": {},
@@ -555,6 +586,27 @@ def _table3(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     return rows
 
 
+def _table3_seeds(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    ts = s.get("table3_seeds")
+    if not ts:
+        return []
+    seeds = ts["seeds"]
+    rows = [
+        "",
+        f"Disturbed sine over {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}, other disturbance phases), "
+        "RMSE mean +- sd (m): "
+        + ", ".join(f"{LABEL[c]} {_f(ts['mean'][c])} +- {_f(ts['std'][c], 2)}" for c in ctrls)
+        + ".",
+    ]
+    if "ffampc_best_count" in ts:
+        red = ts["mean_reduction_pct"]
+        rows[-1] += (
+            f" FF-AMPC has the lowest RMSE in {ts['ffampc_best_count']} of {len(seeds)} seeds; mean "
+            f"reduction {_f(red['vs_pid'], 3)} % vs PID, {_f(red['vs_mpc'], 3)} % vs MPC."
+        )
+    return rows
+
+
 def _table4(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     t4 = s["table4"]
     p4 = PAPER["table4"]
@@ -663,6 +715,7 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("## Table III: sine tracking RMSE (surge x)")
     lines.append("")
     lines.extend(_table3(s, ctrls))
+    lines.extend(_table3_seeds(s, ctrls))
     lines.append("")
     lines.append("## Table IV: depth-orientation")
     lines.append("")

@@ -283,3 +283,6 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     res = json.loads((tmp_path / "results.json").read_text(encoding="utf-8"))
     assert set(res["table3"]) == {"ffampc", "mpc", "pid"} and res["checks"]
     assert set(res["composites"]) == {"surge-roll", "sway-pitch", "helix", "spiral"}
+    assert res["table3_seeds"]["seeds"] == [1, 2, 3, 4, 5]
+    assert res["table3_seeds"]["rmse"]["ffampc"][0] == pytest.approx(res["table3"]["ffampc"]["disturbed"])
+    assert len(set(res["table3_seeds"]["rmse"]["pid"])) == 5  # other phases, other runs
