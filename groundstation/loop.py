@@ -506,10 +506,14 @@ class _Run:
         self.last_setpoint_usec = 0
         self._next_beat_s = -math.inf
         self._last_ok = True
+        self._mission_t = 0.0
 
     # ------------------------------------------------------------ plumbing
 
     def run_time(self, local_s: float) -> float:
+        """Run time of a local instant; in lockstep the plant's mission time of the last tick."""
+        if self.options.lockstep:
+            return self._mission_t
         return local_s - self.t0_local if self.t0_local is not None else 0.0
 
     def on_sensor(self, msg: Any, t_s: float) -> None:
@@ -798,6 +802,7 @@ class _Run:
               time_usec: int | None) -> None:  # fmt: skip
         """One control period: controller, allocation, setpoint, logs, status line."""
         assert self.board is not None
+        self._mission_t = t
         dofs = self.mission.dofs
         state = VehicleState(t, self.unwrap(est.eta), est.nu)
         window = self.mission.window(t, self.controller.horizon, self.dt_s)
