@@ -23,6 +23,8 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_sim.board import Board
 from firmware_sim.params import ParamTable, default_param_specs
@@ -386,3 +388,56 @@ def test_fuzz_link_and_bus(
     )
     assert st.samples_refused + st.can_dropped >= 0.9 * wild_samples
     assert st.can_dropped >= 0.5 * (bz.kinds["random_frame"] + bz.kinds["truncated_transfer"])
+
+
+_VALID_FRAMES: list[bytes] = []
+
+
+def _valid_frames() -> list[bytes]:
+    """A few legitimately signed frames to splice into random bytes."""
+    if not _VALID_FRAMES:
+        codec = MavCodec(*GCS, SigningConfig(KEY))
+        msgs = [
+            heartbeat_msg(),
+            arm_msg(1, True),
+            setpoint_msg(1, 1, [1.0, -1.0, 2.0, -2.0], [0.1, 0.2, 0.3, 0.4]),
+            setpoint_msg(1, 2, [math.nan, 0.0, 0.0, 0.0], [0.0] * 4),
+            param_set_msg(1, "FS_GCS_TIMEOUT", math.inf),
+        ]
+        _VALID_FRAMES.extend(codec.encode(m) for m in msgs)
+    return _VALID_FRAMES
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    chunks=st.lists(
+        st.one_of(
+            st.binary(max_size=300),
+            st.integers(0, 4).map(lambda i: _valid_frames()[i]),
+            st.tuples(st.integers(0, 4), st.integers(0, 400)).map(
+                lambda t: _valid_frames()[t[0]][: t[1] % len(_valid_frames()[t[0]])]
+            ),
+        ),
+        max_size=12,
+    )
+)
+def test_hypothesis_link_bytes_never_crash_or_unlimit(
+    vehicle: VehicleDescription, chunks: list[bytes]
+) -> None:
+    board_end, gcs_end = MemoryLink.pair("fw-hyp")
+    try:
+        board = Board(
+            vehicle, ParamTable(default_param_specs(vehicle)), board_end, None, signing=SigningConfig(KEY)
+        )
+        for k, chunk in enumerate(chunks):
+            gcs_end.send(chunk)
+            board.tick(k * 0.01)
+            assert board.outputs.within(board.limits)
+            assert math.isfinite(board.params.get("FS_GCS_TIMEOUT"))
+        assert not board.armed  # no sensors: the (valid, signed) ARM must be refused
+        assert board.stats.input_errors == 0
+        sp = board.setpoint
+        assert sp is None or all(map(math.isfinite, sp.force_n))
+    finally:
+        board_end.close()
+        gcs_end.close()
