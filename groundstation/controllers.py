@@ -413,6 +413,8 @@ class CascadeMPC:
             terminal=ic.terminal,
             solver=config.solver,
         )
+        self.outer.predict_outputs = False  # only the terminal gap is used: skip the rest
+        self.inner.predict_outputs = False
         ac = config.adaptive
         # Regressor scaling of the adaptive law: velocity increments divided by the change one
         # full wrench increment gives (|Gamma_s,ii| x delta_tau_fraction), wrench increments by

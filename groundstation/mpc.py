@@ -214,6 +214,7 @@ def _post_kernel(
     dv: FloatArray,
     v: FloatArray,
     y_pred: FloatArray,
+    full: bool,
 ) -> float:  # pragma: no cover - compiled
     np_h, n = ref.shape
     m = v_prev.shape[0]
@@ -228,12 +229,15 @@ def _post_kernel(
             v[k, i] = acc
     gap = 0.0
     for j in range(np_h):
+        if not full and j != nc - 1:
+            continue  # only the terminal row is wanted
         for i in range(n):
             acc = y[i]
             for k in range(n):
                 acc += s[j, i, k] * dx[k]
-            for c in range(nc * m):
-                acc += theta[j * n + i, c] * dv[c // m, c % m]
+            for kk in range(nc):
+                for ii in range(m):
+                    acc += theta[j * n + i, kk * m + ii] * dv[kk, ii]
             y_pred[j, i] = acc
             if j == nc - 1:
                 gap = max(gap, abs(acc - ref[j, i]))
@@ -255,7 +259,7 @@ class MpcSolution:
 
     delta_v: FloatArray  # (Nc, m) the optimal increments
     v: FloatArray  # (Np, m) the predicted inputs, held after Nc moves
-    y_pred: FloatArray  # (Np, n) the predicted outputs y_{k+1..k+Np}
+    y_pred: FloatArray | None  # (Np, n) the predicted outputs y_{k+1..k+Np}; None unless predict_outputs
     status: str  # OSQP's status string
     solve_time_us: float  # wall time of the OSQP update + solve from Python
     osqp_time_us: float  # OSQP's own solve time
@@ -345,6 +349,8 @@ class IncrementalMPC:
             verbose=False,
         )
         self._pending_mat = False
+        #: fill MpcSolution.y_pred (the whole predicted output); the controllers switch it off
+        self.predict_outputs = True
         # The osqp wrapper's update()/solve() add some 25 us each per call here (keyword
         # checks, a namespace of every info field, a deprecation warning); its extension
         # object takes the same data directly. Used when present (osqp 1.x), else the wrapper.
@@ -483,12 +489,13 @@ class IncrementalMPC:
         v = np.empty((self.np_horizon, self.m))
         y_pred = np.empty((self.np_horizon, self.n))
         gap = _post_kernel(
-            x, vp, self.dv_max, self._theta, self._s, dx_a, y_a, r, self.nc_horizon, dv, v, y_pred
-        )
+            x, vp, self.dv_max, self._theta, self._s, dx_a, y_a, r, self.nc_horizon, dv, v, y_pred,
+            self.predict_outputs,
+        )  # fmt: skip
         return MpcSolution(
             delta_v=dv,
             v=v,
-            y_pred=y_pred,
+            y_pred=y_pred if self.predict_outputs else None,
             status=status,
             solve_time_us=(t1 - t0) / 1e3,
             osqp_time_us=osqp_us,

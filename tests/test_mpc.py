@@ -85,6 +85,7 @@ def test_unconstrained_mpc_equals_the_analytic_solution(seed: int) -> None:
         du = np.linalg.solve(r1 * th.T @ th + r2 * np.eye(20), r1 * th.T @ (ref.reshape(-1) - f @ xa))
         assert sol.status == "solved"
         assert np.allclose(sol.delta_v.reshape(-1), du, atol=1e-6 * max(1.0, np.abs(du).max()))
+        assert sol.y_pred is not None
         assert np.allclose(sol.y_pred.reshape(-1), f @ xa + th @ du, atol=1e-6)
 
 
@@ -129,7 +130,7 @@ def test_terminal_constraint_holds_when_reachable(seed: int) -> None:
     # without the constraint the same problem does not land on the reference
     free = _mpc(phi, gamma, v_min=-5.0, v_max=5.0, dv_max=2.0, terminal=False, nc_horizon=5)
     sol = free.solve(np.zeros(4), y, np.zeros(4), ref)
-    assert np.max(np.abs(sol.y_pred[4] - ref[4])) > 1e-3
+    assert sol.y_pred is not None and np.max(np.abs(sol.y_pred[4] - ref[4])) > 1e-3
 
 
 def test_unreachable_terminal_is_relaxed_and_bounds_still_hold() -> None:
