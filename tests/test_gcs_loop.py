@@ -41,6 +41,7 @@ from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME, build_summary, read_
 from hil.vlink import Impairments, VirtualNullModem
 from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
 from protocol.links import open_link
+from protocol.signing import SigningConfig, write_key
 from protocol.vehicle import VehicleDescription
 
 G = 9.80665
@@ -72,7 +73,11 @@ def bench(vehicle: VehicleDescription, tmp_path: Path) -> Iterator[Bench]:
 
 @contextlib.contextmanager
 def running_bench(
-    vehicle: VehicleDescription, tmp_path: Path, board_link_spec: str | None = None, lockstep: bool = False
+    vehicle: VehicleDescription,
+    tmp_path: Path,
+    board_link_spec: str | None = None,
+    lockstep: bool = False,
+    signing: SigningConfig | None = None,
 ) -> Iterator[Bench]:
     """Start the board and the bench; stop and release everything on exit.
 
@@ -87,9 +92,8 @@ def running_bench(
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
     config = LockstepConfig(20.0, timeout_s=5.0) if lockstep else None
-    board = Board(
-        vehicle, params, board_link, CanNode(buses[0], vehicle.can_node_ids["board"]), lockstep=config
-    )
+    node = CanNode(buses[0], vehicle.can_node_ids["board"])
+    board = Board(vehicle, params, board_link, node, lockstep=config, signing=signing)
     b = Bench(board, name)
     b.feeding.set()
     b.ticking.set()
@@ -206,6 +210,25 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     ]
     assert stamps == sorted(stamps) and stamps[-1] > 0
     assert abs(stamps[-1] * 1e-6 - board._now_s) < 1.0
+
+
+@pytest.mark.integration
+def test_signed_link_runs_and_a_wrong_key_is_refused(vehicle: VehicleDescription, tmp_path: Path) -> None:
+    key = write_key(tmp_path / "link.key")
+    write_key(tmp_path / "wrong.key")
+    with running_bench(vehicle, tmp_path, signing=SigningConfig(key=key)) as b:
+        wrong = run_gcs(options(b, tmp_path, run_dir=tmp_path / "wrong", signing_key=tmp_path / "wrong.key",
+                                heartbeat_timeout_s=1.5))  # fmt: skip
+        assert wrong.exit_code == EXIT_ERROR and "signing key" in wrong.reason
+        assert not b.armed_seen
+        assert b.board.stats.codec.bad_signature > 0  # our frames, refused by the board
+    with running_bench(vehicle, tmp_path, signing=SigningConfig(key=key)) as b:
+        good = run_gcs(options(b, tmp_path, signing_key=tmp_path / "link.key", duration_s=1.0))
+        assert good.exit_code == EXIT_OK, good.reason
+        assert b.armed_seen and b.board.stats.setpoints_accepted >= 15
+    assert good.summary["messages"]["rx"]["COMMAND_ACK"] >= 2
+    signed = [r.info.signed for r in read_tlog(good.run_dir / TLOG_NAME).records]
+    assert signed and all(signed)
 
 
 @pytest.mark.integration
