@@ -21,6 +21,9 @@ commands take effect at the plant step their arrival time falls in; a publicatio
 later than one plant step behind its wall time counts as late (``late_events``,
 ``max_lateness_s``); the physics never skips steps. When the board's commands stop for
 ``command_timeout_s`` (0.5 s) the ESCs go neutral (``command_timeouts``), servos hold.
+More than ``max_backlog_s`` (0.25 s) behind (a stalled process), the plant integrates up to
+the wall clock without publishing the missed samples (``skipped_events``): no burst of
+stale samples on the bus.
 
 Lockstep (DESIGN section 7, the convention of :mod:`protocol.canbus` / docs/protocol.md):
 the IMU sample of lockstep step k (plant time ``k / imu_rate_hz``) goes out with transfer
@@ -122,6 +125,9 @@ class PlantNodeConfig:
     # Real time only: ESCs go neutral when the board's commands stop for this long, as an ESC
     # stops when its pulses stop (ours, not from a datasheet; 0: hold the last command forever).
     command_timeout_s: float = 0.5
+    # Real time only: behind the wall clock by more than this (a stalled process), catch up
+    # without publishing the missed samples (``skipped_events``) rather than in a burst.
+    max_backlog_s: float = 0.25
     camera_system_id: int = 1
     camera_component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (MAVLink common.xml)
 
@@ -141,6 +147,8 @@ class PlantNodeConfig:
             raise PlantNodeConfigError("imu_hz must be > 0: the IMU sample is the lockstep step")
         if not self.lockstep_timeout_s > 0.0:
             raise PlantNodeConfigError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
+        if not (math.isfinite(self.max_backlog_s) and self.max_backlog_s > 0.0):
+            raise PlantNodeConfigError(f"max_backlog_s must be > 0, got {self.max_backlog_s}")
         if not (math.isfinite(self.command_timeout_s) and self.command_timeout_s >= 0.0):
             raise PlantNodeConfigError(
                 f"command_timeout_s must be >= 0 (0: off), got {self.command_timeout_s}"
@@ -170,6 +178,8 @@ class PlantNodeStats:
     published: dict[str, int]
     samples_resent: int
     command_timeouts: int
+    skipped_events: int
+    transfers_sent: int
     commands_applied: int
     unanswering_commands: int
     foreign_commands: int
@@ -205,6 +215,10 @@ class PlantNode:
         if abs(pc.dt_s - self.config.dt_s) > 1e-12:
             raise PlantNodeConfigError(f"plant dt_s {pc.dt_s} differs from 1/step_hz = {self.config.dt_s}")
         self.plant = Plant(vehicle, pc, initial)
+        # Load the compiled plant kernel now (numba; a fraction of a second on first use), on a
+        # throwaway copy, so that real time does not start behind the wall clock.
+        neutral_us = [float(vehicle.esc.pwm_neutral_us)] * len(vehicle.thrusters)
+        Plant(vehicle, pc, initial).step(neutral_us, neutral_us, 1)
         self.sensors = (
             sensors if sensors is not None else SensorSuite(SensorConfig.for_vehicle(vehicle), seed)
         )
@@ -237,6 +251,7 @@ class PlantNode:
             "vision": c.period_steps(c.vision_hz) if vision is not None else 0,
         }
         self._n = 0  # plant steps done
+        self._event_grid = math.gcd(*(p for p in self._periods.values() if p))
         self._published = dict.fromkeys(self._periods, 0)
         self._c = {
             "commands_applied": 0,
@@ -247,6 +262,7 @@ class PlantNode:
             "late_events": 0,
             "samples_resent": 0,
             "command_timeouts": 0,
+            "skipped_events": 0,
         }
         self._last_command_s: float | None = None  # wall clock of the last board command
         self._max_late_s = 0.0
@@ -278,6 +294,7 @@ class PlantNode:
             pwm_clamped=self.plant.pwm_clamped,
             pwm_nan=self.plant.pwm_nan,
             bus=self._rx.stats,
+            transfers_sent=sum(node.stats.transfers_out for node in self._nodes.values()),
             **self._c,
         )
 
@@ -339,6 +356,18 @@ class PlantNode:
             self._t0_wall_s = self._clock() - self._n * dt_s
         t0 = self._t0_wall_s
         self._check_command_timeout()
+        n_wall = math.floor((self._clock() - t0) / dt_s)
+        if (n_wall - self._n) * dt_s > self.config.max_backlog_s:
+            # Stalled: integrate every step (the physics never skips), publish nothing stale.
+            self._c["late_events"] += 1
+            self._max_late_s = max(self._max_late_s, (n_wall - self._n) * dt_s)
+            n_to = n_wall - n_wall % self._event_grid
+            if n_end is not None:
+                n_to = min(n_to, n_end)
+            self._c["skipped_events"] += -(-(n_to - self._n) // self._event_grid)
+            _log.warning("plant node %.3f s behind the wall clock: catching up", (n_wall - self._n) * dt_s)
+            self._advance_to(n_to)
+            return
         self._publish_due()
         target = self._next_event_step()
         if n_end is not None:

@@ -295,11 +295,12 @@ def test_realtime_follows_the_wall_clock_and_applies_commands(vehicle: VehicleDe
     done.set()
     t.join()
     assert elapsed_s >= 0.6 - 0.011  # the first samples go out at t = 0
-    assert stats.lockstep_steps == 60 and stats.published["imu"] == 60
+    assert stats.lockstep_steps == 60
+    assert stats.published["imu"] + stats.skipped_events == 60  # a stall on a busy machine skips
     assert stats.commands_applied == 1
     assert np.all(node.plant.state.thrust_n > 0.0)
     assert stats.late_events >= 0 and math.isfinite(stats.max_lateness_s)
-    assert sum(isinstance(r.message, RawImu) for r in received) >= 55
+    assert sum(isinstance(r.message, RawImu) for r in received) >= stats.published["imu"] - 3
 
 
 def test_realtime_escs_go_neutral_when_the_board_falls_silent(vehicle: VehicleDescription, buses) -> None:
@@ -324,6 +325,22 @@ def test_out_of_range_pwm_is_clamped_and_counted(vehicle: VehicleDescription, bu
     f = node.plant.state.thrust_n
     assert np.all(f <= vehicle.esc.thrust_n[-1] + 1e-9) and np.all(f >= vehicle.esc.thrust_n[0] - 1e-9)
     assert np.all(np.abs(node.plant.state.angle_rad) <= vehicle.angle_max_rad + 1e-9)
+
+
+def test_realtime_catches_up_after_a_stall_without_a_burst(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, _ = buses
+    t_start = time.monotonic()
+
+    def clock() -> float:  # the wall clock, jumping 0.3 s ahead 0.1 s in (a stalled process)
+        now = time.monotonic()
+        return now + (0.3 if now - t_start > 0.1 else 0.0)
+
+    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=False), clock=clock)
+    stats = node.run(0.6)
+    assert stats.plant_steps == 600  # every physics step integrated
+    assert stats.skipped_events >= 25  # about 0.3 s of 10 ms events not published
+    assert stats.published["imu"] + stats.skipped_events == 60
+    assert stats.late_events >= 1 and stats.max_lateness_s >= 0.25
 
 
 def test_camera_fixes_over_udp_at_20_hz(vehicle: VehicleDescription, buses) -> None:
