@@ -319,6 +319,7 @@ def test_bad_gains_file_is_refused(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ on the real plant
 
 
+@pytest.mark.slow  # ~0.6 s with numba's cache, ~6.5 s when the plant kernel compiles first
 def test_ffampc_closed_loop_depth_orientation_on_the_plant(
     vehicle: VehicleDescription, config: ControllerConfig
 ) -> None:
