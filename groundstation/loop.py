@@ -505,6 +505,7 @@ class _Run:
         self.unwrap = _Unwrap()
         self.last_setpoint_usec = 0
         self._next_beat_s = -math.inf
+        self.heartbeat_interval_s = 0.25
         self._last_ok = True
         self._mission_t = 0.0
 
@@ -594,7 +595,14 @@ class _Run:
         t, n = o.command_timeout_s, o.command_retries
         wanted: dict[str, float] = {}
         values: dict[str, float] = {}
-        for name in ("WATER_DENSITY", "SYSID_MYGCS", "FS_GCS_ENABLE", "FS_SETPT_TIMEOUT", "SR0_RAW_SENS"):
+        for name in (
+            "WATER_DENSITY",
+            "SYSID_MYGCS",
+            "FS_GCS_ENABLE",
+            "FS_GCS_TIMEOUT",
+            "FS_SETPT_TIMEOUT",
+            "SR0_RAW_SENS",
+        ):
             values[name] = self.board.read_param(name, t, n)
         if int(values["SYSID_MYGCS"]) != o.sysid:
             wanted["SYSID_MYGCS"] = float(o.sysid)
@@ -610,6 +618,9 @@ class _Run:
             values[name] = self.board.set_param(name, value, t, n)
             self.log.event(0.0, "param_set", param=name, value=value)
         self.log.event(0.0, "params", **{k.lower(): v for k, v in values.items()})
+        # four heartbeats per failsafe timeout: one late or lost heartbeat must not trip it
+        # (at exactly 1 Hz against the default FS_GCS_TIMEOUT of 1 s, jitter alone did)
+        self.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
         density = values["WATER_DENSITY"]
         with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
             config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
@@ -719,12 +730,12 @@ class _Run:
         return "completed"
 
     def _beat(self) -> None:
-        """Our 1 Hz heartbeat (wall clock) and the board's liveness check."""
+        """Our heartbeat (wall clock, 4 per FS_GCS_TIMEOUT, at most 1 s apart) and the board's liveness."""
         assert self.board is not None
         now = self.clock()
         if now >= self._next_beat_s:
             self.board.heartbeat()
-            self._next_beat_s = now + 1.0
+            self._next_beat_s = now + self.heartbeat_interval_s
         if self.board.error is not None:
             raise LinkLostError(f"board link failed: {self.board.error}")
         age = self.board.heartbeat_age_s()

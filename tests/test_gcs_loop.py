@@ -194,6 +194,11 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     config = next(e for e in events if e["name"] == "estimator_config")
     assert config["water_density_kg_m3"] == 1000.0 and not config["require_fix"]
     assert not [e for e in events if e["name"] == "estimator_degraded"]
+    # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
+    assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
+    armed_at = next(i for i, e in enumerate(events) if e["name"] == "armed")
+    texts = [e.get("text", "") for e in events[armed_at:] if e["name"] == "statustext"]
+    assert not [t for t in texts if "ailsafe" in t], texts
     # the estimate is of a still vehicle at the surface pressure taken at start
     est = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("estimate")
     assert abs(est[-1]["eta"][2]) < 0.02 and abs(est[-1]["eta"][3]) < math.radians(2.0)
