@@ -347,3 +347,17 @@ def test_ffampc_closed_loop_depth_orientation_on_the_plant(
     err[3:] = np.abs((state.eta[3:] - eta_ref[3:] + np.pi) % (2 * np.pi) - np.pi)
     assert err[2] < 0.02 * 0.25  # depth within 2 % of the initial error
     assert np.all(err[3:] < 0.05 * np.array([math.pi / 6, math.pi / 6, math.pi / 2]))  # orientation 5 %
+
+
+@pytest.mark.parametrize("name", ["ffampc", "mpc", "pid"])
+def test_yaw_error_takes_the_short_way_across_pi(
+    vehicle: VehicleDescription, config: ControllerConfig, name: str
+) -> None:
+    ctrl = make_controller(name, vehicle, CASES["4dof"], config)
+    state = VehicleState(0.0, np.array([0.0, 0.0, 1.0, 0.0, 0.0, -math.pi + 0.05]), np.zeros(6))
+    ctrl.reset(state)
+    target = np.array([0.0, 0.0, 1.0, 0.0, 0.0, math.pi - 0.05])  # 0.1 rad away, across +-pi
+    out = ctrl.step(state, _window(0.0, target, ctrl.horizon, ctrl.dt_s))
+    assert out.wrench[5] < 0.0  # turn to negative yaw (the short way), not +6.18 rad
+    if name != "pid":
+        assert -1.0 < out.internals["u_ref"][5] < 0.0
