@@ -852,14 +852,31 @@ def _shortfalls(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
                 "disturbance, ours (sine.toml) is rejected well by all three controllers, so the "
                 "reductions are small."
             )
+    drift = [
+        f"{key.removesuffix('/ffampc')} {_f(th['initial'], 3)} -> {_f(th['final_bound'], 3)}"
+        for key, th in s["theta_tilde_norm"].items()
+        if key.endswith("/ffampc") and th["final_bound"] > th["initial"]
+    ]
+    if drift:
+        out.append(
+            "- FF-AMPC's adapted inner model ends further from the plant's linearisation than the biased "
+            "initial one (Theta-tilde initial -> final-quarter bound: " + "; ".join(drift) + "). The "
+            "adaptive law fits the one-step prediction of the measured velocity increments, which also carry "
+            "the thruster lag, servo slew, allocation saturation and the disturbance; our Theta is the rigid "
+            "body's alone. Bounded, as the paper says, but not converging to the truth."
+        )
     for key, th in s["theta_tilde_norm"].items():
-        if key.endswith("/ffampc") and th["final_bound"] > th["initial"]:
+        if key.endswith("/ffampc") and not th["bounded"]:
+            new_high = th["final_bound"] >= th["max"]
             out.append(
-                f"- {key}: the adapted model ends further from the plant's linearisation than the biased "
-                f"initial one (Theta-tilde {_f(th['initial'])} -> final bound {_f(th['final_bound'])}). The "
-                "adaptive law fits the one-step prediction of the measured velocity increments, which also "
-                "carry the thruster lag, servo slew, allocation saturation and the disturbance; our Theta is "
-                "the rigid body's alone. Bounded, as the paper says, but not converging to the truth."
+                f"- {key}: the Theta-tilde norm's final-quarter bound ({_f(th['final_bound'])}) is more "
+                f"than 5 % above the quarter before ({_f(th['previous_bound'])}); "
+                + (
+                    "it reaches its run maximum at the end."
+                    if new_high
+                    else f"it stays below its earlier maximum ({_f(th['max'])}), so it is not diverging, "
+                    "but by our stated criterion the run does not show it settled."
+                )
             )
     t4 = s["table4"]
     if "ffampc" in ctrls:
