@@ -897,7 +897,9 @@ def _shortfalls(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
             for j, d in enumerate(("depth", "roll", "pitch", "yaw")):
                 ff = t4["rmse_after_settling"]["ffampc"][j]
                 others = [t4["rmse_after_settling"][c][j] for c in ("mpc", "pid")]
-                if _isnan(ff) or any(not _isnan(o) and o < ff for o in others):
+                if not (_isnan(ff) and all(_isnan(o) for o in others)) and (
+                    _isnan(ff) or any(not _isnan(o) and o < ff for o in others)
+                ):
                     out.append(
                         f"- Depth-orientation {d}: FF-AMPC is not the best after settling "
                         f"(FF-AMPC {_f(ff)}, MPC {_f(others[0])}, PID {_f(others[1])})."
