@@ -332,3 +332,43 @@ def test_actuator_sender_matches_a_fresh_encode_for_every_transfer_id(vehicle: V
         assert sender.encodes == 2
     finally:
         bus.shutdown()
+
+
+def test_sys_status_reports_drop_counters(rig3: tuple[Board, Gcs, Plant]) -> None:
+    board, gcs, plant = rig3
+    good = gcs.codec.encode(heartbeat_msg())
+    for _ in range(20):
+        bad = bytearray(good)
+        bad[-1] ^= 0xFF  # CRC broken
+        gcs.link.send(bytes(bad) + good)
+    gcs.send(setpoint(board.sysid, 1, [float("nan")] * 4, [0.0] * 4))
+    gcs.send(setpoint(board.sysid + 3, 2, [1.0] * 4, [0.0] * 4))  # wrong target
+    orphan = can.Message(arbitration_id=0x1234, data=b"\x01", is_extended_id=True)  # no start of transfer
+    plant.bus_out.send(orphan)
+    _run(board, 0.0, 1.05, plant=plant)
+    gcs.pump()
+    st = gcs.of_type("SYS_STATUS")[-1]
+    assert st.errors_comm == board.stats.link_dropped >= 22
+    assert st.drop_rate_comm > 0
+    assert st.errors_count3 == 1  # the NaN setpoint
+    assert st.errors_count1 >= 1  # the CAN frame
+    sensors = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    assert st.onboard_control_sensors_health & sensors == sensors
+    plant.feeding = False
+    _run(board, 1.05, 2.1, plant=plant)
+    gcs.pump()
+    assert gcs.of_type("SYS_STATUS")[-1].onboard_control_sensors_health & sensors == 0  # stale: unhealthy
+
+
+def test_timesync_and_request_message(rig: tuple[Board, Gcs]) -> None:
+    board, gcs = rig
+    gcs.send(mavlink.MAVLink_timesync_message(0, 123_456))
+    gcs.send(command(board.sysid, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYS_STATUS))
+    gcs.send(command(board.sysid, mavlink.MAV_CMD_REQUEST_MESSAGE, 424242))
+    board.tick(0.5)
+    gcs.pump()
+    (ts,) = gcs.of_type("TIMESYNC")
+    assert ts.ts1 == 123_456 and ts.tc1 == 500_000_000
+    acks = gcs.of_type("COMMAND_ACK")
+    assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_UNSUPPORTED]
+    assert len(gcs.of_type("SYS_STATUS")) >= 1
