@@ -37,7 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed of the sensor noise and disturbances")
     parser.add_argument("--log", type=Path, default=None, metavar="FILE", help="truth log, JSON lines")
     parser.add_argument(
-        "--lockstep-timeout", type=float, default=2.0, metavar="S", help="wall-clock wait for the board"
+        "--lockstep-timeout", type=float, default=5.0, metavar="S", help="wall-clock wait for the board"
+    )
+    parser.add_argument(
+        "--lockstep-start-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="wall-clock wait for the board's first answer (it may still be starting)",
     )
     parser.add_argument(
         "--lockstep-resend", type=float, default=0.5, metavar="S", help="resend an unanswered sample (0: off)"
@@ -96,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     config = PlantNodeConfig(
         lockstep=args.lockstep,
         lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_start_timeout_s=args.lockstep_start_timeout,
         lockstep_resend_s=args.lockstep_resend,
     )
     stop = threading.Event()

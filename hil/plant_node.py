@@ -34,8 +34,9 @@ but do not release the step (``unanswering_commands``). While it waits, the plan
 the same IMU sample again every ``lockstep_resend_s`` (0.5 s; ``samples_resent``), so a
 board that opened its port after the sample went out (pyserial flushes input on open)
 still gets it: process start order does not matter. No answer within
-``lockstep_timeout_s`` of wall clock raises :class:`LockstepTimeoutError` naming the
-silent board node.
+``lockstep_timeout_s`` (5 s; ``lockstep_start_timeout_s``, 30 s, for the very first answer,
+while the board process may still be starting) of wall clock raises
+:class:`LockstepTimeoutError` naming the silent board node.
 """
 
 from __future__ import annotations
@@ -120,7 +121,10 @@ class PlantNodeConfig:
     esc_status_hz: float = 10.0
     node_status_hz: float = 1.0
     vision_hz: float = 20.0
-    lockstep_timeout_s: float = 2.0
+    lockstep_timeout_s: float = 5.0  # the board's own lockstep timeout default (firmware_sim)
+    # The wait for the very first answer: the board process may still be starting (imports,
+    # port opening); None: the same as lockstep_timeout_s.
+    lockstep_start_timeout_s: float | None = 30.0
     lockstep_resend_s: float = 0.5
     # Real time only: ESCs go neutral when the board's commands stop for this long, as an ESC
     # stops when its pulses stop (ours, not from a datasheet; 0: hold the last command forever).
@@ -147,6 +151,9 @@ class PlantNodeConfig:
             raise PlantNodeConfigError("imu_hz must be > 0: the IMU sample is the lockstep step")
         if not self.lockstep_timeout_s > 0.0:
             raise PlantNodeConfigError(f"lockstep_timeout_s must be > 0, got {self.lockstep_timeout_s}")
+        start = self.lockstep_start_timeout_s
+        if start is not None and not (math.isfinite(start) and start > 0.0):
+            raise PlantNodeConfigError(f"lockstep_start_timeout_s must be > 0 or None, got {start}")
         if not (math.isfinite(self.max_backlog_s) and self.max_backlog_s > 0.0):
             raise PlantNodeConfigError(f"max_backlog_s must be > 0, got {self.max_backlog_s}")
         if not (math.isfinite(self.command_timeout_s) and self.command_timeout_s >= 0.0):
@@ -270,6 +277,7 @@ class PlantNode:
         self._stop: threading.Event | None = None
         self._fileno = _bus_fileno(bus)
         self._last_imu: RawImu | None = None
+        self._answered_once = False
         if vision is not None:
             from protocol.mavlink_codec import MavCodec
 
@@ -324,7 +332,11 @@ class PlantNode:
     def _wait_answer(self, k: int) -> bool:
         """Wait for the board's answer to step k; False if stopped first."""
         tid = lockstep_transfer_id(k)
-        timeout_s = self.config.lockstep_timeout_s
+        cfg = self.config
+        first = not self._answered_once
+        timeout_s = cfg.lockstep_timeout_s
+        if first and cfg.lockstep_start_timeout_s is not None:
+            timeout_s = cfg.lockstep_start_timeout_s
         t_start = self._clock()
         deadline = t_start + timeout_s
         resend_s = self.config.lockstep_resend_s
@@ -339,14 +351,16 @@ class PlantNode:
                 next_resend += resend_s
             left = deadline - now
             if left <= 0.0:
+                what = f"ArrayCommand answering lockstep step {k} (transfer id {tid})"
+                if first:
+                    what += ", the first answer: has the board started, on this bus, with --lockstep?"
                 raise LockstepTimeoutError(
-                    f"board (CAN node {self.board_node_id})",
-                    self._clock() - t_start,
-                    f"ArrayCommand answering lockstep step {k} (transfer id {tid})",
+                    f"board (CAN node {self.board_node_id})", self._clock() - t_start, what
                 )
             # Short waits so a stop request is seen within 50 ms.
             got = self._recv(min(left, 0.05, max(next_resend - now, 0.0)))
             if got is not None and self._handle(got, answer_tid=tid):
+                self._answered_once = True
                 return True
         return False
 

@@ -174,7 +174,8 @@ def test_same_seed_same_run(vehicle: VehicleDescription) -> None:
 
 def test_silent_board_is_a_clear_error_not_a_hang(vehicle: VehicleDescription, buses) -> None:
     plant_bus, _ = buses
-    node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.3))
+    config = PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.3, lockstep_start_timeout_s=None)
+    node = PlantNode(vehicle, plant_bus, config)
     t0 = time.monotonic()
     with pytest.raises(LockstepTimeoutError, match=r"step 0 .*board \(CAN node 10\)") as info:
         node.run(1.0)
@@ -182,6 +183,23 @@ def test_silent_board_is_a_clear_error_not_a_hang(vehicle: VehicleDescription, b
     assert 0.3 <= elapsed_s < 2.0
     assert info.value.waited_s >= 0.3
     assert node.stats().plant_steps == 0  # never integrated past the unanswered sample
+
+
+def test_the_first_answer_may_take_the_start_timeout(vehicle: VehicleDescription, buses) -> None:
+    plant_bus, board_bus = buses
+    config = PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.2, lockstep_start_timeout_s=5.0)
+    node = PlantNode(vehicle, plant_bus, config)
+    slow_start = Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k), delay_s=0.0)
+    timer = threading.Timer(0.5, slow_start.__enter__)  # the board comes up 0.5 s late
+    timer.start()
+    t0 = time.monotonic()
+    try:
+        stats = node.run(0.1)
+    finally:
+        timer.join()
+        slow_start.__exit__()
+    assert time.monotonic() - t0 >= 0.5  # longer than lockstep_timeout_s, and no error
+    assert stats.lockstep_steps == 10
 
 
 def test_board_that_stops_answering_mid_run(vehicle: VehicleDescription, buses) -> None:
@@ -452,11 +470,12 @@ def test_cli_names_the_silent_board(tmp_path) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.run(
             [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{modem.path_a}", "--lockstep",
-             "--lockstep-timeout", "0.5", "--log", str(tmp_path / "truth.jsonl")],
+             "--lockstep-timeout", "60", "--lockstep-start-timeout", "0.5",
+             "--log", str(tmp_path / "truth.jsonl")],
             capture_output=True, text=True, timeout=60, env=env,
         )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
-    assert "board (CAN node 10)" in proc.stderr and "lockstep" in proc.stderr
+    assert "board (CAN node 10)" in proc.stderr and "first answer" in proc.stderr
     lines = (tmp_path / "truth.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["k"] == 0
 
