@@ -286,3 +286,14 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     assert res["table3_seeds"]["seeds"] == [1, 2, 3, 4, 5]
     assert res["table3_seeds"]["rmse"]["ffampc"][0] == pytest.approx(res["table3"]["ffampc"]["disturbed"])
     assert len(set(res["table3_seeds"]["rmse"]["pid"])) == 5  # other phases, other runs
+
+
+def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescription) -> None:
+    mission = load_mission("depth-orientation")
+    runs = [
+        run_mission(mission, RunOptions(controller="ffampc", seed=s, duration_s=3.0), vehicle)
+        for s in (7, 7, 8)
+    ]
+    np.testing.assert_array_equal(runs[0].record.eta, runs[1].record.eta)
+    np.testing.assert_array_equal(runs[0].record.force_n, runs[1].record.force_n)
+    assert not np.array_equal(runs[0].record.eta, runs[2].record.eta)  # other wave phases
