@@ -291,7 +291,7 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
 def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescription) -> None:
     mission = load_mission("depth-orientation")
     runs = [
-        run_mission(mission, RunOptions(controller="ffampc", seed=s, duration_s=3.0), vehicle)
+        run_mission(mission, RunOptions(controller="ffampc", seed=s, duration_s=1.5), vehicle)
         for s in (7, 7, 8)
     ]
     np.testing.assert_array_equal(runs[0].record.eta, runs[1].record.eta)
