@@ -101,12 +101,10 @@ class PlantNodeConfigError(PlantError, ValueError):
 class LockstepTimeoutError(PlantError, TimeoutError):
     """In lockstep a peer stayed silent past the wall-clock timeout."""
 
-    def __init__(self, peer: str, waited_s: float, what: str) -> None:
+    def __init__(self, peer: str, waited_s: float, what: str, hint: str = "is it running?") -> None:
         self.peer = peer
         self.waited_s = waited_s
-        super().__init__(
-            f"lockstep: no {what} from the {peer} for {waited_s:.2f} s (wall clock); is it running?"
-        )
+        super().__init__(f"lockstep: no {what} from the {peer} for {waited_s:.2f} s (wall clock); {hint}")
 
 
 @dataclass(frozen=True)
@@ -352,10 +350,12 @@ class PlantNode:
             left = deadline - now
             if left <= 0.0:
                 what = f"ArrayCommand answering lockstep step {k} (transfer id {tid})"
+                hint = "is it running?"
                 if first:
-                    what += ", the first answer: has the board started, on this bus, with --lockstep?"
+                    what = f"first {what}"
+                    hint = "has it started, on this bus, with --lockstep?"
                 raise LockstepTimeoutError(
-                    f"board (CAN node {self.board_node_id})", self._clock() - t_start, what
+                    f"board (CAN node {self.board_node_id})", self._clock() - t_start, what, hint
                 )
             # Short waits so a stop request is seen within 50 ms.
             got = self._recv(min(left, 0.05, max(next_resend - now, 0.0)))

@@ -475,7 +475,8 @@ def test_cli_names_the_silent_board(tmp_path) -> None:
             capture_output=True, text=True, timeout=60, env=env,
         )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
-    assert "board (CAN node 10)" in proc.stderr and "first answer" in proc.stderr
+    assert "first ArrayCommand answering lockstep step 0" in proc.stderr
+    assert "board (CAN node 10)" in proc.stderr and "has it started" in proc.stderr
     lines = (tmp_path / "truth.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["k"] == 0
 
