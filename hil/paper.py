@@ -416,24 +416,24 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
     ctrls = sorted({c for _, c in r}, key=CONTROLLERS.index)
     paths: list[Path] = []
 
-    # Fig. 7 kind: sine tracking (a) without, (b) with disturbance
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for ax, key, title in zip(
-        axes,
-        ("sine-free", "sine-disturbed"),
-        ("(a) without disturbance", "(b) with disturbance"),
-        strict=True,
+    # Fig. 7 kind: sine tracking (a) without, (b) with disturbance; errors below (curves overlap)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
+    for col, (key, title) in enumerate(
+        (("sine-free", "(a) without disturbance"), ("sine-disturbed", "(b) with disturbance"))
     ):
         first = r[(key, ctrls[0])].record
-        ax.plot(first.t_s, first.eta_ref[:, 0], "k--", lw=1.0, label="reference")
+        axes[0, col].plot(first.t_s, first.eta_ref[:, 0], "k--", lw=1.0, label="reference")
         for c in ctrls:
             rec = r[(key, c)].record
-            ax.plot(rec.t_s, rec.eta[:, 0], lw=1.1, label=LABEL[c])
-        ax.set_ylabel("x (m)")
-        ax.set_title(title, fontsize=10)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=4)
-    axes[1].set_xlabel("t (s)")
+            axes[0, col].plot(rec.t_s, rec.eta[:, 0], lw=1.1, label=LABEL[c])
+            axes[1, col].plot(rec.t_s, 100.0 * (rec.eta[:, 0] - rec.eta_ref[:, 0]), lw=1.0, label=LABEL[c])
+        axes[0, col].set_title(title, fontsize=10)
+        axes[1, col].set_xlabel("t (s)")
+        for row in (0, 1):
+            axes[row, col].grid(alpha=0.3)
+    axes[0, 0].set_ylabel("x (m)")
+    axes[1, 0].set_ylabel("x error (cm)")
+    axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
     paths.append(out_dir / "fig_sine_tracking.png")
     fig.savefig(paths[-1], dpi=120)
