@@ -79,6 +79,16 @@ SUMMARY_NAME = "summary.json"
 # that really stops still trips the setpoint failsafe (FS_SETPT_TIMEOUT, 1.0 s) first.
 GCS_HEARTBEAT_TIMEOUT_S = 2.5
 
+# Lockstep: wall-clock seconds a silent peer is waited for. The defaults (plant 2 s, board 5 s)
+# are shorter than a cold start of the next process on this loaded 2-core machine (the plant's
+# first sample waited 2 s for a board still importing); the launcher watches for dead children
+# itself, so a long wait only delays the message of a peer that hangs.
+LOCKSTEP_TIMEOUT_S = 20.0
+
+# Plant seconds the plant is told to run: "until stopped". With --mission alone it would stop
+# at the mission's duration, which its pre-roll (plant time before the GCS arms) eats into.
+PLANT_DURATION_S = 1e6
+
 # Settling bands of the paper's depth-orientation task (Section IV-A-2: depth within 2 %,
 # orientation within 5 % of the initial error).
 PAPER_BANDS: dict[str, float] = {"z": 0.02, "roll": 0.05, "pitch": 0.05, "yaw": 0.05}
@@ -279,8 +289,17 @@ class SplitSystem:
     children through :meth:`kill`, :meth:`restart`, :meth:`pid` and the paths.
     """
 
-    def __init__(self, config: UpConfig) -> None:
+    def __init__(
+        self,
+        config: UpConfig,
+        *,
+        radio_paths: tuple[str, str] | None = None,
+        bus_paths: tuple[str, str] | None = None,
+    ) -> None:
         self.config = config
+        # Devices made by the caller (a benchmark's tap): (GCS end, board end), (board end, plant end).
+        self._radio_paths = radio_paths
+        self._bus_paths = bus_paths
         self.log_dir = Path(config.log_dir)
         self.gcs_dir = self.log_dir / GCS_RUN_SUBDIR
         self.truth_path = self.log_dir / TRUTH_NAME
@@ -317,8 +336,12 @@ class SplitSystem:
                 from protocol.signing import write_key
 
                 write_key(self.key_path, overwrite=True)
-            self.radio = VirtualNullModem(c.radio_impairments(), seed=c.seed).start()
-            self.bus = VirtualNullModem(Impairments(baud=0), seed=c.seed).start()
+            if self._radio_paths is None:
+                self.radio = VirtualNullModem(c.radio_impairments(), seed=c.seed).start()
+                self._radio_paths = self.radio.paths
+            if self._bus_paths is None:
+                self.bus = VirtualNullModem(Impairments(baud=0), seed=c.seed).start()
+                self._bus_paths = self.bus.paths
             self.camera_port = _free_udp_port() if c.camera else None
             if c.lockstep:
                 # The plant is the clock: it first, then the board that answers it, then the GCS.
@@ -342,22 +365,24 @@ class SplitSystem:
     def argv(self, name: str) -> list[str]:
         """The command line of one child (``sys.executable -m <its module> ...``)."""
         c = self.config
-        assert self.radio is not None and self.bus is not None
-        gcs_dev, board_dev = self.radio.paths
-        board_bus, plant_bus = self.bus.paths
+        assert self._radio_paths is not None and self._bus_paths is not None
+        gcs_dev, board_dev = self._radio_paths
+        board_bus, plant_bus = self._bus_paths
         key = ["--signing-key", str(self.key_path)] if c.signing else []
         mode = ["--lockstep"] if c.lockstep else []
+        timeout = ["--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"] if c.lockstep else []
         if name == "plant":
             argv = [c.python, "-m", "hil.cli", "plant", "--can", f"serial:{plant_bus}",
-                    "--mission", c.mission, "--seed", str(c.seed), "--log", str(self.truth_path), "--json",
-                    *(mode or ["--realtime"]), *c.plant_args]  # fmt: skip
+                    "--duration", f"{PLANT_DURATION_S:g}", "--mission", c.mission,
+                    "--seed", str(c.seed), "--log", str(self.truth_path), "--json",
+                    *(mode or ["--realtime"]), *timeout, *c.plant_args]  # fmt: skip
             if self.camera_port is not None:
                 argv += ["--vision", f"udpout:127.0.0.1:{self.camera_port}"]
             return argv
         if name == "firmware":
             return [c.python, "-m", "firmware_sim.cli", "--link", board_dev, "--baud", str(c.baud),
                     "--can", f"serial:{board_bus}", "--params", str(self.log_dir / "board.parm"),
-                    *key, *mode, *c.firmware_args]  # fmt: skip
+                    *key, *mode, *timeout, *c.firmware_args]  # fmt: skip
         if name == "gcs":
             argv = [c.python, "-m", "groundstation.cli", "--connect", gcs_dev, "--baud", str(c.baud),
                     "--mission", c.mission, "--controller", c.controller, "--run-dir", str(self.gcs_dir),
@@ -369,6 +394,14 @@ class SplitSystem:
                 argv += ["--camera", f"udpin:127.0.0.1:{self.camera_port}"]
             return argv
         raise LauncherError(f"unknown process {name!r}; one of {', '.join(PROCESS_NAMES)}")
+
+    def wall_timeout_s(self) -> float:
+        """The run's wall-clock limit: the configured one, else 3 x the mission duration + 60 s."""
+        c = self.config
+        if c.timeout_s is not None:
+            return c.timeout_s
+        duration = c.duration_s if c.duration_s is not None else _mission_duration(c.mission)
+        return 3.0 * duration + 60.0
 
     def _spawn(self, name: str) -> _Child:
         argv = self.argv(name)
@@ -467,12 +500,8 @@ class SplitSystem:
         Raises :class:`LauncherError` when the plant or the board dies first, or when
         the wall-clock timeout (default: 3 x the mission duration + 60 s) passes.
         """
-        c = self.config
         tracker = _ProgressTracker(self.gcs_dir / RUNLOG_NAME)
-        timeout_s = c.timeout_s
-        if timeout_s is None:
-            duration = c.duration_s if c.duration_s is not None else _mission_duration(c.mission)
-            timeout_s = 3.0 * duration + 60.0
+        timeout_s = self.wall_timeout_s()
         deadline = time.monotonic() + timeout_s
         gcs = self.children["gcs"]
         while True:
@@ -732,6 +761,8 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
         "sim_s": sim_s,
         "realtime_factor": sim_s / wall_s if wall_s and wall_s > 0 else math.nan,
         "exit_codes": {n: ch.returncode for n, ch in system.children.items()},
+        "pids": {n: ch.proc.pid for n, ch in system.children.items()},
+        "restarts": {n: ch.restarts for n, ch in system.children.items()},
         "gcs_exit_code": gcs_code,
         "gcs_reason": gcs.get("reason"),
         "error": error,

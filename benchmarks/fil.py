@@ -1,0 +1,303 @@
+"""Firmware-in-the-loop figures of the split system (issue 6): ``python -m benchmarks.fil --json``.
+
+1. Lockstep real-time factor: the depth-orientation mission (40 s) through the three
+   processes in lockstep over pty links at 115200 baud without pacing; the baseline,
+   measured in the same run, is the offline runner (``hil.runner.run_mission``: plant,
+   controller and allocation in one process, no wire). Target >= 10x real time.
+2. Real-time loop latency at 57600 baud with pacing: from a sensor sample leaving the
+   plant to the PWM answering it arriving back, median and p99, against the link's
+   floor (the serialisation time of the SCALED_IMU that carried the sample up and the
+   OAT_VECTOR_SETPOINT that answered it down, at that baud, 10 bits a byte). Target:
+   median <= 1.5x the floor.
+
+For (2) the benchmark puts a tap in the middle of both links (the radio paced once, on
+the GCS side; the bus unpaced), timestamps on one clock what passes, and chains
+``RawIMU`` (plant -> board, first frame) -> ``SCALED_IMU`` (board -> GCS; the last
+RawIMU before it is the sample it carries) -> ``OAT_VECTOR_SETPOINT`` (GCS -> board,
+``time_usec`` = the SCALED_IMU's board time) -> the first ``ArrayCommand`` (board ->
+plant, last frame) after that setpoint reached the board.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import selectors
+import struct
+import sys
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+
+from hil.launcher import SplitSystem, UpConfig, run_up
+from hil.vlink import Impairments, VirtualNullModem
+
+# DroneCAN data type ids (uavcan DSDL defaults): uavcan.equipment.ahrs.RawIMU = 1003,
+# uavcan.equipment.actuator.ArrayCommand = 1010.
+RAW_IMU_DTID = 1003
+ARRAY_COMMAND_DTID = 1010
+BITS_PER_BYTE = 10  # 8N1
+
+
+@dataclass
+class _Side:
+    """One direction through the tap: bytes in, a parser, timestamped events out."""
+
+    name: str
+    src: int
+    dst: int
+    kind: str  # "mavlink" or "can"
+    buf: bytearray = field(default_factory=bytearray)
+    pending: bytearray = field(default_factory=bytearray)
+    events: list[tuple[float, str, Any]] = field(default_factory=list)
+    mav: Any = None
+
+
+class Tap:
+    """Relays bytes between pairs of serial devices (no pacing) and timestamps the messages passing.
+
+    Written by hand because a timestamp per message on one clock, both links together,
+    is what the measurement needs; the relays in :mod:`hil.vlink` do not expose it.
+    """
+
+    def __init__(self, radio: tuple[str, str], bus: tuple[str, str]) -> None:
+        from protocol.generated import oat
+
+        self._fds: list[int] = []
+        fds = [self._open(p) for p in (*radio, *bus)]
+        gcs, board_r, board_b, plant = fds
+        self.sides = [
+            _Side("gcs_to_board", gcs, board_r, "mavlink", mav=oat.MAVLink(None)),
+            _Side("board_to_gcs", board_r, gcs, "mavlink", mav=oat.MAVLink(None)),
+            _Side("board_to_plant", board_b, plant, "can"),
+            _Side("plant_to_board", plant, board_b, "can"),
+        ]
+        for side in self.sides:
+            if side.mav is not None:
+                side.mav.robust_parsing = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fil-tap", daemon=True)
+
+    def _open(self, path: str) -> int:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(fd)
+        self._fds.append(fd)
+        return fd
+
+    def start(self) -> Tap:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        for fd in self._fds:
+            os.close(fd)
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        for side in self.sides:
+            sel.register(side.src, selectors.EVENT_READ, side)
+        while not self._stop.is_set():
+            for key, _ in sel.select(0.05):
+                side: _Side = key.data
+                try:
+                    data = os.read(side.src, 4096)
+                except (BlockingIOError, OSError):
+                    continue
+                t = time.monotonic()
+                side.pending += data
+                self._flush(side)
+                self._parse(side, data, t)
+            for side in self.sides:
+                if side.pending:
+                    self._flush(side)
+
+    @staticmethod
+    def _flush(side: _Side) -> None:
+        try:
+            n = os.write(side.dst, side.pending)
+        except (BlockingIOError, OSError):
+            return
+        del side.pending[:n]
+
+    @staticmethod
+    def _parse(side: _Side, data: bytes, t: float) -> None:
+        if side.kind == "mavlink":
+            for msg in side.mav.parse_buffer(data) or ():
+                side.events.append((t, msg.get_type(), msg))
+            return
+        side.buf += data
+        buf = side.buf
+        while True:  # python-can serial framing: AA, 4 B timestamp, DLC, 4 B id, data, BB
+            start = buf.find(b"\xaa")
+            if start < 0:
+                buf.clear()
+                return
+            del buf[:start]
+            if len(buf) < 10:
+                return
+            dlc = buf[5]
+            end = 10 + dlc
+            if dlc > 8 or len(buf) < end + 1:
+                if dlc > 8:
+                    del buf[:1]
+                    continue
+                return
+            if buf[end] != 0xBB:
+                del buf[:1]
+                continue
+            (arb,) = struct.unpack_from("<I", buf, 6)
+            payload = bytes(buf[10:end])
+            del buf[: end + 1]
+            if not payload:
+                continue
+            dtid = (arb >> 8) & 0xFFFF
+            tail = payload[-1]
+            side.events.append((t, "can", (dtid, bool(tail & 0x80), bool(tail & 0x40), tail & 0x1F)))
+
+
+def _latency(tap: Tap, baud: int) -> dict[str, Any]:
+    """Chain the tap's events into sample -> PWM latencies (s)."""
+    by = {s.name: s.events for s in tap.sides}
+    raw_t = np.array([t for t, k, v in by["plant_to_board"] if k == "can" and v[0] == RAW_IMU_DTID and v[1]])
+    ac_t = np.array(
+        [t for t, k, v in by["board_to_plant"] if k == "can" and v[0] == ARRAY_COMMAND_DTID and v[2]]
+    )
+    imus = [(t, m) for t, k, m in by["board_to_gcs"] if k == "SCALED_IMU"]
+    imu_ms = np.array([m.time_boot_ms for _, m in imus], dtype=np.int64)
+    sps = [(t, m) for t, k, m in by["gcs_to_board"] if k == "OAT_VECTOR_SETPOINT"]
+    lat, parts = [], []
+    up_len = down_len = 0
+    for t_sp, sp in sps:
+        ms = round(sp.time_usec / 1000.0)
+        i = int(np.searchsorted(imu_ms, ms))
+        # the GCS maps board time to its own clock and back (ClockMapper): within a few ms
+        cand = sorted((abs(int(imu_ms[j]) - ms), j) for j in (i - 1, i) if 0 <= j < len(imus))
+        cand = [j for d, j in cand if d <= 3]
+        if not cand:
+            continue
+        t_imu, imu = imus[cand[0]]
+        r = int(np.searchsorted(raw_t, t_imu)) - 1
+        a = int(np.searchsorted(ac_t, t_sp))
+        if r < 0 or a >= len(ac_t):
+            continue
+        lat.append(ac_t[a] - raw_t[r])
+        parts.append((t_imu - raw_t[r], t_sp - t_imu, ac_t[a] - t_sp))
+        up_len, down_len = len(imu.get_msgbuf()), len(sp.get_msgbuf())
+    if not lat:
+        return {"n": 0}
+    arr = np.array(lat)
+    floor_s = (up_len + down_len) * BITS_PER_BYTE / baud
+    p = np.array(parts)
+    return {
+        "n": int(arr.size),
+        "median_ms": float(np.median(arr) * 1e3),
+        "p99_ms": float(np.percentile(arr, 99) * 1e3),
+        "floor_ms": floor_s * 1e3,
+        "floor_bytes": {"scaled_imu_up": up_len, "setpoint_down": down_len},
+        "median_over_floor": float(np.median(arr) / floor_s),
+        "target_median_over_floor": 1.5,
+        "target_met": bool(np.median(arr) <= 1.5 * floor_s),
+        "median_parts_ms": {
+            "plant_sample_to_scaled_imu_sent": float(np.median(p[:, 0]) * 1e3),
+            "scaled_imu_to_setpoint_back": float(np.median(p[:, 1]) * 1e3),
+            "setpoint_to_pwm_at_plant": float(np.median(p[:, 2]) * 1e3),
+        },
+    }
+
+
+def realtime_latency(duration_s: float, baud: int, work: Path) -> dict[str, Any]:
+    """One real-time run of depth-orientation through the tap; the latency figures."""
+    radio_gcs = VirtualNullModem(Impairments(baud=baud)).start()  # paced once, on the GCS side
+    radio_board = VirtualNullModem(Impairments(baud=0)).start()
+    bus_board = VirtualNullModem(Impairments(baud=0)).start()
+    bus_plant = VirtualNullModem(Impairments(baud=0)).start()
+    tap = Tap((radio_gcs.path_b, radio_board.path_a), (bus_board.path_b, bus_plant.path_a)).start()
+    config = UpConfig(log_dir=work / "realtime", mission="depth-orientation", duration_s=duration_s,
+                      baud=baud, plot=False, timeout_s=duration_s * 3 + 90)  # fmt: skip
+    system = SplitSystem(config, radio_paths=(radio_gcs.path_a, radio_board.path_b),
+                         bus_paths=(bus_board.path_a, bus_plant.path_b))  # fmt: skip
+    try:
+        system.start()
+        code = system.wait()
+    finally:
+        system.stop()
+        tap.stop()
+        for m in (radio_gcs, radio_board, bus_board, bus_plant):
+            m.stop()
+    out = _latency(tap, baud)
+    out["gcs_exit_code"] = code
+    out["baud"] = baud
+    out["mission_s"] = duration_s
+    return out
+
+
+def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
+    """The split system in lockstep (115200 baud, no pacing) against the offline runner."""
+    from groundstation.missions import load_mission
+    from hil.runner import RunOptions, run_mission
+
+    t0 = time.perf_counter()
+    offline = run_mission(load_mission("depth-orientation"), RunOptions(duration_s=duration_s))
+    offline_wall = time.perf_counter() - t0
+    s = run_up(UpConfig(log_dir=work / "lockstep", mission="depth-orientation", duration_s=duration_s,
+                        lockstep=True, pacing=False, baud=115200, plot=False,
+                        timeout_s=duration_s * 20 + 120))  # fmt: skip
+    rtf = s.get("mission_realtime_factor")
+    offline_rtf = duration_s / offline_wall
+    return {
+        "mission_s": duration_s,
+        "error": s.get("error"),
+        "gcs_exit_code": s.get("gcs_exit_code"),
+        "mission_wall_s": s.get("mission_wall_s"),
+        "mission_realtime_factor": rtf,
+        "whole_run_wall_s": s.get("wall_s"),
+        "whole_run_realtime_factor": s.get("realtime_factor"),
+        "target_realtime_factor": 10.0,
+        "target_met": bool(rtf is not None and rtf >= 10.0),
+        "baseline_offline_wall_s": offline_wall,
+        "baseline_offline_realtime_factor": offline_rtf,
+        "split_over_offline": (rtf / offline_rtf) if rtf else None,
+        "rmse_truth": s.get("rmse"),
+        "rmse_offline": offline.metrics.get("rmse"),
+    }
+
+
+def main() -> int:
+    """Run both figures; print JSON (``--json``) or a short table."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--lockstep-s", type=float, default=40.0, help="lockstep mission seconds (default 40)")
+    p.add_argument("--realtime-s", type=float, default=20.0, help="real-time mission seconds (default 20)")
+    p.add_argument("--baud", type=int, default=57600, help="real-time radio baud (default 57600)")
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-fil-") as tmp:
+        work = Path(tmp)
+        result = {
+            "load_average": os.getloadavg(),
+            "lockstep": lockstep_rtf(args.lockstep_s, work),
+            "realtime_latency": realtime_latency(args.realtime_s, args.baud, work),
+        }
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        ls, rt = result["lockstep"], result["realtime_latency"]
+        print(f"lockstep RTF {ls['mission_realtime_factor']} "
+              f"(offline {ls['baseline_offline_realtime_factor']:.1f})")  # fmt: skip
+        print(f"latency median {rt.get('median_ms')} ms, p99 {rt.get('p99_ms')} ms, "
+              f"floor {rt.get('floor_ms')} ms")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
