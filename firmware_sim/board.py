@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -255,6 +256,7 @@ class Board:
         self.link = link
         self.can = can
         self._actuators = ActuatorSender(can, vehicle) if can is not None else None
+        self._bus_fd = _bus_fileno(can)
         self.sysid = int(sysid if sysid is not None else params.get_int("SYSID_THISMAV"))
         kwargs: dict[str, Any] = {} if unix_clock is None else {"clock": unix_clock}
         self.codec = MavCodec(self.sysid, COMPONENT_ID, signing, **kwargs)
@@ -473,6 +475,8 @@ class Board:
         if self.can is None:
             return
         for _ in range(MAX_CAN_TRANSFERS_PER_TICK):
+            if not self._bus_readable():
+                return
             try:
                 got = self.can.recv_transfer(0.0)
             except (OSError, can.CanError) as err:
@@ -483,6 +487,20 @@ class Board:
             self._n.can_transfers_in += 1
             if not self._safe_accept(got, now_s):
                 self._n.samples_refused += 1
+
+    def _bus_readable(self) -> bool:
+        """Whether a bus read would find data; True when the bus cannot tell (virtual).
+
+        Why: python-can's serial bus ignores ``recv(0)`` and blocks for its pyserial timeout
+        on an idle line (5 ms with ``protocol.canbus.open_bus``), half of a 100 Hz tick.
+        """
+        if self._bus_fd is None:
+            return True
+        try:
+            ready, _, _ = select.select([self._bus_fd], [], [], 0.0)
+        except (OSError, ValueError):
+            return True
+        return bool(ready)
 
     # Input handling must never stop the board: a message that trips a bug in a handler is
     # counted (``input_errors``) and logged with its traceback, and the board keeps running.
@@ -867,6 +885,17 @@ class Board:
         "PARAM_SET": _on_param_set,
         "TIMESYNC": _on_timesync,
     }
+
+
+def _bus_fileno(node: CanNode | None) -> int | None:
+    """The bus's file descriptor when it has one that select() can watch (serial, socketcan)."""
+    if node is None:
+        return None
+    try:
+        fd = node.bus.fileno()
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _param_id(raw: Any) -> str:

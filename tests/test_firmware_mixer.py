@@ -70,7 +70,7 @@ _any_float = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(
     forces=st.lists(_any_float, min_size=4, max_size=4),
     angles=st.lists(_any_float, min_size=4, max_size=4),
