@@ -369,9 +369,21 @@ class RunLog:
     def control(
         self, t_s: float, output: ControlOutput, *, solve_time_us: float | None = None, **fields: Any
     ) -> None:
-        """The controller's wrench and its internals (solve times in us, Theta-tilde norm, ...)."""
-        internals = {k: v for k, v in output.internals.items() if k not in fields}
-        self.record("control", t_s, wrench=output.wrench, solve_time_us=solve_time_us, **internals, **fields)
+        """The controller's wrench and its internals (solve times in us, Theta-tilde norm, ...).
+
+        Explicit arguments win over internals of the same name (``solve_time_us`` given
+        here is kept; an internal ``solve_time_us`` is then logged as ``internal_solve_time_us``).
+        """
+        body: dict[str, Any] = {}
+        explicit = {"wrench", "solve_time_us", "kind", "t_s", "wall_s", *fields}
+        for key, value in output.internals.items():
+            body[f"internal_{key}" if key in explicit else key] = value
+        body.update(fields)
+        body["wrench"] = output.wrench
+        if solve_time_us is None and "solve_time_us" in output.internals:
+            solve_time_us = float(output.internals["solve_time_us"])
+        body["solve_time_us"] = solve_time_us
+        self.record("control", t_s, **body)
 
     def allocation(
         self,

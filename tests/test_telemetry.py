@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
 import os
@@ -152,6 +153,7 @@ def test_runlog_records_and_readers(tmp_path: Path) -> None:
         log.reference(1.5, np.ones(6), dofs=[2, 5])
         log.estimate(state, nis={"fix": 2.9})
         log.control(1.5, ControlOutput(np.arange(6.0), {"theta_tilde_norm": 0.3}), solve_time_us=55.0)
+        log.control(2.0, ControlOutput(np.zeros(6), {"solve_time_us": 7.0, "wrench": 1.0, "t_s": 9.0}))
         log.allocation(1.5, [1, 2, 3, 4], np.zeros(4), solve_time_us=20)
         log.link(1.5, rx_packets=10, lost=np.int64(1))
         log.event(1.5, "armed")
@@ -165,6 +167,7 @@ def test_runlog_records_and_readers(tmp_path: Path) -> None:
         "reference",
         "estimate",
         "control",
+        "control",
         "allocation",
         "link",
         "event",
@@ -174,6 +177,10 @@ def test_runlog_records_and_readers(tmp_path: Path) -> None:
     assert est["nis"] == {"fix": 2.9} and est["wall_s"] == 42.0
     control = contents.of_kind("control")[0]
     assert control["wrench"] == [0, 1, 2, 3, 4, 5] and control["theta_tilde_norm"] == 0.3
+    # internals never clash with the record's own fields
+    clash = contents.of_kind("control")[1]
+    assert clash["solve_time_us"] == 7.0 and clash["t_s"] == 2.0 and clash["wrench"] == [0] * 6
+    assert clash["internal_wrench"] == 1.0 and clash["internal_t_s"] == 9.0
     for line in path.read_text().splitlines():
         json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
 
@@ -244,7 +251,7 @@ def test_kill_9_leaves_readable_logs(tmp_path: Path) -> None:
     # every whole record is intact and in order, up to the last one
     assert [m.info.msg_id for m in tlog.records] == [26] * len(tlog.records)  # SCALED_IMU
     seqs = [r.info.seq for r in tlog.records]
-    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False))
+    assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
     assert [r["i"] for r in runlog.records] == list(range(len(runlog.records)))
     assert all(r["eta"] == [float(r["i"])] * 6 for r in runlog.records)
     assert abs(len(tlog.records) - len(runlog.records)) <= 1
@@ -289,7 +296,9 @@ def synthetic_run(run_dir: Path, seed: int = 0) -> dict[str, object]:
             servo = pack(board, mavlink.MAVLink_servo_output_raw_message(k, 0, *([1500 + k] * 8)))
             cap.tlog.write(servo, "rx", wall_s=wall + 0.001)
             if k % 4 == 0:
-                cap.tlog.write(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs), "tx", wall_s=wall)
+                cap.tlog.write(
+                    mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs), "tx", wall_s=wall
+                )
             if k % 20 == 0:
                 cap.log.link(t, rx_packets=2 * k, lost=dropped)
         cap.log.event(10.0, "run_end")
@@ -335,7 +344,14 @@ def test_oat_telemetry_summary_export_plot(tmp_path: Path, capsys: pytest.Captur
     capsys.readouterr()
     csv_dir = run_dir / "csv"
     names = {p.name for p in csv_dir.iterdir()}
-    assert {"reference.csv", "estimate.csv", "control.csv", "allocation.csv", "link.csv", "event.csv"} <= names
+    assert {
+        "reference.csv",
+        "estimate.csv",
+        "control.csv",
+        "allocation.csv",
+        "link.csv",
+        "event.csv",
+    } <= names
     assert "packets.csv" in names
     header, *rows = (csv_dir / "estimate.csv").read_text().splitlines()
     assert "eta_x" in header.split(",") and "nu_r" in header.split(",") and len(rows) == 200
