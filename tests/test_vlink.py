@@ -296,14 +296,18 @@ def test_pyserial_request_response_both_ends(no_leaks: None) -> None:
     with VirtualNullModem(Impairments(baud=115200)) as modem:
         a_path, b_path = modem.paths
 
+        ready = threading.Event()
+
         def responder() -> None:
             with serial.Serial(b_path, baudrate=115200, timeout=2.0) as port:
+                ready.set()  # pyserial flushes the input when it opens: talk only once B is open
                 for _ in range(10):
                     line = port.readline()
                     port.write(b"ack " + line)
 
         t = threading.Thread(target=responder)
         t.start()
+        assert ready.wait(5.0)
         with serial.Serial(a_path, baudrate=115200, timeout=2.0) as port:
             answers = []
             for i in range(10):
