@@ -14,8 +14,10 @@ is condensed into a QP in ``dV``, with
   paper's 0.25 m / 90 deg initial errors are out of reach in Nc = 8 moves at the vehicle's
   acceleration limits), those rows are opened (``l = -inf, u = +inf``, same pattern) for
   that step and the status says ``terminal_relaxed``. Reachability is checked before the
-  solve per DOF (greedy bang-bang moves, exact for decoupled dynamics); if OSQP still finds
-  the QP infeasible (coupled dynamics) the step is re-solved with the rows opened.
+  solve per input (greedy bang-bang moves) whenever the terminal map decouples after
+  ``Gamma^-1`` (``Phi = I``, as in the outer loop whatever ``J(eta)``, or diagonal
+  ``Phi, Gamma``); otherwise, or if OSQP still finds the QP infeasible, the step is
+  re-solved with the rows opened.
   (An exact L1 penalty with slacks keeps the QP always feasible, but measured here it
   needs 3-10x more ADMM iterations, so it was dropped.)
 - input bounds ``v_min <= v_{k-1} + cumsum(dV) <= v_max`` and increment bounds
@@ -69,6 +71,9 @@ def _condense_kernel(
     s: FloatArray,
     hess: FloatArray,
     px: FloatArray,
+    ginv: FloatArray,
+    reach_w: FloatArray,
+    decoupled: FloatArray,
 ) -> None:  # pragma: no cover - compiled
     n, m = gamma.shape
     pw = np.eye(n)
@@ -126,6 +131,28 @@ def _condense_kernel(
         hess[a, a] += 2.0 * w2[a % m]
     for k in range(rows_u.shape[0]):
         px[k] = hess[rows_u[k], cols_u[k]]
+    # Data for the terminal reachability check. y_{k+Nc} - free = sum_l H[Nc-1-l] dv_l; with
+    # G_l = Gamma^-1 H[Nc-1-l] diagonal (Phi = I: G_l = (Nc - l) I; diagonal Phi and Gamma)
+    # the condition Gamma^-1 need = sum_l G_l dv_l decouples per input.
+    decoupled[0] = 0.0
+    if n == m:
+        g0 = np.ascontiguousarray(h[0])
+        scale = 0.0
+        for i in range(n):
+            for k in range(n):
+                scale = max(scale, abs(g0[i, k]))
+        if scale > 0.0 and abs(np.linalg.det(g0 / scale)) > 1e-12:
+            ginv[:, :] = np.linalg.inv(g0)
+            ok = True
+            for lc in range(nc):
+                gl = ginv @ np.ascontiguousarray(h[nc - 1 - lc])
+                for i in range(n):
+                    reach_w[lc, i] = gl[i, i]
+                    for k in range(n):
+                        if i != k and abs(gl[i, k]) > 1e-9 * (abs(gl[i, i]) + abs(gl[k, k]) + 1e-300):
+                            ok = False
+            if ok:
+                decoupled[0] = 1.0
 
 
 @numba.njit(cache=True)
@@ -146,6 +173,9 @@ def _vectors_kernel(
     lo: FloatArray,
     up: FloatArray,
     flag: FloatArray,
+    ginv: FloatArray,
+    reach_w: FloatArray,
+    decoupled: FloatArray,
 ) -> None:  # pragma: no cover - compiled
     np_h, n = ref.shape
     m = v_prev.shape[0]
@@ -169,14 +199,18 @@ def _vectors_kernel(
             need = -err[(nc - 1) * n + i]
             lo[i] = need
             up[i] = need
-            if n == m:
-                # decoupled reachability of y_{k+Nc}: greedy moves, earliest first
+        if decoupled[0] == 1.0:
+            # per input: can sum_l g_l dv_l reach (Gamma^-1 need)_i? greedy moves, earliest first
+            for i in range(m):
+                need_i = 0.0
+                for k in range(n):
+                    need_i -= ginv[i, k] * err[(nc - 1) * n + k]
                 v_hi = v_prev[i]
                 v_lo = v_prev[i]
                 reach_hi = 0.0
                 reach_lo = 0.0
                 for lc in range(nc):
-                    g = theta[(nc - 1) * n + i, lc * m + i]
+                    g = reach_w[lc, i]
                     d_hi = max(min(dv_max[i], v_max[i] - v_hi), -dv_max[i])
                     d_lo = min(max(-dv_max[i], v_min[i] - v_lo), dv_max[i])
                     v_hi += d_hi
@@ -186,7 +220,7 @@ def _vectors_kernel(
                 hi_r = max(reach_hi, reach_lo)
                 lo_r = min(reach_hi, reach_lo)
                 slack = 1e-9 + 1e-6 * (hi_r - lo_r)
-                if need > hi_r + slack or need < lo_r - slack:
+                if need_i > hi_r + slack or need_i < lo_r - slack:
                     feasible = False
         off = n
     flag[0] = 1.0 if feasible else 0.0
@@ -326,6 +360,9 @@ class IncrementalMPC:
         self._lo = np.zeros(n_rows)
         self._up = np.zeros(n_rows)
         self._flag = np.ones(1)
+        self._ginv = np.zeros((n, n))
+        self._reach_w = np.zeros((nc_horizon, m))
+        self._decoupled = np.zeros(1)
         self._pending_mat = False
 
         self._condense(phi_a, gamma_a)
@@ -368,6 +405,7 @@ class IncrementalMPC:
         _condense_kernel(
             phi_c, gamma_c, self.np_horizon, self.nc_horizon, self._w1, self._w2,
             self._rows_u, self._cols_u, self._theta, self._s, self._hess, self._px,
+            self._ginv, self._reach_w, self._decoupled,
         )  # fmt: skip
         self._phi = phi_c
         self._gamma = gamma_c
@@ -416,6 +454,7 @@ class IncrementalMPC:
         _vectors_kernel(
             self._theta, self._s, dx, y, v_prev, ref, self._w1, self.v_min, self.v_max, self.dv_max,
             self.nc_horizon, self.terminal, self._q, self._lo, self._up, self._flag,
+            self._ginv, self._reach_w, self._decoupled,
         )  # fmt: skip
 
     # ------------------------------------------------------------ public
