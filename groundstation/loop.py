@@ -241,6 +241,7 @@ class GcsLink:
         self.texts: list[tuple[int, str]] = []
         self.received: dict[str, int] = {}
         self.error: BaseException | None = None
+        self.dispatch_errors = 0
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"gcs-rx-{name}", daemon=True)
@@ -283,7 +284,12 @@ class GcsLink:
             now = self._clock()
             for msg in msgs:
                 self.tlog.write(msg.get_msgbuf(), "rx")
-                self._dispatch(msg, now)
+                try:
+                    self._dispatch(msg, now)
+                except (ValueError, TypeError, AttributeError, ArithmeticError) as err:
+                    # a well-framed message with content we cannot use: counted, never fatal
+                    self.dispatch_errors += 1
+                    _log.warning("%s: %s dropped: %s", self.name, msg.get_type(), err)
 
     def local_time(self, msg: Any, now_s: float) -> float:
         """The message's own timestamp on the local clock (its arrival time when it has none)."""
@@ -866,6 +872,7 @@ class _Run:
             crc_errors=c.crc_errors,
             dropped=c.dropped,
             signature_failures=c.signature_failures,
+            dispatch_errors=self.board.dispatch_errors,
             heartbeat_age_s=self.board.heartbeat_age_s(),
             overruns=self.overruns,
             skipped_ticks=self.skipped_ticks,
