@@ -184,3 +184,20 @@ def test_bad_dimensions_are_refused() -> None:
         _mpc(phi, gamma, nc_horizon=30)
     with pytest.raises(ValueError, match="v_min < v_max"):
         _mpc(phi, gamma, v_min=1.0, v_max=-1.0)
+
+
+def test_reachability_check_is_exact_for_a_rotated_integrator() -> None:
+    """Outer-loop shape: Phi = I, Gamma = R(yaw) dT (coupled). Reachable -> hard terminal holds."""
+    yaw = 1.2
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    mpc = _mpc(np.eye(2), 0.05 * rot, v_min=-1.0, v_max=1.0, dv_max=0.2, terminal=True, nc_horizon=4)
+    # reachable: the largest one-axis move is 0.05 * 0.2 * (4 + 3 + 2 + 1) = 0.1 in body axes
+    body = np.array([0.08, -0.05])
+    target = 0.05 * 0.2 * 10 * (rot @ (body / 0.1))
+    sol = mpc.solve(np.zeros(2), np.zeros(2), np.zeros(2), np.tile(target, (20, 1)))
+    assert sol.status == "solved" and sol.terminal_gap < 1e-4
+    # out of reach along one body axis only (the diagonal entries alone would say otherwise)
+    far = 0.05 * 0.2 * 10 * (rot @ np.array([1.05, 0.0]))
+    sol = mpc.solve(np.zeros(2), np.zeros(2), np.zeros(2), np.tile(far, (20, 1)))
+    assert sol.status.startswith("terminal_relaxed")
+    assert mpc._decoupled[0] == 1.0
