@@ -64,9 +64,11 @@ class Board:
         return [r for r in self.received if isinstance(r.message, kind)]
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
             got = self.node.recv_transfer(0.05)
             if got is None:
+                if self._stop.is_set():
+                    return  # stopped and drained: nothing came for 50 ms
                 continue
             self.received.append(got)
             if isinstance(got.message, RawImu) and self.command_for is not None:
@@ -102,7 +104,6 @@ def test_lockstep_publishes_every_stream_at_its_rate(vehicle: VehicleDescription
     node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=1)
     with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
         stats = node.run(1.0)
-        time.sleep(0.1)
     assert stats.plant_steps == 1000 and stats.lockstep_steps == 100
     imu = board.of(RawImu)
     assert [r.message.timestamp_usec for r in imu] == [10_000 * k for k in range(100)]
@@ -150,7 +151,6 @@ def _lockstep_run(vehicle: VehicleDescription, seed: int) -> tuple[str, list[tup
         node = PlantNode(vehicle, plant_bus, PlantNodeConfig(lockstep=True), seed=seed, truth_log=log)
         with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
             node.run(0.3)
-            time.sleep(0.05)
         samples = [
             (type(r.message).__name__, r.source_node_id, r.transfer_id, r.message) for r in board.received
         ]
@@ -403,7 +403,6 @@ def test_over_a_serial_can_line_through_the_virtual_null_modem(vehicle: VehicleD
             )
             with Board(board_bus, vehicle.can_node_ids["board"], lambda k: _command(vehicle, k)) as board:
                 stats = node.run(0.2)
-                time.sleep(0.1)
         finally:
             plant_bus.shutdown()
             board_bus.shutdown()
