@@ -11,6 +11,7 @@ import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -65,11 +66,19 @@ class EscCurve:
     thrust_n: FloatArray
     time_constant_s: float
 
-    @property
+    @cached_property
     def dead_band_us(self) -> tuple[float, float]:
         """The PWM interval around neutral that gives zero thrust."""
         zero = self.pwm_us[self.thrust_n == 0.0]
         return float(zero.min()), float(zero.max())
+
+    @cached_property
+    def _branches(self) -> tuple[tuple[FloatArray, FloatArray], tuple[FloatArray, FloatArray]]:
+        """(thrust, pwm) tables of the forward and the reverse branch, outside the dead band."""
+        lo, hi = self.dead_band_us
+        fwd = self.pwm_us >= hi
+        rev = self.pwm_us <= lo
+        return (self.thrust_n[fwd], self.pwm_us[fwd]), (self.thrust_n[rev], self.pwm_us[rev])
 
     def thrust_from_pwm(self, pwm_us: float | FloatArray) -> float | FloatArray:
         """Static thrust in N for a pulse width (clamped to the table)."""
@@ -85,12 +94,9 @@ class EscCurve:
         """
         if not math.isfinite(force_n) or force_n == 0.0:
             return float(self.pwm_neutral_us)
-        lo, hi = self.dead_band_us
-        if force_n > 0.0:
-            mask = self.pwm_us >= hi
-        else:
-            mask = self.pwm_us <= lo
-        return float(np.interp(force_n, self.thrust_n[mask], self.pwm_us[mask]))
+        forward, reverse = self._branches
+        thrust, pwm = forward if force_n > 0.0 else reverse
+        return float(np.interp(force_n, thrust, pwm))
 
 
 @dataclass(frozen=True)
