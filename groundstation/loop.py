@@ -242,6 +242,7 @@ class GcsLink:
         self.received: dict[str, int] = {}
         self.error: BaseException | None = None
         self.dispatch_errors = 0
+        self._codec_lock = threading.Lock()
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"gcs-rx-{name}", daemon=True)
@@ -259,7 +260,8 @@ class GcsLink:
 
     def send(self, msg: Message) -> None:
         """Encode, send and log one message."""
-        frame = self.endpoint.send(msg)
+        with self._codec_lock:
+            frame = self.endpoint.send(msg)
         self.tlog.write(frame, "tx")
 
     def heartbeat(self) -> None:
@@ -273,8 +275,15 @@ class GcsLink:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                msgs = self.endpoint.recv(0.05)
-            except LinkError as err:
+                data = self.endpoint.link.recv(0.05)
+                if not data:
+                    continue
+                # Decoding and encoding share the codec's signing replay state, which is not
+                # thread-safe in protocol/signing.py (ReplayState.persist from two threads
+                # raced on its temporary file): one lock over both.
+                with self._codec_lock:
+                    msgs = self.endpoint.codec.decode(data)
+            except (LinkError, OSError) as err:
                 if not self._stop.is_set():
                     _log.error("%s link failed: %s", self.name, err)
                     with self._cond:
