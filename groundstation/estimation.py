@@ -652,6 +652,12 @@ class StateEstimator:
                 )
         x, y, z, w = rot.as_quat()
         self._q = np.array([w, x, y, z])
+        if mag is None:
+            # no heading reference yet: yaw unknown (pi rad std about NED z), so the first
+            # heading measurement (camera yaw, a later magnetometer) is accepted, not gated out
+            r_nb = rotation_from_quat(self._q)
+            a = self.config.attitude_init_rad
+            self._p_att[0:3, 0:3] = r_nb.T @ np.diag([a * a, a * a, math.pi**2]) @ r_nb
         return True
 
     def _predict_attitude(self, gyro: FloatArray, dt: float) -> None:

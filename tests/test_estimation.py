@@ -273,6 +273,31 @@ def test_late_camera_fixes_are_applied_at_their_own_time() -> None:
     assert est.health(est.state().t_s).late.get("fix", 0) == 0
 
 
+def test_camera_yaw_replaces_a_missing_magnetometer() -> None:
+    """No magnetometer (a steel-reinforced pool): the camera's yaw keeps heading, gyro drift does not."""
+    streams = make_streams(Motion(), duration_s=40.0, seed=8)
+    rng = np.random.default_rng(11)
+    _, _, _, euler, _ = streams.motion.truth(np.array([f.t_s for f in streams.fixes]))
+    yaw_noise = math.radians(1.0)
+    fixes = [
+        PositionFix(f.t_s, f.position_m, float(euler[i, 2] + rng.normal(0.0, yaw_noise)))
+        for i, f in enumerate(streams.fixes)
+    ]
+    no_mag = [ImuSample(s.t_s, s.gyro_rad_s, s.accel_m_s2, None) for s in streams.imu]
+    blind = Streams(streams.t_imu, no_mag, streams.pressure, fixes, streams.motion)
+    est, with_yaw = run(blind, default_config(fuse_fix_yaw=True, fix_yaw_noise_rad=yaw_noise))
+    # initialised without a heading, the first camera yaw is taken at once, not gated out
+    # (a 99.9 % gate still drops the odd 3-sigma sample: about one in a thousand)
+    assert est.health(est.state().t_s).rejected["fix_yaw"] <= 0.005 * len(fixes)
+    first_fix = next(i for i, s in enumerate(with_yaw) if s.t_s > fixes[0].t_s)
+    assert abs(with_yaw[first_fix].eta[5] - euler[0, 2]) < math.radians(3.0)
+    _, without = run(blind)
+    e_with = rms(errors(streams, with_yaw, after_s=10.0)["attitude"])
+    e_without = rms(errors(streams, without, after_s=10.0)["attitude"])
+    assert math.degrees(e_with) <= 1.0
+    assert e_without > 3.0 * e_with  # heading drifts with the z gyro bias when nothing observes it
+
+
 def test_large_roll_through_ninety_degrees() -> None:
     streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=30.0, seed=2, imu_hz=50.0)
     _, states = run(streams)
