@@ -523,6 +523,7 @@ class _Run:
         self.heartbeat_interval_s = 0.25
         self._last_ok = True
         self._mission_t = 0.0
+        self._imu_board_time: dict[float, float] = {}
 
     # ------------------------------------------------------------ plumbing
 
@@ -533,9 +534,16 @@ class _Run:
         return local_s - self.t0_local if self.t0_local is not None else 0.0
 
     def on_sensor(self, msg: Any, t_s: float) -> None:
+        is_imu = msg.get_type() in _IMU_TYPES
         with self.est_lock:
             self.estimator.handle_message(msg, t_s)
-        if self.options.lockstep and msg.get_type() in _IMU_TYPES:
+            if is_imu:
+                remote = _message_time_s(msg)
+                if remote is not None:
+                    self._imu_board_time[t_s] = remote  # the state's own (board) time, for its setpoint
+                    while len(self._imu_board_time) > 64:
+                        del self._imu_board_time[next(iter(self._imu_board_time))]
+        if self.options.lockstep and is_imu:
             with self.imu_cond:
                 self.imu_cond.notify_all()
 
@@ -704,8 +712,11 @@ class _Run:
         """OAT_VECTOR_SETPOINT stamped with the board time of ``state_t_s`` (or ``time_usec``); its seq."""
         assert self.board is not None
         if time_usec is None:
-            board_clock = self.board.clocks.get((self.options.target_system, BOARD_COMPONENT_ID))
-            board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
+            with self.est_lock:
+                board_t = self._imu_board_time.get(state_t_s)
+            if board_t is None:  # not one of the recent IMU samples: map the local time back
+                board_clock = self.board.clocks.get((self.options.target_system, BOARD_COMPONENT_ID))
+                board_t = board_clock.to_remote(state_t_s) if board_clock is not None else state_t_s
             time_usec = max(round(board_t * 1e6), 0)
         flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL if neutral else 0
         if self.options.lockstep:

@@ -215,6 +215,14 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     ]
     assert stamps == sorted(stamps) and stamps[-1] > 0
     assert abs(stamps[-1] * 1e-6 - board._now_s) < 1.0
+    # ... exactly: each is the time_boot_ms of a SCALED_IMU the board sent
+    imu_usec = {
+        m.time_boot_ms * 1000
+        for r in read_tlog(result.run_dir / TLOG_NAME).records
+        if r.name == "SCALED_IMU"
+        for m in (parser.parse_buffer(r.raw) or [])
+    }
+    assert set(stamps) <= imu_usec
 
 
 @pytest.mark.integration
