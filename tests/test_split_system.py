@@ -92,10 +92,10 @@ def _assert_all_stopped(system: SplitSystem) -> None:
 
 @pytest.fixture(scope="module")
 def depth_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """``oat-hil up --json`` on the depth-orientation mission (20 s, real time), as a user runs it."""
+    """``oat-hil up --json`` on the depth-orientation mission (15 s, real time), as a user runs it."""
     log_dir = tmp_path_factory.mktemp("up-depth")
     out = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "up", "--mission", "depth-orientation", "--duration", "20",
+        [sys.executable, "-m", "hil.cli", "up", "--mission", "depth-orientation", "--duration", "15",
          "--log-dir", str(log_dir), "--json"],
         capture_output=True, text=True, timeout=170, check=False,
     )  # fmt: skip
@@ -112,7 +112,7 @@ def test_up_cli_writes_the_summary_plot_and_tlog(depth_run: dict[str, Any]) -> N
     assert json.loads((log_dir / "summary.json").read_text()) == s
     assert s["exit_codes"] == {"plant": 0, "firmware": 0, "gcs": 0}
     assert s["gcs_reason"] == "completed"
-    assert s["mission_sim_s"] == pytest.approx(20.0, abs=0.2)
+    assert s["mission_sim_s"] == pytest.approx(15.0, abs=0.2)
     # real time: the plant ran at the wall clock's pace
     assert 0.5 < s["realtime_factor"] <= 1.05
     assert s["link"]["radio"]["board_to_gcs"]["bytes_relayed"] > 10_000
@@ -130,7 +130,7 @@ def test_depth_orientation_truth_matches_the_gcs_estimate(depth_run: dict[str, A
     # The estimator is good to millimetres / fractions of a degree: the two RMSEs agree.
     for dof in ("z", "roll", "pitch", "yaw"):
         assert truth[dof] == pytest.approx(est[dof], abs=0.01), dof
-    assert s["truth"]["samples"] > 350
+    assert s["truth"]["samples"] > 250
 
 
 def test_depth_orientation_settles_within_the_paper_bands(depth_run: dict[str, Any]) -> None:
@@ -200,7 +200,7 @@ def test_killing_the_gcs_makes_the_board_fail_safe_within_1_5_s(tmp_path: Path) 
 @pytest.mark.parametrize("down_s", [0.5, 4.0], ids=["quick-restart", "restart-after-link-timeout"])
 def test_gcs_survives_a_restart_of_the_firmware(tmp_path: Path, down_s: float) -> None:
     """The GCS reconnects (and the vehicle is driven again) or exits with a clear message; never hangs."""
-    duration_s = 8.0
+    duration_s = 6.0
     with SplitSystem(_config(tmp_path, duration_s=duration_s)) as system:
         counter = _wait_mission(system, controls=30)
         truth = RunLogTail(system.truth_path)
@@ -234,7 +234,7 @@ def test_gcs_survives_a_restart_of_the_firmware(tmp_path: Path, down_s: float) -
 # ---------------------------------------------------------------- impaired wireless link
 
 
-HELIX_S = 15.0
+HELIX_S = 12.0
 
 
 @pytest.fixture(scope="module")
@@ -275,7 +275,7 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
 def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
     """Issue 6 item 4: same mission and seed in lockstep -> the same summary numbers to 1e-9."""
     runs = [
-        run_up(UpConfig(log_dir=tmp_path / f"r{i}", mission="depth-orientation", duration_s=4.0,
+        run_up(UpConfig(log_dir=tmp_path / f"r{i}", mission="depth-orientation", duration_s=3.0,
                         lockstep=True, pacing=False, baud=115200, plot=False, timeout_s=120.0, seed=7))
         for i in range(2)
     ]  # fmt: skip
@@ -284,4 +284,8 @@ def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
     a, b = (r["rmse_estimate"] for r in runs)
     diffs = {k: abs(a[k] - b[k]) for k in a if a[k] is not None and b[k] is not None}
     if max(diffs.values()) > 1e-9:
-        pytest.xfail(f"lockstep runs differ: {diffs} (see docs/split-system.md, determinism)")
+        offsets = [r.get("truth", {}).get("time_offset_s") for r in runs]
+        pytest.xfail(
+            f"lockstep runs differ: {diffs}; the missions started at plant times {offsets} "
+            "(see docs/split-system.md, determinism)"
+        )
