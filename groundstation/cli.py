@@ -126,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="lockstep: wall-clock seconds without a sample from the board that end the run",
     )
+    p.add_argument(
+        "--predict",
+        action="store_true",
+        help="real time: extrapolate the estimate to the control instant (measured worse in FIL, "
+        "see docs/groundstation.md)",
+    )
     p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
@@ -174,6 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ready_timeout_s=args.ready_timeout,
             status=not args.no_status,
             lockstep=args.lockstep,
+            predict=args.predict,
             lockstep_timeout_s=args.lockstep_timeout,
         )
         result = run_gcs(options, stop=stop)

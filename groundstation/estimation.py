@@ -587,6 +587,28 @@ class StateEstimator:
         nu = np.concatenate([r.T @ self._x[3:6], self._omega])
         return VehicleState(t_s=self._t_s, eta=eta, nu=nu)
 
+    def predict(self, t_s: float, max_horizon_s: float = 0.2) -> VehicleState:
+        """The state extrapolated to ``t_s`` (latency compensation), without changing the filter.
+
+        Constant acceleration for position/velocity (the last specific force in NED, less
+        the bias), constant body rates for attitude; at most ``max_horizon_s`` ahead, and
+        never backwards (an earlier ``t_s`` returns :meth:`state`).
+        """
+        if self._q is None:
+            raise EstimationError("no IMU sample yet: state unknown")
+        dt = min(max(t_s - self._t_s, 0.0), max_horizon_s)
+        if dt == 0.0:
+            return self.state()
+        f_ned = self._last_f_ned if self._last_f_ned is not None else -self._g_ned
+        a_n = f_ned + self._g_ned - self._x[6:9]
+        pos = self._x[0:3] + self._x[3:6] * dt + 0.5 * a_n * dt * dt
+        vel = self._x[3:6] + a_n * dt
+        q = _quat_mul(self._q, _quat_exp(self._omega * dt))
+        q /= np.linalg.norm(q)
+        r = rotation_from_quat(q)
+        eta = np.concatenate([pos, euler_from_quat(q)])
+        return VehicleState(t_s=self._t_s + dt, eta=eta, nu=np.concatenate([r.T @ vel, self._omega]))
+
     def health(self, now_s: float) -> EstimatorHealth:
         """Ages of the streams seen at ``now_s``, NIS averages, rejections and a verdict."""
         c = self.config

@@ -117,6 +117,11 @@ class GcsOptions:
     command_timeout_s: float = 1.0
     command_retries: int = 3
     status: bool = True
+    #: real time: extrapolate the estimate to the control instant (link latency and the phase
+    #: of the 20 Hz sensor stream); the setpoint is then stamped with that instant's board time.
+    #: Off by default: measured worse in FIL (helix, 12 s, total RMSE 0.038 vs 0.025 clean,
+    #: 0.067 vs 0.050 on a lossy link), although the extrapolated state itself is closer
+    predict: bool = False
     #: DESIGN section 7: answer every control tick of a board running ``--lockstep``
     lockstep: bool = False
     lockstep_timeout_s: float = 5.0
@@ -784,7 +789,7 @@ class _Run:
             tick_start = self.clock()
             self._beat()
             with self.est_lock:
-                est = self.estimator.state()
+                est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
                 health = self.estimator.health(tick_start)
             imu_age = health.age_s.get("imu", math.inf)
             if imu_age > self.options.link_timeout_s:

@@ -298,6 +298,30 @@ def test_camera_yaw_replaces_a_missing_magnetometer() -> None:
     assert e_without > 3.0 * e_with  # heading drifts with the z gyro bias when nothing observes it
 
 
+def test_prediction_compensates_latency(nominal: tuple[Streams, StateEstimator, list[VehicleState]]) -> None:
+    """80 ms ahead of the last IMU sample: the prediction is closer to the truth then than the state."""
+    streams, _, _ = nominal
+    est = StateEstimator(default_config())
+    stale, ahead = [], []
+    events = sorted(
+        [(s.t_s, 0, s) for s in streams.imu] + [(s.t_s, 2, s) for s in streams.fixes]
+        + [(s.t_s, 1, s) for s in streams.pressure], key=lambda e: (e[0], e[1]),
+    )  # fmt: skip
+    for t, kind, sample in events:
+        [est.update_imu, est.update_pressure, est.update_fix][kind](sample)  # type: ignore[operator]
+        if kind == 0 and t > 15.0:
+            later = np.array([t + 0.08])
+            pos, _, _, eul, _ = streams.motion.truth(later)
+            truth = rotations(eul)
+            for out, vs in ((stale, est.state()), (ahead, est.predict(t + 0.08))):
+                att = (truth.inv() * rotations(vs.eta[None, 3:6])).magnitude()[0]
+                out.append((np.linalg.norm(vs.eta[0:3] - pos[0]), att))
+    s, a = np.array(stale), np.array(ahead)
+    assert rms(a[:, 0]) < 0.5 * rms(s[:, 0])
+    assert rms(a[:, 1]) < 0.8 * rms(s[:, 1])
+    assert est.predict(est.state().t_s - 1.0).t_s == est.state().t_s  # never backwards
+
+
 def test_large_roll_through_ninety_degrees() -> None:
     streams = make_streams(Motion(roll_amp_rad=math.radians(110.0)), duration_s=30.0, seed=2, imu_hz=50.0)
     _, states = run(streams)

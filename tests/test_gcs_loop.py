@@ -171,7 +171,9 @@ def options(bench: Bench, tmp_path: Path, **changes: object) -> GcsOptions:
 
 @pytest.mark.integration
 def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Path) -> None:
-    result = run_gcs(options(bench, tmp_path, params={"FS_SETPT_TIMEOUT": 0.8, "WATER_DENSITY": 1000.0}))
+    result = run_gcs(
+        options(bench, tmp_path, params={"FS_SETPT_TIMEOUT": 0.8, "WATER_DENSITY": 1000.0}, predict=False)
+    )
     assert result.exit_code == EXIT_OK, result.reason
     board = bench.board
     stats = board.stats
