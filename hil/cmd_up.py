@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 HELP = "the whole split system as three processes over virtual links: plant, oat-firmware, oat-gcs"
@@ -85,7 +87,15 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(line)
         sys.stderr.flush()
 
-    summary = run_up(config, progress=show if tty else None)
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt  # the launcher's cleanup path: children and links are stopped
+
+    old = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        summary = run_up(config, progress=show if tty else None)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     if tty:
         sys.stderr.write("\n")
     if args.json:
