@@ -52,6 +52,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_LINK_LOST",
     "EXIT_OK",
+    "BoardDisarmedError",
     "ClockMapper",
     "GcsError",
     "GcsLink",
@@ -89,6 +90,10 @@ class GcsError(GroundstationError, RuntimeError):
 
 class LinkLostError(GcsError):
     """The board stopped answering during a run."""
+
+
+class BoardDisarmedError(GcsError):
+    """The board disarmed itself during a run (failsafe, restart): the run ends, no re-arm."""
 
 
 # ---------------------------------------------------------------- options and result
@@ -241,6 +246,7 @@ class GcsLink:
         self._cond = threading.Condition()
         self.last_heartbeat_s: float | None = None
         self.board_armed: bool | None = None
+        self.heartbeats = 0
         self.params: dict[str, float] = {}
         self.acks: dict[int, list[int]] = {}
         self.texts: list[tuple[int, str]] = []
@@ -329,6 +335,7 @@ class GcsLink:
             if kind == "HEARTBEAT" and from_board and msg.type != mavlink.MAV_TYPE_GCS:
                 self.last_heartbeat_s = now_s
                 self.board_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.heartbeats += 1
             elif kind == "COMMAND_ACK" and from_board:
                 self.acks.setdefault(int(msg.command), []).append(int(msg.result))
             elif kind == "PARAM_VALUE" and from_board:
@@ -529,6 +536,7 @@ class _Run:
         self._last_ok = True
         self._mission_t = 0.0
         self._imu_board_time: dict[float, float] = {}
+        self._heartbeats_at_arm = 1 << 62
 
     # ------------------------------------------------------------ plumbing
 
@@ -773,6 +781,15 @@ class _Run:
         limit = self.options.lockstep_timeout_s if self.options.lockstep else self.options.link_timeout_s
         if age > limit:
             raise LinkLostError(f"no HEARTBEAT from the board for {age:.1f} s (limit {limit:g} s)")
+        # a heartbeat dispatched after the arming ACK reflects the board's state after arming
+        # (one link, in order): disarmed then means the board disarmed itself
+        if self.board.board_armed is False and self.board.heartbeats > self._heartbeats_at_arm:
+            # armed before, disarmed now: a failsafe, a restart of the board, another GCS. The
+            # GCS does not re-arm on its own (the board disarmed for a reason): the run ends.
+            why = next((t for _, t in reversed(self.board.texts) if "isarm" in t or "ailsafe" in t), "")
+            raise BoardDisarmedError(
+                f"the board disarmed during the run ({why or 'no reason given; restarted?'})"
+            )
 
     def _realtime_loop(self, n_steps: int) -> None:
         """Fixed rate on the wall clock: whole missed periods are skipped, the grid kept."""
@@ -966,6 +983,8 @@ def run_gcs(
             why = next((t for _, t in reversed(run.board.texts) if "rm" in t), "no reason given")
             raise GcsError(f"the board refused to arm (result {result}): {why}")
         run.armed = True
+        assert run.board is not None
+        run._heartbeats_at_arm = run.board.heartbeats
         run.log.event(0.0, "armed")
         reason = run.control_loop()
     except KeyboardInterrupt:

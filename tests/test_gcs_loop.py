@@ -284,6 +284,23 @@ def test_link_loss_mid_run_ends_with_logs(bench: Bench, tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
+def test_a_board_that_disarms_itself_ends_the_run_with_its_reason(bench: Bench, tmp_path: Path) -> None:
+    def sensors_fail() -> None:
+        while not bench.armed_seen:
+            time.sleep(0.02)
+        time.sleep(0.4)
+        bench.feeding.clear()  # the bus goes quiet: the board's sensor failsafe disarms it
+
+    threading.Thread(target=sensors_fail, daemon=True).start()
+    t0 = time.monotonic()
+    result = run_gcs(options(bench, tmp_path, duration_s=20.0, link_timeout_s=6.0))
+    assert result.exit_code == EXIT_ERROR, result.reason
+    assert "board disarmed during the run" in result.reason
+    assert "ailsafe" in result.reason or "isarm" in result.reason  # the board's own STATUSTEXT
+    assert time.monotonic() - t0 < 15.0  # long before the 20 s mission or any link timeout
+
+
+@pytest.mark.integration
 def test_stop_request_commands_neutral_and_disarms(bench: Bench, tmp_path: Path) -> None:
     stop = threading.Event()
 
