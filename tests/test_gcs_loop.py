@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import json
 import math
 import os
 import signal
@@ -398,6 +399,59 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
         for m in (parser.parse_buffer(r.raw) or [])
     ]
     assert flags and all(f & mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP for f in flags)
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_ctrl_c_of_oat_gcs_commands_neutral_disarms_and_exits_130(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """SIGINT to the real process: it disarms the board itself (no failsafe needed) and writes everything."""
+    run_dir = tmp_path / "run"
+    with (
+        VirtualNullModem(Impairments(baud=57600)) as modem,
+        running_bench(vehicle, tmp_path, modem.path_a) as b,
+    ):
+        cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
+        cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
+        cmd += ["--run-dir", str(run_dir), "--no-status"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "MAVLINK20": "1"})  # fmt: skip
+        try:
+            deadline = time.monotonic() + 40.0
+            while time.monotonic() < deadline and proc.poll() is None:
+                log = run_dir / RUNLOG_NAME
+                if log.exists() and len(read_runlog(log).of_kind("control")) >= 10:
+                    break
+                time.sleep(0.1)
+            assert proc.poll() is None and b.board.armed
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert not b.board.armed
+    assert proc.returncode == EXIT_INTERRUPTED, err
+    assert "interrupted" in err
+    events = read_runlog(run_dir / RUNLOG_NAME).of_kind("event")
+    assert events[-1]["name"] == "run_end" and events[-1]["exit_code"] == EXIT_INTERRUPTED
+    # the GCS disarmed the board by command (ACKed), not left it to the failsafe
+    from protocol.mavlink_codec import mavlink
+
+    parser = mavlink.MAVLink(None)
+    msgs = [m for r in read_tlog(run_dir / TLOG_NAME).records for m in (parser.parse_buffer(r.raw) or [])]
+    disarm = [i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.param1 == 0.0]
+    assert disarm
+    acks = [m for m in msgs[disarm[0] :] if m.get_type() == "COMMAND_ACK"]
+    assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED
+    neutral = [
+        m
+        for m in msgs
+        if m.get_type() == "OAT_VECTOR_SETPOINT" and m.flags & mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
+    ]
+    assert len(neutral) == 3
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["exit_code"] == EXIT_INTERRUPTED and summary["messages"]["tx"]["COMMAND_LONG"] >= 2
 
 
 def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> None:
