@@ -15,7 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from groundstation.errors import GroundstationError
+from groundstation.errors import ControllerConfigError
 
 __all__ = [
     "AdaptiveConfig",
@@ -30,21 +30,6 @@ __all__ = [
     "load_controller_config",
     "parse_controller_config",
 ]
-
-
-class ControllerConfigError(GroundstationError, ValueError):
-    """A controller configuration key is missing or holds a bad value.
-
-    Defined here rather than in ``groundstation/errors.py`` (another engineer's file);
-    move it there when convenient, the name stays.
-    """
-
-    def __init__(self, key: str, reason: str, path: str | None = None) -> None:
-        self.key = key
-        self.reason = reason
-        self.path = path
-        where = f"{path}: " if path else ""
-        super().__init__(f"{where}{key}: {reason}")
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from groundstation.adaptive import AdaptiveEstimator
 from groundstation.config import ControllerConfig, ControllerConfigError, load_controller_config
 from groundstation.control_types import Controller, ControlOutput, ReferenceWindow, VehicleState
-from groundstation.errors import GroundstationError
+from groundstation.errors import ControllerError
 from groundstation.mpc import IncrementalMPC, MpcSolution
 from protocol.vehicle import VehicleDescription, wrench_matrix
 
@@ -71,10 +71,6 @@ QP_SOLVED, QP_TERMINAL_RELAXED, QP_INACCURATE, QP_FAILED = 0.0, 1.0, 2.0, 3.0
 _DISC_SIDES = 64
 # |cos(pitch)| floor in J(eta) (Euler ZYX is singular at +-90 deg pitch).
 _COS_PITCH_MIN = 1e-3
-
-
-class ControllerError(GroundstationError, ValueError):
-    """A controller was built or stepped with bad arguments (unknown name, DOF, NaN state)."""
 
 
 def _wrap(angle: FloatArray | float) -> FloatArray:

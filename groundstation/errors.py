@@ -18,3 +18,49 @@ class GroundstationError(OatError):
 
 class AllocationError(GroundstationError, ValueError):
     """A thrust allocation was asked for with bad arguments (shape, NaN, unknown DOF)."""
+
+
+class EstimationError(GroundstationError, ValueError):
+    """A sensor sample or estimator setting that cannot be used."""
+
+
+class TelemetryError(GroundstationError, ValueError):
+    """A telemetry file or record that cannot be written or read."""
+
+
+class GcsError(GroundstationError, RuntimeError):
+    """The ground station cannot start or continue a run (with the reason a person needs)."""
+
+
+class LinkLostError(GcsError):
+    """The board stopped answering during a run."""
+
+
+class BoardDisarmedError(GcsError):
+    """The board disarmed itself during a run (failsafe, restart): the run ends, no re-arm."""
+
+
+class ControllerConfigError(GroundstationError, ValueError):
+    """A controller configuration key is missing or holds a bad value."""
+
+    def __init__(self, key: str, reason: str, path: str | None = None) -> None:
+        self.key = key
+        self.reason = reason
+        self.path = path
+        where = f"{path}: " if path else ""
+        super().__init__(f"{where}{key}: {reason}")
+
+
+class ControllerError(GroundstationError, ValueError):
+    """A controller was built or stepped with bad arguments (unknown name, DOF, NaN state)."""
+
+
+class MissionError(GroundstationError, ValueError):
+    """A mission file or mapping is missing a field or holds a bad value."""
+
+    def __init__(self, field_name: str, reason: str, source: str | None = None) -> None:
+        self.field = field_name
+        self.reason = reason
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{field_name}: {reason}")

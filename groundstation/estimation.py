@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from groundstation.control_types import VehicleState
-from groundstation.errors import GroundstationError
+from groundstation.errors import EstimationError
 
 __all__ = [
     "STANDARD_GRAVITY_M_S2",
@@ -81,14 +81,6 @@ _MRAD_TO_RAD = 1e-3  # SCALED_IMU xgyro in mrad/s
 _MGAUSS_TO_GAUSS = 1e-3  # SCALED_IMU xmag in mgauss
 _HPA_TO_PA = 100.0  # SCALED_PRESSURE press_abs in hPa
 _CDEG_TO_DEG = 1e-2  # SCALED_PRESSURE temperature in cdegC
-
-
-class EstimationError(GroundstationError, ValueError):
-    """A sensor sample or estimator setting that cannot be used.
-
-    Belongs in ``groundstation/errors.py`` (another engineer's file): defined here
-    under its root until it moves there.
-    """
 
 
 # ---------------------------------------------------------------- samples

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.control_types import ControlOutput, VehicleState
-from groundstation.errors import GroundstationError
+from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
 from groundstation.estimation import EstimatorConfig, StateEstimator
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TlogWriter
@@ -79,21 +79,6 @@ _SENSOR_TYPES = frozenset(
 )
 _FIX_TYPES = frozenset({"ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE"})
 _IMU_TYPES = frozenset({"SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU"})
-
-
-class GcsError(GroundstationError, RuntimeError):
-    """The ground station cannot start or continue a run (with the reason a person needs).
-
-    Belongs in ``groundstation/errors.py`` (another engineer's file).
-    """
-
-
-class LinkLostError(GcsError):
-    """The board stopped answering during a run."""
-
-
-class BoardDisarmedError(GcsError):
-    """The board disarmed itself during a run (failsafe, restart): the run ends, no re-arm."""
 
 
 # ---------------------------------------------------------------- options and result

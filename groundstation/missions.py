@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from groundstation.control_types import DOF_NAMES, ReferenceWindow
-from groundstation.errors import GroundstationError
+from groundstation.errors import MissionError
 
 __all__ = [
     "BUILTIN_MISSIONS",
@@ -56,21 +56,6 @@ BUILTIN_MISSIONS: tuple[str, ...] = (
 )
 
 TrajectoryKind = Literal["sine", "helix", "setpoints"]
-
-
-class MissionError(GroundstationError, ValueError):
-    """A mission file or mapping is missing a field or holds a bad value.
-
-    Defined here rather than in ``groundstation/errors.py`` (another engineer's file);
-    move it there when convenient (the name stays).
-    """
-
-    def __init__(self, field_name: str, reason: str, source: str | None = None) -> None:
-        self.field = field_name
-        self.reason = reason
-        self.source = source
-        where = f"{source}: " if source else ""
-        super().__init__(f"{where}{field_name}: {reason}")
 
 
 def _frozen(values: Sequence[float] | FloatArray) -> FloatArray:

@@ -38,7 +38,7 @@ from typing import Any, Literal
 import numpy as np
 
 from groundstation.control_types import DOF_NAMES, ControlOutput, VehicleState
-from groundstation.errors import GroundstationError
+from groundstation.errors import TelemetryError
 
 __all__ = [
     "RECORD_KINDS",
@@ -83,14 +83,6 @@ DEFAULT_GCS_SYSTEM_ID = 255
 _MAGIC_V2 = 0xFD
 _MAGIC_V1 = 0xFE
 _TS = struct.Struct(">Q")
-
-
-class TelemetryError(GroundstationError, ValueError):
-    """A telemetry file or record that cannot be written or read.
-
-    Belongs in ``groundstation/errors.py`` (another engineer's file): defined here
-    under its root until it moves there.
-    """
 
 
 # ---------------------------------------------------------------- MAVLink framing

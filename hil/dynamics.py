@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.actuators import esc_lag_step, servo_step
-from protocol.errors import OatError
+from hil.errors import PlantConfigError, PlantError
 from protocol.vehicle import TiltPlane, VehicleDescription, thruster_wrench
 
 __all__ = [
@@ -79,14 +79,6 @@ FloatArray = NDArray[np.float64]
 
 N_STATE = 13
 N_PHASES = 9
-
-
-class PlantError(OatError):
-    """Root of the errors raised by the plant (dynamics, actuators, disturbances)."""
-
-
-class PlantConfigError(PlantError, ValueError):
-    """A plant, current or wave configuration holds a bad value."""
 
 
 # ------------------------------------------------------------------ the model

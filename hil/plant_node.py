@@ -55,7 +55,7 @@ from typing import IO, Any
 import can
 import numpy as np
 
-from hil.dynamics import PlantError
+from hil.errors import LockstepTimeoutError, PlantNodeConfigError, PlantNodeError
 from hil.plant import Plant, PlantConfig, PlantState
 from hil.sensors import SensorConfig, SensorSuite
 from protocol.canbus import (
@@ -88,23 +88,6 @@ _log = logging.getLogger(__name__)
 # The supply the ESC curve of the vehicle description was measured at ([T200] in
 # protocol/data/oat_auv.toml: Blue Robotics T200 chart at 12 V); reported in esc.Status.
 ESC_SUPPLY_V = 12.0
-
-
-class PlantNodeError(PlantError, RuntimeError):
-    """The plant node cannot run (bad configuration, a bus that fails)."""
-
-
-class PlantNodeConfigError(PlantError, ValueError):
-    """A plant node option is out of range."""
-
-
-class LockstepTimeoutError(PlantError, TimeoutError):
-    """In lockstep a peer stayed silent past the wall-clock timeout."""
-
-    def __init__(self, peer: str, waited_s: float, what: str, hint: str = "is it running?") -> None:
-        self.peer = peer
-        self.waited_s = waited_s
-        super().__init__(f"lockstep: no {what} from the {peer} for {waited_s:.2f} s (wall clock); {hint}")
 
 
 @dataclass(frozen=True)

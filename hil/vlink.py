@@ -53,7 +53,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import OatError
+from hil.errors import VlinkConfigError, VlinkError
 
 __all__ = [
     "DirectionStats",
@@ -74,14 +74,6 @@ _GAP_BATCH = 256
 
 # Errors live here because hil/ has no errors module yet (none is owned by anyone);
 # they subclass the project root as the standards ask.
-class VlinkError(OatError, OSError):
-    """The virtual null-modem could not be set up or operated."""
-
-
-class VlinkConfigError(OatError, ValueError):
-    """An impairment or option of the virtual null-modem is out of range."""
-
-
 def byte_time_s(baud: int) -> float:
     """Wire time of one byte at ``baud`` (8N1), 0.0 for ``baud == 0`` (no pacing)."""
     return BITS_PER_BYTE / baud if baud > 0 else 0.0
