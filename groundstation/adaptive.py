@@ -13,9 +13,12 @@ uses the gain ``lambda_eff = lambda min(1, bound / X'X)``. For a plant that is e
                              <= ||Theta_tilde_k||_F^2 - alpha lambda_eff ||x_tilde||^2,
 
 so the estimation error never grows (the Lyapunov argument of the paper's reference).
-An optional dead zone (no update below a prediction-error size) and a projection of
+An optional dead zone (no update below a prediction-error size), an excitation threshold
+(no update while ``X'X`` is below ``min_excitation``: a small regressor carries little
+about Theta and mostly the unmodelled part, e.g. a wave disturbance) and a projection of
 chosen entries into boxes keep the estimate usable with noise and unmodelled dynamics;
-both are off unless configured.
+each is off unless configured. Skipping an update keeps ``||Theta_tilde||`` unchanged, so
+none of them breaks the decrease below.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ class AdaptiveStep:
     regressor_norm_sq: float  # X'X of the regressor as measured
     normalised_norm_sq: float  # X_n'X_n actually used: always <= (2 - alpha) / lambda
     gain: float  # lambda_eff
-    updated: bool  # False inside the dead zone
+    updated: bool  # False inside the dead zone or below the excitation threshold
 
 
 @numba.njit(cache=True)
@@ -51,6 +54,7 @@ def _update_kernel(
     lam: float,
     bound: float,
     dead_zone: float,
+    min_excitation: float,
     lower: FloatArray,
     upper: FloatArray,
     x_tilde: FloatArray,
@@ -76,7 +80,7 @@ def _update_kernel(
         return
     scale = min(1.0, bound / xx)  # normalisation: X_n'X_n = scale X'X <= bound
     out[1] = scale * xx
-    if big <= dead_zone:
+    if big <= dead_zone or xx < min_excitation:
         return
     gain = lam * scale
     for i in range(n):
@@ -97,6 +101,7 @@ class AdaptiveEstimator:
         lam: float,
         alpha: float,
         dead_zone: float = 0.0,
+        min_excitation: float = 0.0,
         lower: ArrayLike | None = None,
         upper: ArrayLike | None = None,
     ) -> None:
@@ -111,6 +116,9 @@ class AdaptiveEstimator:
         self.alpha = float(alpha)
         self.bound = (2.0 - self.alpha) / self.lam
         self.dead_zone = float(dead_zone)
+        if not min_excitation >= 0.0:
+            raise ValueError(f"min_excitation must be >= 0, got {min_excitation}")
+        self.min_excitation = float(min_excitation)
         shape = self.theta_hat.shape
         lo = -np.inf if lower is None else np.asarray(lower, dtype=np.float64)
         hi = np.inf if upper is None else np.asarray(upper, dtype=np.float64)
@@ -129,6 +137,6 @@ class AdaptiveEstimator:
         x_tilde = np.empty(self.theta_hat.shape[0])
         out = self._out
         _update_kernel(
-            self.theta_hat, x, y, self.lam, self.bound, self.dead_zone, self._lower, self._upper, x_tilde, out
+            self.theta_hat, x, y, self.lam, self.bound, self.dead_zone, self.min_excitation, self._lower, self._upper, x_tilde, out
         )
         return AdaptiveStep(x_tilde, float(out[0]), float(out[1]), float(out[2]), bool(out[3]))

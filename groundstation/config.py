@@ -73,6 +73,8 @@ class AdaptiveConfig:
     phi_min: float
     dead_zone: float
     structure: str = "diagonal"
+    min_excitation: float = 0.0  # no update while the normalised X'X is below this
+    lag_compensation: bool = True  # regressor from the wrench the thrusters deliver through the ESC lag
 
 
 @dataclass(frozen=True)
@@ -271,6 +273,8 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
         phi_min=a.number("phi_min", lo=0.0, hi=1.0),
         dead_zone=a.number("dead_zone", lo=0.0),
         structure=a.choice("structure", ("diagonal", "full")),
+        min_excitation=a.number("min_excitation", lo=0.0),
+        lag_compensation=a.boolean("lag_compensation"),
     )
     step = t.vector("step", 6, positive=True)
     return ControllerConfig(

@@ -445,12 +445,22 @@ class CascadeMPC:
         self._idx = np.ascontiguousarray(idx, dtype=np.int64)
         self._has_angle = bool(np.any(self._angle))
         self.estimator = self._new_estimator()
+        # ESC lag (vehicle description): over one control period of a held target ``a`` the
+        # thrust goes f -> a + (f - a) e^(-dT/T_m), its mean is a + (f - a) c_mean. The adaptive
+        # law's regressor uses that mean (what the vehicle is pushed with during the period),
+        # so Gamma_hat identifies the rigid body's input matrix, not the lag-attenuated one.
+        t_m = vehicle.esc.time_constant_s
+        self._lag_decay = math.exp(-self.dt_s / t_m) if ac.lag_compensation else 0.0
+        self._lag_mean = (t_m / self.dt_s) * (1.0 - self._lag_decay) if ac.lag_compensation else 0.0
         self._started = False
         self._prev_eta = np.zeros(6)
         self._prev_nu_s = np.zeros(d)
         self._prev_dnu_s = np.zeros(d)
         self._tau_s = np.zeros(d)
         self._prev_dtau_s = np.zeros(d)
+        self._applied_s = np.zeros(d)  # wrench delivered for the last command (scaled)
+        self._thrust_s = np.zeros(d)  # lag state: the wrench the thrusters give at the period start
+        self._prev_eff_s = np.zeros(d)  # mean delivered wrench over the previous period
 
     # -------------------------------------------------------------- helpers
 
@@ -461,6 +471,7 @@ class CascadeMPC:
             lam=ac.lam,
             alpha=ac.alpha,
             dead_zone=ac.dead_zone,
+            min_excitation=ac.min_excitation,
             lower=self._theta_bounds[0],
             upper=self._theta_bounds[1],
         )
@@ -505,6 +516,30 @@ class CascadeMPC:
         """
         return float(np.linalg.norm(self.normalised_theta(phi_true, gamma_true) - self.estimator.theta_hat))
 
+    def observe_applied(self, wrench: ArrayLike) -> None:
+        """Tell the controller the wrench the allocation delivered for its last command.
+
+        ``wrench`` is (6,) ``[X Y Z K M N]`` (``Allocation.wrench``) or one value per DOF.
+        Call it after every ``step`` (hil/runner.py and groundstation/loop.py do); without it
+        the adaptive law takes the command as delivered.
+        """
+        w = np.asarray(wrench, dtype=np.float64).ravel()
+        if w.shape == (6,):
+            w = w[self._idx]
+        elif w.shape != (len(self._idx),):
+            raise ValueError(f"wrench must have 6 or {len(self._idx)} entries, got {w.shape}")
+        if np.all(np.isfinite(w)):
+            self._applied_s = w / self._st
+
+    def _delivered_increment(self) -> FloatArray:
+        """Increment of the mean wrench delivered over the last period (through the ESC lag)."""
+        a, f = self._applied_s, self._thrust_s
+        eff = a + (f - a) * self._lag_mean
+        self._thrust_s = a + (f - a) * self._lag_decay
+        inc = eff - self._prev_eff_s
+        self._prev_eff_s = eff
+        return inc
+
     def reset(self, state: VehicleState) -> None:
         """Forget history and the adapted model; start from ``state``."""
         eta, nu = _check_state(state)
@@ -514,6 +549,9 @@ class CascadeMPC:
         self._prev_dnu_s = np.zeros(d)
         self._tau_s = np.zeros(d)
         self._prev_dtau_s = np.zeros(d)
+        self._applied_s = np.zeros(d)
+        self._thrust_s = np.zeros(d)
+        self._prev_eff_s = np.zeros(d)
         self.estimator = self._new_estimator()
         self.inner.set_model(self._phi_s0, self._gamma_s0)
         self._started = True
@@ -548,6 +586,8 @@ class CascadeMPC:
         adapt_gain = 0.0
         adapt_xx = 0.0
         x_tilde_norm = 0.0
+        if not first:
+            self._prev_dtau_s = self._delivered_increment()
         if self.adaptive and not first:
             regressor = np.concatenate([self._prev_dnu_s / self._ra, self._prev_dtau_s / self._rb])
             st = self.estimator.update(regressor, dnu_s / self._ra)
@@ -571,8 +611,8 @@ class CascadeMPC:
         self._prev_eta = eta.copy()
         self._prev_nu_s = nu_s
         self._prev_dnu_s = dnu_s
-        self._prev_dtau_s = dtau_s
         self._tau_s = tau_s
+        self._applied_s = tau_s.copy()  # until observe_applied says otherwise
 
         wrench = np.zeros(6)
         wrench[idx] = tau_s * self._st

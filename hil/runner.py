@@ -25,7 +25,16 @@ Coriolis and quadratic damping included) linearised at the measured velocity (an
 Jacobian, checked against finite differences of the plant in the tests), restricted to
 the controlled DOF and discretised over the control period the way the controller
 discretises its model (exact ZOH, :class:`InnerModelLinearizer`).
-``||Theta_true - Theta_hat||_F`` and a block-relative form are recorded every step.
+Recorded every step: ``theta_tilde_norm``, ``||Theta_true - Theta_hat||_F`` in the adaptive
+law's own normalised coordinates (``CascadeMPC.theta_tilde_norm``: the quantity eq. 12
+never increases; the plain norm of the physical ``[Phi2 Gamma2]`` mixes units whose
+entries span 1e-3..1 and is used only for controllers without that method), and
+``theta_tilde_rel``, the block-relative form ``hypot(||Phi~||/||Phi||, ||Gamma~||/||Gamma||)``
+in physical units.
+
+The controller is told the wrench the allocation delivered (``observe_applied``) after
+every step, so its adaptive law learns from what the thrusters were asked to give, not
+from a command the allocation could not meet.
 
 The loop runs with one BLAS thread (threadpoolctl): see :func:`run_mission`.
 """
@@ -333,6 +342,8 @@ def _loop(
     progress: Callable[[float], None] | None,
 ) -> None:
     """The control loop of :func:`run_mission`, filling ``rec`` and ``saturated`` in place."""
+    observe = getattr(ctrl, "observe_applied", None)
+    law_norm = getattr(ctrl, "theta_tilde_norm", None)
     for k in range(n_steps):
         t = float(t_grid[k])
         truth = plant.state
@@ -344,6 +355,8 @@ def _loop(
         c1 = time.perf_counter()
         alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
         c2 = time.perf_counter()
+        if observe is not None:
+            observe(alloc.wrench)  # the adaptive law learns from what was delivered
         rec["step_time_us"][k] = (c1 - c0) * 1e6
         rec["allocation_time_us"][k] = (c2 - c1) * 1e6
         esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
@@ -367,6 +380,8 @@ def _loop(
             rec["theta_tilde_norm"][k], rec["theta_tilde_rel"][k] = _theta_tilde(
                 internals["theta_hat"], phi, gamma
             )
+            if law_norm is not None:  # one definition: the norm the adaptive law bounds
+                rec["theta_tilde_norm"][k] = law_norm(phi, gamma)
         plant.step(esc, servo, n_sub)
         if progress is not None:
             progress((k + 1) / n_steps)
