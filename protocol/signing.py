@@ -19,6 +19,7 @@ stream accepted only if its timestamp is less than one minute behind ours.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import hashlib
 import hmac
@@ -27,6 +28,8 @@ import logging
 import os
 import secrets
 import stat
+import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -169,6 +172,10 @@ class ReplayState:
 
     Written atomically (temporary file + rename) at most every ``persist_interval_s``
     and on :meth:`persist`; a crash loses at most that interval of stream updates.
+    Thread-safe: a GCS decodes in its receive thread while it encodes in another, and both
+    update and persist this state; one lock serialises them, and each write goes through
+    its own uniquely named temporary file (two writers sharing one ``.tmp`` name raced:
+    one renamed the other's half-written file, or found it gone).
     """
 
     path: Path | None = None
@@ -178,6 +185,7 @@ class ReplayState:
     outgoing: int = 0
     _last_persist_s: float = field(default=float("-inf"), repr=False)
     _dirty: bool = field(default=False, repr=False)
+    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False, compare=False)
 
     @classmethod
     def open(
@@ -206,9 +214,10 @@ class ReplayState:
 
     def accept(self, key: StreamKey, timestamp: int) -> None:
         """Record an accepted frame's timestamp."""
-        self.streams[key] = timestamp
-        self._dirty = True
-        self._maybe_persist()
+        with self._lock:
+            self.streams[key] = timestamp
+            self._dirty = True
+            self._maybe_persist()
 
     def reserve_outgoing(self, timestamp: int) -> int:
         """Persist a lease of outgoing timestamps above ``timestamp``; return the lease's end.
@@ -217,29 +226,39 @@ class ReplayState:
         signing; after a crash the sender restarts above the lease, so above every
         timestamp it sent, while the file is written only once per ``OUTGOING_LEASE``.
         """
-        self.outgoing = min(timestamp + OUTGOING_LEASE, TIMESTAMP_MAX)
-        self._dirty = True
-        self.persist()
-        return self.outgoing
+        with self._lock:
+            self.outgoing = min(timestamp + OUTGOING_LEASE, TIMESTAMP_MAX)
+            self._dirty = True
+            self.persist()
+            return self.outgoing
 
     def _maybe_persist(self) -> None:
         if self.path is not None and self.clock() - self._last_persist_s >= self.persist_interval_s:
             self.persist()
 
     def persist(self) -> None:
-        """Write the state file now (no-op without a path or without changes)."""
-        if self.path is None or not self._dirty:
-            return
-        doc = {
-            "version": _STATE_VERSION,
-            "outgoing": self.outgoing,
-            "streams": [[s, c, li, ts] for (s, c, li), ts in sorted(self.streams.items())],
-        }
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(doc), encoding="utf-8")
-        os.replace(tmp, self.path)
-        self._last_persist_s = self.clock()
-        self._dirty = False
+        """Write the state file now (no-op without a path or without changes); thread-safe."""
+        with self._lock:
+            if self.path is None or not self._dirty:
+                return
+            doc = {
+                "version": _STATE_VERSION,
+                "outgoing": self.outgoing,
+                "streams": [[s, c, li, ts] for (s, c, li), ts in sorted(self.streams.items())],
+            }
+            # A unique temporary name in the same folder (rename is atomic only within one
+            # file system): no other writer, thread or process, can touch it.
+            fd, tmp_name = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
+            try:
+                with os.fdopen(fd, "w", encoding="utf-8") as f:
+                    f.write(json.dumps(doc))
+                os.replace(tmp_name, self.path)
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp_name)
+                raise
+            self._last_persist_s = self.clock()
+            self._dirty = False
 
 
 def _check_ts(value: object) -> int:

@@ -291,3 +291,33 @@ def test_outgoing_timestamps_are_leased_not_written_per_frame(
     last_ts = int.from_bytes(frames[-1][-12:-6], "little")
     assert len(writes) == 1  # one lease covers the whole burst
     assert json.loads(state.read_text())["outgoing"] > last_ts  # the file is ahead of every frame sent
+
+
+def test_replay_state_persist_is_thread_safe(tmp_path: Path) -> None:
+    """Two threads (a GCS's receive and send threads) updating and persisting one state file."""
+    import threading
+
+    path = tmp_path / "replay.json"
+    state = ReplayState(path=path, persist_interval_s=0.0)  # every update writes the file
+    errors: list[BaseException] = []
+    start = threading.Barrier(2)
+
+    def worker(sysid: int) -> None:
+        try:
+            start.wait()
+            for ts in range(1, 301):
+                state.accept((sysid, 1, 0), ts)
+                state.reserve_outgoing(ts * 10)
+        except BaseException as err:  # noqa: BLE001 - the test reports whatever killed a thread
+            errors.append(err)
+
+    threads = [threading.Thread(target=worker, args=(s,)) for s in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    loaded = ReplayState.open(path)
+    assert loaded.streams == {(1, 1, 0): 300, (2, 1, 0): 300}
+    assert loaded.outgoing >= 3000
+    assert [p.name for p in tmp_path.iterdir()] == ["replay.json"]  # no temporary file left behind
