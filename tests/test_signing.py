@@ -308,7 +308,7 @@ def test_replay_state_persist_is_thread_safe(tmp_path: Path) -> None:
             for ts in range(1, 301):
                 state.accept((sysid, 1, 0), ts)
                 state.reserve_outgoing(ts * 10)
-        except BaseException as err:  # noqa: BLE001 - the test reports whatever killed a thread
+        except BaseException as err:  # the test reports whatever killed a thread
             errors.append(err)
 
     threads = [threading.Thread(target=worker, args=(s,)) for s in (1, 2)]
