@@ -257,6 +257,11 @@ class ParamTable:
         except (OSError, UnicodeDecodeError) as err:
             raise ParamFileError(str(source), 0, f"cannot read: {err}") from err
         warnings: list[str] = []
+        # The whole file is checked as one set, not line by line: a consistent file (e.g.
+        # SERVOn_TRIM raised, then SERVOn_MIN raised above the old trim) must reload as it
+        # was saved, whatever order its lines come in.
+        trial = dict(self._values)
+        lines: dict[str, int] = {}
         for lineno, raw in enumerate(text.splitlines(), start=1):
             line = raw.split("#", 1)[0].strip()
             if not line:
@@ -270,9 +275,20 @@ class ParamTable:
             except ValueError:
                 raise ParamFileError(str(source), lineno, f"{name}: {text_value!r} is not a number") from None
             try:
-                self.set(name, value, persist=False)
+                trial[name] = self.spec(name).check(value)
+                lines[name] = lineno
             except ParamError as err:
                 warnings.append(f"{source}:{lineno}: {err} (kept {self._values.get(name, 'nothing')})")
+        for name, lineno in lines.items():
+            reason = _cross_check(trial, name)
+            if reason is None:
+                continue
+            # the inconsistent group (MOT_PWM_* or one servo's SERVOn_*) keeps its old values
+            group = _cross_group(name)
+            kept = {n: self._values[n] for n in self._names if _cross_group(n) == group}
+            warnings.append(f"{source}:{lineno}: {name}: {reason} (kept {kept})")
+            trial.update(kept)
+        self._values = trial
         for w in warnings:
             logger.warning("parameter file: %s", w)
         self.load_warnings = warnings
@@ -291,6 +307,15 @@ class ParamTable:
 
 def _fmt_file(spec: ParamSpec, value: float) -> str:
     return str(int(value)) if spec.kind == "int" else repr(float(value))
+
+
+def _cross_group(name: str) -> str:
+    """The group of parameters :func:`_cross_check` checks together with ``name``."""
+    if name.startswith("MOT_PWM_"):
+        return "MOT_PWM_"
+    if name.startswith("SERVO") and "_" in name:
+        return name.rsplit("_", 1)[0] + "_"
+    return name
 
 
 def _cross_check(values: dict[str, float], changed: str) -> str | None:

@@ -70,6 +70,33 @@ def test_set_persists_atomically_and_reloads(vehicle: VehicleDescription, table:
     assert again.load_warnings == []
 
 
+def test_a_consistent_file_reloads_whatever_the_order_of_its_lines(
+    vehicle: VehicleDescription, table: ParamTable
+) -> None:
+    """TRIM raised, then MIN raised above the old TRIM: valid, so it must survive a restart."""
+    assert table.path is not None
+    p = f"SERVO{vehicle.thrusters[0].servo_channel + 1}_"
+    table.set(p + "TRIM", 2000)
+    table.set(p + "MIN", 1800)  # MIN comes before TRIM in the file
+    again = ParamTable.open(default_param_specs(vehicle), table.path)
+    assert (again.get(p + "MIN"), again.get(p + "TRIM")) == (1800.0, 2000.0)
+    assert again.load_warnings == []
+
+
+def test_an_inconsistent_file_keeps_the_whole_group_and_warns(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    p = f"SERVO{vehicle.thrusters[0].servo_channel + 1}_"
+    path = tmp_path / "p.parm"
+    path.write_text(f"{p}MIN 1800\n{p}TRIM 1700\nFS_GCS_TIMEOUT 2\n")  # TRIM below MIN
+    t = ParamTable.open(default_param_specs(vehicle), path)
+    assert t.get(p + "MIN") == vehicle.servo.pwm_min_us
+    mid_us = 0.5 * (vehicle.servo.pwm_min_us + vehicle.servo.pwm_max_us)
+    assert t.get(p + "TRIM") == mid_us + vehicle.servo.trim_us[0]
+    assert t.get("FS_GCS_TIMEOUT") == 2.0  # other groups load
+    assert len(t.load_warnings) >= 1 and all(p in w for w in t.load_warnings)
+
+
 def test_file_with_unknown_or_bad_entries_warns_and_a_broken_line_raises(
     vehicle: VehicleDescription, tmp_path: Path
 ) -> None:
