@@ -153,6 +153,11 @@ class LockstepConfig:
     control_rate_hz: float = 20.0  # the GCS loop rate (DESIGN section 4)
     timeout_s: float = 5.0
     poll_s: float = 0.05  # longest single wait, so a stop request is seen
+    #: determinism (DESIGN section 7): the first sample is not answered until the GCS has
+    #: armed the board, so plant time stands still while the GCS starts; meanwhile the board
+    #: serves heartbeats, parameters, the held sample's telemetry and arming on the wall clock
+    hold_until_armed: bool = True
+    hold_stream_hz: float = 5.0  # held-sample SCALED_PRESSURE + SCALED_IMU while holding (wall clock)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.control_rate_hz) and self.control_rate_hz > 0.0):
@@ -289,8 +294,15 @@ class Board:
             "SYS_STATUS": self._build_sys_status,
             "SERVO_OUTPUT_RAW": self._build_servo_output_raw,
         }
-        for spec in STREAMS:
+        # SCALED_IMU last within a tick (as the plant sends RawIMU last): a GCS that runs its
+        # control step on SCALED_IMU then has this tick's SCALED_PRESSURE already
+        for spec in sorted(STREAMS, key=lambda sp: sp.name == "SCALED_IMU"):
             self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
+        self._holding = False  # lockstep: serving the GCS on the wall clock, the first sample held
+        self._ever_armed = False
+        self._last_sample_usec: int | None = None  # lockstep: the newest IMU sample answered
+        self.samples_resent_ignored = 0
+        self.setpoint_mixes = 0  # real time: outputs sent at once on an accepted setpoint
         self.lockstep = lockstep
         if lockstep is not None:
             self.sched.set_rate("mixer", 0.0)  # in lockstep the mixer answers each plant sample instead
@@ -369,6 +381,10 @@ class Board:
             return None
         assert isinstance(sample.message, RawImu)
         now_s = sample.message.timestamp_usec / 1e6
+        self._last_sample_usec = sample.message.timestamp_usec
+        if cfg.hold_until_armed and not self._ever_armed:
+            if not self._hold_until_armed(cfg, now_s, wall_clock, should_stop):
+                return None
         self.tick(now_s)  # can_in drains what came with the sample, gcs_in, failsafe, streams
         if self.safety.armed and cfg.is_control_tick(now_s):
             if not self._wait_for_setpoint(cfg, sample.message.timestamp_usec, wall_clock, should_stop):
@@ -404,11 +420,114 @@ class Board:
             if not accepted:
                 self._n.samples_refused += 1
             elif isinstance(got.message, RawImu) and got.source_node_id == imu_node:
+                last = self._last_sample_usec
+                if last is not None and got.message.timestamp_usec <= last:
+                    # the plant's resend of a sample already answered (it resends while it
+                    # waits): answering it twice would answer a step the plant has left
+                    self.samples_resent_ignored += 1
+                    continue
                 # The board's clock is the plant's. Samples between two steps were stamped with
                 # the previous step's time (never newer than they are); the IMU gets its own.
                 self.sensors.imu_t_s = got.message.timestamp_usec / 1e6
                 self.safety.note_imu(self.sensors.imu_t_s)
                 return got
+
+    def _hold_until_armed(
+        self,
+        cfg: LockstepConfig,
+        hold_t_s: float,
+        wall_clock: Callable[[], float],
+        should_stop: Callable[[], bool],
+    ) -> bool:
+        """Hold the first sample (plant time stands still) until the GCS arms; False if stopped.
+
+        Serves the GCS on a wall clock started at the held sample's plant time: link input,
+        heartbeat (1 Hz), parameter replies and the held sample's SCALED_PRESSURE +
+        SCALED_IMU (``hold_stream_hz``, stamped with the held plant time, so a GCS that
+        ignores repeated stamps sees each once). The plant resends the held sample while it
+        waits; each arrival counts as a fresh sensor for the arming check. Once armed, the
+        safety monitor's times move onto plant time (the held sample's) and the board goes on
+        in lockstep. No GCS ever arming is not an error here: the plant's start timeout
+        (``oat-hil plant --lockstep-start-timeout``) and the launcher watch for that.
+        """
+        assert self.can is not None
+        self._holding = True
+        w0 = wall_clock()
+
+        def svc() -> float:
+            return hold_t_s + (wall_clock() - w0)
+
+        self._now_s = hold_t_s
+        # the held sample arrived now (its pressure and field came with it, just before)
+        for t_name in ("imu_t_s", "pressure_t_s", "mag_t_s"):
+            if getattr(self.sensors, t_name) is not None:
+                setattr(self.sensors, t_name, hold_t_s)
+        if self.sensors.pressure_t_s is not None:
+            self.safety.note_pressure(hold_t_s)
+        self.safety.note_imu(hold_t_s)
+        next_beat = next_stream = hold_t_s
+        stream_period = 1.0 / cfg.hold_stream_hz if cfg.hold_stream_hz > 0.0 else math.inf
+        logger.info("lockstep: holding the first sample (t = %.3f s) until the GCS arms", hold_t_s)
+        try:
+            while not self.safety.armed:
+                if should_stop():
+                    return False
+                now = svc()
+                self._now_s = now
+                # the bus: the plant's resends of the held step (pressure, field, IMU)
+                for _ in range(MAX_CAN_TRANSFERS_PER_TICK):
+                    if not self._bus_readable():
+                        break
+                    try:
+                        got = self.can.recv_transfer(0.0)
+                    except (OSError, can.CanError) as err:
+                        logger.warning("CAN receive failed: %s", err)
+                        break
+                    if got is None:
+                        break
+                    self._n.can_transfers_in += 1
+                    held = round(hold_t_s * 1e6)
+                    if isinstance(got.message, RawImu) and got.message.timestamp_usec != held:
+                        self._n.samples_refused += 1  # not the held step: the plant cannot be elsewhere
+                        continue
+                    if not self._safe_accept(got, now):
+                        self._n.samples_refused += 1
+                    elif isinstance(got.message, RawImu):
+                        self.samples_resent_ignored += 1
+                if now >= next_beat:
+                    active = bool(self.safety.conditions(now) - {Failsafe.SETPOINT_STALE})
+                    self._send(heartbeat(False, active, False))
+                    next_beat = now + 1.0 / HEARTBEAT_RATE_HZ
+                if now >= next_stream:
+                    self._send(self._build_scaled_pressure(hold_t_s) + self._build_scaled_imu(hold_t_s))
+                    next_stream = now + stream_period
+                self._task_params_out(now)
+                try:
+                    data = self.link.recv(min(cfg.poll_s, 0.01))
+                except OSError as err:
+                    logger.warning("link receive failed: %s", err)
+                    data = b""
+                for msg in self.codec.decode(data) if data else ():
+                    self._safe_handle(msg, svc())
+                    if self.safety.armed:
+                        break
+        finally:
+            self._holding = False
+        # Armed: from here on the board runs on plant time, from the held sample.
+        sf = self.safety
+        sf.armed_at_s = hold_t_s
+        sf.last_gcs_heartbeat_s = hold_t_s
+        sf.last_imu_s = hold_t_s
+        if sf.last_pressure_s is not None:
+            sf.last_pressure_s = hold_t_s
+        sf.last_setpoint_s = None
+        for t_name in ("imu_t_s", "pressure_t_s", "mag_t_s"):
+            if getattr(self.sensors, t_name) is not None:
+                setattr(self.sensors, t_name, hold_t_s)
+        self._n.last_text_s.clear()  # STATUSTEXT rate limits were on the wall clock
+        self._now_s = hold_t_s
+        logger.info("lockstep: armed after %.2f s of wall clock; plant time runs", wall_clock() - w0)
+        return True
 
     def _wait_for_setpoint(
         self,
@@ -764,6 +883,7 @@ class Board:
         if p1 == 1.0:
             res = self.safety.request_arm(now_s)
             if res.accepted:
+                self._ever_armed = True
                 self._last_seq = None  # a new session: the GCS may restart its setpoint sequence
                 self._setpoint_force = self._setpoint_angle = None
                 self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
@@ -811,7 +931,7 @@ class Board:
             self._ack(msg, mavlink.MAV_RESULT_DENIED)
             self._text(mavlink.MAV_SEVERITY_WARNING, f"{name}: {rate:g} Hz > {MAX_STREAM_RATE_HZ:g} Hz")
             return
-        self.sched.set_rate(name, rate, now_s)
+        self.sched.set_rate(name, rate, None if self._holding else now_s)  # holding: anchor on plant time
         self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
 
     def _cmd_request_message(self, msg: Any, now_s: float) -> None:
@@ -873,7 +993,7 @@ class Board:
         self._servo_map = self.limits.servo_map(self.vehicle)
         for spec in STREAMS:
             if spec.rate_param == changed:
-                self.sched.set_rate(spec.name, self.params.get(changed), now_s)
+                self.sched.set_rate(spec.name, self.params.get(changed), None if self._holding else now_s)
         if changed == "SYSID_THISMAV":
             self._text(mavlink.MAV_SEVERITY_NOTICE, "SYSID_THISMAV applies at the next start")
 

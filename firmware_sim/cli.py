@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control-hz", type=float, default=20.0, help="lockstep control rate in Hz (default 20)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="lockstep: wall-clock seconds a silent plant or GCS is waited for (default 5)")
+    p.add_argument("--lockstep-no-hold", action="store_true",
+                   help="lockstep: answer samples at once before the first arming (default: the first "
+                        "sample is held, plant time standing still, until the GCS arms: a deterministic "
+                        "start); for a plant and board without a GCS")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
 
@@ -91,7 +95,11 @@ def run(args: argparse.Namespace) -> int:
         raise
     try:
         node = CanNode(bus, vehicle.can_node_ids["board"])
-        lockstep = LockstepConfig(args.control_hz, args.lockstep_timeout) if args.lockstep else None
+        lockstep = (
+            LockstepConfig(args.control_hz, args.lockstep_timeout, hold_until_armed=not args.lockstep_no_hold)
+            if args.lockstep
+            else None
+        )
         board = Board(vehicle, params, link, node, signing=signing, sysid=sysid, lockstep=lockstep)
         t0 = time.monotonic()
         logger.info("oat-firmware: sysid %d, link %s, bus %s, %s%s", sysid, args.link, args.can,

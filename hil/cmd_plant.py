@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wall-clock wait for the board's first answer (it may still be starting)",
     )
     parser.add_argument(
-        "--lockstep-resend", type=float, default=0.5, metavar="S", help="resend an unanswered sample (0: off)"
+        "--lockstep-resend", type=float, default=0.2, metavar="S",
+        help="resend an unanswered step (all its samples) this often (default 0.2; 0: off)",
     )
     parser.add_argument("--vehicle", type=Path, default=None, metavar="TOML", help="vehicle description")
     parser.add_argument("--json", action="store_true", help="print the final statistics as JSON")

@@ -106,7 +106,9 @@ class PlantNodeConfig:
     # The wait for the very first answer: the board process may still be starting (imports,
     # port opening); None: the same as lockstep_timeout_s.
     lockstep_start_timeout_s: float | None = 30.0
-    lockstep_resend_s: float = 0.5
+    # Resend an unanswered step this often: a board that holds the first sample until the GCS
+    # arms judges sensor freshness (FS_SENS_TIMEOUT, 0.5 s) by these arrivals, so well below it.
+    lockstep_resend_s: float = 0.2
     # Real time only: ESCs go neutral when the board's commands stop for this long, as an ESC
     # stops when its pulses stop (ours, not from a datasheet; 0: hold the last command forever).
     command_timeout_s: float = 0.5
@@ -258,6 +260,8 @@ class PlantNode:
         self._stop: threading.Event | None = None
         self._fileno = _bus_fileno(bus)
         self._last_imu: RawImu | None = None
+        self._step_sends: list[tuple[str, CanMessage]] = []
+        self._step_fix: Any = None
         self._answered_once = False
         if vision is not None:
             from protocol.mavlink_codec import MavCodec
@@ -325,11 +329,13 @@ class PlantNode:
         while self._stop is None or not self._stop.is_set():
             now = self._clock()
             if now >= next_resend and self._last_imu is not None:
-                # The same sample again (same transfer id, same values): one sent before
-                # the board opened its port is lost to it (pyserial flushes input on open).
-                self._send("imu", self._last_imu, transfer_id=tid)
+                # The whole step again (same values; the IMU last, with the same transfer id):
+                # one sent before the board opened its port is lost to it (pyserial flushes
+                # input on open), and a board holding the first sample until the GCS arms
+                # judges the sensors' freshness by these arrivals.
+                self._resend_step(tid)
                 self._c["samples_resent"] += 1
-                next_resend += resend_s
+                next_resend = now + resend_s
             left = deadline - now
             if left <= 0.0:
                 what = f"ArrayCommand answering lockstep step {k} (transfer id {tid})"
@@ -346,6 +352,15 @@ class PlantNode:
                 self._answered_once = True
                 return True
         return False
+
+    def _resend_step(self, tid: int) -> None:
+        """Send the last lockstep step's publications again, unchanged (no new noise drawn)."""
+        for node, message in self._step_sends:
+            self._send(node, message)
+        if self._step_fix is not None:
+            self._send_fix(self._step_fix)
+        assert self._last_imu is not None
+        self._send("imu", self._last_imu, transfer_id=tid)
 
     def _step_realtime(self, n_end: int | None, stop: threading.Event | None) -> None:
         dt_s = self.config.dt_s
@@ -460,6 +475,8 @@ class PlantNode:
         n = self._n
         t_s = self.plant.t_s
         state = self.plant.state
+        sends: list[tuple[str, CanMessage]] = []  # this step's samples, for lockstep resends
+        self._step_fix = None
         if self._due("node_status"):
             uptime_s = int(t_s)
             for node in self._nodes:
@@ -471,17 +488,21 @@ class PlantNode:
             self._published["esc_status"] += 1
         if self._due("pressure"):
             pressure_pa, temperature_k = self._pressure(state)
-            self._send("baro", StaticPressure(pressure_pa=pressure_pa))
-            self._send("baro", StaticTemperature(temperature_k=temperature_k))
+            sends += [("baro", StaticPressure(pressure_pa=pressure_pa)),
+                      ("baro", StaticTemperature(temperature_k=temperature_k))]  # fmt: skip
+            self._send(*sends[-2])
+            self._send(*sends[-1])
             self._published["pressure"] += 1
         if self._due("mag"):
-            self._send("mag", MagneticField(field_ga=self._mag(state)))
+            sends.append(("mag", MagneticField(field_ga=self._mag(state))))
+            self._send(*sends[-1])
             self._published["mag"] += 1
         if self._due("vision"):
             self._send_vision(state)
             self._published["vision"] += 1
         if not self._due("imu"):
             return None
+        self._step_sends = sends
         k = n // self._periods["imu"]
         gyro, accel = self._imu(state)
         self._last_imu = RawImu(timestamp_usec=round(t_s * 1e6), gyro_rad_s=gyro, accel_m_s2=accel)
@@ -521,6 +542,12 @@ class PlantNode:
         if self._vision is None or self._codec is None:
             return
         fix = self.sensors.vision(state)
+        self._step_fix = fix
+        self._send_fix(fix)
+
+    def _send_fix(self, fix: Any) -> None:
+        if self._vision is None or self._codec is None:
+            return
         x, y, z = (float(v) for v in fix.position_m)
         # The camera sees position and yaw only: roll and pitch unknown (NaN), and the
         # covariance unknown (NaN first element, as the MAVLink message definition asks).

@@ -23,7 +23,9 @@ STEP_US = 10_000  # the plant publishes IMU at 100 Hz
 
 
 class LockstepRig:
-    def __init__(self, vehicle: VehicleDescription, tmp_path: Path, timeout_s: float = 0.3) -> None:
+    def __init__(
+        self, vehicle: VehicleDescription, tmp_path: Path, timeout_s: float = 0.3, hold: bool = False
+    ) -> None:
         self.vehicle = vehicle
         self.board_end, self.gcs_end = MemoryLink.pair(f"ls-{next(_n)}")
         channel = f"ls-{next(_n)}"
@@ -31,7 +33,7 @@ class LockstepRig:
         ids = vehicle.can_node_ids
         params = ParamTable(default_param_specs(vehicle))
         self.board = Board(vehicle, params, self.board_end, CanNode(self.buses[0], ids["board"]),
-                           lockstep=LockstepConfig(20.0, timeout_s, 0.01))
+                           lockstep=LockstepConfig(20.0, timeout_s, 0.01, hold_until_armed=hold))
         self.imu = CanNode(self.buses[1], ids["imu"])
         self.baro = CanNode(self.buses[1], ids["baro"])
         self.actuator = CanNode(self.buses[2], ids["actuator"])
@@ -46,6 +48,27 @@ class LockstepRig:
         self.imu.send(RawImu(t_us, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81)), transfer_id=tid)
         self.k += 1
         return k, t_us
+
+    def resend(self) -> None:
+        """The plant's resend of the last step (same values, same transfer id)."""
+        k = self.k - 1
+        tid = lockstep_transfer_id(k)
+        self.baro.send(StaticPressure(101_325.0))
+        self.imu.send(RawImu(k * STEP_US, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81)), transfer_id=tid)
+
+    def commands(self) -> list[tuple[ActuatorCommand, int]]:
+        """Every ActuatorCommand on the bus so far (may be none)."""
+        out = []
+        while (got := self.actuator.recv_transfer(0.0)) is not None:
+            if isinstance(got.message, ActuatorCommand):
+                out.append((got.message, got.transfer_id))
+        return out
+
+    def gcs_messages(self) -> list[mavlink.MAVLink_message]:
+        out: list[mavlink.MAVLink_message] = []
+        while data := self.gcs_end.recv(0.0):
+            out += self.gcs.decode(data)
+        return out
 
     def answer(self) -> tuple[ActuatorCommand, int]:
         """The board's one ActuatorCommand of this step (the plant's own samples are skipped)."""
@@ -138,3 +161,62 @@ def test_silent_plant_is_a_clear_timeout_error(rig: LockstepRig) -> None:
     with pytest.raises(LockstepTimeoutError, match="plant"):
         rig.board.lockstep_step()
     assert time.monotonic() - t0 < 2.0
+
+
+def test_a_resent_sample_is_not_answered_twice(rig: LockstepRig) -> None:
+    k, t_us = rig.publish_step()
+    assert rig.board.lockstep_step() == pytest.approx(t_us / 1e6)
+    assert [tid for _, tid in rig.commands()] == [lockstep_transfer_id(k)]
+    rig.resend()  # the plant resent step k before our answer reached it
+    k2, t2_us = rig.publish_step()
+    assert rig.board.lockstep_step() == pytest.approx(t2_us / 1e6)  # step k + 1, not k again
+    assert [tid for _, tid in rig.commands()] == [lockstep_transfer_id(k2)]
+    assert rig.board.samples_resent_ignored == 1
+
+
+def test_the_first_sample_is_held_until_the_gcs_arms(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """Deterministic start: plant time stands still while the GCS starts; heartbeats, params, arming served."""
+    import threading
+
+    rig = LockstepRig(vehicle, tmp_path, timeout_s=5.0, hold=True)
+    try:
+        rig.publish_step()  # step 0
+        result: dict[str, object] = {}
+        worker = threading.Thread(target=lambda: result.setdefault("t", rig.board.lockstep_step()))
+        worker.start()
+        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3)
+        seen: list[mavlink.MAVLink_message] = []
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            rig.gcs_send(hb)
+            rig.resend()  # the waiting plant resends step 0 (its sensors stay fresh by these)
+            rig.gcs_send(mavlink.MAVLink_param_request_read_message(1, 1, b"FS_GCS_TIMEOUT", -1))
+            time.sleep(0.2)
+            seen += rig.gcs_messages()
+        assert rig.commands() == [], "step 0 must not be answered before the board is armed"
+        kinds = [m.get_type() for m in seen]
+        assert "HEARTBEAT" in kinds and "PARAM_VALUE" in kinds
+        imus = [m for m in seen if m.get_type() == "SCALED_IMU"]
+        assert len(imus) >= 3 and {m.time_boot_ms for m in imus} == {0}  # the held sample, repeated
+        assert kinds.index("SCALED_PRESSURE") < kinds.index("SCALED_IMU")
+        rig.gcs_send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                          1, 0, 0, 0, 0, 0, 0))
+        deadline = time.monotonic() + 2.0
+        while not rig.board.armed and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rig.board.armed
+        assert rig.commands() == []  # armed: step 0 is a control tick, it waits for the GCS
+        rig.gcs_send(_setpoint(0, 1, 2.0))
+        worker.join(5.0)
+        assert result["t"] == 0.0
+        (cmd, tid), = rig.commands()
+        assert tid == lockstep_transfer_id(0)
+        assert cmd.thruster_pwm(vehicle)[0] == (float(round(vehicle.esc.pwm_from_thrust(2.0))),) * 4
+        # from here on plant time: step 1 (not a control tick) is answered at once, armed
+        rig.publish_step()
+        assert rig.board.lockstep_step() == pytest.approx(0.01)
+        assert rig.board.armed and len(rig.commands()) == 1
+    finally:
+        rig.close()

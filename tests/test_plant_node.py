@@ -260,6 +260,37 @@ def test_a_sample_sent_before_the_board_listened_is_sent_again(vehicle: VehicleD
     assert stats.lockstep_steps == 10 and stats.samples_resent >= 1
     first = board.of(RawImu)[0].message
     assert first.timestamp_usec == 0  # the resent sample is step 0's
+    # the whole step is resent, the IMU last, with the values of the original (no new noise):
+    # a board holding step 0 until the GCS arms needs its pressure and field too
+    kinds = [type(r.message) for r in board.received]
+    assert kinds.index(StaticPressure) < kinds.index(MagneticField) < kinds.index(RawImu)
+
+
+def test_resends_repeat_the_step_unchanged(vehicle: VehicleDescription) -> None:
+    """Every resend of an unanswered step carries the same samples as the original (same noise)."""
+    channel = f"rs-{uuid.uuid4().hex[:8]}"
+    plant_bus = open_bus(f"virtual:{channel}")
+    board_bus = open_bus(f"virtual:{channel}")
+    config = PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.65, lockstep_start_timeout_s=None,
+                             lockstep_resend_s=0.2)  # fmt: skip
+    node = PlantNode(vehicle, plant_bus, config, seed=4)
+    peer = CanNode(board_bus, vehicle.can_node_ids["board"])
+    try:
+        with pytest.raises(LockstepTimeoutError):
+            node.run(1.0)  # nobody answers: step 0 is sent, then resent about three times
+        got = []
+        while (r := peer.recv_transfer(0.0)) is not None:
+            got.append(r.message)
+    finally:
+        plant_bus.shutdown()
+        board_bus.shutdown()
+    imus = [m for m in got if isinstance(m, RawImu)]
+    pressures = [m for m in got if isinstance(m, StaticPressure)]
+    fields = [m for m in got if isinstance(m, MagneticField)]
+    assert len(imus) >= 3 and node.stats().samples_resent == len(imus) - 1
+    assert len(pressures) == len(imus) and len(fields) == len(imus)
+    assert len(set(imus)) == 1 and len(set(pressures)) == 1 and len(set(fields)) == 1
+    assert node.stats().plant_steps == 0  # never integrated past the unanswered step
 
 
 def test_foreign_commands_and_garbage_are_counted_and_ignored(vehicle: VehicleDescription, buses) -> None:
@@ -487,7 +518,7 @@ def test_lockstep_against_the_real_firmware_process(tmp_path) -> None:
     with VirtualNullModem() as can_link, VirtualNullModem() as radio:
         firmware = subprocess.Popen(
             ["oat-firmware", "--link", radio.path_b, "--can", f"serial:{can_link.path_b}", "--lockstep",
-             "--params", str(tmp_path / "board.parm"), "--lockstep-timeout", "20"],
+             "--params", str(tmp_path / "board.parm"), "--lockstep-timeout", "20", "--lockstep-no-hold"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         try:
