@@ -467,7 +467,17 @@ class RunCapture:
         fsync: bool = False,
     ) -> None:
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise TelemetryError(f"{self.run_dir}: cannot create the run directory: {err.strerror}") from err
+        # The logs are opened O_APPEND (crash safety): a second run into the same directory
+        # would silently interleave with the first one's records and summary.
+        used = [n for n in (TLOG_NAME, RUNLOG_NAME) if (self.run_dir / n).exists()]
+        if used:
+            raise TelemetryError(
+                f"{self.run_dir}: already holds a capture ({', '.join(used)}); choose another run directory"
+            )
         self.gcs_system_id = gcs_system_id
         self.tlog = TlogWriter(self.run_dir / TLOG_NAME, clock=clock, fsync=fsync)
         self.log = RunLog(self.run_dir / RUNLOG_NAME, clock=clock, fsync=fsync)

@@ -305,6 +305,19 @@ def synthetic_run(run_dir: Path, seed: int = 0) -> dict[str, object]:
     return {"offsets": offsets, "solve": solve, "dropped": dropped}
 
 
+def test_a_second_run_into_the_same_directory_is_refused(tmp_path: Path) -> None:
+    """The logs append (crash safety): reusing a run directory would mix two runs' records."""
+    with RunCapture(tmp_path / "run") as cap:
+        cap.log.event(0.0, "run_start")
+    before = (tmp_path / "run" / RUNLOG_NAME).read_bytes()
+    with pytest.raises(TelemetryError, match="already holds a capture"):
+        RunCapture(tmp_path / "run")
+    assert (tmp_path / "run" / RUNLOG_NAME).read_bytes() == before
+    RunCapture(tmp_path / "other").close()  # a fresh directory is fine
+    with pytest.raises(TelemetryError, match="cannot create"):
+        RunCapture(tmp_path / "run" / RUNLOG_NAME / "sub")  # below a file
+
+
 def test_summary_figures_match_what_was_logged(tmp_path: Path) -> None:
     truth = synthetic_run(tmp_path / "run")
     s = load_summary(tmp_path / "run")  # written by RunCapture.close
