@@ -24,11 +24,14 @@ results against scipy SLSQP, cvxpy and random feasible candidates.
 Force/angle back: ``c_i`` has one representation with ``|th| < 90 deg`` unless it is
 horizontal (then ``+-90 deg``): the one nearest the previous angle is taken, and a
 direction just beyond the +-90 deg limit on the side the servo already is (within
-``flip_margin_rad``) is held at the limit rather than flipped through 180 deg. With
+``flip_margin_rad``, 2 deg) is held at the limit rather than flipped through 180 deg; with
+the slew limit on, so is one up to ``slew_hold_rad`` (60 deg, see ``SLEW_HOLD_RAD``)
+beyond it whose flip the servo could not finish this step. With
 ``dt_s`` the servo slew ``vehicle.servo.slew_rate_rad_s`` is respected: a thruster
 that cannot reach its angle this step is held at the reachable angle (its force
 free along that direction) and the allocation is solved again so the other
-thrusters make up what they can; the rest is reported as the residual. The same
+thrusters make up what they can; the rest is reported as the residual, and a
+weighted residual above ``saturation_tol_n`` (default 1e-3 N) sets ``saturated``. The same
 mechanism keeps a vehicle description with ``angle_max_rad < 90 deg`` (where a
 thruster no longer reaches its whole disc) within its limits: directions beyond the
 limit are held at it and solved again (feasible, not necessarily optimal).
@@ -70,8 +73,20 @@ _log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: A request whose weighted residual exceeds this (N) is flagged ``saturated``.
-_SATURATION_TOL = 1e-6
+#: Default tolerance (N of equivalent thruster force, weighted residual norm) above which a
+#: request counts as not delivered (``saturated``): 0.02 % of one thruster's 5 N, far above
+#: the cone solver's ~1e-9 accuracy and far below anything the plant would notice.
+SATURATION_TOL_N = 1e-3
+#: Default ``slew_hold_rad``. With a slew limit (``dt_s`` given), a direction up to this far
+#: beyond the tilt limit, whose exact tilt the servo cannot reach this step, is held at the
+#: limit (force along it, the other thrusters re-solved to make up the rest) instead of
+#: swinging the servo through up to 180 deg: that swing takes up to 9 control periods at
+#: 400 deg/s and 20 Hz, during which the thruster points wrong, and when the vertical
+#: component keeps changing sign the servo never arrives (a limit cycle). Holding delivers
+#: at least cos(60 deg) = 50 % along the wanted direction at once. Measured on the 6-DOF
+#: helix (FF-AMPC, docs/attainable-regions.md): not delivered within 1e-3 N on 94 % of the
+#: steps with 2 deg, 93-96 % with 10-30 deg, 48 % with 45 deg, 3 % with 60 deg and 90 deg.
+SLEW_HOLD_RAD = math.radians(60.0)
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
 #: Requests beyond this multiple of the attainable size are scaled down before solving.
@@ -86,7 +101,8 @@ class Allocation:
     angle_rad: FloatArray
     wrench: FloatArray
     residual: FloatArray
-    saturated: bool
+    saturated: bool  # the request was not delivered: weighted residual norm > the allocator's tolerance
+    slew_limited: bool = False  # some servo could not reach its wanted tilt this step (slew rate)
 
 
 @dataclass(frozen=True)
@@ -309,8 +325,15 @@ def _same_line(x_rad: float, y_rad: float, tol_rad: float = 1e-9) -> bool:
     return min(d, math.pi - d) <= tol_rad
 
 
-def _target_angle(a: float, b: float, prev: float, limit: float, margin: float) -> float:
-    """The tilt for in-plane vector (a, b), continuous with ``prev`` (see module docstring)."""
+def _target_angle(
+    a: float, b: float, prev: float, limit: float, margin: float, step: float = math.inf, hold: float = 0.0
+) -> float:
+    """The tilt for in-plane vector (a, b), continuous with ``prev`` (see module docstring).
+
+    A direction beyond the limit on the servo's side is held at the limit when it is within
+    ``margin`` of it, or within ``hold`` when the exact tilt on the other side is out of this
+    step's slew ``step`` (a flip the servo cannot finish now).
+    """
     norm = math.hypot(a, b)
     if norm < _ZERO_FORCE_N:
         return prev
@@ -322,9 +345,13 @@ def _target_angle(a: float, b: float, prev: float, limit: float, margin: float) 
             cont = alt
     if abs(cont) <= limit + 1e-12:
         return max(-limit, min(limit, cont))
-    if abs(cont) - limit <= margin and abs(prev) >= limit - margin:
+    exact = max(-limit, min(limit, phi))
+    over = abs(cont) - limit
+    if over <= margin and abs(prev) >= limit - margin:
         return math.copysign(limit, cont)  # hold at the limit: no 180 deg flip for a small crossing
-    return max(-limit, min(limit, phi))
+    if over <= hold and abs(prev) >= limit - hold and abs(exact - prev) > step + 1e-12:
+        return math.copysign(limit, cont)  # the flip would not finish this step: hold instead  # hold at the limit: no 180 deg flip for a small crossing
+    return exact
 
 
 def _reach(g: ThrusterGroup, lo: Sequence[float], hi: Sequence[float]) -> tuple[float, float]:
@@ -349,6 +376,10 @@ class ThrustAllocator:
     ``dofs`` are the wrench components asked for (indices into [X, Y, Z, K, M, N]);
     the others are held at zero (``hold_others=True``) or left free. ``weights``
     (6,) weight the residual per DOF (default :func:`default_weights`).
+    ``saturated`` of a result means the request was not delivered: the weighted residual
+    norm (N of equivalent thruster force) exceeds ``saturation_tol_n``, whatever the cause
+    (out of the attainable set, servo slew, tilt limit); ``slew_limited`` says whether the
+    slew rate held a servo back.
     """
 
     def __init__(
@@ -360,6 +391,8 @@ class ThrustAllocator:
         hold_others: bool = True,
         groups: Sequence[ThrusterGroup] | None = None,
         flip_margin_rad: float = math.radians(2.0),
+        slew_hold_rad: float = SLEW_HOLD_RAD,
+        saturation_tol_n: float = SATURATION_TOL_N,
     ) -> None:
         self.vehicle = vehicle
         self.dofs = tuple(int(d) for d in dofs)
@@ -385,6 +418,10 @@ class ThrustAllocator:
             raise AllocationError("each thruster may belong to at most one non-empty group")
         self.groups = tuple(groups)
         self.flip_margin_rad = float(flip_margin_rad)
+        self.slew_hold_rad = float(slew_hold_rad)
+        if not (math.isfinite(saturation_tol_n) and saturation_tol_n > 0.0):
+            raise AllocationError(f"saturation_tol_n must be > 0, got {saturation_tol_n}")
+        self.saturation_tol_n = float(saturation_tol_n)
         self._w = wrench_matrix(vehicle.positions_m, vehicle.tilt_planes)
         self._row_idx = np.array(self.rows)
         self._free_idx = np.array([j for j in range(6) if j not in self.dofs], dtype=int)
@@ -440,6 +477,7 @@ class ThrustAllocator:
         solver = self._cones
         y, _ = _solve(problem, t, solver)
         thetas: dict[int, float] = {}
+        slew_limited = False
         for _pass in range(len(groups) + 1):
             c = (problem.to_c @ y).reshape(-1, 2).tolist()
             changed = False
@@ -448,10 +486,12 @@ class ThrustAllocator:
                     continue
                 lead, lead_sign = g.members[0]
                 a, b = lead_sign * c[lead][0], lead_sign * c[lead][1]
-                want = _target_angle(a, b, prev[lead], lim, self.flip_margin_rad)
+                want = _target_angle(a, b, prev[lead], lim, self.flip_margin_rad, step, self.slew_hold_rad)
                 g_lo, g_hi = _reach(g, lo, hi)
                 reach = min(max(want, g_lo), g_hi)
                 thetas[k] = reach
+                if reach != want and math.hypot(a, b) >= _ZERO_FORCE_N:
+                    slew_limited = True
                 if math.hypot(a, b) >= _ZERO_FORCE_N and not (
                     reach == want and _same_line(math.atan2(a, b), want)
                 ):
@@ -482,12 +522,17 @@ class ThrustAllocator:
             residual[self._free_idx] = 0.0
         rw = np.abs(residual * self.weights)
         rw_max = float(rw.max())
-        saturated = rw_max > 0.0 and rw_max * float(np.linalg.norm(rw / rw_max)) > _SATURATION_TOL
+        saturated = rw_max > 0.0 and rw_max * float(np.linalg.norm(rw / rw_max)) > self.saturation_tol_n
         self._angle = angle_rad.copy()
         for arr in (force_n, angle_rad, achieved, residual):
             arr.setflags(write=False)
         return Allocation(
-            force_n=force_n, angle_rad=angle_rad, wrench=achieved, residual=residual, saturated=saturated
+            force_n=force_n,
+            angle_rad=angle_rad,
+            wrench=achieved,
+            residual=residual,
+            saturated=saturated,
+            slew_limited=slew_limited,
         )
 
 

@@ -123,3 +123,16 @@ def test_bad_parameters_are_refused() -> None:
         AdaptiveEstimator(np.zeros((2, 4)), lam=1.0, alpha=2.5)
     with pytest.raises(ValueError, match="matrix"):
         AdaptiveEstimator(np.zeros(4), lam=1.0, alpha=1.0)
+
+
+def test_no_update_below_the_excitation_threshold() -> None:
+    theta0 = np.array([[0.9, 0.1]])
+    est = AdaptiveEstimator(theta0, lam=0.5, alpha=0.5, min_excitation=0.25)
+    small = np.array([0.3, 0.3])  # X'X = 0.18 < 0.25
+    step = est.update(small, np.array([5.0]))
+    assert not step.updated and step.gain == 0.0
+    np.testing.assert_array_equal(est.theta_hat, theta0)
+    step = est.update(np.array([0.4, 0.4]), np.array([5.0]))  # X'X = 0.32
+    assert step.updated and not np.array_equal(est.theta_hat, theta0)
+    with pytest.raises(ValueError):
+        AdaptiveEstimator(theta0, lam=0.5, alpha=0.5, min_excitation=-1.0)

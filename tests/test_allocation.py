@@ -325,3 +325,49 @@ def test_smaller_tilt_limit_is_respected() -> None:
         out = alloc.allocate(tau, 0.05)
         check_limits(out, narrow)
         np.testing.assert_allclose(out.residual, tau - out.wrench, atol=1e-12)
+
+
+# ------------------------------------------------------------------ what `saturated` means
+
+
+def test_saturated_means_not_delivered_within_the_stated_tolerance() -> None:
+    tol = 1e-3
+    x_max = 2.0 * F_MAX  # surge: thrusters 1 and 2 at 90 deg, full force
+    for excess, expected in ((0.5 * tol, False), (2.0 * tol, True)):
+        alloc = ThrustAllocator(VEHICLE, saturation_tol_n=tol)
+        out = alloc.allocate([x_max + excess, 0, 0, 0, 0, 0])
+        res = weighted_residual(np.array([x_max + excess, 0, 0, 0, 0, 0]), out.force_n, out.angle_rad)
+        assert res == pytest.approx(excess, rel=1e-3)  # the residual is reported either way
+        assert out.saturated is expected
+    rng = np.random.default_rng(7)
+    alloc = ThrustAllocator(VEHICLE, saturation_tol_n=tol)
+    for _ in range(40):
+        tau = rng.normal(size=6) * np.array([3, 3, 6, 1, 1, 2])
+        out = alloc.allocate(tau, 0.05)
+        assert out.saturated == (weighted_residual(tau, out.force_n, out.angle_rad) > tol)
+    with pytest.raises(AllocationError):
+        ThrustAllocator(VEHICLE, saturation_tol_n=0.0)
+
+
+@pytest.mark.parametrize("margin_deg", [None, 2.0])  # None: the default slew_hold_rad
+def test_vertical_sign_changes_at_the_tilt_limit_do_not_sweep_the_servos(margin_deg: float | None) -> None:
+    """Surge with a small heave that changes sign every step: deliverable exactly (3, 4 give Z).
+
+    With only the 2 deg flip margin (the old behaviour) the in-plane vectors of 1 and 2 (about 4 deg past the
+    limit each time) made the servos start 180 deg flips they never finished: slew-limited,
+    not delivered, on every step. The default margin holds them at the limit.
+    """
+    kwargs = {} if margin_deg is None else {"slew_hold_rad": math.radians(margin_deg)}
+    alloc = ThrustAllocator(VEHICLE, **kwargs)
+    dt_s = 0.05
+    for _ in range(10):  # the servos of 1 and 2 reach 90 deg
+        alloc.allocate([-4.0, 0, 0, 0, 0, 0], dt_s)
+    outs = [alloc.allocate([-4.0, 0, 0.5 * (-1) ** k, 0, 0, 0], dt_s) for k in range(20)]
+    held = all(np.all(np.abs(np.abs(o.angle_rad[:2]) - TH_MAX) < math.radians(5)) for o in outs)
+    delivered = not any(o.saturated for o in outs) and not any(o.slew_limited for o in outs)
+    if margin_deg is None:
+        assert held and delivered
+        for k, o in enumerate(outs):
+            np.testing.assert_allclose(o.wrench, [-4.0, 0, 0.5 * (-1) ** k, 0, 0, 0], atol=1e-6)
+    else:
+        assert not held and not delivered  # the behaviour the default fixes

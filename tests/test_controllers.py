@@ -235,6 +235,8 @@ def test_cascade_tracks_depth_orientation_on_a_linear_plant(
     vehicle: VehicleDescription, config: ControllerConfig, name: str
 ) -> None:
     dofs = CASES["4dof"]
+    # this linear plant applies the wrench at once: no ESC lag to compensate
+    config = dataclasses.replace(config, adaptive=dataclasses.replace(config.adaptive, lag_compensation=False))
     ctrl = make_controller(name, vehicle, dofs, config, model_error_pct=20.0)
     assert isinstance(ctrl, CascadeMPC)
     phi, gamma = inner_model(vehicle, ctrl.dt_s, dofs)  # the true model: unbiased
@@ -361,3 +363,55 @@ def test_yaw_error_takes_the_short_way_across_pi(
     assert out.wrench[5] < 0.0  # turn to negative yaw (the short way), not +6.18 rad
     if name != "pid":
         assert -1.0 < out.internals["u_ref"][5] < 0.0
+
+
+def _lagged_closed_loop(
+    ctrl: CascadeMPC, vehicle: VehicleDescription, efficiency: np.ndarray, observe: bool, steps: int
+) -> np.ndarray:
+    """A linear plant behind an ESC lag that delivers ``efficiency`` x the command; diag Gamma_hat / Gamma."""
+    dofs = list(ctrl.dofs)
+    n_sub = 50
+    dt_sub = ctrl.dt_s / n_sub
+    phi_sub, gamma_sub = inner_model(vehicle, dt_sub, dofs)  # exact ZOH over one substep
+    decay = math.exp(-dt_sub / vehicle.esc.time_constant_s)
+    eta = np.array([0.0, 0.0, 1.25, math.pi / 6, -math.pi / 6, -math.pi / 2])
+    eta_ref = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    nu, thrust = np.zeros(6), np.zeros(len(dofs))
+    ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
+    for k in range(steps):
+        out = ctrl.step(VehicleState(k * ctrl.dt_s, eta.copy(), nu.copy()),
+                        _window(k * ctrl.dt_s, eta_ref, ctrl.horizon, ctrl.dt_s))  # fmt: skip
+        delivered = efficiency * out.wrench[dofs]
+        if observe:
+            full = np.zeros(6)
+            full[dofs] = delivered
+            ctrl.observe_applied(full)
+        for _ in range(n_sub):
+            thrust = delivered + (thrust - delivered) * decay
+            eta = eta + dt_sub * (kinematic_matrix(eta) @ nu)
+            nu[dofs] = phi_sub @ nu[dofs] + gamma_sub @ thrust
+    _, gamma = inner_model(vehicle, ctrl.dt_s, dofs)
+    d = len(dofs)
+    return np.diag(ctrl.theta_hat[:, d:]) / np.diag(gamma)
+
+
+def test_adaptation_learns_the_delivered_wrench_through_the_esc_lag(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """With observe_applied and the lag model Gamma_hat approaches the plant's; without, it learns the artefacts."""
+    efficiency = np.array([1.0, 0.6, 1.0, 1.0])  # roll delivers 60 % of what was asked (an allocation shortfall)
+    ratios = {}
+    for fixed in (True, False):
+        cfg = dataclasses.replace(config, adaptive=dataclasses.replace(config.adaptive, lag_compensation=fixed))
+        ctrl = make_controller("ffampc", vehicle, CASES["4dof"], cfg, model_error_pct=20.0)
+        assert isinstance(ctrl, CascadeMPC)
+        ratios[fixed] = _lagged_closed_loop(ctrl, vehicle, efficiency, observe=fixed, steps=300)
+    err_fixed = np.abs(ratios[True] - 1.0)
+    err_old = np.abs(ratios[False] - 1.0)
+    initial = 1.0 / 1.2 - 1.0  # the biased model: M x 1.2
+    assert np.all(err_fixed < 0.1), ratios[True]  # within 10 % of the plant's input matrix
+    assert np.all(err_fixed < abs(initial))  # and nearer than the biased start
+    assert np.max(err_old) > 2 * np.max(err_fixed), ratios[False]  # the command-based law was fitting artefacts
+    ctrl = make_controller("ffampc", vehicle, CASES["4dof"], config)
+    with pytest.raises(ValueError):
+        ctrl.observe_applied(np.zeros(3))
