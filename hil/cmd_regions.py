@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.cli_types import finite_float, output_dir
+
 HELP = "attainable force/moment regions (paper Fig. 5), their circularity next to Table II"
 
 
@@ -19,13 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     parser.add_argument(
-        "--plot", type=Path, default=None, metavar="DIR", help="write Fig. 5-like PNGs into DIR"
+        "--plot", type=output_dir, default=None, metavar="DIR", help="write Fig. 5-like PNGs into DIR"
     )
     parser.add_argument(
         "--aurora-tilt-deg",
-        type=float,
+        type=finite_float(0.0, 90.0),
         default=45.0,
-        help="inclination of the fixed-tilt (AURORA-like) comparison thrusters (default 45)",
+        help="inclination of the fixed-tilt (AURORA-like) comparison thrusters, 0..90 (default 45)",
     )
 
 

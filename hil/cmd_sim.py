@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.cli_types import finite_float, output_dir
+
 HELP = "open-loop plant run under a fixed thruster schedule (helix, surge, spin): summary and plots"
 
 FloatArray = NDArray[np.float64]
@@ -47,12 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--command-rate", type=float, default=50.0, metavar="HZ", help="schedule update rate")
     parser.add_argument("--vehicle", type=Path, default=None, help="vehicle description TOML")
     parser.add_argument(
-        "--current", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D"),
+        "--current", type=finite_float(), nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D"),
         help="constant current in NED (m/s)",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument(
-        "--plot", type=Path, default=None, metavar="DIR", help="write a PNG of the run to DIR"
+        "--plot", type=output_dir, default=None, metavar="DIR", help="write a PNG of the run to DIR"
     )
 
 

@@ -12,6 +12,8 @@ from dataclasses import asdict
 from pathlib import Path
 from types import FrameType
 
+from hil.errors import VlinkError
+
 HELP = "virtual null-modem: two linked pty devices with baud pacing, latency, loss and bit errors"
 
 
@@ -60,8 +62,11 @@ def _emit(text: str) -> None:
 def _write_paths_file(path: Path, content: dict[str, object]) -> None:
     # Atomic: a script polling for the file never reads half of it.
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(content) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(content) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as err:
+        raise VlinkError(f"cannot write --paths-file {path}: {err.strerror}") from err
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
     old = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
     modem = VirtualNullModem(imp, seed=args.seed, link_a=args.link_a, link_b=args.link_b)
+    wrote_paths_file = False
     try:
         modem.start()
         a, b = modem.paths
@@ -100,13 +106,14 @@ def run(args: argparse.Namespace) -> int:
             _emit(f"vlink a: {a}\nvlink b: {b}")
         if args.paths_file is not None:
             _write_paths_file(args.paths_file, info)
+            wrote_paths_file = True
         while not stop.wait(0.5):
             modem.check()
     finally:
         modem.stop()
         for signum, handler in old.items():
             signal.signal(signum, handler)
-        if args.paths_file is not None:
+        if wrote_paths_file:
             args.paths_file.unlink(missing_ok=True)
     stats = {name: asdict(s) for name, s in modem.stats().items()}
     if args.json:

@@ -1,0 +1,39 @@
+"""Argument types shared by the ``oat-hil`` subcommands: bad values end in argparse's one-line error.
+
+argparse turns an :class:`argparse.ArgumentTypeError` raised here into
+``oat-hil CMD: error: argument --X: reason`` and exit code 2, before any work starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["finite_float", "output_dir"]
+
+
+def output_dir(text: str) -> Path:
+    """An output directory, created now (``mkdir -p``) so a bad path fails before the run, not after."""
+    path = Path(text)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {err.strerror}") from err
+    return path
+
+
+def finite_float(lo: float = -math.inf, hi: float = math.inf) -> Callable[[str], float]:
+    """A float type accepting finite values in ``[lo, hi]`` only."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number in [{lo:g}, {hi:g}]")
+        return value
+
+    return parse

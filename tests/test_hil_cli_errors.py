@@ -1,0 +1,60 @@
+"""Bad input to ``oat-hil`` subcommands: a one-line error and exit code 2, never a traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hil.cli import main
+
+
+def _expect_usage_error(argv: list[str], capsys: pytest.CaptureFixture[str], needle: str) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert needle in err.strip().splitlines()[-1], err
+
+
+@pytest.fixture
+def blocked(tmp_path: Path) -> Path:
+    """A path whose parent is a regular file: no directory can be made there."""
+    f = tmp_path / "file"
+    f.write_text("x")
+    return f / "out"
+
+
+def test_plot_directory_that_cannot_be_made_fails_before_the_run(
+    blocked: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _expect_usage_error(
+        ["regions", "--plot", str(blocked)], capsys, "argument --plot: cannot create directory"
+    )
+    _expect_usage_error(
+        ["sim", "--duration", "0.01", "--plot", str(blocked)], capsys, "argument --plot: cannot create"
+    )
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-5", "91", "abc"])
+def test_aurora_tilt_must_be_finite_and_in_range(value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_usage_error(["regions", "--aurora-tilt-deg", value], capsys, "argument --aurora-tilt-deg")
+
+
+def test_aurora_tilt_in_range_still_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["regions", "--aurora-tilt-deg", "30", "--plot", str(tmp_path / "new" / "dir")]) == 0
+    assert (tmp_path / "new" / "dir" / "fig5_regions.png").stat().st_size > 0
+
+
+def test_sim_current_must_be_finite(capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_usage_error(
+        ["sim", "--duration", "0.01", "--current", "0", "nan", "0"], capsys, "argument --current"
+    )
+
+
+def test_vlink_paths_file_that_cannot_be_written(blocked: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["vlink", "--paths-file", str(blocked / "paths.json")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("oat-hil vlink: error: cannot write --paths-file"), err
