@@ -329,6 +329,11 @@ class Board:
         self.codec.persist()
 
     @property
+    def holding(self) -> bool:
+        """Lockstep: whether the first sample is held (plant time standing still) until the GCS arms."""
+        return self._holding
+
+    @property
     def armed(self) -> bool:
         """Whether the board drives the thrusters."""
         return self.safety.armed

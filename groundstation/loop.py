@@ -79,6 +79,12 @@ _SENSOR_TYPES = frozenset(
 )
 _FIX_TYPES = frozenset({"ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE"})
 _IMU_TYPES = frozenset({"SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU"})
+_PRESSURE_TYPES = frozenset({"SCALED_PRESSURE", "SCALED_PRESSURE2"})
+# Order of messages with one stamp into the estimator: the IMU first (it propagates the
+# filter to that time, where the others then apply), the fix before the pressure (the
+# surface pressure is referenced to the camera's depth when a camera is expected).
+_FEED_RANK: dict[str, int] = {**dict.fromkeys(_IMU_TYPES, 0), **dict.fromkeys(_FIX_TYPES, 1),
+                              **dict.fromkeys(_PRESSURE_TYPES, 2)}  # fmt: skip
 
 
 # ---------------------------------------------------------------- options and result
@@ -115,6 +121,12 @@ class GcsOptions:
     #: DESIGN section 7: answer every control tick of a board running ``--lockstep``
     lockstep: bool = False
     lockstep_timeout_s: float = 5.0
+    #: lockstep with a camera: its rate on plant time, to know which control ticks have a fix
+    #: to wait for (the plant's camera runs at 20 Hz, ``PlantNodeConfig.vision_hz``)
+    camera_rate_hz: float = 20.0
+    #: real time: run each control step when the SCALED_IMU that completes its period arrives
+    #: (event-driven); the fixed-rate grid stays as the fallback. False: on the timer only.
+    event_driven: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -129,6 +141,7 @@ class GcsOptions:
             "link_timeout_s",
             "command_timeout_s",
             "lockstep_timeout_s",
+            "camera_rate_hz",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -238,6 +251,9 @@ class GcsLink:
         self.received: dict[str, int] = {}
         self.error: BaseException | None = None
         self.dispatch_errors = 0
+        #: ``time.perf_counter()`` when the read that delivered the messages being dispatched
+        #: returned (latency measurements: packet arrival -> answering setpoint written)
+        self.read_perf_s = 0.0
         self._codec_lock = threading.Lock()
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
@@ -254,11 +270,13 @@ class GcsLink:
 
     # ------------------------------------------------------------ sending
 
-    def send(self, msg: Message) -> None:
-        """Encode, send and log one message."""
+    def send(self, msg: Message) -> float:
+        """Encode, send and log one message; return ``time.perf_counter()`` right after the write."""
         with self._codec_lock:
             frame = self.endpoint.send(msg)
+        sent = time.perf_counter()
         self.tlog.write(frame, "tx")
+        return sent
 
     def heartbeat(self) -> None:
         """Our HEARTBEAT (MAV_TYPE_GCS): the board's failsafe watches for it."""
@@ -274,9 +292,10 @@ class GcsLink:
                 data = self.endpoint.link.recv(0.05)
                 if not data:
                     continue
-                # Decoding and encoding share the codec's signing replay state, which is not
-                # thread-safe in protocol/signing.py (ReplayState.persist from two threads
-                # raced on its temporary file): one lock over both.
+                read_perf = time.perf_counter()
+                # Decoding and encoding share the codec's pymavlink object (signing timestamp,
+                # parse state): MavCodec locks encode but not decode, so one lock over both.
+                # (protocol.signing.ReplayState, once racy here, is thread-safe itself now.)
                 with self._codec_lock:
                     msgs = self.endpoint.codec.decode(data)
             except (LinkError, OSError) as err:
@@ -287,6 +306,7 @@ class GcsLink:
                         self._cond.notify_all()
                 return
             now = self._clock()
+            self.read_perf_s = read_perf
             for msg in msgs:
                 self.tlog.write(msg.get_msgbuf(), "rx")
                 try:
@@ -445,6 +465,15 @@ def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
     return out
 
 
+def _percentiles(values: Sequence[float]) -> dict[str, float | int | None]:
+    """Median, p99, max and count of ``values`` (None when empty)."""
+    if not values:
+        return {"median": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}  # fmt: skip
+
+
 def _solve_time_us(output: ControlOutput) -> float | None:
     parts = [
         float(v) for k, v in output.internals.items() if k.startswith("solve_time_us") and np.ndim(v) == 0
@@ -501,9 +530,12 @@ class _Run:
         self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
         self.log = self.capture.log
         self.est_lock = threading.Lock()
+        # lockstep: the surface pressure is sample 0's (the board holds it until armed, so the
+        # GCS sees exactly one pressure sample before the mission starts)
         self.estimator = StateEstimator(
-            EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2, require_fix=options.camera is not None)
-        )
+            EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2, require_fix=options.camera is not None,
+                            surface_samples=1 if options.lockstep else EstimatorConfig.surface_samples)
+        )  # fmt: skip
         self.t0_local: float | None = None
         self.board: GcsLink | None = None
         self.camera: GcsLink | None = None
@@ -522,6 +554,18 @@ class _Run:
         self._mission_t = 0.0
         self._imu_board_time: dict[float, float] = {}
         self._heartbeats_at_arm = 1 << 62
+        # lockstep: sensor messages are held here and fed to the estimator in (time, kind)
+        # order up to the tick being answered, whatever order two links delivered them in
+        self._ls_buffer: list[tuple[float, int, Any]] = []
+        self._rt_pending: list[tuple[float, int, Any]] = []
+        self._ls_last_t: dict[str, float] = {}  # newest stamp per message type (resends ignored)
+        self.resends_ignored = 0
+        # real time, event-driven: IMU arrivals (count, perf_counter of the read)
+        self._imu_arrivals = 0
+        self._imu_arrival_perf: dict[float, float] = {}
+        self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
+        self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
+        self._last_sent_perf = 0.0
 
     # ------------------------------------------------------------ plumbing
 
@@ -532,18 +576,73 @@ class _Run:
         return local_s - self.t0_local if self.t0_local is not None else 0.0
 
     def on_sensor(self, msg: Any, t_s: float) -> None:
-        is_imu = msg.get_type() in _IMU_TYPES
-        with self.est_lock:
-            self.estimator.handle_message(msg, t_s)
-            if is_imu:
-                remote = _message_time_s(msg)
-                if remote is not None:
-                    self._imu_board_time[t_s] = remote  # the state's own (board) time, for its setpoint
-                    while len(self._imu_board_time) > 64:
-                        del self._imu_board_time[next(iter(self._imu_board_time))]
-        if self.options.lockstep and is_imu:
+        kind = msg.get_type()
+        is_imu = kind in _IMU_TYPES
+        if self.options.lockstep:
+            with self.est_lock:
+                last = self._ls_last_t.get(kind)
+                if last is not None and t_s <= last:
+                    self.resends_ignored += 1  # the held or resent sample again: seen once only
+                    return
+                self._ls_last_t[kind] = t_s
+                self._ls_buffer.append((t_s, _FEED_RANK.get(kind, 1), msg))
             with self.imu_cond:
                 self.imu_cond.notify_all()
+            return
+        arrival = self.board.read_perf_s if is_imu and self.board is not None else 0.0
+        with self.est_lock:
+            self._feed_in_order(msg, t_s)
+            if is_imu:
+                self._imu_arrivals += 1
+                self._imu_arrival_perf[t_s] = arrival
+                while len(self._imu_arrival_perf) > 64:
+                    del self._imu_arrival_perf[next(iter(self._imu_arrival_perf))]
+        if is_imu:
+            with self.imu_cond:
+                self.imu_cond.notify_all()
+
+    def _feed_in_order(self, msg: Any, t_s: float) -> None:
+        """Real time: a pressure or fix newer than the last IMU sample waits for the IMU sample
+        that reaches its time (the board sends SCALED_IMU last in its tick): the estimator
+        applies a measurement ahead of its filter time at the filter's time, i.e. early.
+        Caller holds ``est_lock``."""
+        if msg.get_type() in _IMU_TYPES:
+            self._feed(msg, t_s)
+            due = sorted((m for m in self._rt_pending if m[0] <= t_s), key=lambda m: (m[0], m[1]))
+            self._rt_pending = [m for m in self._rt_pending if m[0] > t_s]
+            for t_m, _, m in due:
+                self._feed(m, t_m)
+            return
+        last_imu = self.estimator.state().t_s if self.estimator.initialised else None
+        if last_imu is not None and t_s > last_imu and len(self._rt_pending) < 64:
+            self._rt_pending.append((t_s, _FEED_RANK.get(msg.get_type(), 1), msg))
+            return
+        self._feed(msg, t_s)
+
+    def _feed(self, msg: Any, t_s: float) -> None:
+        """One sensor message into the estimator (caller holds ``est_lock``)."""
+        self.estimator.handle_message(msg, t_s)
+        if msg.get_type() in _IMU_TYPES:
+            remote = _message_time_s(msg)
+            if remote is not None:
+                self._imu_board_time[t_s] = remote  # the state's own (board) time, for its setpoint
+                while len(self._imu_board_time) > 64:
+                    del self._imu_board_time[next(iter(self._imu_board_time))]
+
+    def _ls_feed(self, upto_s: float) -> int:
+        """Lockstep: feed the held messages stamped up to ``upto_s`` in (time, kind) order."""
+        with self.est_lock:
+            due = sorted((m for m in self._ls_buffer if m[0] <= upto_s + 1e-9), key=lambda m: (m[0], m[1]))
+            self._ls_buffer = [m for m in self._ls_buffer if m[0] > upto_s + 1e-9]
+            for t_s, _, msg in due:
+                self._feed(msg, t_s)
+        return len(due)
+
+    def _ls_newest(self, kinds: frozenset[str]) -> float | None:
+        """Lockstep: the newest stamp received of any of ``kinds`` (None: none yet)."""
+        with self.est_lock:
+            times = [t for k, t in self._ls_last_t.items() if k in kinds]
+        return max(times) if times else None
 
     def on_text(self, severity: int, text: str) -> None:
         self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
@@ -646,6 +745,7 @@ class _Run:
         with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
             config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
             self.estimator = StateEstimator(config)
+            self._rt_pending = []
         self.log.event(0.0, "estimator_config", **dataclasses.asdict(config))
         return values
 
@@ -656,6 +756,14 @@ class _Run:
                          self.mission.name)  # fmt: skip
         deadline = time.monotonic() + o.ready_timeout_s
         while time.monotonic() < deadline:
+            if o.lockstep:
+                # the board holds sample 0 until armed: feed it once everything of it is here
+                # (IMU, pressure, and the camera's fix), in a fixed order
+                t_imu = self._ls_newest(_IMU_TYPES)
+                t_p = self._ls_newest(_PRESSURE_TYPES)
+                t_fix = self._ls_newest(_FIX_TYPES) if o.camera is not None else t_imu
+                if t_imu is not None and t_p is not None and t_fix is not None:
+                    self._ls_feed(t_imu)
             with self.est_lock:
                 h = self.estimator.health(self.clock())
                 ready = self.estimator.initialised and h.surface_pressure_pa is not None
@@ -728,7 +836,7 @@ class _Run:
             target_component=0,
             flags=flags,
         )
-        self.board.send(sp.to_message())
+        self._last_sent_perf = self.board.send(sp.to_message())
         self.setpoints_sent += 1
         self.last_setpoint_usec = time_usec
         return sp.seq
@@ -776,19 +884,51 @@ class _Run:
                 f"the board disarmed during the run ({why or 'no reason given; restarted?'})"
             )
 
+    def _wait_first_imu(self, timeout_s: float) -> None:
+        """Real time, event-driven: anchor the control grid on the next IMU arrival (its phase)."""
+        with self.imu_cond:
+            seen = self._imu_arrivals
+            self.imu_cond.wait_for(lambda: self._imu_arrivals > seen or self.stop.is_set(), timeout_s)
+        self.t0_local = self.clock()
+
     def _realtime_loop(self, n_steps: int) -> None:
-        """Fixed rate on the wall clock: whole missed periods are skipped, the grid kept."""
+        """Real time: each step runs when the SCALED_IMU completing its period arrives.
+
+        Event-driven (``GcsOptions.event_driven``): step k runs as soon as an IMU sample newer
+        than the one step k-1 used has arrived, but not before half a period ahead of its slot
+        on the grid ``t0 + k dT`` (``t0``: the first IMU arrival of the mission, so the grid
+        has the stream's phase); when no new sample comes by half a period after its slot,
+        the timer runs it on the last state (``timer_ticks``). Without event_driven, steps run
+        at their slots. Either way, whole missed periods are skipped, the grid kept.
+        """
+        dt = self.dt_s
+        event = self.options.event_driven
+        if event:
+            self._wait_first_imu(2.0 * dt)
         assert self.t0_local is not None
         k = 0
+        used = -1
         while k < n_steps:
-            deadline = self.t0_local + k * self.dt_s
+            slot = self.t0_local + k * dt
+            earliest = slot - 0.5 * dt if event else slot
+            latest = slot + 0.5 * dt if event else slot
             now = self.clock()
-            if deadline > now:
-                if self.stop.wait(deadline - now):
-                    raise KeyboardInterrupt
-            elif self.stop.is_set():
+            if earliest > now and self.stop.wait(earliest - now):
                 raise KeyboardInterrupt
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            if event:
+                with self.imu_cond:
+                    arrived = self.imu_cond.wait_for(
+                        lambda used=used: self._imu_arrivals > used or self.stop.is_set(),  # type: ignore[misc]
+                        max(latest - self.clock(), 0.0),
+                    )
+                if self.stop.is_set():
+                    raise KeyboardInterrupt
+                if not arrived:
+                    self.timer_ticks += 1
             tick_start = self.clock()
+            used = self._imu_arrivals
             self._beat()
             with self.est_lock:
                 est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
@@ -798,7 +938,7 @@ class _Run:
                 raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
             self._step(k, k * self.dt_s, est, health, tick_start, time_usec=None)
             k += 1
-            behind = int((self.clock() - self.t0_local) / self.dt_s) - k
+            behind = int((self.clock() - self.t0_local) / self.dt_s - (0.5 if event else 0.0)) - k
             if behind > 0:  # more than a whole period late: skip the missed ticks, keep the grid
                 self.skipped_ticks += behind
                 k += behind
@@ -823,16 +963,20 @@ class _Run:
                 if self.stop.is_set():
                     raise KeyboardInterrupt
                 self._beat()
-                with self.est_lock:
-                    est = self.estimator.state()
-                g = math.ceil(est.t_s / dt - 1e-6)
-                if answered is None or g > answered:
+                t_imu = self._ls_newest(_IMU_TYPES)
+                g = math.ceil(t_imu / dt - 1e-6) if t_imu is not None else None
+                if g is not None and (answered is None or g > answered):
                     break
                 waited = self.clock() - wait_start
                 if waited > self.options.lockstep_timeout_s:
                     raise LinkLostError(f"lockstep: no sensor sample from the board for {waited:.1f} s")
                 with self.imu_cond:
                     self.imu_cond.wait(0.05)
+            assert t_imu is not None and g is not None
+            self._ls_wait_fix(t_imu)
+            self._ls_feed(t_imu)  # everything stamped up to this sample, in a fixed order
+            with self.est_lock:
+                est = self.estimator.state()
             if g0 is None:
                 g0 = g
             tick_start = self.clock()
@@ -841,6 +985,35 @@ class _Run:
             self._step(k, (g - g0) * dt, est, health, tick_start, time_usec=round(g * dt * 1e6))
             answered = g
             k += 1
+
+    def _ls_wait_fix(self, t_s: float) -> None:
+        """Lockstep with a camera: wait for the fix stamped ``t_s`` when one is due then.
+
+        The plant sends a step's camera fix (UDP) before its IMU sample, so it is almost
+        always here already; waiting for it when due (the camera's rate on plant time,
+        ``camera_rate_hz``) makes that certain, so two runs feed the estimator the same data.
+        """
+        o = self.options
+        if o.camera is None:
+            return
+        x = t_s * o.camera_rate_hz
+        if abs(x - round(x)) > 1e-6:
+            return  # no fix due at this time
+        start = self.clock()
+        while True:
+            t_fix = self._ls_newest(_FIX_TYPES)
+            if t_fix is not None and t_fix >= t_s - 1e-9:
+                return
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            waited = self.clock() - start
+            if waited > o.lockstep_timeout_s:
+                raise LinkLostError(
+                    f"lockstep: no camera fix for plant time {t_s:.3f} s for {waited:.1f} s "
+                    f"(camera rate {o.camera_rate_hz:g} Hz expected)"
+                )
+            with self.imu_cond:
+                self.imu_cond.wait(0.05)
 
     def _step(self, k: int, t: float, est: VehicleState, health: Any, tick_start: float,
               time_usec: int | None) -> None:  # fmt: skip
@@ -856,7 +1029,17 @@ class _Run:
         alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
+        sent = self._last_sent_perf
         done = self.clock()
+        with self.est_lock:
+            arrival = self._imu_arrival_perf.get(est.t_s)
+        # packet arrival (the read that delivered the state's IMU sample) -> setpoint written;
+        # None when this step did not answer a new sample (the timer's fallback, or lockstep)
+        rx_to_tx_us = (sent - arrival) * 1e6 if arrival is not None and arrival > 0.0 else None
+        if rx_to_tx_us is not None:
+            with self.est_lock:
+                self._imu_arrival_perf.pop(est.t_s, None)  # answered once
+            self.latencies_us.append((rx_to_tx_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6))
         overrun = done - tick_start > self.dt_s
         self.overruns += int(overrun)
         eta_dot = window.eta_dot[0] if window.eta_dot is not None else None
@@ -873,7 +1056,7 @@ class _Run:
                 _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
         logged = ControlOutput(out.wrench, _scalar_internals(out))
         self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
-                         overrun=overrun)  # fmt: skip
+                         overrun=overrun, rx_to_tx_us=rx_to_tx_us)  # fmt: skip
         self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
                             saturated=alloc.saturated, wrench=alloc.wrench, seq=seq,
                             time_usec=self.last_setpoint_usec)  # fmt: skip
@@ -903,6 +1086,7 @@ class _Run:
             heartbeat_age_s=self.board.heartbeat_age_s(),
             overruns=self.overruns,
             skipped_ticks=self.skipped_ticks,
+            timer_ticks=self.timer_ticks,
             setpoints_sent=self.setpoints_sent,
         )
 
@@ -996,6 +1180,9 @@ def run_gcs(
             reason=reason,
             setpoints_sent=run.setpoints_sent,
             skipped_ticks=run.skipped_ticks,
+            timer_ticks=run.timer_ticks,
+            resends_ignored=run.resends_ignored,
+            rx_to_tx_us=_percentiles([x[0] for x in run.latencies_us]),
             mission=run.mission.name,
             controller=options.controller,
             rate_hz=run.rate_hz,

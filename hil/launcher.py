@@ -72,18 +72,15 @@ GCS_RUN_SUBDIR = "gcs"
 TRUTH_NAME = "truth.jsonl"
 SUMMARY_NAME = "summary.json"
 
-# The board's GCS-heartbeat failsafe timeout set for the run. oat-gcs sends HEARTBEAT at
-# exactly 1 Hz during its loop while the board's default FS_GCS_TIMEOUT is 1.0 s, so the
-# failsafe tripped about 1 s after arming in every real-time run (measured: "Disarmed by
-# failsafe: GCS heartbeat lost" at t = 1.06 s). 2.5 s tolerates two late heartbeats; a GCS
-# that really stops still trips the setpoint failsafe (FS_SETPT_TIMEOUT, 1.0 s) first.
-GCS_HEARTBEAT_TIMEOUT_S = 2.5
-
 # Lockstep: wall-clock seconds a silent peer is waited for. The defaults (plant 2 s, board 5 s)
 # are shorter than a cold start of the next process on this loaded 2-core machine (the plant's
 # first sample waited 2 s for a board still importing); the launcher watches for dead children
 # itself, so a long wait only delays the message of a peer that hangs.
 LOCKSTEP_TIMEOUT_S = 20.0
+# Lockstep: the board holds the plant's first sample until the GCS has armed it (a deterministic
+# start), so the plant's first answer waits for the GCS's whole start (imports, parameters,
+# controller warm-up): on this loaded machine up to about 15 s.
+LOCKSTEP_START_TIMEOUT_S = 90.0
 
 # Plant seconds the plant is told to run: "until stopped". With --mission alone it would stop
 # at the mission's duration, which its pre-roll (plant time before the GCS arms) eats into.
@@ -372,10 +369,11 @@ class SplitSystem:
         mode = ["--lockstep"] if c.lockstep else []
         timeout = ["--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"] if c.lockstep else []
         if name == "plant":
+            start = ["--lockstep-start-timeout", f"{LOCKSTEP_START_TIMEOUT_S:g}"] if c.lockstep else []
             argv = [c.python, "-m", "hil.cli", "plant", "--can", f"serial:{plant_bus}",
                     "--duration", f"{PLANT_DURATION_S:g}", "--mission", c.mission,
                     "--seed", str(c.seed), "--log", str(self.truth_path), "--json",
-                    *(mode or ["--realtime"]), *timeout, *c.plant_args]  # fmt: skip
+                    *(mode or ["--realtime"]), *timeout, *start, *c.plant_args]  # fmt: skip
             if self.camera_port is not None:
                 argv += ["--vision", f"udpout:127.0.0.1:{self.camera_port}"]
             return argv
@@ -386,8 +384,7 @@ class SplitSystem:
         if name == "gcs":
             argv = [c.python, "-m", "groundstation.cli", "--connect", gcs_dev, "--baud", str(c.baud),
                     "--mission", c.mission, "--controller", c.controller, "--run-dir", str(self.gcs_dir),
-                    "--no-status", "--json", *key, *mode,
-                    "--param", f"FS_GCS_TIMEOUT={GCS_HEARTBEAT_TIMEOUT_S:g}", *c.gcs_args]  # fmt: skip
+                    "--no-status", "--json", *key, *mode, *c.gcs_args]  # fmt: skip
             if c.duration_s is not None:
                 argv += ["--duration", f"{c.duration_s:g}"]
             if self.camera_port is not None:
@@ -671,6 +668,18 @@ def _wrap_arr(a: FloatArray) -> FloatArray:
     return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
 
 
+def lockstep_offset_s(runlog: Path) -> float | None:
+    """Lockstep: plant time minus mission time, exactly, from the GCS's estimate records.
+
+    In lockstep every stream carries plant time and the GCS logs it (``data_t_s``) next to
+    the mission time (``t_s``): no fit needed. None when the log has no such record.
+    """
+    for r in RunLogTail(runlog).read():
+        if r.get("kind") == "estimate" and r.get("data_t_s") is not None and r.get("t_s") is not None:
+            return float(r["data_t_s"]) - float(r["t_s"])
+    return None
+
+
 def truth_metrics(
     truth: Truth, runlog: Path, mission_name: str, offset_s: float | None = None
 ) -> dict[str, Any]:
@@ -780,7 +789,7 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
     summary["rmse"] = None
     try:
         truth = read_truth(system.truth_path)
-        tm = truth_metrics(truth, runlog, c.mission)
+        tm = truth_metrics(truth, runlog, c.mission, lockstep_offset_s(runlog) if c.lockstep else None)
         summary["rmse"] = tm["rmse"]
         summary["truth"] = tm
     except (LauncherError, OSError, ValueError, KeyError) as err:

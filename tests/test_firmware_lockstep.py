@@ -177,7 +177,7 @@ def test_a_resent_sample_is_not_answered_twice(rig: LockstepRig) -> None:
 def test_the_first_sample_is_held_until_the_gcs_arms(
     vehicle: VehicleDescription, tmp_path: Path
 ) -> None:
-    """Deterministic start: plant time stands still while the GCS starts; heartbeats, params, arming served."""
+    """Deterministic start: plant time stands still while the GCS starts; heartbeat, params, arming served."""
     import threading
 
     rig = LockstepRig(vehicle, tmp_path, timeout_s=5.0, hold=True)

@@ -104,13 +104,26 @@ def running_bench(
     rng = np.random.default_rng(0)
     depth = 0.5
 
+    last_step: list[tuple[CanNode, object]] = []
+
     def publish(t_s: float) -> None:
         gyro = tuple(rng.normal(0.0, 1e-3, 3))
         acc = tuple(np.array([0.0, 0.0, -G]) + rng.normal(0.0, 0.02, 3))
-        baro.send(StaticPressure(P_SURFACE + RHO * G * depth + rng.normal(0.0, 20.0)))
-        baro.send(StaticTemperature(290.0))
-        mag.send(MagneticField((0.2, 0.0, 0.45)))
-        imu.send(RawImu(round(t_s * 1e6), gyro, acc))  # last: it closes the step
+        last_step[:] = [
+            (baro, StaticPressure(P_SURFACE + RHO * G * depth + rng.normal(0.0, 20.0))),
+            (baro, StaticTemperature(290.0)),
+            (mag, MagneticField((0.2, 0.0, 0.45))),
+            (imu, RawImu(round(t_s * 1e6), gyro, acc)),  # last: it closes the step
+        ]
+        for node_, msg in last_step:
+            node_.send(msg)
+
+    def resend_while_held() -> None:
+        # the plant resends the step it waits on (hil.plant_node): the board holds step 0 until armed
+        while not b.stop.wait(0.2):
+            if board.holding:
+                for node_, msg in list(last_step):
+                    node_.send(msg)
 
     def drain() -> None:
         while (m := actuator.recv(0.0)) is not None:
@@ -144,11 +157,16 @@ def running_bench(
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
+    resender = threading.Thread(target=resend_while_held, daemon=True)
+    if lockstep:
+        resender.start()
     try:
         yield b
     finally:
         b.stop.set()
         thread.join(timeout=5)
+        if resender.is_alive():
+            resender.join(timeout=5)
         for bus in buses:
             bus.shutdown()
         board_link.close()
