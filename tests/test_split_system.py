@@ -286,14 +286,18 @@ def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
     ]  # fmt: skip
     for s in runs:
         assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
-    a, b = (r["rmse_estimate"] for r in runs)
-    diffs = {k: abs(a[k] - b[k]) for k in a if a[k] is not None and b[k] is not None}
-    if max(diffs.values()) > 1e-9:
-        offsets = [r.get("truth", {}).get("time_offset_s") for r in runs]
-        pytest.xfail(
-            f"lockstep runs differ: {diffs}; the missions started at plant times {offsets} "
-            "(see docs/split-system.md, determinism)"
-        )
+    a, b = runs
+    # the mission starts at plant time 0 in both (the board held the first sample until armed)
+    assert a["truth"]["time_offset_s"] == b["truth"]["time_offset_s"] == pytest.approx(0.0, abs=1e-9)
+    assert a["mission_sim_s"] == pytest.approx(b["mission_sim_s"], abs=1e-9)
+    for key in ("rmse_estimate", "rmse"):
+        assert set(a[key]) == set(b[key]), key
+        for dof in a[key]:
+            assert a[key][dof] == pytest.approx(b[key][dof], rel=0.0, abs=1e-9), (key, dof, a[key], b[key])
+    for key in ("final_abs_error", "settled_within"):
+        assert a["truth"][key] == b["truth"][key], key
+    print(f"lockstep, seed 7, two runs: rmse_estimate total {a['rmse_estimate'].get('total')} / "
+          f"{b['rmse_estimate'].get('total')}, truth total {a['rmse']['total']} / {b['rmse']['total']}")
 
 
 def test_up_stopped_by_a_signal_leaves_nothing_behind(tmp_path: Path) -> None:
