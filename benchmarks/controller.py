@@ -11,6 +11,9 @@ closed-loop run on the hil plant (``depth-orientation`` for 4-DOF, ``helix`` for
 through the real allocation and PWM maps), then replayed into a fresh controller, which
 therefore takes exactly the same decisions; only ``step`` is timed.
 
+Before/after, in the same run: the same controller with `solver.model_update_tol = 0` (re-condense
+and re-factorise OSQP on every model change, as before the tolerance existed), interleaved.
+
 Baseline, measured in the same run on the same replay: the identical cascade whose two
 QPs are cvxpy problems with Parameters for everything that changes (prediction matrix,
 free response, bounds), solved by OSQP through cvxpy with warm start and the same
@@ -20,6 +23,7 @@ tolerances (cvxpy is the ``bench`` extra). The machine is shared: expect noise.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -55,6 +59,7 @@ def record(
         window = mission.window(k * dt, ctrl.horizon, dt)
         out.append((state, window))
         a = alloc.allocate(ctrl.step(state, window).wrench, dt)
+        ctrl.observe_applied(a.wrench)  # as hil/runner.py and the ground station loop do
         esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in a.force_n]
         servo = [vehicle.servo.pwm_from_angle(i, float(x)) for i, x in enumerate(a.angle_rad)]
         st = plant.step(esc, servo, round(dt / 0.001))
@@ -148,11 +153,24 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
         dofs = load_mission(mission_name).dofs
         ours = make_controller("ffampc", vehicle, dofs, config, model_error_pct=20.0)
         assert isinstance(ours, CascadeMPC)
+        # "before": the same controller re-condensing and re-factorising on every model change
+        # (solver.model_update_tol = 0), timed in the same run, interleaved with ours
+        cfg0 = dataclasses.replace(config, solver=dataclasses.replace(config.solver, model_update_tol=0.0))
+        before = make_controller("ffampc", vehicle, dofs, cfg0, model_error_pct=20.0)
+        assert isinstance(before, CascadeMPC)
         time_steps(ours, seq[:20])  # warm-up (numba kernels load from cache)
-        t_ours, w_ours = time_steps(ours, seq)
+        time_steps(before, seq[:20])
+        t_runs, t_before_runs = [], []
+        for _ in range(3):
+            t_ours, w_ours = time_steps(ours, seq)
+            t_b, w_before = time_steps(before, seq)
+            t_runs.append(t_ours)
+            t_before_runs.append(t_b)
+        t_ours = np.concatenate(t_runs)
+        t_before = np.concatenate(t_before_runs)
         # OSQP's own time per QP, from one more replay's internals
         ours.reset(seq[0][0])
-        osqp_us = []
+        osqp_us: list[float] = []
         relaxed = 0
         for state, window in seq:
             o = ours.step(state, window)
@@ -174,6 +192,16 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
             "mission": mission_name,
             "dofs": list(dofs),
             "ffampc_step_us": {"median": float(np.median(t_ours)), "p99": float(np.percentile(t_ours, 99))},
+            "refactor_every_step_us": {
+                "median": float(np.median(t_before)),
+                "p99": float(np.percentile(t_before, 99)),
+            },
+            "speedup_vs_refactor_every_step": float(np.median(t_before) / np.median(t_ours)),
+            "max_wrench_difference_vs_refactor_every_step": float(np.max(np.abs(w_ours - w_before))),
+            "model_updates_skipped_per_step": {
+                "outer": ours.outer.model_updates_skipped / (4 * len(seq) + 20),
+                "inner": ours.inner.model_updates_skipped / (4 * len(seq) + 20),
+            },
             "osqp_solve_us_per_qp": {
                 "median": float(np.median(osqp_us)),
                 "p99": float(np.percentile(osqp_us, 99)),

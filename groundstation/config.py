@@ -88,6 +88,7 @@ class SolverConfig:
     warm_starting: bool
     check_termination: int = 10
     adaptive_rho_interval: int = 10
+    model_update_tol: float = 0.0  # skip re-condensing/re-factorising for smaller relative model changes
 
 
 @dataclass(frozen=True)
@@ -293,6 +294,7 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             warm_starting=s.boolean("warm_starting"),
             check_termination=s.integer("check_termination", lo=1, hi=10_000),
             adaptive_rho_interval=s.integer("adaptive_rho_interval", lo=0, hi=10_000),
+            model_update_tol=s.number("model_update_tol", lo=0.0, hi=0.1),
         ),
         pid=PidConfig(
             gains_file=p.string("gains_file"),

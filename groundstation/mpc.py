@@ -386,6 +386,9 @@ class IncrementalMPC:
             verbose=False,
         )
         self._pending_mat = False
+        #: relative model change below which set_model keeps the current QP (0: always update)
+        self.model_update_tol = float(getattr(solver, "model_update_tol", 0.0))
+        self.model_updates_skipped = 0
         #: fill MpcSolution.y_pred (the whole predicted output); the controllers switch it off
         self.predict_outputs = True
         # The osqp wrapper's update()/solve() add some 25 us each per call here (keyword
@@ -407,8 +410,8 @@ class IncrementalMPC:
             self._rows_u, self._cols_u, self._theta, self._s, self._hess, self._px,
             self._ginv, self._reach_w, self._decoupled,
         )  # fmt: skip
-        self._phi = phi_c
-        self._gamma = gamma_c
+        self._phi = phi_c.copy()  # copies: callers may pass a buffer they refill (the cascade does)
+        self._gamma = gamma_c.copy()
         if self.terminal:
             k, n = self.nc_horizon - 1, self.n
             self._term = self._theta[k * n : (k + 1) * n, :]
@@ -493,8 +496,20 @@ class IncrementalMPC:
         return self._ax
 
     def set_model(self, phi: ArrayLike, gamma: ArrayLike) -> None:
-        """Replace ``Phi, Gamma``: re-condense; P and A are updated in place at the next solve."""
-        self._condense(np.asarray(phi, dtype=np.float64), np.asarray(gamma, dtype=np.float64))
+        """Replace ``Phi, Gamma``: re-condense; P and A are updated in place at the next solve.
+
+        A change smaller than ``model_update_tol`` (largest entry change over the largest
+        entry, per matrix, against the model last condensed) is ignored: re-condensing and
+        OSQP's re-factorisation cost more than the QP solve itself, and a 1e-4 relative
+        model change is far inside the model's own uncertainty.
+        """
+        phi_a = np.asarray(phi, dtype=np.float64)
+        gamma_a = np.asarray(gamma, dtype=np.float64)
+        tol = self.model_update_tol
+        if tol > 0.0 and _small_change(self._phi, phi_a, tol) and _small_change(self._gamma, gamma_a, tol):
+            self.model_updates_skipped += 1
+            return
+        self._condense(phi_a, gamma_a)
 
     def solve(self, dx: ArrayLike, y: ArrayLike, v_prev: ArrayLike, ref: ArrayLike) -> MpcSolution:
         """Optimal moves from the augmented state ``[dx; y]``, the last input and ``ref`` (Np, n)."""
@@ -541,6 +556,20 @@ class IncrementalMPC:
             iterations=iters,
             terminal_gap=gap,
         )
+
+
+@numba.njit(cache=True)
+def _small_change(old: FloatArray, new: FloatArray, tol: float) -> bool:  # pragma: no cover - compiled
+    """``max |new - old| <= tol max |old|`` (same shapes), in one pass."""
+    if old.shape != new.shape:
+        return False
+    big = 0.0
+    diff = 0.0
+    for i in range(old.shape[0]):
+        for j in range(old.shape[1]):
+            big = max(big, abs(old[i, j]))
+            diff = max(diff, abs(new[i, j] - old[i, j]))
+    return diff <= tol * big
 
 
 _SOLVED = frozenset({"solved", "solved inaccurate"})

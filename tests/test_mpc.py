@@ -201,3 +201,27 @@ def test_reachability_check_is_exact_for_a_rotated_integrator() -> None:
     sol = mpc.solve(np.zeros(2), np.zeros(2), np.zeros(2), np.tile(far, (20, 1)))
     assert sol.status.startswith("terminal_relaxed")
     assert mpc._decoupled[0] == 1.0
+
+
+def test_small_model_changes_keep_the_factorised_qp() -> None:
+    """``model_update_tol``: below it set_model is skipped; above it the QP follows the model."""
+    rng = np.random.default_rng(11)
+    phi, gamma = _plant(12)
+    kw = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True)
+    dx, y, ref = 0.01 * rng.standard_normal(4), 0.1 * rng.standard_normal(4), np.zeros((20, 4))
+    mpc = IncrementalMPC(phi, gamma, solver=replace(SOLVER, model_update_tol=1e-4), np_horizon=20,
+                         nc_horizon=5, r1=1.0, r2=0.1, **kw)  # fmt: skip
+    first = mpc.solve(dx, y, np.zeros(4), ref)
+    buf = gamma.copy()
+    buf *= 1.0 + 2e-5  # the caller refills its own buffer: compared with a copy, not aliased
+    mpc.set_model(phi, buf)
+    assert mpc.model_updates_skipped == 1
+    np.testing.assert_allclose(mpc.solve(dx, y, np.zeros(4), ref).delta_v, first.delta_v, atol=1e-4)
+    buf *= 1.5
+    mpc.set_model(phi, buf)
+    assert mpc.model_updates_skipped == 1
+    fresh = _mpc(phi, buf, **kw).solve(dx, y, np.zeros(4), ref)
+    np.testing.assert_allclose(mpc.solve(dx, y, np.zeros(4), ref).delta_v, fresh.delta_v, atol=1e-4)
+    buf[:] = gamma  # the same buffer object, refilled: a real change, so not skipped
+    mpc.set_model(phi, buf)
+    assert mpc.model_updates_skipped == 1
