@@ -280,22 +280,25 @@ def main() -> int:
     p.add_argument("--lockstep-s", type=float, default=40.0, help="lockstep mission seconds (default 40)")
     p.add_argument("--realtime-s", type=float, default=20.0, help="real-time mission seconds (default 20)")
     p.add_argument("--baud", type=int, default=57600, help="real-time radio baud (default 57600)")
+    p.add_argument("--only", choices=("lockstep", "realtime"), default=None, help="run one figure only")
     args = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-fil-") as tmp:
         work = Path(tmp)
-        result = {
-            "load_average": os.getloadavg(),
-            "lockstep": lockstep_rtf(args.lockstep_s, work),
-            "realtime_latency": realtime_latency(args.realtime_s, args.baud, work),
-        }
+        result: dict[str, Any] = {"load_average": os.getloadavg()}
+        if args.only in (None, "lockstep"):
+            result["lockstep"] = lockstep_rtf(args.lockstep_s, work)
+        if args.only in (None, "realtime"):
+            result["realtime_latency"] = realtime_latency(args.realtime_s, args.baud, work)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        ls, rt = result["lockstep"], result["realtime_latency"]
-        print(f"lockstep RTF {ls['mission_realtime_factor']} "
-              f"(offline {ls['baseline_offline_realtime_factor']:.1f})")  # fmt: skip
-        print(f"latency median {rt.get('median_ms')} ms, p99 {rt.get('p99_ms')} ms, "
-              f"floor {rt.get('floor_ms')} ms")  # fmt: skip
+        ls, rt = result.get("lockstep"), result.get("realtime_latency")
+        if ls is not None:
+            print(f"lockstep RTF {ls['mission_realtime_factor']} "
+                  f"(offline {ls['baseline_offline_realtime_factor']:.1f})")  # fmt: skip
+        if rt is not None:
+            print(f"latency median {rt.get('median_ms')} ms, p99 {rt.get('p99_ms')} ms, "
+                  f"floor {rt.get('floor_ms')} ms")  # fmt: skip
     return 0
 
 

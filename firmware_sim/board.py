@@ -314,6 +314,30 @@ class Board:
         self._now_s = now_s
         return self.sched.tick(now_s)
 
+    def wait_link(self, timeout_s: float, clock: Callable[[], float]) -> bool:
+        """Real time, between ticks: wait up to ``timeout_s`` for GCS input and handle it at once.
+
+        An accepted setpoint is mixed and sent on the bus right away (``setpoint_mixes``)
+        instead of at the next 100 Hz mixer slot: the setpoint -> PWM wait (5 ms on average)
+        leaves the control loop's latency. ``clock`` gives board time. True when input came.
+        """
+        try:
+            data = self.link.recv(max(timeout_s, 0.0))
+        except OSError as err:
+            logger.warning("link receive failed: %s", err)
+            return False
+        if not data:
+            return False
+        now_s = clock()
+        self._now_s = now_s
+        before = self._n.setpoints_accepted
+        for msg in self.codec.decode(data):
+            self._safe_handle(msg, now_s)
+        if self._n.setpoints_accepted != before and self.lockstep is None:
+            self._task_mixer(now_s)
+            self.setpoint_mixes += 1
+        return True
+
     def next_due_s(self) -> float:
         """Board time at which the next task is due."""
         return self.sched.next_due_s()

@@ -372,3 +372,23 @@ def test_timesync_and_request_message(rig: tuple[Board, Gcs]) -> None:
     acks = gcs.of_type("COMMAND_ACK")
     assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_UNSUPPORTED]
     assert len(gcs.of_type("SYS_STATUS")) >= 1
+
+
+def test_a_setpoint_goes_to_the_bus_on_arrival_between_ticks(
+    rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription
+) -> None:
+    """Real time: ``wait_link`` handles a setpoint at once and sends its PWM, no mixer slot waited for."""
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    assert board.armed
+    plant.pump()
+    force = [1.5, -2.0, 0.5, 3.0]
+    gcs.send(setpoint(board.sysid, 1, force, [0.0] * 4))
+    assert board.wait_link(0.5, lambda: t + 0.001)  # between two ticks: no tick() runs
+    (cmd,) = plant.pump()
+    esc, _ = cmd.thruster_pwm(vehicle)
+    assert [round(e) for e in esc] == [round(vehicle.esc.pwm_from_thrust(f)) for f in force]
+    assert board.setpoint_mixes == 1
+    assert not board.wait_link(0.01, lambda: t + 0.002)  # nothing more came: no output either
+    assert plant.pump() == []
