@@ -15,7 +15,7 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -322,6 +322,21 @@ def cmd_plot(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- entry point
 
 
+def _int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: an integer in ``lo..hi`` (argparse turns the refusal into a usage error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value} is not in {lo}..{hi}")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-telemetry`` parser."""
     parser = argparse.ArgumentParser(prog="oat-telemetry", description=__doc__.splitlines()[0])
@@ -332,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("run_dir", metavar="RUN_DIR", help="directory holding telemetry.tlog and run.jsonl")
         p.add_argument(
             "--gcs-system-id",
-            type=int,
+            type=_int_in(1, 255),  # MAVLink system ids
             default=None,
             help="system id of the GCS in the tlog (default: from the run log, else 255)",
         )
@@ -348,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="PNG plots of tracking, errors, forces/angles, PWM, Theta-tilde, link")
     common(p)
     p.add_argument("--out", help="output directory (default RUN_DIR/plots)")
-    p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--dpi", type=_int_in(10, 1200), default=110, help="resolution of the PNGs (default 110)")
     p.set_defaults(_run=cmd_plot)
     return parser
 
@@ -364,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args._run(args))
-    except (OatError, FileNotFoundError) as err:
+    except (OatError, OSError) as err:  # OSError: an output directory that cannot be made or written
         print(f"oat-telemetry {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -386,6 +386,24 @@ def test_oat_telemetry_refuses_a_missing_run(tmp_path: Path, capsys: pytest.Capt
     assert telemetry_main(["plot", str(tmp_path / "empty")]) == 2
 
 
+def test_oat_telemetry_bad_options_and_outputs_give_one_line_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    synthetic_run(tmp_path / "run")
+    (tmp_path / "file").write_text("x")
+    blocked = tmp_path / "file" / "out"  # below a regular file: cannot be made
+    for cmd in ("export", "plot"):
+        assert telemetry_main([cmd, str(tmp_path / "run"), "--out", str(blocked)]) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and err.startswith(f"oat-telemetry {cmd}: error:"), err
+    for argv in (["plot", str(tmp_path / "run"), "--dpi", "0"], ["summary", str(tmp_path / "run"),
+                                                                 "--gcs-system-id", "999"]):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            telemetry_main(argv)
+        assert exc.value.code == 2
+        assert "Traceback" not in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- status line
 
 
