@@ -221,7 +221,9 @@ def test_small_model_changes_keep_the_factorised_qp() -> None:
     mpc.set_model(phi, buf)
     assert mpc.model_updates_skipped == 1
     fresh = _mpc(phi, buf, **kw).solve(dx, y, np.zeros(4), ref)
-    np.testing.assert_allclose(mpc.solve(dx, y, np.zeros(4), ref).delta_v, fresh.delta_v, atol=1e-4)
+    moved = mpc.solve(dx, y, np.zeros(4), ref).delta_v
+    np.testing.assert_allclose(moved, fresh.delta_v, atol=1e-3)  # solver tolerance, warm start differs
+    assert np.max(np.abs(moved - first.delta_v)) > 10 * np.max(np.abs(moved - fresh.delta_v))
     buf[:] = gamma  # the same buffer object, refilled: a real change, so not skipped
     mpc.set_model(phi, buf)
     assert mpc.model_updates_skipped == 1
