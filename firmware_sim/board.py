@@ -294,9 +294,13 @@ class Board:
             "SYS_STATUS": self._build_sys_status,
             "SERVO_OUTPUT_RAW": self._build_servo_output_raw,
         }
-        # SCALED_IMU last within a tick (as the plant sends RawIMU last): a GCS that runs its
-        # control step on SCALED_IMU then has this tick's SCALED_PRESSURE already
-        for spec in sorted(STREAMS, key=lambda sp: sp.name == "SCALED_IMU"):
+        # Lockstep: SCALED_IMU last within a tick (as the plant sends RawIMU last), so a GCS that
+        # runs its control step on SCALED_IMU has this tick's SCALED_PRESSURE already (the same
+        # data at every run). Real time: SCALED_IMU first, so it does not queue on the radio
+        # behind the pressure (about 7 ms at 57600 baud) on its way to the control step.
+        imu_last = lockstep is not None
+        streams = sorted(STREAMS, key=lambda sp: (sp.name == "SCALED_IMU") == imu_last)  # stable sort
+        for spec in streams:
             self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
         self._holding = False  # lockstep: serving the GCS on the wall clock, the first sample held
         self._ever_armed = False
