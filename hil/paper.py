@@ -401,7 +401,7 @@ def plot_run(result: RunResult, out_dir: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(8, 3))
         ax.plot(rec.t_s, rec.theta_tilde_norm)
         ax.set_xlabel("t (s)")
-        ax.set_ylabel("||Theta - Theta_hat||_F")
+        ax.set_ylabel("||Theta - Theta_hat||_F (law coords)")
         ax.grid(alpha=0.3)
         fig.tight_layout()
         paths.append(out_dir / f"{stem}_theta_tilde.png")
@@ -449,7 +449,7 @@ def _paper_figures(runs: PaperRuns, out_dir: Path) -> list[Path]:
                 axes[0].plot(rec.t_s, rec.theta_tilde_norm, **style)
                 if rec.theta_tilde_rel is not None:
                     axes[1].plot(rec.t_s, rec.theta_tilde_rel, **style)
-    axes[0].set_ylabel("||Theta - Theta_hat||_F")
+    axes[0].set_ylabel("||Theta - Theta_hat||_F (law coords)")
     axes[1].set_ylabel("relative (per block)")
     axes[1].set_xlabel("t (s)")
     axes[0].set_title("Inner-model estimation error (MPC: its fixed biased model)", fontsize=10)
@@ -764,10 +764,11 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("## Theta-tilde norm")
     lines.append("")
     lines.append(
-        "||Theta - Theta_hat||_F of the inner model [Phi2 Gamma2] in physical units; Theta is the "
-        "plant's velocity dynamics linearised at the measured velocity every control step (Coriolis "
-        "and quadratic damping included, exact ZOH over the control period, `hil/runner.py`). The "
-        "MPC's is its fixed biased model against the same truth."
+        "||Theta - Theta_hat||_F of the inner model [Phi2 Gamma2] in the adaptive law's normalised "
+        "coordinates (`CascadeMPC.theta_tilde_norm`, the norm eq. 12 bounds; the physical matrix mixes "
+        "units whose entries span 1e-3..1); Theta is the plant's velocity dynamics linearised at the "
+        "measured velocity every control step (Coriolis and quadratic damping included, exact ZOH over "
+        "the control period, `hil/runner.py`). The MPC's is its fixed biased model against the same truth."
     )
     lines.append("")
     lines.append(
@@ -861,9 +862,11 @@ def _shortfalls(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
         out.append(
             "- FF-AMPC's adapted inner model ends further from the plant's linearisation than the biased "
             "initial one (Theta-tilde initial -> final-quarter bound: " + "; ".join(drift) + "). The "
-            "adaptive law fits the one-step prediction of the measured velocity increments, which also carry "
-            "the thruster lag, servo slew, allocation saturation and the disturbance; our Theta is the rigid "
-            "body's alone. Bounded, as the paper says, but not converging to the truth."
+            "adaptive law learns from the delivered wrench through the ESC lag model and only from "
+            "regressors above its excitation threshold, but what is left in the measured velocity "
+            "increments (servo slew inside the period, the wave disturbance, Coriolis coupling the diagonal "
+            "structure leaves out) is fitted too; our Theta is the rigid body's alone. Bounded, as the paper "
+            "says, but in these runs not converging to the truth."
         )
     for key, th in s["theta_tilde_norm"].items():
         if key.endswith("/ffampc") and not th["bounded"]:
