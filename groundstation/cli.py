@@ -127,6 +127,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: wall-clock seconds without a sample from the board that end the run",
     )
     p.add_argument(
+        "--camera-rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="lockstep with --camera: the camera's rate on plant time, to know which control ticks "
+        "have a fix to wait for (default 20, the plant's)",
+    )
+    p.add_argument(
+        "--timer-driven",
+        action="store_true",
+        help="real time: run control steps on the fixed-rate timer only (default: on each SCALED_IMU "
+        "arrival, the timer as fallback)",
+    )
+    p.add_argument(
         "--predict",
         action="store_true",
         help="real time: extrapolate the estimate to the control instant (measured worse in FIL, "
@@ -182,6 +196,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             lockstep=args.lockstep,
             predict=args.predict,
             lockstep_timeout_s=args.lockstep_timeout,
+            camera_rate_hz=args.camera_rate,
+            event_driven=not args.timer_driven,
         )
         result = run_gcs(options, stop=stop)
     except (OatError, OSError, ValueError) as err:
