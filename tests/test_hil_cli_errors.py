@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
 from hil.cli import main
+from hil.cli_types import output_dir
 
 
 def _expect_usage_error(argv: list[str], capsys: pytest.CaptureFixture[str], needle: str) -> None:
@@ -42,9 +44,15 @@ def test_aurora_tilt_must_be_finite_and_in_range(value: str, capsys: pytest.Capt
     _expect_usage_error(["regions", "--aurora-tilt-deg", value], capsys, "argument --aurora-tilt-deg")
 
 
-def test_aurora_tilt_in_range_still_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["regions", "--aurora-tilt-deg", "30", "--plot", str(tmp_path / "new" / "dir")]) == 0
-    assert (tmp_path / "new" / "dir" / "fig5_regions.png").stat().st_size > 0
+def test_aurora_tilt_in_range_still_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["regions", "--aurora-tilt-deg", "30", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["aurora_like"]["tilt_deg"] == 30.0
+
+
+def test_output_dir_is_made_with_its_parents(tmp_path: Path) -> None:
+    assert output_dir(str(tmp_path / "new" / "dir")) == tmp_path / "new" / "dir"
+    assert (tmp_path / "new" / "dir").is_dir()
 
 
 def test_sim_current_must_be_finite(capsys: pytest.CaptureFixture[str]) -> None:
