@@ -417,6 +417,43 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
         for m in (parser.parse_buffer(r.raw) or [])
     ]
     assert flags and all(f & mavlink.OAT_SETPOINT_FLAGS_LOCKSTEP for f in flags)
+    # the board held sample 0 until armed and repeated its telemetry meanwhile: seen once only,
+    # and the first tick answered is plant time 0 (the mission starts where the plant stands)
+    assert result.summary["resends_ignored"] > 0
+    assert stamps[0] == 0
+
+
+@pytest.mark.integration
+def test_realtime_steps_are_driven_by_the_imu_stream(bench: Bench, tmp_path: Path) -> None:
+    """Event-driven: each control step answers a new SCALED_IMU, its arrival -> departure time logged."""
+    result = run_gcs(options(bench, tmp_path, duration_s=2.0))
+    assert result.exit_code == EXIT_OK, result.reason
+    controls = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("control")
+    answered = [r["rx_to_tx_us"] for r in controls if r.get("rx_to_tx_us") is not None]
+    assert len(controls) >= 38
+    # a step on the timer (no new sample) has no arrival to measure from; allow a few under load
+    assert len(answered) >= len(controls) - 3 and result.summary["timer_ticks"] <= 3
+    assert all(a > 0.0 for a in answered)
+    stamps = [r["time_usec"] for r in read_runlog(result.run_dir / RUNLOG_NAME).of_kind("allocation")]
+    assert len(set(stamps)) >= len(stamps) - 3  # each answers its own IMU sample
+    assert result.summary["rx_to_tx_us"]["n"] == len(answered)
+
+
+@pytest.mark.integration
+def test_the_timer_keeps_the_control_rate_when_the_stream_stops(bench: Bench, tmp_path: Path) -> None:
+    """The fallback: with the board silent mid-run, steps go on at the control rate until link loss."""
+    def silence_board() -> None:
+        deadline = time.monotonic() + 20.0
+        while not bench.armed_seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(1.0)  # into the mission
+        bench.ticking.clear()  # no SCALED_IMU, no heartbeat
+
+    threading.Thread(target=silence_board, daemon=True).start()
+    result = run_gcs(options(bench, tmp_path, duration_s=5.0, link_timeout_s=1.0))
+    bench.ticking.set()
+    assert result.exit_code == EXIT_LINK_LOST, result.reason
+    assert result.summary["timer_ticks"] >= 10  # about 1 s of 20 Hz steps without a sample
 
 
 @pytest.mark.integration
