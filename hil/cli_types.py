@@ -11,7 +11,7 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["finite_float", "output_dir"]
+__all__ = ["finite_float", "int_at_least", "output_dir", "positive_float"]
 
 
 def output_dir(text: str) -> Path:
@@ -34,6 +34,29 @@ def finite_float(lo: float = -math.inf, hi: float = math.inf) -> Callable[[str],
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
         if not (math.isfinite(value) and lo <= value <= hi):
             raise argparse.ArgumentTypeError(f"{text!r} must be a finite number in [{lo:g}, {hi:g}]")
+        return value
+
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """A finite float > 0 (durations, rates)."""
+    value = finite_float()(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def int_at_least(lo: int) -> Callable[[str], int]:
+    """An integer type accepting values >= ``lo`` only (e.g. numpy seeds must be >= 0)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value} must be >= {lo}")
         return value
 
     return parse

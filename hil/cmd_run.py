@@ -7,8 +7,9 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any, TextIO
+
+from hil.cli_types import finite_float, int_at_least, output_dir, positive_float
 
 HELP = "run one mission offline (plant, controller, allocation in one process) and print its metrics"
 
@@ -43,17 +44,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model-error",
-        type=float,
+        type=finite_float(),
         default=None,
         metavar="PCT",
         help="bias of the controller's initial model in percent (default: the mission's)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance phases and PID tuning")
     parser.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="simulated seconds (default: the mission's)"
+        "--seed", type=int_at_least(0), default=0, help="seed of the disturbance phases and PID tuning"
+    )
+    parser.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the mission's)",
     )
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON on stdout")
-    parser.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG figures to DIR")
+    parser.add_argument(
+        "--plot", type=output_dir, default=None, metavar="DIR", help="write PNG figures to DIR"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     parser.add_argument(
         "--no-theta-tilde",

@@ -66,3 +66,25 @@ def test_vlink_paths_file_that_cannot_be_written(blocked: Path, capsys: pytest.C
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith("oat-hil vlink: error: cannot write --paths-file"), err
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [
+        ("--duration", "-1"),
+        ("--duration", "0"),
+        ("--duration", "nan"),
+        ("--seed", "-5"),
+        ("--model-error", "nan"),
+    ],
+)
+def test_run_refuses_bad_values_before_the_run(
+    option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _expect_usage_error(["run", "sine", "--no-progress", option, value], capsys, f"argument {option}")
+
+
+def test_run_refuses_an_output_directory_that_cannot_be_made(
+    blocked: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _expect_usage_error(["run", "sine", "--no-progress", "--plot", str(blocked)], capsys, "argument --plot")
