@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
+
+from hil.cli_types import int_at_least, output_dir, positive_float
 
 HELP = "run the paper's experiments offline and write DIR/report.md with tables, figures and its numbers"
 
@@ -17,11 +18,11 @@ def _out(text: str) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``oat-hil paper``."""
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance phases")
+    parser.add_argument("--out", type=output_dir, required=True, metavar="DIR", help="output directory")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the disturbance phases")
     parser.add_argument(
         "--duration",
-        type=float,
+        type=positive_float,
         default=None,
         metavar="S",
         help="override every scenario's duration (for a quick look; the paper's are 40 s)",

@@ -88,3 +88,17 @@ def test_run_refuses_an_output_directory_that_cannot_be_made(
     blocked: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _expect_usage_error(["run", "sine", "--no-progress", "--plot", str(blocked)], capsys, "argument --plot")
+
+
+@pytest.mark.parametrize(("option", "value"), [("--duration", "-1"), ("--seed", "-1")])
+def test_paper_refuses_bad_values_before_the_runs(
+    tmp_path: Path, option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["paper", "--out", str(tmp_path / "p"), "--controllers", "pid", "--no-progress", option, value]
+    _expect_usage_error(argv, capsys, f"argument {option}")
+
+
+def test_paper_refuses_an_output_directory_that_cannot_be_made(
+    blocked: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _expect_usage_error(["paper", "--out", str(blocked), "--controllers", "pid"], capsys, "argument --out")
