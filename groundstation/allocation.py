@@ -516,7 +516,13 @@ class ThrustAllocator:
                 force[i] = min(max(sign * f_lead, -f_max), f_max)
         force_n = np.array(force)
         angle_rad = np.array(angle)
-        achieved = veh.wrench(force_n, angle_rad)
+        # the description's wrench in its linear form, tau = W c with c_i = f_i (sin th_i, cos th_i)
+        # (wrench_matrix; equal to veh.wrench to rounding, tested): one 6x8 product instead of
+        # the batched cross products, which were 9 % of an offline run's loop
+        c_flat = np.empty(2 * len(force))
+        c_flat[0::2] = force_n * np.sin(angle_rad)
+        c_flat[1::2] = force_n * np.cos(angle_rad)
+        achieved = self._w @ c_flat
         residual = full - achieved
         if not self.hold_others:
             residual[self._free_idx] = 0.0
