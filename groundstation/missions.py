@@ -29,6 +29,7 @@ from groundstation.errors import MissionError
 
 __all__ = [
     "BUILTIN_MISSIONS",
+    "MODEL_ERROR_PCT_RANGE",
     "DisturbanceSpec",
     "HelixTrajectory",
     "InitialState",
@@ -56,6 +57,10 @@ BUILTIN_MISSIONS: tuple[str, ...] = (
 )
 
 TrajectoryKind = Literal["sine", "helix", "setpoints"]
+
+#: Accepted bias of the controller's initial model, percent (a sanity range, ours: -100 %
+#: would be a zero, singular model). Shared by mission files and ``oat-hil run --model-error``.
+MODEL_ERROR_PCT_RANGE: tuple[float, float] = (-90.0, 500.0)
 
 
 def _frozen(values: Sequence[float] | FloatArray) -> FloatArray:
@@ -511,8 +516,9 @@ def mission_from_mapping(data: Mapping[str, Any], source: str = "<memory>") -> M
         me = top.table("model_error")
         me.check_keys(("pct",))
         model_error = me.number("pct")
-        if not -90.0 <= model_error <= 500.0:
-            raise me.fail("pct", f"must be in [-90, 500] percent, got {model_error}")
+        lo, hi = MODEL_ERROR_PCT_RANGE
+        if not lo <= model_error <= hi:
+            raise me.fail("pct", f"must be in [{lo:g}, {hi:g}] percent, got {model_error}")
     return Mission(
         name=name,
         dofs=dofs,

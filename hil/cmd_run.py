@@ -19,6 +19,14 @@ def _out(text: str) -> None:
     sys.stdout.write(text + "\n")
 
 
+def _model_error_pct(text: str) -> float:
+    """``--model-error``: finite and in the range a mission file accepts (one range, in missions)."""
+    from groundstation.missions import MODEL_ERROR_PCT_RANGE  # here: keeps ``oat-hil --help`` fast
+
+    lo, hi = MODEL_ERROR_PCT_RANGE
+    return finite_float(lo, hi)(text)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``oat-hil run``."""
     parser.add_argument(
@@ -44,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model-error",
-        type=finite_float(),
+        type=_model_error_pct,
         default=None,
         metavar="PCT",
         help="bias of the controller's initial model in percent (default: the mission's)",

@@ -76,6 +76,7 @@ def test_vlink_paths_file_that_cannot_be_written(blocked: Path, capsys: pytest.C
         ("--duration", "nan"),
         ("--seed", "-5"),
         ("--model-error", "nan"),
+        ("--model-error", "-100"),  # a zero, singular model: OSQP/LinAlgError before
     ],
 )
 def test_run_refuses_bad_values_before_the_run(
