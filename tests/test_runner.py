@@ -297,3 +297,38 @@ def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescrip
     np.testing.assert_array_equal(runs[0].record.eta, runs[1].record.eta)
     np.testing.assert_array_equal(runs[0].record.force_n, runs[1].record.force_n)
     assert not np.array_equal(runs[0].record.eta, runs[2].record.eta)  # other wave phases
+
+
+class _DeliverySpy(_Spy):
+    """A spy that also forwards (and records) the delivered wrench and the Theta-tilde norm."""
+
+    def __init__(self, inner: object) -> None:
+        super().__init__(inner)
+        self.applied: list[np.ndarray] = []
+        self.norms: list[float] = []
+
+    def observe_applied(self, wrench: np.ndarray) -> None:
+        self.applied.append(np.array(wrench))
+        self.inner.observe_applied(wrench)  # type: ignore[attr-defined]
+
+    def theta_tilde_norm(self, phi: np.ndarray, gamma: np.ndarray) -> float:
+        value = float(self.inner.theta_tilde_norm(phi, gamma))  # type: ignore[attr-defined]
+        self.norms.append(value)
+        return value
+
+
+def test_runner_reports_the_delivered_wrench_and_one_theta_tilde(vehicle: VehicleDescription) -> None:
+    """observe_applied gets Allocation.wrench every step; theta_tilde_norm is the controller's own."""
+    from groundstation.controllers import make_controller
+
+    mission = load_mission("depth-orientation")
+    spy = _DeliverySpy(make_controller("ffampc", vehicle, mission.dofs, None, 0, model_error_pct=20.0))
+    res = run_mission(mission, RunOptions(controller="ffampc", duration_s=3.0), vehicle, controller=spy)
+    rec = res.record
+    assert len(spy.applied) == len(rec.t_s) == 60
+    np.testing.assert_array_equal(np.array(spy.applied), rec.wrench_alloc)
+    assert np.any(np.abs(rec.wrench_alloc - rec.wrench_cmd) > 1e-3)  # delivered is not always the command
+    np.testing.assert_array_equal(np.array(spy.norms), rec.theta_tilde_norm)
+    # a controller without the methods runs unchanged (PID: no model, no Theta-tilde)
+    pid = run_mission(mission, RunOptions(controller="pid", duration_s=1.0), vehicle)
+    assert np.all(np.isnan(pid.record.theta_tilde_norm))
