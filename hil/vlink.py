@@ -40,6 +40,7 @@ from __future__ import annotations
 import errno
 import logging
 import math
+import numbers
 import os
 import selectors
 import threading
@@ -345,6 +346,11 @@ class VirtualNullModem:
         self._links_made: list[Path] = []
         self.path_a = ""
         self.path_b = ""
+        # numpy's SeedSequence takes integers >= 0 only: refused here, before any pty is opened
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0
+        ):
+            raise VlinkConfigError(f"seed must be an integer >= 0 (or None), got {seed!r}")
 
     # ------------------------------------------------------------ lifecycle
 

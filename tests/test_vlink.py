@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import math
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -407,6 +409,17 @@ def test_stop_is_idempotent_and_discards_what_is_in_flight(no_leaks: None) -> No
 def test_bad_impairments_are_refused(kwargs: dict) -> None:
     with pytest.raises(VlinkConfigError):
         Impairments(**kwargs)
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "7", True])
+def test_bad_seed_is_refused_before_any_pty_is_opened(seed: object) -> None:
+    """numpy refuses negative seeds only in start(), after the ptys were open (they leaked)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ResourceWarning)  # a half-built modem must not warn on GC
+        with pytest.raises(VlinkConfigError, match="seed"):
+            VirtualNullModem(seed=seed)  # type: ignore[arg-type]
+        gc.collect()
+    assert VirtualNullModem(seed=np.int64(3)).seed == 3  # numpy integers are integers
 
 
 def test_cli_prints_paths_writes_file_relays_and_reports_on_sigterm(tmp_path: Path) -> None:
