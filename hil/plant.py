@@ -11,6 +11,7 @@ A small stepping object around the pure physics of :mod:`hil.dynamics`,
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,6 +120,9 @@ class PlantConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt_s) and 0.0 < self.dt_s <= 0.1):
             raise PlantConfigError(f"dt_s must be in (0, 0.1] s, got {self.dt_s}")
+        s = self.seed  # numpy's SeedSequence takes integers >= 0 only; refused here, not mid-start
+        if s is not None and (isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 0):
+            raise PlantConfigError(f"seed must be an integer >= 0 (or None), got {s!r}")
 
 
 def kernel_inputs(model: PlantModel, disturbance: Disturbance, dt_s: float) -> FloatArray:

@@ -259,6 +259,10 @@ def test_bad_config_is_refused() -> None:
         PlantConfig(dt_s=0.0)
     with pytest.raises(PlantConfigError):
         PlantConfig(dt_s=float("nan"))
+    for seed in (-1, 2.5, True):  # numpy would refuse these only when the plant starts
+        with pytest.raises(PlantConfigError, match="seed"):
+            PlantConfig(seed=seed)  # type: ignore[arg-type]
+    assert PlantConfig(seed=np.int64(4)).seed == 4
     with pytest.raises(PlantConfigError):
         WaveConfig(period_s=(0.0,) * 6)
     with pytest.raises(PlantConfigError):
