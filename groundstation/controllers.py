@@ -205,6 +205,34 @@ def _prepare_kernel(
         dx_s[a] = dx / sy[a]
 
 
+@numba.njit(cache=True)
+def _regressor_kernel(
+    applied: FloatArray,
+    thrust: FloatArray,
+    prev_eff: FloatArray,
+    prev_dnu: FloatArray,
+    dnu: FloatArray,
+    ra: FloatArray,
+    rb: float,
+    lag_mean: float,
+    lag_decay: float,
+    dtau_out: FloatArray,
+    regressor: FloatArray,
+    measured: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """The delivered wrench through the ESC lag (see ``CascadeMPC``) and the law's regressor, in place."""
+    d = applied.shape[0]
+    for i in range(d):
+        diff = thrust[i] - applied[i]
+        eff = applied[i] + diff * lag_mean  # mean wrench over the period
+        thrust[i] = applied[i] + diff * lag_decay  # the lag state at the period's end
+        dtau_out[i] = eff - prev_eff[i]
+        prev_eff[i] = eff
+        regressor[i] = prev_dnu[i] / ra[i]
+        regressor[d + i] = dtau_out[i] / rb
+        measured[i] = dnu[i] / ra[i]
+
+
 @functools.lru_cache(maxsize=32)
 def _box_cached(
     positions: tuple[tuple[float, ...], ...],
@@ -461,6 +489,8 @@ class CascadeMPC:
         self._applied_s = np.zeros(d)  # wrench delivered for the last command (scaled)
         self._thrust_s = np.zeros(d)  # lag state: the wrench the thrusters give at the period start
         self._prev_eff_s = np.zeros(d)  # mean delivered wrench over the previous period
+        self._regressor_buf = np.zeros(2 * d)
+        self._measured_buf = np.zeros(d)
 
     # -------------------------------------------------------------- helpers
 
@@ -531,15 +561,6 @@ class CascadeMPC:
         if np.all(np.isfinite(w)):
             self._applied_s = w / self._st
 
-    def _delivered_increment(self) -> FloatArray:
-        """Increment of the mean wrench delivered over the last period (through the ESC lag)."""
-        a, f = self._applied_s, self._thrust_s
-        eff = a + (f - a) * self._lag_mean
-        self._thrust_s = a + (f - a) * self._lag_decay
-        inc = eff - self._prev_eff_s
-        self._prev_eff_s = eff
-        return inc
-
     def reset(self, state: VehicleState) -> None:
         """Forget history and the adapted model; start from ``state``."""
         eta, nu = _check_state(state)
@@ -586,11 +607,14 @@ class CascadeMPC:
         adapt_gain = 0.0
         adapt_xx = 0.0
         x_tilde_norm = 0.0
-        if not first:
-            self._prev_dtau_s = self._delivered_increment()
+        regressor, measured = self._regressor_buf, self._measured_buf
+        if not first:  # the delivered wrench's increment through the ESC lag (see __init__)
+            _regressor_kernel(
+                self._applied_s, self._thrust_s, self._prev_eff_s, self._prev_dnu_s, dnu_s, self._ra,
+                self._rb, self._lag_mean, self._lag_decay, self._prev_dtau_s, regressor, measured,
+            )  # fmt: skip
         if self.adaptive and not first:
-            regressor = np.concatenate([self._prev_dnu_s / self._ra, self._prev_dtau_s / self._rb])
-            st = self.estimator.update(regressor, dnu_s / self._ra)
+            st = self.estimator.update(regressor, measured)
             adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
             x_tilde_norm = math.sqrt(float(st.x_tilde @ st.x_tilde))
             if st.updated:
@@ -604,9 +628,7 @@ class CascadeMPC:
         else:
             ref_in = np.vstack([u_ref_seq_s, np.repeat(u_ref_seq_s[-1:], n_in - u_ref_seq_s.shape[0], 0)])
         sol_i = self.inner.solve(dnu_s, nu_s, self._tau_s, ref_in)
-        dtau_s = sol_i.delta_v[0]
-        tau_s = np.clip(self._tau_s + dtau_s, -1.0, 1.0)
-        dtau_s = tau_s - self._tau_s
+        tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
 
         self._prev_eta = eta.copy()
         self._prev_nu_s = nu_s
@@ -632,7 +654,7 @@ class CascadeMPC:
             "adapt_gain": adapt_gain,
             "adapt_regressor_norm_sq": adapt_xx,
             "adapt_x_tilde_norm": x_tilde_norm,
-            "tau_saturated": float(np.any(np.abs(tau_s) >= 1.0 - 1e-9)),
+            "tau_saturated": float(np.abs(tau_s).max() >= 1.0 - 1e-9),
         }
         return ControlOutput(wrench=wrench, internals=internals)
 
