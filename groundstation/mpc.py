@@ -34,6 +34,7 @@ dense where entries may become zero; ``solve`` updates ``q, l, u`` and warm-star
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -536,7 +537,7 @@ class IncrementalMPC:
         if relaxed:
             status = f"terminal_relaxed:{status}"
         t1 = time.perf_counter_ns()
-        if x is None or not np.all(np.isfinite(x)):
+        if x is None or not math.isfinite(float(x.sum())):  # NaN and inf propagate into the sum
             _log.warning("OSQP returned no usable solution (%s): holding the input", status)
             x = np.zeros(self._nvar)
         dv = np.empty((self.nc_horizon, self.m))
