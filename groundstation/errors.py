@@ -9,7 +9,18 @@ from __future__ import annotations
 
 from protocol.errors import OatError
 
-__all__ = ["AllocationError", "GroundstationError"]
+__all__ = [
+    "AllocationError",
+    "BoardDisarmedError",
+    "ControllerConfigError",
+    "ControllerError",
+    "EstimationError",
+    "GcsError",
+    "GroundstationError",
+    "LinkLostError",
+    "MissionError",
+    "TelemetryError",
+]
 
 
 class GroundstationError(OatError):

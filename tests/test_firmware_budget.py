@@ -25,6 +25,8 @@ from protocol.vehicle import VehicleDescription
 BAUD = 57600  # DESIGN section 5: SiK-style radio default
 LIMIT = 0.70  # DESIGN section 5
 SETPOINT_RATE_HZ = 20.0  # the GCS control loop (DESIGN section 4 / issue text)
+# oat-gcs heartbeats four times per FS_GCS_TIMEOUT (groundstation/loop.py): 4 Hz at the 1 s default.
+GCS_HEARTBEAT_HZ = 4.0
 KEY = bytes(range(32))
 _n = itertools.count()
 
@@ -35,7 +37,7 @@ def budget_streams(params: ParamTable) -> dict[str, float]:
     STATUSTEXT at 1 Hz is an allowance for sporadic traffic (acks, texts), not a stream.
     """
     rates = stream_rates_from_params(params.as_dict())
-    rates["HEARTBEAT"] += 1.0  # the GCS's own 1 Hz heartbeat
+    rates["HEARTBEAT"] += GCS_HEARTBEAT_HZ  # the GCS's own heartbeat
     rates["OAT_VECTOR_SETPOINT"] = SETPOINT_RATE_HZ
     rates["STATUSTEXT"] = 1.0
     return rates
@@ -65,7 +67,7 @@ def test_measured_wire_use_matches_the_budget(vehicle: VehicleDescription, tmp_p
         for k in range(int(duration_s * 100)):
             t = k * 0.01
             sensors.publish()
-            if k % 100 == 0:
+            if k % round(100 / GCS_HEARTBEAT_HZ) == 0:
                 data = gcs.encode(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3))
                 gcs_end.send(data)
                 up += len(data)
