@@ -48,6 +48,7 @@ def record(
     """Closed loop on the plant: the (state, window) pairs the controller saw."""
     mission = load_mission(mission_name)
     ctrl = make_controller("ffampc", vehicle, mission.dofs, config, model_error_pct=20.0)
+    assert isinstance(ctrl, CascadeMPC)
     alloc = ThrustAllocator(vehicle, mission.dofs)
     plant = Plant(vehicle, PlantConfig(dt_s=0.001), initial=PlantState.from_eta(mission.initial.eta))
     dt = ctrl.dt_s

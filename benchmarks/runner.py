@@ -20,6 +20,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -60,9 +61,10 @@ def measure(repeats: int = 5) -> dict[str, Any]:
     vehicle = load_vehicle()
     mission = load_mission(MISSION)
     options = RunOptions(controller="ffampc")
-    run_mission(mission, RunOptions(controller="ffampc", duration_s=1.0), vehicle)  # warm-up: numba cache, imports
+    # warm-up: numba cache, imports
+    run_mission(mission, RunOptions(controller="ffampc", duration_s=1.0), vehicle)
     whole, loop, ctrl_s, alloc_s, rest_s, base = [], [], [], [], [], []
-    metrics: dict[str, Any] = {}
+    metrics: Mapping[str, Any] = {}
     for _ in range(repeats):
         t0 = time.perf_counter()
         res = run_mission(mission, options, vehicle)
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res, indent=2))
     else:
         print(
-            f"{res['mission']} {res['simulated_s']:.0f} s with FF-AMPC: median {res['run_mission_wall_s']['median']:.2f} s "
+            f"{res['mission']} {res['simulated_s']:.0f} s with FF-AMPC: "
+            f"median {res['run_mission_wall_s']['median']:.2f} s "
             f"wall (target {TARGET_WALL_S} s), plant alone {res['baseline_plant_alone_s']['median']:.2f} s, "
             f"x{res['run_over_plant_alone']:.2f}"
         )

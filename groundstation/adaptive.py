@@ -137,6 +137,7 @@ class AdaptiveEstimator:
         x_tilde = np.empty(self.theta_hat.shape[0])
         out = self._out
         _update_kernel(
-            self.theta_hat, x, y, self.lam, self.bound, self.dead_zone, self.min_excitation, self._lower, self._upper, x_tilde, out
-        )
+            self.theta_hat, x, y, self.lam, self.bound, self.dead_zone, self.min_excitation,
+            self._lower, self._upper, x_tilde, out,
+        )  # fmt: skip
         return AdaptiveStep(x_tilde, float(out[0]), float(out[1]), float(out[2]), bool(out[3]))

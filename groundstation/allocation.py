@@ -350,7 +350,7 @@ def _target_angle(
     if over <= margin and abs(prev) >= limit - margin:
         return math.copysign(limit, cont)  # hold at the limit: no 180 deg flip for a small crossing
     if over <= hold and abs(prev) >= limit - hold and abs(exact - prev) > step + 1e-12:
-        return math.copysign(limit, cont)  # the flip would not finish this step: hold instead  # hold at the limit: no 180 deg flip for a small crossing
+        return math.copysign(limit, cont)  # the flip would not finish this step: hold instead
     return exact
 
 

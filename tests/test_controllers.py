@@ -236,7 +236,8 @@ def test_cascade_tracks_depth_orientation_on_a_linear_plant(
 ) -> None:
     dofs = CASES["4dof"]
     # this linear plant applies the wrench at once: no ESC lag to compensate
-    config = dataclasses.replace(config, adaptive=dataclasses.replace(config.adaptive, lag_compensation=False))
+    adaptive = dataclasses.replace(config.adaptive, lag_compensation=False)
+    config = dataclasses.replace(config, adaptive=adaptive)
     ctrl = make_controller(name, vehicle, dofs, config, model_error_pct=20.0)
     assert isinstance(ctrl, CascadeMPC)
     phi, gamma = inner_model(vehicle, ctrl.dt_s, dofs)  # the true model: unbiased
@@ -398,11 +399,12 @@ def _lagged_closed_loop(
 def test_adaptation_learns_the_delivered_wrench_through_the_esc_lag(
     vehicle: VehicleDescription, config: ControllerConfig
 ) -> None:
-    """With observe_applied and the lag model Gamma_hat approaches the plant's; without, it learns the artefacts."""
-    efficiency = np.array([1.0, 0.6, 1.0, 1.0])  # roll delivers 60 % of what was asked (an allocation shortfall)
+    """With observe_applied and the lag model Gamma_hat nears the plant's; without, it learns artefacts."""
+    efficiency = np.array([1.0, 0.6, 1.0, 1.0])  # roll delivers 60 % of the command (an allocation shortfall)
     ratios = {}
     for fixed in (True, False):
-        cfg = dataclasses.replace(config, adaptive=dataclasses.replace(config.adaptive, lag_compensation=fixed))
+        adaptive = dataclasses.replace(config.adaptive, lag_compensation=fixed)
+        cfg = dataclasses.replace(config, adaptive=adaptive)
         ctrl = make_controller("ffampc", vehicle, CASES["4dof"], cfg, model_error_pct=20.0)
         assert isinstance(ctrl, CascadeMPC)
         ratios[fixed] = _lagged_closed_loop(ctrl, vehicle, efficiency, observe=fixed, steps=300)
@@ -411,7 +413,7 @@ def test_adaptation_learns_the_delivered_wrench_through_the_esc_lag(
     initial = 1.0 / 1.2 - 1.0  # the biased model: M x 1.2
     assert np.all(err_fixed < 0.1), ratios[True]  # within 10 % of the plant's input matrix
     assert np.all(err_fixed < abs(initial))  # and nearer than the biased start
-    assert np.max(err_old) > 2 * np.max(err_fixed), ratios[False]  # the command-based law was fitting artefacts
+    assert np.max(err_old) > 2 * np.max(err_fixed), ratios[False]  # the command-based law fitted artefacts
     ctrl = make_controller("ffampc", vehicle, CASES["4dof"], config)
     with pytest.raises(ValueError):
         ctrl.observe_applied(np.zeros(3))
