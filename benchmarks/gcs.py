@@ -9,10 +9,13 @@ OAT_VECTOR_SETPOINT answering that sample returns; each step logs the difference
 time (``step_time_us``) and the allocation's (``allocation.solve_time_us``).
 
 The peer is the real board (``firmware_sim.board.Board``, on the wall clock as
-``oat-firmware`` runs it, idle time waiting on the link) over a signed in-memory link
-(``protocol.links.MemoryLink``, no serial pacing: the figure is the GCS's, not the
-radio's), with a still vehicle's sensors on a python-can virtual bus at 100 Hz. The
-GCS runs event-driven (a step on each SCALED_IMU, 20 Hz). Target: median <= 2 ms.
+``oat-firmware`` runs it, idle time waiting on the link) with a still vehicle's sensors on
+a python-can virtual bus at 100 Hz, over a signed link without serial pacing (the figure is
+the GCS's, not the radio's): by default the board runs in its own process over TCP on
+loopback (``--board process``), as on the vehicle where it does not share the GCS's
+interpreter lock; ``--board inproc`` runs it in a thread of the GCS's process over a
+``protocol.links.MemoryLink`` (measured about the same, 0.2-0.4 ms faster: no TCP). The GCS runs
+event-driven (a step on each SCALED_IMU, 20 Hz). Target: median <= 2 ms.
 
 Baseline, measured in the same run: the bare codec work of one answer, i.e. decoding
 one signed SCALED_IMU frame and encoding one signed setpoint (``protocol.mavlink_codec``),
@@ -77,6 +80,36 @@ def codec_baseline_us(key: bytes, n: int = 3000) -> dict[str, float | int | None
     return _stats(times)
 
 
+def _free_tcp_port() -> int:
+    # the kernel picks a free port; another process could take it first (acceptable here)
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _board_process(link_spec: str, key: bytes, stop: Any) -> None:
+    """Child process: the real board and the sensors until ``stop`` (a multiprocessing Event) is set."""
+    vehicle = load_vehicle()
+    channel = f"bench-gcs-child-{os.getpid()}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+    link = open_link(link_spec)
+    node = CanNode(buses[0], vehicle.can_node_ids["board"])
+    params = ParamTable(default_param_specs(vehicle))
+    board = Board(vehicle, params, link, node, signing=SigningConfig(key=key))
+    runner = _BoardRunner(board, SensorFeeder(buses[1], vehicle))
+    runner.thread.start()
+    try:
+        stop.wait()
+    finally:
+        runner.stop.set()
+        runner.thread.join(5.0)
+        for bus in buses:
+            bus.shutdown()
+        link.close()
+
+
 class _BoardRunner:
     """The real board on the wall clock, as ``oat-firmware``'s loop runs it, and the sensors at 100 Hz."""
 
@@ -100,40 +133,76 @@ class _BoardRunner:
                 self.board.wait_link(min(wait, 0.01), lambda: time.monotonic() - t0)
 
 
-def gcs_answer_time(duration_s: float, controller: str, work: Path) -> dict[str, Any]:
+def gcs_answer_time(
+    duration_s: float, controller: str, work: Path, board_mode: str = "process"
+) -> dict[str, Any]:
     """One real-time GCS run against the real board; the answer-time figures from its run log."""
-    vehicle = load_vehicle()
-    key_path = work / f"key-{controller}"
+    import multiprocessing
+
+    key_path = work / f"key-{controller}-{board_mode}"
     write_key(key_path, overwrite=True)
     key = load_key(key_path)
-    name = f"bench-gcs-{os.getpid()}-{next(_names)}"
-    board_link = open_link(f"memory:{name}")
-    channel = f"bench-gcs-bus-{next(_names)}"
-    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
-    params = ParamTable(default_param_specs(vehicle))
-    board = Board(vehicle, params, board_link, CanNode(buses[0], vehicle.can_node_ids["board"]),
-                  signing=SigningConfig(key=key))  # fmt: skip
-    runner = _BoardRunner(board, SensorFeeder(buses[1], vehicle))
-    runner.thread.start()
+    cleanup: list[Any] = []
+    if board_mode == "process":
+        port = _free_tcp_port()
+        ctx = multiprocessing.get_context("spawn")
+        stop = ctx.Event()
+        child = ctx.Process(target=_board_process, args=(f"tcpin:127.0.0.1:{port}", key, stop), daemon=True)
+        child.start()
+        connect = f"tcp:127.0.0.1:{port}"
+        deadline = time.monotonic() + 30.0
+        while True:  # the child imports and opens its server first
+            try:
+                open_link(connect).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or not child.is_alive():
+                    raise
+                time.sleep(0.1)
+        def _stop_child() -> None:
+            stop.set()
+            child.join(10.0)
+
+        cleanup.append(_stop_child)
+    else:
+        vehicle = load_vehicle()
+        name = f"bench-gcs-{os.getpid()}-{next(_names)}"
+        board_link = open_link(f"memory:{name}")
+        channel = f"bench-gcs-bus-{next(_names)}"
+        buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+        node = CanNode(buses[0], vehicle.can_node_ids["board"])
+        params = ParamTable(default_param_specs(vehicle))
+        board = Board(vehicle, params, board_link, node, signing=SigningConfig(key=key))
+        runner = _BoardRunner(board, SensorFeeder(buses[1], vehicle))
+        runner.thread.start()
+        connect = f"memory:{name}"
+
+        def _stop_inproc() -> None:
+            runner.stop.set()
+            runner.thread.join(5.0)
+            for bus in buses:
+                bus.shutdown()
+            board_link.close()
+
+        cleanup.append(_stop_inproc)
     try:
-        options = GcsOptions(connect=f"memory:{name}", run_dir=work / f"run-{controller}",
+        options = GcsOptions(connect=connect, run_dir=work / f"run-{controller}-{board_mode}",
                              mission="depth-orientation", controller=controller, duration_s=duration_s,
                              signing_key=key_path, status=False)  # fmt: skip
         result = run_gcs(options)
     finally:
-        runner.stop.set()
-        runner.thread.join(5.0)
-        for bus in buses:
-            bus.shutdown()
-        board_link.close()
+        for fn in cleanup:
+            fn()
     log = read_runlog(result.run_dir / RUNLOG_NAME)
     controls = log.of_kind("control")
     allocs = log.of_kind("allocation")
     rx_tx = [float(r["rx_to_tx_us"]) for r in controls if r.get("rx_to_tx_us") is not None]
     ctrl = [float(r["step_time_us"]) for r in controls if r.get("step_time_us") is not None]
+    before = [float(r["rx_to_step_us"]) for r in controls if r.get("rx_to_step_us") is not None]
     alloc = [float(r["solve_time_us"]) for r in allocs if r.get("solve_time_us") is not None]
     out: dict[str, Any] = {
         "controller": controller,
+        "board": board_mode,
         "exit_code": result.exit_code,
         "reason": result.reason,
         "steps": len(controls),
@@ -141,6 +210,7 @@ def gcs_answer_time(duration_s: float, controller: str, work: Path) -> dict[str,
         "timer_ticks": result.summary.get("timer_ticks"),
         "overruns": result.summary.get("overruns"),
         "rx_to_tx_us": _stats(rx_tx),
+        "arrival_to_step_start_us": _stats(before),
         "controller_us": _stats(ctrl),
         "allocation_us": _stats(alloc),
         "target_median_us": 2000.0,
@@ -159,6 +229,7 @@ def main() -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--duration", type=float, default=10.0, help="mission seconds per controller (default 10)")
     p.add_argument("--controllers", default="ffampc,pid", help="comma-separated (default ffampc,pid)")
+    p.add_argument("--board", default="process", help="process, inproc, or both, comma-separated")
     args = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-gcs-") as tmp:
         work = Path(tmp)
@@ -166,7 +237,11 @@ def main() -> int:
         result: dict[str, Any] = {
             "load_average": os.getloadavg(),
             "baseline_codec_round_trip_us": codec_baseline_us(load_key(work / "baseline.key")),
-            "runs": [gcs_answer_time(args.duration, c, work) for c in args.controllers.split(",")],
+            "runs": [
+                gcs_answer_time(args.duration, c, work, b)
+                for b in args.board.split(",")
+                for c in args.controllers.split(",")
+            ],
         }
     base = result["baseline_codec_round_trip_us"]["median"]
     for r in result["runs"]:
@@ -177,8 +252,9 @@ def main() -> int:
     else:
         print(f"codec baseline {base:.0f} us")
         for r in result["runs"]:
-            print(f"{r['controller']}: rx->tx median {r['rx_to_tx_us']['median']} us, p99 {r['rx_to_tx_us']['p99']} us, "
-                  f"controller {r['controller_us']['median']} us, allocation {r['allocation_us']['median']} us")  # fmt: skip
+            rt, ct, al = r["rx_to_tx_us"], r["controller_us"], r["allocation_us"]
+            print(f"{r['controller']}: rx->tx median {rt['median']} us, p99 {rt['p99']} us, "
+                  f"controller {ct['median']} us, allocation {al['median']} us")  # fmt: skip
     return 0
 
 

@@ -315,6 +315,11 @@ class GcsLink:
                     # a well-framed message with content we cannot use: counted, never fatal
                     self.dispatch_errors += 1
                     _log.warning("%s: %s dropped: %s", self.name, msg.get_type(), err)
+                if msg.get_type() in _IMU_TYPES:
+                    # let the control step this sample wakes run now, before the rest of this
+                    # read (pressure, status) is decoded and fed: without it the step waited
+                    # for the GIL until this thread blocked again
+                    time.sleep(0)
 
     def local_time(self, msg: Any, now_s: float) -> float:
         """The message's own timestamp on the local clock (its arrival time when it has none)."""
@@ -1019,6 +1024,7 @@ class _Run:
               time_usec: int | None) -> None:  # fmt: skip
         """One control period: controller, allocation, setpoint, logs, status line."""
         assert self.board is not None
+        step_perf = time.perf_counter()
         self._mission_t = t
         dofs = self.mission.dofs
         state = VehicleState(t, self.unwrap(est.eta), est.nu)
@@ -1036,6 +1042,11 @@ class _Run:
         # packet arrival (the read that delivered the state's IMU sample) -> setpoint written;
         # None when this step did not answer a new sample (the timer's fallback, or lockstep)
         rx_to_tx_us = (sent - arrival) * 1e6 if arrival is not None and arrival > 0.0 else None
+        # of which before this step began: the estimator's update in the receive thread, the
+        # hand-over to this thread, the heartbeat and health checks
+        rx_to_step_us = None
+        if arrival is not None and rx_to_tx_us is not None:
+            rx_to_step_us = (step_perf - arrival) * 1e6
         if rx_to_tx_us is not None:
             with self.est_lock:
                 self._imu_arrival_perf.pop(est.t_s, None)  # answered once
@@ -1056,7 +1067,7 @@ class _Run:
                 _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
         logged = ControlOutput(out.wrench, _scalar_internals(out))
         self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
-                         overrun=overrun, rx_to_tx_us=rx_to_tx_us)  # fmt: skip
+                         overrun=overrun, rx_to_tx_us=rx_to_tx_us, rx_to_step_us=rx_to_step_us)  # fmt: skip
         self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
                             saturated=alloc.saturated, wrench=alloc.wrench, seq=seq,
                             time_usec=self.last_setpoint_usec)  # fmt: skip
