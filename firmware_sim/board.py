@@ -542,8 +542,6 @@ class Board:
                     data = b""
                 for msg in self.codec.decode(data) if data else ():
                     self._safe_handle(msg, svc())
-                    if self.safety.armed:
-                        break
         finally:
             self._holding = False
         # Armed: from here on the board runs on plant time, from the held sample.
