@@ -342,7 +342,8 @@ class PlantNode:
                 hint = "is it running?"
                 if first:
                     what = f"first {what}"
-                    hint = "has it started, on this bus, with --lockstep?"
+                    hint = ("has it started, on this bus, with --lockstep? (a lockstep board holds the first "
+                            "sample until a GCS has armed it: is the GCS running?)")
                 raise LockstepTimeoutError(
                     f"board (CAN node {self.board_node_id})", self._clock() - t_start, what, hint
                 )
