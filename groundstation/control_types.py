@@ -82,3 +82,10 @@ class Controller(Protocol):
     def step(self, state: VehicleState, window: ReferenceWindow) -> ControlOutput:
         """One control period: the wrench to apply until the next call."""
         ...
+
+    def observe_applied(self, wrench: FloatArray) -> None:
+        """After each step: the wrench the allocation actually delivered (``Allocation.wrench``).
+
+        Adaptive controllers learn from it; others ignore it.
+        """
+        ...

@@ -728,6 +728,9 @@ class PidController:
         self.integral_limit = config.pid.integral_limit * self.tau_max
         self._integral = np.zeros(len(self._idx))
 
+    def observe_applied(self, wrench: ArrayLike) -> None:
+        """PID learns nothing from the delivered wrench (the Controller contract's hook)."""
+
     def reset(self, state: VehicleState) -> None:
         """Clear the integrators."""
         _check_state(state)

@@ -342,7 +342,6 @@ def _loop(
     progress: Callable[[float], None] | None,
 ) -> None:
     """The control loop of :func:`run_mission`, filling ``rec`` and ``saturated`` in place."""
-    observe = getattr(ctrl, "observe_applied", None)
     law_norm = getattr(ctrl, "theta_tilde_norm", None)
     for k in range(n_steps):
         t = float(t_grid[k])
@@ -355,8 +354,7 @@ def _loop(
         c1 = time.perf_counter()
         alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
         c2 = time.perf_counter()
-        if observe is not None:
-            observe(alloc.wrench)  # the adaptive law learns from what was delivered
+        ctrl.observe_applied(alloc.wrench)  # the adaptive law learns from what was delivered
         rec["step_time_us"][k] = (c1 - c0) * 1e6
         rec["allocation_time_us"][k] = (c2 - c1) * 1e6
         esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]

@@ -173,6 +173,9 @@ class _Spy:
         out: ControlOutput = self.inner.step(state, window)  # type: ignore[attr-defined]
         return out
 
+    def observe_applied(self, wrench: np.ndarray) -> None:
+        self.inner.observe_applied(wrench)  # type: ignore[attr-defined]
+
 
 @pytest.mark.slow
 def test_depth_orientation_ffampc_40s_run(vehicle: VehicleDescription) -> None:
