@@ -105,8 +105,8 @@ class Tap:
 
     def _run(self) -> None:
         sel = selectors.DefaultSelector()
-        for side in self.sides:
-            sel.register(side.src, selectors.EVENT_READ, side)
+        for each in self.sides:
+            sel.register(each.src, selectors.EVENT_READ, each)
         while not self._stop.is_set():
             for key, _ in sel.select(0.05):
                 side: _Side = key.data
@@ -182,8 +182,8 @@ def _latency(tap: Tap, baud: int) -> dict[str, Any]:
         ms = round(sp.time_usec / 1000.0)
         i = int(np.searchsorted(imu_ms, ms))
         # the GCS maps board time to its own clock and back (ClockMapper): within a few ms
-        cand = sorted((abs(int(imu_ms[j]) - ms), j) for j in (i - 1, i) if 0 <= j < len(imus))
-        cand = [j for d, j in cand if d <= 3]
+        near = sorted((abs(int(imu_ms[j]) - ms), j) for j in (i - 1, i) if 0 <= j < len(imus))
+        cand = [j for d, j in near if d <= 3]
         if not cand:
             continue
         t_imu, imu = imus[cand[0]]
