@@ -1036,6 +1036,7 @@ class _Run:
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
+        self.controller.observe_applied(alloc.wrench)  # the adaptive law learns what was delivered
         done = self.clock()
         with self.est_lock:
             arrival = self._imu_arrival_perf.get(est.t_s)
