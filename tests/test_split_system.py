@@ -133,17 +133,40 @@ def test_depth_orientation_truth_matches_the_gcs_estimate(depth_run: dict[str, A
     assert s["truth"]["samples"] > 250
 
 
-def test_depth_orientation_settles_within_the_paper_bands(depth_run: dict[str, Any]) -> None:
-    """Paper IV-A-2: depth within 2 %, orientation within 5 % of the initial error, measured on the truth."""
-    settled = depth_run["summary"]["truth"]["settled_within"]
-    missing = {
-        dof: band for dof, band in PAPER_BANDS.items() if settled[dof][f"{band:g}"] is None
-    }  # None: not held to the end of the run
-    if missing:
-        pytest.xfail(
-            f"not settled within the paper's bands {missing} over the wire (settled_within = {settled}); "
-            "the offline run settles (z 2 % at 6.8 s): see docs/split-system.md"
-        )
+@pytest.fixture(scope="module")
+def depth_lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The depth-orientation mission over the real split in lockstep (20 s of plant time)."""
+    s = run_up(UpConfig(log_dir=tmp_path_factory.mktemp("up-depth-lockstep"), mission="depth-orientation",
+                        duration_s=20.0, lockstep=True, pacing=False, baud=115200, plot=False,
+                        timeout_s=150.0, seed=0))  # fmt: skip
+    assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
+    return s
+
+
+def test_depth_orientation_angles_settle_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
+    """Paper IV-A-2: orientation within 5 % of its initial error, held to the end, on the plant's truth."""
+    settled = depth_lockstep_run["truth"]["settled_within"]
+    for dof in ("roll", "pitch", "yaw"):
+        assert settled[dof][f"{PAPER_BANDS[dof]:g}"] is not None, (dof, settled)
+
+
+def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: dict[str, Any]) -> None:
+    """Depth through the wire holds 10 % of its 0.25 m initial error (the offline run holds 2 %)."""
+    settled = depth_lockstep_run["truth"]["settled_within"]
+    assert settled["z"]["0.1"] is not None, settled
+
+
+_DEPTH_SHORTFALL = (
+    "known shortfall: through the wire (estimated state: depth from pressure, velocity from the KF) depth "
+    "swings about +-10 mm under the 5 s wave disturbance, outside the paper's 2 % band (5 mm); offline, "
+    "with the true state, FF-AMPC holds 0.5 mm. See docs/split-system.md."
+)
+
+
+@pytest.mark.xfail(strict=True, reason=_DEPTH_SHORTFALL)
+def test_depth_orientation_depth_settles_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
+    settled = depth_lockstep_run["truth"]["settled_within"]
+    assert settled["z"][f"{PAPER_BANDS['z']:g}"] is not None, settled
 
 
 # ---------------------------------------------------------------- faults
