@@ -243,12 +243,10 @@ def test_gcs_survives_a_restart_of_the_firmware(tmp_path: Path, down_s: float) -
         # plant's 100 Hz IMU rate), the thrusters are driven again
         settle = round((down_s + 2.0) * 100)
         driven_after = [r for r in after[settle:] if not _neutral(r)]
-        if not driven_after:
-            pytest.xfail(
-                "oat-gcs completed (exit 0, 'completed') although the restarted board stayed disarmed "
-                f"(neutral at the plant from the restart to the end); events {counter.events[-6:]}: "
-                "it neither re-arms nor reports the lost arming"
-            )
+        assert driven_after, (
+            "oat-gcs completed (exit 0) although the restarted board stayed disarmed (neutral at the plant "
+            f"from the restart to the end); events {counter.events[-6:]}"
+        )
     else:
         assert code in (2, 3), stderr
         assert "link lost" in stderr or "board" in stderr, stderr
