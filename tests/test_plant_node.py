@@ -348,7 +348,7 @@ def test_realtime_follows_the_wall_clock_and_applies_commands(vehicle: VehicleDe
     assert stats.published["imu"] + stats.skipped_events == 60  # a stall on a busy machine skips
     assert stats.commands_applied == 1
     assert np.all(node.plant.state.thrust_n > 0.0)
-    assert stats.late_events >= 0 and math.isfinite(stats.max_lateness_s)
+    assert math.isfinite(stats.max_lateness_s)  # lateness is measured (a stall would show here)
     assert sum(isinstance(r.message, RawImu) for r in received) >= stats.published["imu"] - 3
 
 
@@ -518,7 +518,8 @@ def test_lockstep_against_the_real_firmware_process(tmp_path) -> None:
     with VirtualNullModem() as can_link, VirtualNullModem() as radio:
         firmware = subprocess.Popen(
             ["oat-firmware", "--link", radio.path_b, "--can", f"serial:{can_link.path_b}", "--lockstep",
-             "--params", str(tmp_path / "board.parm"), "--lockstep-timeout", "20", "--lockstep-no-hold"],
+             "--params", str(tmp_path / "board.parm"), "--lockstep-timeout", "20", "--lockstep-no-hold",
+             "--no-signing"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         try:
