@@ -268,7 +268,9 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
 
     vehicle = load_vehicle()
     channel = f"bench-fw-{uuid.uuid4().hex[:8]}"
-    buses = [open_bus(f"virtual:{channel}") for _ in range(3)]
+    # Two bus instances: the board's and one for every peer (sensors and actuators), as on
+    # one wire; python-can's virtual bus deep-copies each frame to every other instance.
+    buses = [open_bus(f"virtual:{channel}") for _ in range(2)]
     board_end, gcs_end = MemoryLink.pair("bench-fw")
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -284,7 +286,7 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                 CanNode(buses[1], ids["baro"]),
                 CanNode(buses[1], ids["mag"]),
             )
-            actuator = CanNode(buses[2], ids["actuator"])
+            actuator = CanNode(buses[1], ids["actuator"])
             gcs = MavCodec(255, mavlink.MAV_COMP_ID_MISSIONPLANNER, key)
             dt = 1.0 / LOOP_RATE_HZ
             hb = mavlink.MAVLink_heartbeat_message(
