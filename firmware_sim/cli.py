@@ -1,9 +1,10 @@
 """``oat-firmware``: the simulated onboard controller as a process.
 
 ``oat-firmware --link DEV [--baud 57600] --can IFACE:CHANNEL [--params FILE]
-[--signing-key FILE] [--sysid N] [--lockstep]`` runs the board on the wall clock (or,
-with ``--lockstep``, on the plant's sample clock) until SIGINT or SIGTERM, then sends
-neutral outputs on the bus and exits 0. In lockstep, a peer silent past
+(--signing-key FILE | --no-signing) [--sysid N] [--lockstep]`` runs the board on the wall
+clock (or, with ``--lockstep``, on the plant's sample clock) until SIGINT or SIGTERM, then
+sends neutral outputs on the bus and exits 0. Without a key it refuses to start (exit 2)
+unless ``--no-signing`` says so (DESIGN section 5). In lockstep, a peer silent past
 ``--lockstep-timeout`` is an error (exit 2, neutral outputs sent first).
 """
 
@@ -29,6 +30,7 @@ MAX_IDLE_WAIT_S = 0.01  # longest sleep between ticks (a stop signal is seen wit
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-firmware`` argument parser."""
     from protocol.canbus import add_can_arguments
+    from protocol.signing import add_signing_arguments
 
     p = argparse.ArgumentParser(prog="oat-firmware", description=__doc__.splitlines()[0])
     p.add_argument("--link", required=True, metavar="DEV",
@@ -37,9 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_can_arguments(p, default=None)
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="parameter file (.parm, NAME VALUE); created with the defaults when missing")
-    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                   help="MAVLink 2 signing key (32 bytes or 64 hex digits, mode 600); without it the link "
-                        "is unsigned")
+    add_signing_arguments(p, "GCS link")
     p.add_argument("--sysid", type=int, default=None, metavar="N", help="override SYSID_THISMAV (1..255)")
     p.add_argument("--vehicle", type=Path, default=None, metavar="FILE",
                    help="vehicle description TOML (default: the shipped OAT-AUV)")
@@ -64,9 +64,10 @@ def run(args: argparse.Namespace) -> int:
     from firmware_sim.params import ParamTable, default_param_specs
     from protocol.canbus import CanNode, bus_from_args
     from protocol.links import open_link
-    from protocol.signing import SigningConfig, load_key, state_path_for
+    from protocol.signing import SigningConfig, load_key, signing_key_from_args, state_path_for
     from protocol.vehicle import load_vehicle
 
+    key_path = signing_key_from_args(args)  # refuses neither --signing-key nor --no-signing, first
     if args.sysid is not None and not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid must be in 1..255, got {args.sysid}")
     vehicle = load_vehicle(args.vehicle)
@@ -74,11 +75,12 @@ def run(args: argparse.Namespace) -> int:
     params = ParamTable.open(specs, args.params) if args.params is not None else ParamTable(specs)
     sysid = args.sysid if args.sysid is not None else params.get_int("SYSID_THISMAV")
     signing = None
-    if args.signing_key is not None:
-        key = load_key(args.signing_key)
-        signing = SigningConfig(key=key, state_path=state_path_for(args.signing_key, sysid, 1))
+    if key_path is not None:
+        key = load_key(key_path)
+        signing = SigningConfig(key=key, state_path=state_path_for(key_path, sysid, 1))
     else:
-        logger.warning("no --signing-key: the GCS link is unsigned (tests only; DESIGN section 5)")
+        logger.warning("--no-signing: the GCS link is unsigned, anyone on the radio can command the board "
+                       "(tests only; DESIGN section 5)")  # fmt: skip
 
     stop = threading.Event()
 

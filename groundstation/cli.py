@@ -1,10 +1,11 @@
 """``oat-gcs``: the ground station against a real or simulated board.
 
 ``oat-gcs --connect DEV_OR_URL [--baud N] --mission NAME_OR_FILE [--controller C]
-[--rate HZ] [--camera URL] [--run-dir DIR] [--signing-key FILE] [--param NAME=VALUE ...]``
+[--rate HZ] [--camera URL] [--run-dir DIR] (--signing-key FILE | --no-signing) [--param NAME=VALUE ...]``
 waits for the board, checks its parameters, arms, runs the mission, then commands
 neutral and disarms. Exit 0 on success, 2 on an error before or during the run,
-3 when the link is lost, 130 on Ctrl-C; the run directory is written in every case.
+3 when the link is lost, 130 on Ctrl-C; the run directory is written in every case
+except a refused start (no ``--signing-key`` and no ``--no-signing``: exit 2, DESIGN section 5).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def _param(text: str) -> tuple[str, float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-gcs`` argument parser."""
+    from protocol.signing import add_signing_arguments
+
     p = argparse.ArgumentParser(prog="oat-gcs", description=__doc__.splitlines()[0])
     p.add_argument(
         "--connect",
@@ -76,13 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--sysid", type=int, default=255, help="our MAVLink system id (default 255)")
     p.add_argument("--target-system", type=int, default=1, help="the board's system id (default 1)")
-    p.add_argument(
-        "--signing-key",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="MAVLink 2 signing key (32 bytes or 64 hex digits); without it the link is unsigned",
-    )
+    add_signing_arguments(p, "board link")
     p.add_argument("--vehicle", type=Path, default=None, metavar="FILE", help="vehicle description TOML")
     p.add_argument(
         "--param",
@@ -162,7 +159,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     from groundstation.loop import EXIT_ERROR, GcsOptions, run_gcs
+    from protocol.signing import signing_key_from_args
 
+    try:
+        signing_key = signing_key_from_args(args)  # before the run directory exists: nothing to log yet
+    except OatError as err:
+        print(f"oat-gcs: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
     run_dir = args.run_dir
     if run_dir is None:
         stem = Path(args.mission).stem
@@ -186,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             camera=args.camera,
             sysid=args.sysid,
             target_system=args.target_system,
-            signing_key=args.signing_key,
+            signing_key=signing_key,
             vehicle_path=args.vehicle,
             params=dict(args.param),
             heartbeat_timeout_s=args.heartbeat_timeout,

@@ -661,7 +661,10 @@ class _Run:
                 key=key, state_path=state_path_for(o.signing_key, o.sysid, GCS_COMPONENT_ID)
             )
         else:
-            _log.warning("no --signing-key: the board link is unsigned (tests only; DESIGN section 5)")
+            # oat-gcs gets here only after an explicit --no-signing (it refuses to start otherwise)
+            _log.warning(
+                "no signing key (--no-signing): the board link is unsigned (tests only; DESIGN section 5)"
+            )
         ep = _open_endpoint(o.connect, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID, signing), "board")
         self._endpoints.append(ep)
         self.board = GcsLink(

@@ -365,7 +365,8 @@ class SplitSystem:
         assert self._radio_paths is not None and self._bus_paths is not None
         gcs_dev, board_dev = self._radio_paths
         board_bus, plant_bus = self._bus_paths
-        key = ["--signing-key", str(self.key_path)] if c.signing else []
+        # both refuse to start with neither option (DESIGN section 5): unsigned is said explicitly
+        key = ["--signing-key", str(self.key_path)] if c.signing else ["--no-signing"]
         mode = ["--lockstep"] if c.lockstep else []
         timeout = ["--lockstep-timeout", f"{LOCKSTEP_TIMEOUT_S:g}"] if c.lockstep else []
         if name == "plant":

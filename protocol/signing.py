@@ -19,6 +19,7 @@ stream accepted only if its timestamp is less than one minute behind ours.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import enum
 import hashlib
@@ -28,10 +29,11 @@ import logging
 import os
 import secrets
 import stat
+import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +42,7 @@ from protocol.errors import SigningError
 __all__ = [
     "ALLOW_UNSIGNED_LINK_MAINTENANCE",
     "KEY_LEN",
+    "NEW_KEY_COMMAND",
     "OUTGOING_LEASE",
     "SIGNATURE_LEN",
     "SIGNING_EPOCH_UNIX_S",
@@ -49,8 +52,11 @@ __all__ = [
     "SigningConfig",
     "SigningError",
     "Verdict",
+    "add_signing_arguments",
     "key_from_passphrase",
     "load_key",
+    "main",
+    "signing_key_from_args",
     "signing_timestamp",
     "state_path_for",
     "write_key",
@@ -125,6 +131,43 @@ def write_key(path: str | Path, key: bytes | None = None, *, overwrite: bool = F
         f.write(k.hex() + "\n")
     os.chmod(p, 0o600)
     return k
+
+
+#: How a user makes a key (this module's ``main``); named in the refusal of a CLI without one.
+NEW_KEY_COMMAND = "python -m protocol.signing new-key FILE"
+
+
+def add_signing_arguments(parser: argparse.ArgumentParser, link: str) -> None:
+    """Add ``--signing-key FILE`` / ``--no-signing`` to a CLI; one of them is required at run time.
+
+    Not argparse's ``required=True`` on the group: its message would not say how to make a key.
+    """
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--signing-key", type=Path, default=None, metavar="FILE",
+        help=f"MAVLink 2 signing key of the {link} (32 raw bytes or 64 hex digits, mode 600; make one with "
+             f"'{NEW_KEY_COMMAND}'); required unless --no-signing (DESIGN section 5)",
+    )  # fmt: skip
+    group.add_argument(
+        "--no-signing", action="store_true",
+        help=f"run the {link} unsigned (tests only): the board then obeys anyone on the radio",
+    )  # fmt: skip
+
+
+def signing_key_from_args(args: argparse.Namespace) -> Path | None:
+    """The key file given on the command line; None only after an explicit ``--no-signing``.
+
+    Raises :class:`SigningError` (one line: both options and how to make a key) when neither was given.
+    """
+    if args.signing_key is not None:
+        return Path(args.signing_key)
+    if args.no_signing:
+        return None
+    raise SigningError(
+        f"the link is signed by default (DESIGN section 5) and no --signing-key FILE was given: make a key "
+        f"with '{NEW_KEY_COMMAND}' and pass the same file to oat-firmware and oat-gcs, or pass --no-signing "
+        f"to run unsigned (tests only)"
+    )
 
 
 def state_path_for(key_path: str | Path, srcsystem: int, srccomponent: int) -> Path:
@@ -304,3 +347,39 @@ class SignatureChecker:
             return Verdict.REPLAY, timestamp
         self._state.accept(key, timestamp)
         return Verdict.ACCEPT, timestamp
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m protocol.signing new-key FILE``: write a fresh random key (64 hex digits, mode 600)."""
+    parser = argparse.ArgumentParser(prog="python -m protocol.signing", description="MAVLink 2 signing keys")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    new_key = commands.add_parser(
+        "new-key", help="write a fresh random 32-byte key to FILE (mode 600); never overwrites one"
+    )
+    new_key.add_argument("file", type=Path, metavar="FILE")
+    args = parser.parse_args(argv)
+    path: Path = args.file
+    # print (not logging) below: this function is the command-line tool, its messages are its output.
+    try:
+        write_key(path)
+    except SigningError as err:
+        if isinstance(err.__cause__, FileExistsError):
+            err = SigningError(
+                f"{path}: exists; refusing to overwrite a signing key (every peer holding it would be "
+                "locked out); remove the file first to replace it"
+            )
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)  # noqa: T201
+        return 2
+    except OSError as err:
+        print(f"{parser.prog}: error: {path}: cannot create the key: {err.strerror}", file=sys.stderr)  # noqa: T201
+        return 2
+    print(  # noqa: T201
+        f"wrote a new {KEY_LEN}-byte signing key to {path} (mode 600); give the same file to oat-firmware "
+        "and oat-gcs with --signing-key",
+        file=sys.stderr,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -351,7 +351,7 @@ def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe
     ):
         cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
         cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
-        cmd += ["--run-dir", str(run_dir), "--no-status"]
+        cmd += ["--run-dir", str(run_dir), "--no-status", "--no-signing"]  # the bench board is unsigned
         stderr = (tmp_path / "gcs.stderr").open("wb")
         proc = subprocess.Popen(
             cmd, stdout=subprocess.DEVNULL, stderr=stderr, env={**os.environ, "MAVLINK20": "1"}
@@ -469,7 +469,7 @@ def test_ctrl_c_of_oat_gcs_commands_neutral_disarms_and_exits_130(
     ):
         cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
         cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
-        cmd += ["--run-dir", str(run_dir), "--no-status"]
+        cmd += ["--run-dir", str(run_dir), "--no-status", "--no-signing"]  # the bench board is unsigned
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                 env={**os.environ, "MAVLINK20": "1"})  # fmt: skip
         try:

@@ -2,28 +2,41 @@
 
 from __future__ import annotations
 
+import argparse
 import hashlib
+import importlib
 import json
 import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import IO
 
 import pytest
+import serial
 from pymavlink.dialects.v20 import common as pymavlink_common
 
+from groundstation.telemetry import RUNLOG_NAME, read_runlog
+from hil.vlink import VirtualNullModem
 from protocol.mavlink_codec import MavCodec, VectorSetpoint, mavlink
 from protocol.signing import (
     ALLOW_UNSIGNED_LINK_MAINTENANCE,
     KEY_LEN,
+    NEW_KEY_COMMAND,
     ReplayState,
     SigningConfig,
     SigningError,
+    add_signing_arguments,
     key_from_passphrase,
     load_key,
+    signing_key_from_args,
     signing_timestamp,
     state_path_for,
     write_key,
 )
+from protocol.signing import main as signing_main
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -321,3 +334,172 @@ def test_replay_state_persist_is_thread_safe(tmp_path: Path) -> None:
     assert loaded.streams == {(1, 1, 0): 300, (2, 1, 0): 300}
     assert loaded.outgoing >= 3000
     assert [p.name for p in tmp_path.iterdir()] == ["replay.json"]  # no temporary file left behind
+
+
+# ---------------------------------------------------------------- on by default in the commands (DESIGN 5)
+
+_ENV = {**os.environ, "MAVLINK20": "1"}
+
+
+def _module(*argv: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", *argv]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=_ENV, check=False)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="t")
+    add_signing_arguments(p, "test link")
+    return p
+
+
+def test_signing_arguments_require_a_key_or_an_explicit_no_signing() -> None:
+    p = _parser()
+    assert signing_key_from_args(p.parse_args(["--signing-key", "k.key"])) == Path("k.key")
+    assert signing_key_from_args(p.parse_args(["--no-signing"])) is None
+    with pytest.raises(SigningError, match="--no-signing") as info:
+        signing_key_from_args(p.parse_args([]))
+    assert NEW_KEY_COMMAND in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("module", ["firmware_sim.cli", "groundstation.cli"])
+def test_both_signing_options_at_once_are_a_usage_error(module: str) -> None:
+    parser = importlib.import_module(module).build_parser()
+    with pytest.raises(SystemExit) as info:
+        parser.parse_args(["--link", "x", "--connect", "x", "--can", "virtual:x", "--signing-key", "k",
+                           "--no-signing"])  # fmt: skip
+    assert info.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("prog", "argv"),
+    [
+        ("oat-firmware", ["firmware_sim.cli", "--link", "/dev/null", "--can", "virtual:refusal"]),
+        ("oat-gcs", ["groundstation.cli", "--connect", "/dev/null", "--no-status"]),
+    ],
+)
+def test_commands_refuse_to_start_without_a_key_unless_told(
+    prog: str, argv: list[str], tmp_path: Path
+) -> None:
+    """Neither --signing-key nor --no-signing: exit 2, one line naming both and how to make a key."""
+    made = tmp_path / "made"
+    extra = ["--params", str(made)] if prog == "oat-firmware" else ["--run-dir", str(made)]
+    r = _module(*argv, *extra)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"{prog}: error: ")
+    for needle in ("--signing-key FILE", "--no-signing", NEW_KEY_COMMAND):
+        assert needle in lines[0]
+    assert not made.exists()  # refused before touching anything: no parameter file, no run directory
+
+
+def test_new_key_command_writes_a_private_key_and_never_overwrites(tmp_path: Path) -> None:
+    path = tmp_path / "link.key"
+    r = _module("protocol.signing", "new-key", str(path))
+    assert r.returncode == 0, r.stderr
+    assert stat_mode(path) == 0o600
+    key = load_key(path)
+    assert len(key) == KEY_LEN
+    assert len(path.read_text().strip()) == 2 * KEY_LEN
+    again = _module("protocol.signing", "new-key", str(path))
+    assert again.returncode == 2
+    assert "exists" in again.stderr and "refusing to overwrite" in again.stderr
+    assert load_key(path) == key  # untouched
+    # fresh random bytes each time (in-process: the same main)
+    other = tmp_path / "other.key"
+    assert signing_main(["new-key", str(other)]) == 0
+    assert load_key(other) != key
+    assert signing_main(["new-key", str(tmp_path / "no-such-dir" / "k")]) == 2
+
+
+def stat_mode(path: Path) -> int:
+    """Permission bits of a file."""
+    return path.stat().st_mode & 0o777
+
+
+def _firmware(
+    modem: VirtualNullModem, tmp_path: Path, option: list[str], log: IO[bytes]
+) -> subprocess.Popen[bytes]:
+    """``oat-firmware`` on the modem's B end, a virtual bus of its own, with the signing ``option``."""
+    bus = f"virtual:{tmp_path.name}"
+    return subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim.cli", "--link", modem.path_b, "--can", bus,
+         "--params", str(tmp_path / "board.parm"), *option, "-v"],
+        stdout=log, stderr=subprocess.STDOUT, env=_ENV,
+    )  # fmt: skip
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("signed", [True, False], ids=["new-key", "no-signing"])
+def test_oat_firmware_runs_with_a_new_key_or_unsigned_when_told(signed: bool, tmp_path: Path) -> None:
+    """A key from ``new-key`` signs the board's heartbeats; ``--no-signing`` runs unsigned, with a warning."""
+    key_path = tmp_path / "link.key"
+    assert signing_main(["new-key", str(key_path)]) == 0
+    option = ["--signing-key", str(key_path)] if signed else ["--no-signing"]
+    right = MavCodec(255, 190, SigningConfig(load_key(key_path)) if signed else None)
+    wrong = MavCodec(255, 190, SigningConfig(OTHER_KEY))  # the control: holds another key
+    beats: list[mavlink.MAVLink_message] = []
+    with VirtualNullModem() as modem, (tmp_path / "fw.log").open("wb") as log:
+        proc = _firmware(modem, tmp_path, option, log)
+        try:
+            with serial.Serial(modem.path_a, timeout=0.1) as port:
+                deadline = time.monotonic() + 20.0
+                while len(beats) < 2 and time.monotonic() < deadline:
+                    data = port.read(4096)
+                    beats += [m for m in right.decode(data) if m.get_type() == "HEARTBEAT"]
+                    wrong.decode(data)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(20.0)
+    text = (tmp_path / "fw.log").read_text(errors="replace")
+    assert len(beats) == 2, text
+    assert all(m.get_signed() == signed for m in beats)
+    assert wrong.stats.packets_in == 0 and wrong.stats.signature_failures >= 2
+    assert rc == 0, text
+    if signed:
+        assert "signed" in text and "UNSIGNED" not in text
+    else:
+        assert "--no-signing" in text and "UNSIGNED" in text
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("board", "gcs", "reached"),
+    [
+        ("key", "key", "params"),  # one new-key file on both ends
+        ("none", "none", "params"),  # both told --no-signing
+        ("key", "other", "nothing"),  # another key: the board's frames fail our check, ours fail its
+        ("key", "none", "heartbeat"),  # an unsigned GCS reads the board, but the board ignores it
+    ],
+)
+def test_oat_gcs_commands_oat_firmware_only_with_the_same_key(
+    board: str, gcs: str, reached: str, tmp_path: Path
+) -> None:
+    """Both commands with one ``new-key`` file, or both with --no-signing, talk; a mismatch does not."""
+    keys = {"key": tmp_path / "link.key", "other": tmp_path / "other.key"}
+    for path in keys.values():
+        assert signing_main(["new-key", str(path)]) == 0
+
+    def option(choice: str) -> list[str]:
+        return ["--no-signing"] if choice == "none" else ["--signing-key", str(keys[choice])]
+
+    run_dir = tmp_path / "run"
+    with VirtualNullModem() as modem, (tmp_path / "fw.log").open("wb") as log:
+        proc = _firmware(modem, tmp_path, option(board), log)
+        try:
+            # no sensors on the bus: a linked GCS reads the board's parameters (a request the
+            # board answers only when it accepts it), then gives up waiting for the estimator
+            r = _module("groundstation.cli", "--connect", modem.path_a, "--run-dir", str(run_dir),
+                        "--no-status", "--heartbeat-timeout", "3", "--ready-timeout", "0.5",
+                        *option(gcs))  # fmt: skip
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(20.0)
+    assert r.returncode == 2, r.stderr
+    events = [e["name"] for e in read_runlog(run_dir / RUNLOG_NAME).of_kind("event")]
+    assert ("board_heartbeat" in events) == (reached != "nothing"), (events, r.stderr)
+    assert ("params" in events) == (reached == "params"), (events, r.stderr)
+    if reached == "nothing":
+        assert "no HEARTBEAT" in r.stderr and "same signing key" in r.stderr
+    assert ("--no-signing" in r.stderr) == (gcs == "none")
