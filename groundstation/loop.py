@@ -1185,6 +1185,11 @@ def run_gcs(
         t_end = run.run_time(run.clock())
         for p in problems:
             _log.warning("%s", p)
+        # Receive threads stopped before run_end: a STATUSTEXT the board sent on disarm was
+        # otherwise sometimes logged after it (test_ctrl_c_of_oat_gcs...: seen once in four runs).
+        for link in (run.board, run.camera):
+            if link is not None:
+                link.close()
         run.log.event(t_end, "run_end", exit_code=code, reason=reason, problems=problems,
                       setpoints_sent=run.setpoints_sent, overruns=run.overruns)  # fmt: skip
         if run.board is not None:
