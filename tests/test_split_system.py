@@ -321,6 +321,17 @@ def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
           f"{b['rmse_estimate'].get('total')}, truth total {a['rmse']['total']} / {b['rmse']['total']}")
 
 
+@pytest.mark.skipif(not gcs_supports_lockstep(), reason="oat-gcs has no --lockstep")
+def test_up_no_signing_runs_both_commands_unsigned_said_explicitly(tmp_path: Path) -> None:
+    """``oat-hil up --no-signing`` (UpConfig.signing=False): both children told --no-signing, no key made."""
+    s = run_up(UpConfig(log_dir=tmp_path, mission="depth-orientation", duration_s=1.0, lockstep=True,
+                        pacing=False, baud=115200, plot=False, camera=False, timeout_s=90.0, signing=False))
+    assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
+    assert not (tmp_path / "signing.key").exists()
+    for name in ("firmware", "gcs"):
+        assert "--no-signing" in (tmp_path / f"{name}.stderr").read_text(), name  # the warning each logs
+
+
 def test_up_stopped_by_a_signal_leaves_nothing_behind(tmp_path: Path) -> None:
     """SIGTERM (or Ctrl-C) to ``oat-hil up`` mid-mission: exit 130, summary written, no child left."""
     proc = subprocess.Popen(
