@@ -210,6 +210,10 @@ def _message_time_s(msg: Any) -> float | None:
     return None
 
 
+#: How long to wait for the ARM command's ACK before repeating it (s): short, see Session.arm.
+ARM_ACK_TIMEOUT_S = 0.25
+
+
 # ---------------------------------------------------------------- the link
 
 
@@ -254,6 +258,10 @@ class GcsLink:
         #: ``time.perf_counter()`` when the read that delivered the messages being dispatched
         #: returned (latency measurements: packet arrival -> answering setpoint written)
         self.read_perf_s = 0.0
+        #: our HEARTBEAT period (the session sets four per FS_GCS_TIMEOUT); kept here so that
+        #: every wait on this link (command ACKs, parameters) keeps beating, not only the loop
+        self.heartbeat_interval_s = 0.25
+        self._next_beat_s = -math.inf
         self._codec_lock = threading.Lock()
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
@@ -280,9 +288,15 @@ class GcsLink:
 
     def heartbeat(self) -> None:
         """Our HEARTBEAT (MAV_TYPE_GCS): the board's failsafe watches for it."""
+        self._next_beat_s = self._clock() + self.heartbeat_interval_s
         self.send(
             mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
         )
+
+    def beat_if_due(self) -> None:
+        """Send our HEARTBEAT when its period has passed (wall clock)."""
+        if self._clock() >= self._next_beat_s:
+            self.heartbeat()
 
     # ------------------------------------------------------------ receiving
 
@@ -369,15 +383,19 @@ class GcsLink:
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Wait until ``predicate()`` (checked under the lock) or ``timeout_s``; raise if the link failed."""
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not predicate():
+        while True:
+            # keep beating while we wait: an ACK lost on the radio must not starve the board's
+            # GCS failsafe (a retry waits a whole timeout)
+            self.beat_if_due()
+            with self._cond:
+                if predicate():
+                    return True
                 if self.error is not None:
                     raise LinkLostError(f"{self.name} link failed: {self.error}") from self.error
                 left = deadline - time.monotonic()
                 if left <= 0.0:
                     return False
-                self._cond.wait(min(left, 0.1))
-        return True
+                self._cond.wait(min(left, 0.05))
 
     def heartbeat_age_s(self) -> float:
         """Seconds since the board's last HEARTBEAT (inf before the first)."""
@@ -553,8 +571,6 @@ class _Run:
         self.imu_cond = threading.Condition()
         self.unwrap = _Unwrap()
         self.last_setpoint_usec = 0
-        self._next_beat_s = -math.inf
-        self.heartbeat_interval_s = 0.25
         self._last_ok = True
         self._mission_t = 0.0
         self._imu_board_time: dict[float, float] = {}
@@ -748,7 +764,7 @@ class _Run:
         self.log.event(0.0, "params", **{k.lower(): v for k, v in values.items()})
         # four heartbeats per failsafe timeout: one late or lost heartbeat must not trip it
         # (at exactly 1 Hz against the default FS_GCS_TIMEOUT of 1 s, jitter alone did)
-        self.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
+        self.board.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
         density = values["WATER_DENSITY"]
         with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
             config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
@@ -812,13 +828,15 @@ class _Run:
         assert self.board is not None
         o = self.options
         self.board.heartbeat()  # fresh: the board arms only with a live GCS
-        result = self.board.command(
-            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0 if arm else 0.0],
-            o.command_timeout_s,
-            o.command_retries,
-        )
-        return result
+        timeout_s, retries = o.command_timeout_s, o.command_retries
+        if arm:
+            # The board's setpoint failsafe (FS_SETPT_TIMEOUT, 1 s by default) runs from the moment
+            # it arms: a lost ACK must be retried, and the first setpoint sent, well within it.
+            # Arming again when armed is harmless (the board ACKs it again).
+            timeout_s = min(timeout_s, ARM_ACK_TIMEOUT_S)
+            retries = max(retries, math.ceil(o.command_timeout_s * o.command_retries / timeout_s))
+        command = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+        return self.board.command(command, [1.0 if arm else 0.0], timeout_s, retries)
 
     def send_setpoint(self, state_t_s: float, force_n: Sequence[float] | FloatArray,
                       angle_rad: Sequence[float] | FloatArray, neutral: bool = False,
@@ -872,10 +890,7 @@ class _Run:
     def _beat(self) -> None:
         """Our heartbeat (wall clock, 4 per FS_GCS_TIMEOUT, at most 1 s apart) and the board's liveness."""
         assert self.board is not None
-        now = self.clock()
-        if now >= self._next_beat_s:
-            self.board.heartbeat()
-            self._next_beat_s = now + self.heartbeat_interval_s
+        self.board.beat_if_due()
         if self.board.error is not None:
             raise LinkLostError(f"board link failed: {self.board.error}")
         age = self.board.heartbeat_age_s()

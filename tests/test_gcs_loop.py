@@ -522,3 +522,35 @@ def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> 
     m.to_local(0.0, 2000.0)  # the peer rebooted: its clock restarts at 0
     assert m.resets == 1
     assert m.to_local(0.1, 2000.1) == pytest.approx(2000.1)
+
+
+def test_waiting_for_an_ack_keeps_the_heartbeat_going(tmp_path: Path) -> None:
+    """A lost COMMAND_ACK makes the GCS wait a whole timeout: its heartbeats must not stop meanwhile.
+
+    (Found in the lossy-radio helix: the board's 1 s GCS failsafe fired during an arming retry.)
+    """
+    from groundstation.loop import GcsLink
+    from groundstation.telemetry import TlogWriter
+    from protocol.links import MemoryLink
+    from protocol.mavlink_codec import MavCodec, MavEndpoint, mavlink
+
+    gcs_end, board_end = MemoryLink.pair(f"hb-wait-{os.getpid()}")
+    endpoint = MavEndpoint(gcs_end, MavCodec(255, 190))
+    link = GcsLink(endpoint, TlogWriter(tmp_path / "t.tlog"), 1, lambda m, t: None)
+    link.heartbeat_interval_s = 0.1
+    link.start()
+    board = MavCodec(1, 1)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(Exception, match="COMMAND_ACK"):  # nobody answers: every try times out
+            link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0], timeout_s=0.3, retries=2)
+        waited = time.monotonic() - t0
+        beats: list[float] = []
+        while data := board_end.recv(0.05):
+            beats += [time.monotonic() for m in board.decode(data) if m.get_type() == "HEARTBEAT"]
+        assert waited >= 0.6
+        assert len(beats) >= 5, f"{len(beats)} heartbeats in {waited:.2f} s of waiting"
+    finally:
+        link.close()
+        gcs_end.close()
+        board_end.close()
