@@ -288,6 +288,11 @@ class EstimatorConfig:
     #: chi-square gates (99.9 %): 3 dof 16.27, 1 dof 10.83
     gate_3dof: float = 16.27
     gate_1dof: float = 10.83
+    #: after this many rejections in a row of one sensor, the filter (not the sensor) is taken
+    #: to be wrong (e.g. after a telemetry gap): its covariance is inflated until the
+    #: measurement passes the gate, and it is accepted. Without this, a filter pushed off by a
+    #: gap gates out every later correction and never comes back.
+    max_consecutive_rejects: int = 10
     #: staleness limits (s) beyond which health reports the stream stale
     imu_timeout_s: float = 0.2
     pressure_timeout_s: float = 1.0
@@ -319,6 +324,8 @@ class EstimatorConfig:
                 raise EstimationError(f"EstimatorConfig.{name} must be finite and > 0, got {value}")
         if self.surface_samples < 1:
             raise EstimationError("EstimatorConfig.surface_samples must be >= 1")
+        if self.max_consecutive_rejects < 1:
+            raise EstimationError("EstimatorConfig.max_consecutive_rejects must be >= 1")
         if math.hypot(self.mag_ned_gauss[0], self.mag_ned_gauss[1]) <= 0.0:
             raise EstimationError("EstimatorConfig.mag_ned_gauss needs a horizontal component")
 
@@ -385,6 +392,9 @@ class _Stats:
     nis: dict[str, float] = field(default_factory=dict)
     innovation: dict[str, FloatArray] = field(default_factory=dict)
     last_t_s: dict[str, float] = field(default_factory=dict)
+    #: rejections in a row per sensor, and how often the covariance was re-opened for one
+    rejects_in_row: dict[str, int] = field(default_factory=dict)
+    recoveries: dict[str, int] = field(default_factory=dict)
     late: dict[str, int] = field(default_factory=dict)
     invalid: int = 0
 
@@ -705,8 +715,11 @@ class StateEstimator:
         nis = float(innovation @ s_inv @ innovation)
         self._record(name, innovation, nis)
         if nis > gate:
-            self._stats.rejected[name] += 1
-            return False
+            if not self._persistent_reject(name):
+                return False
+            p, s_inv = self._reopen(p, h, r, innovation, gate)
+            self._p_att = p
+        self._stats.rejects_in_row[name] = 0
         k = p @ h.T @ s_inv
         i_kh = _I6 - k @ h
         self._p_att = i_kh @ p @ i_kh.T + k @ r @ k.T  # Joseph form: stays symmetric positive
@@ -827,15 +840,43 @@ class StateEstimator:
         if not replay:
             self._record(name, innovation, nis)
         if nis > gate and self._position_known:
-            if not replay:
-                self._stats.rejected[name] += 1
-            return
+            if replay:
+                return
+            if not self._persistent_reject(name):
+                return
+            p, s_inv = self._reopen(p, h, r, innovation, gate)
+            self._p_pos = p
+        if not replay:
+            self._stats.rejects_in_row[name] = 0
         k = p @ h.T @ s_inv
         i_kh = _I9 - k @ h
         self._p_pos = i_kh @ p @ i_kh.T + k @ r @ k.T
         self._x = self._x + k @ innovation
         if not replay:
             self._stats.accepted[name] += 1
+
+    def _persistent_reject(self, name: str) -> bool:
+        """Count a gated-out measurement; True when ``name`` has been rejected too often in a row."""
+        s = self._stats
+        s.rejected[name] += 1
+        s.rejects_in_row[name] = s.rejects_in_row.get(name, 0) + 1
+        if s.rejects_in_row[name] < self.config.max_consecutive_rejects:
+            return False
+        s.recoveries[name] = s.recoveries.get(name, 0) + 1
+        _log.warning("%s rejected %d times in a row: covariance re-opened", name, s.rejects_in_row[name])
+        return True
+
+    @staticmethod
+    def _reopen(
+        p: FloatArray, h: FloatArray, r: FloatArray, innovation: FloatArray, gate: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """Inflate ``p`` (x4 per round, at most 12 rounds) until the innovation passes the gate."""
+        for _ in range(12):
+            p = 4.0 * p
+            s_inv: FloatArray = np.asarray(np.linalg.inv(h @ p @ h.T + r), dtype=np.float64)
+            if float(innovation @ s_inv @ innovation) <= gate:
+                break
+        return p, s_inv
 
     def _record(self, name: str, innovation: FloatArray, nis: float) -> None:
         s = self._stats

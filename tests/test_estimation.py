@@ -518,3 +518,29 @@ def test_quaternion_helpers_agree_with_scipy(roll: float, pitch: float, yaw: flo
     np.testing.assert_allclose(rotation_from_quat(q), r.as_matrix(), atol=1e-12)
     back = euler_from_quat(q)
     np.testing.assert_allclose(rotation_from_quat(quat_from_euler(*back)), r.as_matrix(), atol=1e-9)
+
+
+def test_a_filter_pushed_off_by_a_gap_recovers_instead_of_gating_everything_out() -> None:
+    """After an unseen 30 deg roll (a telemetry gap), the accelerometer disagrees with the filter
+    beyond its gate on every sample; the filter must re-open its covariance and follow, not
+    reject the gravity direction forever (seen on the lossy-radio helix: the estimate diverged).
+    """
+    from groundstation.estimation import ImuSample, StateEstimator
+
+    g = 9.81
+    est = StateEstimator()
+    field = np.array([0.2, 0.0, 0.45])  # NED, the estimator's default-like field
+    t = 0.0
+    for _ in range(100):  # level and still: a confident filter
+        est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -g]), field))
+        t += 0.05
+    roll = math.radians(30.0)
+    c, s = math.cos(roll), math.sin(roll)
+    accel = np.array([0.0, -g * s, -g * c])  # R^T [0, 0, -g] for a roll about body x
+    mag = np.array([field[0], c * field[1] + s * field[2], -s * field[1] + c * field[2]])
+    for _ in range(100):  # the vehicle is now rolled 30 deg, the gyro saw nothing
+        est.update_imu(ImuSample(t, np.zeros(3), accel, mag))
+        t += 0.05
+    health = est.health(t)
+    assert math.degrees(abs(est.state().eta[3] - roll)) < 2.0, math.degrees(est.state().eta[3])
+    assert health.rejected["accel"] >= 9  # it did gate the first disagreeing samples out
