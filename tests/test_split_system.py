@@ -268,8 +268,15 @@ def clean_helix(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_helix_over_a_clean_link_tracks(clean_helix: dict[str, Any]) -> None:
     s = clean_helix
     assert s["error"] is None and s["gcs_exit_code"] == 0, s.get("error")
+    # Nothing lost or damaged during the mission. Before it, one frame may be cut: the GCS
+    # attaches to a radio that is already streaming, and a paced vlink drops what nobody reads.
+    runlog = RunLogTail(Path(s["log_dir"]) / "gcs" / RUNLOG_NAME).read()
+    links = [r for r in runlog if r.get("kind") == "link"]
+    assert len(links) >= 2
+    for key in ("lost", "crc_errors"):
+        assert links[-1][key] == links[0][key], (key, links[0][key], links[-1][key])
     assert s["link"]["gcs_codec"]["lost"] == 0
-    assert s["link"]["gcs_codec"]["crc_errors"] == 0
+    assert s["link"]["gcs_codec"]["crc_errors"] <= 1
     assert s["rmse"]["total"] < 0.1  # m and rad mixed, as the paper's single figures
 
 
