@@ -7,7 +7,7 @@ catch either (the python-can ``CanError`` pattern).
 
 from __future__ import annotations
 
-from protocol.errors import OatError
+from protocol.errors import KeyedValueError, OatError
 
 __all__ = [
     "AllocationError",
@@ -51,27 +51,23 @@ class BoardDisarmedError(GcsError):
     """The board disarmed itself during a run (failsafe, restart): the run ends, no re-arm."""
 
 
-class ControllerConfigError(GroundstationError, ValueError):
+class ControllerConfigError(GroundstationError, KeyedValueError):
     """A controller configuration key is missing or holds a bad value."""
-
-    def __init__(self, key: str, reason: str, path: str | None = None) -> None:
-        self.key = key
-        self.reason = reason
-        self.path = path
-        where = f"{path}: " if path else ""
-        super().__init__(f"{where}{key}: {reason}")
 
 
 class ControllerError(GroundstationError, ValueError):
     """A controller was built or stepped with bad arguments (unknown name, DOF, NaN state)."""
 
 
-class MissionError(GroundstationError, ValueError):
+class MissionError(GroundstationError, KeyedValueError):
     """A mission file or mapping is missing a field or holds a bad value."""
 
-    def __init__(self, field_name: str, reason: str, source: str | None = None) -> None:
-        self.field = field_name
-        self.reason = reason
-        self.source = source
-        where = f"{source}: " if source else ""
-        super().__init__(f"{where}{field_name}: {reason}")
+    @property
+    def field(self) -> str:
+        """The dotted field (the mission files' word for :attr:`key`)."""
+        return self.key
+
+    @property
+    def source(self) -> str | None:
+        """The file or ``<memory>`` the mission came from (:attr:`path`)."""
+        return self.path

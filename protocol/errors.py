@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "CanMessageError",
     "CanSpecError",
+    "KeyedValueError",
     "LinkClosedError",
     "LinkError",
     "OatError",
@@ -22,8 +23,12 @@ class OatError(Exception):
     """Root of every error raised on purpose by the OAT-AUV packages."""
 
 
-class VehicleDescriptionError(OatError, ValueError):
-    """A vehicle description file is missing a key or holds a bad value."""
+class KeyedValueError(OatError, ValueError):
+    """A file or mapping is missing a key or holds a bad value: ``path: key: reason``.
+
+    The common shape of every data-file error (vehicle description, controller
+    configuration, mission); ``key`` is the dotted key, ``path`` the file (or None).
+    """
 
     def __init__(self, key: str, reason: str, path: str | None = None) -> None:
         self.key = key
@@ -31,6 +36,10 @@ class VehicleDescriptionError(OatError, ValueError):
         self.path = path
         where = f"{path}: " if path else ""
         super().__init__(f"{where}{key}: {reason}")
+
+
+class VehicleDescriptionError(KeyedValueError):
+    """A vehicle description file is missing a key or holds a bad value."""
 
 
 class LinkError(OatError, OSError):
