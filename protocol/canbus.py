@@ -20,16 +20,20 @@ from __future__ import annotations
 
 import argparse
 import binascii
+import contextlib
 import logging
 import math
+import os
+import select
 import struct
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
 import can
 import dronecan
+from can.interfaces.serial.serial_can import SerialBus
 from dronecan import uavcan
 
 from protocol.errors import CanMessageError, CanSpecError
@@ -39,6 +43,7 @@ __all__ = [
     "ACCEPTED_INTERFACES",
     "LOCKSTEP_TRANSFER_ID_MODULO",
     "ActuatorCommand",
+    "BufferedSerialBus",
     "CanMessage",
     "CanNode",
     "CanNodeStats",
@@ -52,12 +57,15 @@ __all__ = [
     "StaticPressure",
     "StaticTemperature",
     "add_can_arguments",
+    "batched",
     "bus_from_args",
+    "bus_wait_readable",
     "decode_frames",
     "encode_frames",
     "lockstep_transfer_id",
     "open_bus",
     "parse_can_spec",
+    "serial_frame_bytes",
 ]
 
 logger = logging.getLogger(__name__)
@@ -101,17 +109,238 @@ def parse_can_spec(text: str) -> CanSpec:
 
 
 def open_bus(spec: CanSpec | str, **kwargs: Any) -> can.BusABC:
-    """Open a python-can bus (``interface=``, never the deprecated ``bustype=``)."""
+    """Open a python-can bus (``interface=``, never the deprecated ``bustype=``).
+
+    ``serial`` opens a :class:`BufferedSerialBus`: python-can's serial interface with its
+    wire format unchanged (a stock ``can.Bus(interface="serial")`` at the other end
+    interoperates), read in chunks and written in batches.
+    """
     s = parse_can_spec(spec) if isinstance(spec, str) else spec
     kw = dict(kwargs)
-    if s.interface == "serial":
-        # python-can's serial bus ignores recv()'s timeout and blocks for its own pyserial
-        # timeout (0.1 s by default) per read: keep it short so recv(timeout_s) stays near the ask.
-        kw.setdefault("timeout", 0.005)
     try:
+        if s.interface == "serial":
+            return BufferedSerialBus(s.channel, **kw)
         return can.Bus(interface=s.interface, channel=s.channel, **kw)
     except (can.CanError, OSError, ValueError, ImportError) as err:
         raise CanSpecError(f"cannot open CAN bus {s}: {err}") from err
+
+
+# ---------------------------------------------------------------- serial line
+
+# python-can's serial interface frame (python-can docs, "CAN over Serial"): 0xAA, uint32 LE
+# timestamp (ms), DLC, uint32 LE arbitration id (bit 31: extended, 30: remote, 29: error),
+# DLC data bytes, 0xBB.
+_SER_START, _SER_END = 0xAA, 0xBB
+_SER_HEADER = 10  # start byte + timestamp + DLC + id
+_CAN_EFF_FLAG, _CAN_RTR_FLAG, _CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+_CAN_ID_MASK_EXT, _CAN_ID_MASK_STD = 0x1FFFFFFF, 0x7FF
+_SER_READ_SIZE = 65536
+
+
+def serial_frame_bytes(msg: can.Message) -> bytes:
+    """The bytes python-can's ``SerialBus.send`` writes for ``msg`` (same layout, same checks)."""
+    try:
+        stamp = struct.pack("<I", int(msg.timestamp * 1000))
+    except struct.error:
+        raise ValueError(f"Timestamp is out of range: {msg.timestamp}") from None
+    if msg.is_extended_id:
+        arb = (msg.arbitration_id & _CAN_ID_MASK_EXT) | _CAN_EFF_FLAG
+    else:
+        arb = msg.arbitration_id & _CAN_ID_MASK_STD
+    if msg.is_error_frame:
+        arb |= _CAN_ERR_FLAG
+    if msg.is_remote_frame:
+        arb |= _CAN_RTR_FLAG
+    return b"\xaa" + stamp + bytes((msg.dlc,)) + struct.pack("<I", arb) + bytes(msg.data) + b"\xbb"
+
+
+class BufferedSerialBus(SerialBus):
+    """python-can's ``serial`` interface, same wire format, read in chunks and written in batches.
+
+    Why a subclass: the stock ``SerialBus`` reads one frame with six ``read()`` calls (each a
+    select and a read in pyserial), ignores ``recv``'s timeout (it blocks for its pyserial
+    timeout on an idle line), and writes every frame with its own ``write()``. A 7-frame RawIMU
+    transfer then costs 42 reads on one side and 7 writes on the other, which made the lockstep
+    split system 2.2x real time (benchmarks/fil.py; py-spy put most of each step in those calls).
+    Here a read takes everything the tty holds into a buffer and frames are cut from it
+    (a frame split across reads waits for its rest, garbage before a start byte is skipped and
+    counted, a frame with a bad DLC or end byte raises :class:`can.CanOperationError` after the
+    start byte is dropped, so the next frame is found); ``recv`` honours its timeout with
+    ``select``; :meth:`send_batch` and :func:`batched` write many frames in one ``write()``.
+    tests/test_canbus.py runs it against a stock ``can.Bus(interface="serial")`` both ways.
+    """
+
+    def __init__(self, channel: str, baudrate: int = 115200, timeout: float = 0.1, **kwargs: Any) -> None:
+        super().__init__(channel, baudrate=baudrate, timeout=timeout, **kwargs)
+        self._rx = bytearray()
+        self._tx = bytearray()
+        self._hold = 0
+        try:
+            self._fd: int | None = int(self._ser.fileno())
+        except (OSError, AttributeError, ValueError):  # a pyserial URL without a descriptor
+            self._fd = None
+        self.garbage_bytes = 0  # bytes skipped outside any frame
+        self.bad_frames = 0  # frames refused for their DLC or end byte
+        self.writes = 0
+
+    # ------------------------------------------------------------ receive
+
+    def buffered_frame(self) -> bool:
+        """Whether a whole frame (or bytes that will be refused) is already buffered."""
+        rx = self._rx
+        if not rx:
+            return False
+        if rx[0] != _SER_START:
+            return True  # garbage to skip: a recv() would make progress without reading
+        if len(rx) < _SER_HEADER:
+            return False
+        dlc = rx[5]
+        return dlc > 8 or len(rx) >= _SER_HEADER + dlc + 1
+
+    def wait_readable(self, timeout_s: float | None) -> bool:
+        """Wait up to ``timeout_s`` until :meth:`recv` would find a frame or bytes to read."""
+        if self.buffered_frame():
+            return True
+        if self._fd is None:
+            return True
+        ready, _, _ = select.select([self._fd], [], [], timeout_s)
+        return bool(ready)
+
+    def _parse(self) -> can.Message | None:
+        rx = self._rx
+        while rx:
+            if rx[0] != _SER_START:
+                start = rx.find(b"\xaa")
+                skip = len(rx) if start < 0 else start
+                self.garbage_bytes += skip
+                del rx[:skip]
+                continue
+            if len(rx) < _SER_HEADER:
+                return None
+            dlc = rx[5]
+            if dlc > 8:
+                del rx[:1]
+                self.bad_frames += 1
+                raise can.CanOperationError("received DLC may not exceed 8 bytes")
+            end = _SER_HEADER + dlc
+            if len(rx) <= end:
+                return None
+            if rx[end] != _SER_END:
+                del rx[:1]
+                self.bad_frames += 1
+                raise can.CanOperationError(f"invalid delimiter byte while reading message: {rx[end - 1]}")
+            stamp, arb = struct.unpack_from("<I", rx, 1)[0], struct.unpack_from("<I", rx, 6)[0]
+            data = bytes(rx[_SER_HEADER:end])
+            del rx[: end + 1]
+            extended = bool(arb & _CAN_EFF_FLAG)
+            return can.Message(
+                timestamp=stamp / 1000,
+                arbitration_id=arb & (_CAN_ID_MASK_EXT if extended else _CAN_ID_MASK_STD),
+                dlc=dlc,
+                data=data,
+                is_extended_id=extended,
+                is_error_frame=bool(arb & _CAN_ERR_FLAG),
+                is_remote_frame=bool(arb & _CAN_RTR_FLAG),
+            )
+        return None
+
+    def _read_available(self, timeout_s: float | None) -> bool:
+        """Append what the device holds (waiting up to ``timeout_s``); False if nothing came."""
+        if self._fd is None:  # no descriptor: pyserial's own blocking read
+            data = self._ser.read(self._ser.in_waiting or 1)
+        else:
+            ready, _, _ = select.select([self._fd], [], [], timeout_s)
+            if not ready:
+                return False
+            try:
+                data = os.read(self._fd, _SER_READ_SIZE)
+            except BlockingIOError:
+                return False
+            except OSError as err:
+                raise can.CanOperationError(f"could not read from serial: {err}") from err
+            if not data:
+                raise can.CanOperationError("could not read from serial: device closed")
+        self._rx += data
+        return bool(data)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self._parse()
+        if msg is not None:
+            return msg, False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if self._read_available(left):
+                msg = self._parse()
+                if msg is not None:
+                    return msg, False
+            if left is not None and left <= 0.0:
+                return None, False
+            if deadline is not None and time.monotonic() >= deadline:
+                return None, False
+
+    # ------------------------------------------------------------ send
+
+    def _write(self, data: bytes | bytearray) -> None:
+        import serial  # pyserial: python-can's dependency for this interface
+
+        try:
+            self._ser.write(data)
+        except serial.PortNotOpenError as error:
+            raise can.CanOperationError("writing to closed port") from error
+        except serial.SerialTimeoutException as error:
+            raise can.CanTimeoutError() from error
+        self.writes += 1
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one frame (held until the end of a :func:`batched` block if inside one)."""
+        frame = serial_frame_bytes(msg)
+        if self._hold:
+            self._tx += frame
+        else:
+            self._write(frame)
+
+    def send_batch(self, msgs: Sequence[can.Message]) -> None:
+        """Send frames in one ``write()`` (or add them to the held batch)."""
+        data = b"".join(serial_frame_bytes(m) for m in msgs)
+        if self._hold:
+            self._tx += data
+        elif data:
+            self._write(data)
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """Hold every frame sent inside the block and write them together at its end."""
+        self._hold += 1
+        try:
+            yield
+        finally:
+            self._hold -= 1
+            if not self._hold and self._tx:
+                data = bytes(self._tx)
+                self._tx.clear()
+                self._write(data)
+
+
+def batched(bus: can.BusABC) -> contextlib.AbstractContextManager[None]:
+    """A block whose frames go out in one write on a :class:`BufferedSerialBus` (else as sent)."""
+    if isinstance(bus, BufferedSerialBus):
+        return bus.hold()
+    return contextlib.nullcontext()
+
+
+def bus_wait_readable(bus: can.BusABC, timeout_s: float | None) -> bool | None:
+    """Whether ``bus`` has input within ``timeout_s``; None when it cannot tell (virtual bus)."""
+    if isinstance(bus, BufferedSerialBus):
+        return bus.wait_readable(timeout_s)
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError, ValueError, can.CanError):
+        return None
+    if not isinstance(fd, int) or fd < 0:
+        return None
+    ready, _, _ = select.select([fd], [], [], timeout_s)
+    return bool(ready)
 
 
 def _spec_arg(text: str) -> CanSpec:
@@ -750,7 +979,12 @@ class CanNode:
         self.node_id = node_id
         self._timeout_s = transfer_timeout_s
         self._clock = clock
-        self._manager = dronecan.transport.TransferManager()
+        # Reassembly by hand, keyed as dronecan's TransferManager keys it (CAN id, transfer id):
+        # its Frame objects and manager cost about a third of the board's tick
+        # (benchmarks/protocol.py profile); the rules (a start restarts, orphans dropped,
+        # stale partial transfers expire) are the same.
+        self._active: dict[tuple[int, int], list[bytes]] = {}
+        self._active_t: dict[tuple[int, int], float] = {}
         self._next_tid: dict[int, int] = {}
         self._c = dict.fromkeys(CanNodeStats.__dataclass_fields__, 0)
 
@@ -769,11 +1003,36 @@ class CanNode:
         )
         self._next_tid[dtid] = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
         frames = encode_frames(message, self.node_id, tid, priority)
-        for f in frames:
-            self.bus.send(f)
-        self._c["frames_out"] += len(frames)
+        self.send_frames(frames)
         self._c["transfers_out"] += 1
         return tid
+
+    def send_frames(self, frames: Sequence[can.Message]) -> None:
+        """Send the frames of one transfer already encoded, in one write where the bus batches."""
+        bus = self.bus
+        if isinstance(bus, BufferedSerialBus):
+            bus.send_batch(frames)
+        else:
+            for f in frames:
+                bus.send(f)
+        self._c["frames_out"] += len(frames)
+
+    def fileno(self) -> int | None:
+        """The bus's file descriptor for ``select`` (serial, socketcan), None for the virtual bus."""
+        try:
+            fd = self.bus.fileno()
+        except (NotImplementedError, AttributeError, OSError, ValueError, can.CanError):
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def buffered(self) -> bool:
+        """Whether frames already read from the device wait in the bus's buffer (select cannot see them)."""
+        bus = self.bus
+        return isinstance(bus, BufferedSerialBus) and bus.buffered_frame()
+
+    def wait_readable(self, timeout_s: float | None) -> bool | None:
+        """Whether input arrives within ``timeout_s``; None when the bus cannot tell (virtual)."""
+        return bus_wait_readable(self.bus, timeout_s)
 
     def recv(self, timeout_s: float | None = None) -> CanMessage | None:
         """The next decoded message within ``timeout_s`` (None: wait forever), or None."""
@@ -803,14 +1062,15 @@ class CanNode:
             # an unfinished transfer: read on until the deadline (a zero timeout drains the queue)
 
     def _expire(self) -> None:
-        # TransferManager.remove_inactive_transfers deletes from the dict it iterates
-        # (RuntimeError in 1.0.27), so expire stale partial transfers here.
+        # Partial transfers silent for longer than the transfer timeout are dropped (counted).
+        stamps = self._active_t
+        if not stamps:
+            return
         now = time.monotonic()
-        stamps = self._manager.active_transfer_timestamps
         for key, t in list(stamps.items()):
             if now - t > self._timeout_s:
                 del stamps[key]
-                self._manager.active_transfers.pop(key, None)
+                self._active.pop(key, None)
                 self._c["incomplete"] += 1
 
     def _feed(self, msg: can.Message) -> Received | None:
@@ -819,16 +1079,33 @@ class CanNode:
             c["bad_frames"] += 1
             return None
         c["frames_in"] += 1
-        frame = dronecan.transport.Frame(msg.arbitration_id, msg.data, ts_real=msg.timestamp)
-        active = frame.transfer_key in self._manager.active_transfers
-        if not frame.start_of_transfer and not active:
-            c["orphan_frames"] += 1
-            return None
-        if frame.start_of_transfer and active:  # a new start abandons the unfinished transfer
-            c["incomplete"] += 1
-        frames = self._manager.receive_frame(frame)
-        if frames is None:
-            return None
+        data = bytes(msg.data)
+        tail = data[-1]
+        key = (msg.arbitration_id, tail & 0x1F)  # dronecan's transfer key
+        active = self._active
+        if tail & 0x80:  # start of transfer
+            if key in active:  # a new start abandons the unfinished transfer
+                c["incomplete"] += 1
+                del active[key]
+                del self._active_t[key]
+            if tail & 0x40:  # single-frame transfer
+                frames = [data]
+            else:
+                active[key] = [data]
+                self._active_t[key] = time.monotonic()
+                return None
+        else:
+            parts = active.get(key)
+            if parts is None:
+                c["orphan_frames"] += 1
+                return None
+            parts.append(data)
+            if not tail & 0x40:
+                self._active_t[key] = time.monotonic()
+                return None
+            frames = parts
+            del active[key]
+            del self._active_t[key]
         if msg.arbitration_id & 0x80:  # service frame (DroneCAN CAN id bit 7): not used on our bus
             c["services_ignored"] += 1
             return None
@@ -838,7 +1115,7 @@ class CanNode:
             return self._feed_fast(fast, frames, msg)
         transfer = dronecan.transport.Transfer()
         try:
-            transfer.from_frames(frames)
+            transfer.from_frames([dronecan.transport.Frame(arb, d, ts_real=msg.timestamp) for d in frames])
         except dronecan.transport.TransferError as err:
             text = str(err)
             if text.startswith("CRC mismatch"):
@@ -875,10 +1152,10 @@ class CanNode:
             timestamp_s=float(msg.timestamp),
         )
 
-    def _feed_fast(self, fast: _Fast, frames: list[Any], msg: can.Message) -> Received | None:
+    def _feed_fast(self, fast: _Fast, frames: list[bytes], msg: can.Message) -> Received | None:
         c = self._c
         try:
-            payload = _join([f.bytes for f in frames], fast.base_crc)
+            payload = _join(frames, fast.base_crc)
         except _TransferDefect as err:
             c["crc_errors" if err.kind == "crc" else "bad_transfers"] += 1
             return None
@@ -895,7 +1172,7 @@ class CanNode:
         return Received(
             message=message,
             source_node_id=arb & 0x7F,
-            transfer_id=frames[0].bytes[-1] & 0x1F,
+            transfer_id=frames[0][-1] & 0x1F,
             priority=(arb >> 24) & 0x1F,
             timestamp_s=float(msg.timestamp),
         )

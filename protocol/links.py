@@ -15,13 +15,22 @@ scheme registry (pymavlink's connection-string spelling)::
 
 A link moves raw chunks; framing, sequence gaps, CRC and signature counters are the
 codec's (:class:`protocol.mavlink_codec.MavCodec`).
+
+:meth:`Link.fileno` (python-can's ``BusABC.fileno`` shape) gives a descriptor that
+``select``/``selectors`` report readable when :meth:`Link.recv` would find input, so a
+program can wait on a link and a CAN bus together: the device for serial, the socket
+for tcp/udp, an epoll descriptor over the listening socket and the current peer for
+tcpin (Linux; elsewhere None), an eventfd (a pipe where there is none) for the memory
+pair. None means the link has no such descriptor: poll ``recv`` with a timeout.
 """
 
 from __future__ import annotations
 
 import abc
 import logging
+import os
 import queue
+import select
 import selectors
 import socket
 import threading
@@ -112,6 +121,16 @@ class Link(abc.ABC):
         """Whether :meth:`close` was called."""
         return self._closed
 
+    def fileno(self) -> int | None:
+        """A descriptor readable when :meth:`recv` would find input (for ``select``), or None."""
+        if self._closed:
+            raise LinkClosedError(f"{self.name}: link is closed")
+        return self._fileno_internal()
+
+    def _fileno_internal(self) -> int | None:
+        """The backend's descriptor; None when it has none (the default)."""
+        return None
+
     @property
     def stats(self) -> LinkStats:
         """A frozen snapshot of the counters."""
@@ -197,6 +216,9 @@ class SerialLink(Link):
         except (serial.SerialException, OSError) as err:
             raise LinkClosedError(f"{self.name}: read failed (peer gone?): {err}") from err
 
+    def _fileno_internal(self) -> int | None:
+        return int(self._port.fileno())
+
     def _close_internal(self) -> None:
         self._port.close()
 
@@ -254,6 +276,9 @@ class TcpLink(Link):
             raise LinkClosedError(f"{self.name}: closed by peer")
         return data
 
+    def _fileno_internal(self) -> int | None:
+        return self._sock.fileno()
+
     def _close_internal(self) -> None:
         self._sock.close()
 
@@ -270,6 +295,12 @@ class TcpServerLink(Link):
             raise LinkError(f"{self.name}: cannot listen: {err}") from err
         self._peer: socket.socket | None = None
         self._peer_lock = threading.Lock()
+        # fileno(): an epoll descriptor is itself readable while a registered socket is, so
+        # one descriptor covers the listening socket and whichever peer is current (Linux).
+        self._epoll: select.epoll | None = None
+        if hasattr(select, "epoll"):
+            self._epoll = select.epoll()
+            self._epoll.register(self._server.fileno(), select.EPOLLIN)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -277,14 +308,29 @@ class TcpServerLink(Link):
         host, port = self._server.getsockname()[:2]
         return str(host), int(port)
 
+    def _set_peer(self, sock: socket.socket | None) -> None:
+        """Replace the current peer (closing the old one); the caller holds ``_peer_lock``."""
+        old = self._peer
+        if old is not None:
+            if self._epoll is not None:
+                try:
+                    self._epoll.unregister(old.fileno())
+                except (OSError, ValueError):
+                    pass
+            old.close()
+        self._peer = sock
+        if sock is not None and self._epoll is not None:
+            self._epoll.register(sock.fileno(), select.EPOLLIN)
+
     def _accept(self) -> None:
         sock, addr = self._server.accept()
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         with self._peer_lock:
-            if self._peer is not None:
-                self._peer.close()
-            self._peer = sock
+            self._set_peer(sock)
         logger.info("%s: peer %s connected", self.name, addr)
+
+    def _fileno_internal(self) -> int | None:
+        return None if self._epoll is None else self._epoll.fileno()
 
     def _send_internal(self, data: bytes) -> bool:
         with self._peer_lock:
@@ -295,8 +341,7 @@ class TcpServerLink(Link):
                 peer.sendall(data)
             except OSError as err:
                 logger.info("%s: peer lost on send: %s", self.name, err)
-                peer.close()
-                self._peer = None
+                self._set_peer(None)
                 return False
         return True
 
@@ -322,17 +367,16 @@ class TcpServerLink(Link):
                         return data
                     with self._peer_lock:
                         if self._peer is peer:
-                            peer.close()
-                            self._peer = None
+                            self._set_peer(None)
                     logger.info("%s: peer disconnected", self.name)
             if deadline is not None and time.monotonic() >= deadline:
                 return b""
 
     def _close_internal(self) -> None:
         with self._peer_lock:
-            if self._peer is not None:
-                self._peer.close()
-                self._peer = None
+            self._set_peer(None)
+        if self._epoll is not None:
+            self._epoll.close()
         self._server.close()
 
 
@@ -385,6 +429,9 @@ class UdpLink(Link):
             self._peer = (addr[0], addr[1])
         return data
 
+    def _fileno_internal(self) -> int | None:
+        return self._sock.fileno()
+
     def _close_internal(self) -> None:
         self._sock.close()
 
@@ -392,13 +439,78 @@ class UdpLink(Link):
 # ---------------------------------------------------------------- memory
 
 
-class MemoryLink(Link):
-    """One end of an in-process pair (tests): what one end sends, the other receives, in order."""
+class _Signal:
+    """A readiness descriptor for one direction of a memory pair: an eventfd (a pipe elsewhere).
 
-    def __init__(self, name: str, inbox: queue.SimpleQueue[bytes], outbox: queue.SimpleQueue[bytes]) -> None:
+    Both ends hold the same object; ``closed`` (under the lock) keeps a sender from writing
+    to a descriptor number the system may already have given to another file.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.closed = False
+        if hasattr(os, "eventfd"):
+            self._r = self._w = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        else:  # pragma: no cover - not Linux
+            self._r, self._w = os.pipe()
+            os.set_blocking(self._r, False)
+            os.set_blocking(self._w, False)
+
+    def fileno(self) -> int:
+        return self._r
+
+    def set(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            try:
+                if self._r == self._w:
+                    os.eventfd_write(self._w, 1)
+                else:  # pragma: no cover - not Linux
+                    os.write(self._w, b"\0")
+            except BlockingIOError:  # already signalled to the brim: readable anyway
+                pass
+
+    def clear(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            try:
+                if self._r == self._w:
+                    os.eventfd_read(self._r)
+                else:  # pragma: no cover - not Linux
+                    while os.read(self._r, 4096):
+                        pass
+            except BlockingIOError:
+                pass
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            os.close(self._r)
+            if self._w != self._r:  # pragma: no cover - not Linux
+                os.close(self._w)
+
+
+class MemoryLink(Link):
+    """One end of an in-process pair (tests): what one end sends, the other receives, in order.
+
+    :meth:`fileno` is an eventfd set by the peer's sends and cleared by this end's receives.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        inbox: queue.SimpleQueue[bytes],
+        outbox: queue.SimpleQueue[bytes],
+        signals: tuple[_Signal, _Signal] | None = None,
+    ) -> None:
         super().__init__(name)
         self._inbox = inbox
         self._outbox = outbox
+        self._in_signal, self._out_signal = signals if signals is not None else (_Signal(), _Signal())
         self._on_close: Callable[[], None] | None = None
 
     @classmethod
@@ -406,10 +518,15 @@ class MemoryLink(Link):
         """Two connected ends ``NAME/a`` and ``NAME/b``."""
         a_to_b: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         b_to_a: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        return cls(f"{name}/a", b_to_a, a_to_b), cls(f"{name}/b", a_to_b, b_to_a)
+        to_a, to_b = _Signal(), _Signal()
+        return (
+            cls(f"{name}/a", b_to_a, a_to_b, (to_a, to_b)),
+            cls(f"{name}/b", a_to_b, b_to_a, (to_b, to_a)),
+        )
 
     def _send_internal(self, data: bytes) -> bool:
         self._outbox.put(bytes(data))
+        self._out_signal.set()  # after the put: a reader woken by it finds the data
         return True
 
     def _recv_internal(self, timeout_s: float | None) -> bytes:
@@ -423,9 +540,18 @@ class MemoryLink(Link):
                 chunks.append(self._inbox.get_nowait())
             except queue.Empty:
                 break
+        # Clear, then look again: a send whose put we missed either sets the signal after this
+        # clear, or its data is seen here and the signal set again. No lost wake-up.
+        self._in_signal.clear()
+        if not self._inbox.empty():
+            self._in_signal.set()
         return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
+    def _fileno_internal(self) -> int | None:
+        return self._in_signal.fileno()
+
     def _close_internal(self) -> None:
+        self._in_signal.close()
         if self._on_close is not None:
             self._on_close()
 
