@@ -99,6 +99,8 @@ class ByteLink(Protocol):
 
     def recv(self, timeout_s: float | None = None) -> bytes: ...
 
+    def fileno(self) -> int | None: ...
+
 
 class ActuatorSender:
     """Sends the ArrayCommand of the board's outputs, re-using the encoding of repeated pulses.
@@ -140,8 +142,7 @@ class ActuatorSender:
         """Send ``outputs`` (next transfer id unless given); return the transfer id used."""
         tid = self._tid if transfer_id is None else transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
         self._tid = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
-        for f in self.frames(outputs, tid):
-            self.node.bus.send(f)
+        self.node.send_frames(self.frames(outputs, tid))  # one write on a serial bus
         self.transfers_out += 1
         return tid
 
@@ -261,7 +262,6 @@ class Board:
         self.link = link
         self.can = can
         self._actuators = ActuatorSender(can, vehicle) if can is not None else None
-        self._bus_fd = _bus_fileno(can)
         self.sysid = int(sysid if sysid is not None else params.get_int("SYSID_THISMAV"))
         kwargs: dict[str, Any] = {} if unix_clock is None else {"clock": unix_clock}
         self.codec = MavCodec(self.sysid, COMPONENT_ID, signing, **kwargs)
@@ -307,6 +307,8 @@ class Board:
         self._last_sample_usec: int | None = None  # lockstep: the newest IMU sample answered
         self.samples_resent_ignored = 0
         self.setpoint_mixes = 0  # real time: outputs sent at once on an accepted setpoint
+        self._imu_samples = 0  # IMU samples accepted from the bus
+        self.imu_answers = 0  # real time: SCALED_IMU sent on the arrival of its sample (wait_io)
         self.lockstep = lockstep
         if lockstep is not None:
             self.sched.set_rate("mixer", 0.0)  # in lockstep the mixer answers each plant sample instead
@@ -340,6 +342,44 @@ class Board:
         if self._n.setpoints_accepted != before and self.lockstep is None:
             self._task_mixer(now_s)
             self.setpoint_mixes += 1
+        return True
+
+    def wait_io(self, timeout_s: float, clock: Callable[[], float]) -> bool:
+        """Real time, between ticks: wait up to ``timeout_s`` on the GCS link and the bus together.
+
+        Link input is handled as :meth:`wait_link` handles it (a setpoint goes to the bus at
+        once). Bus input is taken at once too, and a new IMU sample is put on the link right
+        away as SCALED_IMU when that stream's slot falls before the next sample is expected
+        (``imu_answers``): the sample no longer waits for the 100 Hz ``can_in`` slot and the
+        stream's grid (about 7 ms at 57600 baud, benchmarks/fil.py). Where the link or the
+        bus has no descriptor it falls back to :meth:`wait_link`. True when input came.
+        """
+        link_fd = _link_fileno(self.link)
+        bus_fd = self.can.fileno() if self.can is not None else None
+        if link_fd is None or bus_fd is None or self.lockstep is not None:
+            return self.wait_link(timeout_s, clock)
+        assert self.can is not None
+        if self.can.buffered():
+            ready = [bus_fd]
+        else:
+            try:
+                ready, _, _ = select.select([link_fd, bus_fd], [], [], max(timeout_s, 0.0))
+            except (OSError, ValueError) as err:
+                logger.warning("select on link and bus failed: %s", err)
+                return False
+        if not ready:
+            return False
+        if link_fd in ready:
+            self.wait_link(0.0, clock)
+        if bus_fd in ready:
+            now_s = clock()
+            self._now_s = now_s
+            imu_before = self._imu_samples
+            self._task_can_in(now_s)
+            if self._imu_samples != imu_before:
+                # the stream's slot is taken now if it would come before the next sample
+                if self.sched.run_if_due("SCALED_IMU", now_s, lead_s=1.0 / LOOP_RATE_HZ):
+                    self.imu_answers += 1
         return True
 
     def next_due_s(self) -> float:
@@ -641,16 +681,16 @@ class Board:
     def _bus_readable(self) -> bool:
         """Whether a bus read would find data; True when the bus cannot tell (virtual).
 
-        Why: python-can's serial bus ignores ``recv(0)`` and blocks for its pyserial timeout
-        on an idle line (5 ms with ``protocol.canbus.open_bus``), half of a 100 Hz tick.
+        Why: python-can's stock serial bus ignores ``recv(0)`` and blocks for its pyserial
+        timeout on an idle line; a bus of another kind may too.
         """
-        if self._bus_fd is None:
-            return True
+        if self.can is None:
+            return False
         try:
-            ready, _, _ = select.select([self._bus_fd], [], [], 0.0)
+            ready = self.can.wait_readable(0.0)
         except (OSError, ValueError):
             return True
-        return bool(ready)
+        return True if ready is None else ready
 
     # Input handling must never stop the board: a message that trips a bug in a handler is
     # counted (``input_errors``) and logged with its traceback, and the board keeps running.
@@ -687,6 +727,7 @@ class Board:
             s.accel_m_s2 = msg.accel_m_s2
             s.gyro_rad_s = msg.gyro_rad_s
             s.imu_t_s = now_s
+            self._imu_samples += 1
             self.safety.note_imu(now_s)
             return True
         if isinstance(msg, StaticPressure):
@@ -1038,13 +1079,14 @@ class Board:
     }
 
 
-def _bus_fileno(node: CanNode | None) -> int | None:
-    """The bus's file descriptor when it has one that select() can watch (serial, socketcan)."""
-    if node is None:
+def _link_fileno(link: ByteLink) -> int | None:
+    """The link's descriptor for ``select``, None when it has none (or no ``fileno`` at all)."""
+    fileno = getattr(link, "fileno", None)
+    if fileno is None:
         return None
     try:
-        fd = node.bus.fileno()
-    except (NotImplementedError, AttributeError, OSError, ValueError):
+        fd = fileno()
+    except (NotImplementedError, OSError, ValueError):
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
 

@@ -122,8 +122,9 @@ def run(args: argparse.Namespace) -> int:
                 board.tick(now)
                 wait = board.next_due_s() - (time.monotonic() - t0)
                 if wait > 0.0:
-                    # idle: wait on the GCS link, so a setpoint goes to the bus on arrival
-                    board.wait_link(min(wait, MAX_IDLE_WAIT_S), lambda: time.monotonic() - t0)
+                    # idle: wait on the GCS link and the bus together, so a setpoint goes to the
+                    # bus and a sensor sample to the link on arrival
+                    board.wait_io(min(wait, MAX_IDLE_WAIT_S), lambda: time.monotonic() - t0)
             board.shutdown(time.monotonic() - t0)
         st = board.stats
         logger.info(

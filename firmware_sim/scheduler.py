@@ -138,6 +138,29 @@ class Scheduler:
         """The earliest time any task is due (``inf`` when all are disabled)."""
         return min((t.next_due_s for t in self._tasks.values()), default=math.inf)
 
+    def run_if_due(self, name: str, now_s: float, lead_s: float = 0.0) -> bool:
+        """Run one task now if its slot falls before ``now_s + lead_s``; the slot is then used.
+
+        For work triggered by an event (a sensor sample arriving) that a fixed-rate task
+        would otherwise do at its next slot: the rate stays the task's, the wait goes.
+        """
+        task = self._task(name)
+        due_s = task.next_due_s
+        if due_s == math.inf or now_s + lead_s < due_s - _EPS_S:
+            return False
+        if due_s == -math.inf:
+            task.anchor_s = due_s = now_s
+        late_slots = max(0, int((now_s - due_s) / task.period_s + _EPS_S))
+        task.missed_slots += late_slots
+        generation = task.generation
+        t0 = self._perf()
+        task.fn(now_s)
+        task.max_run_s = max(task.max_run_s, self._perf() - t0)
+        task.runs += 1
+        if task.generation == generation:
+            task.slot += late_slots + 1
+        return True
+
     def tick(self, now_s: float) -> int:
         """Run the tasks due at ``now_s``; return how many ran."""
         if self._first_s is None:

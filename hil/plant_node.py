@@ -44,7 +44,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import select
 import threading
 import time
 from collections.abc import Callable
@@ -70,6 +69,7 @@ from protocol.canbus import (
     Received,
     StaticPressure,
     StaticTemperature,
+    batched,
     lockstep_transfer_id,
 )
 from protocol.links import Link
@@ -258,7 +258,7 @@ class PlantNode:
         self._max_late_s = 0.0
         self._t0_wall_s: float | None = None
         self._stop: threading.Event | None = None
-        self._fileno = _bus_fileno(bus)
+        self._bus = bus
         self._last_imu: RawImu | None = None
         self._step_sends: list[tuple[str, CanMessage]] = []
         self._step_fix: Any = None
@@ -356,6 +356,10 @@ class PlantNode:
 
     def _resend_step(self, tid: int) -> None:
         """Send the last lockstep step's publications again, unchanged (no new noise drawn)."""
+        with batched(self._bus):
+            self._resend_step_unbatched(tid)
+
+    def _resend_step_unbatched(self, tid: int) -> None:
         for node, message in self._step_sends:
             self._send(node, message)
         if self._step_fix is not None:
@@ -418,15 +422,15 @@ class PlantNode:
     def _recv(self, timeout_s: float) -> Received | None:
         """The next transfer within about ``timeout_s``.
 
-        python-can's serial bus ignores ``recv``'s timeout and blocks for its pyserial
+        python-can's stock serial bus ignores ``recv``'s timeout and blocks for its pyserial
         timeout per read when the line is idle, which made real-time publications
-        late; where the bus has a file descriptor (serial, socketcan) wait on it with
-        ``select`` first and only then read.
+        late; where the bus can tell (serial, socketcan) wait until it is readable
+        (frames already buffered count) and only then read.
         """
-        if self._fileno is None:
+        ready = self._rx.wait_readable(max(timeout_s, 0.0))
+        if ready is None:
             return self._rx.recv_transfer(timeout_s)
-        readable, _, _ = select.select([self._fileno], [], [], max(timeout_s, 0.0))
-        return self._rx.recv_transfer(0.0) if readable else None
+        return self._rx.recv_transfer(0.0) if ready else None
 
     def _handle(self, got: Received, answer_tid: int | None) -> bool:
         """Apply a received transfer; True when it is the lockstep answer awaited."""
@@ -472,7 +476,14 @@ class PlantNode:
             _log.warning("plant node: cannot send %s: %s", type(message).__name__, err)
 
     def _publish_due(self) -> int | None:
-        """Publish every stream due at the current step; the lockstep step k if the IMU went out."""
+        """Publish every stream due at the current step; the lockstep step k if the IMU went out.
+
+        The step's transfers leave in one write on a serial bus (:func:`protocol.canbus.batched`).
+        """
+        with batched(self._bus):
+            return self._publish_due_unbatched()
+
+    def _publish_due_unbatched(self) -> int | None:
         n = self._n
         t_s = self.plant.t_s
         state = self.plant.state
@@ -580,14 +591,6 @@ class PlantNode:
             record["wall_s"] = self._clock() - self._t0_wall_s
         self._truth.write(json.dumps(record) + "\n")
         self._truth.flush()
-
-
-def _bus_fileno(bus: can.BusABC) -> int | None:
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, OSError, ValueError):  # the virtual bus has none
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def open_truth_log(path: Path) -> IO[str]:

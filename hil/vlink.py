@@ -188,6 +188,13 @@ class _Direction:
         self.bits_flipped = 0
         self.bytes_overrun = 0
         self._last_drain_s = time.monotonic()
+        # A clean, unpaced wire (the lockstep bus and radio): bytes go straight to the receive
+        # buffer, without the per-chunk numpy work of the impaired path (about 40 us a chunk,
+        # several chunks per lockstep step: benchmarks/fil.py).
+        self._clean = (
+            self._tb == 0.0 and imp.latency_s == 0.0 and imp.jitter_s == 0.0 and imp.loss == 0.0
+            and imp.ber == 0.0
+        )  # fmt: skip
 
     def stalled(self, now_s: float) -> bool:
         """Unpaced only: the receive buffer is full and the receiver has read nothing for ``stall_s``."""
@@ -225,6 +232,10 @@ class _Direction:
         if n == 0:
             return
         self.bytes_in += n
+        if self._clean and not self.queue:
+            self._stream_pos += n
+            self.out_buf += data
+            return
         steps = np.arange(1, n + 1, dtype=np.float64)
         if self._tb > 0.0:
             tx_start = max(t_read_s, self._wire_free_t)
