@@ -7,7 +7,7 @@ catch either (the python-can ``CanError`` pattern).
 
 from __future__ import annotations
 
-from protocol.errors import KeyedValueError, OatError
+from protocol.errors import KeyedValueError, OatError, ScenarioError
 
 __all__ = [
     "AllocationError",
@@ -59,7 +59,7 @@ class ControllerError(GroundstationError, ValueError):
     """A controller was built or stepped with bad arguments (unknown name, DOF, NaN state)."""
 
 
-class MissionError(GroundstationError, KeyedValueError):
+class MissionError(GroundstationError, ScenarioError):
     """A mission file or mapping is missing a field or holds a bad value."""
 
     @property

@@ -5,19 +5,17 @@ function of time, on a subset of DOF), from where it starts, and what the world 
 to it (disturbance and model-error settings). The same objects serve the offline
 runner (``oat-hil run``) and the ground station (``oat-gcs --mission``).
 
-Built-ins live as TOML files in ``groundstation/data/missions/``; any file of the same
-form (TOML or JSON) loads with :func:`load_mission`. A bad file is refused with a
+Built-ins live as TOML files in ``protocol/data/missions/`` (the plant reads the same
+files: :mod:`protocol.scenario` holds the parts both processes read); any file of the
+same form (TOML or JSON) loads with :func:`load_mission`. A bad file is refused with a
 :class:`MissionError` naming the field and the reason.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -26,6 +24,17 @@ from numpy.typing import NDArray
 
 from groundstation.control_types import DOF_NAMES, ReferenceWindow
 from groundstation.errors import MissionError
+from protocol.datafile import TableReader, frozen_array
+from protocol.scenario import (
+    BUILTIN_MISSIONS,
+    MODEL_ERROR_PCT_RANGE,
+    DisturbanceSpec,
+    InitialState,
+    builtin_mission_path,
+    mission_file_data,
+    no_disturbance,
+    scenario_from_mapping,
+)
 
 __all__ = [
     "BUILTIN_MISSIONS",
@@ -45,28 +54,10 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: The shipped mission names (files ``groundstation/data/missions/NAME.toml``).
-BUILTIN_MISSIONS: tuple[str, ...] = (
-    "sine",
-    "depth-orientation",
-    "yaw-step",
-    "surge-roll",
-    "sway-pitch",
-    "helix",
-    "spiral",
-)
-
 TrajectoryKind = Literal["sine", "helix", "setpoints"]
 
-#: Accepted bias of the controller's initial model, percent (a sanity range, ours: -100 %
-#: would be a zero, singular model). Shared by mission files and ``oat-hil run --model-error``.
-MODEL_ERROR_PCT_RANGE: tuple[float, float] = (-90.0, 500.0)
 
-
-def _frozen(values: Sequence[float] | FloatArray) -> FloatArray:
-    arr = np.array(values, dtype=np.float64)
-    arr.setflags(write=False)
-    return arr
+_frozen = frozen_array  # the trajectories below store read-only arrays
 
 
 # ---------------------------------------------------------------- trajectories
@@ -209,40 +200,6 @@ class SetpointTrajectory:
 
 
 @dataclass(frozen=True)
-class InitialState:
-    """Where the vehicle starts, and how wrong the controller's first idea of it is.
-
-    ``controller_error`` is relative: the controller is reset with
-    ``eta_ref(0) + (1 + controller_error) (eta - eta_ref(0))`` (the paper's "10 % error
-    introduced into the initial state" is 0.1).
-    """
-
-    eta: FloatArray
-    nu: FloatArray
-    controller_error: float = 0.0
-
-
-@dataclass(frozen=True)
-class DisturbanceSpec:
-    """Disturbance settings of a mission; ``enabled`` is the mission's default.
-
-    ``pose_amplitude`` (6,) is the peak pose excursion (m, rad) a sine disturbance of
-    ``period_s`` (6,) would cause on the uncontrolled vehicle (the paper's
-    ``eta_e``); the runner turns it into a wave force/moment amplitude from the
-    vehicle's inertia and damping. ``current_ned_m_s`` (3,) is a constant current.
-    """
-
-    enabled: bool
-    pose_amplitude: FloatArray
-    period_s: FloatArray
-    current_ned_m_s: FloatArray
-
-
-def _no_disturbance() -> DisturbanceSpec:
-    return DisturbanceSpec(False, _frozen([0.0] * 6), _frozen([5.0] * 6), _frozen([0.0] * 3))
-
-
-@dataclass(frozen=True)
 class Mission:
     """One experiment: reference on ``dofs``, initial state, disturbance and model error."""
 
@@ -251,7 +208,7 @@ class Mission:
     duration_s: float
     initial: InitialState
     trajectory: SineTrajectory | HelixTrajectory | SetpointTrajectory
-    disturbance: DisturbanceSpec = field(default_factory=_no_disturbance)
+    disturbance: DisturbanceSpec = field(default_factory=no_disturbance)
     model_error_pct: float = 0.0
     control_rate_hz: float = 20.0
     description: str = ""
@@ -290,127 +247,7 @@ class Mission:
 # ---------------------------------------------------------------- parsing
 
 
-class _Reader:
-    """Typed access to one table that names the dotted field on every failure."""
-
-    def __init__(self, data: Mapping[str, Any], prefix: str, source: str) -> None:
-        self.data = data
-        self.prefix = prefix
-        self.source = source
-
-    def key(self, name: str) -> str:
-        return f"{self.prefix}{name}"
-
-    def fail(self, name: str, reason: str) -> MissionError:
-        return MissionError(self.key(name), reason, self.source)
-
-    def check_keys(self, allowed: Sequence[str]) -> None:
-        for k in self.data:
-            if k not in allowed:
-                raise self.fail(str(k), f"unknown field (allowed: {', '.join(allowed)})")
-
-    def has(self, name: str) -> bool:
-        return name in self.data
-
-    def raw(self, name: str, default: Any = ...) -> Any:
-        if name not in self.data:
-            if default is ...:
-                raise self.fail(name, "missing")
-            return default
-        return self.data[name]
-
-    def table(self, name: str, *, required: bool = True) -> _Reader:
-        value = self.raw(name, ... if required else {})
-        if not isinstance(value, Mapping):
-            raise self.fail(name, f"expected a table, got {type(value).__name__}")
-        return _Reader(value, f"{self.key(name)}.", self.source)
-
-    def number(
-        self,
-        name: str,
-        default: float | None = None,
-        *,
-        positive: bool = False,
-        nonneg: bool = False,
-        allow_inf: bool = False,
-    ) -> float:
-        value = self.raw(name, ... if default is None else default)
-        return self._check_number(name, value, positive=positive, nonneg=nonneg, allow_inf=allow_inf)
-
-    def _check_number(self, name: str, value: Any, *, positive: bool, nonneg: bool, allow_inf: bool) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"expected a number, got {value!r}")
-        x = float(value)
-        if math.isnan(x) or (math.isinf(x) and not allow_inf):
-            raise self.fail(name, f"must be finite, got {x}")
-        if positive and x <= 0.0:
-            raise self.fail(name, f"must be > 0, got {x}")
-        if nonneg and x < 0.0:
-            raise self.fail(name, f"must be >= 0, got {x}")
-        return x
-
-    def vector(
-        self,
-        name: str,
-        length: int,
-        default: Sequence[float] | None = None,
-        *,
-        positive: bool = False,
-        nonneg: bool = False,
-        allow_inf: bool = False,
-        scalar_ok: bool = False,
-    ) -> FloatArray:
-        value = self.raw(name, ... if default is None else list(default))
-        if scalar_ok and isinstance(value, int | float) and not isinstance(value, bool):
-            value = [value] * length
-        if not isinstance(value, list):
-            raise self.fail(name, f"expected a list of {length} numbers, got {value!r}")
-        if len(value) != length:
-            raise self.fail(name, f"expected {length} values, got {len(value)}")
-        out = [
-            self._check_number(f"{name}[{i}]", v, positive=positive, nonneg=nonneg, allow_inf=allow_inf)
-            for i, v in enumerate(value)
-        ]
-        return _frozen(out)
-
-    def string(self, name: str, choices: Sequence[str] | None = None, default: str | None = None) -> str:
-        value = self.raw(name, ... if default is None else default)
-        if not isinstance(value, str):
-            raise self.fail(name, f"expected a string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise self.fail(name, f"must be one of {', '.join(choices)}, got {value!r}")
-        return value
-
-    def boolean(self, name: str, default: bool) -> bool:
-        value = self.raw(name, default)
-        if not isinstance(value, bool):
-            raise self.fail(name, f"expected true or false, got {value!r}")
-        return value
-
-
-def _parse_dofs(r: _Reader) -> tuple[int, ...]:
-    value = r.raw("dofs")
-    if not isinstance(value, list) or not value:
-        raise r.fail("dofs", f"expected a non-empty list of DOF names ({', '.join(DOF_NAMES)}) or indices")
-    out: list[int] = []
-    for i, v in enumerate(value):
-        if isinstance(v, str):
-            if v not in DOF_NAMES:
-                raise r.fail(f"dofs[{i}]", f"unknown DOF {v!r} (one of {', '.join(DOF_NAMES)})")
-            idx = DOF_NAMES.index(v)
-        elif isinstance(v, int) and not isinstance(v, bool):
-            if not 0 <= v < 6:
-                raise r.fail(f"dofs[{i}]", f"index must be in 0..5, got {v}")
-            idx = v
-        else:
-            raise r.fail(f"dofs[{i}]", f"expected a DOF name or index, got {v!r}")
-        if idx in out:
-            raise r.fail(f"dofs[{i}]", f"DOF {DOF_NAMES[idx]!r} listed twice")
-        out.append(idx)
-    return tuple(sorted(out))
-
-
-def _parse_trajectory(r: _Reader) -> SineTrajectory | HelixTrajectory | SetpointTrajectory:
+def _parse_trajectory(r: TableReader) -> SineTrajectory | HelixTrajectory | SetpointTrajectory:
     kind = r.string("kind", ("sine", "helix", "setpoints"))
     if kind == "sine":
         r.check_keys(("kind", "offset", "amplitude", "period_s", "phase_rad", "rate"))
@@ -458,7 +295,7 @@ def _parse_trajectory(r: _Reader) -> SineTrajectory | HelixTrajectory | Setpoint
             raise r.fail(f"points[{i}]", f"expected 7 numbers [t_s, x, y, z, roll, pitch, yaw], got {row!r}")
         rows.append(
             [
-                r._check_number(f"points[{i}][{j}]", v, positive=False, nonneg=j == 0, allow_inf=False)
+                r.check_number(f"points[{i}][{j}]", v, positive=False, nonneg=j == 0, allow_inf=False)
                 for j, v in enumerate(row)
             ]
         )
@@ -469,101 +306,28 @@ def _parse_trajectory(r: _Reader) -> SineTrajectory | HelixTrajectory | Setpoint
 
 
 def mission_from_mapping(data: Mapping[str, Any], source: str = "<memory>") -> Mission:
-    """Validate a parsed TOML/JSON mapping into a :class:`Mission` (MissionError names the field)."""
-    if not isinstance(data, Mapping):
-        raise MissionError("<top>", f"expected a table, got {type(data).__name__}", source)
-    top = _Reader(data, "", source)
-    top.check_keys(("mission", "initial", "trajectory", "disturbance", "model_error"))
-    m = top.table("mission")
-    m.check_keys(("name", "dofs", "duration_s", "control_rate_hz", "description"))
-    name = m.string("name")
-    if not name.strip():
-        raise m.fail("name", "must not be empty")
-    dofs = _parse_dofs(m)
-    duration = m.number("duration_s", positive=True)
-    rate = m.number("control_rate_hz", 20.0, positive=True)
-    if rate > 1000.0:
-        raise m.fail("control_rate_hz", f"must be <= 1000 (the plant's rate), got {rate}")
-    description = m.string("description", default="") if m.has("description") else ""
+    """Validate a parsed TOML/JSON mapping into a :class:`Mission` (MissionError names the field).
 
-    ini = top.table("initial")
-    ini.check_keys(("eta", "nu", "controller_error"))
-    eta0 = ini.vector("eta", 6)
-    if abs(eta0[4]) >= math.pi / 2:
-        raise ini.fail("eta[4]", "initial pitch must be within (-pi/2, pi/2) (ZYX Euler singularity)")
-    initial = InitialState(
-        eta=eta0,
-        nu=ini.vector("nu", 6, [0.0] * 6),
-        controller_error=ini.number("controller_error", 0.0),
-    )
-    if not -1.0 < initial.controller_error < 1.0:
-        raise ini.fail("controller_error", f"must be in (-1, 1) (a fraction), got {initial.controller_error}")
-
+    The parts the plant reads too (name, DOF, duration, start, disturbance, model error)
+    are checked by :func:`protocol.scenario.scenario_from_mapping`; the trajectory here.
+    """
+    sc, top = scenario_from_mapping(data, source, MissionError)
     trajectory = _parse_trajectory(top.table("trajectory"))
-
-    dist = _no_disturbance()
-    if top.has("disturbance"):
-        d = top.table("disturbance")
-        d.check_keys(("enabled", "pose_amplitude", "period_s", "current_ned_m_s"))
-        dist = DisturbanceSpec(
-            enabled=d.boolean("enabled", False),
-            pose_amplitude=d.vector("pose_amplitude", 6, [0.0] * 6, nonneg=True),
-            period_s=d.vector("period_s", 6, [5.0] * 6, positive=True, scalar_ok=True),
-            current_ned_m_s=d.vector("current_ned_m_s", 3, [0.0] * 3),
-        )
-    model_error = 0.0
-    if top.has("model_error"):
-        me = top.table("model_error")
-        me.check_keys(("pct",))
-        model_error = me.number("pct")
-        lo, hi = MODEL_ERROR_PCT_RANGE
-        if not lo <= model_error <= hi:
-            raise me.fail("pct", f"must be in [{lo:g}, {hi:g}] percent, got {model_error}")
     return Mission(
-        name=name,
-        dofs=dofs,
-        duration_s=duration,
-        initial=initial,
+        name=sc.name,
+        dofs=sc.dofs,
+        duration_s=sc.duration_s,
+        initial=sc.initial,
         trajectory=trajectory,
-        disturbance=dist,
-        model_error_pct=model_error,
-        control_rate_hz=rate,
-        description=description,
-        source=source,
+        disturbance=sc.disturbance,
+        model_error_pct=sc.model_error_pct,
+        control_rate_hz=sc.control_rate_hz,
+        description=sc.description,
+        source=sc.source,
     )
-
-
-def builtin_mission_path(name: str) -> Path:
-    """Path of a shipped mission file."""
-    return Path(str(resources.files("groundstation") / "data" / "missions" / f"{name}.toml"))
 
 
 def load_mission(name_or_path: str | Path) -> Mission:
     """A built-in mission by name, or a mission file (``.toml`` or ``.json``) by path."""
-    text_name = str(name_or_path)
-    if text_name in BUILTIN_MISSIONS:
-        path = builtin_mission_path(text_name)
-    else:
-        path = Path(name_or_path)
-        if not path.exists():
-            raise MissionError(
-                "<file>",
-                f"no such file, and not a built-in mission ({', '.join(BUILTIN_MISSIONS)})",
-                text_name,
-            )
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise MissionError("<file>", f"cannot read: {err.strerror}", str(path)) from err
-    if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            where = f"line {err.lineno} column {err.colno}: {err.msg}"
-            raise MissionError("<json>", where, str(path)) from err
-    else:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise MissionError("<toml>", str(err), str(path)) from err
-    return mission_from_mapping(data, str(path))
+    data, source = mission_file_data(name_or_path, MissionError)
+    return mission_from_mapping(data, source)

@@ -47,7 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wall-clock wait for the board's first answer (it may still be starting)",
     )
     parser.add_argument(
-        "--lockstep-resend", type=float, default=0.2, metavar="S",
+        "--lockstep-resend",
+        type=float,
+        default=0.2,
+        metavar="S",
         help="resend an unanswered step (all its samples) this often (default 0.2; 0: off)",
     )
     parser.add_argument("--vehicle", type=Path, default=None, metavar="TOML", help="vehicle description")
@@ -63,16 +66,16 @@ def _emit(text: str) -> None:
 def scenario_from_mission(name_or_path: str, vehicle: Any, seed: int | None) -> tuple[Any, Any, float]:
     """(PlantConfig, initial PlantState, duration_s) of a mission: where it starts, what the world does.
 
-    The mission file is groundstation data; its parser and the offline runner's
-    pose-amplitude -> wave-force conversion are reused, not copied (one piece of code per fact).
+    The mission file's shared parts come from :mod:`protocol.scenario` (the plant does not
+    import the ground station); the pose-amplitude -> wave-force conversion is the one the
+    offline runner uses (:func:`hil.dynamics.wave_amplitude_from_pose`).
     """
-    from groundstation.missions import load_mission
     from hil.disturbances import CurrentConfig, WaveConfig
-    from hil.dynamics import plant_model
+    from hil.dynamics import plant_model, wave_amplitude_from_pose
     from hil.plant import PlantConfig, PlantState
-    from hil.runner import wave_amplitude_from_pose
+    from protocol.scenario import load_scenario
 
-    mission = load_mission(name_or_path)
+    mission = load_scenario(name_or_path)
     waves, current = WaveConfig(), CurrentConfig()
     if mission.disturbance.enabled:
         spec = mission.disturbance

@@ -73,6 +73,7 @@ __all__ = [
     "restoring_forces",
     "rotation_matrix",
     "skew",
+    "wave_amplitude_from_pose",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -162,6 +163,19 @@ def mass_matrix(model: PlantModel) -> FloatArray:
     s = skew(model.cg_m)
     m_rb = np.block([[m * np.eye(3), -m * s], [m * s, model.inertia_origin_kg_m2]])
     return m_rb + np.diag(model.added_mass)
+
+
+def wave_amplitude_from_pose(model: PlantModel, pose_amplitude: ArrayLike, period_s: ArrayLike) -> FloatArray:
+    """Wave force/moment amplitudes (6,) whose open-loop response per DOF has the given pose peak.
+
+    ``A_i = eta_e,i |-M_ii w^2 + j D_lin,ii w|``, w = 2 pi / period (linear, uncoupled DOF):
+    how a mission's disturbance, stated as the paper's pose amplitudes ``eta_e``, becomes
+    the plant's wave forcing (the offline runner and ``oat-hil plant`` both use it).
+    """
+    m = np.diag(mass_matrix(model))
+    d = model.linear_damping
+    w = 2.0 * np.pi / np.asarray(period_s, dtype=np.float64)
+    return np.asarray(pose_amplitude, dtype=np.float64) * np.hypot(m * w * w, d * w)
 
 
 def coriolis_rb(model: PlantModel, nu: ArrayLike) -> FloatArray:

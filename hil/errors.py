@@ -43,3 +43,7 @@ class LockstepTimeoutError(PlantError, TimeoutError):
         self.peer = peer
         self.waited_s = waited_s
         super().__init__(f"lockstep: no {what} from the {peer} for {waited_s:.2f} s (wall clock); {hint}")
+
+
+class LauncherError(HilError, RuntimeError):
+    """The split system could not be started, or a run could not go on (``oat-hil up``)."""

@@ -19,16 +19,15 @@ period, and stops both null-modems. :func:`run_up` does one whole run and return
 summary written to ``summary.json`` in the log directory: the tracking error against the
 plant's truth and as the GCS saw it, wall and simulated time, link statistics, exit codes.
 
-Time alignment: in real time the three processes run on their own clocks and no
-message carries plant time to the GCS, so the truth log (plant time) is matched to
-the GCS's run log (mission time) by a fitted offset (least squares over the pose,
-:func:`fit_time_offset`), as docs/groundstation.md did for its FIL figures.
+The tracking error against the truth comes from :mod:`hil.evaluation` (the offline
+runner's metrics on the run's logs); plots from ``oat-telemetry plot`` run as a process.
+This module imports no ground-station code: it starts ``oat-gcs`` and reads the files
+it leaves (:mod:`protocol.capture`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import logging
 import math
@@ -38,7 +37,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
@@ -46,8 +45,9 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME
+from hil.errors import LauncherError
 from hil.vlink import Impairments, VirtualNullModem
+from protocol.capture import RUNLOG_NAME, TLOG_NAME
 from protocol.errors import OatError
 
 __all__ = [
@@ -56,11 +56,8 @@ __all__ = [
     "RunLogTail",
     "SplitSystem",
     "UpConfig",
-    "fit_time_offset",
     "gcs_supports_lockstep",
-    "read_truth",
     "run_up",
-    "truth_metrics",
 ]
 
 _log = logging.getLogger(__name__)
@@ -89,11 +86,6 @@ PLANT_DURATION_S = 1e6
 # Settling bands of the paper's depth-orientation task (Section IV-A-2: depth within 2 %,
 # orientation within 5 % of the initial error).
 PAPER_BANDS: dict[str, float] = {"z": 0.02, "roll": 0.05, "pitch": 0.05, "yaw": 0.05}
-
-
-# Errors live here: hil/ has no errors module (hil/vlink.py does the same).
-class LauncherError(OatError, RuntimeError):
-    """The split system could not be started, or a part of it failed during the run."""
 
 
 @dataclass(frozen=True)
@@ -591,152 +583,31 @@ class SplitSystem:
 
 
 def _mission_duration(mission: str) -> float:
-    from groundstation.missions import load_mission
+    from protocol.scenario import load_scenario
 
-    return float(load_mission(mission).duration_s)
+    return float(load_scenario(mission).duration_s)
 
 
 # ---------------------------------------------------------------- truth and alignment
 
 
-@dataclass(frozen=True)
-class Truth:
-    """The plant's truth log as arrays (one row per IMU sample)."""
-
-    t_s: FloatArray
-    eta: FloatArray  # (n, 6): NED position and Euler angles (roll, yaw unwrapped)
-    esc_pwm_us: FloatArray  # (n, 4)
-    wall_s: FloatArray  # (n,) plant wall clock since its start (NaN in lockstep)
-
-
-def read_truth(path: Path) -> Truth:
-    """Load a truth log written by ``oat-hil plant --log`` (a torn last line is skipped)."""
-    recs = RunLogTail(path).read()
-    if not recs:
-        raise LauncherError(f"{path}: no truth records")
-    t = np.array([r["t_s"] for r in recs], dtype=np.float64)
-    eta = np.array([list(r["position_m"]) + list(r["euler_rad"]) for r in recs], dtype=np.float64)
-    eta[:, 3:] = np.unwrap(eta[:, 3:], axis=0)
-    pwm = np.array([r["esc_pwm_us"] for r in recs], dtype=np.float64)
-    wall = np.array([r.get("wall_s", math.nan) for r in recs], dtype=np.float64)
-    return Truth(t, eta, pwm, wall)
-
-
-def _records(path: Path, kind: str) -> tuple[FloatArray, FloatArray]:
-    recs = [r for r in RunLogTail(path).read() if r.get("kind") == kind and r.get("eta") is not None]
-    t = np.array([float(r["t_s"]) for r in recs], dtype=np.float64)
-    eta = np.array([[math.nan if v is None else v for v in r["eta"]] for r in recs], dtype=np.float64)
-    return t, eta.reshape(len(recs), 6)
-
-
-def _truth_at(truth: Truth, t_s: FloatArray) -> FloatArray:
-    return np.stack([np.interp(t_s, truth.t_s, truth.eta[:, j]) for j in range(6)], axis=1)
-
-
-def fit_time_offset(truth: Truth, t_est: FloatArray, eta_est: FloatArray, dofs: Sequence[int]) -> float:
-    """Plant time minus GCS mission time that best lines the estimates up with the truth.
-
-    A grid over every offset the runs allow (10 ms steps, then 1 ms around the best):
-    the mean squared pose difference over ``dofs`` is minimised. Written by hand because
-    the cost is piecewise linear in the offset with local minima (periodic waves), where
-    a bounded scalar minimiser (scipy) finds the nearest one, not the best.
-    """
-    ok = np.all(np.isfinite(eta_est[:, list(dofs)]), axis=1)
-    t_e, y = t_est[ok], eta_est[ok]
-    if t_e.size < 2:
-        raise LauncherError("too few estimates to line the GCS log up with the truth")
-    y = y.copy()
-    y[:, 3:] = np.unwrap(y[:, 3:], axis=0)
-    lo, hi = truth.t_s[0] - t_e[0], truth.t_s[-1] - t_e[-1]
-    if hi < lo:
-        hi = lo
-
-    def cost(offsets: FloatArray) -> FloatArray:
-        out = np.empty(offsets.size)
-        for i, off in enumerate(offsets):
-            e = _truth_at(truth, t_e + off) - y
-            cols = [_wrap_arr(e[:, d]) if d >= 3 else e[:, d] for d in dofs]
-            out[i] = float(np.mean(np.square(cols)))
-        return out
-
-    grid = np.arange(lo, hi + 0.01, 0.01)
-    best = float(grid[int(np.argmin(cost(grid)))])
-    fine = np.arange(best - 0.01, best + 0.0105, 0.001)
-    return float(fine[int(np.argmin(cost(fine)))])
-
-
-def _wrap_arr(a: FloatArray) -> FloatArray:
-    return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
-
-
-def lockstep_offset_s(runlog: Path) -> float | None:
-    """Lockstep: plant time minus mission time, exactly, from the GCS's estimate records.
-
-    In lockstep every stream carries plant time and the GCS logs it (``data_t_s``) next to
-    the mission time (``t_s``): no fit needed. None when the log has no such record.
-    """
-    for r in RunLogTail(runlog).read():
-        if r.get("kind") == "estimate" and r.get("data_t_s") is not None and r.get("t_s") is not None:
-            return float(r["data_t_s"]) - float(r["t_s"])
-    return None
-
-
-def truth_metrics(
-    truth: Truth, runlog: Path, mission_name: str, offset_s: float | None = None
-) -> dict[str, Any]:
-    """RMSE and settling of the plant's truth against the GCS's reference, per controlled DOF.
-
-    The truth is sampled at each reference time plus ``offset_s`` (fitted when None).
-    Settling bands are fractions of the initial error (``hil.runner.settling_scale``).
-    """
-    from groundstation.control_types import DOF_NAMES
-    from groundstation.metrics import rmse, settling_time, tracking_error
-    from groundstation.missions import load_mission
-    from hil.runner import BANDS, settling_scale
-
-    mission = load_mission(mission_name)
-    dofs = list(mission.dofs)
-    t_ref, eta_ref = _records(runlog, "reference")
-    t_est, eta_est = _records(runlog, "estimate")
-    if t_ref.size < 2:
-        raise LauncherError(f"{runlog}: fewer than two reference records")
-    if offset_s is None:
-        offset_s = fit_time_offset(truth, t_est, eta_est, dofs)
-    inside = (t_ref + offset_s >= truth.t_s[0]) & (t_ref + offset_s <= truth.t_s[-1])
-    t = t_ref[inside]
-    eta_true = _truth_at(truth, t + offset_s)
-    err = tracking_error(eta_true, eta_ref[inside], dofs)
-    per = np.atleast_1d(rmse(err))
-    out: dict[str, Any] = {
-        "time_offset_s": offset_s,
-        "samples": int(t.size),
-        "rmse": {DOF_NAMES[d]: float(per[j]) for j, d in enumerate(dofs)},
-        "settled_within": {},
-        "settling_scale": {},
-        "final_abs_error": {},
-    }
-    out["rmse"]["total"] = float(np.sqrt(np.mean(err * err))) if err.size else math.nan
-    for j, d in enumerate(dofs):
-        name = DOF_NAMES[d]
-        e = err[:, j]
-        scale = settling_scale(mission, eta_ref[inside], float(e[0]), d)
-        out["settling_scale"][name] = scale
-        out["settled_within"][name] = {f"{b:g}": settling_time(t, e, scale, b, None).time_s for b in BANDS}
-        out["final_abs_error"][name] = float(abs(e[-1]))
-    return out
-
-
 # ---------------------------------------------------------------- one run
 
 
-def _plot(run_dir: Path, out_dir: Path) -> list[str]:
-    """``oat-telemetry plot`` on the GCS's run directory; its chatter goes to the log, not stdout."""
-    from groundstation import telemetry_cli
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = telemetry_cli.main(["plot", str(run_dir), "--out", str(out_dir)])
-    _log.info("oat-telemetry plot (exit %d): %s", code, buf.getvalue().strip())
+def _plot(python: str, run_dir: Path, out_dir: Path) -> list[str]:
+    """``oat-telemetry plot`` on the GCS's run directory, as a process (the launcher imports no
+    ground-station code); its chatter goes to the log, not stdout."""
+    argv = [python, "-m", "groundstation.telemetry_cli", "plot", str(run_dir), "--out", str(out_dir)]
+    try:
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False)
+    except subprocess.TimeoutExpired as err:
+        raise LauncherError(f"oat-telemetry plot took longer than {err.timeout:g} s") from err
+    _log.info(
+        "oat-telemetry plot (exit %d): %s %s", done.returncode, done.stdout.strip(), done.stderr.strip()
+    )
+    if done.returncode != 0:
+        tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise LauncherError(f"oat-telemetry plot exited {done.returncode}: {tail}")
     return sorted(str(p) for p in out_dir.glob("*.png"))
 
 
@@ -788,6 +659,8 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
     summary["mission_realtime_factor"] = ms / mission_wall if ms and mission_wall > 0 else math.nan
     summary["rmse_estimate"] = gcs.get("rmse")
     summary["rmse"] = None
+    from hil.evaluation import lockstep_offset_s, read_truth, truth_metrics
+
     try:
         truth = read_truth(system.truth_path)
         tm = truth_metrics(truth, runlog, c.mission, lockstep_offset_s(runlog) if c.lockstep else None)
@@ -834,7 +707,7 @@ def run_up(
     summary = summarise(system, gcs_code, error)
     if config.plot and (system.gcs_dir / RUNLOG_NAME).exists():
         try:
-            summary["plots"] = _plot(system.gcs_dir, system.log_dir / "plots")
+            summary["plots"] = _plot(config.python, system.gcs_dir, system.log_dir / "plots")
         except (OatError, OSError, ValueError) as err:
             summary["plot_error"] = str(err)
     summary["tlog"] = str(system.gcs_dir / TLOG_NAME)

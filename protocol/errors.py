@@ -14,6 +14,7 @@ __all__ = [
     "LinkClosedError",
     "LinkError",
     "OatError",
+    "ScenarioError",
     "SigningError",
     "VehicleDescriptionError",
 ]
@@ -40,6 +41,10 @@ class KeyedValueError(OatError, ValueError):
 
 class VehicleDescriptionError(KeyedValueError):
     """A vehicle description file is missing a key or holds a bad value."""
+
+
+class ScenarioError(KeyedValueError):
+    """A mission file's shared parts (name, DOF, duration, start, disturbance) are missing or bad."""
 
 
 class LinkError(OatError, OSError):
