@@ -156,7 +156,7 @@ class TableReader:
     def vector(
         self,
         name: str,
-        length: int,
+        length: int | None = None,
         default: Sequence[float] | None = None,
         *,
         positive: bool = False,
@@ -164,13 +164,18 @@ class TableReader:
         allow_inf: bool = False,
         scalar_ok: bool = False,
     ) -> FloatArray:
-        """A read-only array of ``length`` numbers (``scalar_ok``: one number means all of them)."""
+        """A read-only array of ``length`` numbers (None: any length; ``scalar_ok``: one number means all)."""
         value = self.raw(name, _MISSING if default is None else list(default))
-        if scalar_ok and isinstance(value, int | float) and not isinstance(value, bool):
+        if (
+            scalar_ok
+            and length is not None
+            and isinstance(value, int | float)
+            and not isinstance(value, bool)
+        ):
             value = [value] * length
         if not isinstance(value, list):
-            raise self.fail(name, f"expected a list of {length} numbers, got {value!r}")
-        if len(value) != length:
+            raise self.fail(name, f"expected a list of {length or 'some'} numbers, got {value!r}")
+        if length is not None and len(value) != length:
             raise self.fail(name, f"expected {length} values, got {len(value)}")
         out = [
             self.check_number(f"{name}[{i}]", v, positive=positive, nonneg=nonneg, allow_inf=allow_inf)

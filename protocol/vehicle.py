@@ -8,7 +8,6 @@ lives here, once, and serves both the allocation and the plant.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -19,6 +18,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.datafile import TableReader, read_table_file
 from protocol.errors import VehicleDescriptionError
 
 __all__ = [
@@ -238,77 +238,7 @@ def default_vehicle_path() -> Path:
     return Path(str(resources.files("protocol") / "data" / "oat_auv.toml"))
 
 
-class _Reader:
-    """Typed access to a TOML table that reports the dotted key on every failure."""
-
-    def __init__(self, data: Mapping[str, Any], prefix: str, path: str | None) -> None:
-        self._data = data
-        self._prefix = prefix
-        self._path = path
-
-    def key(self, name: str) -> str:
-        return f"{self._prefix}{name}"
-
-    def fail(self, name: str, reason: str) -> VehicleDescriptionError:
-        return VehicleDescriptionError(self.key(name), reason, self._path)
-
-    def raw(self, name: str) -> Any:
-        if name not in self._data:
-            raise self.fail(name, "missing")
-        return self._data[name]
-
-    def table(self, name: str) -> _Reader:
-        value = self.raw(name)
-        if not isinstance(value, Mapping):
-            raise self.fail(name, f"expected a table, got {type(value).__name__}")
-        return _Reader(value, f"{self.key(name)}.", self._path)
-
-    def number(self, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"expected a number, got {value!r}")
-        x = float(value)
-        if not math.isfinite(x):
-            raise self.fail(name, f"must be finite, got {x}")
-        if positive and x <= 0.0:
-            raise self.fail(name, f"must be > 0, got {x}")
-        if nonneg and x < 0.0:
-            raise self.fail(name, f"must be >= 0, got {x}")
-        return x
-
-    def integer(self, name: str, *, lo: int | None = None, hi: int | None = None) -> int:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(name, f"expected an integer, got {value!r}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise self.fail(name, f"must be in [{lo}, {hi}], got {value}")
-        return int(value)
-
-    def vector(self, name: str, length: int | None = None, *, nonneg: bool = False) -> FloatArray:
-        value = self.raw(name)
-        if not isinstance(value, list) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value
-        ):
-            raise self.fail(name, f"expected a list of numbers, got {value!r}")
-        if length is not None and len(value) != length:
-            raise self.fail(name, f"expected {length} values, got {len(value)}")
-        arr = np.array(value, dtype=np.float64)
-        if not np.all(np.isfinite(arr)):
-            raise self.fail(name, "values must be finite")
-        if nonneg and np.any(arr < 0.0):
-            raise self.fail(name, "values must be >= 0 (positive magnitudes, Fossen form)")
-        return _frozen(arr)
-
-    def string(self, name: str, choices: Sequence[str] | None = None) -> str:
-        value = self.raw(name)
-        if not isinstance(value, str):
-            raise self.fail(name, f"expected a string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise self.fail(name, f"must be one of {', '.join(choices)}, got {value!r}")
-        return value
-
-
-def _parse_esc(r: _Reader) -> EscCurve:
+def _parse_esc(r: TableReader) -> EscCurve:
     pwm_min = r.integer("pwm_min_us", lo=500, hi=2500)
     pwm_max = r.integer("pwm_max_us", lo=500, hi=2500)
     neutral = r.integer("pwm_neutral_us", lo=500, hi=2500)
@@ -339,7 +269,7 @@ def _parse_esc(r: _Reader) -> EscCurve:
     )
 
 
-def _parse_servo(r: _Reader, n: int) -> ServoMap:
+def _parse_servo(r: TableReader, n: int) -> ServoMap:
     pwm_min = r.integer("pwm_min_us", lo=100, hi=3000)
     pwm_max = r.integer("pwm_max_us", lo=100, hi=3000)
     if pwm_min >= pwm_max:
@@ -349,8 +279,10 @@ def _parse_servo(r: _Reader, n: int) -> ServoMap:
     if a_min >= a_max:
         raise r.fail("angle_at_max_rad", "must be > angle_at_min_rad")
     trim = r.raw("trim_us")
-    if not isinstance(trim, list) or len(trim) != n or not all(
-        isinstance(t, int) and not isinstance(t, bool) for t in trim
+    if (
+        not isinstance(trim, list)
+        or len(trim) != n
+        or not all(isinstance(t, int) and not isinstance(t, bool) for t in trim)
     ):
         raise r.fail("trim_us", f"expected {n} integers")
     rev = r.raw("reversed")
@@ -374,7 +306,7 @@ def parse_vehicle(data: Mapping[str, Any], source: str = "<memory>") -> VehicleD
     Raises :class:`VehicleDescriptionError` naming the key and the reason.
     """
     path = source
-    top = _Reader(data, "", path)
+    top = TableReader(data, "", path, VehicleDescriptionError)
     rb = top.table("rigid_body")
     rs = top.table("restoring")
     hy = top.table("hydrodynamics")
@@ -388,7 +320,7 @@ def parse_vehicle(data: Mapping[str, Any], source: str = "<memory>") -> VehicleD
     for i, t in enumerate(raw_thrusters):
         if not isinstance(t, Mapping):
             raise top.fail(f"thrusters[{i}]", "expected a table")
-        tr = _Reader(t, f"thrusters[{i}].", path)
+        tr = TableReader(t, f"thrusters[{i}].", path, VehicleDescriptionError)
         esc_ch = tr.integer("esc_channel", lo=0, hi=15)
         servo_ch = tr.integer("servo_channel", lo=0, hi=15)
         for ch, key in ((esc_ch, "esc_channel"), (servo_ch, "servo_channel")):
@@ -441,7 +373,7 @@ def parse_vehicle(data: Mapping[str, Any], source: str = "<memory>") -> VehicleD
     )
 
 
-def _positive(r: _Reader, name: str) -> FloatArray:
+def _positive(r: TableReader, name: str) -> FloatArray:
     arr = r.vector(name, 3)
     if np.any(arr <= 0.0):
         raise r.fail(name, "values must be > 0")
@@ -451,12 +383,5 @@ def _positive(r: _Reader, name: str) -> FloatArray:
 def load_vehicle(path: str | Path | None = None) -> VehicleDescription:
     """Load and validate a vehicle description TOML (the OAT-AUV when ``path`` is None)."""
     p = Path(path) if path is not None else default_vehicle_path()
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise VehicleDescriptionError("<file>", f"cannot read: {err.strerror}", str(p)) from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise VehicleDescriptionError("<toml>", str(err), str(p)) from err
+    data = read_table_file(p, VehicleDescriptionError)
     return parse_vehicle(data, str(p))

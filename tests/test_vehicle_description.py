@@ -33,7 +33,7 @@ def test_shipped_description_loads_with_paper_facts(vehicle):
         (lambda d: d["hydrodynamics"].update(added_mass=[1, 2, 3]), "hydrodynamics.added_mass", "6 values"),
         (
             lambda d: d["hydrodynamics"].update(linear_damping=[-1, 0, 0, 0, 0, 0]),
-            "hydrodynamics.linear_damping",
+            "hydrodynamics.linear_damping[0]",
             ">= 0",
         ),
         (lambda d: d["thrusters"][2].update(tilt_plane="xy"), "thrusters[2].tilt_plane", "one of"),
