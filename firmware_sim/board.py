@@ -60,7 +60,7 @@ from protocol.canbus import (
     Received,
     StaticPressure,
     StaticTemperature,
-    encode_frames,
+    encode_frame_data,
 )
 from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
@@ -117,32 +117,33 @@ class ActuatorSender:
         self.node = node
         self.vehicle = vehicle
         self._key: tuple[tuple[int, ...], tuple[int, ...]] | None = None
-        self._frames: list[can.Message] = []
+        self._can_id = 0
+        self._datas: list[bytes] = []
         self._tid = 0
         self.transfers_out = 0
         self.encodes = 0
 
-    def frames(self, outputs: ActuatorOutputs, transfer_id: int) -> list[can.Message]:
-        """The frames of the ArrayCommand carrying ``outputs`` with ``transfer_id``."""
+    def frame_data(self, outputs: ActuatorOutputs, transfer_id: int) -> tuple[int, list[bytes]]:
+        """CAN id and frame data of the ArrayCommand carrying ``outputs`` with ``transfer_id``."""
         key = (outputs.esc_pwm_us, outputs.servo_pwm_us)
         tid = transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
         if key != self._key:
             msg = ActuatorCommand.for_thrusters(self.vehicle, outputs.esc_pwm_us, outputs.servo_pwm_us)
-            self._frames = encode_frames(msg, self.node.node_id, 0)
+            self._can_id, self._datas = encode_frame_data(msg, self.node.node_id, 0)
             self._key = key
             self.encodes += 1
-        out = []
-        for f in self._frames:
-            data = bytearray(f.data)
-            data[-1] = (data[-1] & 0xE0) | tid
-            out.append(can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=True))
-        return out
+        return self._can_id, [d[:-1] + bytes(((d[-1] & 0xE0) | tid,)) for d in self._datas]
+
+    def frames(self, outputs: ActuatorOutputs, transfer_id: int) -> list[can.Message]:
+        """The frames of the ArrayCommand carrying ``outputs`` with ``transfer_id``."""
+        can_id, datas = self.frame_data(outputs, transfer_id)
+        return [can.Message(arbitration_id=can_id, data=d, is_extended_id=True) for d in datas]
 
     def send(self, outputs: ActuatorOutputs, transfer_id: int | None = None) -> int:
         """Send ``outputs`` (next transfer id unless given); return the transfer id used."""
         tid = self._tid if transfer_id is None else transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
         self._tid = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
-        self.node.send_frames(self.frames(outputs, tid))  # one write on a serial bus
+        self.node.send_frame_data(*self.frame_data(outputs, tid))  # one write on a serial bus
         self.transfers_out += 1
         return tid
 
@@ -307,6 +308,7 @@ class Board:
         self._last_sample_usec: int | None = None  # lockstep: the newest IMU sample answered
         self.samples_resent_ignored = 0
         self.setpoint_mixes = 0  # real time: outputs sent at once on an accepted setpoint
+        self._link_hold: bytearray | None = None  # lockstep: link output held within a step
         self._imu_samples = 0  # IMU samples accepted from the bus
         self.imu_answers = 0  # real time: SCALED_IMU sent on the arrival of its sample (wait_io)
         self.lockstep = lockstep
@@ -458,16 +460,32 @@ class Board:
         if cfg.hold_until_armed and not self._ever_armed:
             if not self._hold_until_armed(cfg, now_s, wall_clock, should_stop):
                 return None
-        self.tick(now_s)  # can_in drains what came with the sample, gcs_in, failsafe, streams
-        if self.safety.armed and cfg.is_control_tick(now_s):
-            if not self._wait_for_setpoint(cfg, sample.message.timestamp_usec, wall_clock, should_stop):
-                return None
-        self._task_mixer_compute()
+        # The tick's link output goes in one write; on a step without a control wait, after the
+        # plant's answer (the plant waits for that, the GCS only reads the stamps).
+        self._link_hold = bytearray()
         try:
-            self._actuators.send(self.outputs, transfer_id=sample.transfer_id)
-        except (OSError, can.CanError) as err:
-            logger.warning("CAN send failed: %s", err)
+            self.tick(now_s)  # can_in drains what came with the sample, gcs_in, failsafe, streams
+            if self.safety.armed and cfg.is_control_tick(now_s):
+                self._flush_link()
+                if not self._wait_for_setpoint(cfg, sample.message.timestamp_usec, wall_clock, should_stop):
+                    return None
+            self._task_mixer_compute()
+            try:
+                self._actuators.send(self.outputs, transfer_id=sample.transfer_id)
+            except (OSError, can.CanError) as err:
+                logger.warning("CAN send failed: %s", err)
+        finally:
+            self._flush_link()
         return now_s
+
+    def _flush_link(self) -> None:
+        """Write the held link output (one write) and stop holding."""
+        held, self._link_hold = self._link_hold, None
+        if held:
+            try:
+                self.link.send(bytes(held))
+            except OSError as err:  # a vanished peer must not stop the board
+                logger.warning("link send failed: %s", err)
 
     def _wait_for_sample(
         self, cfg: LockstepConfig, wall_clock: Callable[[], float], should_stop: Callable[[], bool]
@@ -636,6 +654,9 @@ class Board:
     def _send(self, msgs: Message | Sequence[Message]) -> None:
         items = msgs if isinstance(msgs, Sequence) else [msgs]
         data = b"".join(self.codec.encode(m) for m in items)
+        if self._link_hold is not None:
+            self._link_hold += data
+            return
         try:
             self.link.send(data)
         except OSError as err:  # a vanished peer must not stop the board

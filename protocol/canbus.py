@@ -61,6 +61,7 @@ __all__ = [
     "bus_from_args",
     "bus_wait_readable",
     "decode_frames",
+    "encode_frame_data",
     "encode_frames",
     "lockstep_transfer_id",
     "open_bus",
@@ -135,6 +136,8 @@ _SER_HEADER = 10  # start byte + timestamp + DLC + id
 _CAN_EFF_FLAG, _CAN_RTR_FLAG, _CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 _CAN_ID_MASK_EXT, _CAN_ID_MASK_STD = 0x1FFFFFFF, 0x7FF
 _SER_READ_SIZE = 65536
+_SER_HEAD = struct.Struct("<IBI")  # timestamp, DLC, id word (after the start byte)
+_SER_EXT_HEAD = struct.Struct("<BIBI")  # start byte, timestamp, DLC, id word
 
 
 def serial_frame_bytes(msg: can.Message) -> bytes:
@@ -207,6 +210,40 @@ class BufferedSerialBus(SerialBus):
         return bool(ready)
 
     def _parse(self) -> can.Message | None:
+        raw = self._parse_raw()
+        if raw is None:
+            return None
+        arb, dlc, data, stamp_ms = raw
+        extended = bool(arb & _CAN_EFF_FLAG)
+        return can.Message(
+            timestamp=stamp_ms / 1000,
+            arbitration_id=arb & (_CAN_ID_MASK_EXT if extended else _CAN_ID_MASK_STD),
+            dlc=dlc,
+            data=data,
+            is_extended_id=extended,
+            is_error_frame=bool(arb & _CAN_ERR_FLAG),
+            is_remote_frame=bool(arb & _CAN_RTR_FLAG),
+        )
+
+    def recv_raw(self, timeout_s: float | None) -> tuple[int, int, bytes, int] | None:
+        """The next frame as (id word with python-can's flag bits, DLC, data, timestamp ms), or None.
+
+        :meth:`recv` without a ``can.Message`` per frame (for :class:`CanNode`; no filters).
+        """
+        raw = self._parse_raw()
+        if raw is not None:
+            return raw
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if self._read_available(left):
+                raw = self._parse_raw()
+                if raw is not None:
+                    return raw
+            if deadline is not None and (left == 0.0 or time.monotonic() >= deadline):
+                return None
+
+    def _parse_raw(self) -> tuple[int, int, bytes, int] | None:
         rx = self._rx
         while rx:
             if rx[0] != _SER_START:
@@ -229,19 +266,10 @@ class BufferedSerialBus(SerialBus):
                 del rx[:1]
                 self.bad_frames += 1
                 raise can.CanOperationError(f"invalid delimiter byte while reading message: {rx[end - 1]}")
-            stamp, arb = struct.unpack_from("<I", rx, 1)[0], struct.unpack_from("<I", rx, 6)[0]
+            stamp, _, arb = _SER_HEAD.unpack_from(rx, 1)
             data = bytes(rx[_SER_HEADER:end])
             del rx[: end + 1]
-            extended = bool(arb & _CAN_EFF_FLAG)
-            return can.Message(
-                timestamp=stamp / 1000,
-                arbitration_id=arb & (_CAN_ID_MASK_EXT if extended else _CAN_ID_MASK_STD),
-                dlc=dlc,
-                data=data,
-                is_extended_id=extended,
-                is_error_frame=bool(arb & _CAN_ERR_FLAG),
-                is_remote_frame=bool(arb & _CAN_RTR_FLAG),
-            )
+            return arb, dlc, data, stamp
         return None
 
     def _read_available(self, timeout_s: float | None) -> bool:
@@ -299,6 +327,16 @@ class BufferedSerialBus(SerialBus):
             self._tx += frame
         else:
             self._write(frame)
+
+    def send_raw(self, can_id: int, datas: Sequence[bytes]) -> None:
+        """Send extended data frames with one id (timestamp 0, as an unstamped ``can.Message``)."""
+        word = (can_id & _CAN_ID_MASK_EXT) | _CAN_EFF_FLAG
+        pack = _SER_EXT_HEAD.pack
+        data = b"".join(pack(_SER_START, 0, len(d), word) + d + b"\xbb" for d in datas)
+        if self._hold:
+            self._tx += data
+        elif data:
+            self._write(data)
 
     def send_batch(self, msgs: Sequence[can.Message]) -> None:
         """Send frames in one ``write()`` (or add them to the held batch)."""
@@ -680,7 +718,11 @@ def lockstep_transfer_id(step: int) -> int:
 # layouts (little-endian fields, tail-array optimisation on the last array, DroneCAN /
 # UAVCAN v0 serialisation), so struct does them; float16 rounding copies libuavcan's
 # (as dronecan does). tests/test_canbus.py checks every frame against dronecan's for
-# random values. EscStatus and NodeStatus (bit fields, <= 10 Hz) stay on dronecan.
+# random values. EscStatus and NodeStatus have bit fields (UAVCAN v0 packs bits MSB first; a
+# field longer than 8 bits goes as little-endian bytes, its last partial byte's bits last); at
+# 10 Hz (four ESCs) and 1 Hz (four nodes) dronecan's decoding of them still cost the board more
+# than every fast type together in the lockstep profile (py-spy, benchmarks/fil.py), so they
+# are done here too, checked against dronecan the same way.
 
 _F16_MAX = 65504.0  # saturated float16 range (DSDL)
 _F32_MAX = 3.4028234663852886e38  # saturated float32 range (DSDL)
@@ -730,6 +772,50 @@ _IMU = struct.Struct("<f3H3f3H3f")  # after the 7-byte uint56 timestamp
 _PRESSURE = struct.Struct("<fH")
 _TEMPERATURE = struct.Struct("<HH")
 _MAG = struct.Struct("<B3H")
+_NODE_STATUS = struct.Struct("<IBH")
+_ESC_STATUS = struct.Struct("<I3HH")  # error_count, voltage, current, temperature, rpm's low 16 bits
+
+
+def _sat_uint(v: int, bits: int) -> int:
+    return min(max(int(v), 0), (1 << bits) - 1)
+
+
+def _sat_int(v: int, bits: int) -> int:
+    lim = 1 << (bits - 1)
+    return min(max(int(v), -lim), lim - 1)
+
+
+def _pack_node_status(m: NodeStatus) -> bytes:
+    bits = _sat_uint(m.health, 2) << 6 | _sat_uint(m.mode, 3) << 3 | _sat_uint(m.sub_mode, 3)
+    return _NODE_STATUS.pack(_sat_uint(m.uptime_s, 32), bits, _sat_uint(m.vendor_status, 16))
+
+
+def _unpack_node_status(p: bytes) -> NodeStatus:
+    uptime, bits, vendor = _NODE_STATUS.unpack(p)
+    return NodeStatus(uptime, bits >> 6, (bits >> 3) & 7, bits & 7, vendor)
+
+
+def _pack_esc_status(m: EscStatus) -> bytes:
+    rpm = _sat_int(m.rpm, 18) & 0x3FFFF
+    tail = (rpm >> 16) << 14 | _sat_uint(m.power_rating_pct, 7) << 7 | _sat_uint(m.esc_index, 5) << 2
+    return _ESC_STATUS.pack(
+        _sat_uint(m.error_count, 32), _f16_bits(m.voltage_v), _f16_bits(m.current_a),
+        _f16_bits(m.temperature_k), rpm & 0xFFFF,
+    ) + tail.to_bytes(2, "big")  # fmt: skip
+
+
+def _unpack_esc_status(p: bytes) -> EscStatus:
+    if len(p) != _ESC_STATUS.size + 2:
+        raise ValueError(f"esc.Status payload of {len(p)} bytes")
+    errors, volt, amp, temp, rpm_lo = _ESC_STATUS.unpack_from(p)
+    tail = int.from_bytes(p[_ESC_STATUS.size :], "big")
+    rpm = (tail >> 14) << 16 | rpm_lo
+    if rpm & 0x20000:
+        rpm -= 0x40000
+    return EscStatus(
+        esc_index=(tail >> 2) & 0x1F, rpm=rpm, voltage_v=_f16(volt), current_a=_f16(amp),
+        temperature_k=_f16(temp), error_count=errors, power_rating_pct=(tail >> 7) & 0x7F,
+    )  # fmt: skip
 
 
 def _pack_actuator(m: ActuatorCommand) -> bytes:
@@ -822,6 +908,8 @@ _FAST: Mapping[type, _Fast] = {
     StaticPressure: _fast(StaticPressure, _pack_pressure, _unpack_pressure),
     StaticTemperature: _fast(StaticTemperature, _pack_temperature, _unpack_temperature),
     MagneticField: _fast(MagneticField, _pack_mag, _unpack_mag),
+    NodeStatus: _fast(NodeStatus, _pack_node_status, _unpack_node_status),
+    EscStatus: _fast(EscStatus, _pack_esc_status, _unpack_esc_status),
 }
 _FAST_BY_DTID: Mapping[int, _Fast] = {f.dtid: f for f in _FAST.values()}
 
@@ -871,10 +959,10 @@ def _join(datas: Sequence[bytes | bytearray], base_crc: int) -> bytes:
     return payload[2:]
 
 
-def encode_frames(
+def encode_frame_data(
     message: CanMessage, source_node_id: int, transfer_id: int, priority: int | None = None
-) -> list[can.Message]:
-    """The CAN frames of one transfer (python-can messages, 29-bit ids)."""
+) -> tuple[int, list[bytes]]:
+    """The 29-bit CAN id and the data of each frame of one transfer (no python-can objects)."""
     prio = message.PRIORITY if priority is None else priority
     fast = _FAST.get(type(message))
     if fast is None:
@@ -884,15 +972,18 @@ def encode_frames(
             payload=message.to_dsdl(),
             transfer_priority=prio,
         )
-        return [
-            can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
-            for f in transfer.to_frames()
-        ]
+        frames = transfer.to_frames()
+        return int(frames[0].message_id), [bytes(f.bytes) for f in frames]
     can_id = (prio & 0x1F) << 24 | fast.dtid << 8 | (source_node_id & 0x7F)  # message frame (DroneCAN)
-    return [
-        can.Message(arbitration_id=can_id, data=d, is_extended_id=True)
-        for d in _split(fast.pack(message), fast.base_crc, transfer_id)
-    ]
+    return can_id, _split(fast.pack(message), fast.base_crc, transfer_id)
+
+
+def encode_frames(
+    message: CanMessage, source_node_id: int, transfer_id: int, priority: int | None = None
+) -> list[can.Message]:
+    """The CAN frames of one transfer (python-can messages, 29-bit ids)."""
+    can_id, datas = encode_frame_data(message, source_node_id, transfer_id, priority)
+    return [can.Message(arbitration_id=can_id, data=d, is_extended_id=True) for d in datas]
 
 
 def decode_frames(frames: Sequence[can.Message]) -> CanMessage:
@@ -1002,10 +1093,20 @@ class CanNode:
             self._next_tid.get(dtid, 0) if transfer_id is None else transfer_id % LOCKSTEP_TRANSFER_ID_MODULO
         )
         self._next_tid[dtid] = (tid + 1) % LOCKSTEP_TRANSFER_ID_MODULO
-        frames = encode_frames(message, self.node_id, tid, priority)
-        self.send_frames(frames)
+        can_id, datas = encode_frame_data(message, self.node_id, tid, priority)
+        self.send_frame_data(can_id, datas)
         self._c["transfers_out"] += 1
         return tid
+
+    def send_frame_data(self, can_id: int, datas: Sequence[bytes]) -> None:
+        """Send the frames of one transfer given as its CAN id and frame data (one write on serial)."""
+        bus = self.bus
+        if isinstance(bus, BufferedSerialBus):
+            bus.send_raw(can_id, datas)
+        else:
+            for d in datas:
+                bus.send(can.Message(arbitration_id=can_id, data=d, is_extended_id=True))
+        self._c["frames_out"] += len(datas)
 
     def send_frames(self, frames: Sequence[can.Message]) -> None:
         """Send the frames of one transfer already encoded, in one write where the bus batches."""
@@ -1043,6 +1144,9 @@ class CanNode:
         """Like :meth:`recv`, with the source node, transfer id and priority."""
         deadline = None if timeout_s is None else self._clock() + timeout_s
         self._expire()
+        bus = self.bus
+        if isinstance(bus, BufferedSerialBus):
+            return self._recv_transfer_raw(bus, deadline)
         while True:
             left = None if deadline is None else max(0.0, deadline - self._clock())
             try:
@@ -1061,6 +1165,29 @@ class CanNode:
                 return got
             # an unfinished transfer: read on until the deadline (a zero timeout drains the queue)
 
+    def _recv_transfer_raw(self, bus: BufferedSerialBus, deadline: float | None) -> Received | None:
+        """:meth:`recv_transfer` on a serial bus, frames taken without ``can.Message`` objects."""
+        while True:
+            left = None if deadline is None else max(0.0, deadline - self._clock())
+            try:
+                raw = bus.recv_raw(left)
+            except (can.CanError, ValueError, struct.error) as err:  # serial-line garbage
+                logger.debug("bus read error: %s", err)
+                self._c["bad_frames"] += 1
+                if deadline is not None and self._clock() >= deadline:
+                    return None
+                continue
+            if raw is None:
+                self._expire()
+                return None
+            word, _, data, stamp_ms = raw
+            if word & (_CAN_ERR_FLAG | _CAN_RTR_FLAG) or not word & _CAN_EFF_FLAG or not data:
+                self._c["bad_frames"] += 1
+                continue
+            got = self._feed_data(word & _CAN_ID_MASK_EXT, data, stamp_ms / 1000)
+            if got is not None:
+                return got
+
     def _expire(self) -> None:
         # Partial transfers silent for longer than the transfer timeout are dropped (counted).
         stamps = self._active_t
@@ -1074,14 +1201,17 @@ class CanNode:
                 self._c["incomplete"] += 1
 
     def _feed(self, msg: can.Message) -> Received | None:
-        c = self._c
         if msg.is_error_frame or msg.is_remote_frame or not msg.is_extended_id or not msg.data:
-            c["bad_frames"] += 1
+            self._c["bad_frames"] += 1
             return None
+        return self._feed_data(msg.arbitration_id, bytes(msg.data), float(msg.timestamp))
+
+    def _feed_data(self, arb: int, data: bytes, timestamp_s: float) -> Received | None:
+        """Take one extended data frame; the transfer once its last frame is in."""
+        c = self._c
         c["frames_in"] += 1
-        data = bytes(msg.data)
         tail = data[-1]
-        key = (msg.arbitration_id, tail & 0x1F)  # dronecan's transfer key
+        key = (arb, tail & 0x1F)  # dronecan's transfer key
         active = self._active
         if tail & 0x80:  # start of transfer
             if key in active:  # a new start abandons the unfinished transfer
@@ -1106,16 +1236,15 @@ class CanNode:
             frames = parts
             del active[key]
             del self._active_t[key]
-        if msg.arbitration_id & 0x80:  # service frame (DroneCAN CAN id bit 7): not used on our bus
+        if arb & 0x80:  # service frame (DroneCAN CAN id bit 7): not used on our bus
             c["services_ignored"] += 1
             return None
-        arb = msg.arbitration_id
         fast = _FAST_BY_DTID.get((arb >> 8) & 0xFFFF) if arb & 0x7F else None  # not anonymous
         if fast is not None:
-            return self._feed_fast(fast, frames, msg)
+            return self._feed_fast(fast, frames, arb, timestamp_s)
         transfer = dronecan.transport.Transfer()
         try:
-            transfer.from_frames([dronecan.transport.Frame(arb, d, ts_real=msg.timestamp) for d in frames])
+            transfer.from_frames([dronecan.transport.Frame(arb, d, ts_real=timestamp_s) for d in frames])
         except dronecan.transport.TransferError as err:
             text = str(err)
             if text.startswith("CRC mismatch"):
@@ -1149,10 +1278,10 @@ class CanNode:
             source_node_id=int(transfer.source_node_id),
             transfer_id=int(transfer.transfer_id),
             priority=int(transfer.transfer_priority),
-            timestamp_s=float(msg.timestamp),
+            timestamp_s=timestamp_s,
         )
 
-    def _feed_fast(self, fast: _Fast, frames: list[bytes], msg: can.Message) -> Received | None:
+    def _feed_fast(self, fast: _Fast, frames: list[bytes], arb: int, timestamp_s: float) -> Received | None:
         c = self._c
         try:
             payload = _join(frames, fast.base_crc)
@@ -1168,11 +1297,10 @@ class CanNode:
             c["bad_transfers"] += 1
             return None
         c["transfers_in"] += 1
-        arb = msg.arbitration_id
         return Received(
             message=message,
             source_node_id=arb & 0x7F,
             transfer_id=frames[0][-1] & 0x1F,
             priority=(arb >> 24) & 0x1F,
-            timestamp_s=float(msg.timestamp),
+            timestamp_s=timestamp_s,
         )

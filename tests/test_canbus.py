@@ -396,6 +396,8 @@ type_by_name = {
     "uavcan.equipment.air_data.StaticPressure": StaticPressure,
     "uavcan.equipment.air_data.StaticTemperature": StaticTemperature,
     "uavcan.equipment.ahrs.MagneticFieldStrength2": MagneticField,
+    "uavcan.protocol.NodeStatus": NodeStatus,
+    "uavcan.equipment.esc.Status": EscStatus,
 }
 
 any_float = st.one_of(
@@ -436,6 +438,14 @@ messages = st.one_of(
     st.builds(StaticPressure, any_float, any_float),
     st.builds(StaticTemperature, any_float, any_float),
     st.builds(MagneticField, vec3, st.integers(0, 255)),
+    st.builds(
+        NodeStatus, st.integers(0, 2**32 - 1), st.integers(0, 3), st.integers(0, 7), st.integers(0, 7),
+        st.integers(0, 2**16 - 1),
+    ),  # fmt: skip
+    st.builds(
+        EscStatus, st.integers(0, 31), st.integers(-(2**17), 2**17 - 1), any_float, any_float, any_float,
+        st.integers(0, 2**32 - 1), st.integers(0, 127),
+    ),  # fmt: skip
 )
 
 
