@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.dynamics import PlantConfigError, rotation_matrix
 from hil.plant import PlantState
+from protocol.units import FRESH_WATER_DENSITY_KG_M3, STANDARD_ATMOSPHERE_PA, STANDARD_GRAVITY_M_S2
 from protocol.vehicle import VehicleDescription
 
 __all__ = [
@@ -90,7 +91,7 @@ class SensorNoise:
 
     gyro_rad_s: float = math.radians(0.1)  # MPU-9250 total RMS noise, 92 Hz DLPF
     gyro_bias_walk_rad_s_sqrt_s: float = 1e-5  # assumption (typical MEMS Allan analysis)
-    accel_m_s2: float = 300e-6 * 9.80665 * math.sqrt(92.0)  # MPU-9250 300 ug/sqrt(Hz), 92 Hz
+    accel_m_s2: float = 300e-6 * STANDARD_GRAVITY_M_S2 * math.sqrt(92.0)  # MPU-9250 300 ug/sqrt(Hz), 92 Hz
     accel_bias_walk_m_s2_sqrt_s: float = 1e-4  # assumption (typical MEMS Allan analysis)
     pressure_pa: float = 20.0  # MS5837-30BA RMS resolution at OSR 8192 (0.2 mbar)
     temperature_k: float = 0.01  # MS5837-30BA temperature resolution order
@@ -123,8 +124,8 @@ class SensorConfig:
 
     noise: SensorNoise = field(default_factory=SensorNoise)
     gravity_m_s2: float = 9.81  # same value as the vehicle description's restoring.gravity_m_s2
-    water_density_kg_m3: float = 997.0  # fresh water at 25 degC
-    surface_pressure_pa: float = 101325.0  # standard atmosphere
+    water_density_kg_m3: float = FRESH_WATER_DENSITY_KG_M3
+    surface_pressure_pa: float = STANDARD_ATMOSPHERE_PA
     water_temperature_k: float = 293.15  # a 20 degC pool (assumption)
     field_ned_gauss: FloatArray = field(default_factory=lambda: _vec3([0.2, 0.0, 0.45]))
     imu_position_m: FloatArray = field(default_factory=lambda: _vec3([0.0, 0.0, 0.0]))

@@ -11,6 +11,7 @@ import pytest
 from hil.plant import Plant, PlantConfig, PlantState
 from hil.sensors import SensorConfig, SensorNoise, SensorSuite, imu_truth, pressure_truth
 from protocol.errors import OatError
+from protocol.units import FRESH_WATER_DENSITY_KG_M3, STANDARD_ATMOSPHERE_PA
 from protocol.vehicle import VehicleDescription
 
 G = 9.81
@@ -69,14 +70,14 @@ def test_centripetal_term_in_a_steady_turn() -> None:
 def test_pressure_from_depth_with_parameters() -> None:
     state = PlantState.from_eta([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
     s = SensorSuite(_noiseless()).pressure(state)
-    assert s.pressure_pa == pytest.approx(101325.0 + 997.0 * G * 2.0)
+    assert s.pressure_pa == pytest.approx(STANDARD_ATMOSPHERE_PA + FRESH_WATER_DENSITY_KG_M3 * G * 2.0)
     assert s.temperature_k == pytest.approx(293.15)
     sea = dataclasses.replace(_noiseless(), water_density_kg_m3=1025.0, surface_pressure_pa=100000.0)
     assert SensorSuite(sea).pressure(state).pressure_pa == pytest.approx(100000.0 + 1025.0 * G * 2.0)
     # a port 10 cm behind the CG, pitched nose-up 30 deg, sits 5 cm deeper
     port = dataclasses.replace(_noiseless(), pressure_position_m=np.array([-0.1, 0.0, 0.0]))
     pitched = PlantState.from_eta([0.0, 0.0, 2.0, 0.0, math.radians(30), 0.0])
-    expected = pressure_truth(2.05, 997.0, G, 101325.0)
+    expected = pressure_truth(2.05, FRESH_WATER_DENSITY_KG_M3, G, STANDARD_ATMOSPHERE_PA)
     assert SensorSuite(port).pressure(pitched).pressure_pa == pytest.approx(expected)
 
 
@@ -127,7 +128,9 @@ def test_white_noise_means_and_variances_match_config() -> None:
     )
     p = _many(suite, "pressure", state)
     _check_stats(
-        p, np.array([101325.0 + 997.0 * G * 3.0, 293.15]), np.array([noise.pressure_pa, noise.temperature_k])
+        p,
+        np.array([STANDARD_ATMOSPHERE_PA + FRESH_WATER_DENSITY_KG_M3 * G * 3.0, 293.15]),
+        np.array([noise.pressure_pa, noise.temperature_k]),
     )
     m = _many(suite, "mag", PlantState.from_eta(np.zeros(6)))
     _check_stats(m, np.array([0.2, 0.0, 0.45]), np.full(3, noise.mag_gauss))
