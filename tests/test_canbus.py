@@ -441,11 +441,11 @@ messages = st.one_of(
     st.builds(
         NodeStatus, st.integers(0, 2**32 - 1), st.integers(0, 3), st.integers(0, 7), st.integers(0, 7),
         st.integers(0, 2**16 - 1),
-    ),  # fmt: skip
+    ),
     st.builds(
         EscStatus, st.integers(0, 31), st.integers(-(2**17), 2**17 - 1), any_float, any_float, any_float,
         st.integers(0, 2**32 - 1), st.integers(0, 127),
-    ),  # fmt: skip
+    ),
 )
 
 
