@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from protocol.cli_support import add_verbose_argument, setup_logging
 from protocol.errors import OatError
 
 _log = logging.getLogger("groundstation.cli")
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_verbose_argument(p)
     return p  # fmt: skip
 
 
@@ -153,11 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``oat-gcs``."""
     os.environ.setdefault("MAVLINK20", "1")  # DESIGN section 12, before anything imports mavutil
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
+    setup_logging(args.verbose)
     from groundstation.loop import EXIT_ERROR, GcsOptions, run_gcs
     from protocol.signing import signing_key_from_args
 

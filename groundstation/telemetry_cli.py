@@ -37,6 +37,7 @@ from groundstation.telemetry import (
     tracking_errors,
     write_summary,
 )
+from protocol.cli_support import add_verbose_argument, setup_logging
 from protocol.errors import OatError
 
 _log = logging.getLogger(__name__)
@@ -340,7 +341,7 @@ def _int_in(lo: int, hi: int) -> Callable[[str], int]:
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-telemetry`` parser."""
     parser = argparse.ArgumentParser(prog="oat-telemetry", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_verbose_argument(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def common(p: argparse.ArgumentParser) -> None:
@@ -372,11 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``oat-telemetry``."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
+    setup_logging(args.verbose)
     try:
         return int(args._run(args))
     except (OatError, OSError) as err:  # OSError: an output directory that cannot be made or written

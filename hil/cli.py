@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 from collections.abc import Sequence
 
+from protocol.cli_support import add_verbose_argument, setup_logging
 from protocol.errors import OatError
 
 _SUBCOMMANDS: dict[str, str] = {
@@ -31,7 +31,7 @@ _SUBCOMMANDS: dict[str, str] = {
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-hil`` parser with every registered subcommand."""
     parser = argparse.ArgumentParser(prog="oat-hil", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_verbose_argument(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module_name in _SUBCOMMANDS.items():
         module = importlib.import_module(module_name)
@@ -45,11 +45,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``oat-hil``."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
+    setup_logging(args.verbose)
     try:
         return int(args._run(args))
     except OatError as err:
