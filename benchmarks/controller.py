@@ -60,7 +60,7 @@ def record(
         window = mission.window(k * dt, ctrl.horizon, dt)
         out.append((state, window))
         a = alloc.allocate(ctrl.step(state, window).wrench, dt)
-        ctrl.observe_applied(a.wrench)  # as hil/runner.py and the ground station loop do
+        ctrl.observe_applied(a.wrench, a.slew_limited)  # as hil/runner.py does
         esc = [vehicle.esc.pwm_from_thrust(float(f)) for f in a.force_n]
         servo = [vehicle.servo.pwm_from_angle(i, float(x)) for i, x in enumerate(a.angle_rad)]
         st = plant.step(esc, servo, round(dt / 0.001))

@@ -83,9 +83,10 @@ class Controller(Protocol):
         """One control period: the wrench to apply until the next call."""
         ...
 
-    def observe_applied(self, wrench: FloatArray) -> None:
+    def observe_applied(self, wrench: FloatArray, slew_limited: bool = False) -> None:
         """After each step: the wrench the allocation actually delivered (``Allocation.wrench``).
 
-        Adaptive controllers learn from it; others ignore it.
+        ``slew_limited`` is ``Allocation.slew_limited``. Adaptive controllers learn from the
+        wrench (and skip slew-limited periods); others ignore both.
         """
         ...

@@ -491,6 +491,12 @@ class CascadeMPC:
         self._prev_eff_s = np.zeros(d)  # mean delivered wrench over the previous period
         self._regressor_buf = np.zeros(2 * d)
         self._measured_buf = np.zeros(d)
+        # whether the servo slew held a thruster back in the last / the one-before-last period
+        # (observe_applied); the law skips the updates whose data span such a period
+        self._slew_last = False
+        self._slew_prev = False
+        #: updates skipped because a period they span was slew-limited (for the run log)
+        self.adapt_skipped_slew = 0
 
     # -------------------------------------------------------------- helpers
 
@@ -546,10 +552,12 @@ class CascadeMPC:
         """
         return float(np.linalg.norm(self.normalised_theta(phi_true, gamma_true) - self.estimator.theta_hat))
 
-    def observe_applied(self, wrench: ArrayLike) -> None:
+    def observe_applied(self, wrench: ArrayLike, slew_limited: bool = False) -> None:
         """Tell the controller the wrench the allocation delivered for its last command.
 
-        ``wrench`` is (6,) ``[X Y Z K M N]`` (``Allocation.wrench``) or one value per DOF.
+        ``wrench`` is (6,) ``[X Y Z K M N]`` (``Allocation.wrench``) or one value per DOF;
+        ``slew_limited`` is ``Allocation.slew_limited`` (a servo could not reach its tilt this
+        period): the adaptive law then skips the updates whose data span this period.
         Call it after every ``step`` (hil/runner.py and groundstation/loop.py do); without it
         the adaptive law takes the command as delivered.
         """
@@ -560,6 +568,7 @@ class CascadeMPC:
             raise ValueError(f"wrench must have 6 or {len(self._idx)} entries, got {w.shape}")
         if np.all(np.isfinite(w)):
             self._applied_s = w / self._st
+        self._slew_last = bool(slew_limited)
 
     def reset(self, state: VehicleState) -> None:
         """Forget history and the adapted model; start from ``state``."""
@@ -573,6 +582,8 @@ class CascadeMPC:
         self._applied_s = np.zeros(d)
         self._thrust_s = np.zeros(d)
         self._prev_eff_s = np.zeros(d)
+        self._slew_last = False
+        self._slew_prev = False
         self.estimator = self._new_estimator()
         self.inner.set_model(self._phi_s0, self._gamma_s0)
         self._started = True
@@ -613,7 +624,17 @@ class CascadeMPC:
                 self._applied_s, self._thrust_s, self._prev_eff_s, self._prev_dnu_s, dnu_s, self._ra,
                 self._rb, self._lag_mean, self._lag_decay, self._prev_dtau_s, regressor, measured,
             )  # fmt: skip
-        if self.adaptive and not first:
+        # An update whose data span a slew-limited period is skipped (as the dead zone skips):
+        # there the servos swing at their limit and thrust reverses along moving axes, so the
+        # allocator's wrench through the wrench-level ESC lag is not what pushed the vehicle
+        # and (regressor, measured) is no sample of the inner model. Learning from those
+        # periods (53 of 1200 on the helix) drove the 6-DOF helix into a ~1.3-2 Hz limit cycle
+        # (docs/controller.md, "Limit cycle"). Skipping keeps ||Theta_tilde|| unchanged, so
+        # eq. 12's decrease still holds.
+        skip = self._slew_last or self._slew_prev
+        if self.adaptive and not first and skip:
+            self.adapt_skipped_slew += 1
+        if self.adaptive and not first and not skip:
             st = self.estimator.update(regressor, measured)
             adapt_gain, adapt_xx = st.gain, st.normalised_norm_sq
             x_tilde_norm = math.sqrt(float(st.x_tilde @ st.x_tilde))
@@ -635,6 +656,7 @@ class CascadeMPC:
         self._prev_dnu_s = dnu_s
         self._tau_s = tau_s
         self._applied_s = tau_s.copy()  # until observe_applied says otherwise
+        self._slew_prev, self._slew_last = self._slew_last, False
 
         wrench = np.zeros(6)
         wrench[idx] = tau_s * self._st
@@ -654,6 +676,7 @@ class CascadeMPC:
             "adapt_gain": adapt_gain,
             "adapt_regressor_norm_sq": adapt_xx,
             "adapt_x_tilde_norm": x_tilde_norm,
+            "adapt_skipped_slew": float(skip and self.adaptive and not first),
             "tau_saturated": float(np.abs(tau_s).max() >= 1.0 - 1e-9),
         }
         return ControlOutput(wrench=wrench, internals=internals)
@@ -728,7 +751,7 @@ class PidController:
         self.integral_limit = config.pid.integral_limit * self.tau_max
         self._integral = np.zeros(len(self._idx))
 
-    def observe_applied(self, wrench: ArrayLike) -> None:
+    def observe_applied(self, wrench: ArrayLike, slew_limited: bool = False) -> None:
         """PID learns nothing from the delivered wrench (the Controller contract's hook)."""
 
     def reset(self, state: VehicleState) -> None:

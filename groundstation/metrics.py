@@ -31,6 +31,7 @@ __all__ = [
     "ANGLE_DOFS",
     "Settling",
     "UltimateBound",
+    "command_ripple",
     "oscillation",
     "percentiles_us",
     "rmse",
@@ -209,3 +210,29 @@ def percentiles_us(samples_us: ArrayLike) -> dict[str, float]:
         "p99": float(np.percentile(x, 99)),
         "max": float(x.max()),
     }
+
+
+def command_ripple(
+    t_s: ArrayLike, command: ArrayLike, after_s: float = 0.0, window_s: float = 1.0
+) -> FloatArray:
+    """Peak-to-peak of ``command`` minus its centred ``window_s`` moving average, after ``after_s``.
+
+    What a limit cycle adds to a command on top of the trajectory's slow part: a command that
+    follows a smooth reference has a ripple near zero, one chattering at 2 Hz between the
+    wrench bounds has a ripple of the order of the bounds. Per column, shape (k,).
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    c = np.asarray(command, dtype=np.float64)
+    c2 = c.reshape(len(t), -1)
+    if len(t) < 2:
+        return np.zeros(c2.shape[1])
+    k = max(1, round(window_s / float(t[1] - t[0])))
+    kernel = np.ones(k) / k
+    trend = np.stack([np.convolve(col, kernel, mode="same") for col in c2.T], axis=1)
+    half = k // 2 + 1  # the moving average is biased within half a window of either end
+    sel = np.zeros(len(t), dtype=bool)
+    sel[half : len(t) - half] = True
+    sel &= t >= after_s
+    if not np.any(sel):
+        return np.zeros(c2.shape[1])
+    return np.ptp((c2 - trend)[sel], axis=0)

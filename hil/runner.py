@@ -59,6 +59,7 @@ from groundstation.config import ControllerConfig, load_controller_config
 from groundstation.control_types import DOF_NAMES, Controller, VehicleState
 from groundstation.controllers import make_controller
 from groundstation.metrics import (
+    command_ripple,
     oscillation,
     percentiles_us,
     rmse,
@@ -354,7 +355,8 @@ def _loop(
         c1 = time.perf_counter()
         alloc = allocator.allocate(_full_wrench(out.wrench, dofs), dt_ctrl)
         c2 = time.perf_counter()
-        ctrl.observe_applied(alloc.wrench)  # the adaptive law learns from what was delivered
+        # the adaptive law learns from what was delivered, skipping slew-limited periods
+        ctrl.observe_applied(alloc.wrench, alloc.slew_limited)
         rec["step_time_us"][k] = (c1 - c0) * 1e6
         rec["allocation_time_us"][k] = (c2 - c1) * 1e6
         esc = [esc_map.pwm_from_thrust(float(f)) for f in alloc.force_n]
@@ -524,6 +526,13 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         out["steady_state_max"][name] = steady_state_max(t, e)
         out["rmse_after_settling"][name] = float(rmse(e[t >= after])) if s.settled else math.nan
     out["saturated_fraction"] = float(np.mean(record.saturated)) if len(record.saturated) else 0.0
+    # the same over the last three quarters (after the initial transient) and the command's
+    # ripple there: the two figures a limit cycle between controller and allocation shows
+    late = t >= (t[0] + 0.25 * (t[-1] - t[0])) if len(t) else np.zeros(0, dtype=bool)
+    out["saturated_fraction_late"] = float(np.mean(record.saturated[late])) if np.any(late) else 0.0
+    t_late = float(t[late][0]) if np.any(late) else 0.0
+    ripple = command_ripple(t, record.wrench_cmd[:, list(dofs)], after_s=t_late) if len(t) else np.zeros(0)
+    out["command_ripple"] = {DOF_NAMES[d]: float(ripple[j]) for j, d in enumerate(dofs) if j < len(ripple)}
     for key, series in (
         ("theta_tilde_norm", record.theta_tilde_norm),
         ("theta_tilde_rel", record.theta_tilde_rel),

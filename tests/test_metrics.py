@@ -109,3 +109,15 @@ def test_percentiles_ignore_nan() -> None:
     p = percentiles_us([1.0, 2.0, 3.0, math.nan])
     assert p["median"] == 2.0 and p["max"] == 3.0
     assert math.isnan(percentiles_us([math.nan])["p99"])
+
+
+def test_command_ripple_sees_a_limit_cycle_and_not_a_smooth_command() -> None:
+    from groundstation.metrics import command_ripple
+
+    t = np.arange(0.0, 30.0, 0.05)
+    smooth = 1.5 + 0.5 * np.sin(2 * np.pi * t / 60.0)  # a helix-like slow command
+    chatter = smooth + 0.8 * np.sign(np.sin(2 * np.pi * 1.3 * t))  # bound-to-bound at 1.3 Hz
+    r = command_ripple(t, np.stack([smooth, chatter], axis=1), after_s=5.0)
+    assert r[0] < 0.01, r
+    assert 1.4 < r[1] < 2.2, r  # about the 1.6 peak-to-peak of the square wave, less its 1 s mean
+    assert command_ripple(t[:1], smooth[:1]).shape == (1,)

@@ -173,8 +173,8 @@ class _Spy:
         out: ControlOutput = self.inner.step(state, window)  # type: ignore[attr-defined]
         return out
 
-    def observe_applied(self, wrench: np.ndarray) -> None:
-        self.inner.observe_applied(wrench)  # type: ignore[attr-defined]
+    def observe_applied(self, wrench: np.ndarray, slew_limited: bool = False) -> None:
+        self.inner.observe_applied(wrench, slew_limited)  # type: ignore[attr-defined]
 
 
 @pytest.mark.slow
@@ -235,6 +235,42 @@ def test_helix_and_spiral_tracked_in_six_dof(vehicle: VehicleDescription, name: 
     # and it really moved: the reference sweeps at least 60 deg of heading and 1 m of path
     assert np.ptp(rec.eta[:, 5]) > math.radians(60)
     assert np.sum(np.linalg.norm(np.diff(rec.eta[:, :3], axis=0), axis=1)) > 1.0
+
+
+# Limit-cycle bounds for the 6-DOF composites after the first quarter: the allocation delivers
+# the command on at least 95 % of the steps, and the command's ripple around its 1 s moving
+# average stays under 10 % of the smallest force bound of the 6-DOF box (3.54 N).
+LIMIT_CYCLE_UNDELIVERED_MAX = 0.05
+LIMIT_CYCLE_RIPPLE_MAX_N = 0.354
+
+
+def _limit_cycle_figures(vehicle: VehicleDescription, name: str, duration_s: float) -> tuple[float, float]:
+    res = run_mission(load_mission(name), RunOptions(controller="ffampc", duration_s=duration_s), vehicle)
+    ripple = res.metrics["command_ripple"]
+    forces = max(ripple[k] for k in ("x", "y", "z"))
+    return float(res.metrics["saturated_fraction_late"]), float(forces)
+
+
+def test_helix_ffampc_has_no_limit_cycle(vehicle: VehicleDescription) -> None:
+    # Before the fix (the adaptive law learning across slew-limited periods): undelivered on
+    # 44 % of the late steps, sway command ripple 7.8 N (bound to bound, ~1.3 Hz).
+    undelivered, ripple_n = _limit_cycle_figures(vehicle, "helix", 20.0)
+    assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
+    assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="open: the sway limit cycle of the spiral comes from the ESC lag (T = one control period) "
+    "the inner MPC does not model (gone with a 5 ms ESC); sway-pitch's from the servo slew / tilt-limit "
+    "hold in the allocation (present with adaptation off too). docs/controller.md, 'Limit cycle'.",
+)
+@pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
+def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
+    undelivered, ripple_n = _limit_cycle_figures(vehicle, name, 20.0)
+    assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
+    assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
 
 
 def test_cli_run_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -310,9 +346,9 @@ class _DeliverySpy(_Spy):
         self.applied: list[np.ndarray] = []
         self.norms: list[float] = []
 
-    def observe_applied(self, wrench: np.ndarray) -> None:
+    def observe_applied(self, wrench: np.ndarray, slew_limited: bool = False) -> None:
         self.applied.append(np.array(wrench))
-        self.inner.observe_applied(wrench)  # type: ignore[attr-defined]
+        self.inner.observe_applied(wrench, slew_limited)  # type: ignore[attr-defined]
 
     def theta_tilde_norm(self, phi: np.ndarray, gamma: np.ndarray) -> float:
         value = float(self.inner.theta_tilde_norm(phi, gamma))  # type: ignore[attr-defined]
