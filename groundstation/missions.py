@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -30,9 +30,9 @@ from protocol.scenario import (
     MODEL_ERROR_PCT_RANGE,
     DisturbanceSpec,
     InitialState,
+    Scenario,
     builtin_mission_path,
     mission_file_data,
-    no_disturbance,
     scenario_from_mapping,
 )
 
@@ -200,19 +200,10 @@ class SetpointTrajectory:
 
 
 @dataclass(frozen=True)
-class Mission:
-    """One experiment: reference on ``dofs``, initial state, disturbance and model error."""
+class Mission(Scenario):
+    """One experiment: the :class:`~protocol.scenario.Scenario` (DOF, start, world) and its reference."""
 
-    name: str
-    dofs: tuple[int, ...]
-    duration_s: float
-    initial: InitialState
-    trajectory: SineTrajectory | HelixTrajectory | SetpointTrajectory
-    disturbance: DisturbanceSpec = field(default_factory=no_disturbance)
-    model_error_pct: float = 0.0
-    control_rate_hz: float = 20.0
-    description: str = ""
-    source: str = "<memory>"
+    trajectory: SineTrajectory | HelixTrajectory | SetpointTrajectory = field(kw_only=True)
 
     @property
     def kind(self) -> TrajectoryKind:
@@ -313,18 +304,8 @@ def mission_from_mapping(data: Mapping[str, Any], source: str = "<memory>") -> M
     """
     sc, top = scenario_from_mapping(data, source, MissionError)
     trajectory = _parse_trajectory(top.table("trajectory"))
-    return Mission(
-        name=sc.name,
-        dofs=sc.dofs,
-        duration_s=sc.duration_s,
-        initial=sc.initial,
-        trajectory=trajectory,
-        disturbance=sc.disturbance,
-        model_error_pct=sc.model_error_pct,
-        control_rate_hz=sc.control_rate_hz,
-        description=sc.description,
-        source=sc.source,
-    )
+    shared = {f.name: getattr(sc, f.name) for f in fields(Scenario)}
+    return Mission(**shared, trajectory=trajectory)
 
 
 def load_mission(name_or_path: str | Path) -> Mission:
