@@ -88,6 +88,7 @@ _log = logging.getLogger(__name__)
 # The supply the ESC curve of the vehicle description was measured at ([T200] in
 # protocol/data/oat_auv.toml: Blue Robotics T200 chart at 12 V); reported in esc.Status.
 ESC_SUPPLY_V = 12.0
+TRUTH_FLUSH_S = 0.1  # lockstep: longest wall time a truth record waits in the file buffer
 
 
 @dataclass(frozen=True)
@@ -263,6 +264,7 @@ class PlantNode:
         self._step_sends: list[tuple[str, CanMessage]] = []
         self._step_fix: Any = None
         self._answered_once = False
+        self._truth_flushed_s = -math.inf
         if vision is not None:
             from protocol.mavlink_codec import MavCodec
 
@@ -481,9 +483,12 @@ class PlantNode:
         The step's transfers leave in one write on a serial bus (:func:`protocol.canbus.batched`).
         """
         with batched(self._bus):
-            return self._publish_due_unbatched()
+            k, state = self._publish_due_unbatched()
+        if k is not None:  # after the write: the board answers while the truth is logged
+            self._log_truth(k, state)
+        return k
 
-    def _publish_due_unbatched(self) -> int | None:
+    def _publish_due_unbatched(self) -> tuple[int | None, PlantState]:
         n = self._n
         t_s = self.plant.t_s
         state = self.plant.state
@@ -513,15 +518,14 @@ class PlantNode:
             self._send_vision(state)
             self._published["vision"] += 1
         if not self._due("imu"):
-            return None
+            return None, state
         self._step_sends = sends
         k = n // self._periods["imu"]
         gyro, accel = self._imu(state)
         self._last_imu = RawImu(timestamp_usec=round(t_s * 1e6), gyro_rad_s=gyro, accel_m_s2=accel)
         self._send("imu", self._last_imu, transfer_id=lockstep_transfer_id(k))
         self._published["imu"] += 1
-        self._log_truth(k, state)
-        return k
+        return k, state
 
     # ------------------------------------------------------------ samples
 
@@ -590,9 +594,15 @@ class PlantNode:
         if not self.config.lockstep and self._t0_wall_s is not None:
             record["wall_s"] = self._clock() - self._t0_wall_s
         self._truth.write(json.dumps(record) + "\n")
-        self._truth.flush()
+        # Real time: every record on disk at once (a harness reads the log live). Lockstep: at
+        # most TRUTH_FLUSH_S of wall clock behind (a write per step cost the plant ~30 us of a
+        # ~1 ms step, benchmarks/fil.py); the file is complete when the node stops.
+        now = self._clock()
+        if not self.config.lockstep or now - self._truth_flushed_s >= TRUTH_FLUSH_S:
+            self._truth.flush()
+            self._truth_flushed_s = now
 
 
 def open_truth_log(path: Path) -> IO[str]:
-    """Open the truth log for writing (line-buffered JSON lines)."""
-    return path.open("w", encoding="utf-8", buffering=1)
+    """Open the truth log for writing (JSON lines; :class:`PlantNode` decides when to flush)."""
+    return path.open("w", encoding="utf-8")
