@@ -142,6 +142,7 @@ class _Problem:
     rho: FloatArray  # (nb,)
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
     reach: float  # an upper bound on |B y| over the discs
+    pinv: FloatArray  # (2 nb, m): the Moore-Penrose pseudo-inverse of B (the exact fast path)
 
 
 def _build_problem(
@@ -162,7 +163,9 @@ def _build_problem(
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
     reach = sum(float(np.linalg.norm(b[:, 2 * k : 2 * k + 2], 2)) * rho[k] for k in range(len(groups)))
-    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12))
+    return _Problem(
+        b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=np.asarray(np.linalg.pinv(b), dtype=np.float64)
+    )
 
 
 class _ConeSolver:
@@ -277,7 +280,26 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
     return yb.ravel()
 
 
-def _solve(p: _Problem, t: FloatArray, solver: _ConeSolver) -> tuple[FloatArray, bool]:
+def _min_norm_if_feasible(p: _Problem, t: FloatArray, tol: float) -> FloatArray | None:
+    """The exact fast path: ``pinv(B) t`` when it solves ``B y = t`` (to ``tol``) inside every disc.
+
+    ``pinv(B) t`` is the minimum-norm point of the affine set ``{y : B y = t}`` (when ``t`` is in
+    B's range); the feasible set of program 1 is that set intersected with the discs, so if
+    the point is in every disc it is program 1's optimum (unique: the objective is strictly
+    convex), and the cone solver is not needed. Otherwise None: the discs are active.
+    """
+    y = p.pinv @ t
+    yb = y.reshape(-1, 2)
+    if np.any(yb[:, 0] * yb[:, 0] + yb[:, 1] * yb[:, 1] > p.rho * p.rho):
+        return None
+    if float(np.abs(p.b @ y - t).max()) > tol:
+        return None  # t out of B's range (a rank-deficient B: a held tilt, a group)
+    return np.asarray(y, dtype=np.float64)
+
+
+def _solve(
+    p: _Problem, t: FloatArray, solver: _ConeSolver, fast_path: bool = True
+) -> tuple[FloatArray, bool]:
     """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable)."""
     t_max = float(np.abs(t).max(initial=0.0))
     t_norm = t_max * float(np.linalg.norm(t / t_max)) if t_max > 0.0 else 0.0
@@ -287,6 +309,10 @@ def _solve(p: _Problem, t: FloatArray, solver: _ConeSolver) -> tuple[FloatArray,
         _log.warning("allocation: request %.3g times the attainable size, scaled down", t_norm / p.reach)
         t = t * (_FAR * p.reach / t_norm)
     scale = 1.0 + float(np.abs(t).max(initial=0.0))
+    if fast_path:
+        y_fast = _min_norm_if_feasible(p, t, 1e-9 * scale)
+        if y_fast is not None:
+            return y_fast, True
     cones = solver.use(p)
     y_exact = cones.min_effort_exact(t)
     if y_exact is not None:
@@ -393,8 +419,12 @@ class ThrustAllocator:
         flip_margin_rad: float = math.radians(2.0),
         slew_hold_rad: float = SLEW_HOLD_RAD,
         saturation_tol_n: float = SATURATION_TOL_N,
+        fast_path: bool = True,
     ) -> None:
         self.vehicle = vehicle
+        #: solve with the pseudo-inverse when no disc is active (exact; see _min_norm_if_feasible);
+        #: False: always the cone solver (the reference the fast path is tested against)
+        self.fast_path = fast_path
         self.dofs = tuple(int(d) for d in dofs)
         if not self.dofs or len(set(self.dofs)) != len(self.dofs) or not all(0 <= d < 6 for d in self.dofs):
             raise AllocationError(f"dofs must be distinct indices in 0..5, got {self.dofs}")
@@ -475,7 +505,7 @@ class ThrustAllocator:
         groups = list(self.groups)
         problem = self._base
         solver = self._cones
-        y, _ = _solve(problem, t, solver)
+        y, _ = _solve(problem, t, solver, self.fast_path)
         thetas: dict[int, float] = {}
         slew_limited = False
         for _pass in range(len(groups) + 1):
@@ -502,7 +532,7 @@ class ThrustAllocator:
             if not changed:
                 break
             problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max)
-            y, _ = _solve(problem, t, solver)
+            y, _ = _solve(problem, t, solver, self.fast_path)
         c = (problem.to_c @ y).reshape(-1, 2).tolist()
         force = [0.0] * len(prev)
         angle = list(prev)

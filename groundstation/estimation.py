@@ -42,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -60,6 +61,7 @@ __all__ = [
     "PressureSample",
     "StateEstimator",
     "StateSource",
+    "compile_kernels",
     "euler_from_quat",
     "fix_from_att_pos_mocap",
     "fix_from_vision_position_estimate",
@@ -129,9 +131,11 @@ def imu_from_scaled_imu(msg: Any, t_s: float | None = None) -> ImuSample:
     t = msg.time_boot_ms * 1e-3 if t_s is None else t_s
     return ImuSample(
         t_s=float(t),
-        gyro_rad_s=np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=np.float64) * _MRAD_TO_RAD,
-        accel_m_s2=np.array([msg.xacc, msg.yacc, msg.zacc], dtype=np.float64) * _MG_TO_M_S2,
-        mag_gauss=np.array([msg.xmag, msg.ymag, msg.zmag], dtype=np.float64) * _MGAUSS_TO_GAUSS,
+        gyro_rad_s=np.array([msg.xgyro * _MRAD_TO_RAD, msg.ygyro * _MRAD_TO_RAD, msg.zgyro * _MRAD_TO_RAD]),
+        accel_m_s2=np.array([msg.xacc * _MG_TO_M_S2, msg.yacc * _MG_TO_M_S2, msg.zacc * _MG_TO_M_S2]),
+        mag_gauss=np.array(
+            [msg.xmag * _MGAUSS_TO_GAUSS, msg.ymag * _MGAUSS_TO_GAUSS, msg.zmag * _MGAUSS_TO_GAUSS]
+        ),
     )
 
 
@@ -244,6 +248,10 @@ _H_FIX = _constant(np.hstack([np.eye(3), np.zeros((3, 6))]))
 
 def _skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _all_finite(v: FloatArray) -> bool:
+    return all(map(math.isfinite, v.tolist()))
 
 
 def _wrap_pi(angle: float) -> float:
@@ -369,6 +377,256 @@ class StateSource(Protocol):
         ...
 
 
+# ---------------------------------------------------------------- numba fast path
+# The filter works on 3-vectors and 6x6/9x9 matrices, where numpy's per-call overhead
+# (~1-2 us an operation, ~150 operations per IMU sample) is nearly all of the cost: one
+# IMU update took ~0.47 ms. These kernels are the same equations as the numpy methods of
+# StateEstimator (kept as the reference; tests/test_estimation.py checks the two agree to
+# 1e-10 on whole runs) compiled by numba, updating the filter's arrays in place. Only the
+# common path is here: a correction that fails its gate, or a singular innovation
+# covariance, leaves the arrays as they were and the numpy reference takes over.
+
+
+@numba.njit(cache=True)
+def _nb_quat_rotate(q: FloatArray, v0: float, v1: float, v2: float) -> None:
+    """q <- normalise(q * exp(v)) in place (rotation vector v, body frame)."""
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle < 1e-12:
+        ew, ex, ey, ez = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        s = math.sin(0.5 * angle) / angle
+        ew, ex, ey, ez = math.cos(0.5 * angle), s * v0, s * v1, s * v2
+    aw, ax, ay, az = q[0], q[1], q[2], q[3]
+    w = aw * ew - ax * ex - ay * ey - az * ez
+    x = aw * ex + ax * ew + ay * ez - az * ey
+    y = aw * ey - ax * ez + ay * ew + az * ex
+    z = aw * ez + ax * ey - ay * ex + az * ew
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
+
+
+@numba.njit(cache=True)
+def _nb_rotation(q: FloatArray) -> FloatArray:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    r = np.empty((3, 3))
+    r[0, 0] = 1 - 2 * (y * y + z * z)
+    r[0, 1] = 2 * (x * y - w * z)
+    r[0, 2] = 2 * (x * z + w * y)
+    r[1, 0] = 2 * (x * y + w * z)
+    r[1, 1] = 1 - 2 * (x * x + z * z)
+    r[1, 2] = 2 * (y * z - w * x)
+    r[2, 0] = 2 * (x * z - w * y)
+    r[2, 1] = 2 * (y * z + w * x)
+    r[2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+@numba.njit(cache=True)
+def _nb_yaw(q: FloatArray) -> float:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@numba.njit(cache=True)
+def _nb_wrap_pi(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@numba.njit(cache=True)
+def _nb_inv_small(s: FloatArray) -> tuple[FloatArray, bool]:
+    """Inverse of a 1x1 or 3x3 matrix (adjugate); False when singular or another size."""
+    m = s.shape[0]
+    out = np.zeros((m, m))
+    if m == 1:
+        if s[0, 0] == 0.0 or not math.isfinite(s[0, 0]):
+            return out, False
+        out[0, 0] = 1.0 / s[0, 0]
+        return out, True
+    if m != 3:
+        return out, False
+    a, b, c = s[0, 0], s[0, 1], s[0, 2]
+    d, e, f = s[1, 0], s[1, 1], s[1, 2]
+    g, h, i = s[2, 0], s[2, 1], s[2, 2]
+    c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        return out, False
+    out[0, 0], out[1, 0], out[2, 0] = c00 / det, c01 / det, c02 / det
+    out[0, 1] = (c * h - b * i) / det
+    out[1, 1] = (a * i - c * g) / det
+    out[2, 1] = (b * g - a * h) / det
+    out[0, 2] = (b * f - c * e) / det
+    out[1, 2] = (c * d - a * f) / det
+    out[2, 2] = (a * e - b * d) / det
+    return out, True
+
+
+@numba.njit(cache=True)
+def _nb_kalman(
+    p: FloatArray, h: FloatArray, innovation: FloatArray, r: FloatArray, gate: float, always: bool
+) -> tuple[float, FloatArray, bool]:
+    """NIS; if within ``gate`` (or ``always``): Joseph-form update of ``p`` in place, the correction."""
+    n = p.shape[0]
+    s = h @ p @ h.T + r
+    s_inv, ok = _nb_inv_small(s)
+    dx = np.zeros(n)
+    if not ok:
+        return math.inf, dx, False
+    nis = float(innovation @ (s_inv @ innovation))
+    if nis > gate and not always:
+        return nis, dx, False
+    k = p @ h.T @ s_inv
+    i_kh = np.eye(n) - k @ h
+    p[:, :] = i_kh @ p @ i_kh.T + k @ r @ k.T
+    dx = k @ innovation
+    return nis, dx, True
+
+
+@numba.njit(cache=True)
+def _nb_attitude_update(
+    q: FloatArray, bias: FloatArray, p: FloatArray, h: FloatArray, innovation: FloatArray, r: FloatArray,
+    gate: float,
+) -> tuple[float, bool]:  # fmt: skip
+    nis, dx, ok = _nb_kalman(p, h, innovation, r, gate, False)
+    if ok:
+        _nb_quat_rotate(q, dx[0], dx[1], dx[2])
+        bias[0] += dx[3]
+        bias[1] += dx[4]
+        bias[2] += dx[5]
+    return nis, ok
+
+
+@numba.njit(cache=True)
+def _nb_propagate_position(x: FloatArray, p: FloatArray, f_n: FloatArray, dt: float, par: FloatArray) -> None:
+    """The position KF's prediction (``StateEstimator._propagate_position``) in place."""
+    for i in range(3):
+        a = f_n[i] - x[6 + i]
+        x[i] += x[3 + i] * dt + 0.5 * a * dt * dt
+        x[3 + i] += a * dt
+    f = np.eye(9)
+    for i in range(3):
+        f[i, 3 + i] = dt
+        f[i, 6 + i] = -0.5 * dt * dt
+        f[3 + i, 6 + i] = -dt
+    q_v = (par[_P_ACCEL_NOISE] ** 2 + par[_P_VEL_WALK] ** 2) * dt
+    fp = f @ p @ f.T
+    for i in range(3):
+        fp[i, i] += q_v * dt * dt / 3.0
+        fp[3 + i, 3 + i] += q_v
+        fp[6 + i, 6 + i] += par[_P_ACCEL_BIAS_WALK] ** 2 * dt
+    p[:, :] = fp
+
+
+@numba.njit(cache=True)
+def _nb_correct_position(
+    x: FloatArray, p: FloatArray, h: FloatArray, z: FloatArray, r: FloatArray, gate: float, always: bool
+) -> tuple[float, FloatArray, bool]:
+    """The position KF's correction (``StateEstimator._correct_position``) in place when accepted."""
+    innovation = z - h @ x
+    nis, dx, ok = _nb_kalman(p, h, innovation, r, gate, always)
+    if ok:
+        x += dx
+    return nis, innovation, ok
+
+
+# indices into the parameter vector of the kernels (StateEstimator._par)
+_P_GYRO_NOISE, _P_BIAS_WALK, _P_ACCEL_NOISE, _P_VEL_WALK, _P_ACCEL_BIAS_WALK = 0, 1, 2, 3, 4
+_P_GRAVITY, _P_GATE3, _P_GATE1, _P_MAG_DECL, _P_MAG_NOISE = 5, 6, 7, 8, 9
+#: kernel outcomes: everything applied / the gravity correction not applied / the heading one not
+_NB_DONE, _NB_GRAVITY_LEFT, _NB_HEADING_LEFT = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _nb_imu_update(
+    q: FloatArray, bias: FloatArray, p_att: FloatArray, x: FloatArray, p_pos: FloatArray,
+    last_gyro: FloatArray, last_f_ned: FloatArray, gyro: FloatArray, accel: FloatArray, mag: FloatArray,
+    has_mag: bool, dt: float, par: FloatArray, x_before: FloatArray, p_before: FloatArray, f_n: FloatArray,
+    out: FloatArray,
+) -> int:  # fmt: skip
+    """One IMU sample (``StateEstimator.update_imu`` after its checks), arrays updated in place.
+
+    Writes the position KF's state before the prediction to ``x_before``/``p_before`` and the
+    prediction's input to ``f_n`` (the history), the accelerometer's NIS and innovation to
+    ``out[0:4]``, the heading's to ``out[4:6]``; returns one of the ``_NB_*`` outcomes.
+    """
+    # attitude prediction with the trapezoidal gyro (update_imu, _predict_attitude)
+    w0 = 0.5 * (gyro[0] + last_gyro[0]) - bias[0]
+    w1 = 0.5 * (gyro[1] + last_gyro[1]) - bias[1]
+    w2 = 0.5 * (gyro[2] + last_gyro[2]) - bias[2]
+    last_gyro[:] = gyro
+    _nb_quat_rotate(q, w0 * dt, w1 * dt, w2 * dt)
+    phi = np.eye(6)
+    phi[0, 1], phi[0, 2] = w2 * dt, -w1 * dt
+    phi[1, 0], phi[1, 2] = -w2 * dt, w0 * dt
+    phi[2, 0], phi[2, 1] = w1 * dt, -w0 * dt
+    for i in range(3):
+        phi[i, 3 + i] = -dt
+    pp = phi @ p_att @ phi.T
+    for i in range(3):
+        pp[i, i] += par[_P_GYRO_NOISE] ** 2 * dt
+        pp[3 + i, 3 + i] += par[_P_BIAS_WALK] ** 2 * dt
+    p_att[:, :] = pp
+    # position prediction with the trapezoidal specific force in NED
+    rot = _nb_rotation(q)
+    f_ned = rot @ accel
+    for i in range(3):
+        f_n[i] = 0.5 * (f_ned[i] + last_f_ned[i])
+    f_n[2] += par[_P_GRAVITY]
+    last_f_ned[:] = f_ned
+    x_before[:] = x
+    p_before[:, :] = p_pos
+    _nb_propagate_position(x, p_pos, f_n, dt, par)
+    # gravity direction (_correct_gravity)
+    norm = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
+    if norm < 1e-6:
+        return _NB_GRAVITY_LEFT
+    predicted = -rot[2, :]  # R^T [0, 0, -1]
+    h = np.zeros((3, 6))
+    h[0, 1], h[0, 2] = -predicted[2], predicted[1]
+    h[1, 0], h[1, 2] = predicted[2], -predicted[0]
+    h[2, 0], h[2, 1] = -predicted[1], predicted[0]
+    innovation = accel / norm - predicted
+    sigma = math.hypot(par[_P_ACCEL_NOISE], 2.0 * (norm - par[_P_GRAVITY])) / par[_P_GRAVITY]
+    r = np.eye(3) * sigma**2
+    nis, ok = _nb_attitude_update(q, bias, p_att, h, innovation, r, par[_P_GATE3])
+    out[0] = nis
+    out[1:4] = innovation
+    if not ok:
+        return _NB_GRAVITY_LEFT
+    if not has_mag:
+        return _NB_DONE
+    # magnetometer heading (_mag_heading, _mag_heading_var, _correct_heading)
+    rot = _nb_rotation(q)
+    m_n = rot @ mag
+    yaw = _nb_yaw(q)
+    yaw_meas = _nb_wrap_pi(yaw - (math.atan2(m_n[1], m_n[0]) - par[_P_MAG_DECL]))
+    horiz = max(math.hypot(m_n[0], m_n[1]), 1e-6)
+    h1 = np.zeros((1, 6))
+    h1[0, 0:3] = rot[2, :]
+    innovation1 = np.array([_nb_wrap_pi(yaw_meas - yaw)])
+    r1 = np.array([[(par[_P_MAG_NOISE] / horiz) ** 2]])
+    nis, ok = _nb_attitude_update(q, bias, p_att, h1, innovation1, r1, par[_P_GATE1])
+    out[4] = nis
+    out[5] = innovation1[0]
+    return _NB_DONE if ok else _NB_HEADING_LEFT
+
+
+@numba.njit(cache=True)
+def _nb_state(q: FloatArray, x: FloatArray, omega: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``StateEstimator.state``'s eta and nu."""
+    rot = _nb_rotation(q)
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    eta = np.empty(6)
+    eta[0:3] = x[0:3]
+    eta[3] = math.atan2(2 * (w * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
+    eta[4] = math.asin(max(-1.0, min(1.0, 2 * (w * qy - qz * qx))))
+    eta[5] = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    nu = np.empty(6)
+    nu[0:3] = rot.T @ x[3:6]
+    nu[3:6] = omega
+    return eta, nu
+
+
 # ---------------------------------------------------------------- the estimator
 
 _SENSORS = ("imu", "accel", "mag", "pressure", "depth", "fix", "fix_yaw")
@@ -406,15 +664,30 @@ class StateEstimator:
     :meth:`update_fix` (or :meth:`handle_message` for decoded pymavlink messages);
     read :meth:`state` and :meth:`health`. Bad samples (NaN, wrong shape) are
     counted and dropped, never raised: the link may carry garbage (DESIGN sec. 11).
+    ``fast=False`` runs the numpy reference equations only (the numba kernels, default,
+    compute the same to rounding: checked to 1e-10 in ``tests/test_estimation.py``).
     """
 
     _NIS_ALPHA = 0.05
 
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
+    def __init__(self, config: EstimatorConfig | None = None, *, fast: bool = True) -> None:
         self.config = config if config is not None else EstimatorConfig()
         c = self.config
         mag = np.asarray(c.mag_ned_gauss, dtype=np.float64)
         self._mag_declination_rad = math.atan2(mag[1], mag[0])
+        self.fast = fast
+        par = np.zeros(10)
+        par[_P_GYRO_NOISE] = c.gyro_noise_rad_s
+        par[_P_BIAS_WALK] = c.gyro_bias_walk_rad_s2
+        par[_P_ACCEL_NOISE] = c.accel_noise_m_s2
+        par[_P_VEL_WALK] = c.velocity_walk_m_s2
+        par[_P_ACCEL_BIAS_WALK] = c.accel_bias_walk_m_s3
+        par[_P_GRAVITY] = c.gravity_m_s2
+        par[_P_GATE3] = c.gate_3dof
+        par[_P_GATE1] = c.gate_1dof
+        par[_P_MAG_DECL] = self._mag_declination_rad
+        par[_P_MAG_NOISE] = c.mag_noise_gauss
+        self._par = par
         self._g_ned = np.array([0.0, 0.0, c.gravity_m_s2])
         self._p0_pa: float | None = c.surface_pressure_pa
         self._p0_samples: list[float] = []
@@ -461,17 +734,18 @@ class StateEstimator:
         """Propagate attitude and position with one IMU sample, then correct with it."""
         gyro = np.asarray(sample.gyro_rad_s, dtype=np.float64)
         accel = np.asarray(sample.accel_m_s2, dtype=np.float64)
+        # (math on the 3 values: np.isfinite + np.all cost ~5 us a vector, most of the check)
         if (
             gyro.shape != (3,)
             or accel.shape != (3,)
-            or not (math.isfinite(sample.t_s) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel)))
+            or not (math.isfinite(sample.t_s) and _all_finite(gyro) and _all_finite(accel))
         ):
             self._stats.invalid += 1
             return
         mag = None
         if sample.mag_gauss is not None:
             mag = np.asarray(sample.mag_gauss, dtype=np.float64)
-            if mag.shape != (3,) or not np.all(np.isfinite(mag)) or float(mag @ mag) == 0.0:
+            if mag.shape != (3,) or not _all_finite(mag) or float(mag @ mag) == 0.0:
                 mag = None
         if self._last_imu_t is not None and sample.t_s <= self._last_imu_t:
             self._stats.invalid += 1  # duplicate or out of order
@@ -485,7 +759,7 @@ class StateEstimator:
             self._last_imu_t = sample.t_s
             self._t_s = sample.t_s
             self._omega = gyro - self._bias
-            self._last_gyro = gyro
+            self._last_gyro = gyro.copy()  # owned: the fast path updates it in place
             assert self._q is not None
             self._last_f_ned = rotation_from_quat(self._q) @ accel
             return
@@ -495,11 +769,16 @@ class StateEstimator:
         if dt > self.config.max_imu_dt_s:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
+        if self.fast and self._last_gyro is not None and self._last_f_ned is not None:
+            self._update_imu_fast(gyro, accel, mag, dt, sample.t_s)
+            self._omega = gyro - self._bias
+            self._t_s = sample.t_s
+            return
         # Trapezoidal integration over [t_prev, t]: the telemetry IMU stream is a point
         # sample at 20 Hz or so, and the mean of the two ends halves the error of the
         # rectangle rule on a rotating vehicle.
         gyro_mid = 0.5 * (gyro + self._last_gyro) if self._last_gyro is not None else gyro
-        self._last_gyro = gyro
+        self._last_gyro = gyro.copy()
         self._predict_attitude(gyro_mid, dt)
         f_ned = rotation_from_quat(self._q) @ accel
         f_mid = 0.5 * (f_ned + self._last_f_ned) if self._last_f_ned is not None else f_ned
@@ -510,6 +789,39 @@ class StateEstimator:
             self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
         self._omega = gyro - self._bias
         self._t_s = sample.t_s
+
+    def _update_imu_fast(self, gyro: FloatArray, accel: FloatArray, mag: FloatArray | None, dt: float,
+                         t_s: float) -> None:  # fmt: skip
+        """:meth:`update_imu`'s filter steps through the numba kernel; gated corrections by the reference."""
+        assert self._q is not None and self._last_gyro is not None and self._last_f_ned is not None
+        x_before, p_before, f_n, out = np.empty(9), np.empty((9, 9)), np.empty(3), np.empty(6)
+        code = _nb_imu_update(
+            self._q, self._bias, self._p_att, self._x, self._p_pos, self._last_gyro, self._last_f_ned,
+            gyro, accel, mag if mag is not None else np.zeros(3), mag is not None, dt, self._par,
+            x_before, p_before, f_n, out,
+        )  # fmt: skip
+        self._history.append(_PosEvent(t_s, "predict", (f_n, dt), x_before, p_before))
+        horizon = t_s - self.config.history_s
+        while self._history and self._history[0].t_s < horizon:
+            self._history.popleft()
+        if code == _NB_GRAVITY_LEFT:  # gated out or degenerate: the reference decides (and counts)
+            self._correct_gravity(accel)
+            if mag is not None:
+                self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
+            return
+        self._accepted("accel", out[1:4], float(out[0]))
+        if mag is None:
+            return
+        if code == _NB_HEADING_LEFT:
+            self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
+        else:
+            self._accepted("mag", out[4:5], float(out[4]))
+
+    def _accepted(self, name: str, innovation: FloatArray, nis: float) -> None:
+        """Book-keeping of a correction the fast path applied (as :meth:`_attitude_update` does)."""
+        self._record(name, innovation, nis)
+        self._stats.rejects_in_row[name] = 0
+        self._stats.accepted[name] += 1
 
     def update_pressure(self, sample: PressureSample) -> None:
         """Correct depth with an absolute pressure sample (Pa); the first ones set p0."""
@@ -569,6 +881,11 @@ class StateEstimator:
     # ------------------------------------------------------------ outputs
 
     @property
+    def time_s(self) -> float | None:
+        """The filter's time: that of the last IMU sample used (None before the first); cheap."""
+        return self._t_s if self._q is not None else None
+
+    @property
     def initialised(self) -> bool:
         """True once the attitude has been initialised from the first IMU sample."""
         return self._q is not None
@@ -584,6 +901,9 @@ class StateEstimator:
         """The estimate as the controllers' :class:`VehicleState` at the last IMU time."""
         if self._q is None:
             raise EstimationError("no IMU sample yet: state unknown")
+        if self.fast:
+            eta_nb, nu_nb = _nb_state(self._q, self._x, self._omega)
+            return VehicleState(t_s=self._t_s, eta=eta_nb, nu=nu_nb)
         r = rotation_from_quat(self._q)
         eta = np.concatenate([self._x[0:3], euler_from_quat(self._q)])
         nu = np.concatenate([r.T @ self._x[3:6], self._omega])
@@ -815,6 +1135,9 @@ class StateEstimator:
                 self._correct_position(h_e, z_e, r_e, name_e, replay=True)
 
     def _propagate_position(self, f_n: FloatArray, dt: float) -> None:
+        if self.fast:
+            _nb_propagate_position(self._x, self._p_pos, f_n, dt, self._par)
+            return
         c = self.config
         a_n = f_n - self._x[6:9]
         x = self._x
@@ -831,12 +1154,21 @@ class StateEstimator:
     def _correct_position(
         self, h: FloatArray, z: FloatArray, r: FloatArray, name: str, replay: bool = False
     ) -> None:
+        gate = self.config.gate_1dof if len(z) == 1 else self.config.gate_3dof
+        if self.fast:
+            nis_nb, innovation_nb, ok = _nb_correct_position(
+                self._x, self._p_pos, h, z, r, gate, not self._position_known
+            )
+            if ok:
+                if not replay:
+                    self._accepted(name, innovation_nb, nis_nb)
+                return
+            # gated out (or singular): nothing changed; the reference below decides and counts
         p = self._p_pos
         innovation = z - h @ self._x
         s = h @ p @ h.T + r
         s_inv = np.linalg.inv(s)
         nis = float(innovation @ s_inv @ innovation)
-        gate = self.config.gate_1dof if len(z) == 1 else self.config.gate_3dof
         if not replay:
             self._record(name, innovation, nis)
         if nis > gate and self._position_known:
@@ -883,6 +1215,29 @@ class StateEstimator:
         s.innovation[name] = innovation.copy()
         prev = s.nis.get(name)
         s.nis[name] = nis if prev is None else (1 - self._NIS_ALPHA) * prev + self._NIS_ALPHA * nis
+
+
+def compile_kernels() -> float:
+    """Compile (or load from numba's cache) the fast path's kernels now; returns the wall time (s).
+
+    The first call of a numba kernel compiles it (tens of seconds on a clean checkout, a few
+    tenths of a second from the cache); a caller with deadlines (``oat-gcs``) does it before
+    it opens its links rather than on the first IMU sample.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    est = StateEstimator(EstimatorConfig(surface_samples=1))
+    g = STANDARD_GRAVITY_M_S2
+    for i in range(4):
+        t = 0.05 * i
+        gyro, accel, mag = np.array([0.01, 0.0, 0.0]), np.array([0.0, 0.0, -g]), np.array([0.2, 0.0, 0.45])
+        est.update_imu(ImuSample(t, gyro, accel, mag))
+        est.update_pressure(PressureSample(t, 101_325.0 + 10.0 * i))
+        est.update_fix(PositionFix(t - 0.06, np.zeros(3)))  # late: the replay path
+        est.update_fix(PositionFix(t, np.zeros(3)))
+    est.state()
+    return time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------- perfect state

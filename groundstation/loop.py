@@ -321,8 +321,9 @@ class GcsLink:
                 return
             now = self._clock()
             self.read_perf_s = read_perf
+            # the read's packets to the .tlog in one write, before any is acted on
+            self.tlog.write_many([msg.get_msgbuf() for msg in msgs], "rx")
             for msg in msgs:
-                self.tlog.write(msg.get_msgbuf(), "rx")
                 try:
                     self._dispatch(msg, now)
                 except (ValueError, TypeError, AttributeError, ArithmeticError) as err:
@@ -583,7 +584,9 @@ class _Run:
         self.resends_ignored = 0
         # real time, event-driven: IMU arrivals (count, perf_counter of the read)
         self._imu_arrivals = 0
+        self._imu_arrival_s = -math.inf  # local clock of the last IMU arrival
         self._imu_arrival_perf: dict[float, float] = {}
+        self.regrids = 0  # real time: the control grid moved onto the IMU stream's phase
         self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
         self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
         self._last_sent_perf = 0.0
@@ -615,6 +618,7 @@ class _Run:
             self._feed_in_order(msg, t_s)
             if is_imu:
                 self._imu_arrivals += 1
+                self._imu_arrival_s = self.clock()
                 self._imu_arrival_perf[t_s] = arrival
                 while len(self._imu_arrival_perf) > 64:
                     del self._imu_arrival_perf[next(iter(self._imu_arrival_perf))]
@@ -634,7 +638,7 @@ class _Run:
             for t_m, _, m in due:
                 self._feed(m, t_m)
             return
-        last_imu = self.estimator.state().t_s if self.estimator.initialised else None
+        last_imu = self.estimator.time_s  # (state() builds the whole state: ~50 us for one float)
         if last_imu is not None and t_s > last_imu and len(self._rt_pending) < 64:
             self._rt_pending.append((t_s, _FEED_RANK.get(msg.get_type(), 1), msg))
             return
@@ -941,25 +945,40 @@ class _Run:
             if self.stop.is_set():
                 raise KeyboardInterrupt
             if event:
+                # a sample counts for this step only if it arrived in the step's window: one that
+                # came before it belongs to an earlier step. (Counting any newer sample let one
+                # long step lock the loop into answering every sample half a period late, 27 ms.)
                 with self.imu_cond:
                     arrived = self.imu_cond.wait_for(
-                        lambda used=used: self._imu_arrivals > used or self.stop.is_set(),  # type: ignore[misc]
+                        lambda used=used, earliest=earliest: (
+                            (  # type: ignore[misc]
+                                self._imu_arrivals > used and self._imu_arrival_s >= earliest
+                            )
+                            or self.stop.is_set()
+                        ),
                         max(latest - self.clock(), 0.0),
                     )
                 if self.stop.is_set():
                     raise KeyboardInterrupt
                 if not arrived:
                     self.timer_ticks += 1
+                else:
+                    drift = self._imu_arrival_s - slot
+                    if abs(drift) > 0.25 * dt:  # the stream's phase moved (clock drift): follow it
+                        self.t0_local += drift
+                        self.regrids += 1
             tick_start = self.clock()
             used = self._imu_arrivals
-            self._beat()
             with self.est_lock:
                 est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
-                health = self.estimator.health(tick_start)
-            imu_age = health.age_s.get("imu", math.inf)
+                imu_t = self.estimator.time_s
+            imu_age = tick_start - imu_t if imu_t is not None else math.inf
             if imu_age > self.options.link_timeout_s:
                 raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
-            self._step(k, k * self.dt_s, est, health, tick_start, time_usec=None)
+            # the answer first: the health report (for the logs) and our heartbeat and the
+            # board's liveness checks run after the setpoint has gone (issue 5: ~0.1 ms)
+            self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None)
+            self._beat()
             k += 1
             behind = int((self.clock() - self.t0_local) / self.dt_s - (0.5 if event else 0.0)) - k
             if behind > 0:  # more than a whole period late: skip the missed ticks, keep the grid
@@ -1038,9 +1057,12 @@ class _Run:
             with self.imu_cond:
                 self.imu_cond.wait(0.05)
 
-    def _step(self, k: int, t: float, est: VehicleState, health: Any, tick_start: float,
+    def _step(self, k: int, t: float, est: VehicleState, health: Any | None, tick_start: float,
               time_usec: int | None) -> None:  # fmt: skip
-        """One control period: controller, allocation, setpoint, logs, status line."""
+        """One control period: controller, allocation, setpoint, logs, status line.
+
+        ``health`` None: the estimator's health at ``tick_start`` is taken after the setpoint is sent.
+        """
         assert self.board is not None
         step_perf = time.perf_counter()
         self._mission_t = t
@@ -1055,6 +1077,9 @@ class _Run:
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
         self.controller.observe_applied(alloc.wrench)  # the adaptive law learns what was delivered
+        if health is None:
+            with self.est_lock:
+                health = self.estimator.health(tick_start)
         done = self.clock()
         with self.est_lock:
             arrival = self._imu_arrival_perf.get(est.t_s)
@@ -1216,6 +1241,7 @@ def run_gcs(
             setpoints_sent=run.setpoints_sent,
             skipped_ticks=run.skipped_ticks,
             timer_ticks=run.timer_ticks,
+            regrids=run.regrids,
             resends_ignored=run.resends_ignored,
             rx_to_tx_us=_percentiles([x[0] for x in run.latencies_us]),
             mission=run.mission.name,

@@ -219,6 +219,35 @@ class TlogWriter:
             self.counts[direction][name] += 1
             self.bytes[direction] += len(data)
 
+    def write_many(
+        self, raws: Sequence[bytes | bytearray], direction: Direction, wall_s: float | None = None
+    ) -> None:
+        """Record packets seen together (one read) with one timestamp, in one ``os.write``.
+
+        The same records as :meth:`write` for each in turn; one system call instead of one a
+        packet (the receive path of ``oat-gcs``: a read often carries several). A ``kill -9``
+        still leaves whole records: the kernel gets the batch in one write.
+        """
+        if direction not in ("rx", "tx"):
+            raise TelemetryError(f"direction must be 'rx' or 'tx', got {direction!r}")
+        if not raws:
+            return
+        datas = [bytes(r) for r in raws]
+        names = []
+        for data in datas:
+            info = frame_info(data)
+            names.append(message_name(info.msg_id) if info is not None else "NOT_MAVLINK")
+        with self._out.lock:
+            t = self._clock() if wall_s is None else wall_s
+            t_us = max(round(t * 1e6), self._last_us)
+            self._last_us = t_us
+            stamp = _TS.pack(t_us)
+            self._out.append(b"".join(stamp + d for d in datas))
+            counts = self.counts[direction]
+            for name in names:
+                counts[name] += 1
+            self.bytes[direction] += sum(len(d) for d in datas)
+
     def write_message(self, msg: Any, direction: Direction, wall_s: float | None = None) -> None:
         """Record a packed pymavlink message (its ``get_msgbuf()``)."""
         self.write(msg.get_msgbuf(), direction, wall_s)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -103,8 +105,9 @@ def _scipy_reference(tau: np.ndarray, least_squares: bool) -> float:
             options={"ftol": 1e-12, "maxiter": 500},
         )
         ok = all(
-            con["fun"](res.x) >= -1e-7 if con["type"] == "ineq" else np.all(np.abs(con["fun"](res.x)) < 1e-7)
+            fun(res.x) >= -1e-7 if con["type"] == "ineq" else np.all(np.abs(fun(res.x)) < 1e-7)
             for con in cons
+            for fun in [cast(Callable[[np.ndarray], Any], con["fun"])]
         )
         if ok:
             best = min(best, float(res.fun))
@@ -357,8 +360,11 @@ def test_vertical_sign_changes_at_the_tilt_limit_do_not_sweep_the_servos(margin_
     limit each time) made the servos start 180 deg flips they never finished: slew-limited,
     not delivered, on every step. The default margin holds them at the limit.
     """
-    kwargs = {} if margin_deg is None else {"slew_hold_rad": math.radians(margin_deg)}
-    alloc = ThrustAllocator(VEHICLE, **kwargs)
+    alloc = (
+        ThrustAllocator(VEHICLE)
+        if margin_deg is None
+        else ThrustAllocator(VEHICLE, slew_hold_rad=math.radians(margin_deg))
+    )
     dt_s = 0.05
     for _ in range(10):  # the servos of 1 and 2 reach 90 deg
         alloc.allocate([-4.0, 0, 0, 0, 0, 0], dt_s)
@@ -371,3 +377,93 @@ def test_vertical_sign_changes_at_the_tilt_limit_do_not_sweep_the_servos(margin_
             np.testing.assert_allclose(o.wrench, [-4.0, 0, 0.5 * (-1) ** k, 0, 0, 0], atol=1e-6)
     else:
         assert not held and not delivered  # the behaviour the default fixes
+
+
+# ------------------------------------------------------------------ the exact fast path
+
+
+@settings(max_examples=150, deadline=None)
+@given(forces, angles, st.floats(0.0, 1.0), st.sampled_from([None, (2, 3, 4, 5), (0, 5), (3,)]))
+def test_pseudo_inverse_point_inside_the_discs_is_the_cone_solvers_optimum(
+    force_n: np.ndarray, angle_rad: np.ndarray, scale: float, dofs: tuple[int, ...] | None
+) -> None:
+    """The fast path's claim: pinv(B) t, when inside every disc, is program 1's optimum (clarabel's)."""
+    from groundstation.allocation import _ConeSolver, _min_norm_if_feasible
+
+    alloc = ThrustAllocator(VEHICLE, dofs if dofs is not None else range(6))
+    tau = alloc._requested(VEHICLE.wrench(force_n * scale, angle_rad))
+    p = alloc._base
+    t = tau[alloc._row_idx] * alloc._q_rows
+    fast = _min_norm_if_feasible(p, t, 1e-9 * (1.0 + float(np.abs(t).max())))
+    exact = _ConeSolver(p).min_effort_exact(t)
+    if fast is None:  # a disc is active (or t out of range): the fast path must not claim it
+        y = p.pinv @ t
+        over = np.sum(y.reshape(-1, 2) ** 2, axis=1) > p.rho**2
+        assert over.any() or np.abs(p.b @ y - t).max() > 1e-9
+        return
+    assert exact is not None
+    np.testing.assert_allclose(fast, exact, atol=1e-6)
+    np.testing.assert_allclose(p.b @ fast, t, atol=1e-9)
+
+
+def _allocator(case: str, fast_path: bool) -> ThrustAllocator:
+    if case == "paper4":
+        a = paper_four_dof_allocator(VEHICLE)
+        a.fast_path = fast_path
+        return a
+    dofs = {"6dof": range(6), "4dof": (2, 3, 4, 5), "1dof": (3,)}[case]
+    return ThrustAllocator(VEHICLE, dofs, fast_path=fast_path)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    forces, angles, angles, st.floats(0.0, 1.0), st.sampled_from(["6dof", "4dof", "paper4", "1dof"]),
+    st.sampled_from([None, 0.05]),
+)  # fmt: skip
+def test_fast_path_allocator_equals_the_cone_solver_allocator(
+    force_n: np.ndarray, angle_rad: np.ndarray, prev_rad: np.ndarray, scale: float, case: str,
+    dt_s: float | None,
+) -> None:  # fmt: skip
+    """Whole allocations (continuity from random previous tilts, slew holds, groups) with and
+    without the fast path, on random attainable wrenches: the same answer to 1e-6.
+
+    Each pair starts fresh from the same previous tilts, so both cone solvers see the same data
+    history (the least-squares programs' last digits depend on it: ~1e-5 N apart otherwise).
+    """
+    fast, ref = _allocator(case, True), _allocator(case, False)
+    tau = VEHICLE.wrench(force_n * scale, angle_rad)
+    for a in (fast, ref):
+        a.reset(prev_rad)
+    x, y = fast.allocate(tau, dt_s), ref.allocate(tau, dt_s)
+    np.testing.assert_allclose(x.force_n, y.force_n, atol=1e-6)
+    np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-6)
+    np.testing.assert_allclose(x.wrench, y.wrench, atol=1e-6)
+    assert x.saturated == y.saturated and x.slew_limited == y.slew_limited
+    check_limits(x)
+
+
+def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A depth-orientation-like request sequence at 20 Hz with the slew limit: almost every step
+    is solved by the pseudo-inverse, and the whole sequence equals the cone solver's to 1e-6."""
+    import groundstation.allocation as allocation
+
+    hits = {"fast": 0, "calls": 0}
+    original = allocation._min_norm_if_feasible
+
+    def counting(p: object, t: np.ndarray, tol: float) -> np.ndarray | None:
+        y = original(p, t, tol)  # type: ignore[arg-type]
+        hits["calls"] += 1
+        hits["fast"] += int(y is not None)
+        return y
+
+    monkeypatch.setattr(allocation, "_min_norm_if_feasible", counting)
+    fast, ref = _allocator("4dof", True), _allocator("4dof", False)
+    for k in range(200):
+        t = 0.05 * k
+        tau = np.array([0.0, 0.0, 1.5 + 0.5 * math.sin(t), 0.2 * math.sin(0.7 * t), 0.1 * math.cos(0.5 * t),
+                        0.3 * math.sin(0.3 * t)])  # fmt: skip
+        x, y = fast.allocate(tau, 0.05), ref.allocate(tau, 0.05)
+        np.testing.assert_allclose(x.force_n, y.force_n, atol=1e-6)
+        np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-6)
+        assert x.saturated == y.saturated
+    assert hits["fast"] >= 0.9 * 200, hits

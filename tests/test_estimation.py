@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -154,15 +155,15 @@ def make_streams(
     return Streams(t, imu, pressure, fixes, motion)
 
 
-def default_config(**changes: float) -> EstimatorConfig:
+def default_config(**changes: Any) -> EstimatorConfig:
     return EstimatorConfig(gravity_m_s2=G, water_density_kg_m3=RHO, mag_ned_gauss=tuple(MAG_NED), **changes)
 
 
 def run(
-    streams: Streams, config: EstimatorConfig | None = None, fix_latency_s: float = 0.0
+    streams: Streams, config: EstimatorConfig | None = None, fix_latency_s: float = 0.0, fast: bool = True
 ) -> tuple[StateEstimator, list[VehicleState]]:
     """Feed all streams in arrival order (fixes ``fix_latency_s`` late); one state per IMU sample."""
-    est = StateEstimator(config or default_config())
+    est = StateEstimator(config or default_config(), fast=fast)
     events: list[tuple[float, int, object]] = [(s.t_s, 0, s) for s in streams.imu]
     events += [(s.t_s, 1, s) for s in streams.pressure]
     events += [(s.t_s + fix_latency_s, 2, s) for s in streams.fixes]
@@ -302,7 +303,8 @@ def test_prediction_compensates_latency(nominal: tuple[Streams, StateEstimator, 
     """80 ms ahead of the last IMU sample: the prediction is closer to the truth then than the state."""
     streams, _, _ = nominal
     est = StateEstimator(default_config())
-    stale, ahead = [], []
+    stale: list[tuple[float, float]] = []
+    ahead: list[tuple[float, float]] = []
     events = sorted(
         [(s.t_s, 0, s) for s in streams.imu] + [(s.t_s, 2, s) for s in streams.fixes]
         + [(s.t_s, 1, s) for s in streams.pressure], key=lambda e: (e[0], e[1]),
@@ -315,7 +317,7 @@ def test_prediction_compensates_latency(nominal: tuple[Streams, StateEstimator, 
             truth = rotations(eul)
             for out, vs in ((stale, est.state()), (ahead, est.predict(t + 0.08))):
                 att = (truth.inv() * rotations(vs.eta[None, 3:6])).magnitude()[0]
-                out.append((np.linalg.norm(vs.eta[0:3] - pos[0]), att))
+                out.append((float(np.linalg.norm(vs.eta[0:3] - pos[0])), float(att)))
     s, a = np.array(stale), np.array(ahead)
     assert rms(a[:, 0]) < 0.5 * rms(s[:, 0])
     assert rms(a[:, 1]) < 0.8 * rms(s[:, 1])
@@ -544,3 +546,72 @@ def test_a_filter_pushed_off_by_a_gap_recovers_instead_of_gating_everything_out(
     health = est.health(t)
     assert math.degrees(abs(est.state().eta[3] - roll)) < 2.0, math.degrees(est.state().eta[3])
     assert health.rejected["accel"] >= 9  # it did gate the first disagreeing samples out
+
+
+# ---------------------------------------------------------------- the numba fast path
+
+
+def _assert_same_run(a: list[VehicleState], b: list[VehicleState], tol: float = 1e-10) -> None:
+    assert len(a) == len(b) and a
+    worst = max(
+        max(float(np.abs(x.eta - y.eta).max()), float(np.abs(x.nu - y.nu).max()))
+        for x, y in zip(a, b, strict=True)
+    )
+    assert worst <= tol, worst
+
+
+@pytest.mark.parametrize("fix_latency_s", [0.0, 0.06])  # 0.06: late fixes, the replay path
+def test_fast_path_equals_the_numpy_reference(fix_latency_s: float) -> None:
+    """The numba kernels compute the numpy reference's equations: the same run to 1e-10, the same counts."""
+    streams = make_streams(Motion(still_s=3.0), duration_s=20.0, seed=5)
+    ref_est, ref = run(streams, fix_latency_s=fix_latency_s, fast=False)
+    fast_est, fast = run(streams, fix_latency_s=fix_latency_s, fast=True)
+    _assert_same_run(ref, fast)
+    h_ref, h_fast = ref_est.health(20.0), fast_est.health(20.0)
+    assert h_ref.accepted == h_fast.accepted and h_ref.rejected == h_fast.rejected
+    assert h_ref.late == h_fast.late
+    assert h_ref.accepted["accel"] > 300 and h_ref.accepted["fix"] > 300  # the paths ran
+    for name, nis in h_ref.nis.items():
+        assert h_fast.nis[name] == pytest.approx(nis, rel=1e-9, abs=1e-12)
+
+
+def test_fast_path_hands_gated_corrections_to_the_reference() -> None:
+    """Rejections and the covariance re-opening (the reference's code) give the same filter both ways."""
+    g = 9.81
+    field = np.array([0.2, 0.0, 0.45])
+    roll = math.radians(30.0)
+    c, s = math.cos(roll), math.sin(roll)
+    rolled = (np.array([0.0, -g * s, -g * c]), np.array([field[0], s * field[2], c * field[2]]))
+    samples = [ImuSample(0.05 * i, np.zeros(3), np.array([0.0, 0.0, -g]), field) for i in range(60)]
+    samples += [ImuSample(0.05 * i, np.zeros(3), *rolled) for i in range(60, 120)]
+    runs = []
+    for fast in (False, True):
+        est = StateEstimator(fast=fast)
+        states = []
+        for sample in samples:
+            est.update_imu(sample)
+            est.update_pressure(PressureSample(sample.t_s, 101_325.0))
+            states.append(est.state())
+        runs.append((est.health(6.0), states))
+    (h_ref, ref), (h_fast, fast_states) = runs
+    _assert_same_run(ref, fast_states)
+    assert h_ref.rejected["accel"] >= 9 and h_fast.rejected == h_ref.rejected
+    assert h_fast.accepted == h_ref.accepted
+
+
+def test_fast_path_runs_the_common_case_in_the_kernel() -> None:
+    """Not a timing target (those live in benchmarks/gcs.py): the kernels must not fall back every sample."""
+    streams = make_streams(Motion(still_s=3.0), duration_s=5.0, seed=2)
+    est = StateEstimator(default_config(), fast=True)
+    calls = {"reference": 0}
+    original = est._correct_gravity
+
+    def counting(accel: F) -> None:
+        calls["reference"] += 1
+        original(accel)
+
+    est._correct_gravity = counting  # type: ignore[method-assign]
+    for sample in streams.imu:
+        est.update_imu(sample)
+    assert est.health(5.0).accepted["accel"] >= len(streams.imu) - 3
+    assert calls["reference"] <= 2  # the gravity correction ran in the kernel, not in numpy
