@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from protocol.canbus import (
     ACCEPTED_INTERFACES,
     ActuatorCommand,
+    BufferedSerialBus,
     CanMessage,
     CanNode,
     CanSpec,
@@ -30,11 +31,14 @@ from protocol.canbus import (
     StaticPressure,
     StaticTemperature,
     add_can_arguments,
+    batched,
     bus_from_args,
+    encode_frame_data,
     encode_frames,
     lockstep_transfer_id,
     open_bus,
     parse_can_spec,
+    serial_frame_bytes,
 )
 from protocol.vehicle import VehicleDescription
 
@@ -328,6 +332,164 @@ class PtyNullModem:
         self._thread.join(2.0)
         for fd in (self.m1, self.s1, self.m2, self.s2, self._stop_r, self._stop_w):
             os.close(fd)
+
+
+# ---------------------------------------------------------------- the buffered serial bus
+
+
+class RawPty:
+    """One pty: a bus opens the slave path, the test reads and writes the raw wire on the master."""
+
+    def __init__(self) -> None:
+        import tty
+
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+
+    def read_all(self, timeout_s: float = 0.5) -> bytes:
+        out = b""
+        while select.select([self.master], [], [], timeout_s)[0]:
+            out += os.read(self.master, 65536)
+            timeout_s = 0.05
+        return out
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+WIRE_CASES = [
+    can.Message(arbitration_id=0x1803EB1E, data=bytes(range(8)), is_extended_id=True),
+    can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False),
+    can.Message(arbitration_id=0x1ABCDEF0, data=b"", is_extended_id=True, is_remote_frame=True),
+    can.Message(arbitration_id=0x10, data=b"\xaa\xbb\xaa", is_extended_id=True, is_error_frame=True),
+    can.Message(timestamp=12.345, arbitration_id=0x7FF, data=b"\xbb" * 8, is_extended_id=False),
+]
+
+
+def test_buffered_bus_writes_what_stock_python_can_writes() -> None:
+    """Byte for byte the stock ``serial`` interface's frames, whichever send path is used."""
+    pty = RawPty()
+    try:
+        stock = can.Bus(interface="serial", channel=pty.path)
+        try:
+            for m in WIRE_CASES:
+                stock.send(m)
+            reference = pty.read_all()
+        finally:
+            stock.shutdown()
+        assert reference == b"".join(serial_frame_bytes(m) for m in WIRE_CASES)
+        ours = BufferedSerialBus(pty.path)
+        try:
+            for m in WIRE_CASES:
+                ours.send(m)
+            assert pty.read_all() == reference
+            ours.send_batch(WIRE_CASES)
+            assert pty.read_all() == reference
+            writes = ours.writes
+            with batched(ours):
+                for m in WIRE_CASES:
+                    ours.send(m)
+                assert pty.read_all(0.05) == b"", "a held batch was written early"
+            assert pty.read_all() == reference and ours.writes == writes + 1
+            imu = RawImu(7, (0.1, 0.2, 0.3), (0.0, 0.0, -9.8))
+            can_id, datas = encode_frame_data(imu, 30, 4)
+            ours.send_raw(can_id, datas)
+            assert pty.read_all() == b"".join(serial_frame_bytes(f) for f in encode_frames(imu, 30, 4))
+        finally:
+            ours.shutdown()
+    finally:
+        pty.close()
+
+
+def test_buffered_bus_and_stock_python_can_interoperate_both_ways() -> None:
+    modem = PtyNullModem()
+    ours = open_bus(f"serial:{modem.paths[0]}")
+    stock = can.Bus(interface="serial", channel=modem.paths[1], timeout=0.05)
+    try:
+        assert isinstance(ours, BufferedSerialBus)
+        ours_node, stock_node = CanNode(ours, 10), CanNode(stock, 30)
+        imu = RawImu(42_000, (0.5, -0.5, 0.25), (0.0, 0.0, 9.8125))  # 7 frames
+        status = EscStatus(2, rpm=-1200, voltage_v=12.0, current_a=2.5, temperature_k=300.0)
+        message: CanMessage
+        for message in (imu, status, StaticPressure(101_325.0)):
+            stock_node.send(message)
+            assert ours_node.recv(2.0) == message
+        cmd = ActuatorCommand(tuple((i, 1500.0 + 10 * i) for i in range(8)))
+        for message in (cmd, NodeStatus(77, 1, 0, 0, 5)):
+            ours_node.send(message)
+            got = None
+            for _ in range(100):  # the stock bus returns None per idle read
+                got = stock_node.recv(0.05)
+                if got is not None:
+                    break
+            assert got == message
+        assert ours_node.stats.dropped == 0 and stock_node.stats.dropped == 0
+    finally:
+        ours.shutdown()
+        stock.shutdown()
+        modem.close()
+
+
+def test_buffered_bus_joins_split_frames_and_skips_garbage() -> None:
+    """A frame cut across reads waits for its rest; garbage between frames is skipped, bad frames refused."""
+    pty = RawPty()
+    bus = BufferedSerialBus(pty.path)
+    try:
+        can_frames = encode_frames(RawImu(5, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0)), 31, 9)
+        frames = [serial_frame_bytes(m) for m in can_frames]
+        first = frames[0]
+        os.write(pty.master, b"\x00\x13garbage" + first[:7])
+        assert bus.recv(0.05) is None  # half a frame: nothing yet
+        assert not bus.buffered_frame()
+        os.write(pty.master, first[7:] + b"\xff\xfe")
+        got = bus.recv(1.0)
+        assert got is not None and bytes(got.data) == bytes(can_frames[0].data)
+        assert bus.garbage_bytes == len(b"\x00\x13garbage")
+        bad_dlc = b"\xaa\x00\x00\x00\x00\x09" + bytes(5)
+        bad_end = frames[1][:-1] + b"\x00"
+        os.write(pty.master, bad_dlc + bad_end + b"".join(frames[1:]))
+        refused = 0
+        received = []
+        for _ in range(200):
+            try:
+                m = bus.recv(0.2)
+            except can.CanOperationError:
+                refused += 1
+                continue
+            if m is None:
+                break
+            received.append(serial_frame_bytes(m))
+        assert refused == bus.bad_frames == 2
+        assert received == frames[1:], "a good frame was lost while resynchronising"
+        # every byte read was either in a frame returned or counted as skipped
+        assert bus.garbage_bytes > len(b"\x00\x13garbage")
+    finally:
+        bus.shutdown()
+        pty.close()
+
+
+def test_buffered_bus_recv_honours_its_timeout() -> None:
+    """Unlike the stock bus (which blocks for its pyserial timeout), recv waits as long as asked."""
+    import time
+
+    pty = RawPty()
+    bus = BufferedSerialBus(pty.path, timeout=5.0)  # pyserial's timeout plays no part
+    try:
+        t0 = time.monotonic()
+        assert bus.recv(0.05) is None
+        assert time.monotonic() - t0 < 1.0
+        frame = serial_frame_bytes(can.Message(arbitration_id=0x55, data=b"x", is_extended_id=True))
+        threading.Timer(0.05, os.write, args=(pty.master, frame)).start()
+        t0 = time.monotonic()
+        got = bus.recv(5.0)
+        assert got is not None and bytes(got.data) == b"x"
+        assert time.monotonic() - t0 < 2.0
+        assert bus.wait_readable(0.0) is False
+    finally:
+        bus.shutdown()
+        pty.close()
 
 
 def test_serial_interface_over_a_pty_pair() -> None:

@@ -14,7 +14,7 @@ import pytest
 from firmware_sim.board import Board
 from firmware_sim.harness import SensorFeeder
 from firmware_sim.params import ParamTable, default_param_specs
-from protocol.canbus import ActuatorCommand, CanNode
+from protocol.canbus import ActuatorCommand, CanNode, RawImu
 from protocol.links import MemoryLink
 from protocol.mavlink_codec import MavCodec, Message, mavlink
 from protocol.vehicle import VehicleDescription
@@ -392,3 +392,58 @@ def test_a_setpoint_goes_to_the_bus_on_arrival_between_ticks(
     assert board.setpoint_mixes == 1
     assert not board.wait_link(0.01, lambda: t + 0.002)  # nothing more came: no output either
     assert plant.pump() == []
+
+
+def test_scaled_imu_leaves_on_the_arrival_of_its_sample(vehicle: VehicleDescription, tmp_path: Path) -> None:
+    """Real time on a serial bus: ``wait_io`` wakes on the sample and sends SCALED_IMU with it at once.
+
+    Only when the stream's slot falls before the next sample (within a 100 Hz period); the
+    stream keeps its rate (SR0_RAW_SENS), and the scheduled slot is not sent a second time.
+    """
+    from hil.vlink import Impairments, VirtualNullModem
+    from protocol.canbus import open_bus
+
+    modem = VirtualNullModem(Impairments(baud=0)).start()
+    board_bus, plant_bus = open_bus(f"serial:{modem.path_a}"), open_bus(f"serial:{modem.path_b}")
+    board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
+    try:
+        params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
+        board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
+        gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
+        feeder = SensorFeeder(plant_bus, vehicle)
+        rate_hz = params.get("SR0_RAW_SENS")
+        assert rate_hz == 20.0
+        clock = {"t": 0.0}
+        board.tick(0.0)  # anchors every stream's grid at 0
+        gcs.pump()
+        sent_at: list[float] = []
+        # samples 3 ms after every 10 ms tick, 1 s of board time
+        for k in range(100):
+            t_tick = k * 0.01
+            board.tick(t_tick)
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_IMU":
+                    sent_at.append(t_tick)
+            clock["t"] = t_tick + 0.003
+            feeder.accel_m_s2 = (0.0, 0.0, -9.75 + 0.25 * k)  # each sample tells its own k (25 mG apart)
+            feeder.publish([RawImu])
+            assert board.wait_io(1.0, lambda: clock["t"])
+            while board.wait_io(0.02, lambda: clock["t"]):  # the rest of the sample's frames, if cut
+                pass
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_IMU":
+                    sent_at.append(clock["t"])
+                    # the sample that just arrived, not an older one: zacc in mG (float16 on the bus)
+                    zacc_mg = float(getattr(m, "zacc"))  # noqa: B009 - MAVLink_message has no static fields
+                    assert abs(zacc_mg - float(np.float16(-9.75 + 0.25 * k)) / 9.80665 * 1000.0) <= 2
+        on_arrival = [t for t in sent_at if round(t * 1000) % 10 == 3]
+        assert board.imu_answers == len(on_arrival) >= 18
+        # the rate is the stream's: 20 Hz over 1 s, the scheduled slots not sent again
+        assert abs(len(sent_at) - rate_hz * 1.0) <= 1
+        assert len(on_arrival) >= len(sent_at) - 2  # all but the grid's first slot or so
+    finally:
+        board_end.close()
+        gcs_end.close()
+        board_bus.shutdown()
+        plant_bus.shutdown()
+        modem.stop()

@@ -289,3 +289,88 @@ def test_mavutil_reads_our_frames_from_a_pty(opened: list[Link]) -> None:
         conn.close()
         os.close(master)
         os.close(slave)
+
+
+# ---------------------------------------------------------------- fileno: select on a link
+
+
+def _readable(fd: int, timeout_s: float) -> bool:
+    import select
+
+    ready, _, _ = select.select([fd], [], [], timeout_s)
+    return bool(ready)
+
+
+def _pty_pair(opened: list[Link]) -> Pair:
+    master, slave = os.openpty()
+    import tty
+
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    link = SerialLink(path, 115200)
+    opened.append(link)
+
+    class _Master(Link):  # the other end of the pty, as a Link, for this test only
+        def _send_internal(self, data: bytes) -> bool:
+            os.write(master, data)
+            return True
+
+        def _recv_internal(self, timeout_s: float | None) -> bytes:
+            return os.read(master, 4096) if _readable(master, timeout_s or 0.0) else b""
+
+        def _close_internal(self) -> None:
+            os.close(master)
+            os.close(slave)
+
+    end = _Master("pty-master")
+    opened.append(end)
+    return end, link
+
+
+@pytest.mark.parametrize("kind", [*sorted(PAIRS), "serial"])
+def test_fileno_is_readable_exactly_when_recv_has_input(kind: str, opened: list[Link]) -> None:
+    """select() on ``fileno()`` says when ``recv`` would find bytes, on every link that has one."""
+    sender, receiver = _pty_pair(opened) if kind == "serial" else PAIRS[kind](opened)
+    fd = receiver.fileno()
+    assert isinstance(fd, int) and fd >= 0
+    assert not _readable(fd, 0.05), "readable before anything was sent"
+    sender.send(b"ping")
+    assert _readable(fd, 2.0), "not readable after a send"
+    assert _recv_exactly(receiver, 4) == b"ping"
+    assert not _readable(fd, 0.05), "still readable after everything was received"
+    # a wait on the descriptor ends when the bytes come, not at its timeout
+    threading.Timer(0.05, sender.send, args=(b"late",)).start()
+    t0 = time.monotonic()
+    assert _readable(fd, 5.0)
+    assert time.monotonic() - t0 < 2.0
+    assert _recv_exactly(receiver, 4) == b"late"
+
+
+def test_tcp_server_fileno_covers_accept_and_a_replaced_peer(opened: list[Link]) -> None:
+    """tcpin: one descriptor (epoll) wakes for a new connection and for the current peer's bytes."""
+    server = open_link("tcpin:127.0.0.1:0")
+    opened.append(server)
+    assert isinstance(server, TcpServerLink)
+    fd = server.fileno()
+    assert fd is not None
+    first = open_link(f"tcp:127.0.0.1:{server.address[1]}")
+    opened.append(first)
+    assert _readable(fd, 2.0)  # the pending connection
+    server.recv(0.1)  # accepts it
+    second = open_link(f"tcp:127.0.0.1:{server.address[1]}")
+    opened.append(second)
+    second.send(b"new")
+    assert _recv_exactly(server, 3) == b"new"  # the second peer replaced the first
+    assert not _readable(fd, 0.05)
+    second.send(b"more")
+    assert _readable(fd, 2.0)
+    assert _recv_exactly(server, 4) == b"more"
+
+
+def test_fileno_of_a_closed_link_is_refused() -> None:
+    a, b = MemoryLink.pair("closed-fileno")
+    a.close()
+    b.close()
+    with pytest.raises(LinkClosedError):
+        a.fileno()
+

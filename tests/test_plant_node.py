@@ -22,6 +22,7 @@ from hil.plant_node import LockstepTimeoutError, PlantNode, PlantNodeConfig, Pla
 from hil.vlink import Impairments, VirtualNullModem
 from protocol.canbus import (
     ActuatorCommand,
+    BufferedSerialBus,
     CanNode,
     EscStatus,
     MagneticField,
@@ -439,6 +440,11 @@ def test_over_a_serial_can_line_through_the_virtual_null_modem(vehicle: VehicleD
             board_bus.shutdown()
     assert stats.lockstep_steps == 20 and stats.commands_applied == 20
     assert len(board.of(RawImu)) == 20
+    # every step's publications (RawIMU's 7 frames, and pressure, temperature, field, ESC and
+    # node status when due) left in one write; a resend would add writes, none was needed here
+    assert stats.samples_resent == 0
+    assert isinstance(plant_bus, BufferedSerialBus)
+    assert plant_bus.writes == stats.published["imu"]
 
 
 def test_survives_bit_errors_on_the_serial_can_line(vehicle: VehicleDescription) -> None:
