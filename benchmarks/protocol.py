@@ -37,6 +37,7 @@ import dronecan
 from protocol.budget import link_budget
 from protocol.canbus import (
     ActuatorCommand,
+    CanMessage,
     CanNode,
     MagneticField,
     NodeStatus,
@@ -181,11 +182,11 @@ def _rate(fn: Callable[[], None], n: int, repeat: int) -> float:
 def bench_dronecan(n: int, repeat: int) -> dict[str, Any]:
     """Transfers and frames per second through dronecan DSDL, and CanNode over a virtual bus."""
     vehicle = load_vehicle()
-    cases = {
+    cases: dict[str, CanMessage] = {
         "ArrayCommand_8ch": ActuatorCommand.for_thrusters(vehicle, [1600.0] * 4, [1500.0] * 4),
         "RawIMU": RawImu(10_000, (0.01, -0.02, 0.03), (0.1, 0.2, 9.81), 0.01),
         "StaticPressure": StaticPressure(111_325.0),
-        "NodeStatus": NodeStatus(3600),  # bit fields: dronecan DSDL both ways (the reference path)
+        "NodeStatus": NodeStatus(3600),  # bit fields: a struct fast path too since issue 4's last stop
     }
     out: dict[str, Any] = {}
     for name, msg in cases.items():
@@ -252,12 +253,14 @@ def bench_dronecan(n: int, repeat: int) -> dict[str, Any]:
     return out
 
 
-def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
+def firmware_tick(n_ticks: int = 500, bus_kind: str = "virtual") -> dict[str, Any]:
     """Hook: ``firmware_sim.board.Board.tick`` time at 100 Hz, when firmware_sim provides it.
 
     The board runs in-process on a MemoryLink (GCS side: signed heartbeats at 1 Hz and
-    setpoints at 20 Hz) and a virtual CAN bus (IMU, pressure, temperature, magnetometer
-    samples every tick); only ``tick`` is timed.
+    setpoints at 20 Hz) and a CAN bus (IMU, pressure, temperature, magnetometer samples
+    every tick); only ``tick`` is timed. ``bus_kind`` "virtual": python-can's virtual bus;
+    "serial": python-can's serial interface over a pty pair relayed by :mod:`hil.vlink`
+    (unpaced), what the split system uses; the tick starts once the samples have arrived.
     """
     try:
         from firmware_sim.board import LOOP_RATE_HZ, Board
@@ -268,9 +271,16 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
 
     vehicle = load_vehicle()
     channel = f"bench-fw-{uuid.uuid4().hex[:8]}"
-    # Two bus instances: the board's and one for every peer (sensors and actuators), as on
-    # one wire; python-can's virtual bus deep-copies each frame to every other instance.
-    buses = [open_bus(f"virtual:{channel}") for _ in range(2)]
+    modem: Any = None
+    if bus_kind == "serial":
+        from hil.vlink import Impairments, VirtualNullModem
+
+        modem = VirtualNullModem(Impairments(baud=0)).start()
+        buses = [open_bus(f"serial:{modem.path_a}"), open_bus(f"serial:{modem.path_b}")]
+    else:
+        # Two bus instances: the board's and one for every peer (sensors and actuators), as on
+        # one wire; python-can's virtual bus deep-copies each frame to every other instance.
+        buses = [open_bus(f"virtual:{channel}") for _ in range(2)]
     board_end, gcs_end = MemoryLink.pair("bench-fw")
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -315,6 +325,8 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
                         int(t * 1e6), seq, (1.0, -1.0, 0.5, -0.5), (0.2, -0.2, 0.4, -0.4), board.sysid, 1
                     )
                     gcs_end.send(gcs.encode(sp.to_message()))
+                if modem is not None:  # the samples through the relay to the board's tty first
+                    modem.wait_idle(1.0)
                 c0 = time.thread_time()
                 t0 = time.perf_counter()
                 board.tick(t)
@@ -333,6 +345,7 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
             p99 = times_us[min(len(times_us) - 1, int(0.99 * len(times_us)))]
             return {
                 "available": True,
+                "bus": bus_kind,
                 "rate_hz": LOOP_RATE_HZ,
                 "ticks": len(times_us),
                 "armed": bool(board.armed),
@@ -354,6 +367,8 @@ def firmware_tick(n_ticks: int = 500) -> dict[str, Any]:
         gcs_end.close()
         for b in buses:
             b.shutdown()
+        if modem is not None:
+            modem.stop()
 
 
 def budget_example() -> dict[str, Any]:
@@ -388,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         "mavlink": bench_mavlink(n, repeat),
         "dronecan": bench_dronecan(200, max(3, repeat // 5)),
         "firmware_tick": firmware_tick(100 if args.quick else 1000),
+        "firmware_tick_serial": firmware_tick(100 if args.quick else 1000, "serial"),
         "link_budget": budget_example(),
     }
     if args.json:

@@ -1077,6 +1077,7 @@ class CanNode:
         self._active: dict[tuple[int, int], list[bytes]] = {}
         self._active_t: dict[tuple[int, int], float] = {}
         self._next_tid: dict[int, int] = {}
+        self._fd = self._bus_fileno(bus)  # asked once: the virtual bus raises for it every time
         self._c = dict.fromkeys(CanNodeStats.__dataclass_fields__, 0)
 
     @property
@@ -1120,8 +1121,12 @@ class CanNode:
 
     def fileno(self) -> int | None:
         """The bus's file descriptor for ``select`` (serial, socketcan), None for the virtual bus."""
+        return self._fd
+
+    @staticmethod
+    def _bus_fileno(bus: can.BusABC) -> int | None:
         try:
-            fd = self.bus.fileno()
+            fd = bus.fileno()
         except (NotImplementedError, AttributeError, OSError, ValueError, can.CanError):
             return None
         return fd if isinstance(fd, int) and fd >= 0 else None
@@ -1133,7 +1138,13 @@ class CanNode:
 
     def wait_readable(self, timeout_s: float | None) -> bool | None:
         """Whether input arrives within ``timeout_s``; None when the bus cannot tell (virtual)."""
-        return bus_wait_readable(self.bus, timeout_s)
+        bus = self.bus
+        if isinstance(bus, BufferedSerialBus):
+            return bus.wait_readable(timeout_s)
+        if self._fd is None:
+            return None
+        ready, _, _ = select.select([self._fd], [], [], timeout_s)
+        return bool(ready)
 
     def recv(self, timeout_s: float | None = None) -> CanMessage | None:
         """The next decoded message within ``timeout_s`` (None: wait forever), or None."""
