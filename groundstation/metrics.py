@@ -38,6 +38,7 @@ __all__ = [
     "settling_time",
     "steady_state_error",
     "steady_state_max",
+    "target_motion_slack",
     "tracking_error",
     "ultimate_bound",
     "wrap_angle",
@@ -158,7 +159,9 @@ class UltimateBound:
     the maximum over the window of the same length just before it. "Ultimately
     bounded" in the run's sense: finite, and ``final_bound`` not above
     ``previous_bound`` by more than ``growth_tolerance`` (5 %: a level signal's
-    windowed maxima fluctuate by a few percent; a growing one exceeds that).
+    windowed maxima fluctuate by a few percent; a growing one exceeds that) plus
+    ``slack``: for a distance ``||x(t) - y(t)||`` to a *moving* target ``x`` the growth
+    the target's own motion explains (see :func:`target_motion_slack`), 0 for a fixed one.
     """
 
     max: float
@@ -167,23 +170,52 @@ class UltimateBound:
     initial: float
     tail_fraction: float
     growth_tolerance: float = 0.05
+    slack: float = 0.0
 
     @property
     def bounded(self) -> bool:
-        """Finite and not growing (beyond ``growth_tolerance``) over the final window."""
+        """Finite and not growing (beyond ``growth_tolerance`` and ``slack``) over the final window."""
         return math.isfinite(self.final_bound) and self.final_bound <= self.previous_bound * (
             1.0 + self.growth_tolerance
-        )
+        ) + self.slack
 
 
-def ultimate_bound(t_s: ArrayLike, norm: ArrayLike, tail_fraction: float = 0.25) -> UltimateBound:
+def target_motion_slack(t_s: ArrayLike, target: ArrayLike, tail_fraction: float = 0.25) -> float:
+    """How much a distance to the moving ``target`` may grow from one window to the next with ``y`` held.
+
+    ``target`` (n, k): one flattened target per sample. With ``y`` constant over the last two
+    windows, ``||x(t) - y|| <= ||x(s) - y|| + ||x(t) - x(s)||`` for every ``s`` of the previous
+    window, so the final window's maximum exceeds the previous one's by at most
+    ``max_t min_s ||x(t) - x(s)||`` (t in the final window, s in the previous): any growth
+    beyond it is ``y`` moving away. NaN rows are ignored; 0 when a window is empty.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    x = np.asarray(target, dtype=np.float64).reshape(len(t), -1)
+    ok = np.all(np.isfinite(x), axis=1)
+    t, x = t[ok], x[ok]
+    if len(t) < 2:
+        return 0.0
+    span = t[-1] - t[0]
+    t_final = t[-1] - tail_fraction * span
+    t_prev = t_final - tail_fraction * span
+    fin = x[t >= t_final]
+    prev = x[(t >= t_prev) & (t < t_final)]
+    if not len(fin) or not len(prev):
+        return 0.0
+    dist = np.sqrt(((fin[:, None, :] - prev[None, :, :]) ** 2).sum(axis=2))
+    return float(dist.min(axis=1).max())
+
+
+def ultimate_bound(
+    t_s: ArrayLike, norm: ArrayLike, tail_fraction: float = 0.25, slack: float = 0.0
+) -> UltimateBound:
     """Max, final-window bound and previous-window bound of a non-negative series (NaNs ignored)."""
     t = np.asarray(t_s, dtype=np.float64)
     x = np.asarray(norm, dtype=np.float64)
     ok = np.isfinite(x)
     if not np.any(ok):
         nan = math.nan
-        return UltimateBound(nan, nan, nan, nan, tail_fraction)
+        return UltimateBound(nan, nan, nan, nan, tail_fraction, slack=slack)
     t, x = t[ok], x[ok]
     span = t[-1] - t[0]
     t_final = t[-1] - tail_fraction * span
@@ -196,6 +228,7 @@ def ultimate_bound(t_s: ArrayLike, norm: ArrayLike, tail_fraction: float = 0.25)
         previous_bound=float(prev.max()) if prev.size else float(final.max()),
         initial=float(x[0]),
         tail_fraction=tail_fraction,
+        slack=float(slack),
     )
 
 

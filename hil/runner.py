@@ -66,6 +66,7 @@ from groundstation.metrics import (
     settling_time,
     steady_state_error,
     steady_state_max,
+    target_motion_slack,
     tracking_error,
     ultimate_bound,
 )
@@ -138,6 +139,9 @@ class RunRecord:
     #: (n,) sqrt((||Phi~|| / ||Phi||)^2 + (||Gamma~|| / ||Gamma||)^2): Gamma's entries (~dT/M) are
     #: 500x smaller than Phi's, so the plain norm sees Phi only
     theta_tilde_rel: FloatArray | None = None
+    #: (n, d * 2d) the plant's [Phi Gamma] in the adaptive law's coordinates, row-major per step
+    #: (``CascadeMPC.normalised_theta``), NaN where not recorded: the moving target of theta_tilde_norm
+    theta_true: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -344,6 +348,7 @@ def _loop(
 ) -> None:
     """The control loop of :func:`run_mission`, filling ``rec`` and ``saturated`` in place."""
     law_norm = getattr(ctrl, "theta_tilde_norm", None)
+    law_theta = getattr(ctrl, "normalised_theta", None)
     for k in range(n_steps):
         t = float(t_grid[k])
         truth = plant.state
@@ -382,6 +387,8 @@ def _loop(
             )
             if law_norm is not None:  # one definition: the norm the adaptive law bounds
                 rec["theta_tilde_norm"][k] = law_norm(phi, gamma)
+            if law_theta is not None:
+                rec["theta_true"][k] = np.asarray(law_theta(phi, gamma)).ravel()
         plant.step(esc, servo, n_sub)
         if progress is not None:
             progress((k + 1) / n_steps)
@@ -439,6 +446,7 @@ def run_mission(
         "allocation_time_us": np.empty(n_steps),
         "theta_tilde_norm": np.full(n_steps, math.nan),
         "theta_tilde_rel": np.full(n_steps, math.nan),
+        "theta_true": np.full((n_steps, 2 * len(dofs) ** 2), math.nan),
     }
     saturated = np.zeros(n_steps, dtype=bool)
     t_grid = dt_ctrl * np.arange(n_steps, dtype=np.float64)
@@ -470,6 +478,7 @@ def run_mission(
         allocation_time_us=rec["allocation_time_us"],
         theta_tilde_norm=rec["theta_tilde_norm"],
         theta_tilde_rel=rec["theta_tilde_rel"],
+        theta_true=rec["theta_true"],
     )
     metrics = compute_metrics(mission, record)
     metrics["wall_s"] = wall
@@ -538,14 +547,23 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
         ("theta_tilde_rel", record.theta_tilde_rel),
     ):
         if series is not None and np.any(np.isfinite(series)):
-            b = ultimate_bound(t, series)
+            # theta_tilde_norm is a distance to a moving target (the plant linearised at the
+            # measured velocity): its windowed maximum may grow by what the target's own motion
+            # explains with Theta_hat held (target_motion_slack); only growth beyond that is the
+            # law drifting. The plain criterion (slack 0) is kept beside it.
+            slack = 0.0
+            if key == "theta_tilde_norm" and record.theta_true is not None:
+                slack = target_motion_slack(t, record.theta_true)
+            b = ultimate_bound(t, series, slack=slack)
             out[key] = {
                 "max": b.max,
                 "final_bound": b.final_bound,
                 "previous_bound": b.previous_bound,
                 "initial": b.initial,
                 "final_window_fraction": b.tail_fraction,
+                "target_motion_slack": b.slack,
                 "bounded": b.bounded,
+                "bounded_fixed_target": dataclasses.replace(b, slack=0.0).bounded,
             }
         else:
             out[key] = None

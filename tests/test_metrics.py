@@ -121,3 +121,22 @@ def test_command_ripple_sees_a_limit_cycle_and_not_a_smooth_command() -> None:
     assert r[0] < 0.01, r
     assert 1.4 < r[1] < 2.2, r  # about the 1.6 peak-to-peak of the square wave, less its 1 s mean
     assert command_ripple(t[:1], smooth[:1]).shape == (1,)
+
+
+def test_target_motion_slack_separates_a_moving_target_from_a_drifting_estimate() -> None:
+    from groundstation.metrics import target_motion_slack
+
+    t = np.linspace(0.0, 40.0, 801)
+    # the target moves away monotonically in the last half; the estimate is held
+    target = np.stack([np.where(t > 20.0, 0.1 * (t - 20.0) / 20.0, 0.0), np.zeros_like(t)], axis=1)
+    held = np.array([-0.5, 0.0])
+    dist_held = np.linalg.norm(target - held, axis=1)
+    slack = target_motion_slack(t, target)
+    assert slack == pytest.approx(0.05, abs=1e-3)  # the target moved 0.05 between the two windows
+    assert not ultimate_bound(t, dist_held).bounded  # plain criterion: looks like growth
+    assert ultimate_bound(t, dist_held, slack=slack).bounded  # explained by the target's motion
+    # the estimate drifting away from a fixed target is not excused
+    fixed = np.zeros((len(t), 2))
+    drifting = np.linalg.norm(fixed - np.stack([0.5 + 0.01 * t, 0.0 * t], axis=1), axis=1)
+    assert target_motion_slack(t, fixed) == 0.0
+    assert not ultimate_bound(t, drifting, slack=target_motion_slack(t, fixed)).bounded
