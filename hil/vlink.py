@@ -191,7 +191,7 @@ class _Direction:
         # A clean, unpaced wire (the lockstep bus and radio): bytes go straight to the receive
         # buffer, without the per-chunk numpy work of the impaired path (about 40 us a chunk,
         # several chunks per lockstep step: benchmarks/fil.py).
-        self._clean = (
+        self.clean = (
             self._tb == 0.0 and imp.latency_s == 0.0 and imp.jitter_s == 0.0 and imp.loss == 0.0
             and imp.ber == 0.0
         )  # fmt: skip
@@ -232,7 +232,7 @@ class _Direction:
         if n == 0:
             return
         self.bytes_in += n
-        if self._clean and not self.queue:
+        if self.clean and not self.queue:
             self._stream_pos += n
             self.out_buf += data
             return
@@ -557,6 +557,8 @@ class VirtualNullModem:
                             raise
                         with self._lock:
                             d.accept(data, time.monotonic())
+                            if d.clean:  # nothing to wait for: deliver now, before the loop's bookkeeping
+                                d.flush()
         except Exception as err:  # recorded for check() and logged, not swallowed
             self._error = err
             _log.exception("vlink relay thread failed")
