@@ -17,9 +17,14 @@ interpreter lock; ``--board inproc`` runs it in a thread of the GCS's process ov
 ``protocol.links.MemoryLink`` (measured about the same, 0.2-0.4 ms faster: no TCP). The GCS runs
 event-driven (a step on each SCALED_IMU, 20 Hz). Target: median <= 2 ms.
 
-Baseline, measured in the same run: the bare codec work of one answer, i.e. decoding
+Baselines, measured in the same run: the bare codec work of one answer, i.e. decoding
 one signed SCALED_IMU frame and encoding one signed setpoint (``protocol.mavlink_codec``),
-which any GCS pays whatever its controller.
+which any GCS pays whatever its controller; and (``--reference``, default FF-AMPC) the same
+loop on the reference paths (``GcsOptions.reference_paths``: the numpy estimator, the
+allocation always through the cone solver), as before the fast paths, so the JSON carries
+``reference_over_fast_median``. ``shares_median_us`` splits the answer: the read's decoding,
+the estimator's update, estimator -> step start (the rest of the read, the thread hand-over),
+controller, allocation, setpoint built/encoded/written (medians: not exactly additive).
 """
 
 from __future__ import annotations
@@ -134,12 +139,13 @@ class _BoardRunner:
 
 
 def gcs_answer_time(
-    duration_s: float, controller: str, work: Path, board_mode: str = "process"
+    duration_s: float, controller: str, work: Path, board_mode: str = "process", reference: bool = False
 ) -> dict[str, Any]:
     """One real-time GCS run against the real board; the answer-time figures from its run log."""
     import multiprocessing
 
-    key_path = work / f"key-{controller}-{board_mode}"
+    tag = f"{controller}-{board_mode}" + ("-reference" if reference else "")
+    key_path = work / f"key-{tag}"
     write_key(key_path, overwrite=True)
     key = load_key(key_path)
     cleanup: list[Any] = []
@@ -159,6 +165,7 @@ def gcs_answer_time(
                 if time.monotonic() > deadline or not child.is_alive():
                     raise
                 time.sleep(0.1)
+
         def _stop_child() -> None:
             stop.set()
             child.join(10.0)
@@ -186,9 +193,9 @@ def gcs_answer_time(
 
         cleanup.append(_stop_inproc)
     try:
-        options = GcsOptions(connect=connect, run_dir=work / f"run-{controller}-{board_mode}",
+        options = GcsOptions(connect=connect, run_dir=work / f"run-{tag}",
                              mission="depth-orientation", controller=controller, duration_s=duration_s,
-                             signing_key=key_path, status=False)  # fmt: skip
+                             signing_key=key_path, status=False, reference_paths=reference)  # fmt: skip
         result = run_gcs(options)
     finally:
         for fn in cleanup:
@@ -200,11 +207,23 @@ def gcs_answer_time(
     ctrl = [float(r["step_time_us"]) for r in controls if r.get("step_time_us") is not None]
     before = [float(r["rx_to_step_us"]) for r in controls if r.get("rx_to_step_us") is not None]
     alloc = [float(r["solve_time_us"]) for r in allocs if r.get("solve_time_us") is not None]
+
+    def median_of(key: str) -> float | None:
+        vals = [float(r[key]) for r in controls if r.get(key) is not None]
+        return float(np.median(vals)) if vals else None
+
+    shares: dict[str, float | None] = {
+        k: median_of(k) for k in ("decode_us", "estimator_us", "wake_us", "setpoint_us")
+    }
+    shares["controller_us"] = float(np.median(ctrl)) if ctrl else None
+    shares["allocation_us"] = float(np.median(alloc)) if alloc else None
     out: dict[str, Any] = {
         "controller": controller,
         "board": board_mode,
+        "paths": "reference" if reference else "fast",
         "exit_code": result.exit_code,
         "reason": result.reason,
+        "regrids": result.summary.get("regrids"),
         "steps": len(controls),
         "answered_steps": len(rx_tx),
         "timer_ticks": result.summary.get("timer_ticks"),
@@ -213,6 +232,11 @@ def gcs_answer_time(
         "arrival_to_step_start_us": _stats(before),
         "controller_us": _stats(ctrl),
         "allocation_us": _stats(alloc),
+        # medians of the parts (not additive to the median exactly): read -> decoded (the codec,
+        # the whole read), the estimator's update with the sample (and the measurements due with
+        # it), estimator done -> step start (the rest of the read, the thread hand-over, state()),
+        # controller, allocation, setpoint built + encoded + written
+        "shares_median_us": shares,
         "target_median_us": 2000.0,
     }
     med = out["rx_to_tx_us"]["median"]
@@ -230,7 +254,14 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=10.0, help="mission seconds per controller (default 10)")
     p.add_argument("--controllers", default="ffampc,pid", help="comma-separated (default ffampc,pid)")
     p.add_argument("--board", default="process", help="process, inproc, or both, comma-separated")
+    p.add_argument(
+        "--reference",
+        default="ffampc",
+        help="controllers also run on the reference paths (numpy estimator, cone-solver-only "
+        "allocation) in the same run, comma-separated, '' for none (default ffampc)",
+    )
     args = p.parse_args()
+    reference = [c for c in args.reference.split(",") if c]
     with tempfile.TemporaryDirectory(prefix="bench-gcs-") as tmp:
         work = Path(tmp)
         write_key(work / "baseline.key", overwrite=True)
@@ -241,19 +272,32 @@ def main() -> int:
                 gcs_answer_time(args.duration, c, work, b)
                 for b in args.board.split(",")
                 for c in args.controllers.split(",")
+            ]
+            + [
+                gcs_answer_time(args.duration, c, work, b, reference=True)
+                for b in args.board.split(",")
+                for c in reference
             ],
         }
     base = result["baseline_codec_round_trip_us"]["median"]
     for r in result["runs"]:
         med = r["rx_to_tx_us"]["median"]
         r["rx_to_tx_over_codec_baseline"] = med / base if med and base else None
+    # the fast paths against the reference paths, same controller, board mode and machine state
+    for r in result["runs"]:
+        if r["paths"] != "reference":
+            continue
+        fast = next((f for f in result["runs"] if f["paths"] == "fast" and f["controller"] == r["controller"]
+                     and f["board"] == r["board"]), None)  # fmt: skip
+        if fast is not None and fast["rx_to_tx_us"]["median"] and r["rx_to_tx_us"]["median"]:
+            fast["reference_over_fast_median"] = r["rx_to_tx_us"]["median"] / fast["rx_to_tx_us"]["median"]
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(f"codec baseline {base:.0f} us")
         for r in result["runs"]:
             rt, ct, al = r["rx_to_tx_us"], r["controller_us"], r["allocation_us"]
-            print(f"{r['controller']}: rx->tx median {rt['median']} us, p99 {rt['p99']} us, "
+            print(f"{r['controller']} ({r['paths']}): rx->tx median {rt['median']} us, p99 {rt['p99']} us, "
                   f"controller {ct['median']} us, allocation {al['median']} us")  # fmt: skip
     return 0
 

@@ -288,27 +288,29 @@ def _min_norm_if_feasible(p: _Problem, t: FloatArray, tol: float) -> FloatArray 
     the point is in every disc it is program 1's optimum (unique: the objective is strictly
     convex), and the cone solver is not needed. Otherwise None: the discs are active.
     """
-    y = p.pinv @ t
-    yb = y.reshape(-1, 2)
-    if np.any(yb[:, 0] * yb[:, 0] + yb[:, 1] * yb[:, 1] > p.rho * p.rho):
-        return None
-    if float(np.abs(p.b @ y - t).max()) > tol:
+    y: FloatArray = p.pinv @ t
+    yl = y.tolist()
+    for k, rho in enumerate(p.rho.tolist()):
+        if yl[2 * k] ** 2 + yl[2 * k + 1] ** 2 > rho * rho:
+            return None
+    if max(map(abs, (p.b @ y - t).tolist())) > tol:
         return None  # t out of B's range (a rank-deficient B: a held tilt, a group)
-    return np.asarray(y, dtype=np.float64)
+    return y
 
 
 def _solve(
     p: _Problem, t: FloatArray, solver: _ConeSolver, fast_path: bool = True
 ) -> tuple[FloatArray, bool]:
     """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable)."""
-    t_max = float(np.abs(t).max(initial=0.0))
-    t_norm = t_max * float(np.linalg.norm(t / t_max)) if t_max > 0.0 else 0.0
+    t_l = t.tolist()
+    t_norm = math.hypot(*t_l)  # (hypot scales internally: no overflow on absurd requests)
     if t_norm > _FAR * p.reach:
         # the interior-point solver loses accuracy on absurd requests: aim at the same
         # direction from 1e3 x the attainable size instead
         _log.warning("allocation: request %.3g times the attainable size, scaled down", t_norm / p.reach)
         t = t * (_FAR * p.reach / t_norm)
-    scale = 1.0 + float(np.abs(t).max(initial=0.0))
+        t_l = t.tolist()
+    scale = 1.0 + max(map(abs, t_l), default=0.0)
     if fast_path:
         y_fast = _min_norm_if_feasible(p, t, 1e-9 * scale)
         if y_fast is not None:
@@ -476,16 +478,19 @@ class ThrustAllocator:
         self._angle = np.clip(a, -lim, lim)
 
     def _requested(self, tau: ArrayLike) -> FloatArray:
-        t = np.asarray(tau, dtype=np.float64).ravel()
-        if t.size == 6:
-            full = np.zeros(6)
-            full[list(self.dofs)] = t[list(self.dofs)]
-        elif t.size == len(self.dofs):
-            full = np.zeros(6)
-            full[list(self.dofs)] = t
+        # on Python floats: numpy's fancy indexing and isfinite cost ~30 us here, per call
+        t = np.asarray(tau, dtype=np.float64).ravel().tolist()
+        full_l = [0.0] * 6
+        if len(t) == 6:
+            for d in self.dofs:
+                full_l[d] = t[d]
+        elif len(t) == len(self.dofs):
+            for d, v in zip(self.dofs, t, strict=True):
+                full_l[d] = v
         else:
-            raise AllocationError(f"tau must have 6 or {len(self.dofs)} components, got {t.size}")
-        if not np.all(np.isfinite(full)):
+            raise AllocationError(f"tau must have 6 or {len(self.dofs)} components, got {len(t)}")
+        full = np.array(full_l)
+        if not all(map(math.isfinite, full_l)):
             raise AllocationError(f"tau must be finite, got {full}")
         return full
 
@@ -549,16 +554,14 @@ class ThrustAllocator:
         # the description's wrench in its linear form, tau = W c with c_i = f_i (sin th_i, cos th_i)
         # (wrench_matrix; equal to veh.wrench to rounding, tested): one 6x8 product instead of
         # the batched cross products, which were 9 % of an offline run's loop
-        c_flat = np.empty(2 * len(force))
-        c_flat[0::2] = force_n * np.sin(angle_rad)
-        c_flat[1::2] = force_n * np.cos(angle_rad)
+        c_flat = np.array(
+            [v for f, th in zip(force, angle, strict=True) for v in (f * math.sin(th), f * math.cos(th))]
+        )
         achieved = self._w @ c_flat
         residual = full - achieved
         if not self.hold_others:
             residual[self._free_idx] = 0.0
-        rw = np.abs(residual * self.weights)
-        rw_max = float(rw.max())
-        saturated = rw_max > 0.0 and rw_max * float(np.linalg.norm(rw / rw_max)) > self.saturation_tol_n
+        saturated = math.hypot(*(residual * self.weights).tolist()) > self.saturation_tol_n
         self._angle = angle_rad.copy()
         for arr in (force_n, angle_rad, achieved, residual):
             arr.setflags(write=False)

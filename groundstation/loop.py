@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.control_types import ControlOutput, VehicleState
+from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
 from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
-from groundstation.estimation import EstimatorConfig, StateEstimator
+from groundstation.estimation import EstimatorConfig, StateEstimator, compile_kernels
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TlogWriter
 from protocol.links import Link, LinkError, open_link
@@ -127,6 +127,9 @@ class GcsOptions:
     #: real time: run each control step when the SCALED_IMU that completes its period arrives
     #: (event-driven); the fixed-rate grid stays as the fallback. False: on the timer only.
     event_driven: bool = True
+    #: the numpy estimator and the cone-solver-only allocation (the reference implementations the
+    #: fast paths are tested against; benchmarks/gcs.py measures both in one run)
+    reference_paths: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -258,6 +261,8 @@ class GcsLink:
         #: ``time.perf_counter()`` when the read that delivered the messages being dispatched
         #: returned (latency measurements: packet arrival -> answering setpoint written)
         self.read_perf_s = 0.0
+        #: ``time.perf_counter()`` when that read's bytes were decoded (the codec's share)
+        self.decoded_perf_s = 0.0
         #: our HEARTBEAT period (the session sets four per FS_GCS_TIMEOUT); kept here so that
         #: every wait on this link (command ACKs, parameters) keeps beating, not only the loop
         self.heartbeat_interval_s = 0.25
@@ -312,6 +317,7 @@ class GcsLink:
                 # (protocol.signing.ReplayState, once racy here, is thread-safe itself now.)
                 with self._codec_lock:
                     msgs = self.endpoint.codec.decode(data)
+                decoded_perf = time.perf_counter()
             except (LinkError, OSError) as err:
                 if not self._stop.is_set():
                     _log.error("%s link failed: %s", self.name, err)
@@ -321,6 +327,7 @@ class GcsLink:
                 return
             now = self._clock()
             self.read_perf_s = read_perf
+            self.decoded_perf_s = decoded_perf
             # the read's packets to the .tlog in one write, before any is acted on
             self.tlog.write_many([msg.get_msgbuf() for msg in msgs], "rx")
             for msg in msgs:
@@ -469,15 +476,17 @@ class _Unwrap:
     """Continuous Euler angles: each new angle is taken within pi of the previous one."""
 
     def __init__(self) -> None:
-        self._prev: FloatArray | None = None
+        self._prev: list[float] | None = None
 
     def __call__(self, eta: FloatArray) -> FloatArray:
-        out = np.array(eta, dtype=np.float64)
+        # on Python floats: six numpy operations on 3-vectors cost ~25 us, in the answer's path
+        e = np.asarray(eta, dtype=np.float64).tolist()
         if self._prev is not None:
-            d = out[3:6] - self._prev[3:6]
-            out[3:6] = self._prev[3:6] + (d + math.pi) % (2 * math.pi) - math.pi
-        self._prev = out
-        return out
+            prev = self._prev
+            for i in (3, 4, 5):
+                e[i] = prev[i] + (e[i] - prev[i] + math.pi) % (2 * math.pi) - math.pi
+        self._prev = e
+        return np.array(e)
 
 
 def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
@@ -550,7 +559,8 @@ class _Run:
                 self.dt_s,
                 self.mission.control_rate_hz,
             )
-        self.allocator = ThrustAllocator(self.vehicle, self.mission.dofs)
+        fast = not options.reference_paths
+        self.allocator = ThrustAllocator(self.vehicle, self.mission.dofs, fast_path=fast)
         self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
         self.log = self.capture.log
         self.est_lock = threading.Lock()
@@ -558,7 +568,8 @@ class _Run:
         # GCS sees exactly one pressure sample before the mission starts)
         self.estimator = StateEstimator(
             EstimatorConfig(gravity_m_s2=self.vehicle.gravity_m_s2, require_fix=options.camera is not None,
-                            surface_samples=1 if options.lockstep else EstimatorConfig.surface_samples)
+                            surface_samples=1 if options.lockstep else EstimatorConfig.surface_samples),
+            fast=fast,
         )  # fmt: skip
         self.t0_local: float | None = None
         self.board: GcsLink | None = None
@@ -585,7 +596,7 @@ class _Run:
         # real time, event-driven: IMU arrivals (count, perf_counter of the read)
         self._imu_arrivals = 0
         self._imu_arrival_s = -math.inf  # local clock of the last IMU arrival
-        self._imu_arrival_perf: dict[float, float] = {}
+        self._imu_arrival_perf: dict[float, tuple[float, float, float, float]] = {}
         self.regrids = 0  # real time: the control grid moved onto the IMU stream's phase
         self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
         self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
@@ -613,13 +624,17 @@ class _Run:
             with self.imu_cond:
                 self.imu_cond.notify_all()
             return
-        arrival = self.board.read_perf_s if is_imu and self.board is not None else 0.0
+        board = self.board
+        arrival = board.read_perf_s if is_imu and board is not None else 0.0
+        decoded = board.decoded_perf_s if is_imu and board is not None else 0.0
         with self.est_lock:
+            fed = time.perf_counter()
             self._feed_in_order(msg, t_s)
             if is_imu:
                 self._imu_arrivals += 1
                 self._imu_arrival_s = self.clock()
-                self._imu_arrival_perf[t_s] = arrival
+                # (read returned, decoded, estimator update began, ended): the answer's shares
+                self._imu_arrival_perf[t_s] = (arrival, decoded, fed, time.perf_counter())
                 while len(self._imu_arrival_perf) > 64:
                     del self._imu_arrival_perf[next(iter(self._imu_arrival_perf))]
         if is_imu:
@@ -673,6 +688,9 @@ class _Run:
         self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
 
     def open(self) -> None:
+        # the estimator's numba kernels, before any link deadline runs (a clean checkout compiles
+        # them: tens of seconds once; from numba's cache a few tenths of a second)
+        self.log.event(0.0, "kernels_ready", wall_s_taken=compile_kernels())
         o = self.options
         signing = None
         if o.signing_key is not None:
@@ -772,7 +790,7 @@ class _Run:
         density = values["WATER_DENSITY"]
         with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
             config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
-            self.estimator = StateEstimator(config)
+            self.estimator = StateEstimator(config, fast=not o.reference_paths)
             self._rt_pending = []
         self.log.event(0.0, "estimator_config", **dataclasses.asdict(config))
         return values
@@ -939,6 +957,8 @@ class _Run:
             slot = self.t0_local + k * dt
             earliest = slot - 0.5 * dt if event else slot
             latest = slot + 0.5 * dt if event else slot
+            # the reference depends on the mission time only: taken now, off the answer's path
+            window = self.mission.window(k * dt, self.controller.horizon, dt)
             now = self.clock()
             if earliest > now and self.stop.wait(earliest - now):
                 raise KeyboardInterrupt
@@ -977,7 +997,7 @@ class _Run:
                 raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
             # the answer first: the health report (for the logs) and our heartbeat and the
             # board's liveness checks run after the setpoint has gone (issue 5: ~0.1 ms)
-            self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None)
+            self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window)
             self._beat()
             k += 1
             behind = int((self.clock() - self.t0_local) / self.dt_s - (0.5 if event else 0.0)) - k
@@ -1058,17 +1078,19 @@ class _Run:
                 self.imu_cond.wait(0.05)
 
     def _step(self, k: int, t: float, est: VehicleState, health: Any | None, tick_start: float,
-              time_usec: int | None) -> None:  # fmt: skip
+              time_usec: int | None, window: ReferenceWindow | None = None) -> None:  # fmt: skip
         """One control period: controller, allocation, setpoint, logs, status line.
 
-        ``health`` None: the estimator's health at ``tick_start`` is taken after the setpoint is sent.
+        ``health`` None: the estimator's health at ``tick_start`` is taken after the setpoint is sent;
+        ``window`` None: the mission's reference at ``t`` is taken here.
         """
         assert self.board is not None
         step_perf = time.perf_counter()
         self._mission_t = t
         dofs = self.mission.dofs
         state = VehicleState(t, self.unwrap(est.eta), est.nu)
-        window = self.mission.window(t, self.controller.horizon, self.dt_s)
+        if window is None:
+            window = self.mission.window(t, self.controller.horizon, self.dt_s)
         c0 = time.perf_counter()
         out = self.controller.step(state, window)
         c1 = time.perf_counter()
@@ -1082,15 +1104,23 @@ class _Run:
                 health = self.estimator.health(tick_start)
         done = self.clock()
         with self.est_lock:
-            arrival = self._imu_arrival_perf.get(est.t_s)
+            stamps = self._imu_arrival_perf.get(est.t_s)
+        arrival = stamps[0] if stamps is not None else None
         # packet arrival (the read that delivered the state's IMU sample) -> setpoint written;
         # None when this step did not answer a new sample (the timer's fallback, or lockstep)
         rx_to_tx_us = (sent - arrival) * 1e6 if arrival is not None and arrival > 0.0 else None
-        # of which before this step began: the estimator's update in the receive thread, the
-        # hand-over to this thread, the heartbeat and health checks
-        rx_to_step_us = None
-        if arrival is not None and rx_to_tx_us is not None:
-            rx_to_step_us = (step_perf - arrival) * 1e6
+        # of which before this step began (rx_to_step_us): the read's decoding (decode_us), the
+        # estimator's update with that sample and the measurements due with it (estimator_us),
+        # and the rest (the other packets of the read, the hand-over to this thread: wake_us)
+        shares: dict[str, float | None] = {"rx_to_step_us": None, "decode_us": None, "estimator_us": None,
+                                           "wake_us": None, "setpoint_us": None}  # fmt: skip
+        if stamps is not None and rx_to_tx_us is not None:
+            _, decoded, fed, fed_end = stamps
+            shares["rx_to_step_us"] = (step_perf - stamps[0]) * 1e6
+            shares["decode_us"] = (decoded - stamps[0]) * 1e6
+            shares["estimator_us"] = (fed_end - fed) * 1e6
+            shares["wake_us"] = (step_perf - fed_end) * 1e6
+            shares["setpoint_us"] = (sent - c2) * 1e6  # building, encoding, writing the setpoint
         if rx_to_tx_us is not None:
             with self.est_lock:
                 self._imu_arrival_perf.pop(est.t_s, None)  # answered once
@@ -1111,7 +1141,7 @@ class _Run:
                 _log.warning("estimator degraded at t=%.2f s: %s", t, "; ".join(health.reasons))
         logged = ControlOutput(out.wrench, _scalar_internals(out))
         self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
-                         overrun=overrun, rx_to_tx_us=rx_to_tx_us, rx_to_step_us=rx_to_step_us)  # fmt: skip
+                         overrun=overrun, rx_to_tx_us=rx_to_tx_us, **shares)  # fmt: skip
         self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
                             saturated=alloc.saturated, wrench=alloc.wrench, seq=seq,
                             time_usec=self.last_setpoint_usec)  # fmt: skip
