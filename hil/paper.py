@@ -11,6 +11,7 @@ The paper's numbers below are copied from ``shared/paper/oat-auv-paper.tex``
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.control_types import DOF_NAMES
+from groundstation.controllers import attainable_box
 from groundstation.metrics import tracking_error
 from groundstation.missions import Mission, load_mission
 from hil.dynamics import plant_model
@@ -92,6 +94,8 @@ class PaperRuns:
     missions: dict[str, Mission] = field(default_factory=dict)
     #: sine-with-disturbance RMSE (m) per controller over ``seed, seed + 1, ...`` (disturbance phases)
     sine_seed_rmse: dict[str, list[float]] = field(default_factory=dict)
+    #: the disturbance sweep of the sine task: one dict per (period, size) cell, see run_paper
+    sweep: list[dict[str, Any]] = field(default_factory=list)
 
 
 SCENARIOS: tuple[tuple[str, str, bool], ...] = (
@@ -107,6 +111,16 @@ SCENARIOS: tuple[tuple[str, str, bool], ...] = (
 COMPOSITES: tuple[str, ...] = ("surge-roll", "sway-pitch", "helix", "spiral")
 COMPOSITE_CONTROLLER = "ffampc"
 
+#: The sine task's disturbance swept (the paper gives neither its size nor its frequency, only
+#: "a high-frequency sine wave", [paper] IV-A-1): surge wave-force periods (s) against the 20 s
+#: reference, and amplitudes as fractions of the 1-DOF surge force bound (attainable_box, 9.99 N).
+#: 0.38 x at 4 s is the shipped sine.toml (0.05 m pose-equivalent, the paper's eta_e of IV-A-2);
+#: above 1 x the thrusters cannot cancel the force at any bandwidth.
+SWEEP_PERIODS_S: tuple[float, ...] = (4.0, 2.0, 1.0)
+SWEEP_FORCE_FRACTIONS: tuple[float, ...] = (0.4, 0.8, 1.2)
+#: Seeds (disturbance phases) per sweep cell: seed, seed + 1, ...
+SWEEP_SEEDS = 3
+
 
 def run_paper(
     seed: int = 0,
@@ -115,11 +129,13 @@ def run_paper(
     progress: Callable[[str, float], None] | None = None,
     vehicle: VehicleDescription | None = None,
     sine_seeds: int = 5,
+    sweep: bool = True,
 ) -> PaperRuns:
     """Run the paper's scenarios with each controller; ``duration_s`` overrides every duration.
 
     The disturbed sine task is also repeated for ``sine_seeds - 1`` further seeds (other
-    disturbance phases), so Table III's ranking is not one draw's.
+    disturbance phases), so Table III's ranking is not one draw's. With ``sweep`` the sine task
+    is run for every (period, size) of the disturbance sweep (``SWEEP_*``), ``SWEEP_SEEDS`` seeds each.
     """
     veh = vehicle or load_vehicle()
     out = PaperRuns(seed=seed, duration_override_s=duration_s)
@@ -138,6 +154,8 @@ def run_paper(
             res = run_mission(sine, options, veh)
             rmses.append(float(res.metrics["rmse"]["x"]))
         out.sine_seed_rmse[c] = rmses
+    if sweep:
+        out.sweep = _run_sweep(sine, veh, seed, duration_s, controllers)
     if COMPOSITE_CONTROLLER in controllers:
         for name in COMPOSITES:
             mission = out.missions.setdefault(name, load_mission(name))
@@ -147,6 +165,85 @@ def run_paper(
                 controller=COMPOSITE_CONTROLLER, disturbance=False, seed=seed, duration_s=duration_s
             )
             out.runs[(name, COMPOSITE_CONTROLLER)] = run_mission(mission, options, veh, progress=cb)
+    return out
+
+
+def sweep_mission(
+    sine: Mission, vehicle: VehicleDescription, period_s: float, force_fraction: float
+) -> Mission:
+    """The sine mission, its surge disturbance ``force_fraction`` of the surge bound at ``period_s``.
+
+    The mission file states a disturbance as the pose peak it would cause open loop
+    (eta_e); the same conversion (:func:`hil.runner.wave_amplitude_from_pose`) run backwards
+    gives the pose-equivalent amplitude of the wanted force.
+    """
+    model = plant_model(vehicle, neutral_buoyancy=True)
+    unit = float(wave_amplitude_from_pose(model, [1.0, 0, 0, 0, 0, 0], [period_s] * 6)[0])  # N per m
+    force_n = force_fraction * float(attainable_box(vehicle, (0,))[0])
+    pose = np.zeros(6)
+    pose[0] = force_n / unit
+    spec = dataclasses.replace(sine.disturbance, pose_amplitude=pose, period_s=np.full(6, period_s))
+    return dataclasses.replace(sine, disturbance=spec)
+
+
+def _run_sweep(
+    sine: Mission,
+    vehicle: VehicleDescription,
+    seed: int,
+    duration_s: float | None,
+    controllers: Sequence[str],
+) -> list[dict[str, Any]]:
+    bound = float(attainable_box(vehicle, (0,))[0])
+    cells: list[dict[str, Any]] = []
+    for period in SWEEP_PERIODS_S:
+        for frac in SWEEP_FORCE_FRACTIONS:
+            mission = sweep_mission(sine, vehicle, period, frac)
+            cell: dict[str, Any] = {
+                "period_s": period,
+                "force_fraction": frac,
+                "force_n": frac * bound,
+                "pose_equivalent_m": float(mission.disturbance.pose_amplitude[0]),
+                "seeds": list(range(seed, seed + SWEEP_SEEDS)),
+                "rmse": {},
+                "saturated_fraction": {},
+            }
+            for c in controllers:
+                rm, sat = [], []
+                for k in range(SWEEP_SEEDS):
+                    options = RunOptions(
+                        controller=c,
+                        disturbance=True,
+                        seed=seed + k,
+                        duration_s=duration_s,
+                        theta_tilde=False,
+                    )
+                    res = run_mission(mission, options, vehicle)
+                    rm.append(float(res.metrics["rmse"]["x"]))
+                    sat.append(float(res.metrics["saturated_fraction"]))
+                cell["rmse"][c] = rm
+                cell["saturated_fraction"][c] = float(np.mean(sat))
+            cells.append(cell)
+            _log.info("sweep %g s x%g: %s", period, frac, {c: np.mean(v) for c, v in cell["rmse"].items()})
+    return cells
+
+
+def _sweep_summary(runs: PaperRuns) -> list[dict[str, Any]]:
+    out = []
+    free = {c: runs.runs[("sine-free", c)].metrics["rmse"]["x"] for (k, c) in runs.runs if k == "sine-free"}
+    for cell in runs.sweep:
+        rm = {c: np.asarray(v) for c, v in cell["rmse"].items()}
+        row = {k: v for k, v in cell.items() if k != "rmse"}
+        row["rmse"] = {c: v.tolist() for c, v in rm.items()}
+        row["mean"] = {c: float(v.mean()) for c, v in rm.items()}
+        row["std"] = {c: float(v.std(ddof=1)) if len(v) > 1 else 0.0 for c, v in rm.items()}
+        row["lowest"] = min(row["mean"], key=lambda c: row["mean"][c])
+        if {"ffampc", "mpc", "pid"} <= set(rm):
+            n = len(rm["ffampc"])
+            row["ffampc_best_seeds"] = sum(
+                min(("ffampc", "mpc", "pid"), key=lambda c: float(rm[c][k])) == "ffampc" for k in range(n)
+            )
+        row["increase_x_vs_free"] = {c: row["mean"][c] / free[c] for c in rm if free.get(c)}
+        out.append(row)
     return out
 
 
@@ -263,6 +360,7 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         for name in COMPOSITES
         if (name, COMPOSITE_CONTROLLER) in r
     }
+    out["disturbance_sweep"] = _sweep_summary(runs)
     out["checks"] = _checks(out, ctrls)
     return out
 
@@ -284,6 +382,19 @@ def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
         ff = t3["ffampc"]["disturbed"]
         ok = ff < t3["mpc"]["disturbed"] and ff < t3["pid"]["disturbed"]
         red = s["table3_reduction_pct"]
+        cells = s.get("disturbance_sweep") or []
+        if cells:
+            wins = [c for c in cells if c["lowest"] == "ffampc"]
+            checks.append(
+                {
+                    "claim": "sine with disturbance, every cell of the size/frequency sweep: FF-AMPC's mean "
+                    "RMSE below MPC's and PID's",
+                    "pass": len(wins) == len(cells),
+                    "measured": f"lowest in {len(wins)} of {len(cells)} cells ("
+                    + ", ".join(f"{c['period_s']:g} s x{c['force_fraction']:g}" for c in wins)
+                    + ")",
+                }
+            )
         checks.append(
             {
                 "claim": "sine with disturbance: FF-AMPC RMSE below MPC's and PID's",
@@ -607,6 +718,66 @@ def _table3_seeds(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     return rows
 
 
+def _sweep_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    cells = s.get("disturbance_sweep") or []
+    rows = [
+        "The paper's sine task has \"a high-frequency sine wave added as a disturbance\" ([paper] IV-A-1) "
+        "and gives neither its size, its frequency nor where it enters; only the depth-orientation task "
+        "gives a size, \"a sine disturbance with a peak value of eta_e = [0.05 m, 0.05 rad, 0.05 rad, "
+        "0.05 rad]\" ([paper] IV-A-2), again without a frequency. Our reading: eta_e is the peak pose "
+        "excursion the disturbance would cause on the uncontrolled vehicle, applied as a body wave force "
+        "A sin(w t + phase) with A = eta_e |-M w^2 + j D_lin w| (a physical push the controller can act "
+        "against, not an offset added to the measured pose, which no controller could remove). The "
+        "shipped sine task reuses eta_e = 0.05 m on surge at a 4 s period (about 0.38 of the surge force "
+        "bound). Since the size and the frequency are open, the sweep below runs the sine task for "
+        "surge force amplitudes of 0.4, 0.8 and 1.2 times the 1-DOF surge bound at periods of 4, 2 and "
+        "1 s (against the 20 s reference), each over several seeds (disturbance phases); nothing else "
+        "changes (same missions, controllers, gains).",
+        "",
+    ]
+    if not cells:
+        return rows
+    rows += [
+        "| period (s) | force amplitude (N, x bound) | pose-equivalent eta_e (m) | "
+        + " | ".join(f"{LABEL[c]} RMSE mean +- sd (m)" for c in ctrls)
+        + " | lowest mean | FF-AMPC lowest in seeds | MPC x vs disturbance-free |",
+        "|---|---|---|" + "---|" * len(ctrls) + "---|---|---|",
+    ]
+    for cell in cells:
+        best = cell.get("ffampc_best_seeds")
+        best_txt = "-" if best is None else f"{best} of {len(cell['seeds'])}"
+        mpc_x = cell["increase_x_vs_free"].get("mpc")
+        mpc_txt = "-" if mpc_x is None else "x" + _f(mpc_x, 3)
+        rows.append(
+            f"| {cell['period_s']:g} | {_f(cell['force_n'], 3)} ({cell['force_fraction']:g}) "
+            f"| {_f(cell['pose_equivalent_m'], 3)} | "
+            + " | ".join(f"{_f(cell['mean'][c], 3)} +- {_f(cell['std'][c], 2)}" for c in ctrls)
+            + f" | {LABEL[cell['lowest']]} | {best_txt} | {mpc_txt} |"
+        )
+    rows.append("")
+    if {"ffampc", "mpc", "pid"} <= set(ctrls):
+        wins = [c for c in cells if c["lowest"] == "ffampc"]
+        where = ", ".join(f"{c['period_s']:g} s x{c['force_fraction']:g}" for c in wins) or "none"
+        rows.append(
+            f"FF-AMPC has the lowest mean RMSE in {len(wins)} of {len(cells)} cells ({where}). "
+            + "The paper's claim (FF-AMPC below MPC and PID with disturbance) holds "
+            + (
+                "in every cell of the sweep."
+                if len(wins) == len(cells)
+                else "only in part of the sweep, not for every size and frequency."
+                if wins
+                else "in no cell of the sweep."
+            )
+        )
+        mx = [c["increase_x_vs_free"]["mpc"] for c in cells if "mpc" in c["increase_x_vs_free"]]
+        if mx:
+            rows.append(
+                f"MPC's RMSE with the disturbance is x{_f(min(mx), 3)} to x{_f(max(mx), 3)} its "
+                "disturbance-free RMSE across the sweep (paper x4.8 for its unstated disturbance)."
+            )
+    return rows
+
+
 def _table4(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     t4 = s["table4"]
     p4 = PAPER["table4"]
@@ -716,6 +887,10 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("")
     lines.extend(_table3(s, ctrls))
     lines.extend(_table3_seeds(s, ctrls))
+    lines.append("")
+    lines.append("## The disturbance: the paper's, ours, and a sweep of its size and frequency")
+    lines.append("")
+    lines.extend(_sweep_section(s, ctrls))
     lines.append("")
     lines.append("## Table IV: depth-orientation")
     lines.append("")

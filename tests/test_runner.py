@@ -325,6 +325,14 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     assert res["table3_seeds"]["seeds"] == [1, 2, 3, 4, 5]
     assert res["table3_seeds"]["rmse"]["ffampc"][0] == pytest.approx(res["table3"]["ffampc"]["disturbed"])
     assert len(set(res["table3_seeds"]["rmse"]["pid"])) == 5  # other phases, other runs
+    # the disturbance sweep: every (period, size) cell, every controller, every seed, in report and JSON
+    from hil.paper import SWEEP_FORCE_FRACTIONS, SWEEP_PERIODS_S, SWEEP_SEEDS
+
+    cells = res["disturbance_sweep"]
+    assert len(cells) == len(SWEEP_PERIODS_S) * len(SWEEP_FORCE_FRACTIONS)
+    assert all(len(c["rmse"][k]) == SWEEP_SEEDS for c in cells for k in ("ffampc", "mpc", "pid"))
+    assert "sweep of its size and frequency" in text
+    assert any("sweep" in ch["claim"] for ch in res["checks"])
 
 
 def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescription) -> None:
