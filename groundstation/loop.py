@@ -598,6 +598,7 @@ class _Run:
         self._imu_arrival_s = -math.inf  # local clock of the last IMU arrival
         self._imu_arrival_perf: dict[float, tuple[float, float, float, float]] = {}
         self.regrids = 0  # real time: the control grid moved onto the IMU stream's phase
+        self._phase_off = 0  # steps in a row whose sample arrived off its slot by > dT/4
         self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
         self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
         self._last_sent_perf = 0.0
@@ -983,10 +984,15 @@ class _Run:
                 if not arrived:
                     self.timer_ticks += 1
                 else:
+                    # the stream's phase moved (clock drift, a restart): follow it once three
+                    # samples in a row say so (one late sample must not move the grid)
                     drift = self._imu_arrival_s - slot
-                    if abs(drift) > 0.25 * dt:  # the stream's phase moved (clock drift): follow it
+                    off = abs(drift) > 0.25 * dt
+                    self._phase_off = self._phase_off + 1 if off else 0
+                    if self._phase_off >= 3:
                         self.t0_local += drift
                         self.regrids += 1
+                        self._phase_off = 0
             tick_start = self.clock()
             used = self._imu_arrivals
             with self.est_lock:

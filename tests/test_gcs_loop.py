@@ -22,6 +22,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -442,6 +443,7 @@ def test_realtime_steps_are_driven_by_the_imu_stream(bench: Bench, tmp_path: Pat
 @pytest.mark.integration
 def test_the_timer_keeps_the_control_rate_when_the_stream_stops(bench: Bench, tmp_path: Path) -> None:
     """The fallback: with the board silent mid-run, steps go on at the control rate until link loss."""
+
     def silence_board() -> None:
         deadline = time.monotonic() + 20.0
         while not bench.armed_seen and time.monotonic() < deadline:
@@ -554,3 +556,34 @@ def test_waiting_for_an_ack_keeps_the_heartbeat_going(tmp_path: Path) -> None:
         link.close()
         gcs_end.close()
         board_end.close()
+
+
+@pytest.mark.integration
+def test_one_late_sample_does_not_lock_the_steps_half_a_period_late(
+    bench: Bench, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A sample held up 30 ms (then the next on time) must not leave every later step answering
+    the previous period's sample at the window's start (the old wake rule: ~27 ms late each)."""
+    import groundstation.loop as loop
+
+    original = loop._Run.on_sensor
+    seen = {"imu": 0}
+
+    def one_late(self: Any, msg: Any, t_s: float) -> None:
+        if msg.get_type() == "SCALED_IMU" and self.t0_local is not None:
+            seen["imu"] += 1
+            if seen["imu"] == 10:
+                time.sleep(0.03)  # the receive thread held up: this sample and the next arrive together
+        original(self, msg, t_s)
+
+    monkeypatch.setattr(loop._Run, "on_sensor", one_late)
+    result = run_gcs(options(bench, tmp_path, duration_s=3.0))
+    assert result.exit_code == EXIT_OK, result.reason
+    controls = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("control")
+    waits = [r["rx_to_step_us"] for r in controls if r.get("rx_to_step_us") is not None]
+    assert seen["imu"] > 20 and len(waits) >= 40
+    # a step answering its own period's sample starts on its arrival; half a period (25 ms) late
+    # means it answered the sample before. The bound is a quarter period, far from both: only
+    # the held-up sample itself (and at most one stall of a busy machine) may exceed it.
+    late = [round(w / 1e3, 1) for w in waits if w > 0.25 * 0.05 * 1e6]
+    assert len(late) <= 2, late
