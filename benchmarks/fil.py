@@ -3,7 +3,11 @@
 1. Lockstep real-time factor: the depth-orientation mission (40 s) through the three
    processes in lockstep over pty links at 115200 baud without pacing; the baseline,
    measured in the same run, is the offline runner (``hil.runner.run_mission``: plant,
-   controller and allocation in one process, no wire). Target >= 10x real time.
+   controller and allocation in one process, no wire). Target >= 10x real time. Where the
+   wall time goes: the GCS's own time per control step (from its .tlog: SCALED_IMU read ->
+   setpoint written) summed over the mission, and the same lockstep
+   without a GCS (plant and board processes only, the board never armed: every step
+   answered at once), the floor of the plant, the board and the bus wire.
 2. Real-time loop latency at 57600 baud with pacing: from a sensor sample leaving the
    plant to the PWM answering it arriving back, median and p99, against the link's
    floor (the serialisation time of the SCALED_IMU that carried the sample up and the
@@ -242,6 +246,110 @@ def realtime_latency(duration_s: float, baud: int, work: Path) -> dict[str, Any]
     return out
 
 
+def _gcs_time(run_dir: str | None) -> dict[str, Any]:
+    """The GCS's own time per control step, from its .tlog: SCALED_IMU read -> setpoint written.
+
+    The .tlog stamps every packet both ways (8-byte big-endian us before each, DESIGN
+    section 8) on the GCS's clock; a setpoint answers the SCALED_IMU whose ``time_boot_ms``
+    is its ``time_usec`` (lockstep: the plant time of the sample). The run log's own
+    ``rx_to_tx_us`` is not recorded in lockstep.
+    """
+    from protocol.generated import oat
+
+    if run_dir is None:
+        return {}
+    try:
+        data = (Path(run_dir) / "telemetry.tlog").read_bytes()
+    except OSError:
+        return {}
+    mav = oat.MAVLink(None)
+    mav.robust_parsing = True
+    imu_rx: dict[int, float] = {}
+    answers: list[float] = []
+    pos = 0
+    while pos + 8 < len(data):
+        t_s = int.from_bytes(data[pos : pos + 8], "big") / 1e6
+        start = pos + 8
+        if data[start] == 0xFD:  # MAVLink 2: 10-byte header + payload + CRC (+ 13-byte signature)
+            size = 12 + data[start + 1] + (13 if data[start + 2] & 0x01 else 0)
+        else:  # MAVLink 1
+            size = 8 + data[start + 1]
+        packet = data[start : start + size]
+        pos = start + size
+        for msg in mav.parse_buffer(packet) or ():
+            kind = msg.get_type()
+            if kind == "SCALED_IMU" and msg.get_srcSystem() != 255:
+                imu_rx.setdefault(int(getattr(msg, "time_boot_ms")), t_s)  # noqa: B009 - first arrival
+            elif kind == "OAT_VECTOR_SETPOINT":
+                t_rx = imu_rx.get(round(getattr(msg, "time_usec") / 1000))  # noqa: B009 - no static fields
+                if t_rx is not None:
+                    answers.append(t_s - t_rx)
+    if not answers:
+        return {}
+    arr = np.array(answers)
+    return {
+        "control_steps": int(arr.size),
+        "imu_to_setpoint_median_ms": float(np.median(arr) * 1e3),
+        "imu_to_setpoint_p99_ms": float(np.percentile(arr, 99) * 1e3),
+        "imu_to_setpoint_total_s": float(arr.sum()),
+    }
+
+
+def lockstep_floor(duration_s: float, work: Path) -> dict[str, Any]:
+    """Plant and board in lockstep over a pty bus, no GCS: wall time per IMU step."""
+    import subprocess
+
+    bus = VirtualNullModem(Impairments(baud=0)).start()
+    radio = VirtualNullModem(Impairments(baud=0)).start()  # the board's link; nobody on the GCS end
+    truth = work / "floor-truth.jsonl"
+    env = dict(os.environ, MAVLINK20="1")
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{bus.path_a}", "--lockstep",
+         "--duration", str(duration_s), "--log", str(truth), "--json"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    board = subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim.cli", "--link", radio.path_b, "--baud", "115200",
+         "--can", f"serial:{bus.path_b}", "--lockstep", "--lockstep-no-hold", "--no-signing"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    n_steps = round(duration_s * 100)
+    first, last = n_steps // 10, n_steps - n_steps // 10  # leave out start-up and the end
+    marks: dict[int, float] = {}
+    try:
+        deadline = time.monotonic() + duration_s * 20 + 60
+        while plant.poll() is None and time.monotonic() < deadline:
+            try:
+                n = truth.read_bytes().count(b"\n")
+            except FileNotFoundError:
+                n = 0
+            t = time.monotonic()
+            for mark in (first, last):
+                if n >= mark and mark not in marks:
+                    marks[mark] = t
+            time.sleep(0.002)
+    finally:
+        for proc in (plant, board):
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        bus.stop()
+        radio.stop()
+    if first not in marks or last not in marks:
+        return {"error": "the plant did not get through the run", "plant_exit_code": plant.returncode}
+    wall = marks[last] - marks[first]
+    steps = last - first
+    return {
+        "imu_steps_timed": steps,
+        "wall_s": wall,
+        "ms_per_imu_step": wall / steps * 1e3,
+        "realtime_factor": steps * 0.01 / wall,
+    }
+
+
 def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
     """The split system in lockstep (115200 baud, no pacing) against the offline runner."""
     from groundstation.missions import load_mission
@@ -255,6 +363,12 @@ def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
                         timeout_s=duration_s * 20 + 120))  # fmt: skip
     rtf = s.get("mission_realtime_factor")
     offline_rtf = duration_s / offline_wall
+    gcs = _gcs_time(s.get("gcs_run_dir"))
+    mission_wall = s.get("mission_wall_s")
+    if gcs and mission_wall:
+        gcs["share_of_mission_wall"] = gcs["imu_to_setpoint_total_s"] / mission_wall
+        gcs["rest_of_mission_wall_s"] = mission_wall - gcs["imu_to_setpoint_total_s"]
+        gcs["rest_ms_per_imu_step"] = gcs["rest_of_mission_wall_s"] / (duration_s * 100) * 1e3
     return {
         "mission_s": duration_s,
         "error": s.get("error"),
@@ -268,6 +382,9 @@ def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
         "baseline_offline_wall_s": offline_wall,
         "baseline_offline_realtime_factor": offline_rtf,
         "split_over_offline": (rtf / offline_rtf) if rtf else None,
+        "ms_per_imu_step": (mission_wall / (duration_s * 100) * 1e3) if mission_wall else None,
+        "gcs_time": gcs,
+        "without_gcs": lockstep_floor(min(duration_s, 20.0), work),
         "rmse_truth": s.get("rmse"),
         "rmse_offline": offline.metrics.get("rmse"),
     }
