@@ -105,7 +105,7 @@ def running_bench(
     rng = np.random.default_rng(0)
     depth = 0.5
 
-    last_step: list[tuple[CanNode, object]] = []
+    last_step: list[tuple[CanNode, Any]] = []
 
     def publish(t_s: float) -> None:
         gyro = tuple(rng.normal(0.0, 1e-3, 3))
@@ -227,7 +227,7 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     # setpoints carry the board time of the state they answer: increasing, close to the board clock
     from protocol.mavlink_codec import mavlink
 
-    parser = mavlink.MAVLink(None)
+    parser: Any = mavlink.MAVLink(None)  # parse_buffer: messages of any type
     stamps = [
         m.time_usec
         for r in read_tlog(result.run_dir / TLOG_NAME).records
@@ -410,7 +410,7 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
     assert times == pytest.approx([0.05 * k for k in range(30)])
     from protocol.mavlink_codec import mavlink
 
-    parser = mavlink.MAVLink(None)
+    parser: Any = mavlink.MAVLink(None)  # parse_buffer: messages of any type
     flags = [
         m.flags
         for r in read_tlog(result.run_dir / TLOG_NAME).records
@@ -495,7 +495,7 @@ def test_ctrl_c_of_oat_gcs_commands_neutral_disarms_and_exits_130(
     # the GCS disarmed the board by command (ACKed), not left it to the failsafe
     from protocol.mavlink_codec import mavlink
 
-    parser = mavlink.MAVLink(None)
+    parser: Any = mavlink.MAVLink(None)  # parse_buffer: messages of any type
     msgs = [m for r in read_tlog(run_dir / TLOG_NAME).records for m in (parser.parse_buffer(r.raw) or [])]
     disarm = [i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.param1 == 0.0]
     assert disarm
