@@ -676,6 +676,10 @@ class CascadeMPC:
             "adapt_gain": adapt_gain,
             "adapt_regressor_norm_sq": adapt_xx,
             "adapt_x_tilde_norm": x_tilde_norm,
+            # the update's data in the law's coordinates (X_k, x_{k+1}): lets a runner that knows
+            # the plant split x_tilde into Theta-tilde X and the part no Theta explains
+            "adapt_regressor": regressor.copy(),
+            "adapt_measured": measured.copy(),
             "adapt_skipped_slew": float(skip and self.adaptive and not first),
             "tau_saturated": float(np.abs(tau_s).max() >= 1.0 - 1e-9),
         }

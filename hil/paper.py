@@ -340,6 +340,11 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         for key, c in r
         if c in ("ffampc", "mpc") and r[(key, c)].metrics["theta_tilde_norm"] is not None
     }
+    out["adaptation"] = {
+        f"{key}/{c}": r[(key, c)].metrics["adaptation"]
+        for key, c in r
+        if c == "ffampc" and r[(key, c)].metrics.get("adaptation") is not None
+    }
     out["theta_tilde_rel"] = {
         f"{key}/{c}": r[(key, c)].metrics.get("theta_tilde_rel")
         for key, c in r
@@ -430,17 +435,18 @@ def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
                 ),
             }
         )
-        for key in ("sine-disturbed", "depth-orientation"):
+        for key in ("sine-disturbed", "depth-orientation", "yaw-step", "sway-pitch"):
             th = s["theta_tilde_norm"].get(f"{key}/ffampc")
             if th is None:
                 continue
             checks.append(
                 {
                     "claim": f"{key}, FF-AMPC: the Theta-tilde norm is ultimately bounded (final-quarter max "
-                    "not above the quarter before, finite)",
+                    "not above the quarter before beyond what the moving target explains, finite)",
                     "pass": bool(th["bounded"]),
                     "measured": f"initial {_f(th['initial'])}, max {_f(th['max'])}, previous-quarter bound "
-                    f"{_f(th['previous_bound'])}, final-quarter bound {_f(th['final_bound'])}",
+                    f"{_f(th['previous_bound'])}, final-quarter bound {_f(th['final_bound'])}, "
+                    f"target-motion slack {_f(th.get('target_motion_slack'), 2)}",
                 }
             )
     return checks
@@ -947,18 +953,47 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     )
     lines.append("")
     lines.append(
-        "| run | initial | max | bound, previous quarter | bound, final quarter | not growing "
-        "| relative: initial / final bound |"
+        "| run | initial | max | bound, previous quarter | bound, final quarter | target-motion slack "
+        "| not growing | (fixed-target criterion) | relative: initial / final bound |"
     )
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     for k, th in s["theta_tilde_norm"].items():
         rel = s["theta_tilde_rel"].get(k)
         rel_txt = f"{_f(rel['initial'])} / {_f(rel['final_bound'])}" if rel else "-"
         lines.append(
             f"| {k} | {_f(th['initial'])} | {_f(th['max'])} | {_f(th['previous_bound'])} | "
-            f"{_f(th['final_bound'])} | {th['bounded']} | {rel_txt} |"
+            f"{_f(th['final_bound'])} | {_f(th.get('target_motion_slack'), 2)} | {th['bounded']} "
+            f"| {th.get('bounded_fixed_target')} | {rel_txt} |"
         )
     lines.append("")
+    lines.append(
+        "Not growing: final-quarter bound <= 1.05 x the previous quarter's + the target-motion slack. "
+        "Theta here is the plant linearised at the measured velocity, a moving target; the slack is "
+        "how much the distance can grow from one quarter to the next from the target's motion alone with "
+        "Theta_hat held (`groundstation.metrics.target_motion_slack`); growth beyond it is the law "
+        "moving away. The fixed-target column is the same test with no slack."
+    )
+    lines.append("")
+    if s.get("adaptation"):
+        lines.append(
+            "What the law learned from (FF-AMPC, over its updates; law coordinates): x_tilde is its "
+            "prediction error, w = x_{k+1} - Theta X_k the part of the measured increment no inner model "
+            "explains (disturbance, ESC lag and servo slew beyond the lag model, couplings). One update "
+            "can only be guaranteed to shrink ||Theta_tilde|| when |x_tilde| >= 2 |w| / alpha "
+            "(docs/controller.md); where w is as large as x_tilde the law follows w and Theta-tilde "
+            "wanders inside the projection box instead of converging."
+        )
+        lines.append("")
+        lines.append(
+            "| run | updates | median abs x_tilde | median abs w | p90 abs w | decrease guaranteed |"
+        )
+        lines.append("|---|---|---|---|---|---|")
+        for k, a in s["adaptation"].items():
+            lines.append(
+                f"| {k} | {a['updates']} | {_f(a['x_tilde_median'], 3)} | {_f(a['residual_median'], 3)} "
+                f"| {_f(a['residual_p90'], 3)} | {100 * a['decrease_guaranteed_fraction']:.0f} % |"
+            )
+        lines.append("")
     lines.append(
         "Relative = sqrt((||Phi~||/||Phi||)^2 + (||Gamma~||/||Gamma||)^2): the input matrix's entries "
         "(about dT/M) are some 500 times smaller than the state matrix's, so the plain norm sees Phi only."

@@ -142,6 +142,10 @@ class RunRecord:
     #: (n, d * 2d) the plant's [Phi Gamma] in the adaptive law's coordinates, row-major per step
     #: (``CascadeMPC.normalised_theta``), NaN where not recorded: the moving target of theta_tilde_norm
     theta_true: FloatArray | None = None
+    #: (n,) at each adaptive update (NaN elsewhere): |x_tilde| and |x_{k+1} - Theta_true X_k|, the
+    #: part of the measured increment no inner model explains (disturbance, lag, slew, coupling)
+    adapt_x_tilde: FloatArray | None = None
+    adapt_residual: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -388,7 +392,13 @@ def _loop(
             if law_norm is not None:  # one definition: the norm the adaptive law bounds
                 rec["theta_tilde_norm"][k] = law_norm(phi, gamma)
             if law_theta is not None:
-                rec["theta_true"][k] = np.asarray(law_theta(phi, gamma)).ravel()
+                theta_true = np.asarray(law_theta(phi, gamma))
+                rec["theta_true"][k] = theta_true.ravel()
+                if float(internals.get("adapt_gain", 0.0)) > 0.0 and "adapt_regressor" in internals:
+                    x_k = np.asarray(internals["adapt_regressor"])
+                    y_k = np.asarray(internals["adapt_measured"])
+                    rec["adapt_x_tilde"][k] = float(internals["adapt_x_tilde_norm"])
+                    rec["adapt_residual"][k] = float(np.linalg.norm(y_k - theta_true @ x_k))
         plant.step(esc, servo, n_sub)
         if progress is not None:
             progress((k + 1) / n_steps)
@@ -447,6 +457,8 @@ def run_mission(
         "theta_tilde_norm": np.full(n_steps, math.nan),
         "theta_tilde_rel": np.full(n_steps, math.nan),
         "theta_true": np.full((n_steps, 2 * len(dofs) ** 2), math.nan),
+        "adapt_x_tilde": np.full(n_steps, math.nan),
+        "adapt_residual": np.full(n_steps, math.nan),
     }
     saturated = np.zeros(n_steps, dtype=bool)
     t_grid = dt_ctrl * np.arange(n_steps, dtype=np.float64)
@@ -479,8 +491,13 @@ def run_mission(
         theta_tilde_norm=rec["theta_tilde_norm"],
         theta_tilde_rel=rec["theta_tilde_rel"],
         theta_true=rec["theta_true"],
+        adapt_x_tilde=rec["adapt_x_tilde"],
+        adapt_residual=rec["adapt_residual"],
     )
     metrics = compute_metrics(mission, record)
+    law = getattr(ctrl, "estimator", None)  # the Lyapunov margin with the controller's own alpha
+    if law is not None and hasattr(law, "alpha"):
+        metrics["adaptation"] = _adaptation_figures(record, float(law.alpha))
     metrics["wall_s"] = wall
     # what the loop itself costs beyond controller.step and allocate (plant, PWM map, reference, record)
     metrics["loop_overhead_s"] = wall - 1e-6 * float(
@@ -501,6 +518,34 @@ def settling_scale(mission: Mission, eta_ref: FloatArray, error0: float, dof: in
         return abs(error0)
     span = float(np.ptp(eta_ref[:, dof])) if len(eta_ref) else 0.0
     return max(span, SCALE_FLOOR)
+
+
+#: Default alpha for the Lyapunov margin below (the shipped [adaptive] alpha); run_mission
+#: uses the controller's own.
+_ALPHA_FOR_MARGIN = 0.5
+
+
+def _adaptation_figures(record: RunRecord, alpha: float = _ALPHA_FOR_MARGIN) -> dict[str, float] | None:
+    """How much of what the adaptive law saw an inner model can explain, over its updates.
+
+    With ``x_tilde = Theta_tilde X + w`` (``w`` the residual no Theta explains), one normalised
+    step changes ``||Theta_tilde||^2`` by at most ``-lambda_eff |x_tilde| (alpha |x_tilde| - 2|w|)``
+    (docs/controller.md): a decrease is guaranteed only when ``|x_tilde| >= 2 |w| / alpha``.
+    """
+    xt, w = record.adapt_x_tilde, record.adapt_residual
+    if xt is None or w is None:
+        return None
+    ok = np.isfinite(xt) & np.isfinite(w)
+    if not np.any(ok):
+        return None
+    xt, w = xt[ok], w[ok]
+    return {
+        "updates": int(ok.sum()),
+        "x_tilde_median": float(np.median(xt)),
+        "residual_median": float(np.median(w)),
+        "residual_p90": float(np.percentile(w, 90)),
+        "decrease_guaranteed_fraction": float(np.mean(xt >= 2.0 * w / alpha)),
+    }
 
 
 def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
@@ -567,6 +612,7 @@ def compute_metrics(mission: Mission, record: RunRecord) -> dict[str, Any]:
             }
         else:
             out[key] = None
+    out["adaptation"] = _adaptation_figures(record)
     out["solve_time_us"] = percentiles_us(record.solve_time_us)
     out["step_time_us"] = percentiles_us(record.step_time_us)
     out["allocation_time_us"] = percentiles_us(record.allocation_time_us)

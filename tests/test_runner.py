@@ -379,3 +379,16 @@ def test_runner_reports_the_delivered_wrench_and_one_theta_tilde(vehicle: Vehicl
     # a controller without the methods runs unchanged (PID: no model, no Theta-tilde)
     pid = run_mission(mission, RunOptions(controller="pid", duration_s=1.0), vehicle)
     assert np.all(np.isnan(pid.record.theta_tilde_norm))
+
+
+def test_adaptation_residual_shows_the_disturbance_the_law_cannot_model(vehicle: VehicleDescription) -> None:
+    """w = x_{k+1} - Theta_true X_k: near zero without the wave force, as large as x_tilde with it."""
+    mission = load_mission("sine")
+    figs = {}
+    for dist in (False, True):
+        options = RunOptions(controller="ffampc", disturbance=dist, duration_s=20.0)
+        res = run_mission(mission, options, vehicle)
+        figs[dist] = res.metrics["adaptation"]
+        assert figs[dist]["updates"] > 20
+    assert figs[True]["residual_median"] > 5.0 * figs[False]["residual_median"], figs
+    assert figs[True]["decrease_guaranteed_fraction"] < figs[False]["decrease_guaranteed_fraction"], figs
