@@ -310,6 +310,29 @@ class BufferedSerialBus(SerialBus):
     # ------------------------------------------------------------ send
 
     def _write(self, data: bytes | bytearray) -> None:
+        """Write all of ``data``: straight to the descriptor, waiting only when the tty is full.
+
+        Why not ``self._ser.write``: pyserial follows every write with a ``select`` for
+        writability (its infinite write timeout), a second system call per batch; the
+        lockstep profile had the plant's and the board's writes at the top of their time.
+        """
+        fd = self._fd
+        if fd is None or not self._ser.is_open:
+            self._write_pyserial(data)
+            return
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(fd, view)
+            except BlockingIOError:  # the tty's buffer is full: wait until it drains
+                select.select([], [fd], [], 1.0)
+                continue
+            except OSError as err:
+                raise can.CanOperationError(f"could not write to serial: {err}") from err
+            view = view[n:]
+        self.writes += 1
+
+    def _write_pyserial(self, data: bytes | bytearray) -> None:
         import serial  # pyserial: python-can's dependency for this interface
 
         try:
