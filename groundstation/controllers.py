@@ -343,7 +343,8 @@ def _check_state(state: VehicleState) -> tuple[FloatArray, FloatArray]:
     nu = np.asarray(state.nu, dtype=np.float64)
     if eta.shape != (6,) or nu.shape != (6,):
         raise ControllerError(f"state.eta and state.nu must have shape (6,), got {eta.shape}, {nu.shape}")
-    if not math.isfinite(float(eta.sum()) + float(nu.sum())):  # NaN and inf propagate into the sum
+    # NaN and inf propagate into the sum; Python's sum of 12 floats costs 0.5 us, numpy's 2 x 2 us
+    if not math.isfinite(sum(eta.tolist()) + sum(nu.tolist())):
         raise ControllerError("state holds NaN or inf")
     return eta, nu
 
@@ -681,7 +682,7 @@ class CascadeMPC:
             "adapt_regressor": regressor.copy(),
             "adapt_measured": measured.copy(),
             "adapt_skipped_slew": float(skip and self.adaptive and not first),
-            "tau_saturated": float(np.abs(tau_s).max() >= 1.0 - 1e-9),
+            "tau_saturated": float(max(map(abs, tau_s.tolist())) >= 1.0 - 1e-9),
         }
         return ControlOutput(wrench=wrench, internals=internals)
 

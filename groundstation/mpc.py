@@ -188,11 +188,14 @@ def _vectors_kernel(
             for k in range(n):
                 acc += s[j, i, k] * dx[k]
             err[j * n + i] = acc
+    # q = 2 Theta' W1 err, row by row: theta is C-ordered, so this walks it contiguously and
+    # takes w1[r % n] once per row (column-wise with the modulo inside cost ~8 us of a ~10 us call)
     for a in range(nz):
-        acc = 0.0
-        for r in range(np_h * n):
-            acc += theta[r, a] * w1[r % n] * err[r]
-        q[a] = 2.0 * acc
+        q[a] = 0.0
+    for r in range(np_h * n):
+        we = 2.0 * w1[r % n] * err[r]
+        for a in range(nz):
+            q[a] += theta[r, a] * we
     off = 0
     feasible = True
     if terminal:
@@ -537,7 +540,7 @@ class IncrementalMPC:
         if relaxed:
             status = f"terminal_relaxed:{status}"
         t1 = time.perf_counter_ns()
-        if x is None or not math.isfinite(float(x.sum())):  # NaN and inf propagate into the sum
+        if x is None or not math.isfinite(sum(x.tolist())):  # NaN and inf propagate into the sum
             _log.warning("OSQP returned no usable solution (%s): holding the input", status)
             x = np.zeros(self._nvar)
         dv = np.empty((self.nc_horizon, self.m))
