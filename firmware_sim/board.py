@@ -80,6 +80,11 @@ MAX_LINK_CHUNKS_PER_TICK = 64  # bounds one tick's work on a flooded link
 MAX_CAN_TRANSFERS_PER_TICK = 256
 STATUSTEXT_MIN_INTERVAL_S = 1.0  # per kind of complaint
 SETPOINT_TOLERANCE = 1.01  # a setpoint 1 % beyond a limit is clamped; more is refused
+# Streams the GCS does not time its control step by start 2-3 ticks into their grid, so they
+# do not land on the tick where every stream and the heartbeat fire together (the board
+# tick's p99 was that tick: benchmarks/protocol.py). SCALED_IMU and SCALED_PRESSURE stay
+# aligned (lockstep: the pressure arrives with every other SCALED_IMU).
+STREAM_PHASE_S = {"SYS_STATUS": 0.02, "SERVO_OUTPUT_RAW": 0.03}
 
 # Plausibility bounds of samples from the bus: a sensor reporting beyond the full scale
 # of a typical part is broken, not extreme. MPU-9250 datasheet (InvenSense PS-MPU-9250A-01):
@@ -302,7 +307,8 @@ class Board:
         imu_last = lockstep is not None
         streams = sorted(STREAMS, key=lambda sp: (sp.name == "SCALED_IMU") == imu_last)  # stable sort
         for spec in streams:
-            self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name))
+            self.sched.add(spec.name, params.get(spec.rate_param), self._stream_task(spec.name),
+                           STREAM_PHASE_S.get(spec.name, 0.0))  # fmt: skip
         self._holding = False  # lockstep: serving the GCS on the wall clock, the first sample held
         self._ever_armed = False
         self._last_sample_usec: int | None = None  # lockstep: the newest IMU sample answered
@@ -853,7 +859,10 @@ class Board:
         return [scaled_pressure(int(now_s * 1000.0), s.pressure_pa, s.temperature_k)]
 
     def _build_sys_status(self, now_s: float) -> list[Message]:
-        st = self.stats
+        # the counters it needs, not the whole ``stats`` snapshot (per-task tuples and all)
+        n = self._n
+        codec = self.codec.stats
+        can_dropped = self.can.stats.dropped if self.can is not None else 0
         timeout = self.safety.config.sensor_timeout_s
 
         def fresh(t: float | None) -> bool:
@@ -866,21 +875,16 @@ class Board:
             "pressure": fresh(self.sensors.pressure_t_s),
             "motors": self.can is not None,
         }
-        dropped = st.link_dropped
-        total = dropped + st.codec.packets_in
+        dropped = codec.dropped + n.wrong_source + n.wrong_target + n.setpoints_refused  # link_dropped
+        total = dropped + codec.packets_in
         drop_rate = dropped / total if total else 0.0
         return [
             sys_status(
                 healthy,
-                st.scheduler.load,
+                self.sched.load,
                 drop_rate,
                 dropped,
-                [
-                    st.can_dropped + st.samples_refused,
-                    st.scheduler.overruns,
-                    st.setpoints_refused,
-                    st.pwm_clamps,
-                ],
+                [can_dropped + n.samples_refused, self.sched.overruns, n.setpoints_refused, n.pwm_clamps],
             )
         ]
 

@@ -51,13 +51,14 @@ _EPS_S = 1e-9  # clock comparisons tolerate float rounding of the slot grid (1 n
 
 class _Task:
     __slots__ = (
-        "anchor_s", "fn", "generation", "max_run_s", "missed_slots", "name", "period_s", "rate_hz", "runs",
-        "slot",
+        "anchor_s", "fn", "generation", "max_run_s", "missed_slots", "name", "period_s", "phase_s", "rate_hz",
+        "runs", "slot",
     )
 
-    def __init__(self, name: str, rate_hz: float, fn: TaskFn) -> None:
+    def __init__(self, name: str, rate_hz: float, fn: TaskFn, phase_s: float = 0.0) -> None:
         self.name = name
         self.fn = fn
+        self.phase_s = phase_s
         self.rate_hz = 0.0
         self.period_s = math.inf
         self.anchor_s = math.inf  # slot k is due at anchor_s + k * period_s (no accumulated rounding)
@@ -111,11 +112,18 @@ class Scheduler:
         self._first_s: float | None = None
         self._last_s: float | None = None
 
-    def add(self, name: str, rate_hz: float, fn: TaskFn) -> None:
-        """Declare a task; ``rate_hz`` 0 declares it disabled."""
+    def add(self, name: str, rate_hz: float, fn: TaskFn, phase_s: float = 0.0) -> None:
+        """Declare a task; ``rate_hz`` 0 declares it disabled.
+
+        ``phase_s``: its grid starts that long after the tick that first finds it enabled
+        (ArduPilot spreads its slow tasks the same way), so slow tasks do not all land on
+        one tick; a rate set later with a time anchors at that time, without the phase.
+        """
         if not name or name in self._tasks:
             raise SchedulerError(f"task name {name!r} is empty or already used")
-        self._tasks[name] = _Task(name, rate_hz, fn)
+        if not (math.isfinite(phase_s) and phase_s >= 0.0):
+            raise SchedulerError(f"task {name!r}: phase must be a finite number >= 0 s, got {phase_s!r}")
+        self._tasks[name] = _Task(name, rate_hz, fn, phase_s)
 
     def set_rate(self, name: str, rate_hz: float, now_s: float | None = None) -> None:
         """Change a task's rate (0 disables it); it next runs at ``now_s`` (or the next tick)."""
@@ -149,6 +157,8 @@ class Scheduler:
         if due_s == math.inf or now_s + lead_s < due_s - _EPS_S:
             return False
         if due_s == -math.inf:
+            if task.phase_s > 0.0:
+                return False  # its grid is anchored by the next tick
             task.anchor_s = due_s = now_s
         late_slots = max(0, int((now_s - due_s) / task.period_s + _EPS_S))
         task.missed_slots += late_slots
@@ -173,7 +183,9 @@ class Scheduler:
             if now_s < due_s - _EPS_S:
                 continue
             if due_s == -math.inf:
-                task.anchor_s = due_s = now_s
+                task.anchor_s = due_s = now_s + task.phase_s
+                if task.phase_s > 0.0:
+                    continue
             late_slots = max(0, int((now_s - due_s) / task.period_s + _EPS_S))
             task.missed_slots += late_slots
             generation = task.generation
@@ -196,6 +208,18 @@ class Scheduler:
         if elapsed > self.loop_period_s:
             self._overruns += 1
         return ran
+
+    @property
+    def overruns(self) -> int:
+        """Ticks that took longer than the base loop period."""
+        return self._overruns
+
+    @property
+    def load(self) -> float:
+        """Busy time over elapsed clock time (``stats.load`` without building the snapshot)."""
+        if self._first_s is None or self._last_s is None or self._last_s <= self._first_s:
+            return 0.0
+        return self._busy_s / (self._last_s - self._first_s)
 
     @property
     def stats(self) -> SchedulerStats:

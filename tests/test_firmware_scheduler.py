@@ -78,3 +78,35 @@ def test_rate_change_and_disable() -> None:
         sched.set_rate("s", -1.0)
     with pytest.raises(SchedulerError):
         sched.add("s", 1.0, calls.append)
+
+
+def test_a_phase_moves_a_task_off_the_tick_where_the_others_fire() -> None:
+    sched = Scheduler(100.0, perf_clock=FakePerf())
+    runs: dict[str, list[float]] = {"hb": [], "status": []}
+    sched.add("hb", 1.0, runs["hb"].append)
+    sched.add("status", 10.0, runs["status"].append, phase_s=0.02)
+    for k in range(100):
+        sched.tick(round(k * 0.01, 9))
+    assert runs["hb"] == [0.0]
+    assert runs["status"] == pytest.approx([0.02 + 0.1 * i for i in range(10)])
+    assert sched.stats.missed_slots == 0
+    with pytest.raises(SchedulerError):
+        sched.add("bad", 1.0, runs["hb"].append, phase_s=-1.0)
+
+
+def test_run_if_due_takes_the_slot_early_and_keeps_the_rate() -> None:
+    """An event (a sample arriving 3 ms after each tick) runs a 20 Hz task when its slot is near."""
+    sched = Scheduler(100.0, perf_clock=FakePerf())
+    runs: list[float] = []
+    sched.add("imu", 20.0, runs.append)
+    early = 0
+    for k in range(100):
+        sched.tick(round(k * 0.01, 9))
+        t_event = round(k * 0.01 + 0.003, 9)
+        if sched.run_if_due("imu", t_event, lead_s=0.01):
+            early += 1
+    # slots 0, 0.05, ..., 1.00 (the last taken by the event at 0.993): the rate, no slot twice
+    assert len(runs) == 21
+    assert early == 20  # every slot but the first (the first tick anchors the grid and runs it)
+    assert all(round(t * 1000) % 50 == 43 for t in runs[1:])  # 7 ms before each slot
+    assert not sched.run_if_due("imu", 0.9931, lead_s=0.0)  # not due, no lead: nothing runs
