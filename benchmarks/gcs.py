@@ -224,6 +224,7 @@ def gcs_answer_time(
         "exit_code": result.exit_code,
         "reason": result.reason,
         "regrids": result.summary.get("regrids"),
+        "steps_answered_in_receive_thread": result.summary.get("inline_steps"),
         "steps": len(controls),
         "answered_steps": len(rx_tx),
         "timer_ticks": result.summary.get("timer_ticks"),

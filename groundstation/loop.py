@@ -130,6 +130,11 @@ class GcsOptions:
     #: the numpy estimator and the cone-solver-only allocation (the reference implementations the
     #: fast paths are tested against; benchmarks/gcs.py measures both in one run)
     reference_paths: bool = False
+    #: event-driven: a sample arriving while its step waits is answered in the receive thread
+    #: itself, at once (no hand-over to the control thread: ~0.1-0.2 ms of the answer time, the
+    #: futex wake and the interpreter lock ping-pong); the control thread keeps the timer, the
+    #: heartbeat and the checks. False: every step runs in the control thread.
+    answer_in_receive_thread: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -599,6 +604,14 @@ class _Run:
         self._imu_arrival_perf: dict[float, tuple[float, float, float, float]] = {}
         self.regrids = 0  # real time: the control grid moved onto the IMU stream's phase
         self._phase_off = 0  # steps in a row whose sample arrived off its slot by > dT/4
+        # the step the receive thread may answer on a sample's arrival: (k, earliest, used, window)
+        self._pending: tuple[int, float, int, ReferenceWindow] | None = None
+        self._inline_busy = False
+        self._inline_done = -1  # the last k answered in the receive thread
+        self._inline_used = -1  # the arrival count that step used
+        self._inline_error: BaseException | None = None
+        self.inline_steps = 0
+        self._kernels = threading.Thread(target=self._load_kernels, name="gcs-kernels", daemon=True)
         self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
         self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
         self._last_sent_perf = 0.0
@@ -639,7 +652,29 @@ class _Run:
                 while len(self._imu_arrival_perf) > 64:
                     del self._imu_arrival_perf[next(iter(self._imu_arrival_perf))]
         if is_imu:
+            claimed = None
             with self.imu_cond:
+                p = self._pending
+                if p is not None and self._imu_arrivals > p[2] and self._imu_arrival_s >= p[1]:
+                    self._pending, self._inline_busy, claimed = None, True, p
+                self.imu_cond.notify_all()
+            if claimed is not None:
+                self._answer_inline(claimed)
+
+    def _answer_inline(self, pending: tuple[int, float, int, ReferenceWindow]) -> None:
+        """Receive thread: answer the waiting step ``pending`` now; errors go to the control thread."""
+        k, _, _, window = pending
+        used = self._imu_arrivals
+        try:
+            self._answer(k, window, self.clock())
+        except BaseException as err:  # handed over: the control thread raises it (run_gcs's handling)
+            self._inline_error = err
+        finally:
+            with self.imu_cond:
+                self._inline_used = used
+                self._inline_done = k
+                self._inline_busy = False
+                self.inline_steps += 1
                 self.imu_cond.notify_all()
 
     def _feed_in_order(self, msg: Any, t_s: float) -> None:
@@ -688,10 +723,14 @@ class _Run:
     def on_text(self, severity: int, text: str) -> None:
         self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
 
-    def open(self) -> None:
-        # the estimator's numba kernels, before any link deadline runs (a clean checkout compiles
-        # them: tens of seconds once; from numba's cache a few tenths of a second)
+    def _load_kernels(self) -> None:
         self.log.event(0.0, "kernels_ready", wall_s_taken=compile_kernels())
+
+    def open(self) -> None:
+        # The estimator's numba kernels load (from numba's cache: ~0.5 s; a clean checkout
+        # compiles them, tens of seconds once) while the link comes up and the board answers;
+        # wait_ready waits for them before its own deadline starts.
+        self._kernels.start()
         o = self.options
         signing = None
         if o.signing_key is not None:
@@ -798,6 +837,7 @@ class _Run:
 
     def wait_ready(self) -> None:
         o = self.options
+        self._kernels.join()  # (no deadline: compiling on a clean checkout takes what it takes)
         if o.camera is None and any(d in (0, 1) for d in self.mission.dofs):
             _log.warning("mission %s controls x/y but no --camera is given: x, y are dead-reckoned and drift",
                          self.mission.name)  # fmt: skip
@@ -907,7 +947,10 @@ class _Run:
         if o.lockstep:
             self._lockstep_loop(n_steps)
         else:
-            self._realtime_loop(n_steps)
+            try:
+                self._realtime_loop(n_steps)
+            finally:
+                self._end_inline()
         return "completed"
 
     def _beat(self) -> None:
@@ -965,22 +1008,19 @@ class _Run:
                 raise KeyboardInterrupt
             if self.stop.is_set():
                 raise KeyboardInterrupt
+            inline = False
             if event:
                 # a sample counts for this step only if it arrived in the step's window: one that
                 # came before it belongs to an earlier step. (Counting any newer sample let one
                 # long step lock the loop into answering every sample half a period late, 27 ms.)
-                with self.imu_cond:
-                    arrived = self.imu_cond.wait_for(
-                        lambda used=used, earliest=earliest: (
-                            (  # type: ignore[misc]
-                                self._imu_arrivals > used and self._imu_arrival_s >= earliest
-                            )
-                            or self.stop.is_set()
-                        ),
-                        max(latest - self.clock(), 0.0),
-                    )
+                arrived, inline = self._wait_for_sample(k, earliest, latest, used, window)
                 if self.stop.is_set():
                     raise KeyboardInterrupt
+                if inline:
+                    used = self._inline_used
+                    if self._inline_error is not None:
+                        err, self._inline_error = self._inline_error, None
+                        raise err
                 if not arrived:
                     self.timer_ticks += 1
                 else:
@@ -993,23 +1033,67 @@ class _Run:
                         self.t0_local += drift
                         self.regrids += 1
                         self._phase_off = 0
-            tick_start = self.clock()
-            used = self._imu_arrivals
-            with self.est_lock:
-                est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
-                imu_t = self.estimator.time_s
-            imu_age = tick_start - imu_t if imu_t is not None else math.inf
-            if imu_age > self.options.link_timeout_s:
-                raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
-            # the answer first: the health report (for the logs) and our heartbeat and the
-            # board's liveness checks run after the setpoint has gone (issue 5: ~0.1 ms)
-            self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window)
+            if not inline:
+                used = self._imu_arrivals
+                self._answer(k, window, self.clock())
+            # the answer first: our heartbeat and the board's liveness checks after it
             self._beat()
             k += 1
             behind = int((self.clock() - self.t0_local) / self.dt_s - (0.5 if event else 0.0)) - k
             if behind > 0:  # more than a whole period late: skip the missed ticks, keep the grid
                 self.skipped_ticks += behind
                 k += behind
+
+    def _wait_for_sample(
+        self, k: int, earliest: float, latest: float, used: int, window: ReferenceWindow
+    ) -> tuple[bool, bool]:
+        """Event-driven: wait until ``latest`` for a sample arriving in step ``k``'s window.
+
+        Returns (arrived, answered in the receive thread). A sample already here is answered by
+        the caller; one arriving while we wait is answered by the receive thread at once
+        (``answer_in_receive_thread``), and this waits until that step is done.
+        """
+
+        def ready() -> bool:
+            return self._imu_arrivals > used and self._imu_arrival_s >= earliest
+
+        with self.imu_cond:
+            if ready():
+                return True, False
+            if not self.options.answer_in_receive_thread:
+                arrived = self.imu_cond.wait_for(
+                    lambda: ready() or self.stop.is_set(), max(latest - self.clock(), 0.0)
+                )
+                return arrived, False
+            self._pending = (k, earliest, used, window)
+            self.imu_cond.wait_for(
+                lambda: self._inline_done >= k or self.stop.is_set(), max(latest - self.clock(), 0.0)
+            )
+            if self._pending is not None:  # not claimed: no sample in the window (or a stop)
+                self._pending = None
+                return ready(), False
+            # claimed by the receive thread: wait for its answer (a step is milliseconds; the
+            # bound only keeps a wedged step from hanging the run)
+            if not self.imu_cond.wait_for(lambda: self._inline_done >= k, 10.0):
+                raise GcsError(f"control step {k} did not finish in 10 s")
+            return True, True
+
+    def _end_inline(self) -> None:
+        """No more steps in the receive thread; wait for one in progress (before the safe stop)."""
+        with self.imu_cond:
+            self._pending = None
+            self.imu_cond.wait_for(lambda: not self._inline_busy, 10.0)
+
+    def _answer(self, k: int, window: ReferenceWindow, tick_start: float) -> None:
+        """Real time: step ``k`` on the newest estimate (either thread; one at a time)."""
+        with self.est_lock:
+            est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
+            imu_t = self.estimator.time_s
+        imu_age = tick_start - imu_t if imu_t is not None else math.inf
+        if imu_age > self.options.link_timeout_s:
+            raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
+        # the answer first: the health report (for the logs) after the setpoint has gone
+        self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window)
 
     def _lockstep_loop(self, n_steps: int) -> None:
         """DESIGN section 7: the plant is the clock; answer each control tick of the board.
@@ -1278,6 +1362,7 @@ def run_gcs(
             skipped_ticks=run.skipped_ticks,
             timer_ticks=run.timer_ticks,
             regrids=run.regrids,
+            inline_steps=run.inline_steps,
             resends_ignored=run.resends_ignored,
             rx_to_tx_us=_percentiles([x[0] for x in run.latencies_us]),
             mission=run.mission.name,
