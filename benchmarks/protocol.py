@@ -325,8 +325,8 @@ def firmware_tick(n_ticks: int = 500, bus_kind: str = "virtual") -> dict[str, An
                         int(t * 1e6), seq, (1.0, -1.0, 0.5, -0.5), (0.2, -0.2, 0.4, -0.4), board.sysid, 1
                     )
                     gcs_end.send(gcs.encode(sp.to_message()))
-                if modem is not None:  # the samples through the relay to the board's tty first
-                    modem.wait_idle(1.0)
+                if modem is not None:  # every byte of this tick's samples readable at the board first
+                    _wait_delivered(buses[1], buses[0])
                 c0 = time.thread_time()
                 t0 = time.perf_counter()
                 board.tick(t)
@@ -369,6 +369,18 @@ def firmware_tick(n_ticks: int = 500, bus_kind: str = "virtual") -> dict[str, An
             b.shutdown()
         if modem is not None:
             modem.stop()
+
+
+def _wait_delivered(sender: Any, receiver: Any, timeout_s: float = 1.0) -> None:
+    """Wait until the receiver's tty holds every byte the sender wrote (serial buses).
+
+    The relay's own idleness is not enough: a pty hands written bytes to its reader from a
+    kernel work queue, so for a while after the relay's write a tick would find half of them.
+    """
+    deadline = time.monotonic() + timeout_s
+    target = sender.bytes_written
+    while receiver.bytes_received < target and time.monotonic() < deadline:
+        time.sleep(0.0001)
 
 
 def budget_example() -> dict[str, Any]:

@@ -185,8 +185,15 @@ class BufferedSerialBus(SerialBus):
         self.garbage_bytes = 0  # bytes skipped outside any frame
         self.bad_frames = 0  # frames refused for their DLC or end byte
         self.writes = 0
+        self.bytes_written = 0
+        self.bytes_read = 0
 
     # ------------------------------------------------------------ receive
+
+    @property
+    def bytes_received(self) -> int:
+        """Bytes that reached this end: read from the device so far plus those waiting in the tty."""
+        return self.bytes_read + int(self._ser.in_waiting)
 
     def buffered_frame(self) -> bool:
         """Whether a whole frame (or bytes that will be refused) is already buffered."""
@@ -289,6 +296,7 @@ class BufferedSerialBus(SerialBus):
             if not data:
                 raise can.CanOperationError("could not read from serial: device closed")
         self._rx += data
+        self.bytes_read += len(data)
         return bool(data)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -331,6 +339,7 @@ class BufferedSerialBus(SerialBus):
                 raise can.CanOperationError(f"could not write to serial: {err}") from err
             view = view[n:]
         self.writes += 1
+        self.bytes_written += len(data)
 
     def _write_pyserial(self, data: bytes | bytearray) -> None:
         import serial  # pyserial: python-can's dependency for this interface
@@ -342,6 +351,7 @@ class BufferedSerialBus(SerialBus):
         except serial.SerialTimeoutException as error:
             raise can.CanTimeoutError() from error
         self.writes += 1
+        self.bytes_written += len(data)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame (held until the end of a :func:`batched` block if inside one)."""
