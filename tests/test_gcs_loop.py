@@ -425,10 +425,16 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
 
 
 @pytest.mark.integration
-def test_realtime_steps_are_driven_by_the_imu_stream(bench: Bench, tmp_path: Path) -> None:
-    """Event-driven: each control step answers a new SCALED_IMU, its arrival -> departure time logged."""
-    result = run_gcs(options(bench, tmp_path, duration_s=2.0))
+@pytest.mark.parametrize("in_receive_thread", [True, False])
+def test_realtime_steps_are_driven_by_the_imu_stream(
+    bench: Bench, tmp_path: Path, in_receive_thread: bool
+) -> None:
+    """Event-driven: each control step answers a new SCALED_IMU, its arrival -> departure time logged
+    (answered in the receive thread on arrival, or handed to the control thread)."""
+    result = run_gcs(options(bench, tmp_path, duration_s=2.0, answer_in_receive_thread=in_receive_thread))
     assert result.exit_code == EXIT_OK, result.reason
+    inline = result.summary["inline_steps"]
+    assert (inline >= 30) if in_receive_thread else (inline == 0)
     controls = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("control")
     answered = [r["rx_to_tx_us"] for r in controls if r.get("rx_to_tx_us") is not None]
     assert len(controls) >= 38
@@ -587,3 +593,37 @@ def test_one_late_sample_does_not_lock_the_steps_half_a_period_late(
     # the held-up sample itself (and at most one stall of a busy machine) may exceed it.
     late = [round(w / 1e3, 1) for w in waits if w > 0.25 * 0.05 * 1e6]
     assert len(late) <= 2, late
+
+
+@pytest.mark.integration
+def test_an_error_in_a_step_answered_by_the_receive_thread_ends_the_run(
+    bench: Bench, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The receive thread answers most steps: an error there must end the run as one in the control
+    thread does (exit code, reason, neutral + disarm, logs), not vanish into the receive loop."""
+    import groundstation.controllers as controllers
+    from groundstation.errors import GcsError
+
+    make = controllers.make_controller
+    calls = {"n": 0}
+
+    def failing(*args: Any, **kwargs: Any) -> Any:
+        ctrl = make(*args, **kwargs)
+        step = ctrl.step
+
+        def step_then_fail(*a: Any, **k: Any) -> Any:
+            calls["n"] += 1
+            if calls["n"] == 12:  # the warm-up is call 1: mission step 10
+                raise GcsError("controller failed on purpose")
+            return step(*a, **k)
+
+        ctrl.step = step_then_fail  # type: ignore[method-assign]
+        return ctrl
+
+    monkeypatch.setattr(controllers, "make_controller", failing)
+    result = run_gcs(options(bench, tmp_path, duration_s=3.0))
+    assert result.exit_code == EXIT_ERROR and "controller failed on purpose" in result.reason
+    assert result.summary["inline_steps"] >= 5  # the failing step was (most likely) one of those
+    events = [e["name"] for e in read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")]
+    assert events[-1] == "run_end"
+    assert not bench.board.armed  # the safe stop disarmed it
