@@ -1,8 +1,11 @@
-"""Ground-station costs: the estimator per IMU sample and the crash-safe writers per record.
+"""Ground-station costs: the estimator per IMU sample, the allocation per call, the writers per record.
 
 ``python -m benchmarks.groundstation --json``. Baselines measured in the same run:
 for the estimator, a bare gyro-only quaternion propagation (the least any attitude
-filter must do per sample); for the writers, the same bytes written by a plain
+filter must do per sample) and the numpy reference of the same filter
+(``StateEstimator(fast=False)``); for the allocation, the cone solver on every call
+(``ThrustAllocator(fast_path=False)``) on the same smooth depth-orientation-like requests
+at 20 Hz with the slew limit; for the writers, the same bytes written by a plain
 ``os.write`` loop (the syscall our writers are built on) and, for the run log, the same
 records through ``json.dumps`` + ``os.write``. Figures are the best of ``--repeat``
 runs (the machine is shared: expect noise).
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -21,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.allocation import ThrustAllocator
 from groundstation.estimation import (
     ImuSample,
     PositionFix,
@@ -28,8 +33,10 @@ from groundstation.estimation import (
     StateEstimator,
     _quat_exp,
     _quat_mul,
+    compile_kernels,
 )
 from groundstation.telemetry import RunLog, TlogWriter
+from protocol.vehicle import load_vehicle
 
 
 def _best_s(fn: Callable[[], None], repeat: int) -> float:
@@ -59,12 +66,14 @@ def _streams(n: int) -> tuple[list[ImuSample], list[PressureSample], list[Positi
     return imu, pressure, fixes
 
 
-def measure(repeat: int = 3, n_samples: int = 2000, n_records: int = 20_000) -> dict[str, object]:
+def measure(
+    repeat: int = 3, n_samples: int = 2000, n_records: int = 20_000, n_alloc: int = 400
+) -> dict[str, object]:
     """Run every case; return the JSON-ready figures."""
     imu, pressure, fixes = _streams(n_samples)
 
-    def estimator() -> None:
-        est = StateEstimator()
+    def estimator(fast: bool = True) -> None:
+        est = StateEstimator(fast=fast)
         for i in range(n_samples):
             est.update_imu(imu[i])
             est.update_pressure(pressure[i])
@@ -77,8 +86,38 @@ def measure(repeat: int = 3, n_samples: int = 2000, n_records: int = 20_000) -> 
             q = _quat_mul(q, _quat_exp(s.gyro_rad_s * 0.05))
             q /= np.linalg.norm(q)
 
+    compile_kernels()
     est_s = _best_s(estimator, repeat)
+    est_ref_s = _best_s(lambda: estimator(fast=False), repeat)
     base_s = _best_s(gyro_only, repeat)
+
+    vehicle = load_vehicle()
+    requests = [
+        np.array(
+            [
+                0.0,
+                0.0,
+                1.5 + 0.5 * math.sin(t),
+                0.2 * math.sin(0.7 * t),
+                0.1 * math.cos(0.5 * t),
+                0.3 * math.sin(0.3 * t),
+            ]
+        )
+        for t in 0.05 * np.arange(n_alloc)
+    ]
+
+    def allocation(fast: bool) -> Callable[[], None]:
+        alloc = ThrustAllocator(vehicle, (2, 3, 4, 5), fast_path=fast)  # the depth-orientation DOFs
+
+        def run() -> None:
+            alloc.reset()
+            for tau in requests:
+                alloc.allocate(tau, 0.05)
+
+        return run
+
+    alloc_s = _best_s(allocation(True), repeat)
+    alloc_ref_s = _best_s(allocation(False), repeat)
 
     packet = bytes(range(40))  # a 40-byte MAVLink-sized frame
     eta = np.arange(6.0)
@@ -123,7 +162,15 @@ def measure(repeat: int = 3, n_samples: int = 2000, n_records: int = 20_000) -> 
             finally:
                 os.close(fd)
 
+        def tlog_batched() -> None:  # the receive path: the packets of one read in one write
+            path = tmp_path / "tb.tlog"
+            path.unlink(missing_ok=True)
+            with TlogWriter(path) as w:
+                for _ in range(n_records // 4):
+                    w.write_many([packet] * 4, "rx")
+
         tlog_s = _best_s(tlog, repeat)
+        tlog_batched_s = _best_s(tlog_batched, repeat)
         raw_s = _best_s(raw_write, repeat)
         runlog_s = _best_s(runlog, repeat)
         raw_json_s = _best_s(raw_json, repeat)
@@ -133,10 +180,16 @@ def measure(repeat: int = 3, n_samples: int = 2000, n_records: int = 20_000) -> 
         "estimator_note": "one IMU + one pressure + one camera sample + state() per step",
         "baseline_gyro_only_us_per_step": 1e6 * base_s / n_samples,
         "estimator_vs_gyro_only": est_s / base_s,
+        "estimator_numpy_reference_us_per_imu_step": 1e6 * est_ref_s / n_samples,
+        "estimator_reference_over_fast": est_ref_s / est_s,
+        "allocation_us_per_call": 1e6 * alloc_s / n_alloc,
+        "allocation_cone_solver_only_us_per_call": 1e6 * alloc_ref_s / n_alloc,
+        "allocation_reference_over_fast": alloc_ref_s / alloc_s,
         "estimator_share_of_20hz_period": (est_s / n_samples) / 0.05,
         "tlog_us_per_packet": 1e6 * tlog_s / n_records,
         "baseline_os_write_us_per_packet": 1e6 * raw_s / n_records,
         "tlog_vs_os_write": tlog_s / raw_s,
+        "tlog_batched_4_us_per_packet": 1e6 * tlog_batched_s / n_records,
         "runlog_us_per_record": 1e6 * runlog_s / n_records,
         "baseline_json_os_write_us_per_record": 1e6 * raw_json_s / n_records,
         "runlog_vs_json_os_write": runlog_s / raw_json_s,
