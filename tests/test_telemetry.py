@@ -97,6 +97,31 @@ def test_tlog_roundtrip_and_mavlogdump_reads_it(tmp_path: Path) -> None:
     assert all("HEARTBEAT" in line for line in lines)
 
 
+def test_tlog_batch_of_one_read_equals_one_write_per_packet(tmp_path: Path) -> None:
+    """``write_many`` (the receive path: one os.write a read) leaves the records ``write`` would."""
+    board, _ = board_and_gcs()
+    t0 = 1_765_000_000.0
+    reads = [
+        [pack(board, mavlink.MAVLink_heartbeat_message(12, 0, 0, 0, 4, 3)),
+         pack(board, mavlink.MAVLink_scaled_pressure_message(k, 1013.0, 0.0, 2000)),
+         pack(board, mavlink.MAVLink_scaled_imu_message(k, 1, 2, -1000, 0, 0, 0, 200, 0, 450))]
+        for k in range(20)
+    ]  # fmt: skip
+    one, many = tmp_path / "one.tlog", tmp_path / "many.tlog"
+    with TlogWriter(one) as a, TlogWriter(many) as b:
+        for k, frames in enumerate(reads):
+            for raw in frames:
+                a.write(raw, "rx", wall_s=t0 + 0.05 * k)
+            b.write_many(frames, "rx", wall_s=t0 + 0.05 * k)
+        b.write_many([], "rx")  # nothing: no record
+        assert a.counts == b.counts and a.bytes == b.bytes
+        assert b.counts["rx"]["SCALED_IMU"] == 20
+        with pytest.raises(TelemetryError):
+            b.write_many(reads[0], "up")  # type: ignore[arg-type]
+    assert one.read_bytes() == many.read_bytes()
+    assert len(read_tlog(many).records) == 60
+
+
 def test_tlog_timestamps_never_go_backwards(tmp_path: Path) -> None:
     board, _ = board_and_gcs()
     path = tmp_path / TLOG_NAME
@@ -333,7 +358,9 @@ def test_summary_figures_match_what_was_logged(tmp_path: Path) -> None:
     assert s["solve_time_us"]["p99"] == pytest.approx(np.percentile(solve, 99))
     assert s["timing_us"]["allocation.solve_time_us"]["median"] == pytest.approx(15.0)
     assert s["overruns"] == 4
-    assert s["messages"]["rx"] == {"SCALED_IMU": 200 - truth["dropped"], "SERVO_OUTPUT_RAW": 200}
+    dropped = truth["dropped"]
+    assert isinstance(dropped, int)
+    assert s["messages"]["rx"] == {"SCALED_IMU": 200 - dropped, "SERVO_OUTPUT_RAW": 200}
     assert s["messages"]["tx"] == {"HEARTBEAT": 50}
     # SCALED_IMU and SERVO_OUTPUT_RAW share the board's sequence: each dropped packet is a gap
     assert s["link"]["rx_lost_by_seq"] == truth["dropped"]
