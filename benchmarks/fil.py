@@ -350,6 +350,49 @@ def lockstep_floor(duration_s: float, work: Path) -> dict[str, Any]:
     }
 
 
+class _ChildCpu:
+    """CPU seconds of this process's children, by role, sampled from /proc while they run (Linux).
+
+    The launcher runs in this process, so the plant, the board and the GCS are its children;
+    a child's last sample before it exits is its total (to within the 0.1 s sampling).
+    """
+
+    def __init__(self) -> None:
+        self.roles = {"hil.cli plant": "plant", "firmware_sim.cli": "board", "groundstation.cli": "gcs"}
+        self.cpu_s: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fil-cpu", daemon=True)
+        self._tick = os.sysconf("SC_CLK_TCK")
+
+    def __enter__(self) -> _ChildCpu:
+        self._self0 = time.process_time()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        # this process: the launcher and the vlink relays (threads), the sampler's own polling
+        self.cpu_s["launcher_and_relays"] = time.process_time() - self._self0
+
+    def _run(self) -> None:
+        me = os.getpid()
+        while not self._stop.wait(0.1):
+            for entry in os.scandir("/proc"):
+                if not entry.name.isdigit():
+                    continue
+                try:
+                    stat = Path(entry.path, "stat").read_text().rsplit(")", 1)[1].split()
+                    if int(stat[1]) != me:
+                        continue
+                    cmd = Path(entry.path, "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                except (OSError, IndexError, ValueError):
+                    continue
+                for key, role in self.roles.items():
+                    if key in cmd:
+                        self.cpu_s[role] = (int(stat[11]) + int(stat[12])) / self._tick
+
+
 def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
     """The split system in lockstep (115200 baud, no pacing) against the offline runner."""
     from groundstation.missions import load_mission
@@ -358,9 +401,10 @@ def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     offline = run_mission(load_mission("depth-orientation"), RunOptions(duration_s=duration_s))
     offline_wall = time.perf_counter() - t0
-    s = run_up(UpConfig(log_dir=work / "lockstep", mission="depth-orientation", duration_s=duration_s,
-                        lockstep=True, pacing=False, baud=115200, plot=False,
-                        timeout_s=duration_s * 20 + 120))  # fmt: skip
+    with _ChildCpu() as cpu:
+        s = run_up(UpConfig(log_dir=work / "lockstep", mission="depth-orientation", duration_s=duration_s,
+                            lockstep=True, pacing=False, baud=115200, plot=False,
+                            timeout_s=duration_s * 20 + 120))  # fmt: skip
     rtf = s.get("mission_realtime_factor")
     offline_rtf = duration_s / offline_wall
     gcs = _gcs_time(s.get("gcs_run_dir"))
@@ -384,6 +428,8 @@ def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
         "split_over_offline": (rtf / offline_rtf) if rtf else None,
         "ms_per_imu_step": (mission_wall / (duration_s * 100) * 1e3) if mission_wall else None,
         "gcs_time": gcs,
+        # whole processes, start-up and the held first sample included (not only the mission)
+        "cpu_s_by_process": {k: round(v, 2) for k, v in cpu.cpu_s.items()},
         "without_gcs": lockstep_floor(min(duration_s, 20.0), work),
         "rmse_truth": s.get("rmse"),
         "rmse_offline": offline.metrics.get("rmse"),
