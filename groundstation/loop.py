@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import logging
 import math
 import threading
@@ -1300,6 +1301,21 @@ class _Run:
         return problems
 
 
+def _freeze_heap() -> bool:
+    """Before the mission: collect, then move every object alive into the collector's permanent
+    generation (``gc.freeze``), so that a full collection during the mission scans only what
+    the mission allocates. Measured: a full collection of the set-up heap (numpy, scipy, numba,
+    pymavlink, the solvers) took 62 ms, i.e. one step answered 62 ms late; the young
+    generations stay as they were (0.06 ms / 0.7 ms). ``run_gcs`` unfreezes at the end.
+    Returns False when the heap was frozen already (another run in this process).
+    """
+    if gc.get_freeze_count() > 0:
+        return False
+    gc.collect()
+    gc.freeze()
+    return True
+
+
 def run_gcs(
     options: GcsOptions,
     *,
@@ -1311,6 +1327,7 @@ def run_gcs(
     Set ``stop`` (the CLI does on SIGINT) to end the run early: neutral, disarm, exit 130.
     """
     stop = stop if stop is not None else threading.Event()
+    frozen = False
     run = _Run(options, stop, clock)
     run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
                   mission=options.mission, controller=options.controller)  # fmt: skip
@@ -1321,6 +1338,7 @@ def run_gcs(
         run.check_params()
         run.wait_ready()
         run.warm_up()
+        frozen = _freeze_heap()
         result = run.arm(True)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             assert run.board is not None
@@ -1341,6 +1359,8 @@ def run_gcs(
         code, reason = EXIT_ERROR, f"internal error: {err!r}"
         raise
     finally:
+        if frozen:
+            gc.unfreeze()
         problems = run.safe_stop(link_lost=code == EXIT_LINK_LOST) if run.board is not None else []
         t_end = run.run_time(run.clock())
         for p in problems:
