@@ -866,7 +866,10 @@ class StateEstimator:
                 self._p0_samples.clear()  # taken as at the surface: referenced to the camera instead
             self._stats.accepted["fix"] += 1
         else:
-            self._position_measurement(fix.t_s, _H_FIX, pos, _I3 * self.config.fix_noise_m**2, "fix")
+            # (a writable copy: the kernels are compiled for writable arrays, a read-only one
+            # would compile a second variant of them, ~5 s once)
+            h = _H_FIX.copy()
+            self._position_measurement(fix.t_s, h, np.array(pos), _I3 * self.config.fix_noise_m**2, "fix")
         if self.config.fuse_fix_yaw and fix.yaw_rad is not None and math.isfinite(fix.yaw_rad):
             if self._q is not None:
                 self._correct_heading(fix.yaw_rad, self.config.fix_yaw_noise_rad**2, "fix_yaw")
