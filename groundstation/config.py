@@ -7,8 +7,6 @@ the reason (:class:`ControllerConfigError`).
 
 from __future__ import annotations
 
-import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -16,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from groundstation.errors import ControllerConfigError
+from protocol.datafile import TableReader, read_table_file
 
 __all__ = [
     "AdaptiveConfig",
@@ -135,97 +134,19 @@ def default_config_path() -> Path:
     return Path(str(resources.files("groundstation") / "data" / "controller.toml"))
 
 
-class _Reader:
-    """Typed access to a TOML table reporting the dotted key on every failure."""
-
-    def __init__(self, data: Mapping[str, Any], prefix: str, path: str | None) -> None:
-        self._data = data
-        self._prefix = prefix
-        self._path = path
-
-    def fail(self, name: str, reason: str) -> ControllerConfigError:
-        return ControllerConfigError(f"{self._prefix}{name}", reason, self._path)
-
-    def raw(self, name: str) -> Any:
-        if name not in self._data:
-            raise self.fail(name, "missing")
-        return self._data[name]
-
-    def table(self, name: str) -> _Reader:
-        value = self.raw(name)
-        if not isinstance(value, Mapping):
-            raise self.fail(name, f"expected a table, got {type(value).__name__}")
-        return _Reader(value, f"{self._prefix}{name}.", self._path)
-
-    def number(
-        self,
-        name: str,
-        *,
-        lo: float | None = None,
-        hi: float | None = None,
-        lo_open: bool = False,
-    ) -> float:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"expected a number, got {value!r}")
-        x = float(value)
-        if not math.isfinite(x):
-            raise self.fail(name, f"must be finite, got {x}")
-        if lo is not None and (x < lo or (lo_open and x == lo)):
-            raise self.fail(name, f"must be {'>' if lo_open else '>='} {lo}, got {x}")
-        if hi is not None and x > hi:
-            raise self.fail(name, f"must be <= {hi}, got {x}")
-        return x
-
-    def integer(self, name: str, *, lo: int, hi: int) -> int:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(name, f"expected an integer, got {value!r}")
-        if not lo <= value <= hi:
-            raise self.fail(name, f"must be in [{lo}, {hi}], got {value}")
-        return int(value)
-
-    def boolean(self, name: str) -> bool:
-        value = self.raw(name)
-        if not isinstance(value, bool):
-            raise self.fail(name, f"expected true or false, got {value!r}")
-        return value
-
-    def string(self, name: str) -> str:
-        value = self.raw(name)
-        if not isinstance(value, str):
-            raise self.fail(name, f"expected a string, got {value!r}")
-        return value
-
-    def choice(self, name: str, options: tuple[str, ...]) -> str:
-        value = self.string(name)
-        if value not in options:
-            raise self.fail(name, f"must be one of {', '.join(options)}, got {value!r}")
-        return value
-
-    def vector(self, name: str, length: int, *, positive: bool = False) -> tuple[float, ...]:
-        value = self.raw(name)
-        if not isinstance(value, list) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value
-        ):
-            raise self.fail(name, f"expected a list of numbers, got {value!r}")
-        if len(value) != length:
-            raise self.fail(name, f"expected {length} values, got {len(value)}")
-        out = tuple(float(v) for v in value)
-        if not all(math.isfinite(v) for v in out):
-            raise self.fail(name, "values must be finite")
-        if positive and any(v <= 0.0 for v in out):
-            raise self.fail(name, "values must be > 0")
-        return out
-
-    def interval(self, name: str) -> tuple[float, float]:
-        lo, hi = self.vector(name, 2, positive=True)
-        if lo >= hi:
-            raise self.fail(name, f"expected [low, high] with low < high, got [{lo}, {hi}]")
-        return lo, hi
+def _interval(r: TableReader, name: str) -> tuple[float, float]:
+    lo, hi = _floats(r, name, 2)
+    if lo >= hi:
+        raise r.fail(name, f"expected [low, high] with low < high, got [{lo}, {hi}]")
+    return lo, hi
 
 
-def _loop(r: _Reader, outer: bool) -> LoopConfig:
+def _floats(r: TableReader, name: str, length: int) -> tuple[float, ...]:
+    """``length`` numbers > 0, as the tuple the frozen config classes hold."""
+    return tuple(float(v) for v in r.vector(name, length, positive=True))
+
+
+def _loop(r: TableReader, outer: bool) -> LoopConfig:
     np_ = r.integer("np", lo=1, hi=200)
     nc = r.integer("nc", lo=1, hi=200)
     if nc > np_:
@@ -240,9 +161,9 @@ def _loop(r: _Reader, outer: bool) -> LoopConfig:
             r1=r1,
             r2=r2,
             terminal=terminal,
-            error_scale=r.vector("error_scale", 6, positive=True),
+            error_scale=_floats(r, "error_scale", 6),
             velocity_fraction=r.number("velocity_fraction", lo=0.0, hi=1.0, lo_open=True),
-            velocity_cap=r.vector("velocity_cap", 6, positive=True),
+            velocity_cap=_floats(r, "velocity_cap", 6),
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
         )
     return LoopConfig(
@@ -258,7 +179,7 @@ def _loop(r: _Reader, outer: bool) -> LoopConfig:
 
 def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -> ControllerConfig:
     """Validate a parsed TOML mapping into a :class:`ControllerConfig`."""
-    top = _Reader(data, "", source)
+    top = TableReader(data, "", source, ControllerConfigError)
     c = top.table("control")
     a = top.table("adaptive")
     s = top.table("solver")
@@ -273,11 +194,11 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
         gamma_max_ratio=g_max,
         phi_min=a.number("phi_min", lo=0.0, hi=1.0),
         dead_zone=a.number("dead_zone", lo=0.0),
-        structure=a.choice("structure", ("diagonal", "full")),
+        structure=a.string("structure", ("diagonal", "full")),
         min_excitation=a.number("min_excitation", lo=0.0),
         lag_compensation=a.boolean("lag_compensation"),
     )
-    step = t.vector("step", 6, positive=True)
+    step = _floats(t, "step", 6)
     return ControllerConfig(
         control=ControlConfig(
             rate_hz=c.number("rate_hz", lo=0.0, hi=1000.0, lo_open=True),
@@ -304,9 +225,9 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             seed=t.integer("seed", lo=0, hi=2**63 - 1),
             samples=t.integer("samples", lo=2, hi=100_000),
             rounds=t.integer("rounds", lo=1, hi=1000),
-            omega_rad_s=t.interval("omega_rad_s"),
-            zeta=t.interval("zeta"),
-            ti_s=t.interval("ti_s"),
+            omega_rad_s=_interval(t, "omega_rad_s"),
+            zeta=_interval(t, "zeta"),
+            ti_s=_interval(t, "ti_s"),
             duration_s=t.number("duration_s", lo=0.0, lo_open=True),
             substeps=t.integer("substeps", lo=1, hi=1000),
             sine_amplitude_m=t.number("sine_amplitude_m", lo=0.0, lo_open=True),
@@ -320,12 +241,5 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
 def load_controller_config(path: str | Path | None = None) -> ControllerConfig:
     """Load and validate a controller configuration (the shipped defaults when ``path`` is None)."""
     p = Path(path) if path is not None else default_config_path()
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ControllerConfigError("<file>", f"cannot read: {err.strerror}", str(p)) from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ControllerConfigError("<toml>", str(err), str(p)) from err
+    data = read_table_file(p, ControllerConfigError)
     return parse_controller_config(data, str(p))

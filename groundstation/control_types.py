@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.scenario import DOF_NAMES
+
 __all__ = [
     "DOF_NAMES",
     "ControlOutput",
@@ -24,9 +26,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: Order of the six degrees of freedom in eta = [x, y, z, roll, pitch, yaw] (NED, rad)
-#: and in the body velocity nu = [u, v, w, p, q, r] and wrench [X, Y, Z, K, M, N] (Fossen).
-DOF_NAMES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw")
+# DOF_NAMES (protocol.scenario, the mission files' contract): the order of the six degrees of
+# freedom in eta = [x, y, z, roll, pitch, yaw] (NED, rad) and in the body velocity
+# nu = [u, v, w, p, q, r] and wrench [X, Y, Z, K, M, N] (Fossen).
 
 
 @dataclass(frozen=True)

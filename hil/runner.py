@@ -72,7 +72,14 @@ from groundstation.metrics import (
 )
 from groundstation.missions import Mission
 from hil.disturbances import CurrentConfig, WaveConfig
-from hil.dynamics import PlantModel, coriolis_added, coriolis_rb, mass_matrix, plant_model
+from hil.dynamics import (
+    PlantModel,
+    coriolis_added,
+    coriolis_rb,
+    mass_matrix,
+    plant_model,
+    wave_amplitude_from_pose,
+)
 from hil.plant import Plant, PlantConfig, PlantState
 from protocol.vehicle import EscCurve, ServoMap, VehicleDescription, load_vehicle
 
@@ -195,19 +202,6 @@ def _json_clean(x: Any) -> Any:
 
 
 # ---------------------------------------------------------------- physics helpers
-
-
-def wave_amplitude_from_pose(
-    model: PlantModel, pose_amplitude: Sequence[float] | FloatArray, period_s: Sequence[float] | FloatArray
-) -> FloatArray:
-    """Wave force/moment amplitudes (6,) whose open-loop response per DOF has the given pose peak.
-
-    ``A_i = eta_e,i |-M_ii w^2 + j D_lin,ii w|``, w = 2 pi / period (linear, uncoupled DOF).
-    """
-    m = np.diag(mass_matrix(model))
-    d = model.linear_damping
-    w = 2.0 * math.pi / np.asarray(period_s, dtype=np.float64)
-    return np.asarray(pose_amplitude, dtype=np.float64) * np.hypot(m * w * w, d * w)
 
 
 class InnerModelLinearizer:

@@ -122,15 +122,32 @@ class TableReader:
         positive: bool = False,
         nonneg: bool = False,
         allow_inf: bool = False,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
     ) -> float:
-        """A finite number (``allow_inf``: +-inf too), optionally > 0 or >= 0."""
+        """A finite number (``allow_inf``: +-inf too) within the given bounds."""
         value = self.raw(name, _MISSING if default is None else default)
-        return self.check_number(name, value, positive=positive, nonneg=nonneg, allow_inf=allow_inf)
+        return self.check_number(
+            name, value, positive=positive, nonneg=nonneg, allow_inf=allow_inf, lo=lo, hi=hi, lo_open=lo_open
+        )
 
     def check_number(
-        self, name: str, value: Any, *, positive: bool = False, nonneg: bool = False, allow_inf: bool = False
+        self,
+        name: str,
+        value: Any,
+        *,
+        positive: bool = False,
+        nonneg: bool = False,
+        allow_inf: bool = False,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
     ) -> float:
-        """Validate ``value`` as the number ``name`` (booleans are not numbers)."""
+        """Validate ``value`` as the number ``name`` (booleans are not numbers).
+
+        ``positive`` is ``lo=0, lo_open=True``, ``nonneg`` is ``lo=0``; ``hi`` is inclusive.
+        """
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(name, f"expected a number, got {value!r}")
         x = float(value)
@@ -140,6 +157,10 @@ class TableReader:
             raise self.fail(name, f"must be > 0, got {x}")
         if nonneg and x < 0.0:
             raise self.fail(name, f"must be >= 0, got {x}")
+        if lo is not None and (x < lo or (lo_open and x == lo)):
+            raise self.fail(name, f"must be {'>' if lo_open else '>='} {lo}, got {x}")
+        if hi is not None and x > hi:
+            raise self.fail(name, f"must be <= {hi}, got {x}")
         return x
 
     def integer(
