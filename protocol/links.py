@@ -192,29 +192,42 @@ class SerialLink(Link):
         except (serial.SerialException, ValueError) as err:
             self._closed = True
             raise LinkError(f"{path}: cannot open serial device at {baud} baud: {err}") from err
-        self._timeout_s: float | None = 0.0
+        self._fd = int(self._port.fileno())
+        os.set_blocking(self._fd, False)
+
+    # Reads and writes go to the descriptor pyserial opened (non-blocking), with one select
+    # when there is nothing to read or no room to write. Why not ``Serial.read``/``write``:
+    # pyserial reads a chunk as select + read(1) + an in_waiting ioctl + read, and follows every
+    # write with a select (its infinite write timeout); for a 60-byte chunk that was 30-40 us
+    # against 11 us here, on each of the GCS's and the board's link reads.
 
     def _send_internal(self, data: bytes) -> bool:
+        view = memoryview(data)
         try:
-            self._port.write(data)
-        except (serial.SerialException, OSError) as err:
+            while view:
+                try:
+                    n = os.write(self._fd, view)
+                except BlockingIOError:  # the tty's buffer is full: wait until it drains
+                    select.select([], [self._fd], [], 1.0)
+                    continue
+                view = view[n:]
+        except OSError as err:
             raise LinkError(f"{self.name}: write failed: {err}") from err
         return True
 
     def _recv_internal(self, timeout_s: float | None) -> bytes:
-        port = self._port
         try:
-            if timeout_s != self._timeout_s:  # pyserial reconfigures the tty on every timeout change
-                port.timeout = timeout_s
-                self._timeout_s = timeout_s
-            data = port.read(port.in_waiting or 1)
-            if data:
-                more = port.in_waiting
-                if more:
-                    data += port.read(more)
-            return bytes(data)
-        except (serial.SerialException, OSError) as err:
+            ready, _, _ = select.select([self._fd], [], [], timeout_s)
+            if not ready:
+                return b""
+            data = os.read(self._fd, _RECV_SIZE)
+        except BlockingIOError:
+            return b""
+        except (OSError, ValueError) as err:
             raise LinkClosedError(f"{self.name}: read failed (peer gone?): {err}") from err
+        if not data:  # readable with nothing to read: the device hung up
+            raise LinkClosedError(f"{self.name}: read failed (peer gone?): device returned no data")
+        return data
 
     def _fileno_internal(self) -> int | None:
         return int(self._port.fileno())
