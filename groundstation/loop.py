@@ -42,7 +42,7 @@ from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleS
 from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
 from groundstation.estimation import EstimatorConfig, StateEstimator, compile_kernels
 from groundstation.status import StatusLine, format_status
-from groundstation.telemetry import RunCapture, TlogWriter
+from groundstation.telemetry import RunCapture, TelemetryError, TlogWriter
 from protocol.links import Link, LinkError, open_link
 from protocol.mavlink_codec import MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
 from protocol.signing import SigningConfig, load_key, state_path_for
@@ -725,7 +725,10 @@ class _Run:
         self.log.event(self.run_time(self.clock()), "statustext", severity=severity, text=text)
 
     def _load_kernels(self) -> None:
-        self.log.event(0.0, "kernels_ready", wall_s_taken=compile_kernels())
+        taken = compile_kernels()
+        # the run may have ended meanwhile (no board): its log is closed then, nothing to say
+        with contextlib.suppress(TelemetryError):
+            self.log.event(0.0, "kernels_ready", wall_s_taken=taken)
 
     def open(self) -> None:
         # The estimator's numba kernels load (from numba's cache: ~0.5 s; a clean checkout
