@@ -11,7 +11,10 @@ Three small filters share one :class:`StateEstimator`:
   the accelerometer rotated to NED and corrected by pool-camera fixes and depth.
 
 Every correction is chi-square gated and its normalised innovation squared (NIS)
-is kept for :class:`EstimatorHealth`, with the age of every sensor stream.
+is kept for :class:`EstimatorHealth`, with the age of every sensor stream. The
+equations run as numba kernels (``_nb_*``, the default); the numpy methods are the
+reference they are tested against (``StateEstimator(fast=False)``), and decide every
+correction a gate rejects.
 :class:`PerfectState` passes a known state through the same interface, for
 experiments only. Units: SI floats in the core API; the ``*_from_*`` adapters
 convert decoded pymavlink messages (SCALED_IMU: mG, mrad/s, mgauss;
