@@ -165,11 +165,17 @@ def imu_truth(
     """
     nu = np.asarray(nu, dtype=np.float64)
     nu_dot = np.asarray(nu_dot, dtype=np.float64)
-    r = np.asarray(imu_position_m, dtype=np.float64)
-    w = nu[3:]
-    a = nu_dot[:3] + np.cross(w, nu[:3]) + np.cross(nu_dot[3:], r) + np.cross(w, np.cross(w, r))
-    g_body = rotation_matrix(quaternion).T @ np.array([0.0, 0.0, gravity_m_s2])
-    return w.copy(), a - g_body
+    u, v, w_, p, q, r_ = (float(x) for x in nu)
+    rx, ry, rz = (float(x) for x in np.asarray(imu_position_m, dtype=np.float64))
+    dp, dq, dr = (float(x) for x in nu_dot[3:])
+    # The cross products written out on floats: np.cross on 3-vectors costs ~15 us a call and
+    # this runs at 100 Hz in the plant's lockstep loop (4 calls were 0.2 ms of its 0.66 ms a step).
+    wxr = (q * rz - r_ * ry, r_ * rx - p * rz, p * ry - q * rx)
+    ax = nu_dot[0] + (q * w_ - r_ * v) + (dq * rz - dr * ry) + (q * wxr[2] - r_ * wxr[1])
+    ay = nu_dot[1] + (r_ * u - p * w_) + (dr * rx - dp * rz) + (r_ * wxr[0] - p * wxr[2])
+    az = nu_dot[2] + (p * v - q * u) + (dp * ry - dq * rx) + (p * wxr[1] - q * wxr[0])
+    g_body = rotation_matrix(quaternion)[2] * gravity_m_s2  # R^T [0, 0, g] = g (third row of R)
+    return nu[3:].copy(), np.array([ax, ay, az]) - g_body
 
 
 def pressure_truth(

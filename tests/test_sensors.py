@@ -170,3 +170,20 @@ def test_bad_sensor_config_is_refused() -> None:
         SensorConfig(water_density_kg_m3=0.0)
     with pytest.raises(ValueError):
         SensorConfig(field_ned_gauss=np.array([0.2, 0.0]))
+
+
+def test_imu_truth_equals_the_vector_formula_on_random_states() -> None:
+    # imu_truth writes the cross products out on floats (speed); this is the formula with np.cross.
+    from hil.dynamics import rotation_matrix
+
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        nu, nu_dot, r = rng.normal(size=6), rng.normal(size=6), rng.normal(size=3)
+        w = nu[3:]
+        accel = nu_dot[:3] + np.cross(w, nu[:3]) + np.cross(nu_dot[3:], r) + np.cross(w, np.cross(w, r))
+        accel -= rotation_matrix(q).T @ np.array([0.0, 0.0, G])
+        gyro_got, accel_got = imu_truth(q, nu, nu_dot, G, r)
+        np.testing.assert_allclose(gyro_got, w, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(accel_got, accel, rtol=0, atol=1e-12)
