@@ -59,6 +59,9 @@ class LoopConfig:
     accel_fraction: float = 0.5
     delta_tau_fraction: float = 0.25
     tau_fraction: float = 1.0
+    # inner loop: the model carries the ESC's first-order thrust lag as a state driven by the
+    # last "command" or the wrench "delivered" for it; "off": no lag state (docs/controller.md)
+    thrust_lag: str = "off"
 
 
 @dataclass(frozen=True)
@@ -174,6 +177,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
         terminal=terminal,
         delta_tau_fraction=r.number("delta_tau_fraction", lo=0.0, hi=2.0, lo_open=True),
         tau_fraction=r.number("tau_fraction", lo=0.0, hi=1.0, lo_open=True),
+        thrust_lag=r.string("thrust_lag", ("off", "command", "delivered")),
     )
 
 

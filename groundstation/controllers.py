@@ -219,8 +219,13 @@ def _regressor_kernel(
     dtau_out: FloatArray,
     regressor: FloatArray,
     measured: FloatArray,
+    mpc_decay: float,
+    mpc_thrust: FloatArray,
+    dx_inner: FloatArray,
+    lag_in: FloatArray,
 ) -> None:  # pragma: no cover - compiled
-    """The delivered wrench through the ESC lag (see ``CascadeMPC``) and the law's regressor, in place."""
+    """The delivered wrench through the ESC lag (see ``CascadeMPC``), the law's regressor and the
+    inner MPC's state increment ``[du; df]`` (``df``: its thrust-lag state's change), in place."""
     d = applied.shape[0]
     for i in range(d):
         diff = thrust[i] - applied[i]
@@ -231,6 +236,11 @@ def _regressor_kernel(
         regressor[i] = prev_dnu[i] / ra[i]
         regressor[d + i] = dtau_out[i] / rb
         measured[i] = dnu[i] / ra[i]
+        dx_inner[i] = dnu[i]
+        if dx_inner.shape[0] > d:
+            f_new = lag_in[i] + (mpc_thrust[i] - lag_in[i]) * mpc_decay
+            dx_inner[d + i] = f_new - mpc_thrust[i]
+            mpc_thrust[i] = f_new
 
 
 @functools.lru_cache(maxsize=32)
@@ -411,6 +421,30 @@ class CascadeMPC:
         self.phi2_0, self.gamma2_0 = phi2, gamma2
         phi_s, gamma_s = self._to_scaled(phi2, gamma2)
         self._phi_s0, self._gamma_s0 = phi_s, gamma_s
+        # Thrust lag in the inner model ([inner] thrust_lag): the ESC's first-order lag
+        # (vehicle.esc.time_constant_s, the plant's too) as a state f of the inner MPC's model,
+        #   u+ = Phi2 u + Gamma2 (c f + (1 - c) tau),   f+ = a f + (1 - a) tau,
+        # a = e^(-dT/T), c = (T/dT)(1 - a): over a period with held target tau the thrust goes
+        # f -> tau + (f - tau) a and its mean is c f + (1 - c) tau, the wrench the adaptive law's
+        # regressor uses, so [Phi2 Gamma2] keep their meaning. f is estimated from the wrench the
+        # allocation delivered (observe_applied) through the same lag; only u is an output.
+        # With T = dT only 37 % of a command acts within its own period: without the state the
+        # 4-move terminal-equality loop on the undamped sway of the spiral cycled bound to bound
+        # (docs/controller.md, "Limit cycle").
+        self.thrust_lag_source = ic.thrust_lag
+        self.thrust_lag = ic.thrust_lag != "off"
+        t_esc = vehicle.esc.time_constant_s
+        self._mpc_lag_decay = math.exp(-self.dt_s / t_esc) if self.thrust_lag else 0.0
+        self._mpc_lag_mean = (t_esc / self.dt_s) * (1.0 - self._mpc_lag_decay) if self.thrust_lag else 0.0
+        nx_in = 2 * d if self.thrust_lag else d
+        self._phi_in = np.zeros((nx_in, nx_in))
+        self._gamma_in = np.zeros((nx_in, d))
+        if self.thrust_lag:
+            self._phi_in[d:, d:] = self._mpc_lag_decay * np.eye(d)
+            self._gamma_in[d:, :] = (1.0 - self._mpc_lag_decay) * np.eye(d)
+        self._dx_in = np.zeros(nx_in)
+        self._mpc_thrust_s = np.zeros(d)
+        phi_in, gamma_in = self._inner_mpc_model(phi_s, gamma_s)
         g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
         self.outer = IncrementalMPC(
             np.eye(d),
@@ -426,8 +460,9 @@ class CascadeMPC:
             solver=config.solver,
         )
         self.inner = IncrementalMPC(
-            phi_s,
-            gamma_s,
+            phi_in,
+            gamma_in,
+            n_outputs=d,
             np_horizon=ic.np,
             nc_horizon=ic.nc,
             r1=ic.r1,
@@ -513,6 +548,23 @@ class CascadeMPC:
             upper=self._theta_bounds[1],
         )
 
+    def _lag_source(self) -> FloatArray:
+        """What drives the inner MPC's lag state: the last command or the wrench delivered for it."""
+        return self._applied_s if self.thrust_lag_source == "delivered" else self._tau_s
+
+    def _inner_mpc_model(self, phi_s: FloatArray, gamma_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The inner MPC's ``(Phi, Gamma)`` from the scaled ``Phi2, Gamma2``: with the lag state if on.
+
+        Filled into the controller's buffers (``IncrementalMPC.set_model`` keeps copies).
+        """
+        d = len(self._idx)
+        c = self._mpc_lag_mean
+        self._phi_in[:d, :d] = phi_s
+        self._gamma_in[:d, :] = gamma_s * (1.0 - c)
+        if self.thrust_lag:
+            self._phi_in[:d, d:] = gamma_s * c
+        return self._phi_in, self._gamma_in
+
     def _to_scaled(self, phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray]:
         sv, st = self._sv, self._st
         return phi * sv[None, :] / sv[:, None], gamma * st[None, :] / sv[:, None]
@@ -585,8 +637,10 @@ class CascadeMPC:
         self._prev_eff_s = np.zeros(d)
         self._slew_last = False
         self._slew_prev = False
+        self._mpc_thrust_s = np.zeros(d)
+        self._dx_in = np.zeros(self.inner.nx)
         self.estimator = self._new_estimator()
-        self.inner.set_model(self._phi_s0, self._gamma_s0)
+        self.inner.set_model(*self._inner_mpc_model(self._phi_s0, self._gamma_s0))
         self._started = True
 
     # -------------------------------------------------------------- the step
@@ -624,6 +678,7 @@ class CascadeMPC:
             _regressor_kernel(
                 self._applied_s, self._thrust_s, self._prev_eff_s, self._prev_dnu_s, dnu_s, self._ra,
                 self._rb, self._lag_mean, self._lag_decay, self._prev_dtau_s, regressor, measured,
+                self._mpc_lag_decay, self._mpc_thrust_s, self._dx_in, self._lag_source(),
             )  # fmt: skip
         # An update whose data span a slew-limited period is skipped (as the dead zone skips):
         # there the servos swing at their limit and thrust reverses along moving axes, so the
@@ -641,7 +696,7 @@ class CascadeMPC:
             x_tilde_norm = math.sqrt(float(st.x_tilde @ st.x_tilde))
             if st.updated:
                 th_s = self.estimator.theta_hat * self._conv_rs
-                self.inner.set_model(th_s[:, :d], th_s[:, d:])
+                self.inner.set_model(*self._inner_mpc_model(th_s[:, :d], th_s[:, d:]))
 
         # ---- inner loop: body velocity -> wrench
         n_in = self.inner.np_horizon
@@ -649,7 +704,7 @@ class CascadeMPC:
             ref_in = u_ref_seq_s[:n_in]
         else:
             ref_in = np.vstack([u_ref_seq_s, np.repeat(u_ref_seq_s[-1:], n_in - u_ref_seq_s.shape[0], 0)])
-        sol_i = self.inner.solve(dnu_s, nu_s, self._tau_s, ref_in)
+        sol_i = self.inner.solve(self._dx_in, nu_s, self._tau_s, ref_in)  # dx = [du; df] (lag) or du
         tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
 
         self._prev_eta = eta.copy()

@@ -6,6 +6,10 @@ ch. 1-2, as in the paper's eqs. 8-11: the plant ``x_{k+1} = Phi x_k + Gamma v_k`
 
     A = [[Phi, 0], [Phi, I]],  B = [[Gamma], [Gamma]],  C = [0, I],
 
+or, when only the first ``n_outputs`` states are outputs (``y = C_m x``, ``C_m = [I 0]``: the
+inner loop's model with its thrust-lag state), ``A = [[Phi, 0], [C_m Phi, I]]``,
+``B = [[Gamma], [C_m Gamma]]`` (Wang eq. 1.4);
+
 the cost ``(Y - R)' R1 (Y - R) + dV' R2 dV`` over ``Np`` predictions and ``Nc`` moves
 is condensed into a QP in ``dV``, with
 
@@ -26,7 +30,7 @@ is condensed into a QP in ``dV``, with
 Condensing exploits the structure of the augmented model (no powers of the 2n x 2n
 ``A``): with ``T_q = sum_{p<=q} Phi^p`` the prediction is
 ``y_{k+j} = y_k + (T_j - I) dx_k + sum_{l<j} T_{j-1-l} Gamma dv_{k+l}``, a block-Toeplitz
-matrix built from ``Np`` products ``T_q Gamma``. ``set_model`` re-condenses and updates the
+matrix built from ``Np`` products ``C_m T_q Gamma``. ``set_model`` re-condenses and updates the
 OSQP workspace in place (``update(Px=..., Ax=...)``) on a sparsity pattern fixed at setup,
 dense where entries may become zero; ``solve`` updates ``q, l, u`` and warm-starts.
 """
@@ -76,31 +80,34 @@ def _condense_kernel(
     reach_w: FloatArray,
     decoupled: FloatArray,
 ) -> None:  # pragma: no cover - compiled
-    n, m = gamma.shape
-    pw = np.eye(n)
-    nxt = np.zeros((n, n))
-    t = np.zeros((n, n))
+    nx, m = gamma.shape
+    n = s.shape[1]  # outputs: the first n states (C = [I 0])
+    pw = np.eye(nx)
+    nxt = np.zeros((nx, nx))
+    t = np.zeros((nx, nx))
     h = np.zeros((np_h, n, m))
     for q in range(np_h):
-        for i in range(n):
-            for k in range(n):
+        for i in range(nx):
+            for k in range(nx):
                 t[i, k] += pw[i, k]  # T_q
         for i in range(n):
             for k in range(m):
                 acc = 0.0
-                for p in range(n):
+                for p in range(nx):
                     acc += t[i, p] * gamma[p, k]
-                h[q, i, k] = acc
-        for i in range(n):
-            for k in range(n):
+                h[q, i, k] = acc  # C T_q Gamma
+        for i in range(nx):
+            for k in range(nx):
                 acc = 0.0
-                for p in range(n):
+                for p in range(nx):
                     acc += pw[i, p] * phi[p, k]
                 nxt[i, k] = acc
-        for i in range(n):
-            for k in range(n):
+        for i in range(nx):
+            for k in range(nx):
                 pw[i, k] = nxt[i, k]  # Phi^(q+1)
-                s[q, i, k] = t[i, k] + pw[i, k] - (1.0 if i == k else 0.0)  # T_{q+1} - I
+        for i in range(n):
+            for k in range(nx):
+                s[q, i, k] = t[i, k] + pw[i, k] - (1.0 if i == k else 0.0)  # C (T_{q+1} - I)
     theta[:, :] = 0.0
     for j in range(np_h):
         for lc in range(min(j + 1, nc)):
@@ -179,13 +186,14 @@ def _vectors_kernel(
     decoupled: FloatArray,
 ) -> None:  # pragma: no cover - compiled
     np_h, n = ref.shape
+    nx = dx.shape[0]
     m = v_prev.shape[0]
     nz = nc * m
     err = np.empty(np_h * n)
     for j in range(np_h):
         for i in range(n):
             acc = y[i] - ref[j, i]
-            for k in range(n):
+            for k in range(nx):
                 acc += s[j, i, k] * dx[k]
             err[j * n + i] = acc
     # q = 2 Theta' W1 err, row by row: theta is C-ordered, so this walks it contiguously and
@@ -255,6 +263,7 @@ def _post_kernel(
     full: bool,
 ) -> float:  # pragma: no cover - compiled
     np_h, n = ref.shape
+    nx = dx.shape[0]
     m = v_prev.shape[0]
     for k in range(nc):
         for i in range(m):
@@ -271,7 +280,7 @@ def _post_kernel(
             continue  # only the terminal row is wanted
         for i in range(n):
             acc = y[i]
-            for k in range(n):
+            for k in range(nx):
                 acc += s[j, i, k] * dx[k]
             for kk in range(nc):
                 for ii in range(m):
@@ -282,12 +291,20 @@ def _post_kernel(
     return gap
 
 
-def augmented_model(phi: FloatArray, gamma: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Wang's augmented (A, B, C) of ``x+ = Phi x + Gamma v``, ``y = x`` (paper eq. 8)."""
-    n = gamma.shape[0]
-    a = np.block([[phi, np.zeros((n, n))], [phi, np.eye(n)]])
-    b = np.vstack([gamma, gamma])
-    c = np.hstack([np.zeros((n, n)), np.eye(n)])
+def augmented_model(
+    phi: FloatArray, gamma: FloatArray, n_outputs: int | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Wang's augmented (A, B, C) of ``x+ = Phi x + Gamma v``, ``y = C_m x`` (paper eq. 8).
+
+    ``C_m = [I 0]`` selects the first ``n_outputs`` states (all of them by default, ``y = x``):
+    ``A = [[Phi, 0], [C_m Phi, I]]``, ``B = [[Gamma], [C_m Gamma]]``, ``C = [0, I]`` (Wang 2009, eq. 1.4).
+    """
+    nx = gamma.shape[0]
+    ny = nx if n_outputs is None else n_outputs
+    cm = np.eye(ny, nx)
+    a = np.block([[phi, np.zeros((nx, ny))], [cm @ phi, np.eye(ny)]])
+    b = np.vstack([gamma, cm @ gamma])
+    c = np.hstack([np.zeros((ny, nx)), np.eye(ny)])
     return a, b, c
 
 
@@ -306,7 +323,12 @@ class MpcSolution:
 
 
 class IncrementalMPC:
-    """A condensed incremental MPC for ``x+ = Phi x + Gamma v``, ``y = x``, solved by OSQP."""
+    """A condensed incremental MPC for ``x+ = Phi x + Gamma v``, ``y = x[:n_outputs]``, solved by OSQP.
+
+    ``n_outputs`` (default: every state) lets the model carry states that are not tracked, such
+    as the inner loop's thrust-lag state: weights, reference and the terminal equality act on
+    the outputs only; ``solve`` takes the whole state increment ``dx`` and the outputs ``y``.
+    """
 
     def __init__(
         self,
@@ -323,15 +345,20 @@ class IncrementalMPC:
         terminal: bool,
         solver: SolverConfig,
         use_extension: bool = True,
+        n_outputs: int | None = None,
     ) -> None:
         phi_a = np.array(phi, dtype=np.float64)
         gamma_a = np.array(gamma, dtype=np.float64)
-        n, m = gamma_a.shape
-        if phi_a.shape != (n, n):
-            raise ValueError(f"phi must be {n}x{n}, got {phi_a.shape}")
+        nx, m = gamma_a.shape
+        if phi_a.shape != (nx, nx):
+            raise ValueError(f"phi must be {nx}x{nx}, got {phi_a.shape}")
         if not 1 <= nc_horizon <= np_horizon:
             raise ValueError(f"need 1 <= nc <= np, got nc={nc_horizon}, np={np_horizon}")
-        self.n, self.m = n, m
+        n = nx if n_outputs is None else int(n_outputs)
+        if not 1 <= n <= nx:
+            raise ValueError(f"need 1 <= n_outputs <= {nx} states, got {n}")
+        self.n, self.m = n, m  # n: outputs (tracked, weighted, terminal rows)
+        self.nx = nx  # states (the first n are the outputs)
         self.np_horizon, self.nc_horizon = np_horizon, nc_horizon
         self.terminal = terminal
         self._w1 = np.broadcast_to(np.asarray(r1, dtype=np.float64), (n,)).copy()
@@ -356,7 +383,7 @@ class IncrementalMPC:
         self._cols_u = np.array(cols_u, dtype=np.int64)
         # work arrays filled in place by the kernels
         self._theta = np.zeros((np_horizon * n, nz))
-        self._s = np.zeros((np_horizon, n, n))
+        self._s = np.zeros((np_horizon, n, nx))
         self._hess = np.zeros((nz, nz))
         self._px = np.zeros(self._rows_u.shape[0])
         n_rows = (n if terminal else 0) + 2 * nz
@@ -372,7 +399,7 @@ class IncrementalMPC:
         self._condense(phi_a, gamma_a)
         p_mat = self._p_matrix()
         a_mat = self._a_matrix()
-        self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros((np_horizon, n)))
+        self._vectors(np.zeros(nx), np.zeros(n), np.zeros(m), np.zeros((np_horizon, n)))
         self._solver = osqp.OSQP()
         self._solver.setup(
             p_mat,
@@ -468,7 +495,7 @@ class IncrementalMPC:
 
     @property
     def prediction_matrices(self) -> tuple[FloatArray, FloatArray]:
-        """``(S, Theta)``: ``Y = 1 y + S dx + Theta dV`` with S of shape (Np, n, n)."""
+        """``(S, Theta)``: ``Y = 1 y + S dx + Theta dV`` with S of shape (Np, n_outputs, n_states)."""
         return self._s.copy(), self._theta.copy()
 
     def _run(self, lo: FloatArray, up: FloatArray) -> tuple[FloatArray | None, str, float, int]:
@@ -516,11 +543,20 @@ class IncrementalMPC:
         self._condense(phi_a, gamma_a)
 
     def solve(self, dx: ArrayLike, y: ArrayLike, v_prev: ArrayLike, ref: ArrayLike) -> MpcSolution:
-        """Optimal moves from the augmented state ``[dx; y]``, the last input and ``ref`` (Np, n)."""
+        """Optimal moves from the augmented state ``[dx; y]``, the last input and ``ref`` (Np, n_outputs).
+
+        ``dx`` is the increment of the whole state (``n_states``), ``y`` the outputs.
+        """
         dx_a = np.ascontiguousarray(dx, dtype=np.float64)
         y_a = np.ascontiguousarray(y, dtype=np.float64)
         vp = np.ascontiguousarray(v_prev, dtype=np.float64)
         r = np.ascontiguousarray(ref, dtype=np.float64).reshape(self.np_horizon, self.n)
+        if dx_a.shape != (self.nx,) or y_a.shape != (self.n,) or vp.shape != (self.m,):
+            # the kernels do not bounds-check: a wrong size would read past the arrays
+            raise ValueError(
+                f"need dx ({self.nx},), y ({self.n},), v_prev ({self.m},); "
+                f"got {dx_a.shape}, {y_a.shape}, {vp.shape}"
+            )
         t0 = time.perf_counter_ns()
         self._vectors(dx_a, y_a, vp, r)
         relaxed = self.terminal and self._flag[0] == 0.0

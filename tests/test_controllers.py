@@ -47,8 +47,8 @@ def _raw_config() -> dict:
 
 
 def _window(t_s: float, eta_ref: np.ndarray, horizon: int, dt_s: float) -> ReferenceWindow:
-    ts = t_s + dt_s * np.arange(horizon + 1)
-    return ReferenceWindow(ts, np.tile(eta_ref, (horizon + 1, 1)))
+    ts = np.asarray(t_s + dt_s * np.arange(horizon + 1), dtype=np.float64)
+    return ReferenceWindow(ts, np.tile(eta_ref, (horizon + 1, 1)).astype(np.float64))
 
 
 # ------------------------------------------------------------------ configuration
@@ -191,8 +191,8 @@ def test_step_contract(vehicle: VehicleDescription, config: ControllerConfig, na
     for key in ("solve_time_us_outer", "solve_time_us_inner", "qp_status"):
         assert key in out.internals
     if name != "pid":
-        assert out.internals["theta_hat"].shape == (len(dofs), 2 * len(dofs))
-        assert out.internals["u_ref"].shape == (6,)
+        assert np.shape(out.internals["theta_hat"]) == (len(dofs), 2 * len(dofs))
+        assert np.shape(out.internals["u_ref"]) == (6,)
         assert out.internals["qp_status"] in (0.0, 1.0)
 
 
@@ -259,8 +259,8 @@ def test_ffampc_feedforward_uses_j_of_eta(vehicle: VehicleDescription, config: C
     fixed = make_controller("mpc", vehicle, (0, 1, 5), config)
     state = VehicleState(0.0, np.array([0.0, 0.0, 0.0, 0.0, 0.0, math.pi / 2]), np.zeros(6))
     target = np.array([0.0, 0.3, 0.0, 0.0, 0.0, math.pi / 2])  # go east = body +x at this heading
-    u_ff = ff.step(state, _window(0.0, target, ff.horizon, ff.dt_s)).internals["u_ref"]
-    u_mpc = fixed.step(state, _window(0.0, target, fixed.horizon, fixed.dt_s)).internals["u_ref"]
+    u_ff = np.asarray(ff.step(state, _window(0.0, target, ff.horizon, ff.dt_s)).internals["u_ref"])
+    u_mpc = np.asarray(fixed.step(state, _window(0.0, target, fixed.horizon, fixed.dt_s)).internals["u_ref"])
     assert u_ff[0] > 0.0 and abs(u_ff[1]) < 0.1 * u_ff[0]
     assert u_mpc[1] > 0.0 and abs(u_mpc[0]) < 0.1 * u_mpc[1]
 
@@ -363,7 +363,7 @@ def test_yaw_error_takes_the_short_way_across_pi(
     out = ctrl.step(state, _window(0.0, target, ctrl.horizon, ctrl.dt_s))
     assert out.wrench[5] < 0.0  # turn to negative yaw (the short way), not +6.18 rad
     if name != "pid":
-        assert -1.0 < out.internals["u_ref"][5] < 0.0
+        assert -1.0 < np.asarray(out.internals["u_ref"])[5] < 0.0
 
 
 def _lagged_closed_loop(
@@ -417,3 +417,39 @@ def test_adaptation_learns_the_delivered_wrench_through_the_esc_lag(
     ctrl = make_controller("ffampc", vehicle, CASES["4dof"], config)
     with pytest.raises(ValueError):
         ctrl.observe_applied(np.zeros(3))
+
+
+@pytest.mark.parametrize("case", ["4dof", "6dof"])
+def test_inner_model_with_thrust_lag_is_the_zoh_of_the_lagged_plant(
+    vehicle: VehicleDescription, config: ControllerConfig, case: str
+) -> None:
+    """``[inner] thrust_lag``: the inner MPC's (Phi, Gamma) on [u; f] against the exact ZOH of
+    ``M u' = -D_lin u + f``, ``T f' = tau - f`` (T = the description's ESC time constant)."""
+    import scipy.linalg
+
+    inner = dataclasses.replace(config.inner, thrust_lag="command")
+    ctrl = make_controller("ffampc", vehicle, CASES[case], dataclasses.replace(config, inner=inner))
+    assert isinstance(ctrl, CascadeMPC) and ctrl.inner.nx == 2 * ctrl.inner.n
+    idx = np.array(CASES[case])
+    d, dt, t_esc = len(idx), ctrl.dt_s, vehicle.esc.time_constant_s
+    minv = np.linalg.inv(mass_matrix(vehicle)[np.ix_(idx, idx)])
+    d_lin = np.diag(vehicle.linear_damping)[np.ix_(idx, idx)]
+    big = np.zeros((3 * d, 3 * d))
+    big[:d, :d], big[:d, d : 2 * d] = -minv @ d_lin, minv
+    big[d : 2 * d, d : 2 * d], big[d : 2 * d, 2 * d :] = -np.eye(d) / t_esc, np.eye(d) / t_esc
+    ex = scipy.linalg.expm(big * dt)
+    scale = np.concatenate([ctrl._sv, ctrl._st])  # the controller's scaled units: u / v_max, f / tau_max
+    phi_exact = ex[: 2 * d, : 2 * d] * scale[None, :] / scale[:, None]
+    gamma_exact = ex[: 2 * d, 2 * d :] * ctrl._st[None, :] / scale[:, None]
+    phi, gamma = ctrl.inner._phi, ctrl.inner._gamma
+    undamped = np.concatenate([vehicle.linear_damping[idx] == 0.0, np.ones(d, dtype=bool)])
+    # exact where D_lin = 0 (the mean thrust over the period is what integrates) and for f itself
+    np.testing.assert_allclose(phi[undamped], phi_exact[undamped], atol=1e-12)
+    np.testing.assert_allclose(gamma[undamped], gamma_exact[undamped], atol=1e-12)
+    # damped DOF: Gamma2 x (mean thrust) instead of the exact convolution, O(dT D/M) off
+    np.testing.assert_allclose(phi, phi_exact, atol=2e-3)
+    np.testing.assert_allclose(gamma, gamma_exact, atol=2e-3)
+    # and without the option the inner model has no lag state
+    off = dataclasses.replace(config.inner, thrust_lag="off")
+    plain = make_controller("ffampc", vehicle, CASES[case], dataclasses.replace(config, inner=off))
+    assert isinstance(plain, CascadeMPC) and plain.inner.nx == plain.inner.n == d

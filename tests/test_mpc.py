@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,10 +21,36 @@ def _plant(seed: int, n: int = 4) -> tuple[np.ndarray, np.ndarray]:
     return phi, gamma
 
 
-def _wang_matrices(phi: np.ndarray, gamma: np.ndarray, np_h: int, nc: int) -> tuple[np.ndarray, np.ndarray]:
+def _lag_plant(seed: int, n: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """``_plant`` behind a first-order thrust lag, as the cascade's inner model carries it.
+
+    States ``[u; f]`` (2n), outputs ``u`` (the first n): ``u+ = Phi u + Gamma (c f + (1 - c) v)``,
+    ``f+ = a f + (1 - a) v`` with ``a = e^-1`` (time constant = one period), ``c = 1 - a``.
+    """
+    phi, gamma = _plant(seed, n)
+    a = np.exp(-1.0)
+    c = 1.0 - a
+    big_phi = np.block([[phi, c * gamma], [np.zeros((n, n)), a * np.eye(n)]])
+    big_gamma = np.vstack([(1.0 - c) * gamma, (1.0 - a) * np.eye(n)])
+    return big_phi, big_gamma
+
+
+# the two model shapes every core test runs on: y = x, and outputs = the first half of the states
+MODELS = {"plain": (_plant, None), "lag": (_lag_plant, 4)}
+
+
+def _model(kind: str, seed: int) -> tuple[np.ndarray, np.ndarray, int | None]:
+    make, n_out = MODELS[kind]
+    phi, gamma = make(seed)
+    return phi, gamma, n_out
+
+
+def _wang_matrices(
+    phi: np.ndarray, gamma: np.ndarray, np_h: int, nc: int, n_outputs: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """F and Phi of Wang (2009) eq. 1.11, from explicit powers of the augmented A."""
-    a, b, c = augmented_model(phi, gamma)
-    n = phi.shape[0]
+    a, b, c = augmented_model(phi, gamma, n_outputs)
+    n = c.shape[0]
     m = gamma.shape[1]
     f = np.vstack([c @ np.linalg.matrix_power(a, j) for j in range(1, np_h + 1)])
     th = np.zeros((np_h * n, nc * m))
@@ -50,34 +77,45 @@ def test_augmented_model_is_wangs_form() -> None:
     assert np.allclose(a[n:, n:], np.eye(n)) and np.allclose(a[:n, n:], 0.0)
     assert np.allclose(b, np.vstack([gamma, gamma]))
     assert np.allclose(c, np.hstack([np.zeros((n, n)), np.eye(n)]))
+    # with outputs = the first 4 of 8 states: A = [[Phi, 0], [C_m Phi, I]], B = [[Gamma], [C_m Gamma]]
+    phi, gamma = _lag_plant(0)
+    a, b, c = augmented_model(phi, gamma, 4)
+    assert a.shape == (12, 12) and b.shape == (12, 4) and c.shape == (4, 12)
+    assert np.allclose(a[:8, :8], phi) and np.allclose(a[8:, :8], phi[:4]) and np.allclose(a[:8, 8:], 0.0)
+    assert np.allclose(a[8:, 8:], np.eye(4))
+    assert np.allclose(b, np.vstack([gamma, gamma[:4]]))
+    assert np.allclose(c, np.hstack([np.zeros((4, 8)), np.eye(4)]))
 
 
+@pytest.mark.parametrize("kind", list(MODELS))
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_condensed_prediction_matches_explicit_powers(seed: int) -> None:
-    phi, gamma = _plant(seed)
-    mpc = _mpc(phi, gamma)
-    f, th = _wang_matrices(phi, gamma, 20, 5)
+def test_condensed_prediction_matches_explicit_powers(seed: int, kind: str) -> None:
+    phi, gamma, n_out = _model(kind, seed)
+    mpc = _mpc(phi, gamma, n_outputs=n_out)
+    f, th = _wang_matrices(phi, gamma, 20, 5, n_out)
     s, theta = mpc.prediction_matrices
     assert np.allclose(theta, th, atol=1e-12)
-    n = phi.shape[0]
+    n = mpc.n
     f_free = np.concatenate([np.hstack([s[j], np.eye(n)]) for j in range(20)])
     assert np.allclose(f_free, f, atol=1e-12)
 
 
+@pytest.mark.parametrize("kind", list(MODELS))
 @pytest.mark.parametrize("seed", [3, 4])
-def test_unconstrained_mpc_equals_the_analytic_solution(seed: int) -> None:
+def test_unconstrained_mpc_equals_the_analytic_solution(seed: int, kind: str) -> None:
     rng = np.random.default_rng(seed)
-    phi, gamma = _plant(seed)
+    phi, gamma, n_out = _model(kind, seed)
+    nx = phi.shape[0]
     r1, r2 = 2.0, 0.3
     # tight tolerances: the comparison is about the formulation, not OSQP's default accuracy
     tight = replace(SOLVER, eps_abs=1e-10, eps_rel=1e-10, max_iter=100_000, polishing=True)
     mpc = IncrementalMPC(
         phi, gamma, np_horizon=20, nc_horizon=5, r1=r1, r2=r2, v_min=-1e6, v_max=1e6, dv_max=1e6,
-        terminal=False, solver=tight,
+        terminal=False, solver=tight, n_outputs=n_out,
     )  # fmt: skip
-    f, th = _wang_matrices(phi, gamma, 20, 5)
+    f, th = _wang_matrices(phi, gamma, 20, 5, n_out)
     for _ in range(3):
-        dx, y = 0.1 * rng.standard_normal(4), rng.standard_normal(4)
+        dx, y = 0.1 * rng.standard_normal(nx), rng.standard_normal(4)
         ref = rng.standard_normal((20, 4))
         sol = mpc.solve(dx, y, np.zeros(4), ref)
         xa = np.concatenate([dx, y])
@@ -89,47 +127,51 @@ def test_unconstrained_mpc_equals_the_analytic_solution(seed: int) -> None:
         assert np.allclose(sol.y_pred.reshape(-1), f @ xa + th @ du, atol=1e-6)
 
 
-def test_set_model_updates_in_place_and_matches_a_fresh_setup() -> None:
+@pytest.mark.parametrize("kind", list(MODELS))
+def test_set_model_updates_in_place_and_matches_a_fresh_setup(kind: str) -> None:
     rng = np.random.default_rng(7)
-    phi, gamma = _plant(5)
-    phi2, gamma2 = _plant(6)
-    kw = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True)
+    phi, gamma, n_out = _model(kind, 5)
+    phi2, gamma2, _ = _model(kind, 6)
+    kw = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True, n_outputs=n_out)
     moved = _mpc(phi, gamma, **kw)
-    dx, y, ref = 0.01 * rng.standard_normal(4), 0.1 * rng.standard_normal(4), np.zeros((20, 4))
+    dx, y, ref = 0.01 * rng.standard_normal(phi.shape[0]), 0.1 * rng.standard_normal(4), np.zeros((20, 4))
     moved.solve(dx, y, np.zeros(4), ref)
     moved.set_model(phi2, gamma2)
     a = moved.solve(dx, y, np.zeros(4), ref)
     b = _mpc(phi2, gamma2, **kw).solve(dx, y, np.zeros(4), ref)
     assert np.allclose(a.delta_v, b.delta_v, atol=1e-4)
     # a model whose entries become exactly zero keeps the pattern (pre-allocated entries)
-    moved.set_model(np.diag(np.diag(phi2)), np.diag(np.diag(gamma2)))
+    phi_d, gamma_d = phi2 * np.eye(*phi2.shape), gamma2 * np.eye(*gamma2.shape)  # off-diagonals -> 0
+    moved.set_model(phi_d, gamma_d)
     c = moved.solve(dx, y, np.zeros(4), ref)
-    d = _mpc(np.diag(np.diag(phi2)), np.diag(np.diag(gamma2)), **kw).solve(dx, y, np.zeros(4), ref)
+    d = _mpc(phi_d, gamma_d, **kw).solve(dx, y, np.zeros(4), ref)
     assert np.allclose(c.delta_v, d.delta_v, atol=1e-4)
 
 
+@pytest.mark.parametrize("kind", list(MODELS))
 @pytest.mark.parametrize("seed", [8, 9, 10])
-def test_terminal_constraint_holds_when_reachable(seed: int) -> None:
+def test_terminal_constraint_holds_when_reachable(seed: int, kind: str) -> None:
     rng = np.random.default_rng(seed)
-    phi, gamma = _plant(seed)
-    mpc = _mpc(phi, gamma, v_min=-5.0, v_max=5.0, dv_max=2.0, terminal=True, nc_horizon=5)
+    phi, gamma, n_out = _model(kind, seed)
+    nx = phi.shape[0]
+    kw = dict(v_min=-5.0, v_max=5.0, dv_max=2.0, nc_horizon=5, n_outputs=n_out)
+    mpc = _mpc(phi, gamma, terminal=True, **kw)
     for _ in range(5):
         y = 0.2 * rng.standard_normal(4)
+        dx0 = 0.01 * rng.standard_normal(nx)  # moving, and (lag) the thrust state still changing
         ref = np.tile(y + 0.05 * rng.standard_normal(4), (20, 1))
-        sol = mpc.solve(np.zeros(4), y, np.zeros(4), ref)
+        sol = mpc.solve(dx0, y, np.zeros(4), ref)
         assert sol.status == "solved"
         # y_{k+Nc} from the plant itself, not from the solver's prediction
-        x, v = np.zeros(4), np.zeros(4)
-        yy, xprev = y.copy(), y - x
+        dx, yy = np.array(dx0), np.array(y)
         for dv in sol.delta_v:
-            v = v + dv
-            x_next = phi @ (yy - xprev) + gamma @ dv  # incremental plant: dx+ = Phi dx + Gamma dv
-            xprev, yy = yy, yy + x_next
+            dx = phi @ dx + gamma @ dv  # incremental plant: dx+ = Phi dx + Gamma dv
+            yy = yy + dx[:4]  # outputs: the first 4 states
         assert np.allclose(yy, ref[4], atol=1e-4)
         assert sol.terminal_gap < 1e-4
     # without the constraint the same problem does not land on the reference
-    free = _mpc(phi, gamma, v_min=-5.0, v_max=5.0, dv_max=2.0, terminal=False, nc_horizon=5)
-    sol = free.solve(np.zeros(4), y, np.zeros(4), ref)
+    free = _mpc(phi, gamma, terminal=False, **kw)
+    sol = free.solve(dx0, y, np.zeros(4), ref)
     assert sol.y_pred is not None and np.max(np.abs(sol.y_pred[4] - ref[4])) > 1e-3
 
 
@@ -160,7 +202,7 @@ def test_input_and_increment_bounds_hold_from_outside_the_box() -> None:
 def test_extension_fast_path_equals_the_wrapper() -> None:
     rng = np.random.default_rng(13)
     phi, gamma = _plant(13)
-    kw = dict(v_min=-1.0, v_max=1.0, dv_max=0.3, terminal=True)
+    kw: dict[str, Any] = dict(v_min=-1.0, v_max=1.0, dv_max=0.3, terminal=True)
     fast = _mpc(phi, gamma, **kw)
     slow = IncrementalMPC(
         phi, gamma, np_horizon=20, nc_horizon=5, r1=1.0, r2=0.1, solver=SOLVER, use_extension=False, **kw
@@ -180,6 +222,11 @@ def test_bad_dimensions_are_refused() -> None:
     phi, gamma = _plant(0)
     with pytest.raises(ValueError, match="phi must be"):
         _mpc(phi[:3, :3], gamma)
+    with pytest.raises(ValueError, match="n_outputs"):
+        _mpc(phi, gamma, n_outputs=5)
+    lag = _mpc(*_lag_plant(0), n_outputs=4)
+    with pytest.raises(ValueError, match=r"need dx \(8,\)"):  # the kernels do not bounds-check
+        lag.solve(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((20, 4)))
     with pytest.raises(ValueError, match="nc <= np"):
         _mpc(phi, gamma, nc_horizon=30)
     with pytest.raises(ValueError, match="v_min < v_max"):
@@ -207,7 +254,7 @@ def test_small_model_changes_keep_the_factorised_qp() -> None:
     """``model_update_tol``: below it set_model is skipped; above it the QP follows the model."""
     rng = np.random.default_rng(11)
     phi, gamma = _plant(12)
-    kw = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True)
+    kw: dict[str, Any] = dict(v_min=-2.0, v_max=2.0, dv_max=0.5, terminal=True)
     dx, y, ref = 0.01 * rng.standard_normal(4), 0.1 * rng.standard_normal(4), np.zeros((20, 4))
     mpc = IncrementalMPC(phi, gamma, solver=replace(SOLVER, model_update_tol=1e-4), np_horizon=20,
                          nc_horizon=5, r1=1.0, r2=0.1, **kw)  # fmt: skip

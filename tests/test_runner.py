@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from groundstation.config import load_controller_config
 from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
 from groundstation.controllers import inner_model
 from groundstation.missions import load_mission
@@ -192,8 +194,8 @@ def test_depth_orientation_ffampc_40s_run(vehicle: VehicleDescription) -> None:
     np.testing.assert_allclose(rec.esc_pwm_us[k], [vehicle.esc.pwm_from_thrust(f) for f in rec.force_n[k]])
     assert rec.esc_pwm_us.min() >= vehicle.esc.pwm_min_us and rec.esc_pwm_us.max() <= vehicle.esc.pwm_max_us
     j = res.to_json()
-    keys = ("rmse", "settling_time_s", "oscillation", "steady_state_error", "theta_tilde_norm")
-    keys += ("solve_time_us",)
+    keys: tuple[str, ...] = ("rmse", "settling_time_s", "oscillation", "steady_state_error")
+    keys += ("theta_tilde_norm", "solve_time_us")
     assert set(keys) <= set(j)
     assert set(j["rmse"]) == {"z", "roll", "pitch", "yaw", "total"}
     assert {"time_s", "band", "flagged"} <= set(j["settling_time_s"]["yaw"])
@@ -259,12 +261,28 @@ def test_helix_ffampc_has_no_limit_cycle(vehicle: VehicleDescription) -> None:
     assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
 
 
+@pytest.mark.parametrize("name", ["ffampc", "mpc"])
+def test_inner_thrust_lag_state_ends_the_sine_chatter(vehicle: VehicleDescription, name: str) -> None:
+    # [inner] thrust_lag = "command": the inner model carries the ESC lag. Without it
+    # (thrust_lag = "off", shipped) the 1-DOF surge command of the disturbance-free sine swings
+    # nearly bound to bound: ripple 8.0 N (FF-AMPC) / 20.1 N (MPC) against the 9.99 N bound.
+    cfg = load_controller_config()
+    cfg = dataclasses.replace(cfg, inner=dataclasses.replace(cfg.inner, thrust_lag="command"))
+    opts = RunOptions(controller=name, disturbance=False, controller_config=cfg, theta_tilde=False)
+    res = run_mission(load_mission("sine"), opts, vehicle)
+    bound_n = 0.1 * 9.99  # 10 % of the 1-DOF surge bound (docs/controller.md, attainable box)
+    assert res.metrics["command_ripple"]["x"] <= bound_n, res.metrics["command_ripple"]
+    assert res.metrics["rmse"]["total"] < 0.006, res.metrics["rmse"]  # and it still tracks (4.4 mm)
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="open: the sway limit cycle of the spiral comes from the ESC lag (T = one control period) "
-    "the inner MPC does not model (gone with a 5 ms ESC); sway-pitch's from the servo slew / tilt-limit "
-    "hold in the allocation (present with adaptation off too). docs/controller.md, 'Limit cycle'.",
+    reason="open: what is left of the spiral's 'not delivered' share is the allocation's tilt-limit hold "
+    "(a servo held at 90 deg, residual < 0.2 N on 96 % of those steps); its sway cycle comes from the "
+    "ESC lag and goes with [inner] thrust_lag (7.8 -> 0.85 N ripple), which is not shipped. Sway-pitch's "
+    "from the servo slew / tilt-limit hold (present with adaptation off too). "
+    "docs/controller.md, 'Limit cycle'.",
 )
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
 def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
@@ -314,7 +332,7 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
         "0.05",
     ):
         assert needle in text, needle
-    figs = ("sine_tracking", "theta_tilde_norm", "depth_orientation", "yaw_step")
+    figs: tuple[str, ...] = ("sine_tracking", "theta_tilde_norm", "depth_orientation", "yaw_step")
     figs += ("combined_motion", "helix_spiral")
     for fig in (f"fig_{f}" for f in figs):
         assert (tmp_path / f"{fig}.png").stat().st_size > 5000
