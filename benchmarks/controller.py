@@ -12,7 +12,9 @@ through the real allocation and PWM maps), then replayed into a fresh controller
 therefore takes exactly the same decisions; only ``step`` is timed.
 
 Before/after, in the same run: the same controller with `solver.model_update_tol = 0` (re-condense
-and re-factorise OSQP on every model change, as before the tolerance existed), interleaved.
+and re-factorise OSQP on every model change, as before the tolerance existed), interleaved; and
+the same replay into the controller whose inner model carries the ESC thrust-lag state
+(``[inner] thrust_lag``, docs/controller.md), interleaved as well.
 
 Baseline, measured in the same run on the same replay: the identical cascade whose two
 QPs are cvxpy problems with Parameters for everything that changes (prediction matrix,
@@ -159,16 +161,27 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
         cfg0 = dataclasses.replace(config, solver=dataclasses.replace(config.solver, model_update_tol=0.0))
         before = make_controller("ffampc", vehicle, dofs, cfg0, model_error_pct=20.0)
         assert isinstance(before, CascadeMPC)
+        # the inner model with the ESC thrust-lag state ([inner] thrust_lag = "command", not the
+        # shipped default): same replay, interleaved too. It decides differently (another model),
+        # so its wrenches are not compared; the QP has the same size, the condensing twice the states.
+        lag_name = "delivered" if config.inner.thrust_lag == "command" else "command"
+        cfg_lag = dataclasses.replace(config, inner=dataclasses.replace(config.inner, thrust_lag=lag_name))
+        lag = make_controller("ffampc", vehicle, dofs, cfg_lag, model_error_pct=20.0)
+        assert isinstance(lag, CascadeMPC)
         time_steps(ours, seq[:20])  # warm-up (numba kernels load from cache)
         time_steps(before, seq[:20])
-        t_runs, t_before_runs = [], []
+        time_steps(lag, seq[:20])
+        t_runs, t_before_runs, t_lag_runs = [], [], []
         for _ in range(3):
             t_ours, w_ours = time_steps(ours, seq)
             t_b, w_before = time_steps(before, seq)
+            t_l, _ = time_steps(lag, seq)
             t_runs.append(t_ours)
             t_before_runs.append(t_b)
+            t_lag_runs.append(t_l)
         t_ours = np.concatenate(t_runs)
         t_before = np.concatenate(t_before_runs)
+        t_lag = np.concatenate(t_lag_runs)
         # OSQP's own time per QP, from one more replay's internals
         ours.reset(seq[0][0])
         osqp_us: list[float] = []
@@ -198,6 +211,11 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
                 "p99": float(np.percentile(t_before, 99)),
             },
             "speedup_vs_refactor_every_step": float(np.median(t_before) / np.median(t_ours)),
+            "thrust_lag": {
+                "variant": f"[inner] thrust_lag = {lag_name!r} (shipped: {config.inner.thrust_lag!r})",
+                "step_us": {"median": float(np.median(t_lag)), "p99": float(np.percentile(t_lag, 99))},
+                "over_shipped": float(np.median(t_lag) / np.median(t_ours)),
+            },
             "max_wrench_difference_vs_refactor_every_step": float(np.max(np.abs(w_ours - w_before))),
             "model_updates_skipped_per_step": {
                 "outer": ours.outer.model_updates_skipped / (4 * len(seq) + 20),
