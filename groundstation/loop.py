@@ -1192,7 +1192,9 @@ class _Run:
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
-        self.controller.observe_applied(alloc.wrench)  # the adaptive law learns what was delivered
+        # the adaptive law learns what was delivered, and skips the periods a servo was slew-limited
+        # (as hil/runner.py does: learning across them drove the offline helix's limit cycle)
+        self.controller.observe_applied(alloc.wrench, alloc.slew_limited)
         if health is None:
             with self.est_lock:
                 health = self.estimator.health(tick_start)
@@ -1237,7 +1239,8 @@ class _Run:
         self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
                          overrun=overrun, rx_to_tx_us=rx_to_tx_us, **shares)  # fmt: skip
         self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
-                            saturated=alloc.saturated, wrench=alloc.wrench, seq=seq,
+                            saturated=alloc.saturated, slew_limited=alloc.slew_limited,
+                            wrench=alloc.wrench, seq=seq,
                             time_usec=self.last_setpoint_usec)  # fmt: skip
         if k % max(round(self.rate_hz), 1) == 0:
             self.log_link(t)

@@ -627,3 +627,43 @@ def test_an_error_in_a_step_answered_by_the_receive_thread_ends_the_run(
     events = [e["name"] for e in read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")]
     assert events[-1] == "run_end"
     assert not bench.board.armed  # the safe stop disarmed it
+
+
+@pytest.mark.integration
+def test_the_controller_is_told_which_periods_were_slew_limited(
+    vehicle: VehicleDescription, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The adaptive law must skip slew-limited periods (CascadeMPC.observe_applied's second argument):
+    the loop passes the allocation's ``slew_limited`` with every delivered wrench, as the offline runner.
+    """
+    import groundstation.controllers as controllers
+
+    seen: list[tuple[np.ndarray, bool]] = []
+    make = controllers.make_controller
+
+    def recording(*args: Any, **kwargs: Any) -> Any:
+        ctrl = make(*args, **kwargs)
+        inner = ctrl.observe_applied
+
+        def observe(wrench: Any, slew_limited: bool = False) -> None:
+            seen.append((np.array(wrench, dtype=np.float64), bool(slew_limited)))
+            inner(wrench, slew_limited)
+
+        ctrl.observe_applied = observe  # type: ignore[method-assign]
+        return ctrl
+
+    monkeypatch.setattr(controllers, "make_controller", recording)
+    with running_bench(vehicle, tmp_path, lockstep=True) as b:
+        opts = options(b, tmp_path, lockstep=True, duration_s=1.5, controller="ffampc", mission="sway-pitch")
+        result = run_gcs(opts)
+        time.sleep(0.1)
+        assert b.error is None, b.error
+    assert result.exit_code == EXIT_OK, result.reason
+    allocation = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("allocation")
+    assert len(seen) == len(allocation) == 30
+    flags = [r["slew_limited"] for r in allocation]
+    assert [s for _, s in seen] == flags
+    # the servos start at 0 rad and must tilt for sway and pitch: the first periods are slew-limited
+    assert any(flags) and not all(flags)
+    for (wrench, _), r in zip(seen, allocation, strict=True):
+        np.testing.assert_allclose(wrench, r["wrench"])
