@@ -5,9 +5,14 @@ commands and stops them again:
 
 - the wireless link: a :class:`hil.vlink.VirtualNullModem` (pty pair) with the
   radio's baud pacing and impairments, GCS on end A, board on end B;
-- the vehicle bus: a second, unimpaired and unpaced pty pair carrying python-can's
-  ``serial`` interface (no vcan on these machines, DESIGN section 6), board on A,
-  plant on B;
+- the vehicle bus: an unimpaired, unpaced pty pair carrying python-can's ``serial``
+  wire format (no vcan on these machines, DESIGN section 6), used directly
+  (:class:`hil.vlink.DirectPty`): the board opens the slave path with python-can's
+  ``serial`` interface, the plant works on the master descriptor it inherits
+  (``--can serial:fd:N``); ``UpConfig.relay_links`` puts a relayed null-modem there
+  instead (board on A, plant on B), as before. A radio without pacing or impairments
+  (lockstep) is a direct pty pair the same way: the board on the master (``--link fd:N``),
+  the GCS on the slave path;
 - the pool camera: MAVLink over UDP on loopback, plant -> GCS;
 - ``oat-hil plant``, ``oat-firmware`` and ``oat-gcs`` as ``sys.executable -m ...``
   children, each in its own process group (``start_new_session``), stdout and stderr
@@ -46,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.errors import LauncherError
-from hil.vlink import Impairments, VirtualNullModem
+from hil.vlink import DirectPty, Impairments, VirtualNullModem
 from protocol.capture import RUNLOG_NAME, TLOG_NAME
 from protocol.errors import OatError
 
@@ -110,6 +115,9 @@ class UpConfig:
     grace_s: float = 3.0
     timeout_s: float | None = None
     plot: bool = True
+    # Relay the clean links (the bus; the radio when unimpaired and unpaced) through vlink's
+    # null-modems (two pty pairs and a relay thread) instead of using one pty pair directly.
+    relay_links: bool = False
     gcs_args: tuple[str, ...] = ()
     firmware_args: tuple[str, ...] = ()
     plant_args: tuple[str, ...] = ()
@@ -295,6 +303,8 @@ class SplitSystem:
         self.key_path = self.log_dir / "signing.key"
         self.radio: VirtualNullModem | None = None
         self.bus: VirtualNullModem | None = None
+        self.bus_pty: DirectPty | None = None
+        self.radio_pty: DirectPty | None = None
         self.camera_port: int | None = None
         self.children: dict[str, _Child] = {}
         self.started_wall_s: float | None = None
@@ -325,12 +335,19 @@ class SplitSystem:
                 from protocol.signing import write_key
 
                 write_key(self.key_path, overwrite=True)
-            if self._radio_paths is None:
+            clean_radio = c.radio_impairments() == Impairments(baud=0)
+            if self._radio_paths is None and (c.relay_links or not clean_radio):
                 self.radio = VirtualNullModem(c.radio_impairments(), seed=c.seed).start()
                 self._radio_paths = self.radio.paths
-            if self._bus_paths is None:
+            elif self._radio_paths is None:
+                self.radio_pty = DirectPty().start()
+                self._radio_paths = (self.radio_pty.path, f"fd:{self.radio_pty.master_fd}")
+            if self._bus_paths is None and c.relay_links:
                 self.bus = VirtualNullModem(Impairments(baud=0), seed=c.seed).start()
                 self._bus_paths = self.bus.paths
+            elif self._bus_paths is None:
+                self.bus_pty = DirectPty().start()
+                self._bus_paths = (self.bus_pty.path, f"fd:{self.bus_pty.master_fd}")
             self.camera_port = _free_udp_port() if c.camera else None
             if c.lockstep:
                 # The plant is the clock: it first, then the board that answers it, then the GCS.
@@ -404,7 +421,8 @@ class SplitSystem:
         env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
         try:
             proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True
+                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True,
+                pass_fds=self._inherited_fds(name),
             )
         except OSError as e:
             out.close()
@@ -416,6 +434,14 @@ class SplitSystem:
         self.children[name] = child
         _log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
         return child
+
+    def _inherited_fds(self, name: str) -> tuple[int, ...]:
+        """Descriptors a child inherits: the plant the direct bus pty's master, the board the radio's."""
+        if name == "plant" and self.bus_pty is not None:
+            return (self.bus_pty.master_fd,)
+        if name == "firmware" and self.radio_pty is not None:
+            return (self.radio_pty.master_fd,)
+        return ()
 
     def _wait_started(self, name: str, marker: str, timeout_s: float = 30.0) -> None:
         """Wait until a child printed ``marker`` on stdout (its bus is open), or fail."""
@@ -544,6 +570,9 @@ class SplitSystem:
         for modem in (self.radio, self.bus):
             if modem is not None:
                 modem.stop()
+        for pair in (self.bus_pty, self.radio_pty):
+            if pair is not None:
+                pair.stop()
         self.stopped_wall_s = time.monotonic()
 
     # ------------------------------------------------------------ results
@@ -558,6 +587,11 @@ class SplitSystem:
         if self.bus is not None:
             s = self.bus.stats()
             out["bus"] = {"board_to_plant": asdict(s["a_to_b"]), "plant_to_board": asdict(s["b_to_a"])}
+        elif self.bus_pty is not None:  # no relay to count bytes: the plant's own counters (plant_stats)
+            out["bus"] = {"direct_pty": self._bus_paths[0] if self._bus_paths else None}
+        if self.radio is None and self.radio_pty is not None:
+            out["radio"] = {"direct_pty": self._radio_paths[0] if self._radio_paths else None,
+                            "impairments": asdict(self.config.radio_impairments())}  # fmt: skip
         return out
 
     def plant_stats(self) -> dict[str, Any] | None:

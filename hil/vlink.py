@@ -57,6 +57,7 @@ from numpy.typing import NDArray
 from hil.errors import VlinkConfigError, VlinkError
 
 __all__ = [
+    "DirectPty",
     "DirectionStats",
     "Impairments",
     "VirtualNullModem",
@@ -564,3 +565,61 @@ class VirtualNullModem:
             _log.exception("vlink relay thread failed")
         finally:
             sel.close()
+
+
+class DirectPty:
+    """One pty pair without a relay: the master descriptor for a child to inherit, the slave path.
+
+    The clean, unpaced links of :mod:`hil.launcher` (the vehicle bus always, the radio in
+    lockstep without impairments): one process works on :attr:`master_fd` (handed down with
+    ``pass_fds``: ``serial:fd:N`` on the bus, ``fd:N`` for a link), the other opens
+    :attr:`path` as a serial device. Why: a relay reads every write and writes it again, two
+    wake-ups and about 0.15 ms of CPU per lockstep step (benchmarks/fil.py), for a wire that
+    does nothing to the bytes. The owner keeps both ends open, so either client may exit and
+    be started again (no hangup on the other end); what is written while nobody reads waits
+    in the kernel's pty buffer (a few KB), then the writer's bus drops it
+    (``protocol.canbus.WRITE_STALL_S``).
+    """
+
+    def __init__(self) -> None:
+        self.master_fd = -1
+        self.slave_fd = -1
+        self.path = ""
+
+    def start(self) -> DirectPty:
+        """Open the pair (slave in raw mode)."""
+        if self.master_fd >= 0:
+            raise VlinkError("the pty pair is already open")
+        try:
+            self.master_fd, self.slave_fd = os.openpty()
+            tty.setraw(self.slave_fd)
+            os.set_blocking(self.master_fd, False)
+            self.path = os.ttyname(self.slave_fd)
+        except OSError as err:
+            self.stop()
+            raise VlinkError(f"cannot open a pty pair: {err}") from err
+        _log.info("direct pty pair: master fd %d, slave %s", self.master_fd, self.path)
+        return self
+
+    @property
+    def running(self) -> bool:
+        """Whether the pair is open."""
+        return self.master_fd >= 0
+
+    def stop(self) -> None:
+        """Close both ends (idempotent)."""
+        for fd in (self.master_fd, self.slave_fd):
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self.master_fd = self.slave_fd = -1
+
+    def __enter__(self) -> DirectPty:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()

@@ -13,7 +13,9 @@ step k with ``RawImu.timestamp_usec`` = the step's simulated time and transfer i
 transfer id* as the RawImu transfer it answers (:meth:`Received.answers`).
 
 ``IFACE:CHANNEL`` (``virtual:oat0``, ``serial:/dev/pts/5``, ``socketcan:can0``) is parsed
-by :func:`parse_can_spec`, shared by every command through :func:`add_can_arguments`.
+by :func:`parse_can_spec`, shared by every command through :func:`add_can_arguments`;
+``serial:fd:N`` is the serial wire format on a descriptor N inherited from the parent
+process (the master of a pty pair whose slave the peer opens by path: no relay).
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ from __future__ import annotations
 import argparse
 import binascii
 import contextlib
+import fcntl
 import logging
 import math
 import os
 import select
 import struct
+import termios
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -50,6 +54,7 @@ __all__ = [
     "CanSpec",
     "CanSpecError",
     "EscStatus",
+    "FdSerialBus",
     "MagneticField",
     "NodeStatus",
     "RawImu",
@@ -72,6 +77,9 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 ACCEPTED_INTERFACES = ("virtual", "serial", "socketcan")
+FD_CHANNEL_PREFIX = "fd:"  # serial:fd:N, the serial wire format on an inherited descriptor N
+# A write blocked this long (the peer's end open but nobody reading it) drops the rest: as vlink's stall_s.
+WRITE_STALL_S = 1.0
 LOCKSTEP_TRANSFER_ID_MODULO = 32  # DroneCAN transfer ids are 5 bits (DroneCAN spec, tail byte)
 COMMAND_TYPE_PWM = 4  # uavcan.equipment.actuator.Command.COMMAND_TYPE_PWM (DSDL)
 _MAX_ARRAY_COMMANDS = 15  # uavcan.equipment.actuator.ArrayCommand: Command[<=15] (DSDL)
@@ -109,16 +117,30 @@ def parse_can_spec(text: str) -> CanSpec:
     return CanSpec(interface, channel)
 
 
+def _descriptor(channel: str) -> int:
+    text = channel[len(FD_CHANNEL_PREFIX) :]
+    try:
+        fd = int(text)
+    except ValueError:
+        raise CanSpecError(f"serial:{channel}: expected serial:fd:N with N a descriptor number") from None
+    if fd < 0:
+        raise CanSpecError(f"serial:{channel}: descriptor must be >= 0")
+    return fd
+
+
 def open_bus(spec: CanSpec | str, **kwargs: Any) -> can.BusABC:
     """Open a python-can bus (``interface=``, never the deprecated ``bustype=``).
 
     ``serial`` opens a :class:`BufferedSerialBus`: python-can's serial interface with its
     wire format unchanged (a stock ``can.Bus(interface="serial")`` at the other end
-    interoperates), read in chunks and written in batches.
+    interoperates), read in chunks and written in batches. ``serial:fd:N`` opens an
+    :class:`FdSerialBus` on descriptor N, inherited from the parent (a pty master).
     """
     s = parse_can_spec(spec) if isinstance(spec, str) else spec
     kw = dict(kwargs)
     try:
+        if s.interface == "serial" and s.channel.startswith(FD_CHANNEL_PREFIX):
+            return FdSerialBus(_descriptor(s.channel), **kw)
         if s.interface == "serial":
             return BufferedSerialBus(s.channel, **kw)
         return can.Bus(interface=s.interface, channel=s.channel, **kw)
@@ -175,6 +197,9 @@ class BufferedSerialBus(SerialBus):
 
     def __init__(self, channel: str, baudrate: int = 115200, timeout: float = 0.1, **kwargs: Any) -> None:
         super().__init__(channel, baudrate=baudrate, timeout=timeout, **kwargs)
+        self._init_buffers()
+
+    def _init_buffers(self) -> None:
         self._rx = bytearray()
         self._tx = bytearray()
         self._hold = 0
@@ -187,6 +212,8 @@ class BufferedSerialBus(SerialBus):
         self.writes = 0
         self.bytes_written = 0
         self.bytes_read = 0
+        self.tx_dropped_bytes = 0  # written to a peer that read nothing for WRITE_STALL_S: dropped
+        self._tx_stalled = False
 
     # ------------------------------------------------------------ receive
 
@@ -329,14 +356,30 @@ class BufferedSerialBus(SerialBus):
             self._write_pyserial(data)
             return
         view = memoryview(data)
+        stalled_since: float | None = None
         while view:
             try:
                 n = os.write(fd, view)
             except BlockingIOError:  # the tty's buffer is full: wait until it drains
-                select.select([], [fd], [], 1.0)
+                now = time.monotonic()
+                if stalled_since is None:
+                    stalled_since = now
+                if self._tx_stalled or now - stalled_since >= WRITE_STALL_S:
+                    # Nobody reads the other end (a peer stopped, its end held open by a parent):
+                    # drop the rest, as a UART without flow control would, rather than block forever;
+                    # until a write goes through again, without waiting.
+                    if not self._tx_stalled:
+                        logger.warning("serial bus: the peer has read nothing for %.1f s: dropping output",
+                                       WRITE_STALL_S)  # fmt: skip
+                    self._tx_stalled = True
+                    self.tx_dropped_bytes += len(view)
+                    return
+                select.select([], [fd], [], WRITE_STALL_S)
                 continue
             except OSError as err:
                 raise can.CanOperationError(f"could not write to serial: {err}") from err
+            stalled_since = None
+            self._tx_stalled = False
             view = view[n:]
         self.writes += 1
         self.bytes_written += len(data)
@@ -391,6 +434,63 @@ class BufferedSerialBus(SerialBus):
                 data = bytes(self._tx)
                 self._tx.clear()
                 self._write(data)
+
+
+class _DescriptorPort:
+    """The members of a pyserial ``Serial`` that :class:`BufferedSerialBus` uses, on a bare descriptor."""
+
+    def __init__(self, fd: int) -> None:
+        os.fstat(fd)  # OSError (EBADF) when the descriptor is not open in this process
+        os.set_blocking(fd, False)
+        self._fd = fd
+        self.is_open = True
+
+    def fileno(self) -> int:
+        """The descriptor."""
+        return self._fd
+
+    @property
+    def in_waiting(self) -> int:
+        """Bytes the kernel holds for reading (FIONREAD, as pyserial asks it)."""
+        if not self.is_open:
+            return 0
+        raw = fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0")
+        return int(struct.unpack("I", raw)[0])
+
+    def close(self) -> None:
+        """Close the descriptor (idempotent)."""
+        if self.is_open:
+            self.is_open = False
+            os.close(self._fd)
+
+
+class FdSerialBus(BufferedSerialBus):
+    """:class:`BufferedSerialBus` on a descriptor already open, e.g. a pty master handed down by a parent.
+
+    ``open_bus("serial:fd:N")``. Why: a pty pair used directly (one process on the master it
+    inherited, the other on the slave path through python-can's ``serial`` interface) is a
+    real serial line without a relay in the middle; the relay (:mod:`hil.vlink`) cost two
+    wake-ups and ~0.15 ms of CPU per lockstep step (benchmarks/fil.py). Same wire format,
+    same reads and batched writes; the bus owns (and closes) the descriptor. Input already
+    waiting when the bus opens is discarded, as pyserial's ``open`` discards it on the other end.
+    """
+
+    def __init__(self, fd: int, **kwargs: Any) -> None:
+        kwargs.pop("baudrate", None)  # no line speed on a bare descriptor
+        kwargs.pop("timeout", None)
+        self._ser = _DescriptorPort(fd)
+        self.channel_info = f"python-can serial wire format on descriptor {fd}"
+        self._can_protocol = can.CanProtocol.CAN_20
+        can.BusABC.__init__(self, f"fd:{fd}", **kwargs)
+        self._init_buffers()
+        with contextlib.suppress(BlockingIOError):
+            while os.read(fd, _SER_READ_SIZE):
+                pass
+
+    def shutdown(self) -> None:
+        """Close the descriptor."""
+        can.BusABC.shutdown(self)
+        self._ser.close()
 
 
 def batched(bus: can.BusABC) -> contextlib.AbstractContextManager[None]:

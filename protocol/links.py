@@ -7,6 +7,7 @@ the warning for a link never closed; a backend implements ``_send_internal``,
 scheme registry (pymavlink's connection-string spelling)::
 
     /dev/ttyUSB0, /dev/pts/7   serial device (pyserial; a pty path is a serial device)
+    fd:N                       a descriptor inherited from the parent (a pty master), used as is
     tcp:HOST:PORT              TCP client
     tcpin:HOST:PORT            TCP server, one peer at a time (a new peer replaces the old)
     udpin:HOST:PORT            UDP, bound; replies go to the last sender
@@ -45,6 +46,7 @@ import serial
 from protocol.errors import LinkClosedError, LinkError
 
 __all__ = [
+    "FdLink",
     "Link",
     "LinkClosedError",
     "LinkError",
@@ -234,6 +236,53 @@ class SerialLink(Link):
 
     def _close_internal(self) -> None:
         self._port.close()
+
+
+class FdLink(SerialLink):
+    """A descriptor already open, inherited from the parent: the master end of a pty pair whose
+    slave the peer opens as a serial device (``hil.vlink.DirectPty``: a clean link with no relay).
+
+    Reads and writes as :class:`SerialLink`'s; there is no line speed to set. Input already
+    waiting when the link opens is discarded, as pyserial's ``open`` discards it (a board
+    restarted on the same pair must not act on what its predecessor left unread). The link
+    owns the descriptor and closes it.
+    """
+
+    def __init__(self, fd: int) -> None:
+        # not SerialLink.__init__: that opens a device by path through pyserial
+        Link.__init__(self, f"fd:{fd}")
+        self.baud = 0
+        try:
+            os.fstat(fd)
+            os.set_blocking(fd, False)
+        except OSError as err:
+            self._closed = True
+            raise LinkError(f"fd:{fd}: not an open descriptor: {err}") from err
+        self._fd = fd
+        try:
+            while os.read(fd, _RECV_SIZE):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def _fileno_internal(self) -> int | None:
+        return self._fd
+
+    def _close_internal(self) -> None:
+        try:
+            os.close(self._fd)
+        except OSError:
+            pass
+
+
+def _open_fd(rest: str, baud: int) -> Link:
+    try:
+        fd = int(rest)
+    except ValueError:
+        raise LinkError(f"fd:{rest}: expected fd:N with N a descriptor number") from None
+    if fd < 0:
+        raise LinkError(f"fd:{rest}: descriptor must be >= 0")
+    return FdLink(fd)
 
 
 # ---------------------------------------------------------------- sockets
@@ -603,6 +652,7 @@ _SCHEMES: dict[str, LinkOpener] = {
     "udpin": lambda rest, baud: UdpLink(*_host_port(rest, "udpin"), listen=True),
     "udpout": lambda rest, baud: UdpLink(*_host_port(rest, "udpout"), listen=False),
     "memory": _open_memory,
+    "fd": _open_fd,
     "serial": lambda rest, baud: SerialLink(rest, baud),
 }
 

@@ -25,6 +25,7 @@ from protocol.canbus import (
     CanSpec,
     CanSpecError,
     EscStatus,
+    FdSerialBus,
     MagneticField,
     NodeStatus,
     RawImu,
@@ -509,6 +510,76 @@ def test_serial_interface_over_a_pty_pair() -> None:
         a.shutdown()
         b.shutdown()
         modem.close()
+
+
+def test_fd_bus_on_a_pty_master_talks_to_stock_python_can_on_the_slave() -> None:
+    """``serial:fd:N``: the master of one pty pair against python-can's own ``serial`` on its slave."""
+    pty = RawPty()
+    os.write(pty.master, b"left over by a previous reader")  # waiting before the bus opens: discarded
+    master = os.dup(pty.master)
+    ours = open_bus(f"serial:fd:{master}", baudrate=115200)
+    stock = can.Bus(interface="serial", channel=pty.path, timeout=0.05)
+    try:
+        assert isinstance(ours, FdSerialBus) and ours.fileno() == master
+        ours_node, stock_node = CanNode(ours, 30), CanNode(stock, 10)
+        imu = RawImu(42_000, (0.5, -0.5, 0.25), (0.0, 0.0, 9.8125))  # 7 frames in one write
+        with batched(ours):
+            ours_node.send(imu, transfer_id=lockstep_transfer_id(3))
+            ours_node.send(StaticPressure(101_325.0))
+        received = []
+        for _ in range(100):  # the stock bus returns None per idle read
+            got = stock_node.recv_transfer(0.05)
+            if got is not None:
+                received.append(got)
+            if len(received) == 2:
+                break
+        assert [r.message for r in received] == [imu, StaticPressure(101_325.0)]
+        assert received[0].transfer_id == 3
+        cmd = ActuatorCommand(tuple((i, 1500.0 + 10 * i) for i in range(8)))
+        stock_node.send(cmd)
+        assert ours_node.recv(2.0) == cmd
+        assert ours.bytes_received == ours.bytes_read > 0 and ours.garbage_bytes == 0
+        assert ours_node.stats.dropped == 0 and stock_node.stats.dropped == 0
+    finally:
+        stock.shutdown()
+        ours.shutdown()
+        pty.close()
+    with pytest.raises(OSError):
+        os.fstat(master)  # the bus closed the descriptor it was handed
+
+
+def test_fd_bus_refuses_a_bad_descriptor() -> None:
+    r, w = os.pipe()
+    os.close(r)
+    os.close(w)
+    with pytest.raises(CanSpecError, match=f"fd:{r}"):
+        open_bus(f"serial:fd:{r}")
+    with pytest.raises(CanSpecError, match="descriptor number"):
+        open_bus("serial:fd:three")
+
+
+def test_a_write_nobody_reads_is_dropped_after_the_stall_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The peer's end held open but never read: the sender drops (and counts) instead of blocking."""
+    monkeypatch.setattr("protocol.canbus.WRITE_STALL_S", 0.05)
+    pty = RawPty()  # the slave stays open and unread
+    bus = open_bus(f"serial:fd:{os.dup(pty.master)}")
+    try:
+        assert isinstance(bus, FdSerialBus)
+        frame = can.Message(arbitration_id=0x1803EB1E, data=bytes(8), is_extended_id=True)
+        done = threading.Event()
+
+        def flood() -> None:
+            for _ in range(20_000):  # 380 kB: far more than a pty buffers
+                bus.send(frame)
+            done.set()
+
+        threading.Thread(target=flood, daemon=True).start()
+        assert done.wait(20.0), "a write to an unread pty blocked"
+        assert bus.tx_dropped_bytes > 0
+        assert bus.bytes_written + bus.tx_dropped_bytes >= 20_000 * 19 - 19
+    finally:
+        bus.shutdown()
+        pty.close()
 
 
 def test_serial_line_garbage_is_counted() -> None:

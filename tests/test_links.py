@@ -12,6 +12,7 @@ import pytest
 
 import protocol.links as links_module
 from protocol.links import (
+    FdLink,
     Link,
     LinkClosedError,
     LinkError,
@@ -170,6 +171,47 @@ def test_serial_link_on_a_real_pty(opened: list[Link]) -> None:
         link.recv(0.5)
     link.close()
     os.close(slave)
+
+
+def test_fd_link_on_a_pty_master_against_a_serial_link_on_its_slave(opened: list[Link]) -> None:
+    """``fd:N`` (the board on an inherited pty master) with the GCS's serial device on the slave."""
+    master, slave = os.openpty()
+    try:
+        gcs = open_link(os.ttyname(slave), 115200)
+        opened.append(gcs)
+        gcs.send(b"stale: sent before the board opened")  # discarded on open, as pyserial does
+        time.sleep(0.05)
+        fd = os.dup(master)
+        board = open_link(f"fd:{fd}")
+        opened.append(board)
+        assert isinstance(board, FdLink) and board.fileno() == fd
+        tx, rx = MavCodec(1, 1), MavCodec(255, 190)
+        frames = b"".join(tx.encode(mavlink.MAVLink_heartbeat_message(12, 3, 0, 0, 4, 3)) for _ in range(5))
+        board.send(frames)
+        assert len(rx.decode(_recv_exactly(gcs, len(frames)))) == 5
+        gcs.send(b"setpoint")
+        assert _recv_exactly(board, 8) == b"setpoint"
+        assert board.stats.bytes_in == 8 and board.stats.bytes_out == len(frames)
+        board.close()
+        with pytest.raises(OSError):
+            os.fstat(fd)  # the link owned the descriptor
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.parametrize("spec", ["fd:x", "fd:-1"])
+def test_fd_link_bad_numbers_are_clear_errors(spec: str) -> None:
+    with pytest.raises(LinkError, match="fd:"):
+        open_link(spec)
+
+
+def test_fd_link_on_a_closed_descriptor_is_a_clear_error() -> None:
+    r, w = os.pipe()
+    os.close(r)
+    os.close(w)
+    with pytest.raises(LinkError, match="not an open descriptor"):
+        open_link(f"fd:{r}")
 
 
 def test_serial_link_missing_device_is_a_clear_error() -> None:

@@ -1,10 +1,12 @@
 """Integration tests of the split system: plant, oat-firmware and oat-gcs as three OS processes.
 
-Links are real: the wireless link and the vehicle bus are pty pairs relayed by
-``hil.vlink.VirtualNullModem`` (CAN through python-can's ``serial`` interface on the
-bus pair), the camera is MAVLink over UDP on loopback. Each test runs a short mission
-in real time (lockstep where it is asked for explicitly); the figures asserted come
-from the plant's truth log or the GCS's own capture, never from the test itself.
+Links are real: the wireless link is a pty pair relayed by ``hil.vlink.VirtualNullModem``
+(in lockstep, unimpaired: one pty pair used directly), the vehicle bus one pty pair used
+directly (``hil.vlink.DirectPty``: the board on the slave through python-can's ``serial``
+interface, the plant on the master it inherits), the camera is MAVLink over UDP on
+loopback. Each test runs a short mission in real time (lockstep where it is asked for
+explicitly); the figures asserted come from the plant's truth log or the GCS's own capture,
+never from the test itself.
 """
 
 from __future__ import annotations
@@ -83,8 +85,11 @@ def _assert_all_stopped(system: SplitSystem) -> None:
     for name, child in system.children.items():
         assert child.proc.poll() is not None, f"{name} still running"
         assert _group_gone(child.proc.pid), f"{name}'s process group still has members"
-    assert system.radio is not None and not system.radio.running
-    assert system.bus is not None and not system.bus.running
+    # each link is a relayed null-modem or a pty pair used directly (hil.vlink.DirectPty): closed
+    radio = system.radio if system.radio is not None else system.radio_pty
+    bus = system.bus if system.bus is not None else system.bus_pty
+    assert radio is not None and not radio.running
+    assert bus is not None and not bus.running
 
 
 # ---------------------------------------------------------------- the CLI, depth-orientation

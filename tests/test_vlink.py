@@ -23,7 +23,7 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.vlink import Impairments, VirtualNullModem, VlinkConfigError, VlinkError, byte_time_s
+from hil.vlink import DirectPty, Impairments, VirtualNullModem, VlinkConfigError, VlinkError, byte_time_s
 
 
 def _open_fds() -> set[str]:
@@ -355,6 +355,36 @@ def test_clients_may_close_and_reopen(no_leaks: None) -> None:
             pa.close()
             pb.close()
         assert modem.running
+
+
+def test_direct_pty_carries_python_can_between_its_master_and_a_reopened_slave(no_leaks: None) -> None:
+    """DirectPty: a bus on the (inherited) master, python-can's serial interface on the slave path,
+    the slave's client closing and coming back (the pair stays open: no hangup)."""
+    from protocol.canbus import CanNode, RawImu, open_bus
+
+    with DirectPty() as pair:
+        assert pair.running and pair.path.startswith("/dev/")
+        plant = open_bus(f"serial:fd:{os.dup(pair.master_fd)}")
+        try:
+            plant_node = CanNode(plant, 30)
+            for i in range(2):  # the board's process, started twice
+                board = can.Bus(interface="serial", channel=pair.path, timeout=0.05)
+                try:
+                    board_node = CanNode(board, 10)
+                    imu = RawImu(1000 * (i + 1), (0.5, -0.5, 0.25), (0.0, 0.0, 9.8125))
+                    plant_node.send(imu)
+                    got = None
+                    for _ in range(100):
+                        got = board_node.recv(0.05)
+                        if got is not None:
+                            break
+                    assert got == imu
+                finally:
+                    board.shutdown()
+        finally:
+            plant.shutdown()
+    assert not pair.running
+    pair.stop()  # idempotent
 
 
 def test_symlinks_made_and_removed(tmp_path: Path, no_leaks: None) -> None:
