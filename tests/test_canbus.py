@@ -8,6 +8,7 @@ import select
 import threading
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import dronecan
@@ -620,7 +621,9 @@ def _reference_frames(message: CanMessage, node: int, tid: int) -> list[tuple[in
 def _reference_decode(frames: list[can.Message]) -> CanMessage:
     t = dronecan.transport.Transfer()
     t.from_frames([dronecan.transport.Frame(f.arbitration_id, f.data) for f in frames])
-    return type_by_name[t.payload._type.full_name].from_dsdl(t.payload)  # type: ignore[no-any-return]
+    cls: Any = type_by_name[t.payload._type.full_name]
+    result: CanMessage = cls.from_dsdl(t.payload)
+    return result
 
 
 type_by_name = {
@@ -650,7 +653,7 @@ def _same(a: object, b: object) -> bool:
     if isinstance(a, tuple) and isinstance(b, tuple):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     if hasattr(a, "__dataclass_fields__") and type(a) is type(b):
-        return all(_same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)  # type: ignore[attr-defined]
+        return all(_same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)
     return a == b
 
 

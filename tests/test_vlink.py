@@ -332,12 +332,12 @@ def test_python_can_serial_interface_on_both_ends(no_leaks: None) -> None:
             ]
             for msg in sent:
                 bus_a.send(msg)
-            got = []
+            got: list[can.Message] = []
             deadline = time.monotonic() + 10.0
             while len(got) < len(sent) and time.monotonic() < deadline:
-                msg = bus_b.recv(timeout=0.5)
-                if msg is not None:
-                    got.append(msg)
+                rx = bus_b.recv(timeout=0.5)
+                if rx is not None:
+                    got.append(rx)
             bus_b.send(can.Message(arbitration_id=0x42, data=b"back", is_extended_id=False))
             reply = bus_a.recv(timeout=2.0)
     assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got] == [
@@ -449,7 +449,7 @@ def test_bad_seed_is_refused_before_any_pty_is_opened(seed: object) -> None:
         with pytest.raises(VlinkConfigError, match="seed"):
             VirtualNullModem(seed=seed)  # type: ignore[arg-type]
         gc.collect()
-    assert VirtualNullModem(seed=np.int64(3)).seed == 3  # numpy integers are integers
+    assert VirtualNullModem(seed=np.int64(3)).seed == 3  # type: ignore[arg-type]  # numpy integers are integers
 
 
 def test_cli_prints_paths_writes_file_relays_and_reports_on_sigterm(tmp_path: Path) -> None:
