@@ -66,13 +66,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="override the mission duration")
     p.add_argument(
+        "--vision",
         "--camera",
+        dest="camera",
         default=None,
         metavar="URL",
-        help="pool camera link (e.g. udpin:127.0.0.1:14560): ATT_POS_MOCAP / VISION_POSITION_ESTIMATE",
+        help="pool camera link, e.g. udpin:127.0.0.1:14560 (ATT_POS_MOCAP / VISION_POSITION_ESTIMATE)",
     )
     p.add_argument(
+        "--log-dir",
         "--run-dir",
+        dest="run_dir",
         type=Path,
         default=None,
         metavar="DIR",
