@@ -282,6 +282,12 @@ class EstimatorConfig:
     #: rho g z of the camera's depth (after the first fix when ``require_fix``; else at the surface)
     surface_pressure_pa: float | None = None
     surface_samples: int = 10
+    #: after p0 is taken, keep refining it (running mean) from this many (pressure sample, camera
+    #: fix) pairs taken within ``surface_pair_s`` of each other, then freeze it; 0: never. One
+    #: pair carries the camera's 5 mm as a depth bias (lockstep takes p0 from one sample: the
+    #: board holds its first), 200 pairs 0.35 mm.
+    surface_refine_pairs: int = 200
+    surface_pair_s: float = 0.05
     #: magnetic field in NED (gauss); only its horizontal direction is used (declination)
     mag_ned_gauss: tuple[float, float, float] = (0.2, 0.0, 0.45)
     gyro_noise_rad_s: float = 1.3e-3  # 0.01 deg/s/sqrt(Hz) * sqrt(50 Hz), MPU-9250
@@ -291,8 +297,11 @@ class EstimatorConfig:
     mag_noise_gauss: float = 5e-3  # AK8963 in the MPU-9250: 0.15 uT/LSB, a few LSB of noise
     pressure_noise_pa: float = 30.0  # MS5837-30BA: 0.2 mbar = 20 Pa resolution at OSR 8192
     fix_noise_m: float = 0.005  # pool camera, ~5 mm
-    #: extra velocity random walk absorbing unmodelled acceleration (attitude error x g)
+    #: extra velocity random walk absorbing unmodelled acceleration (attitude error x g): north, east
     velocity_walk_m_s2: float = 0.05
+    #: the same for down: an attitude error d tilts gravity by g sin(d) sideways but shortens it
+    #: only by g (1 - cos(d)) ~ g d^2 / 2 (1 mm/s^2 at 0.8 deg), so the vertical walk is much smaller
+    vertical_velocity_walk_m_s2: float = 0.005
     #: initial standard deviations of the gyro bias (rad/s) and attitude (rad)
     gyro_bias_init_rad_s: float = 0.02
     attitude_init_rad: float = 0.1
@@ -335,6 +344,8 @@ class EstimatorConfig:
                 raise EstimationError(f"EstimatorConfig.{name} must be finite and > 0, got {value}")
         if self.surface_samples < 1:
             raise EstimationError("EstimatorConfig.surface_samples must be >= 1")
+        if self.surface_refine_pairs < 0 or not (self.surface_pair_s >= 0.0):
+            raise EstimationError("EstimatorConfig.surface_refine_pairs and surface_pair_s must be >= 0")
         if self.max_consecutive_rejects < 1:
             raise EstimationError("EstimatorConfig.max_consecutive_rejects must be >= 1")
         if math.hypot(self.mag_ned_gauss[0], self.mag_ned_gauss[1]) <= 0.0:
@@ -511,9 +522,10 @@ def _nb_propagate_position(x: FloatArray, p: FloatArray, f_n: FloatArray, dt: fl
         f[i, 3 + i] = dt
         f[i, 6 + i] = -0.5 * dt * dt
         f[3 + i, 6 + i] = -dt
-    q_v = (par[_P_ACCEL_NOISE] ** 2 + par[_P_VEL_WALK] ** 2) * dt
     fp = f @ p @ f.T
     for i in range(3):
+        walk = par[_P_VEL_WALK_Z] if i == 2 else par[_P_VEL_WALK]
+        q_v = (par[_P_ACCEL_NOISE] * dt) ** 2 + walk**2 * dt
         fp[i, i] += q_v * dt * dt / 3.0
         fp[3 + i, 3 + i] += q_v
         fp[6 + i, 6 + i] += par[_P_ACCEL_BIAS_WALK] ** 2 * dt
@@ -535,6 +547,7 @@ def _nb_correct_position(
 # indices into the parameter vector of the kernels (StateEstimator._par)
 _P_GYRO_NOISE, _P_BIAS_WALK, _P_ACCEL_NOISE, _P_VEL_WALK, _P_ACCEL_BIAS_WALK = 0, 1, 2, 3, 4
 _P_GRAVITY, _P_GATE3, _P_GATE1, _P_MAG_DECL, _P_MAG_NOISE = 5, 6, 7, 8, 9
+_P_VEL_WALK_Z = 10
 #: kernel outcomes: everything applied / the gravity correction not applied / the heading one not
 _NB_DONE, _NB_GRAVITY_LEFT, _NB_HEADING_LEFT = 0, 1, 2
 
@@ -679,11 +692,12 @@ class StateEstimator:
         mag = np.asarray(c.mag_ned_gauss, dtype=np.float64)
         self._mag_declination_rad = math.atan2(mag[1], mag[0])
         self.fast = fast
-        par = np.zeros(10)
+        par = np.zeros(11)
         par[_P_GYRO_NOISE] = c.gyro_noise_rad_s
         par[_P_BIAS_WALK] = c.gyro_bias_walk_rad_s2
         par[_P_ACCEL_NOISE] = c.accel_noise_m_s2
         par[_P_VEL_WALK] = c.velocity_walk_m_s2
+        par[_P_VEL_WALK_Z] = c.vertical_velocity_walk_m_s2
         par[_P_ACCEL_BIAS_WALK] = c.accel_bias_walk_m_s3
         par[_P_GRAVITY] = c.gravity_m_s2
         par[_P_GATE3] = c.gate_3dof
@@ -694,6 +708,11 @@ class StateEstimator:
         self._g_ned = np.array([0.0, 0.0, c.gravity_m_s2])
         self._p0_pa: float | None = c.surface_pressure_pa
         self._p0_samples: list[float] = []
+        # p0 refinement from (pressure, camera fix) pairs: the offsets so far, the unpaired samples
+        self._p0_pairs: list[float] = []
+        self._p0_refining = c.surface_pressure_pa is None and c.surface_refine_pairs > 0
+        self._unpaired_pressure: tuple[float, float] | None = None
+        self._unpaired_fix_z: tuple[float, float] | None = None
         self._stats = _Stats()
         # attitude MEKF: nominal q, bias b; error-state covariance (6x6)
         self._q: FloatArray | None = None
@@ -847,12 +866,32 @@ class StateEstimator:
             if len(self._p0_samples) >= c.surface_samples:
                 self._p0_pa = float(np.mean(self._p0_samples))
                 _log.info("surface pressure taken: %.1f Pa", self._p0_pa)
+                if self._position_known:  # referenced to the camera: these samples are pairs too
+                    self._p0_pairs = list(self._p0_samples)
             return
+        if self._p0_refining:
+            fix = self._unpaired_fix_z
+            if fix is not None and abs(sample.t_s - fix[0]) <= c.surface_pair_s:
+                self._refine_p0(sample.t_s, p, fix[0], fix[1])
+            else:
+                self._unpaired_pressure = (sample.t_s, p)
         depth_m = (p - self._p0_pa) / (c.water_density_kg_m3 * c.gravity_m_s2)
         var = (c.pressure_noise_pa / (c.water_density_kg_m3 * c.gravity_m_s2)) ** 2
         h = np.zeros((1, 9))
         h[0, 2] = 1.0
         self._position_measurement(sample.t_s, h, np.array([depth_m]), np.array([[var]]), "depth")
+
+    def _refine_p0(self, t_p: float, p: float, t_fix: float, z_fix: float) -> None:
+        """One (pressure, camera depth) pair into the running mean of p0; frozen after enough pairs."""
+        c = self.config
+        z_at_p = z_fix + self._x[5] * (t_p - t_fix)  # the camera's depth carried to the pressure's time
+        self._p0_pairs.append(p - c.water_density_kg_m3 * c.gravity_m_s2 * z_at_p)
+        self._p0_pa = float(np.mean(self._p0_pairs))
+        self._unpaired_pressure = self._unpaired_fix_z = None
+        if len(self._p0_pairs) >= c.surface_refine_pairs:
+            self._p0_refining = False
+            _log.info("surface pressure refined over %d camera fixes: %.1f Pa", len(self._p0_pairs),
+                      self._p0_pa)  # fmt: skip
 
     def update_fix(self, fix: PositionFix) -> None:
         """Correct position with a pool-camera fix (NED, m)."""
@@ -861,6 +900,7 @@ class StateEstimator:
             self._stats.invalid += 1
             return
         self._stats.last_t_s["fix"] = fix.t_s
+        accepted_before = self._stats.accepted["fix"]
         if not self._position_known:
             self._x[0:3] = pos
             self._p_pos[0:3, 0:3] = _I3 * self.config.fix_noise_m**2
@@ -873,6 +913,12 @@ class StateEstimator:
             # would compile a second variant of them, ~5 s once)
             h = _H_FIX.copy()
             self._position_measurement(fix.t_s, h, np.array(pos), _I3 * self.config.fix_noise_m**2, "fix")
+        if self._p0_refining and self._p0_pa is not None and self._stats.accepted["fix"] > accepted_before:
+            press = self._unpaired_pressure
+            if press is not None and abs(press[0] - fix.t_s) <= self.config.surface_pair_s:
+                self._refine_p0(press[0], press[1], fix.t_s, float(pos[2]))
+            else:
+                self._unpaired_fix_z = (fix.t_s, float(pos[2]))
         if self.config.fuse_fix_yaw and fix.yaw_rad is not None and math.isfinite(fix.yaw_rad):
             if self._q is not None:
                 self._correct_heading(fix.yaw_rad, self.config.fix_yaw_noise_rad**2, "fix_yaw")
@@ -883,6 +929,9 @@ class StateEstimator:
             raise EstimationError(f"surface pressure must be finite and > 0, got {pressure_pa}")
         self._p0_pa = pressure_pa
         self._p0_samples = []
+        self._p0_pairs = []
+        self._p0_refining = pressure_pa is None and self.config.surface_refine_pairs > 0
+        self._unpaired_pressure = self._unpaired_fix_z = None
 
     # ------------------------------------------------------------ outputs
 
@@ -1153,8 +1202,11 @@ class StateEstimator:
         f[0:3, 3:6] = _I3 * dt
         f[0:3, 6:9] = -_I3 * 0.5 * dt * dt
         f[3:6, 6:9] = -_I3 * dt
-        q_v = (c.accel_noise_m_s2**2 + c.velocity_walk_m_s2**2) * dt
-        q_d = np.diag([q_v * dt * dt / 3.0] * 3 + [q_v] * 3 + [c.accel_bias_walk_m_s3**2 * dt] * 3)
+        noise = (c.accel_noise_m_s2 * dt) ** 2  # one sample's noise integrated over its step
+        q_h = noise + c.velocity_walk_m_s2**2 * dt  # north, east
+        q_z = noise + c.vertical_velocity_walk_m_s2**2 * dt  # down
+        q_v = np.array([q_h, q_h, q_z])
+        q_d = np.diag(np.concatenate([q_v * dt * dt / 3.0, q_v, [c.accel_bias_walk_m_s3**2 * dt] * 3]))
         self._p_pos = f @ self._p_pos @ f.T + q_d
 
     def _correct_position(

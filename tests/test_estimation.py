@@ -73,6 +73,9 @@ class Motion:
     roll_amp_rad: float = math.radians(20.0)
     pitch_amp_rad: float = math.radians(15.0)
     yaw_amp_rad: float = math.radians(60.0)
+    #: a heave wave on top (m, s): the depth-orientation mission's 5 s disturbance, 0 by default
+    heave_wave_m: float = 0.0
+    heave_period_s: float = 5.0
 
     def _ramp(self, t: F) -> tuple[F, F, F]:
         """Smooth start after the still period: s(t) with s, s', s'' (C2)."""
@@ -96,6 +99,15 @@ class Motion:
         val = base + s * f
         der = ds * f + s * df
         der2 = dds * f + 2 * ds * df + s * ddf
+        if self.heave_wave_m:
+            wz = 2.0 * math.pi / self.heave_period_s
+            arg = wz * (t - self.still_s)
+            a, da, dda = (np.where(t > self.still_s, x, 0.0) for x in (
+                self.heave_wave_m * np.sin(arg), self.heave_wave_m * wz * np.cos(arg),
+                -self.heave_wave_m * wz * wz * np.sin(arg)))  # fmt: skip
+            val[:, 2] += s[:, 0] * a
+            der[:, 2] += ds[:, 0] * a + s[:, 0] * da
+            der2[:, 2] += dds[:, 0] * a + 2 * ds[:, 0] * da + s[:, 0] * dda
         return val, der, der2
 
     def truth(self, t: F) -> tuple[F, F, F, F, F]:
@@ -125,8 +137,9 @@ class Streams:
 
 
 def make_streams(
-    motion: Motion, duration_s: float, seed: int, imu_hz: float = 20.0, fix_hz: float = 20.0
-) -> Streams:
+    motion: Motion, duration_s: float, seed: int, imu_hz: float = 20.0, fix_hz: float = 20.0,
+    pressure_hz: float = 20.0, accel_sigma: float = ACCEL_SIGMA,
+) -> Streams:  # fmt: skip
     """Sensor streams with MPU-9250 / Bar30 / camera noise, quantised as SCALED_IMU carries them."""
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration_s, 1.0 / imu_hz)
@@ -136,7 +149,7 @@ def make_streams(
     accel_bias = np.array([0.04, -0.03, 0.05])  # ~5 mg
     gyro = rates + gyro_bias + rng.normal(0, GYRO_SIGMA, rates.shape)
     g_ned = np.array([0.0, 0.0, G])
-    accel = rot.inv().apply(acc - g_ned) + accel_bias + rng.normal(0, ACCEL_SIGMA, acc.shape)
+    accel = rot.inv().apply(acc - g_ned) + accel_bias + rng.normal(0, accel_sigma, acc.shape)
     mag = rot.inv().apply(np.tile(MAG_NED, (len(t), 1))) + rng.normal(0, MAG_SIGMA, acc.shape)
     # the MAVLink path: int16 mG, mrad/s, mgauss
     accel = np.round(accel / (G * 1e-3)) * (G * 1e-3)
@@ -144,7 +157,7 @@ def make_streams(
     mag = np.round(mag / 1e-3) * 1e-3
     imu = [ImuSample(float(t[i]), gyro[i], accel[i], mag[i]) for i in range(len(t))]
 
-    t_p = np.arange(0.0, duration_s, 1.0 / 20.0) + 0.003
+    t_p = np.arange(0.0, duration_s, 1.0 / pressure_hz) + 0.003
     depth = motion.truth(t_p)[0][:, 2]
     p = P0 + RHO * G * depth + rng.normal(0, PRESSURE_SIGMA, t_p.shape)
     pressure = [PressureSample(float(t_p[i]), float(p[i]), 20.0) for i in range(len(t_p))]
@@ -200,6 +213,7 @@ def errors(streams: Streams, states: list[VehicleState], after_s: float) -> dict
         "depth": eta[:, 2] - pos[:, 2],
         "position": np.linalg.norm(eta[:, 0:3] - pos, axis=1),
         "velocity": np.linalg.norm(nu[:, 0:3] - vel_body_true, axis=1),
+        "heave": nu[:, 2] - vel_body_true[:, 2],
         "rates": np.linalg.norm(nu[:, 3:6] - rates, axis=1),
     }
 
@@ -257,6 +271,43 @@ def test_health_is_ok_and_nis_consistent(nominal: tuple[Streams, StateEstimator,
     assert 0.2 < h.nis["fix"] < 3 * 3
     assert 0.1 < h.nis["depth"] < 3 * 1
     assert h.accepted["fix"] > 0.99 * 60 * 20 - 2
+
+
+def test_heave_velocity_at_the_wire_rates_is_good_to_a_few_mm_per_second() -> None:
+    """The body heave velocity the depth controller acts on (issue 6), at the board's default
+    streams: SCALED_IMU 20 Hz, SCALED_PRESSURE 10 Hz, camera 20 Hz; near level with a 5 s heave
+    wave, and the plant's accelerometer noise (hil/sensors.py: 300 ug/sqrt(Hz) x sqrt(92 Hz)).
+
+    An attitude error tilts gravity sideways (first order) but not vertically (second order):
+    the vertical velocity walk is 10x smaller than the horizontal one. With it isotropic (the old
+    tuning, and the accelerometer's per-sample noise taken as a density) heave was 10 mm/s RMS.
+    """
+    motion = Motion(roll_amp_rad=math.radians(3.0), pitch_amp_rad=math.radians(3.0), heave_wave_m=0.05)
+    streams = make_streams(motion, duration_s=60.0, seed=12, pressure_hz=10.0, accel_sigma=0.028)
+    _, states = run(streams)
+    err = errors(streams, states, after_s=motion.still_s)
+    assert rms(err["heave"]) <= 0.007
+    assert rms(err["depth"]) <= 0.003
+    _, isotropic = run(streams, default_config(vertical_velocity_walk_m_s2=0.05))
+    assert rms(errors(streams, isotropic, after_s=motion.still_s)["heave"]) > 1.5 * rms(err["heave"])
+
+
+def test_surface_pressure_taken_from_one_sample_is_refined_against_the_camera() -> None:
+    """Lockstep takes p0 from one pressure sample referenced to one camera fix (the board holds its
+    first sample): that fix's error would stay in every depth. Later (pressure, fix) pairs refine it.
+    """
+    motion = Motion(still_s=5.0)
+    streams = make_streams(motion, duration_s=30.0, seed=21)
+    first = streams.fixes[0]
+    off = PositionFix(first.t_s, first.position_m + np.array([0.0, 0.0, 0.015]))  # a 3 sigma fix
+    biased = Streams(streams.t_imu, streams.imu, streams.pressure, [off, *streams.fixes[1:]], motion)
+    est, refined = run(biased, default_config(surface_samples=1, require_fix=True))  # as oat-gcs
+    _, frozen = run(biased, default_config(surface_samples=1, require_fix=True, surface_refine_pairs=0))
+    bias_refined = float(np.mean(errors(biased, refined, after_s=15.0)["depth"]))
+    bias_frozen = float(np.mean(errors(biased, frozen, after_s=15.0)["depth"]))
+    assert abs(bias_refined) < 1e-3
+    assert bias_frozen > 3e-3  # the first fix's error, less what the camera pulls back
+    assert est.health(30.0).surface_pressure_pa == pytest.approx(P0, abs=RHO * G * 1e-3)
 
 
 def test_late_camera_fixes_are_applied_at_their_own_time() -> None:
