@@ -87,6 +87,12 @@ SATURATION_TOL_N = 1e-3
 #: helix (FF-AMPC, docs/attainable-regions.md): not delivered within 1e-3 N on 94 % of the
 #: steps with 2 deg, 93-96 % with 10-30 deg, 48 % with 45 deg, 3 % with 60 deg and 90 deg.
 SLEW_HOLD_RAD = math.radians(60.0)
+#: Periods in a row a direction beyond the tilt limit is held there before the hold expires and
+#: the servo goes round (20: 1 s at 20 Hz). A sign change passing the limit lasts a few periods; a
+#: request that stays beyond it is a deadlock (servos parked at +-90 deg, not delivering). Measured
+#: on ``oat-hil run sway-pitch --controller ffampc``: 5 or 10 periods release holds the oscillating
+#: request would have ended by itself (late undelivered 24 % -> 53 % / 44 %); 20 leaves it as it was.
+HOLD_PERIODS = 20
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
 #: Requests beyond this multiple of the attainable size are scaled down before solving.
@@ -362,9 +368,20 @@ def _target_angle(
     ``margin`` of it, or within ``hold`` when the exact tilt on the other side is out of this
     step's slew ``step`` (a flip the servo cannot finish now).
     """
+    return _target_angle_kind(a, b, prev, limit, margin, step, hold)[0]
+
+
+#: what :func:`_target_angle_kind` chose: within the limit, held at it, the flip to the other side
+_WITHIN, _HELD, _FLIP = 0, 1, 2
+
+
+def _target_angle_kind(
+    a: float, b: float, prev: float, limit: float, margin: float, step: float = math.inf, hold: float = 0.0
+) -> tuple[float, int]:
+    """:func:`_target_angle` and which of ``_WITHIN``, ``_HELD``, ``_FLIP`` it took."""
     norm = math.hypot(a, b)
     if norm < _ZERO_FORCE_N:
-        return prev
+        return prev, _WITHIN
     phi = _fold(math.atan2(a, b))
     # the representation continuous with prev: phi or phi -+ pi, whichever is nearest
     cont = phi
@@ -372,14 +389,14 @@ def _target_angle(
         if abs(alt - prev) < abs(cont - prev):
             cont = alt
     if abs(cont) <= limit + 1e-12:
-        return max(-limit, min(limit, cont))
+        return max(-limit, min(limit, cont)), _WITHIN
     exact = max(-limit, min(limit, phi))
     over = abs(cont) - limit
     if over <= margin and abs(prev) >= limit - margin:
-        return math.copysign(limit, cont)  # hold at the limit: no 180 deg flip for a small crossing
+        return math.copysign(limit, cont), _HELD  # at the limit: no 180 deg flip for a small crossing
     if over <= hold and abs(prev) >= limit - hold and abs(exact - prev) > step + 1e-12:
-        return math.copysign(limit, cont)  # the flip would not finish this step: hold instead
-    return exact
+        return math.copysign(limit, cont), _HELD  # the flip would not finish this step: hold instead
+    return exact, _FLIP
 
 
 def _reach(g: ThrusterGroup, lo: Sequence[float], hi: Sequence[float]) -> tuple[float, float]:
@@ -422,6 +439,7 @@ class ThrustAllocator:
         slew_hold_rad: float = SLEW_HOLD_RAD,
         saturation_tol_n: float = SATURATION_TOL_N,
         fast_path: bool = True,
+        hold_periods: int = HOLD_PERIODS,
     ) -> None:
         self.vehicle = vehicle
         #: solve with the pseudo-inverse when no disc is active (exact; see _min_norm_if_feasible);
@@ -451,6 +469,12 @@ class ThrustAllocator:
         self.groups = tuple(groups)
         self.flip_margin_rad = float(flip_margin_rad)
         self.slew_hold_rad = float(slew_hold_rad)
+        if hold_periods < 1:
+            raise AllocationError(f"hold_periods must be >= 1, got {hold_periods}")
+        self.hold_periods = int(hold_periods)
+        # per group: periods in a row held at the tilt limit; whether the hold expired (flipping)
+        self._held = [0] * len(self.groups)
+        self._releasing = [False] * len(self.groups)
         if not (math.isfinite(saturation_tol_n) and saturation_tol_n > 0.0):
             raise AllocationError(f"saturation_tol_n must be > 0, got {saturation_tol_n}")
         self.saturation_tol_n = float(saturation_tol_n)
@@ -476,6 +500,8 @@ class ThrustAllocator:
             raise AllocationError(f"angle_rad must be {n_thr} finite numbers")
         lim = self.vehicle.angle_max_rad
         self._angle = np.clip(a, -lim, lim)
+        self._held = [0] * len(self.groups)
+        self._releasing = [False] * len(self.groups)
 
     def _requested(self, tau: ArrayLike) -> FloatArray:
         # on Python floats: numpy's fancy indexing and isfinite cost ~30 us here, per call
@@ -513,6 +539,8 @@ class ThrustAllocator:
         y, _ = _solve(problem, t, solver, self.fast_path)
         thetas: dict[int, float] = {}
         slew_limited = False
+        kinds: dict[int, int] = {}
+        arrived: dict[int, bool] = {}
         for _pass in range(len(groups) + 1):
             c = (problem.to_c @ y).reshape(-1, 2).tolist()
             changed = False
@@ -521,9 +549,15 @@ class ThrustAllocator:
                     continue
                 lead, lead_sign = g.members[0]
                 a, b = lead_sign * c[lead][0], lead_sign * c[lead][1]
-                want = _target_angle(a, b, prev[lead], lim, self.flip_margin_rad, step, self.slew_hold_rad)
+                # a hold that expired (held too long in a row) lets the servo go round to the
+                # other side, without being held back at the limit while it travels
+                released = self._releasing[k]
+                margin, hold = (0.0, 0.0) if released else (self.flip_margin_rad, self.slew_hold_rad)
+                want, kind = _target_angle_kind(a, b, prev[lead], lim, margin, step, hold)
+                kinds[k] = kind
                 g_lo, g_hi = _reach(g, lo, hi)
                 reach = min(max(want, g_lo), g_hi)
+                arrived[k] = reach == want
                 thetas[k] = reach
                 if reach != want and math.hypot(a, b) >= _ZERO_FORCE_N:
                     slew_limited = True
@@ -538,6 +572,7 @@ class ThrustAllocator:
                 break
             problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max)
             y, _ = _solve(problem, t, solver, self.fast_path)
+        self._update_holds(kinds, arrived)
         c = (problem.to_c @ y).reshape(-1, 2).tolist()
         force = [0.0] * len(prev)
         angle = list(prev)
@@ -573,6 +608,27 @@ class ThrustAllocator:
             saturated=saturated,
             slew_limited=slew_limited,
         )
+
+
+    def _update_holds(self, kinds: dict[int, int], arrived: dict[int, bool]) -> None:
+        """Count the periods each group was held at its tilt limit; expire a hold held too long.
+
+        A held direction delivers only its projection on the limit (and nothing across it): if
+        the request stays beyond the limit for ``hold_periods`` in a row it is no passing sign
+        change but a deadlock (a servo parked at +-90 deg while the request needs the other
+        side), so the servo is let go round; the release ends once it got there, or once the
+        wanted direction is within the limit again.
+        """
+        for k, kind in kinds.items():
+            if self._releasing[k]:
+                if kind == _WITHIN or arrived.get(k, False):
+                    self._releasing[k] = False
+                continue
+            self._held[k] = self._held[k] + 1 if kind == _HELD else 0
+            if self._held[k] >= self.hold_periods:
+                _log.debug("group %d held at its tilt limit %d periods in a row: released", k, self._held[k])
+                self._held[k] = 0
+                self._releasing[k] = True
 
 
 # ------------------------------------------------------------------ helpers

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from groundstation.allocation import (
+    HOLD_PERIODS,
     Allocation,
     ThrustAllocator,
     allocate_once,
@@ -467,3 +468,39 @@ def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPa
         np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-6)
         assert x.saturated == y.saturated
     assert hits["fast"] >= 0.9 * 200, hits
+
+
+def test_a_hold_at_the_tilt_limit_expires_instead_of_deadlocking() -> None:
+    """Servos parked at +-90 deg by one request, then a constant attainable request whose directions
+    lie beyond the limit: the hold (no 180 deg flip for a passing crossing) must not last forever.
+
+    On random pairs (seeded) the hold that never expired left 144 of 300 such requests undelivered
+    after 3 s; with the expiry every one is delivered, the slew respected on every step.
+    """
+    rng = np.random.default_rng(0)
+    scale = np.array([3.0, 3.0, 3.0, 0.5, 0.5, 0.5])
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    checked = stuck_without = 0
+    for _ in range(60):
+        pre, tau = rng.normal(size=6) * scale, rng.normal(size=6) * scale
+        if allocate_once(VEHICLE, tau).saturated:
+            continue  # only attainable requests: their undelivered share is the allocation's fault
+        for periods, outcome in ((HOLD_PERIODS, "expiring"), (10**9, "never")):
+            alloc = ThrustAllocator(VEHICLE, hold_periods=periods)
+            for _ in range(10):
+                alloc.allocate(pre, dt_s)
+            prev = alloc.angle_rad
+            for _ in range(60):
+                out = alloc.allocate(tau, dt_s)
+                check_limits(out)
+                assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)  # continuous: no jumps
+                prev = out.angle_rad
+            if outcome == "expiring":
+                checked += 1
+                assert not out.saturated, (pre, tau, out.residual)
+                np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
+            else:
+                stuck_without += int(out.saturated)
+    assert checked > 20
+    assert stuck_without > 0.2 * checked  # the deadlock this fixes, on the same requests
