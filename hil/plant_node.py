@@ -550,9 +550,7 @@ class PlantNode:
         return float(b[0]), float(b[1]), float(b[2])
 
     def _imu(self, state: PlantState) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        sample = self.sensors.imu(state, self.plant.body_acceleration())
-        g, a = sample.gyro_rad_s, sample.accel_m_s2
-        return (float(g[0]), float(g[1]), float(g[2])), (float(a[0]), float(a[1]), float(a[2]))
+        return self.sensors.imu_values(state, self.plant.body_acceleration())
 
     def _send_vision(self, state: PlantState) -> None:
         if self._vision is None or self._codec is None:

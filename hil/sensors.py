@@ -163,19 +163,32 @@ def imu_truth(
     derivative, so ``w x v`` turns it into the inertial acceleration). Level and at
     rest it reads [0, 0, -g].
     """
-    nu = np.asarray(nu, dtype=np.float64)
-    nu_dot = np.asarray(nu_dot, dtype=np.float64)
-    u, v, w_, p, q, r_ = (float(x) for x in nu)
-    rx, ry, rz = (float(x) for x in np.asarray(imu_position_m, dtype=np.float64))
-    dp, dq, dr = (float(x) for x in nu_dot[3:])
+    gyro, accel = _imu_truth_values(quaternion, nu, nu_dot, gravity_m_s2, imu_position_m)
+    return np.array(gyro), np.array(accel)
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _imu_truth_values(
+    quaternion: ArrayLike, nu: ArrayLike, nu_dot: ArrayLike, gravity_m_s2: float, imu_position_m: ArrayLike
+) -> tuple[Vec3, Vec3]:
+    """:func:`imu_truth` on floats (the lockstep plant calls it at 100 Hz)."""
+    u, v, w_, p, q, r_ = np.asarray(nu, dtype=np.float64).tolist()
+    rx, ry, rz = np.asarray(imu_position_m, dtype=np.float64).tolist()
+    n0, n1, n2, dp, dq, dr = np.asarray(nu_dot, dtype=np.float64).tolist()
+    qw, qx, qy, qz = np.asarray(quaternion, dtype=np.float64).tolist()
     # The cross products written out on floats: np.cross on 3-vectors costs ~15 us a call and
     # this runs at 100 Hz in the plant's lockstep loop (4 calls were 0.2 ms of its 0.66 ms a step).
     wxr = (q * rz - r_ * ry, r_ * rx - p * rz, p * ry - q * rx)
-    ax = nu_dot[0] + (q * w_ - r_ * v) + (dq * rz - dr * ry) + (q * wxr[2] - r_ * wxr[1])
-    ay = nu_dot[1] + (r_ * u - p * w_) + (dr * rx - dp * rz) + (r_ * wxr[0] - p * wxr[2])
-    az = nu_dot[2] + (p * v - q * u) + (dp * ry - dq * rx) + (p * wxr[1] - q * wxr[0])
-    g_body = rotation_matrix(quaternion)[2] * gravity_m_s2  # R^T [0, 0, g] = g (third row of R)
-    return nu[3:].copy(), np.array([ax, ay, az]) - g_body
+    ax = n0 + (q * w_ - r_ * v) + (dq * rz - dr * ry) + (q * wxr[2] - r_ * wxr[1])
+    ay = n1 + (r_ * u - p * w_) + (dr * rx - dp * rz) + (r_ * wxr[0] - p * wxr[2])
+    az = n2 + (p * v - q * u) + (dp * ry - dq * rx) + (p * wxr[1] - q * wxr[0])
+    # R^T [0, 0, g] = g times the third row of R (hil.dynamics.rotation_matrix, same expressions)
+    g0 = 2 * (qx * qz - qw * qy) * gravity_m_s2
+    g1 = 2 * (qy * qz + qw * qx) * gravity_m_s2
+    g2 = (1 - 2 * (qx * qx + qy * qy)) * gravity_m_s2
+    return (p, q, r_), (ax - g0, ay - g1, az - g2)
 
 
 def pressure_truth(
@@ -208,21 +221,38 @@ class SensorSuite:
 
     def imu(self, state: PlantState, nu_dot: ArrayLike) -> ImuSample:
         """An IMU sample; the biases random-walk over the time since the previous IMU sample."""
+        gyro, accel = self.imu_values(state, nu_dot)
+        return ImuSample(state.t_s, np.array(gyro), np.array(accel))
+
+    def imu_values(self, state: PlantState, nu_dot: ArrayLike) -> tuple[Vec3, Vec3]:
+        """:meth:`imu` as plain floats (gyro rad/s, specific force m/s^2), the same numbers bit for bit.
+
+        Why floats: :meth:`imu` on 3-element arrays (a rotation matrix, four noise draws, six
+        array additions) was ~56 us of the plant node's ~450 us lockstep step; this is the same
+        arithmetic in the same order on floats, the noise in one draw of the same stream
+        (numpy's Generator gives the same values for one draw of 12 as for four of 3).
+        """
         c, n = self.config, self.config.noise
-        if self._imu_t_s is not None:
-            dt = max(0.0, state.t_s - self._imu_t_s)
-            sq = math.sqrt(dt)
-            self.gyro_bias_rad_s = self.gyro_bias_rad_s + n.gyro_bias_walk_rad_s_sqrt_s * sq * (
-                self._rng_imu.standard_normal(3)
-            )
-            self.accel_bias_m_s2 = self.accel_bias_m_s2 + n.accel_bias_walk_m_s2_sqrt_s * sq * (
-                self._rng_imu.standard_normal(3)
-            )
+        walk = self._imu_t_s is not None
+        d = self._rng_imu.standard_normal(12 if walk else 6).tolist()
+        gb = self.gyro_bias_rad_s.tolist()
+        ab = self.accel_bias_m_s2.tolist()
+        if walk:
+            assert self._imu_t_s is not None
+            sq = math.sqrt(max(0.0, state.t_s - self._imu_t_s))
+            kg = n.gyro_bias_walk_rad_s_sqrt_s * sq
+            ka = n.accel_bias_walk_m_s2_sqrt_s * sq
+            gb = [gb[0] + kg * d[0], gb[1] + kg * d[1], gb[2] + kg * d[2]]
+            ab = [ab[0] + ka * d[3], ab[1] + ka * d[4], ab[2] + ka * d[5]]
+            self.gyro_bias_rad_s = np.array(gb)
+            self.accel_bias_m_s2 = np.array(ab)
+            d = d[6:]
         self._imu_t_s = state.t_s
-        gyro, accel = imu_truth(state.quaternion, state.nu, nu_dot, c.gravity_m_s2, c.imu_position_m)
-        gyro = gyro + self.gyro_bias_rad_s + n.gyro_rad_s * self._rng_imu.standard_normal(3)
-        accel = accel + self.accel_bias_m_s2 + n.accel_m_s2 * self._rng_imu.standard_normal(3)
-        return ImuSample(state.t_s, gyro, accel)
+        tg, ta = _imu_truth_values(state.quaternion, state.nu, nu_dot, c.gravity_m_s2, c.imu_position_m)
+        sg, sa = n.gyro_rad_s, n.accel_m_s2
+        gyro = (tg[0] + gb[0] + sg * d[0], tg[1] + gb[1] + sg * d[1], tg[2] + gb[2] + sg * d[2])
+        accel = (ta[0] + ab[0] + sa * d[3], ta[1] + ab[1] + sa * d[4], ta[2] + ab[2] + sa * d[5])
+        return gyro, accel
 
     def pressure(self, state: PlantState) -> PressureSample:
         """A pressure + temperature sample at the pressure port's depth."""

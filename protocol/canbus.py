@@ -875,6 +875,13 @@ def _f16_bits(x: float) -> int:
     sign = u & 0x80000000
     u ^= sign
     u &= 0xFFFFF000
+    if u >= 0x38800000:
+        # |x| >= 2**-14 (an f16 normal): the float32 product below is exact, a shift of the
+        # exponent by 112, so done on the bits (two struct calls fewer; the plant packs ~10 a step).
+        u = u - 0x38000000 + 0x1000
+        if u > 0x0F800000:
+            u = 0x0F800000
+        return ((u >> 13) & 0xFFFF) | (sign >> 16)
     f = _F32.unpack(_U32.pack(u))[0] * 1.925929944387236e-34  # magic: float32 with bits 15 << 23 (2**-112)
     u = _U32.unpack(_F32.pack(f))[0] + 0x1000
     if u > 0x0F800000:  # f16 infinity: 31 << 23
@@ -1210,6 +1217,7 @@ class CanNode:
         self._active: dict[tuple[int, int], list[bytes]] = {}
         self._active_t: dict[tuple[int, int], float] = {}
         self._next_tid: dict[int, int] = {}
+        self._last_decoded: dict[int, tuple[bytes, CanMessage]] = {}  # CAN id -> last payload, message
         self._fd = self._bus_fileno(bus)  # asked once: the virtual bus raises for it every time
         self._c = dict.fromkeys(CanNodeStats.__dataclass_fields__, 0)
 
@@ -1432,14 +1440,21 @@ class CanNode:
         except _TransferDefect as err:
             c["crc_errors" if err.kind == "crc" else "bad_transfers"] += 1
             return None
-        try:
-            message = fast.unpack(payload)
-        except CanMessageError:
-            c["invalid_values"] += 1
-            return None
-        except (ValueError, struct.error):
-            c["bad_transfers"] += 1
-            return None
+        last = self._last_decoded.get(arb)
+        if last is not None and last[0] == payload:
+            # The same payload from the same sender as last time (a held actuator command, every
+            # lockstep step between two control ticks): the same frozen message, not decoded again.
+            message = last[1]
+        else:
+            try:
+                message = fast.unpack(payload)
+            except CanMessageError:
+                c["invalid_values"] += 1
+                return None
+            except (ValueError, struct.error):
+                c["bad_transfers"] += 1
+                return None
+            self._last_decoded[arb] = (payload, message)
         c["transfers_in"] += 1
         return Received(
             message=message,

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 
+from hil.dynamics import rotation_matrix
 from hil.plant import Plant, PlantConfig, PlantState
 from hil.sensors import SensorConfig, SensorNoise, SensorSuite, imu_truth, pressure_truth
 from protocol.errors import OatError
@@ -90,7 +92,7 @@ def test_magnetometer_rotates_the_ned_field() -> None:
 
 
 def _many(suite: SensorSuite, kind: str, state: PlantState) -> np.ndarray:
-    out = []
+    out: list[Any] = []
     for k in range(N_SAMPLES):
         s = dataclasses.replace(state, t_s=0.01 * k)
         if kind == "imu":
@@ -187,3 +189,32 @@ def test_imu_truth_equals_the_vector_formula_on_random_states() -> None:
         gyro_got, accel_got = imu_truth(q, nu, nu_dot, G, r)
         np.testing.assert_allclose(gyro_got, w, rtol=0, atol=1e-12)
         np.testing.assert_allclose(accel_got, accel, rtol=0, atol=1e-12)
+
+
+def test_imu_values_are_the_array_formula_bit_for_bit() -> None:
+    """The float fast path (what the plant node publishes) against the sampler written on arrays."""
+    config = SensorConfig(imu_position_m=np.array([0.1, -0.05, 0.02]))
+    fast = SensorSuite(config, seed=3)
+    ref_rng = np.random.default_rng(np.random.SeedSequence(3).spawn(4)[0])  # SensorSuite's IMU stream
+    n = config.noise
+    gyro_bias, accel_bias = np.zeros(3), np.zeros(3)
+    rng = np.random.default_rng(11)
+    for i in range(300):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        state = PlantState(t_s=0.01 * i, position_m=rng.normal(size=3), quaternion=q, nu=rng.normal(size=6))
+        nu_dot = rng.normal(size=6)
+        if i:
+            sq = math.sqrt(0.01 * i - 0.01 * (i - 1))
+            gyro_bias = gyro_bias + n.gyro_bias_walk_rad_s_sqrt_s * sq * ref_rng.standard_normal(3)
+            accel_bias = accel_bias + n.accel_bias_walk_m_s2_sqrt_s * sq * ref_rng.standard_normal(3)
+        nu_, nd = state.nu, nu_dot
+        omega = nu_[3:]
+        r = config.imu_position_m
+        transport = np.cross(omega, nu_[:3]) + np.cross(nd[3:], r) + np.cross(omega, np.cross(omega, r))
+        specific = nd[:3] + transport - rotation_matrix(q).T @ np.array([0.0, 0.0, config.gravity_m_s2])
+        want_gyro = omega + gyro_bias + n.gyro_rad_s * ref_rng.standard_normal(3)
+        want_accel = specific + accel_bias + n.accel_m_s2 * ref_rng.standard_normal(3)
+        gyro, accel = fast.imu_values(state, nu_dot)
+        assert gyro == tuple(want_gyro.tolist())  # the same draws, the same additions: exactly
+        np.testing.assert_allclose(accel, want_accel, rtol=0.0, atol=1e-12)  # np.cross sums in its own order
