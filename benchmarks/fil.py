@@ -7,7 +7,10 @@
    wall time goes: the GCS's own time per control step (from its .tlog: SCALED_IMU read ->
    setpoint written) summed over the mission, and the same lockstep
    without a GCS (plant and board processes only, the board never armed: every step
-   answered at once), the floor of the plant, the board and the bus wire.
+   answered at once), the floor of the plant, the board and the bus wire. The links are
+   what ``oat-hil up`` makes in lockstep: pty pairs used directly (``hil.vlink.DirectPty``);
+   ``relayed_links`` is the same run and floor with both links through vlink relays (the
+   set-up before), measured in the same session, with the ratio ``direct_over_relayed``.
 2. Real-time loop latency at 57600 baud with pacing: from a sensor sample leaving the
    plant to the PWM answering it arriving back, median and p99, against the link's
    floor (the serialisation time of the SCALED_IMU that carried the sample up and the
@@ -43,7 +46,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np
 
 from hil.launcher import SplitSystem, UpConfig, run_up
-from hil.vlink import Impairments, VirtualNullModem
+from hil.vlink import DirectPty, Impairments, VirtualNullModem
 
 # DroneCAN data type ids (uavcan DSDL defaults): uavcan.equipment.ahrs.RawIMU = 1003,
 # uavcan.equipment.actuator.ArrayCommand = 1010.
@@ -295,34 +298,52 @@ def _gcs_time(run_dir: str | None) -> dict[str, Any]:
     }
 
 
-def lockstep_floor(duration_s: float, work: Path) -> dict[str, Any]:
-    """Plant and board in lockstep over a pty bus, no GCS: wall time per IMU step."""
+def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[str, Any]:
+    """Plant and board in lockstep over a pty bus, no GCS: wall time per IMU step.
+
+    The bus as ``oat-hil up`` makes it (one pty pair used directly: the plant on the master it
+    inherits, the board on the slave) or, with ``relay``, through a vlink relay (two pairs).
+    """
     import subprocess
 
-    bus = VirtualNullModem(Impairments(baud=0)).start()
+    direct = None if relay else DirectPty().start()
+    bus = VirtualNullModem(Impairments(baud=0)).start() if relay else None
     radio = VirtualNullModem(Impairments(baud=0)).start()  # the board's link; nobody on the GCS end
-    truth = work / "floor-truth.jsonl"
+    if direct is not None:
+        fds: tuple[int, ...] = (direct.master_fd,)
+        plant_can, board_can = f"serial:fd:{direct.master_fd}", f"serial:{direct.path}"
+    else:
+        assert bus is not None
+        plant_can, board_can, fds = f"serial:{bus.path_a}", f"serial:{bus.path_b}", ()
+    truth = work / ("floor-truth-relay.jsonl" if relay else "floor-truth.jsonl")
     env = dict(os.environ, MAVLINK20="1")
     plant = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "plant", "--can", f"serial:{bus.path_a}", "--lockstep",
+        [sys.executable, "-m", "hil.cli", "plant", "--can", plant_can, "--lockstep",
          "--duration", str(duration_s), "--log", str(truth), "--json"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, pass_fds=fds,
     )  # fmt: skip
     board = subprocess.Popen(
         [sys.executable, "-m", "firmware_sim.cli", "--link", radio.path_b, "--baud", "115200",
-         "--can", f"serial:{bus.path_b}", "--lockstep", "--lockstep-no-hold", "--no-signing"],
+         "--can", board_can, "--lockstep", "--lockstep-no-hold", "--no-signing"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )  # fmt: skip
     n_steps = round(duration_s * 100)
     first, last = n_steps // 10, n_steps - n_steps // 10  # leave out start-up and the end
     marks: dict[int, float] = {}
+    n, pos = 0, 0
     try:
         deadline = time.monotonic() + duration_s * 20 + 60
         while plant.poll() is None and time.monotonic() < deadline:
+            # only what was appended: re-reading the whole growing log every 2 ms took a
+            # noticeable share of a core from the processes being timed
             try:
-                n = truth.read_bytes().count(b"\n")
+                with truth.open("rb") as f:
+                    f.seek(pos)
+                    chunk = f.read()
             except FileNotFoundError:
-                n = 0
+                chunk = b""
+            pos += len(chunk)
+            n += chunk.count(b"\n")
             t = time.monotonic()
             for mark in (first, last):
                 if n >= mark and mark not in marks:
@@ -336,8 +357,9 @@ def lockstep_floor(duration_s: float, work: Path) -> dict[str, Any]:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-        bus.stop()
-        radio.stop()
+        for link in (bus, direct, radio):
+            if link is not None:
+                link.stop()
     if first not in marks or last not in marks:
         return {"error": "the plant did not get through the run", "plant_exit_code": plant.returncode}
     wall = marks[last] - marks[first]
@@ -393,8 +415,12 @@ class _ChildCpu:
                         self.cpu_s[role] = (int(stat[11]) + int(stat[12])) / self._tick
 
 
-def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
-    """The split system in lockstep (115200 baud, no pacing) against the offline runner."""
+def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> dict[str, Any]:
+    """The split system in lockstep (115200 baud, no pacing) against the offline runner.
+
+    ``compare_relays``: the same run again with both links through vlink relays (as before the
+    direct pty pairs), and the floor likewise, for the ratio of the two in the same session.
+    """
     from groundstation.missions import load_mission
     from hil.runner import RunOptions, run_mission
 
@@ -431,8 +457,27 @@ def lockstep_rtf(duration_s: float, work: Path) -> dict[str, Any]:
         # whole processes, start-up and the held first sample included (not only the mission)
         "cpu_s_by_process": {k: round(v, 2) for k, v in cpu.cpu_s.items()},
         "without_gcs": lockstep_floor(min(duration_s, 20.0), work),
+        **(_relayed(duration_s, work, rtf) if compare_relays else {}),
         "rmse_truth": s.get("rmse"),
         "rmse_offline": offline.metrics.get("rmse"),
+    }
+
+
+def _relayed(duration_s: float, work: Path, direct_rtf: float | None) -> dict[str, Any]:
+    """The lockstep run and the floor with both links relayed (``UpConfig.relay_links``)."""
+    s = run_up(UpConfig(log_dir=work / "lockstep-relayed", mission="depth-orientation", duration_s=duration_s,
+                        lockstep=True, pacing=False, baud=115200, plot=False, relay_links=True,
+                        timeout_s=duration_s * 20 + 120))  # fmt: skip
+    rtf = s.get("mission_realtime_factor")
+    return {
+        "relayed_links": {
+            "error": s.get("error"),
+            "mission_wall_s": s.get("mission_wall_s"),
+            "mission_realtime_factor": rtf,
+            "direct_over_relayed": (direct_rtf / rtf) if direct_rtf and rtf else None,
+            "gcs_time": _gcs_time(s.get("gcs_run_dir")),
+            "without_gcs": lockstep_floor(min(duration_s, 20.0), work, relay=True),
+        }
     }
 
 
@@ -444,12 +489,14 @@ def main() -> int:
     p.add_argument("--realtime-s", type=float, default=20.0, help="real-time mission seconds (default 20)")
     p.add_argument("--baud", type=int, default=57600, help="real-time radio baud (default 57600)")
     p.add_argument("--only", choices=("lockstep", "realtime"), default=None, help="run one figure only")
+    p.add_argument("--no-relay-comparison", action="store_true",
+                   help="skip the lockstep run with relayed links (the baseline of the direct pty pairs)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-fil-") as tmp:
         work = Path(tmp)
         result: dict[str, Any] = {"load_average": os.getloadavg()}
         if args.only in (None, "lockstep"):
-            result["lockstep"] = lockstep_rtf(args.lockstep_s, work)
+            result["lockstep"] = lockstep_rtf(args.lockstep_s, work, not args.no_relay_comparison)
         if args.only in (None, "realtime"):
             result["realtime_latency"] = realtime_latency(args.realtime_s, args.baud, work)
     if args.json:

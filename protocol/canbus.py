@@ -214,6 +214,10 @@ class BufferedSerialBus(SerialBus):
         self.bytes_read = 0
         self.tx_dropped_bytes = 0  # written to a peer that read nothing for WRITE_STALL_S: dropped
         self._tx_stalled = False
+        try:
+            self._fd_nonblocking = self._fd is not None and not os.get_blocking(self._fd)
+        except OSError:
+            self._fd_nonblocking = False
 
     # ------------------------------------------------------------ receive
 
@@ -311,9 +315,12 @@ class BufferedSerialBus(SerialBus):
         if self._fd is None:  # no descriptor: pyserial's own blocking read
             data = self._ser.read(self._ser.in_waiting or 1)
         else:
-            ready, _, _ = select.select([self._fd], [], [], timeout_s)
-            if not ready:
-                return False
+            # a zero timeout on a non-blocking descriptor: read at once (a select first would only
+            # repeat what the caller's wait_readable just asked, one system call per lockstep step)
+            if not (timeout_s == 0.0 and self._fd_nonblocking):
+                ready, _, _ = select.select([self._fd], [], [], timeout_s)
+                if not ready:
+                    return False
             try:
                 data = os.read(self._fd, _SER_READ_SIZE)
             except BlockingIOError:
