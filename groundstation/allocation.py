@@ -382,6 +382,10 @@ def _target_angle_kind(
     norm = math.hypot(a, b)
     if norm < _ZERO_FORCE_N:
         return prev, _WITHIN
+    if abs(b) <= 1e-12 * norm:
+        # horizontal: +-90 deg are the same line, and the sign of b's rounding would pick one
+        # (the fast path and the cone solver differ in the last digit); b = +0 picks it by a's sign
+        b = 0.0
     phi = _fold(math.atan2(a, b))
     # the representation continuous with prev: phi or phi -+ pi, whichever is nearest
     cont = phi
