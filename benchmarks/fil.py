@@ -373,15 +373,17 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
 
 
 class _ChildCpu:
-    """CPU seconds of this process's children, by role, sampled from /proc while they run (Linux).
+    """CPU seconds of the plant, the board and the GCS, by role, sampled from /proc while they run (Linux).
 
-    The launcher runs in this process, so the plant, the board and the GCS are its children;
-    a child's last sample before it exits is its total (to within the 0.1 s sampling).
+    The launcher hands over its children (``run_up``'s ``on_started``); only their own
+    ``/proc/PID/stat`` files are read, every 0.1 s (a scan of all of /proc took ~4 ms, 4 % of a
+    core taken from the processes being timed); a child's last sample before it exits is its
+    total (to within the sampling).
     """
 
     def __init__(self) -> None:
-        self.roles = {"hil.cli plant": "plant", "firmware_sim.cli": "board", "groundstation.cli": "gcs"}
         self.cpu_s: dict[str, float] = {}
+        self._pids: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fil-cpu", daemon=True)
         self._tick = os.sysconf("SC_CLK_TCK")
@@ -394,25 +396,22 @@ class _ChildCpu:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        # this process: the launcher and the vlink relays (threads), the sampler's own polling
+        # this process: the launcher (and vlink relay threads when links are relayed), the sampler
         self.cpu_s["launcher_and_relays"] = time.process_time() - self._self0
 
+    def watch(self, system: SplitSystem) -> None:
+        """Sample these children (``run_up``'s ``on_started`` hook)."""
+        roles = {"plant": "plant", "firmware": "board", "gcs": "gcs"}
+        self._pids = {roles[name]: child.proc.pid for name, child in system.children.items() if name in roles}
+
     def _run(self) -> None:
-        me = os.getpid()
         while not self._stop.wait(0.1):
-            for entry in os.scandir("/proc"):
-                if not entry.name.isdigit():
-                    continue
+            for role, pid in list(self._pids.items()):
                 try:
-                    stat = Path(entry.path, "stat").read_text().rsplit(")", 1)[1].split()
-                    if int(stat[1]) != me:
-                        continue
-                    cmd = Path(entry.path, "cmdline").read_bytes().replace(b"\0", b" ").decode()
-                except (OSError, IndexError, ValueError):
+                    stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                except (OSError, IndexError):
                     continue
-                for key, role in self.roles.items():
-                    if key in cmd:
-                        self.cpu_s[role] = (int(stat[11]) + int(stat[12])) / self._tick
+                self.cpu_s[role] = (int(stat[11]) + int(stat[12])) / self._tick
 
 
 def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> dict[str, Any]:
@@ -430,7 +429,7 @@ def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> 
     with _ChildCpu() as cpu:
         s = run_up(UpConfig(log_dir=work / "lockstep", mission="depth-orientation", duration_s=duration_s,
                             lockstep=True, pacing=False, baud=115200, plot=False,
-                            timeout_s=duration_s * 20 + 120))  # fmt: skip
+                            timeout_s=duration_s * 20 + 120), on_started=cpu.watch)  # fmt: skip
     rtf = s.get("mission_realtime_factor")
     offline_rtf = duration_s / offline_wall
     gcs = _gcs_time(s.get("gcs_run_dir"))
