@@ -442,6 +442,7 @@ def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> 
         "mission_s": duration_s,
         "error": s.get("error"),
         "gcs_exit_code": s.get("gcs_exit_code"),
+        "exit_codes": s.get("exit_codes"),
         "mission_wall_s": s.get("mission_wall_s"),
         "mission_realtime_factor": rtf,
         "whole_run_wall_s": s.get("wall_s"),
@@ -471,6 +472,7 @@ def _relayed(duration_s: float, work: Path, direct_rtf: float | None) -> dict[st
     return {
         "relayed_links": {
             "error": s.get("error"),
+            "exit_codes": s.get("exit_codes"),
             "mission_wall_s": s.get("mission_wall_s"),
             "mission_realtime_factor": rtf,
             "direct_over_relayed": (direct_rtf / rtf) if direct_rtf and rtf else None,

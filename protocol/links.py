@@ -64,6 +64,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
+FD_WRITE_STALL_S = 1.0  # FdLink: a write blocked this long by a peer that reads nothing is dropped
 
 
 @dataclass(frozen=True)
@@ -264,6 +265,29 @@ class FdLink(SerialLink):
                 pass
         except (BlockingIOError, OSError):
             pass
+
+    def _send_internal(self, data: bytes) -> bool:
+        # As SerialLink's, except that a peer reading nothing for FD_WRITE_STALL_S (its end held
+        # open by the parent after it exited) makes the rest of the chunk dropped (counted in
+        # dropped_out), as a radio drops what nobody receives, instead of blocking the sender.
+        view = memoryview(data)
+        stalled_since: float | None = None
+        try:
+            while view:
+                try:
+                    n = os.write(self._fd, view)
+                except BlockingIOError:
+                    now = time.monotonic()
+                    stalled_since = now if stalled_since is None else stalled_since
+                    if now - stalled_since >= FD_WRITE_STALL_S:
+                        return False
+                    select.select([], [self._fd], [], FD_WRITE_STALL_S)
+                    continue
+                stalled_since = None
+                view = view[n:]
+        except OSError as err:
+            raise LinkError(f"{self.name}: write failed: {err}") from err
+        return True
 
     def _fileno_internal(self) -> int | None:
         return self._fd

@@ -6,6 +6,7 @@ import gc
 import os
 import threading
 import time
+import tty
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -195,6 +196,26 @@ def test_fd_link_on_a_pty_master_against_a_serial_link_on_its_slave(opened: list
         board.close()
         with pytest.raises(OSError):
             os.fstat(fd)  # the link owned the descriptor
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_fd_link_to_a_peer_that_reads_nothing_drops_instead_of_blocking(
+    opened: list[Link], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(links_module, "FD_WRITE_STALL_S", 0.05)
+    master, slave = os.openpty()  # the slave held open, never read: a GCS that exited
+    tty.setraw(slave)  # as hil.vlink.DirectPty makes it (canonical mode discards instead)
+    try:
+        link = open_link(f"fd:{os.dup(master)}")
+        opened.append(link)
+        t0 = time.monotonic()
+        for _ in range(200):  # 200 kB: far more than the pty buffers
+            link.send(b"x" * 1000)
+        assert time.monotonic() - t0 < 10.0
+        assert link.stats.dropped_out > 0
+        assert link.stats.bytes_out + 1000 * link.stats.dropped_out >= 200 * 1000 - 1000
     finally:
         os.close(master)
         os.close(slave)
