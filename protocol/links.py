@@ -260,6 +260,7 @@ class FdLink(SerialLink):
             self._closed = True
             raise LinkError(f"fd:{fd}: not an open descriptor: {err}") from err
         self._fd = fd
+        self._stalled = False
         try:
             while os.read(fd, _RECV_SIZE):
                 pass
@@ -279,11 +280,13 @@ class FdLink(SerialLink):
                 except BlockingIOError:
                     now = time.monotonic()
                     stalled_since = now if stalled_since is None else stalled_since
-                    if now - stalled_since >= FD_WRITE_STALL_S:
+                    if self._stalled or now - stalled_since >= FD_WRITE_STALL_S:
+                        self._stalled = True  # until a write goes through again: drop at once
                         return False
                     select.select([], [self._fd], [], FD_WRITE_STALL_S)
                     continue
                 stalled_since = None
+                self._stalled = False
                 view = view[n:]
         except OSError as err:
             raise LinkError(f"{self.name}: write failed: {err}") from err
