@@ -546,8 +546,7 @@ class PlantNode:
         return sample.pressure_pa, sample.temperature_k
 
     def _mag(self, state: PlantState) -> tuple[float, float, float]:
-        b = self.sensors.mag(state).field_gauss
-        return float(b[0]), float(b[1]), float(b[2])
+        return self.sensors.mag_values(state)
 
     def _imu(self, state: PlantState) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         return self.sensors.imu_values(state, self.plant.body_acceleration())

@@ -218,6 +218,10 @@ class SensorSuite:
         self.gyro_bias_rad_s = np.zeros(3)
         self.accel_bias_m_s2 = np.zeros(3)
         self._imu_t_s: float | None = None
+        px, py, pz = self.config.pressure_position_m.tolist()
+        self._pressure_port = (px, py, pz)
+        fx, fy, fz = self.config.field_ned_gauss.tolist()
+        self._field = (fx, fy, fz)
 
     def imu(self, state: PlantState, nu_dot: ArrayLike) -> ImuSample:
         """An IMU sample; the biases random-walk over the time since the previous IMU sample."""
@@ -257,20 +261,31 @@ class SensorSuite:
     def pressure(self, state: PlantState) -> PressureSample:
         """A pressure + temperature sample at the pressure port's depth."""
         c, n = self.config, self.config.noise
-        depth = state.position_m[2] + float((rotation_matrix(state.quaternion) @ c.pressure_position_m)[2])
+        rx, ry, rz = self._pressure_port
+        depth = float(state.position_m[2])
+        if rx or ry or rz:
+            # the third row of R (hil.dynamics.rotation_matrix) times the port's offset, on floats
+            qw, qx, qy, qz = state.quaternion.tolist()
+            r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+            depth += r20 * rx + r21 * ry + r22 * rz
         p = pressure_truth(depth, c.water_density_kg_m3, c.gravity_m_s2, c.surface_pressure_pa)
-        noise = self._rng_baro.standard_normal(2)
-        return PressureSample(
-            state.t_s,
-            p + n.pressure_pa * float(noise[0]),
-            c.water_temperature_k + n.temperature_k * float(noise[1]),
-        )
+        n0, n1 = self._rng_baro.standard_normal(2).tolist()
+        return PressureSample(state.t_s, p + n.pressure_pa * n0, c.water_temperature_k + n.temperature_k * n1)
 
     def mag(self, state: PlantState) -> MagSample:
         """A magnetometer sample (gauss, body frame)."""
-        c = self.config
-        b = magnetic_field_truth(state.quaternion, c.field_ned_gauss)
-        return MagSample(state.t_s, b + c.noise.mag_gauss * self._rng_mag.standard_normal(3))
+        return MagSample(state.t_s, np.array(self.mag_values(state)))
+
+    def mag_values(self, state: PlantState) -> Vec3:
+        """:meth:`mag` as three floats: ``R^T m`` plus noise, written out (3-vector numpy was ~20 us)."""
+        qw, qx, qy, qz = state.quaternion.tolist()
+        m0, m1, m2 = self._field
+        s = self.config.noise.mag_gauss
+        d0, d1, d2 = self._rng_mag.standard_normal(3).tolist()
+        b0 = (1 - 2 * (qy * qy + qz * qz)) * m0 + 2 * (qx * qy + qw * qz) * m1 + 2 * (qx * qz - qw * qy) * m2
+        b1 = 2 * (qx * qy - qw * qz) * m0 + (1 - 2 * (qx * qx + qz * qz)) * m1 + 2 * (qy * qz + qw * qx) * m2
+        b2 = 2 * (qx * qz + qw * qy) * m0 + 2 * (qy * qz - qw * qx) * m1 + (1 - 2 * (qx * qx + qy * qy)) * m2
+        return (b0 + s * d0, b1 + s * d1, b2 + s * d2)
 
     def vision(self, state: PlantState) -> VisionFix:
         """A pool-camera fix: position and yaw with noise (yaw wrapped to (-pi, pi])."""

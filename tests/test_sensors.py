@@ -218,3 +218,26 @@ def test_imu_values_are_the_array_formula_bit_for_bit() -> None:
         gyro, accel = fast.imu_values(state, nu_dot)
         assert gyro == tuple(want_gyro.tolist())  # the same draws, the same additions: exactly
         np.testing.assert_allclose(accel, want_accel, rtol=0.0, atol=1e-12)  # np.cross sums in its own order
+
+
+def test_pressure_and_field_on_floats_are_the_matrix_formula() -> None:
+    """The float paths of pressure() and mag_values() against R from hil.dynamics and numpy."""
+    port = np.array([0.1, -0.2, 0.05])
+    config = SensorConfig(pressure_position_m=port)
+    fast = SensorSuite(config, seed=5)
+    baro_rng, mag_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(5).spawn(4)[1:3])
+    rng = np.random.default_rng(12)
+    for i in range(300):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        state = PlantState(t_s=0.01 * i, position_m=rng.normal(size=3), quaternion=q, nu=np.zeros(6))
+        r = rotation_matrix(q)
+        depth = state.position_m[2] + (r @ port)[2]
+        noise = baro_rng.standard_normal(2)
+        want_p = pressure_truth(depth, config.water_density_kg_m3, config.gravity_m_s2,
+                                config.surface_pressure_pa) + config.noise.pressure_pa * noise[0]  # fmt: skip
+        got = fast.pressure(state)
+        assert got.pressure_pa == pytest.approx(want_p, rel=0.0, abs=1e-9)
+        assert got.temperature_k == config.water_temperature_k + config.noise.temperature_k * noise[1]
+        want_b = r.T @ config.field_ned_gauss + config.noise.mag_gauss * mag_rng.standard_normal(3)
+        np.testing.assert_allclose(fast.mag_values(state), want_b, rtol=0.0, atol=1e-14)
