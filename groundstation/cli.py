@@ -148,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="real time: extrapolate the estimate to the control instant (measured worse in FIL, "
         "see docs/groundstation.md)",
     )
+    p.add_argument(
+        "--adapt-skip-slew",
+        action="store_true",
+        help="the adaptive law skips the periods a servo was slew-limited, as the offline runner "
+        "(measured worse over the wire, see docs/groundstation.md)",
+    )
     p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_verbose_argument(p)
@@ -202,6 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             lockstep_timeout_s=args.lockstep_timeout,
             camera_rate_hz=args.camera_rate,
             event_driven=not args.timer_driven,
+            skip_slew_limited=args.adapt_skip_slew,
         )
         result = run_gcs(options, stop=stop)
     except (OatError, OSError, ValueError) as err:

@@ -136,6 +136,13 @@ class GcsOptions:
     #: futex wake and the interpreter lock ping-pong); the control thread keeps the timer, the
     #: heartbeat and the checks. False: every step runs in the control thread.
     answer_in_receive_thread: bool = True
+    #: tell the controller which periods were slew-limited (``observe_applied(wrench, True)``: the
+    #: adaptive law skips the updates spanning them, as ``hil.runner`` does offline). Off by default:
+    #: over the wire the servos are slew-limited on 30-90 % of the steps (noisier commands than
+    #: offline), the law then learns from little, and in lockstep (20 s depth-orientation, seeds 0-4)
+    #: roll/pitch left the paper's 5 % band in 2 of 5 runs with it, 0 of 5 without; helix seed 0
+    #: truth RMSE 0.0191 with it, 0.0154 without (docs/groundstation.md)
+    skip_slew_limited: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -1192,9 +1199,10 @@ class _Run:
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
-        # the adaptive law learns what was delivered, and skips the periods a servo was slew-limited
-        # (as hil/runner.py does: learning across them drove the offline helix's limit cycle)
-        self.controller.observe_applied(alloc.wrench, alloc.slew_limited)
+        # the adaptive law learns what was delivered; with skip_slew_limited it skips the periods a
+        # servo was slew-limited (as hil/runner.py does: learning across them drove the offline
+        # helix's limit cycle; over the wire measured worse, see GcsOptions.skip_slew_limited)
+        self.controller.observe_applied(alloc.wrench, alloc.slew_limited and self.options.skip_slew_limited)
         if health is None:
             with self.est_lock:
                 health = self.estimator.health(tick_start)

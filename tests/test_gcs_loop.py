@@ -630,11 +630,14 @@ def test_an_error_in_a_step_answered_by_the_receive_thread_ends_the_run(
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("skip", [True, False])
 def test_the_controller_is_told_which_periods_were_slew_limited(
-    vehicle: VehicleDescription, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    vehicle: VehicleDescription, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, skip: bool
 ) -> None:
-    """The adaptive law must skip slew-limited periods (CascadeMPC.observe_applied's second argument):
-    the loop passes the allocation's ``slew_limited`` with every delivered wrench, as the offline runner.
+    """``observe_applied(wrench, slew_limited)`` (CascadeMPC's adaptive law skips slew-limited periods):
+    with ``skip_slew_limited`` the loop passes the allocation's flag with every delivered wrench, as the
+    offline runner; by default it passes False (measured worse over the wire: GcsOptions). The flag is
+    logged in every allocation record either way.
     """
     import groundstation.controllers as controllers
 
@@ -654,7 +657,8 @@ def test_the_controller_is_told_which_periods_were_slew_limited(
 
     monkeypatch.setattr(controllers, "make_controller", recording)
     with running_bench(vehicle, tmp_path, lockstep=True) as b:
-        opts = options(b, tmp_path, lockstep=True, duration_s=1.5, controller="ffampc", mission="sway-pitch")
+        opts = options(b, tmp_path, lockstep=True, duration_s=1.5, controller="ffampc", mission="sway-pitch",
+                       skip_slew_limited=skip)  # fmt: skip
         result = run_gcs(opts)
         time.sleep(0.1)
         assert b.error is None, b.error
@@ -662,8 +666,8 @@ def test_the_controller_is_told_which_periods_were_slew_limited(
     allocation = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("allocation")
     assert len(seen) == len(allocation) == 30
     flags = [r["slew_limited"] for r in allocation]
-    assert [s for _, s in seen] == flags
     # the servos start at 0 rad and must tilt for sway and pitch: the first periods are slew-limited
     assert any(flags) and not all(flags)
+    assert [s for _, s in seen] == (flags if skip else [False] * len(flags))
     for (wrench, _), r in zip(seen, allocation, strict=True):
         np.testing.assert_allclose(wrench, r["wrench"])
