@@ -40,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-signing", action="store_true", help="unsigned MAVLink (tests only)")
     parser.add_argument("--no-camera", action="store_true", help="no pool camera fixes")
     parser.add_argument("--no-plot", action="store_true", help="skip the plots")
+    parser.add_argument(
+        "--relay-links",
+        action="store_true",
+        help="relay the bus (and a clean radio) through vlink null-modems instead of direct pty pairs",
+    )
     parser.add_argument("--json", action="store_true", help="only the summary, as JSON, on stdout")
 
 
@@ -73,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         camera=not args.no_camera,
         timeout_s=args.timeout,
         plot=not args.no_plot,
+        relay_links=args.relay_links,
     )
     tty = sys.stderr.isatty()
     if not args.json:
