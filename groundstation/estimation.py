@@ -52,6 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from groundstation.control_types import VehicleState
 from groundstation.errors import EstimationError
+from protocol.units import FRESH_WATER_DENSITY_KG_M3, STANDARD_GRAVITY_M_S2  # the g of MAVLink's mG
 
 __all__ = [
     "STANDARD_GRAVITY_M_S2",
@@ -79,8 +80,6 @@ _log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: Standard gravity, the "g" of MAVLink's mG unit (CGPM 1901, 9.80665 m/s^2 exactly).
-STANDARD_GRAVITY_M_S2 = 9.80665
 _MG_TO_M_S2 = STANDARD_GRAVITY_M_S2 * 1e-3  # MAVLink common.xml: SCALED_IMU xacc in mG
 _MRAD_TO_RAD = 1e-3  # SCALED_IMU xgyro in mrad/s
 _MGAUSS_TO_GAUSS = 1e-3  # SCALED_IMU xmag in mgauss
@@ -276,8 +275,8 @@ class EstimatorConfig:
 
     #: gravity (m/s^2); callers pass ``load_vehicle().gravity_m_s2`` (the vehicle TOML is its source)
     gravity_m_s2: float = STANDARD_GRAVITY_M_S2
-    #: water density (kg/m^3): fresh water at 25 deg C, 997.05 (CRC Handbook); sea water ~1025
-    water_density_kg_m3: float = 997.05
+    #: water density (kg/m^3): fresh water at 25 deg C (protocol.units); sea water ~1025
+    water_density_kg_m3: float = FRESH_WATER_DENSITY_KG_M3
     #: surface (atmospheric) pressure in Pa; None: the mean of the first pressure samples less
     #: rho g z of the camera's depth (after the first fix when ``require_fix``; else at the surface)
     surface_pressure_pa: float | None = None
