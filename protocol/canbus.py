@@ -78,8 +78,11 @@ logger = logging.getLogger(__name__)
 
 ACCEPTED_INTERFACES = ("virtual", "serial", "socketcan")
 FD_CHANNEL_PREFIX = "fd:"  # serial:fd:N, the serial wire format on an inherited descriptor N
-# A write blocked this long (the peer's end open but nobody reading it) drops the rest: as vlink's stall_s.
-WRITE_STALL_S = 1.0
+# A write blocked this long (the peer's end open but nobody reading it: a board started before the
+# plant, the pty's ~16 KB full) drops the rest, as a CAN controller with nobody on the bus does not
+# block its application. Short: a real-time board blocked for 1 s stalled its whole loop (the GCS
+# saw the IMU stale and the board failed safe). A live lockstep peer reads every step (< 1 KB).
+WRITE_STALL_S = 0.02
 LOCKSTEP_TRANSFER_ID_MODULO = 32  # DroneCAN transfer ids are 5 bits (DroneCAN spec, tail byte)
 COMMAND_TYPE_PWM = 4  # uavcan.equipment.actuator.Command.COMMAND_TYPE_PWM (DSDL)
 _MAX_ARRAY_COMMANDS = 15  # uavcan.equipment.actuator.ArrayCommand: Command[<=15] (DSDL)
@@ -376,8 +379,8 @@ class BufferedSerialBus(SerialBus):
                     # drop the rest, as a UART without flow control would, rather than block forever;
                     # until a write goes through again, without waiting.
                     if not self._tx_stalled:
-                        logger.warning("serial bus: the peer has read nothing for %.1f s: dropping output",
-                                       WRITE_STALL_S)  # fmt: skip
+                        logger.warning("serial bus: the peer reads nothing (buffer full for %.2f s): "
+                                       "dropping output until it does", WRITE_STALL_S)  # fmt: skip
                     self._tx_stalled = True
                     self.tx_dropped_bytes += len(view)
                     return

@@ -64,7 +64,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
-FD_WRITE_STALL_S = 1.0  # FdLink: a write blocked this long by a peer that reads nothing is dropped
+FD_WRITE_STALL_S = 0.02  # FdLink: a write blocked this long by a peer that reads nothing is dropped
 
 
 @dataclass(frozen=True)
