@@ -161,15 +161,12 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
     assert settled["z"]["0.1"] is not None, settled
 
 
-_DEPTH_SHORTFALL = (
-    "known shortfall: through the wire (estimated state: depth from pressure, velocity from the KF) depth "
-    "swings about +-10 mm under the 5 s wave disturbance, outside the paper's 2 % band (5 mm); offline, "
-    "with the true state, FF-AMPC holds 0.5 mm. See docs/split-system.md."
-)
-
-
-@pytest.mark.xfail(strict=True, reason=_DEPTH_SHORTFALL)
 def test_depth_orientation_depth_settles_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
+    """Paper IV-A-2's 2 % depth band, held to the end of the 20 s lockstep run, on the plant's truth.
+
+    Was a strict xfail (depth swung +-10 mm through the estimator); since the GCS's heave-velocity
+    changes (README, issue 6 follow-up) it holds for seeds 0-4, narrowly (from 16.75-19.25 s).
+    """
     settled = depth_lockstep_run["truth"]["settled_within"]
     assert settled["z"][f"{PAPER_BANDS['z']:g}"] is not None, settled
 
