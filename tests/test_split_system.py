@@ -138,37 +138,64 @@ def test_depth_orientation_truth_matches_the_gcs_estimate(depth_run: dict[str, A
     assert s["truth"]["samples"] > 250
 
 
+#: "Settled" in the paper's sense ("the steady-state error ... remained within a 2 % error range",
+#: IV-A-2): inside the band from some time on AND for at least the run's final quarter. A settling
+#: time alone (first time after which the band holds to the end) is met by a run that enters the band
+#: in its last sample, which says nothing about a steady state.
+_STEADY_FRACTION = 0.25
+_LOCKSTEP_DURATION_S = 20.0
+
+
 @pytest.fixture(scope="module")
 def depth_lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The depth-orientation mission over the real split in lockstep (20 s of plant time)."""
     s = run_up(UpConfig(log_dir=tmp_path_factory.mktemp("up-depth-lockstep"), mission="depth-orientation",
-                        duration_s=20.0, lockstep=True, pacing=False, baud=115200, plot=False,
+                        duration_s=_LOCKSTEP_DURATION_S, lockstep=True, pacing=False, baud=115200, plot=False,
                         timeout_s=150.0, seed=0))  # fmt: skip
     assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
     return s
 
 
+def _steady(settled: dict[str, dict[str, float | None]], dof: str, band: float) -> float | None:
+    """The settling time into ``band`` when it leaves at least the final quarter inside it, else None."""
+    t = settled[dof][f"{band:g}"]
+    return t if t is not None and t <= (1.0 - _STEADY_FRACTION) * _LOCKSTEP_DURATION_S else None
+
+
 def test_depth_orientation_angles_settle_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
-    """Paper IV-A-2: orientation within 5 % of its initial error, held to the end, on the plant's truth."""
+    """Paper IV-A-2: orientation within 5 % of its initial error, held for the final quarter, on the truth."""
     settled = depth_lockstep_run["truth"]["settled_within"]
     for dof in ("roll", "pitch", "yaw"):
-        assert settled[dof][f"{PAPER_BANDS[dof]:g}"] is not None, (dof, settled)
+        assert _steady(settled, dof, PAPER_BANDS[dof]) is not None, (dof, settled)
 
 
 def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: dict[str, Any]) -> None:
-    """Depth through the wire holds 10 % of its 0.25 m initial error (the offline run holds 2 %)."""
+    """Depth through the wire holds 10 % of its 0.25 m initial error for the final quarter (offline: 2 %)."""
     settled = depth_lockstep_run["truth"]["settled_within"]
-    assert settled["z"]["0.1"] is not None, settled
+    assert _steady(settled, "z", 0.1) is not None, settled
 
 
+_DEPTH_SHORTFALL = (
+    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) only at 16.75-19.25 s of the "
+    "20 s lockstep run (seeds 0-4), not for the final quarter: the heave-velocity estimate is down from "
+    "9.8 to 4.2 mm/s, but the MPC cascade turns it into a ~5 N heave-command chatter (0.7 N offline, true "
+    "state), +-10 mm bursts. Offline FF-AMPC holds 0.5 mm. docs/groundstation.md, docs/split-system.md."
+)
+
+
+@pytest.mark.xfail(strict=True, reason=_DEPTH_SHORTFALL)
 def test_depth_orientation_depth_settles_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
-    """Paper IV-A-2's 2 % depth band, held to the end of the 20 s lockstep run, on the plant's truth.
-
-    Was a strict xfail (depth swung +-10 mm through the estimator); since the GCS's heave-velocity
-    changes (README, issue 6 follow-up) it holds for seeds 0-4, narrowly (from 16.75-19.25 s).
-    """
+    """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth."""
     settled = depth_lockstep_run["truth"]["settled_within"]
-    assert settled["z"][f"{PAPER_BANDS['z']:g}"] is not None, settled
+    assert _steady(settled, "z", PAPER_BANDS["z"]) is not None, settled
+
+
+def test_the_steady_state_check_refuses_a_band_entered_at_the_end() -> None:
+    # The check itself: entering at 19 s of 20 is not a steady state; at 10 s it is; never is None.
+    settled = {"z": {"0.02": 19.0, "0.05": 10.0, "0.1": None}}
+    assert _steady(settled, "z", 0.02) is None
+    assert _steady(settled, "z", 0.05) == 10.0
+    assert _steady(settled, "z", 0.1) is None
 
 
 # ---------------------------------------------------------------- faults
@@ -326,15 +353,29 @@ def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
             assert a[key][dof] == pytest.approx(b[key][dof], rel=0.0, abs=1e-9), (key, dof, a[key], b[key])
     for key in ("final_abs_error", "settled_within"):
         assert a["truth"][key] == b["truth"][key], key
-    print(f"lockstep, seed 7, two runs: rmse_estimate total {a['rmse_estimate'].get('total')} / "
-          f"{b['rmse_estimate'].get('total')}, truth total {a['rmse']['total']} / {b['rmse']['total']}")
+    print(
+        f"lockstep, seed 7, two runs: rmse_estimate total {a['rmse_estimate'].get('total')} / "
+        f"{b['rmse_estimate'].get('total')}, truth total {a['rmse']['total']} / {b['rmse']['total']}"
+    )
 
 
 @pytest.mark.skipif(not gcs_supports_lockstep(), reason="oat-gcs has no --lockstep")
 def test_up_no_signing_runs_both_commands_unsigned_said_explicitly(tmp_path: Path) -> None:
     """``oat-hil up --no-signing`` (UpConfig.signing=False): both children told --no-signing, no key made."""
-    s = run_up(UpConfig(log_dir=tmp_path, mission="depth-orientation", duration_s=1.0, lockstep=True,
-                        pacing=False, baud=115200, plot=False, camera=False, timeout_s=90.0, signing=False))
+    s = run_up(
+        UpConfig(
+            log_dir=tmp_path,
+            mission="depth-orientation",
+            duration_s=1.0,
+            lockstep=True,
+            pacing=False,
+            baud=115200,
+            plot=False,
+            camera=False,
+            timeout_s=90.0,
+            signing=False,
+        )
+    )
     assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
     assert not (tmp_path / "signing.key").exists()
     for name in ("firmware", "gcs"):
