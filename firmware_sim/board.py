@@ -64,6 +64,7 @@ from protocol.canbus import (
 )
 from protocol.mavlink_codec import CodecStats, MavCodec, Message, mavlink
 from protocol.signing import SigningConfig
+from protocol.units import STANDARD_GRAVITY_M_S2
 from protocol.vehicle import VehicleDescription
 
 __all__ = ["ActuatorSender", "Board", "BoardStats", "ByteLink", "LockstepConfig", "SensorState"]
@@ -89,7 +90,7 @@ STREAM_PHASE_S = {"SYS_STATUS": 0.02, "SERVO_OUTPUT_RAW": 0.03}
 # Plausibility bounds of samples from the bus: a sensor reporting beyond the full scale
 # of a typical part is broken, not extreme. MPU-9250 datasheet (InvenSense PS-MPU-9250A-01):
 # accelerometer +-16 g, gyroscope +-2000 deg/s, magnetometer (AK8963) +-4800 uT = 48 gauss.
-ACCEL_MAX_M_S2 = 16.0 * 9.80665
+ACCEL_MAX_M_S2 = 16.0 * STANDARD_GRAVITY_M_S2
 GYRO_MAX_RAD_S = math.radians(2000.0)
 MAG_MAX_GAUSS = 48.0
 # Bar30 (Blue Robotics, MS5837-30BA) reads 0..30 bar; 300 kPa headroom above that.
@@ -805,8 +806,14 @@ class Board:
             # mix is pure: re-run it only when the setpoint or the limits changed (20 Hz, not 100 Hz)
             key = (self._setpoint_force, self._setpoint_angle, self.limits)
             if key != self._mixed_key or self.outputs != self._mixed_outputs:
-                res = mix(self.vehicle, self.limits, self._setpoint_force, self._setpoint_angle, self.outputs,
-                          self._servo_map)
+                res = mix(
+                    self.vehicle,
+                    self.limits,
+                    self._setpoint_force,
+                    self._setpoint_angle,
+                    self.outputs,
+                    self._servo_map,
+                )
                 self._n.pwm_clamps += res.clamped
                 self.outputs = self._mixed_outputs = res.outputs
                 self._mixed_key = key

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from protocol.cli_support import add_verbose_argument, setup_logging
 from protocol.errors import OatError
 
 logger = logging.getLogger("firmware_sim.cli")
@@ -33,27 +34,52 @@ def build_parser() -> argparse.ArgumentParser:
     from protocol.signing import add_signing_arguments
 
     p = argparse.ArgumentParser(prog="oat-firmware", description=__doc__.splitlines()[0])
-    p.add_argument("--link", required=True, metavar="DEV",
-                   help="GCS link: a serial device (a pty path works) or tcp:/udpin:/udpout: spec")
+    p.add_argument(
+        "--link",
+        required=True,
+        metavar="DEV",
+        help="GCS link: a serial device (a pty path works) or tcp:/udpin:/udpout: spec",
+    )
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     add_can_arguments(p, default=None)
-    p.add_argument("--params", type=Path, default=None, metavar="FILE",
-                   help="parameter file (.parm, NAME VALUE); created with the defaults when missing")
+    p.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="parameter file (.parm, NAME VALUE); created with the defaults when missing",
+    )
     add_signing_arguments(p, "GCS link")
     p.add_argument("--sysid", type=int, default=None, metavar="N", help="override SYSID_THISMAV (1..255)")
-    p.add_argument("--vehicle", type=Path, default=None, metavar="FILE",
-                   help="vehicle description TOML (default: the shipped OAT-AUV)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="lockstep (DESIGN section 7): the plant's samples are the clock; answer each, and on "
-                        "control ticks while armed wait for the GCS setpoint answering it")
+    p.add_argument(
+        "--vehicle",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="vehicle description TOML (default: the shipped OAT-AUV)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="lockstep (DESIGN section 7): the plant's samples are the clock; answer each, and on "
+        "control ticks while armed wait for the GCS setpoint answering it",
+    )
     p.add_argument("--control-hz", type=float, default=20.0, help="lockstep control rate in Hz (default 20)")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
-                   help="lockstep: wall-clock seconds a silent plant or GCS is waited for (default 5)")
-    p.add_argument("--lockstep-no-hold", action="store_true",
-                   help="lockstep: answer samples at once before the first arming (default: the first "
-                        "sample is held, plant time standing still, until the GCS arms: a deterministic "
-                        "start); for a plant and board without a GCS")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="lockstep: wall-clock seconds a silent plant or GCS is waited for (default 5)",
+    )
+    p.add_argument(
+        "--lockstep-no-hold",
+        action="store_true",
+        help="lockstep: answer samples at once before the first arming (default: the first "
+        "sample is held, plant time standing still, until the GCS arms: a deterministic "
+        "start); for a plant and board without a GCS",
+    )
+    add_verbose_argument(p)
     return p
 
 
@@ -104,8 +130,14 @@ def run(args: argparse.Namespace) -> int:
         )
         board = Board(vehicle, params, link, node, signing=signing, sysid=sysid, lockstep=lockstep)
         t0 = time.monotonic()
-        logger.info("oat-firmware: sysid %d, link %s, bus %s, %s%s", sysid, args.link, args.can,
-                    "signed" if signing else "UNSIGNED", ", lockstep" if lockstep else "")
+        logger.info(
+            "oat-firmware: sysid %d, link %s, bus %s, %s%s",
+            sysid,
+            args.link,
+            args.can,
+            "signed" if signing else "UNSIGNED",
+            ", lockstep" if lockstep else "",
+        )
         now = 0.0
         if lockstep is not None:
             try:
@@ -129,7 +161,10 @@ def run(args: argparse.Namespace) -> int:
         st = board.stats
         logger.info(
             "stopped: link dropped %d, setpoints %d accepted / %d refused, overruns %d",
-            st.link_dropped, st.setpoints_accepted, st.setpoints_refused, st.scheduler.overruns,
+            st.link_dropped,
+            st.setpoints_accepted,
+            st.setpoints_refused,
+            st.scheduler.overruns,
         )
     finally:
         signal.signal(signal.SIGINT, old_int)
@@ -142,11 +177,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``oat-firmware``."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
+    setup_logging(args.verbose)
     try:
         return run(args)
     except (OatError, ValueError, OSError) as err:

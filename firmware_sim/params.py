@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Literal
 
 from firmware_sim.errors import ParamError, ParamFileError
+from protocol.units import FRESH_WATER_DENSITY_KG_M3
 from protocol.vehicle import VehicleDescription
 
 __all__ = [
@@ -111,20 +112,55 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
         ParamSpec("SR0_RC_CHAN", "float", 5.0, 0.0, 50.0, "SERVO_OUTPUT_RAW rate", "Hz"),
         ParamSpec("MOT_PWM_MIN", "int", esc.pwm_min_us, 1000, esc.pwm_neutral_us, "lowest ESC pulse", "us"),
         ParamSpec("MOT_PWM_MAX", "int", esc.pwm_max_us, esc.pwm_neutral_us, 2000, "highest ESC pulse", "us"),
-        # 997 kg/m^3: fresh water at 25 C (the pool); for the GCS's depth from pressure.
-        ParamSpec("WATER_DENSITY", "float", 997.0, 950.0, 1100.0, "water density for depth", "kg/m^3"),
+        # fresh water at 25 C (the pool, protocol.units); for the GCS's depth from pressure.
+        ParamSpec(
+            "WATER_DENSITY",
+            "float",
+            FRESH_WATER_DENSITY_KG_M3,
+            950.0,
+            1100.0,
+            "water density for depth",
+            "kg/m^3",
+        ),
     ]
     for i, thruster in enumerate(vehicle.thrusters):
         p = servo_param_prefix(thruster.servo_channel)
         specs += [
-            ParamSpec(f"{p}MIN", "int", servo.pwm_min_us, servo.pwm_min_us, servo.pwm_max_us,
-                      f"{thruster.name} servo lowest pulse", "us"),
-            ParamSpec(f"{p}MAX", "int", servo.pwm_max_us, servo.pwm_min_us, servo.pwm_max_us,
-                      f"{thruster.name} servo highest pulse", "us"),
-            ParamSpec(f"{p}TRIM", "int", mid_us + servo.trim_us[i], servo.pwm_min_us, servo.pwm_max_us,
-                      f"{thruster.name} servo pulse at zero tilt", "us"),
-            ParamSpec(f"{p}REVERSED", "int", int(servo.reversed[i]), 0, 1,
-                      f"{thruster.name} servo direction reversed"),
+            ParamSpec(
+                f"{p}MIN",
+                "int",
+                servo.pwm_min_us,
+                servo.pwm_min_us,
+                servo.pwm_max_us,
+                f"{thruster.name} servo lowest pulse",
+                "us",
+            ),
+            ParamSpec(
+                f"{p}MAX",
+                "int",
+                servo.pwm_max_us,
+                servo.pwm_min_us,
+                servo.pwm_max_us,
+                f"{thruster.name} servo highest pulse",
+                "us",
+            ),
+            ParamSpec(
+                f"{p}TRIM",
+                "int",
+                mid_us + servo.trim_us[i],
+                servo.pwm_min_us,
+                servo.pwm_max_us,
+                f"{thruster.name} servo pulse at zero tilt",
+                "us",
+            ),
+            ParamSpec(
+                f"{p}REVERSED",
+                "int",
+                int(servo.reversed[i]),
+                0,
+                1,
+                f"{thruster.name} servo direction reversed",
+            ),
         ]
     return tuple(specs)
 

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from protocol.generated import oat as mavlink
+from protocol.units import STANDARD_GRAVITY_M_S2  # the "g" of SCALED_IMU's mG unit
 
 __all__ = [
     "STANDARD_GRAVITY_M_S2",
@@ -31,8 +32,6 @@ __all__ = [
     "sys_status",
 ]
 
-# Standard gravity, 9.80665 m/s^2 (3rd CGPM, 1901): the "g" of SCALED_IMU's mG unit.
-STANDARD_GRAVITY_M_S2 = 9.80665
 STATUSTEXT_LEN = 50  # STATUSTEXT.text is char[50] (common.xml)
 _ZERO_C_K = 273.15
 
@@ -118,12 +117,19 @@ def sys_status(
             health |= bit
     counts = [_u16(c) for c in errors_count] + [0] * (4 - len(errors_count))
     return mavlink.MAVLink_sys_status_message(
-        present, present, health,
+        present,
+        present,
+        health,
         _clamp(load * 1000.0, (0, 1000)),  # permille
-        65535, -1, -1,  # no battery monitor: UINT16_MAX / -1 = "not sent"
+        65535,
+        -1,
+        -1,  # no battery monitor: UINT16_MAX / -1 = "not sent"
         _clamp(drop_rate * 10000.0, (0, 10000)),  # c%
         _u16(errors_comm),
-        counts[0], counts[1], counts[2], counts[3],
+        counts[0],
+        counts[1],
+        counts[2],
+        counts[3],
     )
 
 
@@ -139,7 +145,15 @@ def scaled_imu(
     mag = [_clamp(m * 1000.0, _INT16) for m in mag_gauss]
     return mavlink.MAVLink_scaled_imu_message(
         int(time_boot_ms) & 0xFFFFFFFF,
-        acc[0], acc[1], acc[2], gyr[0], gyr[1], gyr[2], mag[0], mag[1], mag[2],
+        acc[0],
+        acc[1],
+        acc[2],
+        gyr[0],
+        gyr[1],
+        gyr[2],
+        mag[0],
+        mag[1],
+        mag[2],
         0,  # temperature 0: not provided (common.xml)
     )
 
@@ -172,7 +186,7 @@ def statustext(severity: int, text: str) -> list[mavlink.MAVLink_statustext_mess
     if len(data) <= STATUSTEXT_LEN:
         return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
     msg_id = (zlib.crc32(data) & 0xFFFE) + 1  # any non-zero id groups the chunks
-    chunks = [data[i:i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
+    chunks = [data[i : i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
     return [mavlink.MAVLink_statustext_message(severity, c, msg_id, k) for k, c in enumerate(chunks)]
 
 
