@@ -1121,6 +1121,11 @@ class _Run:
         g0: int | None = None
         k = 0
         while k < n_steps:
+            # the tick expected next and its reference, taken off the answer's path (the first
+            # tick's mission time is 0 whatever its number)
+            g_next = answered + 1 if answered is not None else None
+            t_next = (g_next - g0) * dt if g_next is not None and g0 is not None else 0.0
+            window = self.mission.window(t_next, self.controller.horizon, dt)
             wait_start = self.clock()
             while True:
                 if self.stop.is_set():
@@ -1143,9 +1148,12 @@ class _Run:
             if g0 is None:
                 g0 = g
             tick_start = self.clock()
-            with self.est_lock:
-                health = self.estimator.health(est.t_s)
-            self._step(k, (g - g0) * dt, est, health, tick_start, time_usec=round(g * dt * 1e6))
+            # the reference depends on the mission time only: the one taken before the wait when
+            # the tick is the expected one; the health (for the logs) after the setpoint has gone,
+            # at the state's time (only this thread feeds the estimator in lockstep: it is unchanged)
+            self._step(k, (g - g0) * dt, est, None, tick_start, time_usec=round(g * dt * 1e6),
+                       window=window if g_next is None or g == g_next else None,
+                       health_t_s=est.t_s)  # fmt: skip
             answered = g
             k += 1
 
@@ -1179,11 +1187,12 @@ class _Run:
                 self.imu_cond.wait(0.05)
 
     def _step(self, k: int, t: float, est: VehicleState, health: Any | None, tick_start: float,
-              time_usec: int | None, window: ReferenceWindow | None = None) -> None:  # fmt: skip
+              time_usec: int | None, window: ReferenceWindow | None = None,
+              health_t_s: float | None = None) -> None:  # fmt: skip
         """One control period: controller, allocation, setpoint, logs, status line.
 
-        ``health`` None: the estimator's health at ``tick_start`` is taken after the setpoint is sent;
-        ``window`` None: the mission's reference at ``t`` is taken here.
+        ``health`` None: the estimator's health at ``health_t_s`` (None: ``tick_start``) is taken
+        after the setpoint is sent; ``window`` None: the mission's reference at ``t`` is taken here.
         """
         assert self.board is not None
         step_perf = time.perf_counter()
@@ -1205,7 +1214,7 @@ class _Run:
         self.controller.observe_applied(alloc.wrench, alloc.slew_limited and self.options.skip_slew_limited)
         if health is None:
             with self.est_lock:
-                health = self.estimator.health(tick_start)
+                health = self.estimator.health(tick_start if health_t_s is None else health_t_s)
         done = self.clock()
         with self.est_lock:
             stamps = self._imu_arrival_perf.get(est.t_s)
