@@ -425,6 +425,30 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
 
 
 @pytest.mark.integration
+def test_lockstep_tracks_the_missions_reference_at_each_ticks_time(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """Lockstep takes the reference window before the wait (for the tick it expects next): every
+    step's logged reference is the mission's at that step's own time (sway-pitch moves from t=0)."""
+    from groundstation.controllers import make_controller
+    from groundstation.missions import load_mission
+
+    with running_bench(vehicle, tmp_path, lockstep=True) as b:
+        result = run_gcs(options(b, tmp_path, lockstep=True, duration_s=1.5, mission="sway-pitch"))
+        time.sleep(0.1)
+        assert b.error is None, b.error
+    assert result.exit_code == EXIT_OK, result.reason
+    mission = load_mission("sway-pitch")
+    horizon = make_controller("pid", vehicle, mission.dofs).horizon
+    refs = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("reference")
+    assert len(refs) == 30
+    for r in refs:
+        want = mission.window(r["t_s"], horizon, 0.05)
+        np.testing.assert_allclose(r["eta"], want.eta[0], atol=1e-12)
+    assert len({round(r["eta"][1], 9) for r in refs}) > 20  # the reference moves: a shifted window shows
+
+
+@pytest.mark.integration
 @pytest.mark.parametrize("in_receive_thread", [True, False])
 def test_realtime_steps_are_driven_by_the_imu_stream(
     bench: Bench, tmp_path: Path, in_receive_thread: bool
