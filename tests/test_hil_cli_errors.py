@@ -11,13 +11,12 @@ from hil.cli import main
 from hil.cli_types import output_dir
 
 
-def _expect_usage_error(argv: list[str], capsys: pytest.CaptureFixture[str], needle: str) -> None:
+def _usage_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[object, str]:
+    """(exit code, last stderr line) of an ``oat-hil`` call that argparse refuses; never a traceback."""
     with pytest.raises(SystemExit) as exc:
         main(argv)
-    assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert needle in err.strip().splitlines()[-1], err
+    return (exc.value.code if "Traceback" not in err else "traceback"), err.strip().splitlines()[-1]
 
 
 @pytest.fixture
@@ -31,17 +30,16 @@ def blocked(tmp_path: Path) -> Path:
 def test_plot_directory_that_cannot_be_made_fails_before_the_run(
     blocked: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _expect_usage_error(
-        ["regions", "--plot", str(blocked)], capsys, "argument --plot: cannot create directory"
-    )
-    _expect_usage_error(
-        ["sim", "--duration", "0.01", "--plot", str(blocked)], capsys, "argument --plot: cannot create"
-    )
+    code, last = _usage_error(["regions", "--plot", str(blocked)], capsys)
+    assert code == 2 and "argument --plot: cannot create directory" in last, last
+    code, last = _usage_error(["sim", "--duration", "0.01", "--plot", str(blocked)], capsys)
+    assert code == 2 and "argument --plot: cannot create" in last, last
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-5", "91", "abc"])
 def test_aurora_tilt_must_be_finite_and_in_range(value: str, capsys: pytest.CaptureFixture[str]) -> None:
-    _expect_usage_error(["regions", "--aurora-tilt-deg", value], capsys, "argument --aurora-tilt-deg")
+    code, last = _usage_error(["regions", "--aurora-tilt-deg", value], capsys)
+    assert code == 2 and "argument --aurora-tilt-deg" in last, last
 
 
 def test_aurora_tilt_in_range_still_runs(capsys: pytest.CaptureFixture[str]) -> None:
@@ -56,9 +54,8 @@ def test_output_dir_is_made_with_its_parents(tmp_path: Path) -> None:
 
 
 def test_sim_current_must_be_finite(capsys: pytest.CaptureFixture[str]) -> None:
-    _expect_usage_error(
-        ["sim", "--duration", "0.01", "--current", "0", "nan", "0"], capsys, "argument --current"
-    )
+    code, last = _usage_error(["sim", "--duration", "0.01", "--current", "0", "nan", "0"], capsys)
+    assert code == 2 and "argument --current" in last, last
 
 
 def test_vlink_paths_file_that_cannot_be_written(blocked: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -82,13 +79,15 @@ def test_vlink_paths_file_that_cannot_be_written(blocked: Path, capsys: pytest.C
 def test_run_refuses_bad_values_before_the_run(
     option: str, value: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _expect_usage_error(["run", "sine", "--no-progress", option, value], capsys, f"argument {option}")
+    code, last = _usage_error(["run", "sine", "--no-progress", option, value], capsys)
+    assert code == 2 and f"argument {option}" in last, last
 
 
 def test_run_refuses_an_output_directory_that_cannot_be_made(
     blocked: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _expect_usage_error(["run", "sine", "--no-progress", "--plot", str(blocked)], capsys, "argument --plot")
+    code, last = _usage_error(["run", "sine", "--no-progress", "--plot", str(blocked)], capsys)
+    assert code == 2 and "argument --plot" in last, last
 
 
 @pytest.mark.parametrize(("option", "value"), [("--duration", "-1"), ("--seed", "-1")])
@@ -96,10 +95,12 @@ def test_paper_refuses_bad_values_before_the_runs(
     tmp_path: Path, option: str, value: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     argv = ["paper", "--out", str(tmp_path / "p"), "--controllers", "pid", "--no-progress", option, value]
-    _expect_usage_error(argv, capsys, f"argument {option}")
+    code, last = _usage_error(argv, capsys)
+    assert code == 2 and f"argument {option}" in last, last
 
 
 def test_paper_refuses_an_output_directory_that_cannot_be_made(
     blocked: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _expect_usage_error(["paper", "--out", str(blocked), "--controllers", "pid"], capsys, "argument --out")
+    code, last = _usage_error(["paper", "--out", str(blocked), "--controllers", "pid"], capsys)
+    assert code == 2 and "argument --out" in last, last

@@ -288,9 +288,10 @@ def test_closed_link_refuses_and_context_manager_closes() -> None:
 def test_never_closed_link_warns() -> None:
     a, b = MemoryLink.pair("leak")
     b.close()
-    with pytest.warns(ResourceWarning, match="never closed"):
+    with pytest.warns(ResourceWarning, match="never closed") as caught:
         del a
         gc.collect()
+    assert any("leak" in str(w.message) for w in caught), [str(w.message) for w in caught]
 
 
 def test_named_memory_third_open_gets_a_fresh_pair(opened: list[Link]) -> None:
@@ -436,4 +437,3 @@ def test_fileno_of_a_closed_link_is_refused() -> None:
     b.close()
     with pytest.raises(LinkClosedError):
         a.fileno()
-
