@@ -33,7 +33,7 @@ import termios
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol, cast
 
 import can
 import dronecan
@@ -1174,6 +1174,10 @@ class Received:
         return self.transfer_id == sample.transfer_id
 
 
+#: What a frame read returns when the bus had no frame before the deadline.
+_NO_FRAME = object()
+
+
 @dataclass(frozen=True)
 class CanNodeStats:
     """A node's counters; every dropped frame or transfer is counted in one field."""
@@ -1306,49 +1310,40 @@ class CanNode:
         """Like :meth:`recv`, with the source node, transfer id and priority."""
         deadline = None if timeout_s is None else self._clock() + timeout_s
         self._expire()
-        bus = self.bus
-        if isinstance(bus, BufferedSerialBus):
-            return self._recv_transfer_raw(bus, deadline)
+        # On the buffered serial bus frames are taken without ``can.Message`` objects.
+        read_one = self._read_raw if isinstance(self.bus, BufferedSerialBus) else self._read_message
         while True:
             left = None if deadline is None else max(0.0, deadline - self._clock())
             try:
-                frame = self.bus.recv(left)
+                got = read_one(left)
             except (can.CanError, ValueError, struct.error) as err:  # serial-line garbage
                 logger.debug("bus read error: %s", err)
                 self._c["bad_frames"] += 1
                 if deadline is not None and self._clock() >= deadline:
                     return None
                 continue
-            if frame is None:
+            if got is _NO_FRAME:
                 self._expire()
                 return None
-            got = self._feed(frame)
-            if got is not None:
+            if isinstance(got, Received):
                 return got
             # an unfinished transfer: read on until the deadline (a zero timeout drains the queue)
 
-    def _recv_transfer_raw(self, bus: BufferedSerialBus, deadline: float | None) -> Received | None:
-        """:meth:`recv_transfer` on a serial bus, frames taken without ``can.Message`` objects."""
-        while True:
-            left = None if deadline is None else max(0.0, deadline - self._clock())
-            try:
-                raw = bus.recv_raw(left)
-            except (can.CanError, ValueError, struct.error) as err:  # serial-line garbage
-                logger.debug("bus read error: %s", err)
-                self._c["bad_frames"] += 1
-                if deadline is not None and self._clock() >= deadline:
-                    return None
-                continue
-            if raw is None:
-                self._expire()
-                return None
-            word, _, data, stamp_ms = raw
-            if word & (_CAN_ERR_FLAG | _CAN_RTR_FLAG) or not word & _CAN_EFF_FLAG or not data:
-                self._c["bad_frames"] += 1
-                continue
-            got = self._feed_data(word & _CAN_ID_MASK_EXT, data, stamp_ms / 1000)
-            if got is not None:
-                return got
+    def _read_message(self, timeout_s: float | None) -> Received | object | None:
+        """One frame through python-can: a finished transfer, None (unfinished / bad), or _NO_FRAME."""
+        frame = self.bus.recv(timeout_s)
+        return _NO_FRAME if frame is None else self._feed(frame)
+
+    def _read_raw(self, timeout_s: float | None) -> Received | object | None:
+        """:meth:`_read_message` on a :class:`BufferedSerialBus`, from its raw frame tuple."""
+        raw = cast(BufferedSerialBus, self.bus).recv_raw(timeout_s)
+        if raw is None:
+            return _NO_FRAME
+        word, _, data, stamp_ms = raw
+        if word & (_CAN_ERR_FLAG | _CAN_RTR_FLAG) or not word & _CAN_EFF_FLAG or not data:
+            self._c["bad_frames"] += 1
+            return None
+        return self._feed_data(word & _CAN_ID_MASK_EXT, data, stamp_ms / 1000)
 
     def _expire(self) -> None:
         # Partial transfers silent for longer than the transfer timeout are dropped (counted).
