@@ -339,6 +339,13 @@ def test_stop_request_commands_neutral_and_disarms(bench: Bench, tmp_path: Path)
     assert result.summary["messages"]["tx"]["COMMAND_LONG"] >= 2  # arm, then disarm
 
 
+def _gcs_process_argv(connect: str, run_dir: Path) -> list[str]:
+    """``oat-gcs`` as a process: 60 s of depth-orientation with PID against the (unsigned) bench board."""
+    return [sys.executable, "-m", "groundstation.cli", "--connect", connect,
+            "--mission", "depth-orientation", "--controller", "pid", "--duration", "60",
+            "--run-dir", str(run_dir), "--no-status", "--no-signing"]  # fmt: skip
+
+
 @pytest.mark.integration
 @pytest.mark.slow
 def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe(
@@ -350,9 +357,7 @@ def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe
         VirtualNullModem(Impairments(baud=57600)) as modem,
         running_bench(vehicle, tmp_path, modem.path_a) as b,
     ):
-        cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
-        cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
-        cmd += ["--run-dir", str(run_dir), "--no-status", "--no-signing"]  # the bench board is unsigned
+        cmd = _gcs_process_argv(modem.path_b, run_dir)
         stderr = (tmp_path / "gcs.stderr").open("wb")
         proc = subprocess.Popen(
             cmd, stdout=subprocess.DEVNULL, stderr=stderr, env={**os.environ, "MAVLINK20": "1"}
@@ -499,9 +504,7 @@ def test_ctrl_c_of_oat_gcs_commands_neutral_disarms_and_exits_130(
         VirtualNullModem(Impairments(baud=57600)) as modem,
         running_bench(vehicle, tmp_path, modem.path_a) as b,
     ):
-        cmd = [sys.executable, "-m", "groundstation.cli", "--connect", modem.path_b]
-        cmd += ["--mission", "depth-orientation", "--controller", "pid", "--duration", "60"]
-        cmd += ["--run-dir", str(run_dir), "--no-status", "--no-signing"]  # the bench board is unsigned
+        cmd = _gcs_process_argv(modem.path_b, run_dir)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                 env={**os.environ, "MAVLINK20": "1"})  # fmt: skip
         try:
