@@ -114,23 +114,9 @@ class TableReader:
             for i, v in enumerate(value)
         ]
 
-    def number(
-        self,
-        name: str,
-        default: float | None = None,
-        *,
-        positive: bool = False,
-        nonneg: bool = False,
-        allow_inf: bool = False,
-        lo: float | None = None,
-        hi: float | None = None,
-        lo_open: bool = False,
-    ) -> float:
-        """A finite number (``allow_inf``: +-inf too) within the given bounds."""
-        value = self.raw(name, _MISSING if default is None else default)
-        return self.check_number(
-            name, value, positive=positive, nonneg=nonneg, allow_inf=allow_inf, lo=lo, hi=hi, lo_open=lo_open
-        )
+    def number(self, name: str, default: float | None = None, **bounds: Any) -> float:
+        """A finite number within ``bounds`` (the keywords of :meth:`check_number`)."""
+        return self.check_number(name, self.raw(name, _MISSING if default is None else default), **bounds)
 
     def check_number(
         self,
