@@ -41,6 +41,7 @@ from can.interfaces.serial.serial_can import SerialBus
 from dronecan import uavcan
 
 from protocol.errors import CanMessageError, CanSpecError
+from protocol.links import parse_descriptor
 from protocol.vehicle import VehicleDescription
 
 __all__ = [
@@ -121,14 +122,7 @@ def parse_can_spec(text: str) -> CanSpec:
 
 
 def _descriptor(channel: str) -> int:
-    text = channel[len(FD_CHANNEL_PREFIX) :]
-    try:
-        fd = int(text)
-    except ValueError:
-        raise CanSpecError(f"serial:{channel}: expected serial:fd:N with N a descriptor number") from None
-    if fd < 0:
-        raise CanSpecError(f"serial:{channel}: descriptor must be >= 0")
-    return fd
+    return parse_descriptor(channel[len(FD_CHANNEL_PREFIX) :], f"serial:{channel}", CanSpecError)
 
 
 def open_bus(spec: CanSpec | str, **kwargs: Any) -> can.BusABC:

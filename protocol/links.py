@@ -43,7 +43,7 @@ from types import TracebackType
 
 import serial
 
-from protocol.errors import LinkClosedError, LinkError
+from protocol.errors import LinkClosedError, LinkError, OatError
 
 __all__ = [
     "FdLink",
@@ -302,14 +302,19 @@ class FdLink(SerialLink):
             pass
 
 
-def _open_fd(rest: str, baud: int) -> Link:
+def parse_descriptor(text: str, spec: str, error: type[OatError]) -> int:
+    """The inherited descriptor number ``N`` of an ``...fd:N`` spec; ``error(message)`` if it is not one."""
     try:
-        fd = int(rest)
+        fd = int(text)
     except ValueError:
-        raise LinkError(f"fd:{rest}: expected fd:N with N a descriptor number") from None
+        raise error(f"{spec}: expected a descriptor number after 'fd:'") from None
     if fd < 0:
-        raise LinkError(f"fd:{rest}: descriptor must be >= 0")
-    return FdLink(fd)
+        raise error(f"{spec}: descriptor must be >= 0")
+    return fd
+
+
+def _open_fd(rest: str, baud: int) -> Link:
+    return FdLink(parse_descriptor(rest, f"fd:{rest}", LinkError))
 
 
 # ---------------------------------------------------------------- sockets
