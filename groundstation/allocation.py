@@ -21,6 +21,10 @@ fallback anyway for requests on the boundary of the attainable set; a polygon
 for OSQP misreports requests near the rim. ``tests/test_allocation.py`` checks the
 results against scipy SLSQP, cvxpy and random feasible candidates.
 
+Fast path (exact, no solver): when ``pinv(B) t`` lies inside every disc it is the optimum of
+program 1 (``t`` in B's range) or of programs 2 and 3 (out of it: a servo held by its slew
+limit), so the cone programs are skipped (``_min_norm_if_feasible``, ``_least_squares_if_inside``).
+
 Force/angle back: ``c_i`` has one representation with ``|th| < 90 deg`` unless it is
 horizontal (then ``+-90 deg``): the one nearest the previous angle is taken, and a
 direction just beyond the +-90 deg limit on the side the servo already is (within
@@ -151,6 +155,18 @@ class _Problem:
     pinv: FloatArray  # (2 nb, m): the Moore-Penrose pseudo-inverse of B (the exact fast path)
 
 
+def _spectral_norm_2col(m: FloatArray) -> float:
+    """The 2-norm of an (n, 2) matrix from its 2x2 Gram matrix in closed form.
+
+    ``np.linalg.norm(m, 2)`` runs an SVD (~40 us from Python); this is rebuilt for every held tilt,
+    four blocks each time, on the control loop's path.
+    """
+    a = float(m[:, 0] @ m[:, 0])
+    d = float(m[:, 1] @ m[:, 1])
+    b = float(m[:, 0] @ m[:, 1])
+    return math.sqrt(max(0.5 * (a + d) + math.hypot(0.5 * (a - d), b), 0.0))
+
+
 def _build_problem(
     w: FloatArray, rows: Sequence[int], q: FloatArray, groups: Sequence[ThrusterGroup], force_max_n: float
 ) -> _Problem:
@@ -168,7 +184,7 @@ def _build_problem(
         # every member's vector has norm |z_k| = |y_k| / sqrt(n_k) <= f_max
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
-    reach = sum(float(np.linalg.norm(b[:, 2 * k : 2 * k + 2], 2)) * rho[k] for k in range(len(groups)))
+    reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
     return _Problem(
         b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=np.asarray(np.linalg.pinv(b), dtype=np.float64)
     )
@@ -286,6 +302,16 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
     return yb.ravel()
 
 
+def _pinv_point_inside(p: _Problem, t: FloatArray) -> FloatArray | None:
+    """``pinv(B) t`` when it lies inside every disc, else None (a disc is active)."""
+    y: FloatArray = p.pinv @ t
+    yl = y.tolist()
+    for k, rho in enumerate(p.rho.tolist()):
+        if yl[2 * k] ** 2 + yl[2 * k + 1] ** 2 > rho * rho:
+            return None
+    return y
+
+
 def _min_norm_if_feasible(p: _Problem, t: FloatArray, tol: float) -> FloatArray | None:
     """The exact fast path: ``pinv(B) t`` when it solves ``B y = t`` (to ``tol``) inside every disc.
 
@@ -294,14 +320,23 @@ def _min_norm_if_feasible(p: _Problem, t: FloatArray, tol: float) -> FloatArray 
     the point is in every disc it is program 1's optimum (unique: the objective is strictly
     convex), and the cone solver is not needed. Otherwise None: the discs are active.
     """
-    y: FloatArray = p.pinv @ t
-    yl = y.tolist()
-    for k, rho in enumerate(p.rho.tolist()):
-        if yl[2 * k] ** 2 + yl[2 * k + 1] ** 2 > rho * rho:
-            return None
-    if max(map(abs, (p.b @ y - t).tolist())) > tol:
-        return None  # t out of B's range (a rank-deficient B: a held tilt, a group)
+    y = _pinv_point_inside(p, t)
+    if y is None or max(map(abs, (p.b @ y - t).tolist())) > tol:
+        return None  # a disc is active, or t out of B's range (a rank-deficient B: a held tilt, a group)
     return y
+
+
+def _least_squares_if_inside(p: _Problem, t: FloatArray) -> FloatArray | None:
+    """The exact fast path when ``t`` is out of B's range: ``pinv(B) t`` if inside every disc.
+
+    ``pinv(B) t`` is the minimum-norm point among the minimisers of ``|B y - t|`` over all ``y``;
+    inside every disc it is therefore program 2's optimum (the discs cannot do better than the
+    unconstrained least squares) and program 3's (the smallest ``y`` at that residual). A
+    servo held short of its tilt by the slew limit makes ``B`` rank-deficient this way on a
+    third of a depth-orientation run's steps over the wire, where the three cone programs took
+    ~1.5 ms a step against ~0.1 ms for this.
+    """
+    return _pinv_point_inside(p, t)
 
 
 def _solve(
@@ -318,9 +353,13 @@ def _solve(
         t_l = t.tolist()
     scale = 1.0 + max(map(abs, t_l), default=0.0)
     if fast_path:
-        y_fast = _min_norm_if_feasible(p, t, 1e-9 * scale)
+        y_fast = _least_squares_if_inside(p, t)
         if y_fast is not None:
-            return y_fast, True
+            res_fast = (p.b @ y_fast - t).tolist()
+            if max(map(abs, res_fast)) <= 1e-9 * scale:
+                return y_fast, True  # program 1's optimum (_min_norm_if_feasible)
+            # out of B's range: the least squares of minimum effort; attainable as program 2 judges it
+            return y_fast, math.hypot(*res_fast) <= 1e-8 * scale
     cones = solver.use(p)
     y_exact = cones.min_effort_exact(t)
     if y_exact is not None:

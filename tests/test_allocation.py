@@ -9,6 +9,7 @@ from typing import Any, cast
 
 import numpy as np
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
@@ -407,6 +408,52 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_cone_solvers_optimum(
     np.testing.assert_allclose(p.b @ fast, t, atol=1e-9)
 
 
+@settings(max_examples=150, deadline=None)
+@given(
+    angles, st.lists(st.booleans(), min_size=4, max_size=4), st.floats(-1.0, 1.0), st.integers(0, 2**31 - 1),
+    st.sampled_from([None, (2, 3, 4, 5), (0, 5)]),
+)  # fmt: skip
+def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with_held_tilts(
+    angle_rad: np.ndarray, held: list[bool], scale: float, seed: int, dofs: tuple[int, ...] | None
+) -> None:
+    """With some tilts held (a rank-deficient B, t out of its range), ``pinv(B) t`` inside the discs
+    is what the cone programs 2 and 3 give: the least residual, and the least effort at it."""
+    from groundstation.allocation import (
+        ThrusterGroup,
+        _build_problem,
+        _ConeSolver,
+        _least_squares_if_inside,
+        _project_discs,
+    )  # fmt: skip
+
+    alloc = ThrustAllocator(VEHICLE, dofs if dofs is not None else range(6))
+    groups = [ThrusterGroup(((i, 1.0),), float(angle_rad[i]) if held[i] else None) for i in range(4)]
+    p = _build_problem(alloc._w, alloc.rows, alloc._q_rows, groups, VEHICLE.force_max_n)
+    t = np.random.default_rng(seed).normal(size=p.b.shape[0]) * scale
+    fast = _least_squares_if_inside(p, t)
+    if fast is None:
+        y = p.pinv @ t
+        assert (np.sum(y.reshape(-1, 2) ** 2, axis=1) > p.rho**2).any()
+        return
+    # pinv(B) t is the minimum-norm least-squares point: the normal equations hold and it has no
+    # component in B's null space (then, inside the discs, no disc constraint is active)
+    scale_t = 1.0 + float(np.linalg.norm(t))
+    np.testing.assert_allclose(p.b.T @ (p.b @ fast - t), 0.0, atol=1e-9 * scale_t)
+    null = scipy.linalg.null_space(p.b)
+    if null.size:
+        np.testing.assert_allclose(null.T @ fast, 0.0, atol=1e-9 * (1.0 + float(np.linalg.norm(fast))))
+    if np.linalg.cond(p.b) > 1e6:
+        return  # nearly parallel held thrusters: the cone solver's 1e-10 tolerances no longer fix y
+    cones = _ConeSolver(p)
+    y_ls = _project_discs(p, cones.least_squares(t))
+    res = float(np.linalg.norm(p.b @ y_ls - t))
+    assert float(np.linalg.norm(p.b @ fast - t)) <= res + 1e-7  # the least residual over the discs
+    y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10) + 1e-12))
+    # and the least effort at it: program 3's bound carries a relative slack of 5e-10, which lets its
+    # optimum move off the least-squares set by up to ~sqrt(2 * 5e-10) |t| ~ 3e-5 |t|
+    np.testing.assert_allclose(fast, y_eff, atol=1e-4 * (1.0 + float(np.linalg.norm(t))))
+
+
 def _allocator(case: str, fast_path: bool) -> ThrustAllocator:
     if case == "paper4":
         a = paper_four_dof_allocator(VEHICLE)
@@ -436,9 +483,20 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
     for a in (fast, ref):
         a.reset(prev_rad)
     x, y = fast.allocate(tau, dt_s), ref.allocate(tau, dt_s)
-    np.testing.assert_allclose(x.force_n, y.force_n, atol=1e-6)
-    np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-6)
-    np.testing.assert_allclose(x.wrench, y.wrench, atol=1e-6)
+    # a servo held by its slew limit (or a group's fixed tilt) makes the solve a least-squares one
+    # (programs 2 and 3), where the cone solver's effort program carries a bound slack that moves
+    # its answer by ~1e-5 N
+    # (test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with_held_tilts)
+    # (~sqrt(2 * 5e-10) of the request: 1e-4 scaled by it)
+    ls_tol = 1e-4 * (1.0 + float(np.linalg.norm(tau)))
+    tol = ls_tol if y.slew_limited or case == "paper4" else 1e-6
+    np.testing.assert_allclose(x.force_n, y.force_n, atol=tol)
+    # a thruster with no force keeps its previous tilt: at the 1e-9 N zero threshold either is right
+    moving = (np.abs(x.force_n) > 1e-6) | (np.abs(y.force_n) > 1e-6)
+    np.testing.assert_allclose(x.angle_rad[moving], y.angle_rad[moving], atol=tol)
+    np.testing.assert_allclose(x.wrench, y.wrench, atol=tol)
+    q = default_weights(VEHICLE)
+    assert np.linalg.norm(x.residual * q) <= np.linalg.norm(y.residual * q) + 1e-7  # never a worse delivery
     assert x.saturated == y.saturated and x.slew_limited == y.slew_limited
     check_limits(x)
 
@@ -449,23 +507,24 @@ def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPa
     import groundstation.allocation as allocation
 
     hits = {"fast": 0, "calls": 0}
-    original = allocation._min_norm_if_feasible
+    original = allocation._least_squares_if_inside
 
-    def counting(p: object, t: np.ndarray, tol: float) -> np.ndarray | None:
-        y = original(p, t, tol)  # type: ignore[arg-type]
+    def counting(p: object, t: np.ndarray) -> np.ndarray | None:
+        y = original(p, t)  # type: ignore[arg-type]
         hits["calls"] += 1
         hits["fast"] += int(y is not None)
         return y
 
-    monkeypatch.setattr(allocation, "_min_norm_if_feasible", counting)
+    monkeypatch.setattr(allocation, "_least_squares_if_inside", counting)
     fast, ref = _allocator("4dof", True), _allocator("4dof", False)
     for k in range(200):
         t = 0.05 * k
         tau = np.array([0.0, 0.0, 1.5 + 0.5 * math.sin(t), 0.2 * math.sin(0.7 * t), 0.1 * math.cos(0.5 * t),
                         0.3 * math.sin(0.3 * t)])  # fmt: skip
         x, y = fast.allocate(tau, 0.05), ref.allocate(tau, 0.05)
-        np.testing.assert_allclose(x.force_n, y.force_n, atol=1e-6)
-        np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-6)
+        tol = 1e-4 if y.slew_limited else 1e-6  # the cone solver's least-squares slack (tests above)
+        np.testing.assert_allclose(x.force_n, y.force_n, atol=tol)
+        np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=tol)
         assert x.saturated == y.saturated
     assert hits["fast"] >= 0.9 * 200, hits
 
