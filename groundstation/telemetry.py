@@ -316,6 +316,11 @@ def read_tlog(path: str | Path) -> TlogContents:
 
 def _jsonable(value: Any) -> Any:
     """Plain JSON values: arrays to lists, numpy scalars to Python, NaN/inf to null."""
+    t = type(value)
+    if t is float:  # the exact built-ins first: most of a record's values, ~3x cheaper than the chain
+        return value if math.isfinite(value) else None
+    if value is None or t is str or t is int:
+        return value
     if isinstance(value, float | np.floating):
         x = float(value)
         return x if math.isfinite(x) else None
@@ -324,6 +329,10 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, int | np.integer):
         return int(value)
     if isinstance(value, np.ndarray):
+        if value.dtype.kind == "f" and bool(np.isfinite(value).all()):
+            # the common case, at C speed: the control record's arrays went element by element
+            # through this function, 0.13 ms of the GCS's work per control step (lockstep profile)
+            return value.tolist()
         return [_jsonable(v) for v in value.tolist()]
     if isinstance(value, Mapping):
         return {str(k): _jsonable(v) for k, v in value.items()}
