@@ -144,9 +144,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--predict",
-        action="store_true",
-        help="real time: extrapolate the estimate to the control instant (measured worse in FIL, "
-        "see docs/groundstation.md)",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="real time: give the controller the state (and reference) at the instant its setpoint "
+        "takes effect, the downlink measured with TIMESYNC (default off: no gain measured, see "
+        "docs/groundstation.md; lockstep never needs it)",
     )
     p.add_argument(
         "--adapt-skip-slew",

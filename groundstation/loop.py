@@ -43,6 +43,7 @@ from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
 from groundstation.estimation import EstimatorConfig, StateEstimator, compile_kernels
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TelemetryError, TlogWriter
+from protocol.budget import BITS_PER_BYTE, frame_bytes
 from protocol.links import Link, LinkError, open_link
 from protocol.mavlink_codec import MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
 from protocol.signing import SigningConfig, load_key, state_path_for
@@ -114,11 +115,17 @@ class GcsOptions:
     command_timeout_s: float = 1.0
     command_retries: int = 3
     status: bool = True
-    #: real time: extrapolate the estimate to the control instant (link latency and the phase
-    #: of the 20 Hz sensor stream); the setpoint is then stamped with that instant's board time.
-    #: Off by default: measured worse in FIL (helix, 12 s, total RMSE 0.038 vs 0.025 clean,
-    #: 0.067 vs 0.050 on a lossy link), although the extrapolated state itself is closer
+    #: real time: give the controller the state extrapolated to the instant its setpoint takes
+    #: effect at the board (sample age + answer time + downlink), with the downlink MEASURED
+    #: (TIMESYNC answers of the board, :class:`DownlinkDelay`), and the reference at that
+    #: instant too; lockstep ignores it (the setpoint is applied at the tick it answers).
+    #: Off by default: no gain measured (helix 12 s, truth RMSE medians clean 0.0206 on / 0.0208
+    #: off, impaired radio 0.0461 on / 0.0452 off, 4 runs each; docs/groundstation.md)
     predict: bool = False
+    #: TIMESYNC request period (s) while predicting: 2 x 41 bytes a second, 1.4 % of 57600 baud
+    timesync_interval_s: float = 1.0
+    #: the prediction horizon's bound (s): beyond it the state is extrapolated this far only
+    max_predict_s: float = 0.2
     #: DESIGN section 7: answer every control tick of a board running ``--lockstep``
     lockstep: bool = False
     lockstep_timeout_s: float = 5.0
@@ -158,6 +165,8 @@ class GcsOptions:
             "command_timeout_s",
             "lockstep_timeout_s",
             "camera_rate_hz",
+            "timesync_interval_s",
+            "max_predict_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -226,6 +235,61 @@ def _message_time_s(msg: Any) -> float | None:
     return None
 
 
+class DownlinkDelay:
+    """When a message the GCS sends now reaches the board, on the board's clock, from TIMESYNC.
+
+    The GCS sends TIMESYNC(tc1=0, ts1=local send time); the board answers with tc1 = its clock
+    when it handled the request (firmware_sim.board, ArduPilot's convention). ``tc1 - ts1`` is
+    then the board clock's offset PLUS the downlink's delay (radio latency, serialisation,
+    queueing, the board's wait): exactly what the GCS needs to know when its setpoint takes
+    effect, with no assumption that both directions are equally slow (RTT/2 would assume it).
+    Smoothed as the median of the last ``window`` answers (one late or early answer does not
+    move it); a jump beyond ``reset_jump_s`` (the board restarted: its clock began again)
+    starts afresh. Written here because pymavlink's timesync lives in MAVProxy's modules.
+    """
+
+    def __init__(self, window: int = 9, reset_jump_s: float = 0.5) -> None:
+        if window < 1 or not reset_jump_s > 0.0:
+            raise GcsError("DownlinkDelay needs window >= 1 and reset_jump_s > 0")
+        self._window = window
+        self._reset_jump_s = reset_jump_s
+        self._lock = threading.Lock()
+        self._offsets: list[float] = []
+        self._rtts: list[float] = []
+        self.answers = 0
+        self.resets = 0
+
+    def add(self, sent_local_s: float, board_s: float, received_local_s: float) -> None:
+        """One TIMESYNC answer: our send time (echoed ts1), the board's tc1, our receive time."""
+        offset = board_s - sent_local_s
+        rtt = received_local_s - sent_local_s
+        if not (math.isfinite(offset) and math.isfinite(rtt)) or rtt < 0.0:
+            return  # not one of ours (a foreign ts1) or garbage
+        with self._lock:
+            if self._offsets and abs(offset - _median(self._offsets)) > self._reset_jump_s:
+                self._offsets.clear()
+                self._rtts.clear()
+                self.resets += 1
+            self._offsets.append(offset)
+            self._rtts.append(rtt)
+            del self._offsets[: -self._window], self._rtts[: -self._window]
+            self.answers += 1
+
+    def board_arrival_s(self, send_local_s: float) -> float | None:
+        """Board time at which a TIMESYNC-sized message sent at ``send_local_s`` is handled (or None)."""
+        with self._lock:
+            return send_local_s + _median(self._offsets) if self._offsets else None
+
+    def rtt_s(self) -> float | None:
+        """Median round trip of the recent TIMESYNC exchanges (s), for the logs."""
+        with self._lock:
+            return _median(self._rtts) if self._rtts else None
+
+
+def _median(values: Sequence[float]) -> float:
+    return float(np.median(values))
+
+
 #: How long to wait for the ARM command's ACK before repeating it (s): short, see Session.arm.
 ARM_ACK_TIMEOUT_S = 0.25
 
@@ -280,6 +344,11 @@ class GcsLink:
         #: every wait on this link (command ACKs, parameters) keeps beating, not only the loop
         self.heartbeat_interval_s = 0.25
         self._next_beat_s = -math.inf
+        #: TIMESYNC requests (the board's answers measure the downlink, :class:`DownlinkDelay`):
+        #: their period in s, None for none (lockstep: nothing on the wall clock may steer it)
+        self.timesync_interval_s: float | None = None
+        self._next_sync_s = -math.inf
+        self.downlink = DownlinkDelay()
         self._codec_lock = threading.Lock()
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
@@ -312,9 +381,13 @@ class GcsLink:
         )
 
     def beat_if_due(self) -> None:
-        """Send our HEARTBEAT when its period has passed (wall clock)."""
-        if self._clock() >= self._next_beat_s:
+        """Send our HEARTBEAT (and a TIMESYNC request, when enabled) when its period has passed."""
+        now = self._clock()
+        if now >= self._next_beat_s:
             self.heartbeat()
+        if self.timesync_interval_s is not None and now >= self._next_sync_s:
+            self._next_sync_s = now + self.timesync_interval_s
+            self.send(mavlink.MAVLink_timesync_message(0, round(self._clock() * 1e9)))
 
     # ------------------------------------------------------------ receiving
 
@@ -381,6 +454,10 @@ class GcsLink:
                 self.last_heartbeat_s = now_s
                 self.board_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.heartbeats += 1
+            elif kind == "TIMESYNC" and from_board:
+                if int(msg.tc1) != 0:  # an answer to one of our requests (the board asks none)
+                    self.downlink.add(int(msg.ts1) * 1e-9, int(msg.tc1) * 1e-9, now_s)
+                return
             elif kind == "COMMAND_ACK" and from_board:
                 self.acks.setdefault(int(msg.command), []).append(int(msg.result))
             elif kind == "PARAM_VALUE" and from_board:
@@ -499,6 +576,14 @@ class _Unwrap:
             for i in (3, 4, 5):
                 e[i] = prev[i] + (e[i] - prev[i] + math.pi) % (2 * math.pi) - math.pi
         self._prev = e
+        return np.array(e)
+
+    def near(self, eta: FloatArray) -> FloatArray:
+        """``eta`` unwrapped against the last angles given, without becoming the new reference."""
+        e = np.asarray(eta, dtype=np.float64).tolist()
+        if self._prev is not None:
+            for i in (3, 4, 5):
+                e[i] = self._prev[i] + (e[i] - self._prev[i] + math.pi) % (2 * math.pi) - math.pi
         return np.array(e)
 
 
@@ -623,6 +708,15 @@ class _Run:
         self.timer_ticks = 0  # real-time steps run by the fallback timer (no new sample in time)
         self.latencies_us: list[tuple[float, float, float]] = []  # (rx->tx, controller, allocation)
         self._last_sent_perf = 0.0
+        # prediction (real time): a setpoint frame takes longer on the radio than the TIMESYNC
+        # request the downlink is measured with (protocol.budget's frame sizes, 8N1 at --baud)
+        signed = options.signing_key is not None
+        extra_bytes = frame_bytes("OAT_VECTOR_SETPOINT", signed=signed) - frame_bytes("TIMESYNC",
+                                                                                       signed=signed)
+        self._setpoint_extra_s = extra_bytes * BITS_PER_BYTE / options.baud if options.baud > 0 else 0.0
+        self._answer_s = 1.5e-3  # tick start -> setpoint written, smoothed (s); 1.5 ms to begin
+        self.horizons_s: list[float] = []  # the prediction horizon of each predicted step
+        self.unpredicted_steps = 0  # predict on, but no downlink measurement (yet) or no board time
 
     # ------------------------------------------------------------ plumbing
 
@@ -760,6 +854,8 @@ class _Run:
             ep, self.capture.tlog, o.target_system, self.on_sensor, on_text=self.on_text, clock=self.clock,
             remote_time=o.lockstep,
         )  # fmt: skip
+        if o.predict and not o.lockstep:
+            self.board.timesync_interval_s = o.timesync_interval_s
         self.board.start()
         if o.camera is not None:
             cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
@@ -1097,14 +1193,40 @@ class _Run:
 
     def _answer(self, k: int, window: ReferenceWindow, tick_start: float) -> None:
         """Real time: step ``k`` on the newest estimate (either thread; one at a time)."""
+        horizon_s: float | None = None
+        predicted: VehicleState | None = None
         with self.est_lock:
-            est = self.estimator.predict(tick_start) if self.options.predict else self.estimator.state()
+            est = self.estimator.state()
             imu_t = self.estimator.time_s
+            if self.options.predict:
+                horizon_s = self._apply_horizon_s(est.t_s, tick_start + self._answer_s)
+                if horizon_s is None:
+                    self.unpredicted_steps += 1
+                else:
+                    predicted = self.estimator.predict(est.t_s + horizon_s, self.options.max_predict_s)
+                    horizon_s = predicted.t_s - est.t_s  # as bounded by predict
         imu_age = tick_start - imu_t if imu_t is not None else math.inf
         if imu_age > self.options.link_timeout_s:
             raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
         # the answer first: the health report (for the logs) after the setpoint has gone
-        self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window)
+        self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window,
+                   predicted=predicted, horizon_s=horizon_s)  # fmt: skip
+        if predicted is not None:
+            self.horizons_s.append(horizon_s if horizon_s is not None else 0.0)
+
+    def _apply_horizon_s(self, state_t_s: float, send_local_s: float) -> float | None:
+        """From the state's sample to its setpoint taking effect at the board (s); None: unknown.
+
+        The sample's own board time (its SCALED_IMU stamp) against the board time at which a
+        setpoint written at ``send_local_s`` is handled: the measured downlink
+        (:class:`DownlinkDelay`) plus the setpoint's longer frame. Caller holds ``est_lock``.
+        """
+        board_t = self._imu_board_time.get(state_t_s)
+        assert self.board is not None
+        arrival = self.board.downlink.board_arrival_s(send_local_s)
+        if board_t is None or arrival is None:
+            return None
+        return max(arrival + self._setpoint_extra_s - board_t, 0.0)
 
     def _lockstep_loop(self, n_steps: int) -> None:
         """DESIGN section 7: the plant is the clock; answer each control tick of the board.
@@ -1188,26 +1310,39 @@ class _Run:
 
     def _step(self, k: int, t: float, est: VehicleState, health: Any | None, tick_start: float,
               time_usec: int | None, window: ReferenceWindow | None = None,
-              health_t_s: float | None = None) -> None:  # fmt: skip
+              health_t_s: float | None = None, predicted: VehicleState | None = None,
+              horizon_s: float | None = None) -> None:  # fmt: skip
         """One control period: controller, allocation, setpoint, logs, status line.
 
         ``health`` None: the estimator's health at ``health_t_s`` (None: ``tick_start``) is taken
         after the setpoint is sent; ``window`` None: the mission's reference at ``t`` is taken here.
+        ``predicted`` (real time): the state ``horizon_s`` after ``est``, when the setpoint takes
+        effect; the controller gets it with the reference ``horizon_s`` after ``t``, the logs keep
+        ``est`` and the reference at ``t`` (what the truth is lined up and compared with).
         """
         assert self.board is not None
         step_perf = time.perf_counter()
         self._mission_t = t
         dofs = self.mission.dofs
-        state = VehicleState(t, self.unwrap(est.eta), est.nu)
         if window is None:
             window = self.mission.window(t, self.controller.horizon, self.dt_s)
+        if predicted is not None and horizon_s is not None:
+            state = VehicleState(t + horizon_s, self.unwrap(predicted.eta), predicted.nu)
+            ctrl_window = self.mission.window(t + horizon_s, self.controller.horizon, self.dt_s)
+            logged_eta = self.unwrap.near(est.eta)
+        else:
+            state = VehicleState(t, self.unwrap(est.eta), est.nu)
+            ctrl_window = window
+            logged_eta = state.eta
         c0 = time.perf_counter()
-        out = self.controller.step(state, window)
+        out = self.controller.step(state, ctrl_window)
         c1 = time.perf_counter()
         alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
+        if not self.options.lockstep:  # the answer's own time, for the next step's horizon
+            self._answer_s += 0.1 * ((self.clock() - tick_start) - self._answer_s)
         # the adaptive law learns what was delivered; with skip_slew_limited it skips the periods a
         # servo was slew-limited (as hil/runner.py does: learning across them drove the offline
         # helix's limit cycle; over the wire measured worse, see GcsOptions.skip_slew_limited)
@@ -1243,8 +1378,12 @@ class _Run:
         eta_dot = window.eta_dot[0] if window.eta_dot is not None else None
         self.log.reference(t, window.eta[0], eta_dot, dofs)
         data_t = est.t_s if self.options.lockstep else self.run_time(est.t_s)
-        self.log.estimate(state, data_t_s=data_t, ok=health.ok, nis=health.nis, age_s=health.age_s,
-                          innovation=health.innovation, reasons=list(health.reasons) or None)  # fmt: skip
+        extra: dict[str, Any] = {}
+        if predicted is not None:
+            extra = {"predict_s": horizon_s, "predicted_eta": state.eta}
+        self.log.estimate(VehicleState(t, logged_eta, est.nu), data_t_s=data_t, ok=health.ok, nis=health.nis,
+                          age_s=health.age_s, innovation=health.innovation,
+                          reasons=list(health.reasons) or None, **extra)  # fmt: skip
         if health.ok != self._last_ok:
             self._last_ok = health.ok
             self.log.event(
@@ -1287,6 +1426,8 @@ class _Run:
             skipped_ticks=self.skipped_ticks,
             timer_ticks=self.timer_ticks,
             setpoints_sent=self.setpoints_sent,
+            timesync_answers=self.board.downlink.answers,
+            timesync_rtt_s=self.board.downlink.rtt_s(),
         )
 
     def safe_stop(self, link_lost: bool = False) -> list[str]:
@@ -1408,6 +1549,9 @@ def run_gcs(
             inline_steps=run.inline_steps,
             resends_ignored=run.resends_ignored,
             rx_to_tx_us=_percentiles([x[0] for x in run.latencies_us]),
+            predict_s=_percentiles(run.horizons_s),
+            unpredicted_steps=run.unpredicted_steps,
+            timesync_answers=run.board.downlink.answers if run.board is not None else 0,
             mission=run.mission.name,
             controller=options.controller,
             rate_hz=run.rate_hz,

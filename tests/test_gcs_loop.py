@@ -36,6 +36,7 @@ from groundstation.loop import (
     EXIT_LINK_LOST,
     EXIT_OK,
     ClockMapper,
+    DownlinkDelay,
     GcsOptions,
     run_gcs,
 )
@@ -400,7 +401,8 @@ def test_kill_9_of_oat_gcs_mid_run_leaves_readable_logs_and_the_board_fails_safe
 @pytest.mark.integration
 def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, tmp_path: Path) -> None:
     with running_bench(vehicle, tmp_path, lockstep=True) as b:
-        result = run_gcs(options(b, tmp_path, lockstep=True, duration_s=1.5))
+        # predict asked for: lockstep ignores it (the setpoint is applied at the tick it answers)
+        result = run_gcs(options(b, tmp_path, lockstep=True, duration_s=1.5, predict=True))
         time.sleep(0.1)
         assert b.error is None, b.error
         assert not b.board.armed
@@ -427,6 +429,9 @@ def test_lockstep_answers_every_control_tick_once(vehicle: VehicleDescription, t
     # and the first tick answered is plant time 0 (the mission starts where the plant stands)
     assert result.summary["resends_ignored"] > 0
     assert stamps[0] == 0
+    # nothing on the wall clock steers a lockstep run: no TIMESYNC requests, no prediction
+    assert "TIMESYNC" not in result.summary["messages"]["tx"]
+    assert result.summary["predict_s"]["n"] == 0
 
 
 @pytest.mark.integration
@@ -557,6 +562,53 @@ def test_clock_mapper_takes_the_least_delayed_packet_and_survives_a_reboot() -> 
     m.to_local(0.0, 2000.0)  # the peer rebooted: its clock restarts at 0
     assert m.resets == 1
     assert m.to_local(0.1, 2000.1) == pytest.approx(2000.1)
+
+
+def test_downlink_delay_is_the_median_board_offset_and_restarts_with_the_board() -> None:
+    d = DownlinkDelay(window=5)
+    assert d.board_arrival_s(1.0) is None and d.rtt_s() is None
+    offset = 500.0  # board clock minus ours, plus the downlink
+    for k, extra in enumerate([0.030, 0.031, 0.090, 0.029, 0.030]):  # one answer held up 60 ms
+        d.add(10.0 + k, 10.0 + k + offset + extra, 10.0 + k + 2 * extra)
+    assert d.board_arrival_s(20.0) == pytest.approx(20.0 + offset + 0.030)  # the median, not the mean
+    assert d.rtt_s() == pytest.approx(0.060)
+    d.add(16.0, 16.0 + offset + 0.03, 15.95)  # garbage: answered before it was sent (a foreign ts1)
+    assert d.answers == 5
+    d.add(20.0, 0.2, 20.06)  # the board restarted: its clock began again
+    assert d.resets == 1 and d.board_arrival_s(21.0) == pytest.approx(21.0 + 0.2 - 20.0)
+
+
+@pytest.mark.integration
+def test_the_gcs_predicts_to_when_its_setpoint_takes_effect_measured_by_timesync(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """30 ms each way on a paced radio: the measured horizon covers both ways and the frames;
+    the controller is given the predicted state, the logs keep the estimate and the reference at t."""
+    latency_s, baud = 0.030, 57600
+    with (
+        VirtualNullModem(Impairments(baud=baud, latency_s=latency_s)) as modem,
+        running_bench(vehicle, tmp_path, modem.path_a),
+    ):
+        result = run_gcs(GcsOptions(connect=modem.path_b, run_dir=tmp_path / "run",
+                                    mission="depth-orientation", controller="pid", duration_s=2.0,
+                                    heartbeat_timeout_s=5.0,
+                                    ready_timeout_s=5.0, link_timeout_s=1.5, status=False,
+                                    predict=True, timesync_interval_s=0.25))  # fmt: skip
+    assert result.exit_code == EXIT_OK, result.reason
+    s = result.summary
+    assert s["timesync_answers"] >= 4 and s["messages"]["tx"]["TIMESYNC"] >= s["timesync_answers"]
+    # sample -> setpoint handled at the board: both latencies at least, plus the IMU frame (49 B)
+    # and the setpoint frame (72 B) at 57600 baud (21 ms); the answer itself is ~ms
+    floor_s = 2 * latency_s + (49 + 72) * 10 / baud
+    assert floor_s - 0.005 < s["predict_s"]["median"] < floor_s + 0.05, s["predict_s"]
+    assert s["unpredicted_steps"] <= 2  # only before the first TIMESYNC answer, if at all
+    runlog = read_runlog(result.run_dir / RUNLOG_NAME)
+    est = [r for r in runlog.of_kind("estimate") if r.get("predict_s") is not None]
+    assert len(est) >= 30
+    for r in est:
+        assert r["predicted_eta"] != r["eta"]  # the controller's state is not the logged estimate
+    refs = runlog.of_kind("reference")
+    assert [r["t_s"] for r in refs] == pytest.approx([0.05 * k for k in range(len(refs))], abs=1e-9)
 
 
 def test_waiting_for_an_ack_keeps_the_heartbeat_going(tmp_path: Path) -> None:
