@@ -278,15 +278,34 @@ def test_inner_thrust_lag_state_ends_the_sine_chatter(vehicle: VehicleDescriptio
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="open: what is left of the spiral's 'not delivered' share is the allocation's tilt-limit hold "
-    "(a servo held at 90 deg, residual < 0.2 N on 96 % of those steps); its sway cycle comes from the "
-    "ESC lag and goes with [inner] thrust_lag (7.8 -> 0.85 N ripple), which is not shipped. Sway-pitch's "
-    "from the servo slew / tilt-limit hold (present with adaptation off too). "
-    "docs/controller.md, 'Limit cycle'.",
+    reason="open (19:10 UTC, tree at 65676e4, 20 s, seed 0): spiral 97 % late undelivered / 11.1 N ripple, "
+    "sway-pitch 33 % / 4.2 N. Both cycles need the real actuators: with the servo slew and the ESC lag made "
+    "ideal they are gone (test below). Spiral: the ESC lag drives the bound-to-bound command (fast servo "
+    "alone: 0 % / 7.8 N; with [inner] thrust_lag 0.38 N), the servo slew the undelivered share (fast ESC "
+    "alone: 100 %, the X thrusters alternating 0 / +-20 deg each period). Sway-pitch: thrusters 3, 4 push +Y "
+    "from opposite sides of the tilt limit (+90 / -90 deg), where only one sign of pitch moment exists without "
+    "a 180 deg swing; the allocation then holds both and flips both at once. docs/controller.md, 'Limit cycle'.",
 )
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
 def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
     undelivered, ripple_n = _limit_cycle_figures(vehicle, name, 20.0)
+    assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
+    assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
+
+
+@pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
+def test_spiral_and_sway_pitch_cycles_need_the_actuator_dynamics(vehicle: VehicleDescription, name: str) -> None:
+    # The xfail above, on a copy of the vehicle description whose servos slew without limit (and
+    # without dead band) and whose ESC lag is 2 ms instead of 50 ms: the same controller and
+    # allocation code then meet the limit-cycle bounds (measured 0 % late undelivered, ripple
+    # 0.00 N spiral / 0.05 N sway-pitch). So the cycles are the controller and allocation meeting
+    # the real actuators, not a flaw of either with ideal ones; this fails if one of them cycles.
+    ideal = dataclasses.replace(
+        vehicle,
+        servo=dataclasses.replace(vehicle.servo, slew_rate_rad_s=1e4, dead_band_us=0.0),
+        esc=dataclasses.replace(vehicle.esc, time_constant_s=0.002),
+    )
+    undelivered, ripple_n = _limit_cycle_figures(ideal, name, 20.0)
     assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
     assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
 
