@@ -282,9 +282,10 @@ def test_inner_thrust_lag_state_ends_the_sine_chatter(vehicle: VehicleDescriptio
     "sway-pitch 33 % / 4.2 N. Both cycles need the real actuators: with the servo slew and the ESC lag made "
     "ideal they are gone (test below). Spiral: the ESC lag drives the bound-to-bound command (fast servo "
     "alone: 0 % / 7.8 N; with [inner] thrust_lag 0.38 N), the servo slew the undelivered share (fast ESC "
-    "alone: 100 %, the X thrusters alternating 0 / +-20 deg each period). Sway-pitch: thrusters 3, 4 push +Y "
-    "from opposite sides of the tilt limit (+90 / -90 deg), where only one sign of pitch moment exists without "
-    "a 180 deg swing; the allocation then holds both and flips both at once. docs/controller.md, 'Limit cycle'.",
+    "alone: 100 %, the X thrusters alternating 0 / +-20 deg each period). Sway-pitch: thrusters 3, 4 push "
+    "+Y from opposite sides of the tilt limit (+90 / -90 deg), where only one sign of pitch moment exists "
+    "without a 180 deg swing; the allocation then holds both and flips both at once. docs/controller.md, "
+    "'Limit cycle'.",
 )
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
 def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
@@ -294,7 +295,9 @@ def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, 
 
 
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
-def test_spiral_and_sway_pitch_cycles_need_the_actuator_dynamics(vehicle: VehicleDescription, name: str) -> None:
+def test_spiral_and_sway_pitch_cycles_need_the_actuator_dynamics(
+    vehicle: VehicleDescription, name: str
+) -> None:
     # The xfail above, on a copy of the vehicle description whose servos slew without limit (and
     # without dead band) and whose ESC lag is 2 ms instead of 50 ms: the same controller and
     # allocation code then meet the limit-cycle bounds (measured 0 % late undelivered, ripple
