@@ -717,6 +717,8 @@ class _Run:
         self._answer_s = 1.5e-3  # tick start -> setpoint written, smoothed (s); 1.5 ms to begin
         self.horizons_s: list[float] = []  # the prediction horizon of each predicted step
         self.unpredicted_steps = 0  # predict on, but no downlink measurement (yet) or no board time
+        self._prev_state_t: float | None = None  # the previous step's sample time (local clock)
+        self.stale_periods = 0  # real time: periods without a fresh sample at one end (a lost sample)
 
     # ------------------------------------------------------------ plumbing
 
@@ -1334,6 +1336,14 @@ class _Run:
             state = VehicleState(t, self.unwrap(est.eta), est.nu)
             ctrl_window = window
             logged_eta = state.eta
+        if not self.options.lockstep:
+            # a sample one period after the previous step's: fresh at both ends of the period; the
+            # same one (the timer's step on the last state) or two periods on (a sample lost): stale
+            # (counted for the summary; telling the adaptive law to skip them measured no gain on the
+            # impaired helix, docs/groundstation.md)
+            prev, self._prev_state_t = self._prev_state_t, est.t_s
+            fresh = prev is None or 0.5 * self.dt_s < est.t_s - prev < 1.5 * self.dt_s
+            self.stale_periods += int(not fresh)
         c0 = time.perf_counter()
         out = self.controller.step(state, ctrl_window)
         c1 = time.perf_counter()
@@ -1551,6 +1561,7 @@ def run_gcs(
             rx_to_tx_us=_percentiles([x[0] for x in run.latencies_us]),
             predict_s=_percentiles(run.horizons_s),
             unpredicted_steps=run.unpredicted_steps,
+            stale_periods=run.stale_periods,
             timesync_answers=run.board.downlink.answers if run.board is not None else 0,
             mission=run.mission.name,
             controller=options.controller,

@@ -496,6 +496,8 @@ def test_the_timer_keeps_the_control_rate_when_the_stream_stops(bench: Bench, tm
     bench.ticking.set()
     assert result.exit_code == EXIT_LINK_LOST, result.reason
     assert result.summary["timer_ticks"] >= 10  # about 1 s of 20 Hz steps without a sample
+    # each of those periods ends on the last state again: counted as stale
+    assert result.summary["stale_periods"] >= result.summary["timer_ticks"]
 
 
 @pytest.mark.integration
@@ -602,6 +604,7 @@ def test_the_gcs_predicts_to_when_its_setpoint_takes_effect_measured_by_timesync
     floor_s = 2 * latency_s + (49 + 72) * 10 / baud
     assert floor_s - 0.005 < s["predict_s"]["median"] < floor_s + 0.05, s["predict_s"]
     assert s["unpredicted_steps"] <= 2  # only before the first TIMESYNC answer, if at all
+    assert s["stale_periods"] <= 2  # a paced clean radio loses no sample (one late may count)
     runlog = read_runlog(result.run_dir / RUNLOG_NAME)
     est = [r for r in runlog.of_kind("estimate") if r.get("predict_s") is not None]
     assert len(est) >= 30
