@@ -176,10 +176,12 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
 
 
 _DEPTH_SHORTFALL = (
-    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) only at 16.75-19.25 s of the "
-    "20 s lockstep run (seeds 0-4), not for the final quarter: the heave-velocity estimate is down from "
-    "9.8 to 4.2 mm/s, but the MPC cascade turns it into a ~5 N heave-command chatter (0.7 N offline, true "
-    "state), +-10 mm bursts. Offline FF-AMPC holds 0.5 mm. docs/groundstation.md, docs/split-system.md."
+    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) only at 18.2-19.8 s of the "
+    "20 s lockstep run, never in seed 4 (seeds 0-4, 19:00 UTC), not for the final quarter; 20 Hz pressure "
+    "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
+    "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
+    "into ~5 N heave-command chatter (0.7 N offline, true state). Offline FF-AMPC holds 0.5 mm. Needs the "
+    "controller side. docs/groundstation.md, docs/split-system.md."
 )
 
 
@@ -323,11 +325,15 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     print(f"helix RMSE impaired / clean = {s['rmse']['total']:.4f} / {clean_helix['rmse']['total']:.4f} "
           f"= {ratio:.2f}; GCS codec lost {codec['lost']}, crc errors {codec['crc_errors']}")  # fmt: skip
     # Stable: the run completed (above) and the error stays bounded; the issue's 2x is checked
-    # below. Measured 1.83x and 2.69x on two runs (docs/split-system.md): the added 30 ms each
-    # way grows the attitude limit cycle the wire's delay already causes.
+    # below. Six runs each (19:00-19:20 UTC, docs/groundstation.md "Delay compensation"): medians
+    # 0.0459 impaired / 0.0193 clean = 2.38x (2.46x with oat-gcs --predict to the measured setpoint
+    # time). The radio's 30 ms each way (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw
+    # saturation limit cycle of the controller + allocation (slew-limited on 84-96 % of the steps
+    # even on a clean radio); extrapolating the state does not remove it.
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
-        pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x)")
+        pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
+                     "six-run medians 2.38x, the controller/allocation's roll limit cycle)")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
