@@ -62,6 +62,10 @@ class LoopConfig:
     # inner loop: the model carries the ESC's first-order thrust lag as a state driven by the
     # last "command" or the wrench "delivered" for it; "off": no lag state (docs/controller.md)
     thrust_lag: str = "off"
+    # outer loop: the velocity plan is a deviation from the reference's own velocity (the window's
+    # pose increments through Gamma1), so the input held after the Nc moves follows the reference
+    # instead of lagging it (docs/controller.md, "Reference feedforward"); False: Wang's plain form
+    reference_feedforward: bool = False
 
 
 @dataclass(frozen=True)
@@ -168,6 +172,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
             velocity_fraction=r.number("velocity_fraction", lo=0.0, hi=1.0, lo_open=True),
             velocity_cap=_floats(r, "velocity_cap", 6),
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
+            reference_feedforward=r.boolean("reference_feedforward", default=False),
         )
     return LoopConfig(
         np=np_,

@@ -446,6 +446,9 @@ class CascadeMPC:
         self._mpc_thrust_s = np.zeros(d)
         phi_in, gamma_in = self._inner_mpc_model(phi_s, gamma_s)
         g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
+        self.reference_feedforward = oc.reference_feedforward
+        self._r0_s = np.zeros(d)
+        self._gamma1_now = g1
         self.outer = IncrementalMPC(
             np.eye(d),
             g1,
@@ -535,6 +538,41 @@ class CascadeMPC:
         self.adapt_skipped_slew = 0
 
     # -------------------------------------------------------------- helpers
+
+    def _reference_velocity(
+        self, eta: FloatArray, ref_eta: FloatArray, y_s: FloatArray, ref_s: FloatArray
+    ) -> FloatArray | None:
+        """The reference's own velocity over the horizon (Np, d), scaled: ``Gamma1^-1 (r_{j+1} - r_j)``.
+
+        ``r_0`` (the reference now, angles wrapped next to the measured pose as the window is) is
+        kept in ``self._r0_s``. ``Gamma1`` is the one the outer QP is condensed with (``J(eta) dT``
+        in FF-AMPC, ``I dT`` in the MPC baseline). None when ``Gamma1`` is singular or the reference
+        asks for more than the velocity bound (then the plain form runs this step).
+        """
+        d = len(self._idx)
+        r0 = self._r0_s
+        two_pi = 2.0 * math.pi
+        for a, i in enumerate(self._idx.tolist()):
+            r = float(ref_eta[0, i])
+            if self._angle[a]:
+                r = eta[i] + ((r - eta[i] + math.pi) % two_pi - math.pi)  # as _prepare_kernel wraps
+            r0[a] = r / self._sy[a]
+        g1 = self.outer.gamma
+        steps = np.empty_like(ref_s)
+        steps[0] = ref_s[0] - r0
+        steps[1:] = ref_s[1:] - ref_s[:-1]
+        if not steps.any():
+            return None  # a set-point: nothing to feed forward; the plain form, bit for bit
+        try:
+            v_ref = np.linalg.solve(g1, steps.T).T
+        except np.linalg.LinAlgError:
+            return None
+        if v_ref.shape != (len(ref_s), d) or not np.all(np.isfinite(v_ref)):
+            return None
+        if float(np.abs(v_ref).max()) > 1.0:
+            return None  # faster than the velocity bound: not a reference this loop can follow
+        self._gamma1_now = g1
+        return np.asarray(v_ref, dtype=np.float64)
 
     def _new_estimator(self) -> AdaptiveEstimator:
         ac = self.config.adaptive
@@ -666,8 +704,20 @@ class CascadeMPC:
         # ---- outer loop: pose -> body velocity
         if self.feedforward:
             self.outer.set_model(self._eye_d, gamma1_s)  # Gamma1 = J(eta) dT from the measured pose
-        sol_o = self.outer.solve(dx_s, y_s, nu_s, ref_s)
-        u_ref_seq_s = sol_o.v  # (Np, d) scaled body velocity
+        v_ref_s = self._reference_velocity(eta, ref_eta, y_s, ref_s) if self.reference_feedforward else None
+        if v_ref_s is None:
+            sol_o = self.outer.solve(dx_s, y_s, nu_s, ref_s)
+            u_ref_seq_s = sol_o.v  # (Np, d) scaled body velocity
+        else:
+            # deviation coordinates (docs/controller.md, "Reference feedforward"): with
+            # v_{k+j} = w_{k+j} + v_ref,j and Gamma1 v_ref,j = r_{j+1} - r_j the prediction is
+            # y_{k+j} - r_j = (y_k - r_0) + sum_{l<j} Gamma1 w_{k+l}: the same QP on w, reference r_0
+            g1 = self._gamma1_now
+            v0 = v_ref_s[0]
+            sol_o = self.outer.solve(
+                dx_s - g1 @ v0, y_s, nu_s - v0, np.broadcast_to(self._r0_s, ref_s.shape), v_offset=v0
+            )
+            u_ref_seq_s = sol_o.v + v_ref_s
 
         # ---- adaptation of the inner model (eqs. 12-13), incremental regressor
         adapt_gain = 0.0

@@ -542,10 +542,24 @@ class IncrementalMPC:
             return
         self._condense(phi_a, gamma_a)
 
-    def solve(self, dx: ArrayLike, y: ArrayLike, v_prev: ArrayLike, ref: ArrayLike) -> MpcSolution:
+    @property
+    def gamma(self) -> FloatArray:
+        """The ``Gamma`` the QP is condensed with (a copy; ``set_model`` may keep an older one, see there)."""
+        return self._gamma.copy()
+
+    def solve(
+        self,
+        dx: ArrayLike,
+        y: ArrayLike,
+        v_prev: ArrayLike,
+        ref: ArrayLike,
+        v_offset: ArrayLike | None = None,
+    ) -> MpcSolution:
         """Optimal moves from the augmented state ``[dx; y]``, the last input and ``ref`` (Np, n_outputs).
 
-        ``dx`` is the increment of the whole state (``n_states``), ``y`` the outputs.
+        ``dx`` is the increment of the whole state (``n_states``), ``y`` the outputs. ``v_offset``
+        (one value per input) shifts this call's input bounds to ``v_min - v_offset .. v_max - v_offset``:
+        for a caller whose input is a deviation from a known input sequence starting at ``v_offset``.
         """
         dx_a = np.ascontiguousarray(dx, dtype=np.float64)
         y_a = np.ascontiguousarray(y, dtype=np.float64)
@@ -558,7 +572,18 @@ class IncrementalMPC:
                 f"got {dx_a.shape}, {y_a.shape}, {vp.shape}"
             )
         t0 = time.perf_counter_ns()
-        self._vectors(dx_a, y_a, vp, r)
+        if v_offset is None:
+            self._vectors(dx_a, y_a, vp, r)
+        else:
+            off = np.ascontiguousarray(v_offset, dtype=np.float64)
+            if off.shape != (self.m,):
+                raise ValueError(f"need v_offset ({self.m},), got {off.shape}")
+            v_min, v_max = self.v_min, self.v_max
+            self.v_min, self.v_max = v_min - off, v_max - off
+            try:
+                self._vectors(dx_a, y_a, vp, r)
+            finally:
+                self.v_min, self.v_max = v_min, v_max
         relaxed = self.terminal and self._flag[0] == 0.0
         if relaxed:
             # eq. 11 is out of reach within the bounds (decoupled check): open its rows

@@ -265,6 +265,71 @@ def test_ffampc_feedforward_uses_j_of_eta(vehicle: VehicleDescription, config: C
     assert u_mpc[1] > 0.0 and abs(u_mpc[0]) < 0.1 * u_mpc[1]
 
 
+def _with_reference_feedforward(config: ControllerConfig, on: bool) -> ControllerConfig:
+    return dataclasses.replace(config, outer=dataclasses.replace(config.outer, reference_feedforward=on))
+
+
+@pytest.mark.parametrize("name", ["ffampc", "mpc"])
+def test_reference_feedforward_removes_the_move_blocking_lag_on_a_sine(
+    vehicle: VehicleDescription, config: ControllerConfig, name: str
+) -> None:
+    """Surge tracks 0.3 sin(2 pi t / 20) m on the exact linear model (no lag, no bias, no plant).
+
+    In Wang's form the velocity is held after the Nc moves, so over the 1 s horizon the plan cannot
+    bend with the reference; planned as a deviation from the reference's own velocity it can.
+    Measured, late RMSE (10-20 s) plain -> feedforward: FF-AMPC 1.38 -> 1.13 mm, MPC 1.58 -> 0.34 mm
+    (what is left in FF-AMPC is mostly the cascade's one-period offset between the outer plan and
+    the inner loop's reference, docs/controller.md "Reference feedforward").
+    """
+    adaptive = dataclasses.replace(config.adaptive, lag_compensation=False)
+    late_rmse = {}
+    for on in (False, True):
+        cfg = dataclasses.replace(_with_reference_feedforward(config, on), adaptive=adaptive)
+        ctrl = make_controller(name, vehicle, (0,), cfg)
+        assert isinstance(ctrl, CascadeMPC)
+        phi, gamma = inner_model(vehicle, ctrl.dt_s, (0,))
+        eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
+        ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
+        errors = []
+        for k in range(400):
+            t = k * ctrl.dt_s
+            ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
+            ref = np.zeros((ts.size, 6))
+            ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
+            out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
+            errors.append(eta[0] - ref[0, 0])
+            eta[0] += ctrl.dt_s * nu[0]
+            nu[0] = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
+        late_rmse[on] = float(np.sqrt(np.mean(np.square(errors[200:]))))
+    assert late_rmse[True] < 0.9 * late_rmse[False], late_rmse
+
+
+def test_reference_feedforward_leaves_a_set_point_bit_for_bit(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """A constant reference has no velocity to feed forward: the same wrenches to the last bit."""
+    dofs = CASES["4dof"]
+    outs = []
+    for on in (False, True):
+        ctrl = make_controller(
+            "ffampc", vehicle, dofs, _with_reference_feedforward(config, on), model_error_pct=20.0
+        )
+        eta = np.array([0.0, 0.0, 1.25, 0.3, -0.2, 1.0])
+        ctrl.reset(VehicleState(0.0, eta, np.zeros(6)))
+        target = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        nu = np.array([0.0, 0.0, 0.05, 0.02, -0.01, 0.03])
+        outs.append(
+            [
+                ctrl.step(
+                    VehicleState(k * ctrl.dt_s, eta, nu),
+                    _window(k * ctrl.dt_s, target, ctrl.horizon, ctrl.dt_s),
+                ).wrench
+                for k in range(5)
+            ]
+        )
+    np.testing.assert_array_equal(np.array(outs[0]), np.array(outs[1]))
+
+
 # ------------------------------------------------------------------ PID
 
 

@@ -263,11 +263,16 @@ def test_helix_ffampc_has_no_limit_cycle(vehicle: VehicleDescription) -> None:
 
 @pytest.mark.parametrize("name", ["ffampc", "mpc"])
 def test_inner_thrust_lag_state_ends_the_sine_chatter(vehicle: VehicleDescription, name: str) -> None:
-    # [inner] thrust_lag = "command": the inner model carries the ESC lag. Without it
-    # (thrust_lag = "off", shipped) the 1-DOF surge command of the disturbance-free sine swings
-    # nearly bound to bound: ripple 8.0 N (FF-AMPC) / 20.1 N (MPC) against the 9.99 N bound.
+    # [inner] thrust_lag = "command": the inner model carries the ESC lag. Without it and without
+    # the outer loop's reference feedforward (both off: the configuration before 19:15 UTC) the 1-DOF
+    # surge command of the disturbance-free sine swings nearly bound to bound: ripple 8.0 N (FF-AMPC)
+    # / 20.1 N (MPC) against the 9.99 N bound. The feedforward is off here to test the lag state alone.
     cfg = load_controller_config()
-    cfg = dataclasses.replace(cfg, inner=dataclasses.replace(cfg.inner, thrust_lag="command"))
+    cfg = dataclasses.replace(
+        cfg,
+        inner=dataclasses.replace(cfg.inner, thrust_lag="command"),
+        outer=dataclasses.replace(cfg.outer, reference_feedforward=False),
+    )
     opts = RunOptions(controller=name, disturbance=False, controller_config=cfg, theta_tilde=False)
     res = run_mission(load_mission("sine"), opts, vehicle)
     bound_n = 0.1 * 9.99  # 10 % of the 1-DOF surge bound (docs/controller.md, attainable box)
@@ -275,17 +280,35 @@ def test_inner_thrust_lag_state_ends_the_sine_chatter(vehicle: VehicleDescriptio
     assert res.metrics["rmse"]["total"] < 0.006, res.metrics["rmse"]  # and it still tracks (4.4 mm)
 
 
+@pytest.mark.parametrize("name", ["ffampc", "mpc"])
+def test_outer_reference_feedforward_ends_the_sine_chatter(vehicle: VehicleDescription, name: str) -> None:
+    # [outer] reference_feedforward (shipped on): the outer plan is a deviation from the reference's
+    # own velocity. Measured on the disturbance-free sine: off 4.08 / 4.77 mm RMSE, surge ripple 8.0 /
+    # 20.1 N (FF-AMPC / MPC, bound to bound against 9.99 N); on 3.15 / 3.02 mm, 0.07 / 0.09 N.
+    cfg = load_controller_config()
+    rmse_mm, ripple_n = {}, {}
+    for on in (False, True):
+        c = dataclasses.replace(cfg, outer=dataclasses.replace(cfg.outer, reference_feedforward=on))
+        opts = RunOptions(controller=name, disturbance=False, controller_config=c, theta_tilde=False)
+        res = run_mission(load_mission("sine"), opts, vehicle)
+        rmse_mm[on] = 1e3 * res.metrics["rmse"]["total"]
+        ripple_n[on] = res.metrics["command_ripple"]["x"]
+    assert ripple_n[True] <= 0.1 * 9.99, ripple_n  # 10 % of the 1-DOF surge bound
+    assert rmse_mm[True] < 0.9 * rmse_mm[False], rmse_mm
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="open (19:10 UTC, tree at 65676e4, 20 s, seed 0): spiral 97 % late undelivered / 11.1 N ripple, "
-    "sway-pitch 33 % / 4.2 N. Both cycles need the real actuators: with the servo slew and the ESC lag made "
-    "ideal they are gone (test below). Spiral: the ESC lag drives the bound-to-bound command (fast servo "
-    "alone: 0 % / 7.8 N; with [inner] thrust_lag 0.38 N), the servo slew the undelivered share (fast ESC "
-    "alone: 100 %, the X thrusters alternating 0 / +-20 deg each period). Sway-pitch: thrusters 3, 4 push "
-    "+Y from opposite sides of the tilt limit (+90 / -90 deg), where only one sign of pitch moment exists "
-    "without a 180 deg swing; the allocation then holds both and flips both at once. docs/controller.md, "
-    "'Limit cycle'.",
+    reason="open (19:20 UTC, with the outer reference feedforward, 20 s, seed 0): spiral 99 % late "
+    "undelivered / 4.6 N ripple, sway-pitch 35 % / 4.7 N (before it, 19:10: 97 % / 11.1 N, 33 % / 4.2 N). "
+    "Both cycles need "
+    "the real actuators: with the servo slew and the ESC lag made ideal they are gone (test below). Spiral: "
+    "the ESC lag drives the command ripple (fast servo alone: 0 % / 3.2 N; with [inner] thrust_lag 0.00 N), "
+    "the servo slew the undelivered share (fast ESC alone: 100 %, the X thrusters alternating 0 / +-20 deg "
+    "each period). Sway-pitch: thrusters 3, 4 push +Y from opposite sides of the tilt limit (+90 / -90 deg), "
+    "where only one sign of pitch moment exists without a 180 deg swing; the allocation then holds both and "
+    "flips both at once. docs/controller.md, 'Limit cycle, second pass'.",
 )
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
 def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
