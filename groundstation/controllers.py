@@ -448,7 +448,6 @@ class CascadeMPC:
         g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
         self.reference_feedforward = oc.reference_feedforward
         self._r0_s = np.zeros(d)
-        self._gamma1_now = g1
         self.outer = IncrementalMPC(
             np.eye(d),
             g1,
@@ -540,14 +539,15 @@ class CascadeMPC:
     # -------------------------------------------------------------- helpers
 
     def _reference_velocity(
-        self, eta: FloatArray, ref_eta: FloatArray, y_s: FloatArray, ref_s: FloatArray
-    ) -> FloatArray | None:
-        """The reference's own velocity over the horizon (Np, d), scaled: ``Gamma1^-1 (r_{j+1} - r_j)``.
+        self, eta: FloatArray, ref_eta: FloatArray, ref_s: FloatArray
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """The reference's own velocity over the horizon (Np, d), scaled, and the ``Gamma1`` it used.
 
-        ``r_0`` (the reference now, angles wrapped next to the measured pose as the window is) is
-        kept in ``self._r0_s``. ``Gamma1`` is the one the outer QP is condensed with (``J(eta) dT``
-        in FF-AMPC, ``I dT`` in the MPC baseline). None when ``Gamma1`` is singular or the reference
-        asks for more than the velocity bound (then the plain form runs this step).
+        ``v_ref,j = Gamma1^-1 (r_{j+1} - r_j)``, ``Gamma1`` the one the outer QP is condensed with
+        (``J(eta) dT`` in FF-AMPC, ``I dT`` in the MPC baseline); ``r_0`` (the reference now, angles
+        wrapped next to the measured pose as the window is) is kept in ``self._r0_s``. None for a
+        set-point, a singular ``Gamma1`` or a reference faster than the velocity bound (then the
+        plain form runs this step).
         """
         d = len(self._idx)
         r0 = self._r0_s
@@ -571,8 +571,7 @@ class CascadeMPC:
             return None
         if float(np.abs(v_ref).max()) > 1.0:
             return None  # faster than the velocity bound: not a reference this loop can follow
-        self._gamma1_now = g1
-        return np.asarray(v_ref, dtype=np.float64)
+        return np.asarray(v_ref, dtype=np.float64), g1
 
     def _new_estimator(self) -> AdaptiveEstimator:
         ac = self.config.adaptive
@@ -704,15 +703,15 @@ class CascadeMPC:
         # ---- outer loop: pose -> body velocity
         if self.feedforward:
             self.outer.set_model(self._eye_d, gamma1_s)  # Gamma1 = J(eta) dT from the measured pose
-        v_ref_s = self._reference_velocity(eta, ref_eta, y_s, ref_s) if self.reference_feedforward else None
-        if v_ref_s is None:
+        feedforward = self._reference_velocity(eta, ref_eta, ref_s) if self.reference_feedforward else None
+        if feedforward is None:
             sol_o = self.outer.solve(dx_s, y_s, nu_s, ref_s)
             u_ref_seq_s = sol_o.v  # (Np, d) scaled body velocity
         else:
             # deviation coordinates (docs/controller.md, "Reference feedforward"): with
             # v_{k+j} = w_{k+j} + v_ref,j and Gamma1 v_ref,j = r_{j+1} - r_j the prediction is
             # y_{k+j} - r_j = (y_k - r_0) + sum_{l<j} Gamma1 w_{k+l}: the same QP on w, reference r_0
-            g1 = self._gamma1_now
+            v_ref_s, g1 = feedforward
             v0 = v_ref_s[0]
             sol_o = self.outer.solve(
                 dx_s - g1 @ v0, y_s, nu_s - v0, np.broadcast_to(self._r0_s, ref_s.shape), v_offset=v0

@@ -274,3 +274,27 @@ def test_small_model_changes_keep_the_factorised_qp() -> None:
     buf[:] = gamma  # the same buffer object, refilled: a real change, so not skipped
     mpc.set_model(phi, buf)
     assert mpc.model_updates_skipped == 1
+
+
+def test_v_offset_shifts_the_input_bounds_of_one_solve() -> None:
+    """``solve(..., v_offset=o)`` is the same QP as an MPC built with bounds ``[v_min - o, v_max - o]``.
+
+    The outer loop's reference feedforward plans a deviation from the reference's velocity and
+    shifts the velocity bound by its first sample this way; the bounds are back after the call.
+    """
+    phi, gamma = _plant(3)
+    offset = np.array([0.3, -0.2, 0.1, -0.4])
+    kw: dict[str, Any] = dict(dv_max=0.2, terminal=True, nc_horizon=4)
+    mpc = _mpc(phi, gamma, v_min=-1.0, v_max=1.0, **kw)
+    shifted = _mpc(phi, gamma, v_min=-1.0 - offset, v_max=1.0 - offset, **kw)
+    dx, y = np.array([0.05, -0.02, 0.0, 0.03]), np.zeros(4)
+    v_prev = np.array([0.6, -0.7, 0.2, 0.5])  # near the shifted bounds, so they bind
+    ref = np.tile([1.0, -1.0, 0.5, 2.0], (20, 1))
+    a = mpc.solve(dx, y, v_prev, ref, v_offset=offset)
+    b = shifted.solve(dx, y, v_prev, ref)
+    np.testing.assert_allclose(a.v, b.v, atol=1e-9)
+    assert np.all(a.v <= 1.0 - offset + 1e-4) and np.any(a.v > 1.0 - offset - 1e-3)  # the shifted bound binds
+    np.testing.assert_array_equal(mpc.v_min, -np.ones(4))  # restored
+    np.testing.assert_array_equal(mpc.v_max, np.ones(4))
+    with pytest.raises(ValueError):
+        mpc.solve(dx, y, v_prev, ref, v_offset=np.zeros(3))
