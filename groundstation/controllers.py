@@ -206,6 +206,84 @@ def _prepare_kernel(
 
 
 @numba.njit(cache=True)
+def _reference_velocity_kernel(
+    eta: FloatArray,
+    ref_eta: FloatArray,
+    idx: NDArray[np.int64],
+    angle: NDArray[np.bool_],
+    sy: FloatArray,
+    ref_s: FloatArray,
+    g1: FloatArray,
+    r0: FloatArray,
+    v_out: FloatArray,
+) -> int:  # pragma: no cover - compiled
+    """``v_out[j] = Gamma1^-1 (r_{j+1} - r_j)`` and ``r0``; 0 done, 1 set-point, 2 singular, 3 too fast.
+
+    LU with partial pivoting by hand (d <= 6): np.linalg.solve from Python was ~50 us of a ~70 us
+    step overhead on the 6-DOF helix, and it raises on a singular matrix, which a kernel cannot catch.
+    """
+    np_h, d = ref_s.shape
+    two_pi = 2.0 * math.pi
+    for a in range(d):
+        i = idx[a]
+        r = ref_eta[0, i]
+        if angle[a]:
+            r = eta[i] + ((r - eta[i] + math.pi) % two_pi - math.pi)  # as _prepare_kernel wraps
+        r0[a] = r / sy[a]
+    moving = False
+    for j in range(np_h):
+        for a in range(d):
+            step = ref_s[j, a] - (r0[a] if j == 0 else ref_s[j - 1, a])
+            v_out[j, a] = step
+            if step != 0.0:
+                moving = True
+    if not moving:
+        return 1
+    lu = g1.copy()
+    perm = np.arange(d)
+    for c in range(d):
+        p = c
+        best = abs(lu[c, c])
+        for r in range(c + 1, d):
+            if abs(lu[r, c]) > best:
+                best = abs(lu[r, c])
+                p = r
+        if not best > 1e-300:
+            return 2
+        if p != c:
+            for k in range(d):
+                tmp = lu[c, k]
+                lu[c, k] = lu[p, k]
+                lu[p, k] = tmp
+            tmp_i = perm[c]
+            perm[c] = perm[p]
+            perm[p] = tmp_i
+        for r in range(c + 1, d):
+            f = lu[r, c] / lu[c, c]
+            lu[r, c] = f
+            for k in range(c + 1, d):
+                lu[r, k] -= f * lu[c, k]
+    x = np.empty(d)
+    biggest = 0.0
+    for j in range(np_h):
+        for a in range(d):
+            x[a] = v_out[j, perm[a]]
+        for a in range(d):
+            for k in range(a):
+                x[a] -= lu[a, k] * x[k]
+        for a in range(d - 1, -1, -1):
+            for k in range(a + 1, d):
+                x[a] -= lu[a, k] * x[k]
+            x[a] /= lu[a, a]
+        for a in range(d):
+            if not math.isfinite(x[a]):
+                return 2
+            v_out[j, a] = x[a]
+            biggest = max(biggest, abs(x[a]))
+    return 3 if biggest > 1.0 else 0
+
+
+@numba.njit(cache=True)
 def _regressor_kernel(
     applied: FloatArray,
     thrust: FloatArray,
@@ -549,29 +627,14 @@ class CascadeMPC:
         set-point, a singular ``Gamma1`` or a reference faster than the velocity bound (then the
         plain form runs this step).
         """
-        d = len(self._idx)
-        r0 = self._r0_s
-        two_pi = 2.0 * math.pi
-        for a, i in enumerate(self._idx.tolist()):
-            r = float(ref_eta[0, i])
-            if self._angle[a]:
-                r = eta[i] + ((r - eta[i] + math.pi) % two_pi - math.pi)  # as _prepare_kernel wraps
-            r0[a] = r / self._sy[a]
         g1 = self.outer.gamma
-        steps = np.empty_like(ref_s)
-        steps[0] = ref_s[0] - r0
-        steps[1:] = ref_s[1:] - ref_s[:-1]
-        if not steps.any():
-            return None  # a set-point: nothing to feed forward; the plain form, bit for bit
-        try:
-            v_ref = np.linalg.solve(g1, steps.T).T
-        except np.linalg.LinAlgError:
-            return None
-        if v_ref.shape != (len(ref_s), d) or not np.all(np.isfinite(v_ref)):
-            return None
-        if float(np.abs(v_ref).max()) > 1.0:
-            return None  # faster than the velocity bound: not a reference this loop can follow
-        return np.asarray(v_ref, dtype=np.float64), g1
+        v_ref = np.empty_like(ref_s)
+        status = _reference_velocity_kernel(
+            eta, ref_eta, self._idx, self._angle, self._sy, ref_s, g1, self._r0_s, v_ref
+        )  # fmt: skip
+        # 1: a set-point, nothing to feed forward (the plain form, bit for bit); 2: singular Gamma1;
+        # 3: faster than the velocity bound, not a reference this loop can follow
+        return (v_ref, g1) if status == 0 else None
 
     def _new_estimator(self) -> AdaptiveEstimator:
         ac = self.config.adaptive
