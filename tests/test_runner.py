@@ -300,8 +300,8 @@ def test_outer_reference_feedforward_ends_the_sine_chatter(vehicle: VehicleDescr
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="open (19:20 UTC, with the outer reference feedforward, 20 s, seed 0): spiral 99 % late "
-    "undelivered / 4.6 N ripple, sway-pitch 35 % / 4.7 N (before it, 19:10: 97 % / 11.1 N, 33 % / 4.2 N). "
+    reason="open (19:30 UTC, with the outer reference feedforward, 20 s, seed 0): spiral 99 % late "
+    "undelivered / 3.5 N ripple, sway-pitch 37 % / 5.9 N (before it, 19:10: 97 % / 11.1 N, 33 % / 4.2 N). "
     "Both cycles need "
     "the real actuators: with the servo slew and the ESC lag made ideal they are gone (test below). Spiral: "
     "the ESC lag drives the command ripple (fast servo alone: 0 % / 3.2 N; with [inner] thrust_lag 0.00 N), "
