@@ -45,6 +45,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="relay the bus (and a clean radio) through vlink null-modems instead of direct pty pairs",
     )
+    parser.add_argument(
+        "--gcs-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="one more argument for oat-gcs, repeatable (e.g. --gcs-arg=--predict)",
+    )
     parser.add_argument("--json", action="store_true", help="only the summary, as JSON, on stdout")
 
 
@@ -79,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         plot=not args.no_plot,
         relay_links=args.relay_links,
+        gcs_args=tuple(args.gcs_arg),
     )
     tty = sys.stderr.isatty()
     if not args.json:

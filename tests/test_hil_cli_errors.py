@@ -104,3 +104,12 @@ def test_paper_refuses_an_output_directory_that_cannot_be_made(
 ) -> None:
     code, last = _usage_error(["paper", "--out", str(blocked), "--controllers", "pid"], capsys)
     assert code == 2 and "argument --out" in last, last
+
+
+def test_up_passes_gcs_args_through_to_oat_gcs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # an argument oat-gcs refuses: the launcher reports oat-gcs's own usage error (so it got there)
+    code = main(["up", "--duration", "2", "--no-plot", "--log-dir", str(tmp_path / "run"),
+                 "--gcs-arg=--no-such-option"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "unrecognized arguments: --no-such-option" in err and "Traceback" not in err, err
