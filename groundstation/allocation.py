@@ -652,7 +652,6 @@ class ThrustAllocator:
             slew_limited=slew_limited,
         )
 
-
     def _update_holds(self, kinds: dict[int, int], arrived: dict[int, bool]) -> None:
         """Count the periods each group was held at its tilt limit; expire a hold held too long.
 
