@@ -23,7 +23,7 @@ results against scipy SLSQP, cvxpy and random feasible candidates.
 
 Fast path (exact, no solver): when ``pinv(B) t`` lies inside every disc it is the optimum of
 program 1 (``t`` in B's range) or of programs 2 and 3 (out of it: a servo held by its slew
-limit), so the cone programs are skipped (``_min_norm_if_feasible``, ``_least_squares_if_inside``).
+limit), so the cone programs are skipped (``_fast_path``).
 
 Force/angle back: ``c_i`` has one representation with ``|th| < 90 deg`` unless it is
 horizontal (then ``+-90 deg``): the one nearest the previous angle is taken, and a
@@ -302,41 +302,29 @@ def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
     return yb.ravel()
 
 
-def _pinv_point_inside(p: _Problem, t: FloatArray) -> FloatArray | None:
-    """``pinv(B) t`` when it lies inside every disc, else None (a disc is active)."""
+def _fast_path(p: _Problem, t: FloatArray, scale: float) -> tuple[FloatArray, bool] | None:
+    """The exact fast path: ``(pinv(B) t, attainable)`` when that point lies inside every disc, else None.
+
+    ``pinv(B) t`` is the minimum-norm point among the minimisers of ``|B y - t|``. When ``t`` is
+    in B's range (residual within ``1e-9 scale``) that set is ``{y : B y = t}`` and the point, in
+    every disc, is program 1's optimum (unique: the objective is strictly convex). When it is not
+    (a servo held short of its tilt by the slew limit, a group's fixed tilt: a rank-deficient B),
+    the point is program 2's optimum (the discs cannot do better than the unconstrained least
+    squares) and program 3's (the smallest ``y`` at that residual); ``attainable`` is then judged
+    as program 2 judges it (residual norm within ``1e-8 scale``). None: a disc is active, the
+    cone solver decides. The GCS's own requests of a lockstep depth-orientation run, replayed
+    (docs/hil.md, "Lockstep speed, third pass"): cone solves 190 -> 58 of 800 allocations, mean
+    485 -> 272 us.
+    """
     y: FloatArray = p.pinv @ t
     yl = y.tolist()
     for k, rho in enumerate(p.rho.tolist()):
         if yl[2 * k] ** 2 + yl[2 * k + 1] ** 2 > rho * rho:
             return None
-    return y
-
-
-def _min_norm_if_feasible(p: _Problem, t: FloatArray, tol: float) -> FloatArray | None:
-    """The exact fast path: ``pinv(B) t`` when it solves ``B y = t`` (to ``tol``) inside every disc.
-
-    ``pinv(B) t`` is the minimum-norm point of the affine set ``{y : B y = t}`` (when ``t`` is in
-    B's range); the feasible set of program 1 is that set intersected with the discs, so if
-    the point is in every disc it is program 1's optimum (unique: the objective is strictly
-    convex), and the cone solver is not needed. Otherwise None: the discs are active.
-    """
-    y = _pinv_point_inside(p, t)
-    if y is None or max(map(abs, (p.b @ y - t).tolist())) > tol:
-        return None  # a disc is active, or t out of B's range (a rank-deficient B: a held tilt, a group)
-    return y
-
-
-def _least_squares_if_inside(p: _Problem, t: FloatArray) -> FloatArray | None:
-    """The exact fast path when ``t`` is out of B's range: ``pinv(B) t`` if inside every disc.
-
-    ``pinv(B) t`` is the minimum-norm point among the minimisers of ``|B y - t|`` over all ``y``;
-    inside every disc it is therefore program 2's optimum (the discs cannot do better than the
-    unconstrained least squares) and program 3's (the smallest ``y`` at that residual). A
-    servo held short of its tilt by the slew limit makes ``B`` rank-deficient this way on a
-    third of a depth-orientation run's steps over the wire, where the three cone programs took
-    ~1.5 ms a step against ~0.1 ms for this.
-    """
-    return _pinv_point_inside(p, t)
+    res = (p.b @ y - t).tolist()
+    if max(map(abs, res)) <= 1e-9 * scale:
+        return y, True
+    return y, math.hypot(*res) <= 1e-8 * scale
 
 
 def _solve(
@@ -353,13 +341,9 @@ def _solve(
         t_l = t.tolist()
     scale = 1.0 + max(map(abs, t_l), default=0.0)
     if fast_path:
-        y_fast = _least_squares_if_inside(p, t)
-        if y_fast is not None:
-            res_fast = (p.b @ y_fast - t).tolist()
-            if max(map(abs, res_fast)) <= 1e-9 * scale:
-                return y_fast, True  # program 1's optimum (_min_norm_if_feasible)
-            # out of B's range: the least squares of minimum effort; attainable as program 2 judges it
-            return y_fast, math.hypot(*res_fast) <= 1e-8 * scale
+        fast = _fast_path(p, t, scale)
+        if fast is not None:
+            return fast
     cones = solver.use(p)
     y_exact = cones.min_effort_exact(t)
     if y_exact is not None:
@@ -485,7 +469,7 @@ class ThrustAllocator:
         hold_periods: int = HOLD_PERIODS,
     ) -> None:
         self.vehicle = vehicle
-        #: solve with the pseudo-inverse when no disc is active (exact; see _min_norm_if_feasible);
+        #: solve with the pseudo-inverse when no disc is active (exact; see _fast_path);
         #: False: always the cone solver (the reference the fast path is tested against)
         self.fast_path = fast_path
         self.dofs = tuple(int(d) for d in dofs)

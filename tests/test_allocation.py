@@ -390,20 +390,20 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_cone_solvers_optimum(
     force_n: np.ndarray, angle_rad: np.ndarray, scale: float, dofs: tuple[int, ...] | None
 ) -> None:
     """The fast path's claim: pinv(B) t, when inside every disc, is program 1's optimum (clarabel's)."""
-    from groundstation.allocation import _ConeSolver, _min_norm_if_feasible
+    from groundstation.allocation import _ConeSolver, _fast_path
 
     alloc = ThrustAllocator(VEHICLE, dofs if dofs is not None else range(6))
     tau = alloc._requested(VEHICLE.wrench(force_n * scale, angle_rad))
     p = alloc._base
     t = tau[alloc._row_idx] * alloc._q_rows
-    fast = _min_norm_if_feasible(p, t, 1e-9 * (1.0 + float(np.abs(t).max())))
+    got = _fast_path(p, t, 1.0 + float(np.abs(t).max()))
     exact = _ConeSolver(p).min_effort_exact(t)
-    if fast is None:  # a disc is active (or t out of range): the fast path must not claim it
+    if got is None:  # a disc is active: the fast path must not claim it
         y = p.pinv @ t
-        over = np.sum(y.reshape(-1, 2) ** 2, axis=1) > p.rho**2
-        assert over.any() or np.abs(p.b @ y - t).max() > 1e-9
+        assert (np.sum(y.reshape(-1, 2) ** 2, axis=1) > p.rho**2).any()
         return
-    assert exact is not None
+    fast, attainable = got
+    assert attainable and exact is not None  # an attainable wrench on the full-rank B: program 1
     np.testing.assert_allclose(fast, exact, atol=1e-6)
     np.testing.assert_allclose(p.b @ fast, t, atol=1e-9)
 
@@ -422,7 +422,7 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
         ThrusterGroup,
         _build_problem,
         _ConeSolver,
-        _least_squares_if_inside,
+        _fast_path,
         _project_discs,
     )  # fmt: skip
 
@@ -430,11 +430,12 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
     groups = [ThrusterGroup(((i, 1.0),), float(angle_rad[i]) if held[i] else None) for i in range(4)]
     p = _build_problem(alloc._w, alloc.rows, alloc._q_rows, groups, VEHICLE.force_max_n)
     t = np.random.default_rng(seed).normal(size=p.b.shape[0]) * scale
-    fast = _least_squares_if_inside(p, t)
-    if fast is None:
+    got = _fast_path(p, t, 1.0 + float(np.abs(t).max()))
+    if got is None:
         y = p.pinv @ t
         assert (np.sum(y.reshape(-1, 2) ** 2, axis=1) > p.rho**2).any()
         return
+    fast, attainable = got
     # pinv(B) t is the minimum-norm least-squares point: the normal equations hold and it has no
     # component in B's null space (then, inside the discs, no disc constraint is active)
     scale_t = 1.0 + float(np.linalg.norm(t))
@@ -442,11 +443,15 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
     null = scipy.linalg.null_space(p.b)
     if null.size:
         np.testing.assert_allclose(null.T @ fast, 0.0, atol=1e-9 * (1.0 + float(np.linalg.norm(fast))))
-    if np.linalg.cond(p.b) > 1e6:
+    # B's condition over its nonzero singular values (a held tilt's exact zeros left out)
+    sv = np.linalg.svd(p.b, compute_uv=False)
+    sv = sv[sv > 1e-12 * sv[0]]
+    if sv[0] / sv[-1] > 1e6:
         return  # nearly parallel held thrusters: the cone solver's 1e-10 tolerances no longer fix y
     cones = _ConeSolver(p)
     y_ls = _project_discs(p, cones.least_squares(t))
     res = float(np.linalg.norm(p.b @ y_ls - t))
+    assert attainable == (res <= 1e-8 * (1.0 + float(np.abs(t).max())) + 1e-12)  # program 2's verdict
     assert float(np.linalg.norm(p.b @ fast - t)) <= res + 1e-7  # the least residual over the discs
     y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10) + 1e-12))
     # and the least effort at it: program 3's bound carries a relative slack of 5e-10, which lets its
@@ -473,7 +478,9 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
     dt_s: float | None,
 ) -> None:  # fmt: skip
     """Whole allocations (continuity from random previous tilts, slew holds, groups) with and
-    without the fast path, on random attainable wrenches: the same answer to 1e-6.
+    without the fast path, on random attainable wrenches: the same answer to 1e-6 where the
+    request is solved exactly (program 1), to the cone solver's least-squares accuracy
+    (1e-4 (1 + |tau|)) where a tilt is held (slew-limited, or the paper's fixed-tilt groups).
 
     Each pair starts fresh from the same previous tilts, so both cone solvers see the same data
     history (the least-squares programs' last digits depend on it: ~1e-5 N apart otherwise).
@@ -503,19 +510,20 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
 
 def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPatch) -> None:
     """A depth-orientation-like request sequence at 20 Hz with the slew limit: almost every step
-    is solved by the pseudo-inverse, and the whole sequence equals the cone solver's to 1e-6."""
+    is solved by the pseudo-inverse, and the whole sequence equals the cone solver's (1e-6; 1e-4
+    on slew-limited steps, the cone solver's least-squares accuracy)."""
     import groundstation.allocation as allocation
 
     hits = {"fast": 0, "calls": 0}
-    original = allocation._least_squares_if_inside
+    original = allocation._fast_path
 
-    def counting(p: object, t: np.ndarray) -> np.ndarray | None:
-        y = original(p, t)  # type: ignore[arg-type]
+    def counting(p: object, t: np.ndarray, scale: float) -> tuple[np.ndarray, bool] | None:
+        y = original(p, t, scale)  # type: ignore[arg-type]
         hits["calls"] += 1
         hits["fast"] += int(y is not None)
         return y
 
-    monkeypatch.setattr(allocation, "_least_squares_if_inside", counting)
+    monkeypatch.setattr(allocation, "_fast_path", counting)
     fast, ref = _allocator("4dof", True), _allocator("4dof", False)
     for k in range(200):
         t = 0.05 * k
