@@ -44,7 +44,7 @@ from groundstation.estimation import EstimatorConfig, StateEstimator, compile_ke
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TelemetryError, TlogWriter
 from protocol.budget import BITS_PER_BYTE, frame_bytes
-from protocol.links import Link, LinkError, open_link
+from protocol.links import Link, LinkError, SerialLink, open_link
 from protocol.mavlink_codec import MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
 from protocol.signing import SigningConfig, load_key, state_path_for
 from protocol.vehicle import VehicleDescription, load_vehicle
@@ -119,10 +119,12 @@ class GcsOptions:
     #: effect at the board (sample age + answer time + downlink), with the downlink MEASURED
     #: (TIMESYNC answers of the board, :class:`DownlinkDelay`), and the reference at that
     #: instant too; lockstep ignores it (the setpoint is applied at the tick it answers).
-    #: Off by default: no gain measured (helix 12 s, truth RMSE medians clean 0.0206 on / 0.0208
-    #: off, impaired radio 0.0461 on / 0.0452 off, 4 runs each; docs/groundstation.md)
+    #: Off by default: no gain measured (helix 12 s, truth RMSE medians clean 0.0190 on / 0.0193
+    #: off, five runs each; impaired radio 0.0468 on / 0.0459 off, six runs each;
+    #: docs/groundstation.md; measured before the request was stamped with its time on the line,
+    #: i.e. with a horizon ~10 ms too long)
     predict: bool = False
-    #: TIMESYNC request period (s) while predicting: 2 x 41 bytes a second, 1.4 % of 57600 baud
+    #: TIMESYNC request period (s) while predicting: 41 bytes a second each way (signed), 0.7 % of 57600 baud
     timesync_interval_s: float = 1.0
     #: the prediction horizon's bound (s): beyond it the state is extrapolated this far only
     max_predict_s: float = 0.2
@@ -243,9 +245,11 @@ class DownlinkDelay:
     then the board clock's offset PLUS the downlink's delay (radio latency, serialisation,
     queueing, the board's wait): exactly what the GCS needs to know when its setpoint takes
     effect, with no assumption that both directions are equally slow (RTT/2 would assume it).
-    Smoothed as the median of the last ``window`` answers (one late or early answer does not
-    move it); a jump beyond ``reset_jump_s`` (the board restarted: its clock began again)
-    starts afresh. Written here because pymavlink's timesync lives in MAVProxy's modules.
+    Smoothed as the median of the last ``window`` answers. An answer more than ``reset_jump_s``
+    off that median is held back: alone it is an outlier (a late answer) and is dropped; two in
+    a row that agree with each other (within ``reset_jump_s``) mean the board's clock began again
+    (a restart), and the window starts afresh from them. Written here because pymavlink's
+    timesync lives in MAVProxy's modules.
     """
 
     def __init__(self, window: int = 9, reset_jump_s: float = 0.5) -> None:
@@ -256,8 +260,10 @@ class DownlinkDelay:
         self._lock = threading.Lock()
         self._offsets: list[float] = []
         self._rtts: list[float] = []
+        self._jump: tuple[float, float] | None = None  # an answer off the median, held back
         self.answers = 0
         self.resets = 0
+        self.outliers = 0
 
     def add(self, sent_local_s: float, board_s: float, received_local_s: float) -> None:
         """One TIMESYNC answer: our send time (echoed ts1), the board's tc1, our receive time."""
@@ -266,14 +272,24 @@ class DownlinkDelay:
         if not (math.isfinite(offset) and math.isfinite(rtt)) or rtt < 0.0:
             return  # not one of ours (a foreign ts1) or garbage
         with self._lock:
+            self.answers += 1
             if self._offsets and abs(offset - _median(self._offsets)) > self._reset_jump_s:
-                self._offsets.clear()
-                self._rtts.clear()
+                jump = self._jump
+                if jump is None or abs(offset - jump[0]) > self._reset_jump_s:
+                    if jump is not None:
+                        self.outliers += 1  # the one held back was alone
+                    self._jump = (offset, rtt)
+                    return
+                # two in a row agree, away from the median: the board's clock began again
+                self._offsets = [jump[0]]
+                self._rtts = [jump[1]]
                 self.resets += 1
+            elif self._jump is not None:
+                self.outliers += 1  # back to the median: the one held back was a late answer
+            self._jump = None
             self._offsets.append(offset)
             self._rtts.append(rtt)
             del self._offsets[: -self._window], self._rtts[: -self._window]
-            self.answers += 1
 
     def board_arrival_s(self, send_local_s: float) -> float | None:
         """Board time at which a TIMESYNC-sized message sent at ``send_local_s`` is handled (or None)."""
@@ -349,6 +365,10 @@ class GcsLink:
         self.timesync_interval_s: float | None = None
         self._next_sync_s = -math.inf
         self.downlink = DownlinkDelay()
+        #: the line's rate for the queue model below (bit/s, 10 bits a byte; 0: no serialisation,
+        #: a network link): a frame written behind others leaves only when their bytes are out
+        self.line_baud = 0
+        self._line_free_s = -math.inf  # our clock: when the bytes written so far have left
         self._codec_lock = threading.Lock()
         self.clocks: dict[tuple[int, int], ClockMapper] = {}
         self._stop = threading.Event()
@@ -369,9 +389,17 @@ class GcsLink:
         """Encode, send and log one message; return ``time.perf_counter()`` right after the write."""
         with self._codec_lock:
             frame = self.endpoint.send(msg)
+            if self.line_baud > 0:
+                start = max(self._clock(), self._line_free_s)
+                self._line_free_s = start + len(frame) * BITS_PER_BYTE / self.line_baud
         sent = time.perf_counter()
         self.tlog.write(frame, "tx")
         return sent
+
+    def line_free_s(self) -> float:
+        """When a frame written now starts on the line (our clock): now, or after the queued bytes."""
+        with self._codec_lock:
+            return max(self._clock(), self._line_free_s)
 
     def heartbeat(self) -> None:
         """Our HEARTBEAT (MAV_TYPE_GCS): the board's failsafe watches for it."""
@@ -387,7 +415,10 @@ class GcsLink:
             self.heartbeat()
         if self.timesync_interval_s is not None and now >= self._next_sync_s:
             self._next_sync_s = now + self.timesync_interval_s
-            self.send(mavlink.MAVLink_timesync_message(0, round(self._clock() * 1e9)))
+            # stamped with the time it starts on the line: it is written right behind the step's
+            # setpoint (and a heartbeat), whose bytes go first (review: the setpoint frame was
+            # otherwise counted twice, once in the measured delay and once in _setpoint_extra_s)
+            self.send(mavlink.MAVLink_timesync_message(0, round(self.line_free_s() * 1e9)))
 
     # ------------------------------------------------------------ receiving
 
@@ -858,6 +889,10 @@ class _Run:
         )  # fmt: skip
         if o.predict and not o.lockstep:
             self.board.timesync_interval_s = o.timesync_interval_s
+            # a serial line (a radio, a pty) serialises at --baud; a network link does not
+            self.board.line_baud = o.baud if isinstance(ep.link, SerialLink) else 0
+            if self.board.line_baud == 0:
+                self._setpoint_extra_s = 0.0
         self.board.start()
         if o.camera is not None:
             cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
@@ -1225,7 +1260,8 @@ class _Run:
         """
         board_t = self._imu_board_time.get(state_t_s)
         assert self.board is not None
-        arrival = self.board.downlink.board_arrival_s(send_local_s)
+        # the setpoint starts on the line when it is written, or after bytes still queued there
+        arrival = self.board.downlink.board_arrival_s(max(send_local_s, self.board.line_free_s()))
         if board_t is None or arrival is None:
             return None
         return max(arrival + self._setpoint_extra_s - board_t, 0.0)

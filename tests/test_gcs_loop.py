@@ -42,6 +42,7 @@ from groundstation.loop import (
 )
 from groundstation.telemetry import RUNLOG_NAME, TLOG_NAME, build_summary, read_runlog, read_tlog
 from hil.vlink import Impairments, VirtualNullModem
+from protocol.budget import frame_bytes
 from protocol.canbus import ActuatorCommand, CanNode, MagneticField, RawImu, StaticPressure, StaticTemperature
 from protocol.links import open_link
 from protocol.signing import SigningConfig, write_key
@@ -576,8 +577,14 @@ def test_downlink_delay_is_the_median_board_offset_and_restarts_with_the_board()
     assert d.rtt_s() == pytest.approx(0.060)
     d.add(16.0, 16.0 + offset + 0.03, 15.95)  # garbage: answered before it was sent (a foreign ts1)
     assert d.answers == 5
-    d.add(20.0, 0.2, 20.06)  # the board restarted: its clock began again
-    assert d.resets == 1 and d.board_arrival_s(21.0) == pytest.approx(21.0 + 0.2 - 20.0)
+    d.add(20.0, 20.0 + offset + 0.7, 20.8)  # one answer held up 0.7 s: held back, not a restart
+    assert d.resets == 0 and d.board_arrival_s(21.0) == pytest.approx(21.0 + offset + 0.030)
+    d.add(21.0, 21.0 + offset + 0.030, 21.06)  # back at the median: the held one was an outlier
+    assert d.outliers == 1 and d.board_arrival_s(22.0) == pytest.approx(22.0 + offset + 0.030)
+    d.add(22.0, 0.2, 22.06)  # the board restarted: its clock began again (held back: alone so far)
+    assert d.resets == 0 and d.board_arrival_s(23.0) == pytest.approx(23.0 + offset + 0.030)
+    d.add(23.0, 1.2, 23.06)  # a second answer agreeing with it: the window starts afresh from both
+    assert d.resets == 1 and d.board_arrival_s(24.0) == pytest.approx(24.0 + 0.2 - 22.0)
 
 
 @pytest.mark.integration
@@ -599,10 +606,14 @@ def test_the_gcs_predicts_to_when_its_setpoint_takes_effect_measured_by_timesync
     assert result.exit_code == EXIT_OK, result.reason
     s = result.summary
     assert s["timesync_answers"] >= 4 and s["messages"]["tx"]["TIMESYNC"] >= s["timesync_answers"]
-    # sample -> setpoint handled at the board: both latencies at least, plus the IMU frame (49 B)
-    # and the setpoint frame (72 B) at 57600 baud (21 ms); the answer itself is ~ms
-    floor_s = 2 * latency_s + (49 + 72) * 10 / baud
-    assert floor_s - 0.005 < s["predict_s"]["median"] < floor_s + 0.05, s["predict_s"]
+    # sample -> setpoint handled at the board: both latencies at least, plus the IMU frame and the
+    # setpoint frame (unsigned here) at 57600 baud; the answer itself is ~ms, and the IMU frame
+    # queues behind the board's other streams on the uplink (measured: 11 ms above the floor). The
+    # upper margin catches the setpoint frame counted twice (+10 ms more: 21 ms above the floor
+    # before the request was stamped with its time on the line; review)
+    frames_b = frame_bytes("SCALED_IMU", signed=False) + frame_bytes("OAT_VECTOR_SETPOINT", signed=False)
+    floor_s = 2 * latency_s + frames_b * 10 / baud
+    assert floor_s - 0.002 < s["predict_s"]["median"] < floor_s + 0.017, (floor_s, s["predict_s"])
     assert s["unpredicted_steps"] <= 2  # only before the first TIMESYNC answer, if at all
     assert s["stale_periods"] <= 2  # a paced clean radio loses no sample (one late may count)
     runlog = read_runlog(result.run_dir / RUNLOG_NAME)
