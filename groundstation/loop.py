@@ -1239,6 +1239,10 @@ class _Run:
                 horizon_s = self._apply_horizon_s(est.t_s, tick_start + self._answer_s)
                 if horizon_s is None:
                     self.unpredicted_steps += 1
+                    # a board that never answers TIMESYNC: say so once (5 request periods)
+                    if self.unpredicted_steps == round(5 * self.options.timesync_interval_s * self.rate_hz):
+                        _log.warning("--predict: no TIMESYNC answer from the board after %d steps: "
+                                     "the controller gets the unpredicted state", self.unpredicted_steps)
                 else:
                     predicted = self.estimator.predict(est.t_s + horizon_s, self.options.max_predict_s)
                     horizon_s = predicted.t_s - est.t_s  # as bounded by predict
