@@ -7,6 +7,7 @@ the reason (:class:`ControllerConfigError`).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -66,6 +67,17 @@ class LoopConfig:
     # pose increments through Gamma1), so the input held after the Nc moves follows the reference
     # instead of lagging it (docs/controller.md, "Reference feedforward"); False: Wang's plain form
     reference_feedforward: bool = False
+    # inner loop: weight of the measured velocity increment in the state increment the MPC
+    # predicts from (1: the measured difference, Wang's plain form; below 1: the model's
+    # one-step prediction corrected by this share of the innovation, an observer on the
+    # augmented model, docs/controller.md "Estimate noise")
+    increment_gain: tuple[float, ...] = (1.0,) * 6
+    # inner loop: the same for the velocity itself (1: the measured velocity; below 1: the
+    # observer's, which then also feeds the outer loop's pose increment and held velocity)
+    velocity_gain: float = 1.0
+    # outer loop: the same for the position (x, y, z only; 1: the measured pose; below 1: the
+    # observer's, predicted by the pose increment the velocity estimate gives)
+    position_gain: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -136,8 +148,17 @@ class ControllerConfig:
     source: str = "<memory>"
 
 
+#: environment variable naming a controller file that replaces the shipped one (read at each
+#: load, not at import): how an experiment gives every process of a split run (``oat-hil up``
+#: passes its environment on) the same variant without editing the shared default
+CONFIG_ENV = "OAT_CONTROLLER_CONFIG"
+
+
 def default_config_path() -> Path:
-    """Path of the shipped controller configuration."""
+    """Path of the controller configuration: ``$OAT_CONTROLLER_CONFIG`` if set, else the shipped one."""
+    override = os.environ.get(CONFIG_ENV, "")
+    if override:
+        return Path(override)
     return Path(str(resources.files("groundstation") / "data" / "controller.toml"))
 
 
@@ -151,6 +172,14 @@ def _interval(r: TableReader, name: str) -> tuple[float, float]:
 def _floats(r: TableReader, name: str, length: int) -> tuple[float, ...]:
     """``length`` numbers > 0, as the tuple the frozen config classes hold."""
     return tuple(float(v) for v in r.vector(name, length, positive=True))
+
+
+def _gains(r: TableReader, name: str) -> tuple[float, ...]:
+    """Six observer gains in (0, 1] (one number means all six; default all 1: no observer)."""
+    v = r.vector(name, 6, default=(1.0,) * 6, positive=True, scalar_ok=True)
+    if any(float(x) > 1.0 for x in v):
+        raise r.fail(name, f"gains must be in (0, 1], got {v.tolist()}")
+    return tuple(float(x) for x in v)
 
 
 def _loop(r: TableReader, outer: bool) -> LoopConfig:
@@ -173,6 +202,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
             velocity_cap=_floats(r, "velocity_cap", 6),
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
             reference_feedforward=r.boolean("reference_feedforward", default=False),
+            position_gain=r.number("position_gain", default=1.0, lo=0.0, hi=1.0, lo_open=True),
         )
     return LoopConfig(
         np=np_,
@@ -183,6 +213,8 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
         delta_tau_fraction=r.number("delta_tau_fraction", lo=0.0, hi=2.0, lo_open=True),
         tau_fraction=r.number("tau_fraction", lo=0.0, hi=1.0, lo_open=True),
         thrust_lag=r.string("thrust_lag", ("off", "command", "delivered")),
+        increment_gain=_gains(r, "increment_gain"),
+        velocity_gain=r.number("velocity_gain", default=1.0, lo=0.0, hi=1.0, lo_open=True),
     )
 
 

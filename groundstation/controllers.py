@@ -522,6 +522,21 @@ class CascadeMPC:
             self._gamma_in[d:, :] = (1.0 - self._mpc_lag_decay) * np.eye(d)
         self._dx_in = np.zeros(nx_in)
         self._mpc_thrust_s = np.zeros(d)
+        # the state increment of the last step and the command increment applied since (scaled):
+        # the observer's one-step prediction of the velocity increment ([inner] increment_gain)
+        self.increment_gain = np.asarray(ic.increment_gain, dtype=np.float64)[idx]
+        self.velocity_gain = ic.velocity_gain
+        self.position_gain = oc.position_gain
+        self._observer = (
+            bool(np.any(self.increment_gain < 1.0)) or ic.velocity_gain < 1.0 or oc.position_gain < 1.0
+        )
+        self._pos_rows = np.isin(idx, (0, 1, 2))
+        self._y_hat_s = np.zeros(d)
+        self._dx_out_prev_s = np.zeros(d)
+        self._nu_hat_s = np.zeros(d)
+        self._dx_hat_s = np.zeros(d)
+        self._dx_in_prev = np.zeros(nx_in)
+        self._dtau_cmd_s = np.zeros(d)
         phi_in, gamma_in = self._inner_mpc_model(phi_s, gamma_s)
         g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
         self.reference_feedforward = oc.reference_feedforward
@@ -739,9 +754,56 @@ class CascadeMPC:
         self._slew_prev = False
         self._mpc_thrust_s = np.zeros(d)
         self._dx_in = np.zeros(self.inner.nx)
+        self._dx_in_prev = np.zeros(self.inner.nx)
+        self._dtau_cmd_s = np.zeros(d)
+        self._nu_hat_s = nu[self._idx] / self._sv
+        self._y_hat_s = eta[self._idx] / self._sy
+        self._dx_out_prev_s = np.zeros(d)
+        self._dx_hat_s = np.zeros(d)
         self.estimator = self._new_estimator()
         self.inner.set_model(*self._inner_mpc_model(self._phi_s0, self._gamma_s0))
         self._started = True
+
+    def _observe_velocity(
+        self,
+        eta: FloatArray,
+        nu: FloatArray,
+        ref_eta: FloatArray,
+        nu_s: FloatArray,
+        y_s: FloatArray,
+        ref_s: FloatArray,
+        dx_s: FloatArray,
+    ) -> None:
+        """Observer on the inner augmented model ``[dnu; nu]`` (Wang 2009, sec. 2.6): in place.
+
+        Predicts the velocity increment and the velocity from the last step's estimate and the
+        command increment applied since, corrects both by ``(increment_gain, velocity_gain)`` x
+        the innovation (measured minus predicted velocity). ``nu_s`` (the inner output and the
+        outer held velocity) and ``dx_s`` (the outer pose increment) become the estimate's;
+        the adaptive law keeps the measured increments (docs/controller.md, "Estimate noise").
+        """
+        d = len(self._idx)
+        pred_dx = self._phi_in[:d] @ self._dx_in_prev + self._gamma_in[:d] @ self._dtau_cmd_s
+        nu_pred = self._nu_hat_s + pred_dx
+        innov = nu_s - nu_pred
+        self._dx_hat_s = pred_dx + self.increment_gain * innov
+        self._nu_hat_s = nu_pred + self.velocity_gain * innov
+        if self.velocity_gain < 1.0:
+            nu_hat = nu.copy()
+            nu_hat[self._idx] = self._nu_hat_s * self._sv
+            scratch = np.empty(d)
+            _prepare_kernel(
+                eta, nu_hat, ref_eta, self._prev_eta, self._prev_nu_s, self._idx, self._angle, self._sy,
+                self._sv, self.dt_s, self.feedforward, False, self._g1_conv, y_s, ref_s, dx_s, nu_s,
+                scratch, self._gamma1_buf,
+            )  # fmt: skip
+        if self.position_gain < 1.0:
+            rows = self._pos_rows
+            y_pred = self._y_hat_s + self._dx_out_prev_s
+            y_hat = y_pred + self.position_gain * (y_s - y_pred)
+            self._y_hat_s = np.where(rows, y_hat, y_s)
+            y_s[rows] = y_hat[rows]
+        self._dx_out_prev_s = dx_s.copy()
 
     # -------------------------------------------------------------- the step
 
@@ -762,6 +824,11 @@ class CascadeMPC:
             eta, nu, ref_eta, self._prev_eta, self._prev_nu_s, idx, self._angle, self._sy, self._sv,
             self.dt_s, self.feedforward, first, self._g1_conv, y_s, ref_s, dx_s, nu_s, dnu_s, gamma1_s,
         )  # fmt: skip
+        nu_meas_s = nu_s.copy()  # the adaptive law's increments stay the measured ones
+        if self._observer and not first:
+            self._observe_velocity(eta, nu, ref_eta, nu_s, y_s, ref_s, dx_s)
+        elif self._observer:
+            self._dx_out_prev_s = dx_s.copy()
 
         # ---- outer loop: pose -> body velocity
         if self.feedforward:
@@ -792,6 +859,8 @@ class CascadeMPC:
                 self._rb, self._lag_mean, self._lag_decay, self._prev_dtau_s, regressor, measured,
                 self._mpc_lag_decay, self._mpc_thrust_s, self._dx_in, self._lag_source(),
             )  # fmt: skip
+        if not first and self._observer:
+            self._dx_in[:d] = self._dx_hat_s
         # An update whose data span a slew-limited period is skipped (as the dead zone skips):
         # there the servos swing at their limit and thrust reverses along moving axes, so the
         # allocator's wrench through the wrench-level ESC lag is not what pushed the vehicle
@@ -818,9 +887,11 @@ class CascadeMPC:
             ref_in = np.vstack([u_ref_seq_s, np.repeat(u_ref_seq_s[-1:], n_in - u_ref_seq_s.shape[0], 0)])
         sol_i = self.inner.solve(self._dx_in, nu_s, self._tau_s, ref_in)  # dx = [du; df] (lag) or du
         tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
+        self._dtau_cmd_s = tau_s - self._tau_s
+        self._dx_in_prev = self._dx_in.copy()
 
         self._prev_eta = eta.copy()
-        self._prev_nu_s = nu_s
+        self._prev_nu_s = nu_meas_s
         self._prev_dnu_s = dnu_s
         self._tau_s = tau_s
         self._applied_s = tau_s.copy()  # until observe_applied says otherwise

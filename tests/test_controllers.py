@@ -330,6 +330,61 @@ def test_reference_feedforward_leaves_a_set_point_bit_for_bit(
     np.testing.assert_array_equal(np.array(outs[0]), np.array(outs[1]))
 
 
+def test_increment_observer_gains_are_validated_and_broadcast() -> None:
+    raw = _raw_config()
+    raw["inner"]["increment_gain"] = 0.5
+    assert parse_controller_config(raw).inner.increment_gain == (0.5,) * 6
+    raw["inner"]["increment_gain"] = [0.5, 0.5, 1.0, 1.0, 1.0, 1.2]
+    with pytest.raises(ControllerConfigError, match="increment_gain"):
+        parse_controller_config(raw)
+    raw["inner"]["increment_gain"] = [0.5, 0.0, 1.0, 1.0, 1.0, 1.0]
+    with pytest.raises(ControllerConfigError, match="increment_gain"):
+        parse_controller_config(raw)
+    del raw["inner"]["increment_gain"]
+    assert parse_controller_config(raw).inner.increment_gain == (1.0,) * 6  # absent: no observer
+
+
+def test_controller_file_from_the_environment_replaces_the_shipped_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    text = default_config_path().read_text(encoding="utf-8").replace("r2 = 0.2 ", "r2 = 0.7 ")
+    path = tmp_path / "variant.toml"
+    path.write_text(text, encoding="utf-8")
+    monkeypatch.setenv("OAT_CONTROLLER_CONFIG", str(path))
+    assert default_config_path() == path and load_controller_config().inner.r2 == 0.7
+    monkeypatch.delenv("OAT_CONTROLLER_CONFIG")
+    assert load_controller_config().inner.r2 != 0.7
+
+
+def test_increment_observer_cuts_the_noise_of_the_inner_state_increment(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """Held still with white velocity noise: the inner MPC predicts from a less noisy increment.
+
+    The observer's first-order filter of the innovation passes a share ``k / (2 - k)`` of the
+    raw difference's variance (1/3 at k = 0.5); the raw difference of two noisy samples has
+    twice the sample variance. Measured on the controller's own state increment.
+    """
+    dofs = CASES["6dof"]
+    spread = {}
+    for gain in (1.0, 0.5):
+        inner = dataclasses.replace(config.inner, increment_gain=(gain,) * 6)
+        ctrl = make_controller("ffampc", vehicle, dofs, dataclasses.replace(config, inner=inner))
+        assert isinstance(ctrl, CascadeMPC)
+        rng = np.random.default_rng(4)
+        eta = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        ctrl.reset(VehicleState(0.0, eta, np.zeros(6)))
+        seen = []
+        for k in range(200):
+            nu = np.concatenate([rng.normal(scale=0.013, size=2), np.zeros(4)])
+            ctrl.step(
+                VehicleState(k * ctrl.dt_s, eta, nu), _window(k * ctrl.dt_s, eta, ctrl.horizon, ctrl.dt_s)
+            )
+            seen.append(ctrl._dx_in[:2].copy())
+        spread[gain] = float(np.std(np.array(seen[20:])))
+    assert spread[0.5] < 0.75 * spread[1.0], spread
+
+
 # ------------------------------------------------------------------ PID
 
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import itertools
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -455,3 +457,58 @@ def test_adaptation_residual_shows_the_disturbance_the_law_cannot_model(vehicle:
         assert figs[dist]["updates"] > 20
     assert figs[True]["residual_median"] > 5.0 * figs[False]["residual_median"], figs
     assert figs[True]["decrease_guaranteed_fraction"] < figs[False]["decrease_guaranteed_fraction"], figs
+
+
+class _NoisyState:
+    """Wraps a controller: white noise of the wire estimate's size added to the state it gets.
+
+    The sizes are the ground station estimator's own figures (docs/groundstation.md, "Heave
+    velocity" and the sensitivity run): body velocity 13 / 13 / 5 mm/s, position 3.5 / 3.5 / 1.6 mm.
+    """
+
+    NU_STD = np.array([0.013, 0.013, 0.005, 0.002, 0.002, 0.002])
+    ETA_STD = np.array([0.0035, 0.0035, 0.0016, 0.002, 0.002, 0.002])
+
+    def __init__(self, inner: Any, seed: int) -> None:
+        self.inner = inner
+        self.rng = np.random.default_rng(seed)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def reset(self, state: VehicleState) -> None:
+        self.inner.reset(state)
+
+    def step(self, state: VehicleState, window: ReferenceWindow) -> ControlOutput:
+        noisy = dataclasses.replace(
+            state,
+            eta=state.eta + self.rng.normal(size=6) * self.ETA_STD,
+            nu=state.nu + self.rng.normal(size=6) * self.NU_STD,
+        )
+        out: ControlOutput = self.inner.step(noisy, window)
+        return out
+
+
+@pytest.mark.slow  # six 60 s 6-DOF helix runs, ~15 s
+def test_increment_observer_halves_the_noisy_helix_error(vehicle: VehicleDescription) -> None:
+    # docs/controller.md, "Estimate noise": with the raw velocity difference as the inner MPC's
+    # state increment the horizontal estimate noise drives the helix into the roll/yaw
+    # saturation cycle (RMSE 0.017-0.034 over four noise seeds of the harness); the observer
+    # ([inner] increment_gain 0.5 on surge and sway) 0.011-0.014. Medians over three noise
+    # seeds; this fails without the observer.
+    from groundstation.controllers import make_controller
+
+    mission = load_mission("helix")
+    base = load_controller_config()
+    rmse: dict[float, list[float]] = {1.0: [], 0.5: []}
+    for gain, seed in itertools.product((1.0, 0.5), (1, 2, 3)):
+        inner = dataclasses.replace(base.inner, increment_gain=(gain, gain, 1.0, 1.0, 1.0, 1.0))
+        cfg = dataclasses.replace(base, inner=inner)
+        opts = RunOptions(controller="ffampc", controller_config=cfg, theta_tilde=False)
+        ctrl = _NoisyState(
+            make_controller("ffampc", vehicle, mission.dofs, cfg, model_error_pct=mission.model_error_pct),
+            seed=seed,
+        )
+        result = run_mission(mission, opts, vehicle, controller=ctrl)
+        rmse[gain].append(result.metrics["rmse"]["total"])
+    assert np.median(rmse[0.5]) < 0.8 * np.median(rmse[1.0]), rmse
