@@ -180,8 +180,10 @@ _DEPTH_SHORTFALL = (
     "20 s lockstep run, never in seed 4 (seeds 0-4, 19:00 UTC), not for the final quarter; 20 Hz pressure "
     "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
     "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
-    "into ~5 N heave-command chatter (0.7 N offline, true state). Offline FF-AMPC holds 0.5 mm. Needs the "
-    "controller side. docs/groundstation.md, docs/split-system.md."
+    "into ~5 N heave-command chatter (0.7 N offline, true state). Offline FF-AMPC holds 0.5 mm. Controller "
+    "side tried (19:57 UTC): an observer on the inner increment ([inner] increment_gain 0.5 on heave) "
+    "19.15-19.9 s / never (seed 2); the heave estimate error is coloured (lag-1 autocorrelation 0.91), which "
+    "no increment filter removes. docs/controller.md 'Estimate noise', docs/split-system.md."
 )
 
 
@@ -333,7 +335,8 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
-                     "six-run medians 2.38x, the controller/allocation's roll limit cycle)")  # fmt: skip
+                     "six-run medians 2.38x, three-run 2.50x at 19:52 UTC, 2.39x with the inner increment "
+                     "observer; the controller/allocation's roll limit cycle)")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
