@@ -319,6 +319,7 @@ def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, 
     assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
 def test_spiral_and_sway_pitch_cycles_need_the_actuator_dynamics(
     vehicle: VehicleDescription, name: str
