@@ -249,7 +249,11 @@ class DownlinkDelay:
     off that median is held back: alone it is an outlier (a late answer) and is dropped; two in
     a row that agree with each other (within ``reset_jump_s``) mean the board's clock began again
     (a restart), and the window starts afresh from them. Written here because pymavlink's
-    timesync lives in MAVProxy's modules.
+    timesync lives in MAVProxy's modules. The defaults are our choices, not sourced figures:
+    ``window`` 9 answers (9 s at the 1 s request period: the ClockMapper's 1e-4 drift bound moves
+    the median by under 1 ms over it), ``reset_jump_s`` 0.5 s (five times the whole horizon measured on
+    the impaired radio, 0.10 s median, docs/groundstation.md; a restarted board's clock jumps by
+    its uptime).
     """
 
     def __init__(self, window: int = 9, reset_jump_s: float = 0.5) -> None:
@@ -745,7 +749,9 @@ class _Run:
         extra_bytes = frame_bytes("OAT_VECTOR_SETPOINT", signed=signed) - frame_bytes("TIMESYNC",
                                                                                        signed=signed)
         self._setpoint_extra_s = extra_bytes * BITS_PER_BYTE / options.baud if options.baud > 0 else 0.0
-        self._answer_s = 1.5e-3  # tick start -> setpoint written, smoothed (s); 1.5 ms to begin
+        # tick start -> setpoint written, smoothed (s); 1.5 ms to begin: benchmarks.gcs measures the
+        # whole telemetry -> setpoint answer at 1.0-1.2 ms median with FF-AMPC (docs/groundstation.md)
+        self._answer_s = 1.5e-3
         self.horizons_s: list[float] = []  # the prediction horizon of each predicted step
         self.unpredicted_steps = 0  # predict on, but no downlink measurement (yet) or no board time
         self._prev_state_t: float | None = None  # the previous step's sample time (local clock)
