@@ -604,22 +604,22 @@ class _Unwrap:
         self._prev: list[float] | None = None
 
     def __call__(self, eta: FloatArray) -> FloatArray:
-        # on Python floats: six numpy operations on 3-vectors cost ~25 us, in the answer's path
-        e = np.asarray(eta, dtype=np.float64).tolist()
-        if self._prev is not None:
-            prev = self._prev
-            for i in (3, 4, 5):
-                e[i] = prev[i] + (e[i] - prev[i] + math.pi) % (2 * math.pi) - math.pi
+        e = self._unwrapped(eta)
         self._prev = e
         return np.array(e)
 
     def near(self, eta: FloatArray) -> FloatArray:
         """``eta`` unwrapped against the last angles given, without becoming the new reference."""
-        e = np.asarray(eta, dtype=np.float64).tolist()
-        if self._prev is not None:
+        return np.array(self._unwrapped(eta))
+
+    def _unwrapped(self, eta: FloatArray) -> list[float]:
+        # on Python floats: six numpy operations on 3-vectors cost ~25 us, in the answer's path
+        e: list[float] = np.asarray(eta, dtype=np.float64).tolist()
+        prev = self._prev
+        if prev is not None:
             for i in (3, 4, 5):
-                e[i] = self._prev[i] + (e[i] - self._prev[i] + math.pi) % (2 * math.pi) - math.pi
-        return np.array(e)
+                e[i] = prev[i] + (e[i] - prev[i] + math.pi) % (2 * math.pi) - math.pi
+        return e
 
 
 def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
