@@ -395,10 +395,14 @@ class GcsLink:
             frame = self.endpoint.send(msg)
             if self.line_baud > 0:
                 start = max(self._clock(), self._line_free_s)
-                self._line_free_s = start + len(frame) * BITS_PER_BYTE / self.line_baud
+                self._line_free_s = start + self.frame_time_s(len(frame))
         sent = time.perf_counter()
         self.tlog.write(frame, "tx")
         return sent
+
+    def frame_time_s(self, n_bytes: int) -> float:
+        """Time ``n_bytes`` take on the line (0 on a network link: no serialisation)."""
+        return n_bytes * BITS_PER_BYTE / self.line_baud if self.line_baud > 0 else 0.0
 
     def line_free_s(self) -> float:
         """When a frame written now starts on the line (our clock): now, or after the queued bytes."""
@@ -421,7 +425,7 @@ class GcsLink:
             self._next_sync_s = now + self.timesync_interval_s
             # stamped with the time it starts on the line: it is written right behind the step's
             # setpoint (and a heartbeat), whose bytes go first (review: the setpoint frame was
-            # otherwise counted twice, once in the measured delay and once in _setpoint_extra_s)
+            # otherwise counted twice, once in the measured delay and once in _setpoint_extra_bytes)
             self.send(mavlink.MAVLink_timesync_message(0, round(self.line_free_s() * 1e9)))
 
     # ------------------------------------------------------------ receiving
@@ -746,9 +750,9 @@ class _Run:
         # prediction (real time): a setpoint frame takes longer on the radio than the TIMESYNC
         # request the downlink is measured with (protocol.budget's frame sizes, 8N1 at --baud)
         signed = options.signing_key is not None
-        extra_bytes = frame_bytes("OAT_VECTOR_SETPOINT", signed=signed) - frame_bytes("TIMESYNC",
-                                                                                       signed=signed)
-        self._setpoint_extra_s = extra_bytes * BITS_PER_BYTE / options.baud if options.baud > 0 else 0.0
+        self._setpoint_extra_bytes = frame_bytes("OAT_VECTOR_SETPOINT", signed=signed) - frame_bytes(
+            "TIMESYNC", signed=signed
+        )
         # tick start -> setpoint written, smoothed (s); 1.5 ms to begin: benchmarks.gcs measures the
         # whole telemetry -> setpoint answer at 1.0-1.2 ms median with FF-AMPC (docs/groundstation.md)
         self._answer_s = 1.5e-3
@@ -897,8 +901,6 @@ class _Run:
             self.board.timesync_interval_s = o.timesync_interval_s
             # a serial line (a radio, a pty) serialises at --baud; a network link does not
             self.board.line_baud = o.baud if isinstance(ep.link, SerialLink) else 0
-            if self.board.line_baud == 0:
-                self._setpoint_extra_s = 0.0
         self.board.start()
         if o.camera is not None:
             cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
@@ -1274,7 +1276,7 @@ class _Run:
         arrival = self.board.downlink.board_arrival_s(max(send_local_s, self.board.line_free_s()))
         if board_t is None or arrival is None:
             return None
-        return max(arrival + self._setpoint_extra_s - board_t, 0.0)
+        return max(arrival + self.board.frame_time_s(self._setpoint_extra_bytes) - board_t, 0.0)
 
     def _lockstep_loop(self, n_steps: int) -> None:
         """DESIGN section 7: the plant is the clock; answer each control tick of the board.
