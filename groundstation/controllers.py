@@ -149,6 +149,12 @@ def kinematic_matrix(eta: ArrayLike) -> FloatArray:
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _wrap_to(r: float, y: float) -> float:  # pragma: no cover - compiled
+    """The angle ``r`` taken within pi of ``y`` (a reference angle next to the measured one)."""
+    return y + ((r - y + math.pi) % (2.0 * math.pi) - math.pi)
+
+
 @numba.njit(cache=True)
 def _prepare_kernel(
     eta: FloatArray,
@@ -185,7 +191,7 @@ def _prepare_kernel(
         for j in range(np_h):
             r = ref_eta[j + 1, i]
             if angle[a]:
-                r = y + ((r - y + math.pi) % two_pi - math.pi)
+                r = _wrap_to(r, y)
             ref_s[j, a] = r / sy[a]
         nu_s[a] = nu[i] / sv[a]
         dnu_s[a] = 0.0 if first else nu_s[a] - prev_nu_s[a]
@@ -223,12 +229,11 @@ def _reference_velocity_kernel(
     step overhead on the 6-DOF helix, and it raises on a singular matrix, which a kernel cannot catch.
     """
     np_h, d = ref_s.shape
-    two_pi = 2.0 * math.pi
     for a in range(d):
         i = idx[a]
         r = ref_eta[0, i]
         if angle[a]:
-            r = eta[i] + ((r - eta[i] + math.pi) % two_pi - math.pi)  # as _prepare_kernel wraps
+            r = _wrap_to(r, eta[i])  # as _prepare_kernel wraps
         r0[a] = r / sy[a]
     moving = False
     for j in range(np_h):
