@@ -1310,8 +1310,7 @@ class _Run:
                 waited = self.clock() - wait_start
                 if waited > self.options.lockstep_timeout_s:
                     raise LinkLostError(f"lockstep: no sensor sample from the board for {waited:.1f} s")
-                with self.imu_cond:
-                    self.imu_cond.wait(0.05)
+                self._ls_wait_newer(_IMU_TYPES, t_imu)
             assert t_imu is not None and g is not None
             self._ls_wait_fix(t_imu)
             self._ls_feed(t_imu)  # everything stamped up to this sample, in a fixed order
@@ -1355,8 +1354,24 @@ class _Run:
                     f"lockstep: no camera fix for plant time {t_s:.3f} s for {waited:.1f} s "
                     f"(camera rate {o.camera_rate_hz:g} Hz expected)"
                 )
-            with self.imu_cond:
-                self.imu_cond.wait(0.05)
+            self._ls_wait_newer(_FIX_TYPES, t_fix)
+
+    def _ls_wait_newer(self, kinds: frozenset[str], seen_s: float | None, timeout_s: float = 0.05) -> None:
+        """Lockstep: wait (at most ``timeout_s``) until a message of ``kinds`` newer than ``seen_s``
+        arrives, or a stop.
+
+        The test runs under the condition's lock: the receive thread records a message before it
+        takes that lock to notify, so an arrival between the caller's look and this wait is seen
+        here instead of lost (a lost notification cost a whole ``timeout_s``, 50 ms of wall clock,
+        for a sample already in; the run's result is the same either way, only later).
+        """
+
+        def arrived() -> bool:
+            newest = self._ls_newest(kinds)
+            return self.stop.is_set() or (newest is not None and (seen_s is None or newest > seen_s))
+
+        with self.imu_cond:
+            self.imu_cond.wait_for(arrived, timeout_s)
 
     def _step(self, k: int, t: float, est: VehicleState, health: Any | None, tick_start: float,
               time_usec: int | None, window: ReferenceWindow | None = None,

@@ -764,3 +764,29 @@ def test_the_controller_is_told_which_periods_were_slew_limited(
     assert [s for _, s in seen] == (flags if skip else [False] * len(flags))
     for (wrench, _), r in zip(seen, allocation, strict=True):
         np.testing.assert_allclose(wrench, r["wrench"])
+
+
+def test_lockstep_wait_sees_a_sample_recorded_before_it_began(tmp_path: Path) -> None:
+    """A sample the receive thread recorded between the control thread's look and its wait is seen
+    at once. The wait used to begin with a bare ``Condition.wait``: the notification had gone, so it
+    slept its whole timeout (50 ms per step on a loaded machine; here the timeout is 10 s)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from groundstation.loop import _IMU_TYPES, _Run
+
+    options = GcsOptions(connect="unused", run_dir=tmp_path / "gcs", mission="depth-orientation", lockstep=True)
+    run = _Run(options, threading.Event(), time.monotonic)
+    try:
+        seen = run._ls_newest(_IMU_TYPES)  # the control thread's look: nothing yet
+        assert seen is None
+        msg = mavlink.MAVLink_scaled_imu_message(50, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
+        run.on_sensor(msg, 0.05)  # the receive thread: recorded and notified before the wait starts
+        start = time.monotonic()
+        run._ls_wait_newer(_IMU_TYPES, seen, timeout_s=10.0)
+        assert time.monotonic() - start < 5.0
+        # and with nothing newer it does wait (until its timeout)
+        start = time.monotonic()
+        run._ls_wait_newer(_IMU_TYPES, 0.05, timeout_s=0.2)
+        assert time.monotonic() - start >= 0.19
+    finally:
+        run.capture.close()
