@@ -191,6 +191,9 @@ class SensorState:
     imu_t_s: float | None = None
     pressure_t_s: float | None = None
     mag_t_s: float | None = None
+    #: sum and count of the accelerations accepted since the last SCALED_IMU (INS_ACC_MEAN)
+    accel_sum_m_s2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_count: int = 0
 
 
 @dataclass(frozen=True)
@@ -754,6 +757,12 @@ class Board:
                 return False
             s.accel_m_s2 = msg.accel_m_s2
             s.gyro_rad_s = msg.gyro_rad_s
+            acc = s.accel_sum_m_s2
+            a = msg.accel_m_s2
+            acc[0] += a[0]
+            acc[1] += a[1]
+            acc[2] += a[2]
+            s.accel_count += 1
             s.imu_t_s = now_s
             self._imu_samples += 1
             self.safety.note_imu(now_s)
@@ -859,7 +868,15 @@ class Board:
 
     def _build_scaled_imu(self, now_s: float) -> list[Message]:
         s = self.sensors
-        return [scaled_imu(int(now_s * 1000.0), s.accel_m_s2, s.gyro_rad_s, s.mag_gauss)]
+        accel = s.accel_m_s2
+        n = s.accel_count
+        if n > 1 and self.params.get_int("INS_ACC_MEAN"):
+            acc = s.accel_sum_m_s2
+            accel = (acc[0] / n, acc[1] / n, acc[2] / n)
+        # the next SCALED_IMU averages from here (none in between, e.g. while holding: the newest)
+        s.accel_sum_m_s2 = [0.0, 0.0, 0.0]
+        s.accel_count = 0
+        return [scaled_imu(int(now_s * 1000.0), accel, s.gyro_rad_s, s.mag_gauss)]
 
     def _build_scaled_pressure(self, now_s: float) -> list[Message]:
         s = self.sensors

@@ -162,6 +162,20 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
                 f"{thruster.name} servo direction reversed",
             ),
         ]
+    # (after the servo groups: the parameter indices before them are unchanged)
+    # SCALED_IMU at SR0_RAW_SENS carries one of every INS_RATE_HZ / SR0_RAW_SENS bus samples
+    # (100 / 20 = 5 with the defaults). The newest sample alone aliases the vehicle's motion
+    # within the period and keeps a single sample's noise; the mean of the period's samples is
+    # what the velocity integration wants (a boxcar decimation, as the DroneCAN RawIMU's
+    # accelerometer_integral carries). The gyro stays the newest sample: the rate feedback
+    # wants it without the half-period lag of a mean (docs/groundstation.md, "IMU decimation").
+    specs += [
+        ParamSpec("INS_ACC_MEAN", "int", 1, 0, 1,
+                  "1: SCALED_IMU's acceleration is the mean of the IMU samples since the last one; 0: the newest"),
+        # the IMU node's publish rate on the bus (hil.plant_node.PlantNodeConfig.imu_hz: 100 Hz); the
+        # GCS scales the accelerometer's per-sample noise by 1/sqrt(INS_RATE_HZ / SR0_RAW_SENS)
+        ParamSpec("INS_RATE_HZ", "float", 100.0, 1.0, 1000.0, "IMU sample rate on the vehicle bus", "Hz"),
+    ]
     return tuple(specs)
 
 

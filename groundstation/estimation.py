@@ -326,6 +326,11 @@ class EstimatorConfig:
     #: fuse the camera's yaw as a heading measurement when a fix carries one
     fuse_fix_yaw: bool = False
     fix_yaw_noise_rad: float = math.radians(2.0)
+    #: an IMU sample's acceleration is the mean over the interval since the previous sample (the
+    #: board's ``INS_ACC_MEAN``), not a point sample: the velocity integrates it by the rectangle
+    #: rule (rotated to NED at both ends' attitudes) instead of the trapezoid of two point samples,
+    #: which would put it half an interval late; ``accel_noise_m_s2`` is then the mean's noise
+    accel_interval_mean: bool = False
 
     def __post_init__(self) -> None:
         positives = {
@@ -790,6 +795,10 @@ class StateEstimator:
         if dt > self.config.max_imu_dt_s:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
+        if self.config.accel_interval_mean:
+            # the mean over [t_prev, t] at both ends' attitudes: the trapezoid below then gives
+            # 0.5 (R_prev + R_new) a_mean, the rectangle rule for a mean (not the newest point)
+            self._last_f_ned = rotation_from_quat(self._q) @ accel
         if self.fast and self._last_gyro is not None and self._last_f_ned is not None:
             self._update_imu_fast(gyro, accel, mag, dt, sample.t_s)
             self._omega = gyro - self._bias

@@ -708,6 +708,7 @@ class _Run:
                             surface_samples=1 if options.lockstep else EstimatorConfig.surface_samples),
             fast=fast,
         )  # fmt: skip
+        self._accel_noise_sample_m_s2 = self.estimator.config.accel_noise_m_s2  # one bus sample's
         self.t0_local: float | None = None
         self.board: GcsLink | None = None
         self.camera: GcsLink | None = None
@@ -960,6 +961,8 @@ class _Run:
             "FS_GCS_TIMEOUT",
             "FS_SETPT_TIMEOUT",
             "SR0_RAW_SENS",
+            "INS_ACC_MEAN",
+            "INS_RATE_HZ",
         ):
             values[name] = self.board.read_param(name, t, n)
         if int(values["SYSID_MYGCS"]) != o.sysid:
@@ -980,8 +983,15 @@ class _Run:
         # (at exactly 1 Hz against the default FS_GCS_TIMEOUT of 1 s, jitter alone did)
         self.board.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
         density = values["WATER_DENSITY"]
-        with self.est_lock:  # the board's water density for depth; a fresh start for the estimator
-            config = dataclasses.replace(self.estimator.config, water_density_kg_m3=density)
+        # SCALED_IMU's acceleration as the board makes it: the mean of the INS_RATE_HZ / SR0_RAW_SENS
+        # bus samples of its interval (INS_ACC_MEAN), whose noise is one sample's over sqrt(that)
+        mean = bool(values["INS_ACC_MEAN"])
+        per_message = max(values["INS_RATE_HZ"] / values["SR0_RAW_SENS"], 1.0) if mean else 1.0
+        with self.est_lock:  # the board's water density and IMU stream; a fresh start for the estimator
+            config = dataclasses.replace(
+                self.estimator.config, water_density_kg_m3=density, accel_interval_mean=mean,
+                accel_noise_m_s2=self._accel_noise_sample_m_s2 / math.sqrt(per_message),
+            )  # fmt: skip
             self.estimator = StateEstimator(config, fast=not o.reference_paths)
             self._rt_pending = []
         self.log.event(0.0, "estimator_config", **dataclasses.asdict(config))

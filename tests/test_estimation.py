@@ -666,3 +666,27 @@ def test_fast_path_runs_the_common_case_in_the_kernel() -> None:
         est.update_imu(sample)
     assert est.health(5.0).accepted["accel"] >= len(streams.imu) - 3
     assert calls["reference"] <= 2  # the gravity correction ran in the kernel, not in numpy
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_an_interval_mean_acceleration_is_integrated_on_its_interval(fast: bool) -> None:
+    """``accel_interval_mean``: a SCALED_IMU acceleration that is the mean over its 50 ms interval
+    (the board's INS_ACC_MEAN) is integrated by the rectangle rule, and the velocity follows the
+    truth; taken as a point sample (the trapezoid of two means) it lags half an interval."""
+    g = 9.80665
+    amp, w, dt = 0.5, 2.0 * math.pi / 2.0, 0.05  # heave acceleration 0.5 sin(pi t) m/s^2, level
+    errors = {}
+    for mean in (True, False):
+        est = StateEstimator(EstimatorConfig(gravity_m_s2=g, accel_interval_mean=mean), fast=fast)
+        worst = 0.0
+        for k in range(0, 81):
+            t = k * dt
+            # the exact mean of a(t) over [t - dt, t]; the accelerometer reads a - g (NED down, level)
+            a_mean = amp * (math.cos(w * (t - dt)) - math.cos(w * t)) / (w * dt) if k else 0.0
+            est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, a_mean - g])))
+            v_true = amp / w * (1.0 - math.cos(w * t))
+            worst = max(worst, abs(float(est.state().nu[2]) - v_true))
+        errors[mean] = worst
+    # the rectangle rule on exact means is exact; the trapezoid is half an interval late: ~a dt / 2
+    assert errors[True] < 1e-4
+    assert errors[False] > 5e-3

@@ -413,6 +413,7 @@ def test_scaled_imu_leaves_on_the_arrival_of_its_sample(vehicle: VehicleDescript
         feeder = SensorFeeder(plant_bus, vehicle)
         rate_hz = params.get("SR0_RAW_SENS")
         assert rate_hz == 20.0
+        params.set("INS_ACC_MEAN", 0)  # the newest sample's acceleration: it tells which sample went
         clock = {"t": 0.0}
         board.tick(0.0)  # anchors every stream's grid at 0
         gcs.pump()
@@ -447,3 +448,42 @@ def test_scaled_imu_leaves_on_the_arrival_of_its_sample(vehicle: VehicleDescript
         board_bus.shutdown()
         plant_bus.shutdown()
         modem.stop()
+
+
+@pytest.mark.parametrize("mean", [1, 0])
+def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDescription, mean: int) -> None:
+    """INS_ACC_MEAN 1 (default): SCALED_IMU's acceleration is the mean of the samples accepted since
+    the previous SCALED_IMU, the gyro the newest sample's; 0: both the newest sample's."""
+    channel = f"acc-mean-{next(_channels)}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
+    try:
+        params = ParamTable(default_param_specs(vehicle))
+        assert params.get_int("INS_ACC_MEAN") == 1 and params.get("INS_RATE_HZ") == 100.0
+        params.set("INS_ACC_MEAN", mean)
+        board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
+        gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
+        feeder = SensorFeeder(plant_bus, vehicle)
+        got: list[tuple[float, float]] = []
+        for k in range(40):  # 100 Hz samples, 0.4 s of board time; SCALED_IMU at 20 Hz
+            feeder.accel_m_s2 = (0.0, 0.0, -9.5 - 0.05 * k)  # each sample its own value
+            feeder.gyro_rad_s = (0.0, 0.0, 0.01 * k)
+            feeder.publish([RawImu])
+            board.tick(k * 0.01 + 0.001)
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_IMU":
+                    got.append((float(getattr(m, "zacc")), float(getattr(m, "zgyro"))))  # noqa: B009
+        assert len(got) >= 6
+        # past the first: every SCALED_IMU covers 5 samples, the newest k; mean of k-4..k, or k alone
+        for zacc_mg, zgyro_mrad in got[1:]:
+            k = round(zgyro_mrad / 10.0)  # the gyro is always the newest sample's
+            assert zgyro_mrad == pytest.approx(10.0 * k, abs=1.0)
+            ks = range(k - 4, k + 1) if mean else [k]
+            want = np.mean([float(np.float16(-9.5 - 0.05 * j)) for j in ks]) / 9.80665 * 1000.0
+            assert zacc_mg == pytest.approx(want, abs=1.0), (k, mean)
+    finally:
+        board_end.close()
+        gcs_end.close()
+        board_bus.shutdown()
+        plant_bus.shutdown()
