@@ -870,7 +870,7 @@ class Board:
         s = self.sensors
         accel = s.accel_m_s2
         n = s.accel_count
-        if n > 1 and self.params.get_int("INS_ACC_MEAN"):
+        if n > 1 and "INS_ACC_MEAN" in self.params and self.params.get_int("INS_ACC_MEAN"):
             acc = s.accel_sum_m_s2
             accel = (acc[0] / n, acc[1] / n, acc[2] / n)
         # the next SCALED_IMU averages from here (none in between, e.g. while holding: the newest)

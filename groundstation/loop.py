@@ -961,10 +961,17 @@ class _Run:
             "FS_GCS_TIMEOUT",
             "FS_SETPT_TIMEOUT",
             "SR0_RAW_SENS",
-            "INS_ACC_MEAN",
-            "INS_RATE_HZ",
         ):
             values[name] = self.board.read_param(name, t, n)
+        # how the board decimates its IMU stream (firmware of 2026-12-12 on): a board without them
+        # sends the newest sample, as before (a warning and a logged event, not a refusal)
+        for name, before in (("INS_ACC_MEAN", 0.0), ("INS_RATE_HZ", 100.0)):
+            try:
+                values[name] = self.board.read_param(name, t, 1)
+            except GcsError:
+                _log.warning("the board does not report %s (older firmware?): taken as %g", name, before)
+                self.log.event(0.0, "param_missing", param=name, assumed=before)
+                values[name] = before
         if int(values["SYSID_MYGCS"]) != o.sysid:
             wanted["SYSID_MYGCS"] = float(o.sysid)
         if values["FS_GCS_ENABLE"] != 1.0:

@@ -82,6 +82,7 @@ def running_bench(
     board_link_spec: str | None = None,
     lockstep: bool = False,
     signing: SigningConfig | None = None,
+    without_params: tuple[str, ...] = (),
 ) -> Iterator[Bench]:
     """Start the board and the bench; stop and release everything on exit.
 
@@ -94,7 +95,8 @@ def running_bench(
     board_link = open_link(board_link_spec or f"memory:{name}")
     channel = f"gcs-bus-{next(_names)}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
-    params = ParamTable.open(default_param_specs(vehicle), tmp_path / "board.parm")
+    specs = [p for p in default_param_specs(vehicle) if p.name not in without_params]  # an older board
+    params = ParamTable.open(specs, tmp_path / "board.parm")
     config = LockstepConfig(20.0, timeout_s=5.0) if lockstep else None
     node = CanNode(buses[0], vehicle.can_node_ids["board"])
     board = Board(vehicle, params, board_link, node, lockstep=config, signing=signing)
@@ -217,6 +219,9 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
     config = next(e for e in events if e["name"] == "estimator_config")
     assert config["water_density_kg_m3"] == 1000.0 and not config["require_fix"]
+    # the board's SCALED_IMU acceleration is the mean of 100 / 20 samples (INS_ACC_MEAN, INS_RATE_HZ)
+    assert config["accel_interval_mean"] is True
+    assert config["accel_noise_m_s2"] == pytest.approx(0.03 / math.sqrt(5.0))
     assert not [e for e in events if e["name"] == "estimator_degraded"]
     # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
     assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
@@ -790,3 +795,18 @@ def test_lockstep_wait_sees_a_sample_recorded_before_it_began(tmp_path: Path) ->
         assert time.monotonic() - start >= 0.19
     finally:
         run.capture.close()
+
+
+def test_a_board_without_the_imu_decimation_parameters_is_taken_as_sending_point_samples(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """An older board (no INS_ACC_MEAN / INS_RATE_HZ): a warning and a logged event, not a refusal;
+    the estimator takes SCALED_IMU as the newest sample with one sample's noise."""
+    with running_bench(vehicle, tmp_path, without_params=("INS_ACC_MEAN", "INS_RATE_HZ")) as bench:
+        result = run_gcs(options(bench, tmp_path, command_timeout_s=0.3, predict=False))
+    assert result.exit_code == EXIT_OK, result.reason
+    events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
+    missing = {e["param"]: e["assumed"] for e in events if e["name"] == "param_missing"}
+    assert missing == {"INS_ACC_MEAN": 0.0, "INS_RATE_HZ": 100.0}
+    config = next(e for e in events if e["name"] == "estimator_config")
+    assert config["accel_interval_mean"] is False and config["accel_noise_m_s2"] == pytest.approx(0.03)
