@@ -194,6 +194,8 @@ class SensorState:
     #: sum and count of the accelerations accepted since the last SCALED_IMU (INS_ACC_MEAN)
     accel_sum_m_s2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     accel_count: int = 0
+    #: lockstep: the newest plant time (us) in that sum; a resent sample is not counted twice
+    accel_last_usec: int = -1
 
 
 @dataclass(frozen=True)
@@ -757,12 +759,17 @@ class Board:
                 return False
             s.accel_m_s2 = msg.accel_m_s2
             s.gyro_rad_s = msg.gyro_rad_s
-            acc = s.accel_sum_m_s2
-            a = msg.accel_m_s2
-            acc[0] += a[0]
-            acc[1] += a[1]
-            acc[2] += a[2]
-            s.accel_count += 1
+            # Lockstep: the plant resends the step it waits on after a wall-clock timeout; its
+            # copies must not weigh in the mean (the run would depend on the wall clock). Real
+            # time: every arrival is a new sample (the plant stamps plant time, never resends).
+            if self.lockstep is None or msg.timestamp_usec > s.accel_last_usec:
+                s.accel_last_usec = msg.timestamp_usec
+                acc = s.accel_sum_m_s2
+                a = msg.accel_m_s2
+                acc[0] += a[0]
+                acc[1] += a[1]
+                acc[2] += a[2]
+                s.accel_count += 1
             s.imu_t_s = now_s
             self._imu_samples += 1
             self.safety.note_imu(now_s)

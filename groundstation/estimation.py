@@ -328,9 +328,18 @@ class EstimatorConfig:
     fix_yaw_noise_rad: float = math.radians(2.0)
     #: an IMU sample's acceleration is the mean over the interval since the previous sample (the
     #: board's ``INS_ACC_MEAN``), not a point sample: the velocity integrates it by the rectangle
-    #: rule (rotated to NED at both ends' attitudes) instead of the trapezoid of two point samples,
-    #: which would put it half an interval late; ``accel_noise_m_s2`` is then the mean's noise
+    #: rule (rotated to NED at both ends' attitudes) instead of the trapezoid, right for two point
+    #: samples but half an interval late on two means
     accel_interval_mean: bool = False
+    #: how many bus samples an IMU message's acceleration is the mean of (INS_RATE_HZ / SR0_RAW_SENS
+    #: with the board's INS_ACC_MEAN; 1: one sample): the velocity integration's noise is
+    #: ``accel_noise_m_s2 / sqrt(accel_mean_of)``; the gravity-direction correction keeps the one-sample
+    #: figure (the mean's direction also carries the attitude's change over the interval)
+    accel_mean_of: float = 1.0
+    #: the interval one message's mean covers (1 / SR0_RAW_SENS; 0: the whole step). After a lost
+    #: message the step is longer: the mean is used over its own interval and the gap before it gets
+    #: the trapezoid of the means on both sides, not the newest mean over the whole step
+    accel_interval_s: float = 0.0
 
     def __post_init__(self) -> None:
         positives = {
@@ -342,6 +351,7 @@ class EstimatorConfig:
             "pressure_noise_pa": self.pressure_noise_pa,
             "fix_noise_m": self.fix_noise_m,
             "max_imu_dt_s": self.max_imu_dt_s,
+            "accel_mean_of": self.accel_mean_of,
         }
         for name, value in positives.items():
             if not (math.isfinite(value) and value > 0.0):
@@ -529,7 +539,7 @@ def _nb_propagate_position(x: FloatArray, p: FloatArray, f_n: FloatArray, dt: fl
     fp = f @ p @ f.T
     for i in range(3):
         walk = par[_P_VEL_WALK_Z] if i == 2 else par[_P_VEL_WALK]
-        q_v = (par[_P_ACCEL_NOISE] * dt) ** 2 + walk**2 * dt
+        q_v = (par[_P_ACCEL_NOISE_INT] * dt) ** 2 + walk**2 * dt
         fp[i, i] += q_v * dt * dt / 3.0
         fp[3 + i, 3 + i] += q_v
         fp[6 + i, 6 + i] += par[_P_ACCEL_BIAS_WALK] ** 2 * dt
@@ -551,7 +561,7 @@ def _nb_correct_position(
 # indices into the parameter vector of the kernels (StateEstimator._par)
 _P_GYRO_NOISE, _P_BIAS_WALK, _P_ACCEL_NOISE, _P_VEL_WALK, _P_ACCEL_BIAS_WALK = 0, 1, 2, 3, 4
 _P_GRAVITY, _P_GATE3, _P_GATE1, _P_MAG_DECL, _P_MAG_NOISE = 5, 6, 7, 8, 9
-_P_VEL_WALK_Z = 10
+_P_VEL_WALK_Z, _P_ACCEL_NOISE_INT = 10, 11
 #: kernel outcomes: everything applied / the gravity correction not applied / the heading one not
 _NB_DONE, _NB_GRAVITY_LEFT, _NB_HEADING_LEFT = 0, 1, 2
 
@@ -696,12 +706,13 @@ class StateEstimator:
         mag = np.asarray(c.mag_ned_gauss, dtype=np.float64)
         self._mag_declination_rad = math.atan2(mag[1], mag[0])
         self.fast = fast
-        par = np.zeros(11)
+        par = np.zeros(12)
         par[_P_GYRO_NOISE] = c.gyro_noise_rad_s
         par[_P_BIAS_WALK] = c.gyro_bias_walk_rad_s2
         par[_P_ACCEL_NOISE] = c.accel_noise_m_s2
         par[_P_VEL_WALK] = c.velocity_walk_m_s2
         par[_P_VEL_WALK_Z] = c.vertical_velocity_walk_m_s2
+        par[_P_ACCEL_NOISE_INT] = c.accel_noise_m_s2 / math.sqrt(c.accel_mean_of)
         par[_P_ACCEL_BIAS_WALK] = c.accel_bias_walk_m_s3
         par[_P_GRAVITY] = c.gravity_m_s2
         par[_P_GATE3] = c.gate_3dof
@@ -795,10 +806,21 @@ class StateEstimator:
         if dt > self.config.max_imu_dt_s:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
-        if self.config.accel_interval_mean:
-            # the mean over [t_prev, t] at both ends' attitudes: the trapezoid below then gives
-            # 0.5 (R_prev + R_new) a_mean, the rectangle rule for a mean (not the newest point)
-            self._last_f_ned = rotation_from_quat(self._q) @ accel
+        c = self.config
+        if c.accel_interval_mean and self._last_f_ned is not None:
+            # The mean covers the last T = accel_interval_s (the whole step when T is 0 or longer).
+            # The filter integrates 0.5 (f_new + last_f_ned) over dt; `last` is chosen so that this is
+            # the wanted specific force: the mean over [t - T, t] and, over a gap before it (a lost
+            # message), the trapezoid of the previous mean and this one. With T = dt this is the
+            # rectangle rule at both ends' attitudes, 0.5 (R_prev + R_new) a_mean.
+            f_cur = rotation_from_quat(self._q) @ accel
+            t_mean = dt if c.accel_interval_s <= 0.0 else min(c.accel_interval_s, dt)
+            gap = dt - t_mean
+            if gap > 1e-6:  # (not the rounding of a step on the grid)
+                f_target = (gap * 0.5 * (self._last_f_ned + f_cur) + t_mean * f_cur) / dt
+                self._last_f_ned = 2.0 * f_target - f_cur
+            else:
+                self._last_f_ned = f_cur
         if self.fast and self._last_gyro is not None and self._last_f_ned is not None:
             self._update_imu_fast(gyro, accel, mag, dt, sample.t_s)
             self._omega = gyro - self._bias
@@ -1210,7 +1232,8 @@ class StateEstimator:
         f[0:3, 3:6] = _I3 * dt
         f[0:3, 6:9] = -_I3 * 0.5 * dt * dt
         f[3:6, 6:9] = -_I3 * dt
-        noise = (c.accel_noise_m_s2 * dt) ** 2  # one sample's noise integrated over its step
+        # one message's noise integrated over its step (a mean of accel_mean_of bus samples)
+        noise = (c.accel_noise_m_s2 / math.sqrt(c.accel_mean_of) * dt) ** 2
         q_h = noise + c.velocity_walk_m_s2**2 * dt  # north, east
         q_z = noise + c.vertical_velocity_walk_m_s2**2 * dt  # down
         q_v = np.array([q_h, q_h, q_z])

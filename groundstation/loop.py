@@ -708,7 +708,6 @@ class _Run:
                             surface_samples=1 if options.lockstep else EstimatorConfig.surface_samples),
             fast=fast,
         )  # fmt: skip
-        self._accel_noise_sample_m_s2 = self.estimator.config.accel_noise_m_s2  # one bus sample's
         self.t0_local: float | None = None
         self.board: GcsLink | None = None
         self.camera: GcsLink | None = None
@@ -964,10 +963,12 @@ class _Run:
         ):
             values[name] = self.board.read_param(name, t, n)
         # how the board decimates its IMU stream (firmware of 2026-12-12 on): a board without them
-        # sends the newest sample, as before (a warning and a logged event, not a refusal)
+        # sends the newest sample, as before (a warning and a logged event, not a refusal). All the
+        # tries: on a lossy radio one lost reply must not pass a new board for an old one. (100 Hz:
+        # the board's INS_RATE_HZ default, firmware_sim.params, not imported across the border.)
         for name, before in (("INS_ACC_MEAN", 0.0), ("INS_RATE_HZ", 100.0)):
             try:
-                values[name] = self.board.read_param(name, t, 1)
+                values[name] = self.board.read_param(name, t, n)
             except GcsError:
                 _log.warning("the board does not report %s (older firmware?): taken as %g", name, before)
                 self.log.event(0.0, "param_missing", param=name, assumed=before)
@@ -991,13 +992,16 @@ class _Run:
         self.board.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
         density = values["WATER_DENSITY"]
         # SCALED_IMU's acceleration as the board makes it: the mean of the INS_RATE_HZ / SR0_RAW_SENS
-        # bus samples of its interval (INS_ACC_MEAN), whose noise is one sample's over sqrt(that)
+        # bus samples of its interval (INS_ACC_MEAN); the velocity integration's noise is one
+        # sample's over sqrt(that)
+        if values["SR0_RAW_SENS"] <= 0.0:
+            raise GcsError(f"SR0_RAW_SENS = {values['SR0_RAW_SENS']:g}: the board would send no IMU stream")
         mean = bool(values["INS_ACC_MEAN"])
         per_message = max(values["INS_RATE_HZ"] / values["SR0_RAW_SENS"], 1.0) if mean else 1.0
         with self.est_lock:  # the board's water density and IMU stream; a fresh start for the estimator
             config = dataclasses.replace(
                 self.estimator.config, water_density_kg_m3=density, accel_interval_mean=mean,
-                accel_noise_m_s2=self._accel_noise_sample_m_s2 / math.sqrt(per_message),
+                accel_mean_of=per_message, accel_interval_s=1.0 / values["SR0_RAW_SENS"],
             )  # fmt: skip
             self.estimator = StateEstimator(config, fast=not o.reference_paths)
             self._rt_pending = []

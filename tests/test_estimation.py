@@ -689,4 +689,26 @@ def test_an_interval_mean_acceleration_is_integrated_on_its_interval(fast: bool)
         errors[mean] = worst
     # the rectangle rule on exact means is exact; the trapezoid is half an interval late: ~a dt / 2
     assert errors[True] < 1e-4
-    assert errors[False] > 5e-3
+    assert errors[False] == pytest.approx(amp * dt / 2.0, rel=0.2)  # 12.4 mm/s
+
+
+def test_after_a_lost_message_the_gap_is_not_integrated_with_one_interval_mean() -> None:
+    """``accel_interval_s``: a mean covers one interval; over a gap of two (a lost SCALED_IMU) the
+    estimator takes the trapezoid of the means on both sides instead of the newest mean over both."""
+    g = 9.80665
+    amp, w, dt = 0.5, 2.0 * math.pi / 2.0, 0.05
+
+    def worst_after_gap(interval_s: float) -> float:
+        est = StateEstimator(EstimatorConfig(gravity_m_s2=g, accel_interval_mean=True, accel_interval_s=interval_s))
+        worst = 0.0
+        for k in range(0, 81):
+            if k in (15, 35, 55):  # lost messages (near the acceleration's peaks)
+                continue
+            t = k * dt
+            a_mean = amp * (math.cos(w * (t - dt)) - math.cos(w * t)) / (w * dt) if k else 0.0
+            est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, a_mean - g])))
+            worst = max(worst, abs(float(est.state().nu[2]) - amp / w * (1.0 - math.cos(w * t))))
+        return worst
+
+    with_gap_rule, without = worst_after_gap(dt), worst_after_gap(0.0)
+    assert with_gap_rule < 0.2 * without, (with_gap_rule, without)  # 0.23 vs 2.8 mm/s

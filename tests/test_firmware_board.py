@@ -465,20 +465,19 @@ def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDes
         board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
         gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
         feeder = SensorFeeder(plant_bus, vehicle)
-        got: list[tuple[float, float]] = []
+        got: list[tuple[int, float, float]] = []
         for k in range(40):  # 100 Hz samples, 0.4 s of board time; SCALED_IMU at 20 Hz
             feeder.accel_m_s2 = (0.0, 0.0, -9.5 - 0.05 * k)  # each sample its own value
             feeder.gyro_rad_s = (0.0, 0.0, 0.01 * k)
             feeder.publish([RawImu])
             board.tick(k * 0.01 + 0.001)
-            for m in gcs.pump():
+            for m in gcs.pump():  # sent by this tick: sample k is the newest the board has
                 if m.get_type() == "SCALED_IMU":
-                    got.append((float(getattr(m, "zacc")), float(getattr(m, "zgyro"))))  # noqa: B009
-        assert len(got) >= 6
+                    got.append((k, float(getattr(m, "zacc")), float(getattr(m, "zgyro"))))  # noqa: B009
+        assert len(got) >= 6 and all(b - a == 5 for (a, _, _), (b, _, _) in zip(got, got[1:], strict=False))
         # past the first: every SCALED_IMU covers 5 samples, the newest k; mean of k-4..k, or k alone
-        for zacc_mg, zgyro_mrad in got[1:]:
-            k = round(zgyro_mrad / 10.0)  # the gyro is always the newest sample's
-            assert zgyro_mrad == pytest.approx(10.0 * k, abs=1.0)
+        for k, zacc_mg, zgyro_mrad in got[1:]:
+            assert zgyro_mrad == pytest.approx(10.0 * k, abs=1.0)  # the gyro: the newest sample's
             ks = range(k - 4, k + 1) if mean else [k]
             want = np.mean([float(np.float16(-9.5 - 0.05 * j)) for j in ks]) / 9.80665 * 1000.0
             assert zacc_mg == pytest.approx(want, abs=1.0), (k, mean)

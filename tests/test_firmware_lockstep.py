@@ -220,3 +220,28 @@ def test_the_first_sample_is_held_until_the_gcs_arms(
         assert rig.board.armed and len(rig.commands()) == 1
     finally:
         rig.close()
+
+
+def _scaled_imu_with(vehicle: VehicleDescription, tmp_path: Path, resend_at: int | None) -> list[tuple[int, int]]:
+    """(time_boot_ms, zacc) of every SCALED_IMU over 11 lockstep steps, each sample its own acceleration;
+    with ``resend_at``, the plant's resend of that step arrives before the next step."""
+    rig = LockstepRig(vehicle, tmp_path)
+    try:
+        for k in range(11):
+            tid = lockstep_transfer_id(k)
+            sample = RawImu(k * STEP_US, (0.0, 0.0, 0.0), (0.0, 0.0, -9.0 - 0.1 * k))
+            rig.baro.send(StaticPressure(101_325.0), transfer_id=tid)
+            rig.imu.send(sample, transfer_id=tid)
+            rig.board.lockstep_step()
+            if k == resend_at:  # the plant resends while it waits (a stall of its wall-clock timeout)
+                rig.imu.send(sample, transfer_id=tid)
+        return [(m.time_boot_ms, m.zacc) for m in rig.gcs_messages() if m.get_type() == "SCALED_IMU"]
+    finally:
+        rig.close()
+
+
+def test_a_resent_sample_does_not_weigh_in_the_scaled_imu_mean(vehicle: VehicleDescription, tmp_path: Path) -> None:
+    """INS_ACC_MEAN averages each sample once: a run with a resend sends the SCALED_IMU of one without."""
+    plain = _scaled_imu_with(vehicle, tmp_path, None)
+    assert len(plain) >= 2
+    assert _scaled_imu_with(vehicle, tmp_path, 7) == plain

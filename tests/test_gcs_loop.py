@@ -221,7 +221,7 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     assert config["water_density_kg_m3"] == 1000.0 and not config["require_fix"]
     # the board's SCALED_IMU acceleration is the mean of 100 / 20 samples (INS_ACC_MEAN, INS_RATE_HZ)
     assert config["accel_interval_mean"] is True
-    assert config["accel_noise_m_s2"] == pytest.approx(0.03 / math.sqrt(5.0))
+    assert config["accel_mean_of"] == pytest.approx(5.0) and config["accel_noise_m_s2"] == pytest.approx(0.03)
     assert not [e for e in events if e["name"] == "estimator_degraded"]
     # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
     assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
@@ -809,4 +809,10 @@ def test_a_board_without_the_imu_decimation_parameters_is_taken_as_sending_point
     missing = {e["param"]: e["assumed"] for e in events if e["name"] == "param_missing"}
     assert missing == {"INS_ACC_MEAN": 0.0, "INS_RATE_HZ": 100.0}
     config = next(e for e in events if e["name"] == "estimator_config")
-    assert config["accel_interval_mean"] is False and config["accel_noise_m_s2"] == pytest.approx(0.03)
+    assert config["accel_interval_mean"] is False and config["accel_mean_of"] == 1.0
+
+
+def test_an_imu_stream_switched_off_by_param_is_refused_with_its_name(bench: Bench, tmp_path: Path) -> None:
+    result = run_gcs(options(bench, tmp_path, params={"SR0_RAW_SENS": 0.0}, predict=False))
+    assert result.exit_code != EXIT_OK
+    assert "SR0_RAW_SENS" in result.reason, result.reason

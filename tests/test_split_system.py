@@ -176,9 +176,10 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
 
 
 _DEPTH_SHORTFALL = (
-    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 17.2 / 18.75 / 19.55 / "
-    "18.85 / 4.5 s of the 20 s lockstep run (seeds 0-4, 21:14 UTC, with the board's interval-mean "
-    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 2.7 mm std), not for the final quarter in four; 20 Hz pressure "
+    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 14.5 / 18.2 / 11.8 / "
+    "18.85 / 19.7 s of the 20 s lockstep run (seeds 0-4, 21:54 UTC, with the board's interval-mean "
+    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.1 mm std), not for the final quarter in four. Before "
+    "it (19:00-19:57 UTC, newest-sample IMU): 20 Hz pressure "
     "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
     "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
     "into ~5 N heave-command chatter (0.7 N offline, true state). Offline FF-AMPC holds 0.5 mm. Controller "
@@ -328,18 +329,19 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     print(f"helix RMSE impaired / clean = {s['rmse']['total']:.4f} / {clean_helix['rmse']['total']:.4f} "
           f"= {ratio:.2f}; GCS codec lost {codec['lost']}, crc errors {codec['crc_errors']}")  # fmt: skip
     # Stable: the run completed (above) and the error stays bounded; the issue's 2x is checked
-    # below. Six runs each (19:00-19:20 UTC, docs/groundstation.md "Delay compensation"): medians
+    # below. Six impaired and five clean runs (19:00-19:20 UTC, docs/groundstation.md "Delay compensation"): medians
     # 0.0459 impaired / 0.0193 clean = 2.38x (2.46x with oat-gcs --predict to the measured setpoint
-    # time); with the board's interval-mean acceleration (21:20-21:26 UTC, four runs each, "IMU
-    # decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 = 2.31x without it. The radio's 30 ms each way (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw
+    # time); with the board's interval-mean acceleration (21:21-21:26 UTC, four runs each, not
+    # interleaved, "IMU decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 = 2.31x without
+    # it: overlapping ranges, no significant difference. The radio's 30 ms each way (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw
     # saturation limit cycle of the controller + allocation (slew-limited on 84-96 % of the steps
     # even on a clean radio); extrapolating the state does not remove it.
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
-                     "four-run medians 2.70x at 21:26 UTC: impaired 0.0451, clean 0.0167; 2.31x with the "
-                     "board's newest-sample IMU, INS_ACC_MEAN=0, whose clean run is 10 % worse; the "
-                     "controller/allocation's roll limit cycle)")  # fmt: skip
+                     "four-run medians 2.70x with the board's interval-mean acceleration, 2.31x without, "
+                     "21:21-21:26 UTC, no significant difference; the controller/allocation's roll limit "
+                     "cycle)")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
