@@ -171,7 +171,8 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
     # wants it without the half-period lag of a mean (docs/groundstation.md, "IMU decimation").
     specs += [
         ParamSpec("INS_ACC_MEAN", "int", 1, 0, 1,
-                  "1: SCALED_IMU's acceleration is the mean of the IMU samples since the last one; 0: the newest"),
+                  "1: SCALED_IMU's acceleration is the mean of the IMU samples since the last one; "
+                  "0: the newest"),
         # the IMU node's publish rate on the bus (hil.plant_node.PlantNodeConfig.imu_hz: 100 Hz); the
         # GCS scales the accelerometer's per-sample noise by 1/sqrt(INS_RATE_HZ / SR0_RAW_SENS)
         ParamSpec("INS_RATE_HZ", "float", 100.0, 1.0, 1000.0, "IMU sample rate on the vehicle bus", "Hz"),

@@ -699,7 +699,8 @@ def test_after_a_lost_message_the_gap_is_not_integrated_with_one_interval_mean()
     amp, w, dt = 0.5, 2.0 * math.pi / 2.0, 0.05
 
     def worst_after_gap(interval_s: float) -> float:
-        est = StateEstimator(EstimatorConfig(gravity_m_s2=g, accel_interval_mean=True, accel_interval_s=interval_s))
+        config = EstimatorConfig(gravity_m_s2=g, accel_interval_mean=True, accel_interval_s=interval_s)
+        est = StateEstimator(config)
         worst = 0.0
         for k in range(0, 81):
             if k in (15, 35, 55):  # lost messages (near the acceleration's peaks)

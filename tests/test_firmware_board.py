@@ -474,7 +474,7 @@ def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDes
             for m in gcs.pump():  # sent by this tick: sample k is the newest the board has
                 if m.get_type() == "SCALED_IMU":
                     got.append((k, float(getattr(m, "zacc")), float(getattr(m, "zgyro"))))  # noqa: B009
-        assert len(got) >= 6 and all(b - a == 5 for (a, _, _), (b, _, _) in zip(got, got[1:], strict=False))
+        assert len(got) >= 6 and all(b[0] - a[0] == 5 for a, b in itertools.pairwise(got))
         # past the first: every SCALED_IMU covers 5 samples, the newest k; mean of k-4..k, or k alone
         for k, zacc_mg, zgyro_mrad in got[1:]:
             assert zgyro_mrad == pytest.approx(10.0 * k, abs=1.0)  # the gyro: the newest sample's

@@ -222,7 +222,9 @@ def test_the_first_sample_is_held_until_the_gcs_arms(
         rig.close()
 
 
-def _scaled_imu_with(vehicle: VehicleDescription, tmp_path: Path, resend_at: int | None) -> list[tuple[int, int]]:
+def _scaled_imu_with(
+    vehicle: VehicleDescription, tmp_path: Path, resend_at: int | None
+) -> list[tuple[int, int]]:
     """(time_boot_ms, zacc) of every SCALED_IMU over 11 lockstep steps, each sample its own acceleration;
     with ``resend_at``, the plant's resend of that step arrives before the next step."""
     rig = LockstepRig(vehicle, tmp_path)
@@ -240,7 +242,9 @@ def _scaled_imu_with(vehicle: VehicleDescription, tmp_path: Path, resend_at: int
         rig.close()
 
 
-def test_a_resent_sample_does_not_weigh_in_the_scaled_imu_mean(vehicle: VehicleDescription, tmp_path: Path) -> None:
+def test_a_resent_sample_does_not_weigh_in_the_scaled_imu_mean(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
     """INS_ACC_MEAN averages each sample once: a run with a resend sends the SCALED_IMU of one without."""
     plain = _scaled_imu_with(vehicle, tmp_path, None)
     assert len(plain) >= 2

@@ -779,7 +779,9 @@ def test_lockstep_wait_sees_a_sample_recorded_before_it_began(tmp_path: Path) ->
 
     from groundstation.loop import _IMU_TYPES, _Run
 
-    options = GcsOptions(connect="unused", run_dir=tmp_path / "gcs", mission="depth-orientation", lockstep=True)
+    options = GcsOptions(
+        connect="unused", run_dir=tmp_path / "gcs", mission="depth-orientation", lockstep=True
+    )
     run = _Run(options, threading.Event(), time.monotonic)
     try:
         seen = run._ls_newest(_IMU_TYPES)  # the control thread's look: nothing yet

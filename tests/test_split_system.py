@@ -329,12 +329,12 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     print(f"helix RMSE impaired / clean = {s['rmse']['total']:.4f} / {clean_helix['rmse']['total']:.4f} "
           f"= {ratio:.2f}; GCS codec lost {codec['lost']}, crc errors {codec['crc_errors']}")  # fmt: skip
     # Stable: the run completed (above) and the error stays bounded; the issue's 2x is checked
-    # below. Six impaired and five clean runs (19:00-19:20 UTC, docs/groundstation.md "Delay compensation"): medians
-    # 0.0459 impaired / 0.0193 clean = 2.38x (2.46x with oat-gcs --predict to the measured setpoint
-    # time); with the board's interval-mean acceleration (21:21-21:26 UTC, four runs each, not
-    # interleaved, "IMU decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 = 2.31x without
-    # it: overlapping ranges, no significant difference. The radio's 30 ms each way (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw
-    # saturation limit cycle of the controller + allocation (slew-limited on 84-96 % of the steps
+    # below. Six impaired and five clean runs (19:00-19:20 UTC, docs/groundstation.md "Delay
+    # compensation"): medians 0.0459 impaired / 0.0193 clean = 2.38x (2.46x with oat-gcs --predict to
+    # the measured setpoint time); with the board's interval-mean acceleration (21:21-21:26 UTC, four
+    # runs each, not interleaved, "IMU decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 =
+    # 2.31x without it: overlapping ranges, no significant difference. The radio's 30 ms each way
+    # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the controller + allocation (slew-limited on 84-96 % of the steps
     # even on a clean radio); extrapolating the state does not remove it.
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
