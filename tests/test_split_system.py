@@ -334,8 +334,9 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     # the measured setpoint time); with the board's interval-mean acceleration (21:21-21:26 UTC, four
     # runs each, not interleaved, "IMU decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 =
     # 2.31x without it: overlapping ranges, no significant difference. The radio's 30 ms each way
-    # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the controller + allocation (slew-limited on 84-96 % of the steps
-    # even on a clean radio); extrapolating the state does not remove it.
+    # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the
+    # controller + allocation (slew-limited on 84-96 % of the steps even on a clean radio);
+    # extrapolating the state does not remove it.
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
