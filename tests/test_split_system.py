@@ -178,7 +178,8 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
 _DEPTH_SHORTFALL = (
     "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 14.5 / 18.2 / 11.8 / "
     "18.85 / 19.7 s of the 20 s lockstep run (seeds 0-4, 21:54 UTC, with the board's interval-mean "
-    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.1 mm std), not for the final quarter in four. Before "
+    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.1 mm std): held for the final quarter (from 15 s) "
+    "in seeds 0 and 2 only. Before "
     "it (19:00-19:57 UTC, newest-sample IMU): 20 Hz pressure "
     "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
     "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
@@ -189,11 +190,28 @@ _DEPTH_SHORTFALL = (
 )
 
 
+@pytest.fixture(scope="module")
+def depth_lockstep_other_seeds(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, Any]]:
+    """The same lockstep run with seeds 1-4 (the sensors' noise and the link's seeds)."""
+    runs = []
+    for seed in (1, 2, 3, 4):
+        s = run_up(UpConfig(log_dir=tmp_path_factory.mktemp(f"up-depth-lockstep-{seed}"),
+                            mission="depth-orientation", duration_s=_LOCKSTEP_DURATION_S, lockstep=True,
+                            pacing=False, baud=115200, plot=False, timeout_s=150.0, seed=seed))  # fmt: skip
+        assert s["error"] is None and s["gcs_exit_code"] == 0, (seed, s.get("error"), s.get("gcs_reason"))
+        runs.append(s)
+    return runs
+
+
 @pytest.mark.xfail(strict=True, reason=_DEPTH_SHORTFALL)
-def test_depth_orientation_depth_settles_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
-    """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth."""
-    settled = depth_lockstep_run["truth"]["settled_within"]
-    assert _steady(settled, "z", PAPER_BANDS["z"]) is not None, settled
+def test_depth_orientation_depth_settles_in_the_paper_band(
+    depth_lockstep_run: dict[str, Any], depth_lockstep_other_seeds: list[dict[str, Any]]
+) -> None:
+    """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth,
+    with every seed 0-4: one seed holding it by half a second is no steady state of the system."""
+    times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"])
+             for r in [depth_lockstep_run, *depth_lockstep_other_seeds]]  # fmt: skip
+    assert all(t is not None for t in times), times
 
 
 def test_the_steady_state_check_refuses_a_band_entered_at_the_end() -> None:
