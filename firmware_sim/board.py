@@ -1060,6 +1060,7 @@ class Board:
             self._text(mavlink.MAV_SEVERITY_WARNING, f"{name}: {rate:g} Hz > {MAX_STREAM_RATE_HZ:g} Hz")
             return
         self.sched.set_rate(name, rate, None if self._holding else now_s)  # holding: anchor on plant time
+        self._stream_rate_changed(name)
         self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
 
     def _cmd_request_message(self, msg: Any, now_s: float) -> None:
@@ -1115,6 +1116,13 @@ class Board:
         self._apply_params(name, now_s)
         self._send_param(self.params.index(name))
 
+    def _stream_rate_changed(self, name: str) -> None:
+        """A new SCALED_IMU rate: its next acceleration mean starts now (not over a stream switched off)."""
+        if name == "SCALED_IMU":
+            s = self.sensors
+            s.accel_sum_m_s2 = [0.0, 0.0, 0.0]
+            s.accel_count = 0
+
     def _apply_params(self, changed: str, now_s: float) -> None:
         self.safety.config = SafetyConfig.from_params(self.params)
         self.limits = OutputLimits.from_params(self.vehicle, self.params)
@@ -1122,6 +1130,7 @@ class Board:
         for spec in STREAMS:
             if spec.rate_param == changed:
                 self.sched.set_rate(spec.name, self.params.get(changed), None if self._holding else now_s)
+                self._stream_rate_changed(spec.name)
         if changed == "SYSID_THISMAV":
             self._text(mavlink.MAV_SEVERITY_NOTICE, "SYSID_THISMAV applies at the next start")
 

@@ -486,3 +486,38 @@ def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDes
         gcs_end.close()
         board_bus.shutdown()
         plant_bus.shutdown()
+
+
+def test_a_new_scaled_imu_rate_restarts_the_acceleration_mean(vehicle: VehicleDescription) -> None:
+    """The stream off and on again (SR0_RAW_SENS 0, then 20 by PARAM_SET): the first mean covers the
+    samples since it came back, not the ones while it was off."""
+    channel = f"acc-rate-{next(_channels)}"
+    board_bus = can.Bus(interface="virtual", channel=channel)
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
+    try:
+        params = ParamTable(default_param_specs(vehicle))
+        board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
+        gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
+        feeder = SensorFeeder(plant_bus, vehicle)
+        got: list[tuple[int, float]] = []
+        for k in range(60):
+            for at, rate in ((10, 0.0), (30, 20.0)):
+                if k == at:
+                    real32 = mavlink.MAV_PARAM_TYPE_REAL32
+                    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"SR0_RAW_SENS", rate, real32))
+            feeder.accel_m_s2 = (0.0, 0.0, -9.0 if 10 <= k < 30 else -10.0)  # -9 m/s^2 while off
+            feeder.publish([RawImu])
+            board.tick(k * 0.01 + 0.001)
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_IMU":
+                    got.append((k, float(getattr(m, "zacc"))))  # noqa: B009
+        assert not [k for k, _ in got if 11 <= k < 30]  # off
+        after = [zacc for k, zacc in got if k >= 30]
+        assert len(after) >= 4
+        assert after == pytest.approx([-10.0 / 9.80665 * 1000.0] * len(after), abs=2.0)  # none of the -9s
+    finally:
+        board_end.close()
+        gcs_end.close()
+        board_bus.shutdown()
+        plant_bus.shutdown()
