@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -450,21 +451,31 @@ def test_scaled_imu_leaves_on_the_arrival_of_its_sample(vehicle: VehicleDescript
         modem.stop()
 
 
-@pytest.mark.parametrize("mean", [1, 0])
-def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDescription, mean: int) -> None:
-    """INS_ACC_MEAN 1 (default): SCALED_IMU's acceleration is the mean of the samples accepted since
-    the previous SCALED_IMU, the gyro the newest sample's; 0: both the newest sample's."""
-    channel = f"acc-mean-{next(_channels)}"
+@contextlib.contextmanager
+def _imu_bench(vehicle: VehicleDescription, params: ParamTable) -> Iterator[tuple[Board, Gcs, SensorFeeder]]:
+    """A board on a virtual bus with a sensor feeder and a GCS end; everything closed on exit."""
+    channel = f"imu-bench-{next(_channels)}"
     board_bus = can.Bus(interface="virtual", channel=channel)
     plant_bus = can.Bus(interface="virtual", channel=channel)
     board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
     try:
-        params = ParamTable(default_param_specs(vehicle))
-        assert params.get_int("INS_ACC_MEAN") == 1 and params.get("INS_RATE_HZ") == 100.0
-        params.set("INS_ACC_MEAN", mean)
         board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
-        gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
-        feeder = SensorFeeder(plant_bus, vehicle)
+        yield board, Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID)), SensorFeeder(plant_bus, vehicle)
+    finally:
+        board_end.close()
+        gcs_end.close()
+        board_bus.shutdown()
+        plant_bus.shutdown()
+
+
+@pytest.mark.parametrize("mean", [1, 0])
+def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDescription, mean: int) -> None:
+    """INS_ACC_MEAN 1 (default): SCALED_IMU's acceleration is the mean of the samples accepted since
+    the previous SCALED_IMU, the gyro the newest sample's; 0: both the newest sample's."""
+    params = ParamTable(default_param_specs(vehicle))
+    assert params.get_int("INS_ACC_MEAN") == 1 and params.get("INS_RATE_HZ") == 100.0
+    params.set("INS_ACC_MEAN", mean)
+    with _imu_bench(vehicle, params) as (board, gcs, feeder):
         got: list[tuple[int, float, float]] = []
         for k in range(40):  # 100 Hz samples, 0.4 s of board time; SCALED_IMU at 20 Hz
             feeder.accel_m_s2 = (0.0, 0.0, -9.5 - 0.05 * k)  # each sample its own value
@@ -481,25 +492,13 @@ def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDes
             ks = range(k - 4, k + 1) if mean else [k]
             want = np.mean([float(np.float16(-9.5 - 0.05 * j)) for j in ks]) / 9.80665 * 1000.0
             assert zacc_mg == pytest.approx(want, abs=1.0), (k, mean)
-    finally:
-        board_end.close()
-        gcs_end.close()
-        board_bus.shutdown()
-        plant_bus.shutdown()
+
 
 
 def test_a_new_scaled_imu_rate_restarts_the_acceleration_mean(vehicle: VehicleDescription) -> None:
     """The stream off and on again (SR0_RAW_SENS 0, then 20 by PARAM_SET): the first mean covers the
     samples since it came back, not the ones while it was off."""
-    channel = f"acc-rate-{next(_channels)}"
-    board_bus = can.Bus(interface="virtual", channel=channel)
-    plant_bus = can.Bus(interface="virtual", channel=channel)
-    board_end, gcs_end = MemoryLink.pair(f"fw-test-{next(_channels)}")
-    try:
-        params = ParamTable(default_param_specs(vehicle))
-        board = Board(vehicle, params, board_end, CanNode(board_bus, vehicle.can_node_ids["board"]))
-        gcs = Gcs(gcs_end, MavCodec(GCS_SYSID, GCS_COMPID))
-        feeder = SensorFeeder(plant_bus, vehicle)
+    with _imu_bench(vehicle, ParamTable(default_param_specs(vehicle))) as (board, gcs, feeder):
         got: list[tuple[int, float]] = []
         for k in range(60):
             for at, rate in ((10, 0.0), (30, 20.0)):
@@ -516,8 +515,3 @@ def test_a_new_scaled_imu_rate_restarts_the_acceleration_mean(vehicle: VehicleDe
         after = [zacc for k, zacc in got if k >= 30]
         assert len(after) >= 4
         assert after == pytest.approx([-10.0 / 9.80665 * 1000.0] * len(after), abs=2.0)  # none of the -9s
-    finally:
-        board_end.close()
-        gcs_end.close()
-        board_bus.shutdown()
-        plant_bus.shutdown()
