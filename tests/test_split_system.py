@@ -358,8 +358,8 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
-                     "four-run medians 2.70x with the board's interval-mean acceleration, 2.31x without, "
-                     "21:21-21:26 UTC, no significant difference; the controller/allocation's roll limit "
+                     "four interleaved runs, seeds 0-3, 22:38 UTC: medians 2.80x with the board's "
+                     "interval-mean acceleration, 2.98x without; the controller/allocation's roll limit "
                      "cycle)")  # fmt: skip
 
 
