@@ -561,7 +561,7 @@ def _nb_correct_position(
 # indices into the parameter vector of the kernels (StateEstimator._par)
 _P_GYRO_NOISE, _P_BIAS_WALK, _P_ACCEL_NOISE, _P_VEL_WALK, _P_ACCEL_BIAS_WALK = 0, 1, 2, 3, 4
 _P_GRAVITY, _P_GATE3, _P_GATE1, _P_MAG_DECL, _P_MAG_NOISE = 5, 6, 7, 8, 9
-_P_VEL_WALK_Z, _P_ACCEL_NOISE_INT = 10, 11
+_P_VEL_WALK_Z, _P_ACCEL_NOISE_INT, _P_ACCEL_MEAN, _P_ACCEL_T = 10, 11, 12, 13
 #: kernel outcomes: everything applied / the gravity correction not applied / the heading one not
 _NB_DONE, _NB_GRAVITY_LEFT, _NB_HEADING_LEFT = 0, 1, 2
 
@@ -579,6 +579,16 @@ def _nb_imu_update(
     prediction's input to ``f_n`` (the history), the accelerometer's NIS and innovation to
     ``out[0:4]``, the heading's to ``out[4:6]``; returns one of the ``_NB_*`` outcomes.
     """
+    if par[_P_ACCEL_MEAN] > 0.0:  # an interval mean (StateEstimator._interval_mean_f_ned)
+        f_cur = _nb_rotation(q) @ accel
+        t_mean = dt if par[_P_ACCEL_T] <= 0.0 else min(par[_P_ACCEL_T], dt)
+        gap = dt - t_mean
+        if gap > 1e-6:
+            for i in range(3):
+                target = (gap * 0.5 * (last_f_ned[i] + f_cur[i]) + t_mean * f_cur[i]) / dt
+                last_f_ned[i] = 2.0 * target - f_cur[i]
+        else:
+            last_f_ned[:] = f_cur
     # attitude prediction with the trapezoidal gyro (update_imu, _predict_attitude)
     w0 = 0.5 * (gyro[0] + last_gyro[0]) - bias[0]
     w1 = 0.5 * (gyro[1] + last_gyro[1]) - bias[1]
@@ -706,13 +716,15 @@ class StateEstimator:
         mag = np.asarray(c.mag_ned_gauss, dtype=np.float64)
         self._mag_declination_rad = math.atan2(mag[1], mag[0])
         self.fast = fast
-        par = np.zeros(12)
+        par = np.zeros(14)
         par[_P_GYRO_NOISE] = c.gyro_noise_rad_s
         par[_P_BIAS_WALK] = c.gyro_bias_walk_rad_s2
         par[_P_ACCEL_NOISE] = c.accel_noise_m_s2
         par[_P_VEL_WALK] = c.velocity_walk_m_s2
         par[_P_VEL_WALK_Z] = c.vertical_velocity_walk_m_s2
         par[_P_ACCEL_NOISE_INT] = c.accel_noise_m_s2 / math.sqrt(c.accel_mean_of)
+        par[_P_ACCEL_MEAN] = 1.0 if c.accel_interval_mean else 0.0
+        par[_P_ACCEL_T] = c.accel_interval_s
         par[_P_ACCEL_BIAS_WALK] = c.accel_bias_walk_m_s3
         par[_P_GRAVITY] = c.gravity_m_s2
         par[_P_GATE3] = c.gate_3dof
@@ -806,26 +818,13 @@ class StateEstimator:
         if dt > self.config.max_imu_dt_s:
             _log.warning("IMU gap of %.3f s: prediction restarted", dt)
             dt = self.config.max_imu_dt_s
-        c = self.config
-        if c.accel_interval_mean and self._last_f_ned is not None:
-            # The mean covers the last T = accel_interval_s (the whole step when T is 0 or longer).
-            # The filter integrates 0.5 (f_new + last_f_ned) over dt; `last` is chosen so that this is
-            # the wanted specific force: the mean over [t - T, t] and, over a gap before it (a lost
-            # message), the trapezoid of the previous mean and this one. With T = dt this is the
-            # rectangle rule at both ends' attitudes, 0.5 (R_prev + R_new) a_mean.
-            f_cur = rotation_from_quat(self._q) @ accel
-            t_mean = dt if c.accel_interval_s <= 0.0 else min(c.accel_interval_s, dt)
-            gap = dt - t_mean
-            if gap > 1e-6:  # (not the rounding of a step on the grid)
-                f_target = (gap * 0.5 * (self._last_f_ned + f_cur) + t_mean * f_cur) / dt
-                self._last_f_ned = 2.0 * f_target - f_cur
-            else:
-                self._last_f_ned = f_cur
         if self.fast and self._last_gyro is not None and self._last_f_ned is not None:
-            self._update_imu_fast(gyro, accel, mag, dt, sample.t_s)
+            self._update_imu_fast(gyro, accel, mag, dt, sample.t_s)  # (the kernel does the interval mean)
             self._omega = gyro - self._bias
             self._t_s = sample.t_s
             return
+        if self.config.accel_interval_mean and self._last_f_ned is not None:
+            self._last_f_ned = self._interval_mean_f_ned(accel, dt)
         # Trapezoidal integration over [t_prev, t]: the telemetry IMU stream is a point
         # sample at 20 Hz or so, and the mean of the two ends halves the error of the
         # rectangle rule on a rotating vehicle.
@@ -841,6 +840,24 @@ class StateEstimator:
             self._correct_heading(self._mag_heading(mag), self._mag_heading_var(mag), "mag")
         self._omega = gyro - self._bias
         self._t_s = sample.t_s
+
+    def _interval_mean_f_ned(self, accel: FloatArray, dt: float) -> FloatArray:
+        """The ``last_f_ned`` that makes the step's trapezoid 0.5 (f_new + last) integrate an interval mean.
+
+        The mean covers the last T = ``accel_interval_s`` (the whole step when T is 0 or longer): over
+        [t - T, t] the mean itself and, over a gap before it (a lost message), the trapezoid of the
+        previous mean and this one. With T = dt this is the rectangle rule at both ends' attitudes,
+        0.5 (R_prev + R_new) a_mean. (The fast path's kernel does the same in place.)
+        """
+        assert self._q is not None and self._last_f_ned is not None
+        c = self.config
+        f_cur = rotation_from_quat(self._q) @ accel
+        t_mean = dt if c.accel_interval_s <= 0.0 else min(c.accel_interval_s, dt)
+        gap = dt - t_mean
+        if gap > 1e-6:  # (not the rounding of a step on the grid)
+            f_target = (gap * 0.5 * (self._last_f_ned + f_cur) + t_mean * f_cur) / dt
+            return 2.0 * f_target - f_cur
+        return f_cur
 
     def _update_imu_fast(self, gyro: FloatArray, accel: FloatArray, mag: FloatArray | None, dt: float,
                          t_s: float) -> None:  # fmt: skip

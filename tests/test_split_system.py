@@ -176,10 +176,10 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
 
 
 _DEPTH_SHORTFALL = (
-    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 14.5 / 18.2 / 11.8 / "
-    "18.85 / 19.7 s of the 20 s lockstep run (seeds 0-4, 21:54 UTC, with the board's interval-mean "
-    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.1 mm std): held for the final quarter (from 15 s) "
-    "in seeds 0 and 2 only. Before "
+    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 14.5 / 18.15 / 19.5 / "
+    "17.95 / 11.45 s of the 20 s lockstep run (seeds 0-4, 23:00 UTC, with the board's interval-mean "
+    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.05 mm std): held for the final quarter (from 15 s) "
+    "in seeds 0 and 4 only. Before "
     "it (19:00-19:57 UTC, newest-sample IMU): 20 Hz pressure "
     "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
     "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
