@@ -197,6 +197,11 @@ class SensorState:
     #: lockstep: the newest plant time (us) in that sum; a resent sample is not counted twice
     accel_last_usec: int = -1
 
+    def restart_accel_mean(self) -> None:
+        """The next SCALED_IMU's acceleration mean starts from here."""
+        self.accel_sum_m_s2 = [0.0, 0.0, 0.0]
+        self.accel_count = 0
+
 
 @dataclass(frozen=True)
 class BoardStats:
@@ -880,9 +885,7 @@ class Board:
         if n > 1 and "INS_ACC_MEAN" in self.params and self.params.get_int("INS_ACC_MEAN"):
             acc = s.accel_sum_m_s2
             accel = (acc[0] / n, acc[1] / n, acc[2] / n)
-        # the next SCALED_IMU averages from here (none in between, e.g. while holding: the newest)
-        s.accel_sum_m_s2 = [0.0, 0.0, 0.0]
-        s.accel_count = 0
+        s.restart_accel_mean()  # (none in between, e.g. while holding: the newest next time)
         return [scaled_imu(int(now_s * 1000.0), accel, s.gyro_rad_s, s.mag_gauss)]
 
     def _build_scaled_pressure(self, now_s: float) -> list[Message]:
@@ -1119,9 +1122,7 @@ class Board:
     def _stream_rate_changed(self, name: str) -> None:
         """A new SCALED_IMU rate: its next acceleration mean starts now (not over a stream switched off)."""
         if name == "SCALED_IMU":
-            s = self.sensors
-            s.accel_sum_m_s2 = [0.0, 0.0, 0.0]
-            s.accel_count = 0
+            self.sensors.restart_accel_mean()
 
     def _apply_params(self, changed: str, now_s: float) -> None:
         self.safety.config = SafetyConfig.from_params(self.params)
