@@ -185,9 +185,12 @@ def _build_problem(
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
-    return _Problem(
-        b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=np.asarray(np.linalg.pinv(b), dtype=np.float64)
-    )
+    # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
+    # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
+    # where the cone solver, at its 1e-10 tolerances, gives none); cut, the point moves by at most
+    # ~1e-10 |t| in residual
+    pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
+    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv)
 
 
 class _ConeSolver:

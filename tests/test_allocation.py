@@ -454,9 +454,13 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
     assert attainable == (res <= 1e-8 * (1.0 + float(np.abs(t).max())) + 1e-12)  # program 2's verdict
     assert float(np.linalg.norm(p.b @ fast - t)) <= res + 1e-7  # the least residual over the discs
     y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10) + 1e-12))
-    # and the least effort at it: program 3's bound carries a relative slack of 5e-10, which lets its
-    # optimum move off the least-squares set by up to ~sqrt(2 * 5e-10) |t| ~ 3e-5 |t|
-    np.testing.assert_allclose(fast, y_eff, atol=1e-4 * (1.0 + float(np.linalg.norm(t))))
+    # and the least effort at it: program 3's bound carries a slack (5e-10 res + 1e-12), which lets its
+    # optimum move off the least-squares set, trading effort for residual: by up to
+    # ~sqrt(2 res slack) / sigma_min along B's weakest direction (~3e-5 |t| when B is well conditioned;
+    # held tilts 0.06 rad apart, sigma_min 0.04: 3e-4, hypothesis found it)
+    slack = res * 5e-10 + 1e-12
+    tol = max(1e-4 * (1.0 + float(np.linalg.norm(t))), 2.0 * math.sqrt(2.0 * res * slack) / float(sv[-1]))
+    np.testing.assert_allclose(fast, y_eff, atol=tol)
 
 
 def _allocator(case: str, fast_path: bool) -> ThrustAllocator:
@@ -479,8 +483,9 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
 ) -> None:  # fmt: skip
     """Whole allocations (continuity from random previous tilts, slew holds, groups) with and
     without the fast path, on random attainable wrenches: the same answer to 1e-6 where the
-    request is solved exactly (program 1), to the cone solver's least-squares accuracy
-    (1e-4 (1 + |tau|)) where a tilt is held (slew-limited, or the paper's fixed-tilt groups).
+    request is solved exactly (program 1); where a tilt is held (slew-limited, at the tilt limit, or
+    the paper's fixed-tilt groups) the same wrench to the cone solver's least-squares accuracy
+    (1e-4 (1 + |tau|)).
 
     Each pair starts fresh from the same previous tilts, so both cone solvers see the same data
     history (the least-squares programs' last digits depend on it: ~1e-5 N apart otherwise).
@@ -496,12 +501,24 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
     # (test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with_held_tilts)
     # (~sqrt(2 * 5e-10) of the request: 1e-4 scaled by it)
     ls_tol = 1e-4 * (1.0 + float(np.linalg.norm(tau)))
-    tol = ls_tol if y.slew_limited or case == "paper4" else 1e-6
-    np.testing.assert_allclose(x.force_n, y.force_n, atol=tol)
-    # a thruster with no force keeps its previous tilt: at the 1e-9 N zero threshold either is right
-    moving = (np.abs(x.force_n) > 1e-6) | (np.abs(y.force_n) > 1e-6)
-    np.testing.assert_allclose(x.angle_rad[moving], y.angle_rad[moving], atol=tol)
-    np.testing.assert_allclose(x.wrench, y.wrench, atol=tol)
+    # a thruster held at the tilt limit (a direction just beyond it) is such a fixed tilt too
+    held = bool(np.any((np.abs(np.abs(y.angle_rad) - TH_MAX) < 1e-12) & (np.abs(y.force_n) > 1e-6)))
+    if y.slew_limited or held or case == "paper4":
+        # least squares: the delivered wrench is unique (t projected on B's range), the point is not
+        # pinned as finely: program 3's slack moves it along B's weakest direction by ~slack / sigma_min
+        # (8e-4 N on 0.1 N forces with two held tilts, hypothesis found it), and which tilts end up held
+        # can differ (a 1e-9 solver difference decides `_same_line`), so the delivery is compared; each
+        # single solve's equality is the two tests above
+        np.testing.assert_allclose(x.wrench, y.wrench, atol=ls_tol)
+    else:
+        # each thruster's in-plane vector f (sin th, cos th): a horizontal one is (+90 deg, f) or
+        # (-90 deg, -f), the same push (a 1e-9 difference in its vertical part picks one), and a thruster
+        # with no force keeps its previous tilt (at the 1e-9 N zero threshold either is right)
+        def vectors(o: Allocation) -> np.ndarray:
+            return np.c_[o.force_n * np.sin(o.angle_rad), o.force_n * np.cos(o.angle_rad)]
+
+        np.testing.assert_allclose(vectors(x), vectors(y), atol=1e-6)
+        np.testing.assert_allclose(x.wrench, y.wrench, atol=1e-6)
     q = default_weights(VEHICLE)
     assert np.linalg.norm(x.residual * q) <= np.linalg.norm(y.residual * q) + 1e-7  # never a worse delivery
     assert x.saturated == y.saturated and x.slew_limited == y.slew_limited
@@ -517,8 +534,8 @@ def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPa
     hits = {"fast": 0, "calls": 0}
     original = allocation._fast_path
 
-    def counting(p: object, t: np.ndarray, scale: float) -> tuple[np.ndarray, bool] | None:
-        y = original(p, t, scale)  # type: ignore[arg-type]
+    def counting(*args: object) -> tuple[np.ndarray, bool] | None:
+        y = original(*args)  # type: ignore[arg-type]
         hits["calls"] += 1
         hits["fast"] += int(y is not None)
         return y
