@@ -156,6 +156,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the adaptive law skips the periods a servo was slew-limited, as the offline runner "
         "(measured worse over the wire, see docs/groundstation.md)",
     )
+    p.add_argument(
+        "--tuning",
+        choices=("estimated-state", "true-state"),
+        default="estimated-state",
+        help="controller tuning: the controller file's [estimated_state] overrides, made for the "
+        "estimated state this process controls on (default), or the plain file (the offline "
+        "runner's true-state tuning); see docs/controller.md",
+    )
     p.add_argument("--no-status", action="store_true", help="no live status line on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_verbose_argument(p)
@@ -211,6 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             camera_rate_hz=args.camera_rate,
             event_driven=not args.timer_driven,
             skip_slew_limited=args.adapt_skip_slew,
+            tuning=args.tuning,
         )
         result = run_gcs(options, stop=stop)
     except (OatError, OSError, ValueError) as err:

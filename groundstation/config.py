@@ -146,6 +146,17 @@ class ControllerConfig:
     pid: PidConfig
     pid_tuning: PidTuningConfig
     source: str = "<memory>"
+    #: this configuration with the file's ``[estimated_state]`` loop overrides applied (None: none)
+    estimated_state: ControllerConfig | None = None
+
+    def for_estimated_state(self) -> ControllerConfig:
+        """The configuration for a cascade fed an estimated state (``oat-gcs`` over the wire).
+
+        The file's ``[estimated_state.inner]`` / ``[estimated_state.outer]`` keys replace those of
+        ``[inner]`` / ``[outer]``; without that table, this configuration itself. The offline runner
+        feeds the true state and uses the plain one unless asked (``oat-hil run --tuning``).
+        """
+        return self.estimated_state if self.estimated_state is not None else self
 
 
 #: environment variable naming a controller file that replaces the shipped one (read at each
@@ -218,6 +229,29 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
     )
 
 
+#: the keys an ``[estimated_state]`` table may override, per loop (those ``_loop`` reads)
+_LOOP_KEYS: dict[str, tuple[str, ...]] = {
+    "outer": ("np", "nc", "r1", "r2", "terminal", "error_scale", "velocity_fraction", "velocity_cap",
+              "accel_fraction", "reference_feedforward", "position_gain"),
+    "inner": ("np", "nc", "r1", "r2", "terminal", "delta_tau_fraction", "tau_fraction", "thrust_lag",
+              "increment_gain", "velocity_gain"),
+}  # fmt: skip
+
+
+def _estimated_state(top: TableReader, data: Mapping[str, Any], source: str) -> ControllerConfig | None:
+    """The whole configuration with the ``[estimated_state]`` loop overrides merged in, validated."""
+    if not top.has("estimated_state"):
+        return None
+    est = top.table("estimated_state")
+    est.check_keys(tuple(_LOOP_KEYS))
+    merged = {k: v for k, v in data.items() if k != "estimated_state"}
+    for loop, keys in _LOOP_KEYS.items():
+        if est.has(loop):
+            est.table(loop).check_keys(keys)
+            merged[loop] = {**top.table(loop).data, **est.table(loop).data}
+    return parse_controller_config(merged, f"{source} [estimated_state]")
+
+
 def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -> ControllerConfig:
     """Validate a parsed TOML mapping into a :class:`ControllerConfig`."""
     top = TableReader(data, "", source, ControllerConfigError)
@@ -276,6 +310,7 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             step=step,
         ),
         source=source,
+        estimated_state=_estimated_state(top, data, source),
     )
 
 

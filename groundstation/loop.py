@@ -92,6 +92,10 @@ _FEED_RANK: dict[str, int] = {**dict.fromkeys(_IMU_TYPES, 0), **dict.fromkeys(_F
 # ---------------------------------------------------------------- options and result
 
 
+#: the controller tunings ``GcsOptions.tuning`` (``oat-gcs --tuning``) chooses from
+TUNINGS = ("estimated-state", "true-state")
+
+
 @dataclass(frozen=True)
 class GcsOptions:
     """Everything ``oat-gcs`` is told on its command line, validated once."""
@@ -152,8 +156,14 @@ class GcsOptions:
     #: roll/pitch left the paper's 5 % band in 2 of 5 runs with it, 0 of 5 without; helix seed 0
     #: truth RMSE 0.0191 with it, 0.0154 without (docs/groundstation.md)
     skip_slew_limited: bool = False
+    #: which controller tuning: "estimated-state" (the controller file's ``[estimated_state]``
+    #: overrides: what this process feeds the cascade) or "true-state" (the plain file, the offline
+    #: runner's default; docs/controller.md, "Tuning for the estimated state")
+    tuning: str = "estimated-state"
 
     def __post_init__(self) -> None:
+        if self.tuning not in TUNINGS:
+            raise GcsError(f"tuning must be one of {', '.join(TUNINGS)}, got {self.tuning!r}")
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
             raise GcsError("system ids must be in 1..255")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 100.0):
@@ -677,6 +687,7 @@ class _Run:
 
     def __init__(self, options: GcsOptions, stop: threading.Event, clock: Callable[[], float]) -> None:
         from groundstation.allocation import ThrustAllocator
+        from groundstation.config import load_controller_config
         from groundstation.controllers import make_controller
         from groundstation.missions import load_mission
 
@@ -688,7 +699,10 @@ class _Run:
         self.rate_hz = options.rate_hz if options.rate_hz is not None else self.mission.control_rate_hz
         self.dt_s = 1.0 / self.rate_hz
         self.duration_s = options.duration_s if options.duration_s is not None else self.mission.duration_s
-        self.controller = make_controller(options.controller, self.vehicle, self.mission.dofs)
+        base_config = load_controller_config()
+        config = base_config.for_estimated_state() if options.tuning == "estimated-state" else base_config
+        self.controller = make_controller(options.controller, self.vehicle, self.mission.dofs, config)
+        self.controller_config = config
         if abs(self.controller.dt_s - self.dt_s) > 1e-9:
             _log.warning(
                 "controller period %.4f s differs from the loop's %.4f s (mission rate %.1f Hz)",
@@ -1589,6 +1603,9 @@ def run_gcs(
     run = _Run(options, stop, clock)
     run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
                   mission=options.mission, controller=options.controller)  # fmt: skip
+    cc = run.controller_config
+    run.log.event(0.0, "controller_config", tuning=options.tuning, source=cc.source,
+                  inner=dataclasses.asdict(cc.inner), outer=dataclasses.asdict(cc.outer))  # fmt: skip
     code, reason = EXIT_OK, "completed"
     try:
         run.open()

@@ -67,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="simulated seconds (default: the mission's)",
     )
+    parser.add_argument(
+        "--tuning",
+        choices=("true-state", "estimated-state"),
+        default="true-state",
+        help="controller tuning: the plain controller file, for the true state this runner feeds "
+        "(default), or its [estimated_state] overrides, what oat-gcs runs over the wire",
+    )
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON on stdout")
     parser.add_argument(
         "--plot", type=output_dir, default=None, metavar="DIR", help="write PNG figures to DIR"
@@ -158,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         duration_s=args.duration,
         theta_tilde=not args.no_theta_tilde,
+        tuning=args.tuning,
     )
     progress = None
     if not args.no_progress and sys.stderr.isatty():

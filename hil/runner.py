@@ -122,6 +122,13 @@ class RunOptions:
     plant_dt_s: float = 0.001
     theta_tilde: bool = True
     controller_config: ControllerConfig | None = None
+    #: "true-state" (the plain controller file: this runner feeds the true state) or
+    #: "estimated-state" (its ``[estimated_state]`` overrides, what ``oat-gcs`` runs over the wire)
+    tuning: str = "true-state"
+
+    def __post_init__(self) -> None:
+        if self.tuning not in ("true-state", "estimated-state"):
+            raise ValueError(f"tuning must be 'true-state' or 'estimated-state', got {self.tuning!r}")
 
 
 @dataclass(frozen=True)
@@ -175,6 +182,7 @@ class RunResult:
             "dofs": list(self.mission.dof_names),
             "duration_s": float(self.record.t_s[-1] - self.record.t_s[0]) if len(self.record.t_s) else 0.0,
             "seed": self.options.seed,
+            "tuning": self.options.tuning,
             "disturbance": self.disturbance_on,
             "model_error_pct": self.model_error_pct,
             "control_rate_hz": self.mission.control_rate_hz,
@@ -286,6 +294,8 @@ class _Unwrapper:
 
 def _controller_config(options: RunOptions, model_error_pct: float) -> ControllerConfig:
     base = options.controller_config or load_controller_config()
+    if options.tuning == "estimated-state":
+        base = base.for_estimated_state()
     return dataclasses.replace(
         base, control=dataclasses.replace(base.control, model_error_pct=model_error_pct)
     )

@@ -573,3 +573,44 @@ def test_inner_model_with_thrust_lag_is_the_zoh_of_the_lagged_plant(
     off = dataclasses.replace(config.inner, thrust_lag="off")
     plain = make_controller("ffampc", vehicle, CASES[case], dataclasses.replace(config, inner=off))
     assert isinstance(plain, CascadeMPC) and plain.inner.nx == plain.inner.n == d
+
+
+def test_the_estimated_state_tuning_overrides_only_its_keys() -> None:
+    raw = _raw_config()
+    raw.pop("estimated_state", None)
+    plain = parse_controller_config(raw)
+    assert plain.for_estimated_state() is plain  # no table: the same configuration
+    raw["estimated_state"] = {"inner": {"r2": 0.7, "thrust_lag": "command"}, "outer": {"np": 10}}
+    cfg = parse_controller_config(raw, "test.toml")
+    est = cfg.for_estimated_state()
+    assert (cfg.inner.r2, cfg.inner.thrust_lag) == (plain.inner.r2, plain.inner.thrust_lag)
+    assert cfg.outer.np == plain.outer.np
+    assert (est.inner.r2, est.inner.thrust_lag, est.outer.np) == (0.7, "command", 10)
+    assert dataclasses.replace(est.inner, r2=cfg.inner.r2, thrust_lag=cfg.inner.thrust_lag) == cfg.inner
+    assert est.adaptive == cfg.adaptive and est.solver == cfg.solver and est.estimated_state is None
+
+
+@pytest.mark.parametrize(
+    ("override", "key", "reason"),
+    [
+        ({"inner": {"r2": -1.0}}, "inner.r2", "must be > 0"),
+        ({"inner": {"rr2": 1.0}}, "estimated_state.inner.rr2", "unknown field"),
+        ({"adaptive": {"lambda": 1.0}}, "estimated_state.adaptive", "unknown field"),
+        ({"inner": {"thrust_lag": "sometimes"}}, "inner.thrust_lag", "thrust_lag|one of"),
+    ],
+)
+def test_a_bad_estimated_state_override_is_refused_with_its_key(
+    override: dict[str, dict[str, object]], key: str, reason: str
+) -> None:
+    raw = _raw_config()
+    raw["estimated_state"] = override
+    with pytest.raises(ControllerConfigError, match=reason) as err:
+        parse_controller_config(raw, "test.toml")
+    assert err.value.key == key
+
+
+def test_the_shipped_estimated_state_tuning_is_the_measured_one(config: ControllerConfig) -> None:
+    # docs/controller.md "Tuning for the estimated state": what oat-gcs runs over the wire
+    est = config.for_estimated_state()
+    assert (config.inner.r2, config.inner.thrust_lag) == (0.2, "off")
+    assert (est.inner.r2, est.inner.thrust_lag) == (0.5, "command") and est.outer == config.outer

@@ -223,6 +223,10 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     assert config["accel_interval_mean"] is True
     assert config["accel_mean_of"] == pytest.approx(5.0) and config["accel_noise_m_s2"] == pytest.approx(0.03)
     assert not [e for e in events if e["name"] == "estimator_degraded"]
+    # the cascade runs the controller file's estimated-state tuning (the state it gets is estimated)
+    tuning = next(e for e in events if e["name"] == "controller_config")
+    assert tuning["tuning"] == "estimated-state" and tuning["source"].endswith("[estimated_state]")
+    assert tuning["inner"]["thrust_lag"] == "command" and tuning["inner"]["r2"] == 0.5
     # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
     assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
     armed_at = next(i for i, e in enumerate(events) if e["name"] == "armed")

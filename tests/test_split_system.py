@@ -175,21 +175,6 @@ def test_depth_orientation_depth_settles_within_10_percent(depth_lockstep_run: d
     assert _steady(settled, "z", 0.1) is not None, settled
 
 
-_DEPTH_SHORTFALL = (
-    "known shortfall: through the wire depth enters the paper's 2 % band (5 mm) at 14.5 / 18.15 / 19.5 / "
-    "17.95 / 11.45 s of the 20 s lockstep run (seeds 0-4, 23:00 UTC, with the board's interval-mean "
-    "acceleration, INS_ACC_MEAN: depth wander 4.5 -> 3.05 mm std): held for the final quarter (from 15 s) "
-    "in seeds 0 and 4 only. Before "
-    "it (19:00-19:57 UTC, newest-sample IMU): 20 Hz pressure "
-    "(SR0_PRESSURE=20) 14.05-19.05 s, a low-pass on the controller's heave velocity worse, estimator noise "
-    "tuning within a few per cent of the 4.7 mm/s heave-velocity error (replayed): the MPC cascade turns it "
-    "into ~5 N heave-command chatter (0.7 N offline, true state). Offline FF-AMPC holds 0.5 mm. Controller "
-    "side tried (19:57 UTC): an observer on the inner increment ([inner] increment_gain 0.5 on heave) "
-    "19.15-19.9 s / never (seed 2); the heave estimate error is coloured (lag-1 autocorrelation 0.91), which "
-    "no increment filter removes. docs/controller.md 'Estimate noise', docs/split-system.md."
-)
-
-
 @pytest.fixture(scope="module")
 def depth_lockstep_other_seeds(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, Any]]:
     """The same lockstep run with seeds 1-4 (the sensors' noise and the link's seeds)."""
@@ -203,12 +188,16 @@ def depth_lockstep_other_seeds(tmp_path_factory: pytest.TempPathFactory) -> list
     return runs
 
 
-@pytest.mark.xfail(strict=True, reason=_DEPTH_SHORTFALL)
 def test_depth_orientation_depth_settles_in_the_paper_band(
     depth_lockstep_run: dict[str, Any], depth_lockstep_other_seeds: list[dict[str, Any]]
 ) -> None:
     """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth,
-    with every seed 0-4: one seed holding it by half a second is no steady state of the system."""
+    with every seed 0-4: one seed holding it by half a second is no steady state of the system.
+
+    Held from 14.25 / 9.85 / 4.6 / 9.4 / 4.5 s (seeds 5-9: 4.65 / 4.25 / 4.7 / 13.7 / 5.25 s) with oat-gcs's
+    estimated-state tuning (the ESC lag in the inner model, wrench-move weight 0.5: controller.toml's
+    [estimated_state]); with the true-state tuning over the wire 14.5 / 18.15 / 19.5 / 17.95 / 11.45 s,
+    3 of 10 seeds (docs/controller.md, "Tuning for the estimated state")."""
     times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"])
              for r in [depth_lockstep_run, *depth_lockstep_other_seeds]]  # fmt: skip
     assert all(t is not None for t in times), times
