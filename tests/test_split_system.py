@@ -188,7 +188,7 @@ def depth_lockstep_other_seeds(tmp_path_factory: pytest.TempPathFactory) -> list
     return runs
 
 
-def test_depth_orientation_depth_settles_in_the_paper_band(
+def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20_s(
     depth_lockstep_run: dict[str, Any], depth_lockstep_other_seeds: list[dict[str, Any]]
 ) -> None:
     """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth,
@@ -197,10 +197,46 @@ def test_depth_orientation_depth_settles_in_the_paper_band(
     Held from 14.25 / 9.85 / 4.6 / 9.4 / 4.5 s (seeds 5-9: 4.65 / 4.25 / 4.7 / 13.7 / 5.25 s) with oat-gcs's
     estimated-state tuning (the ESC lag in the inner model, wrench-move weight 0.5: controller.toml's
     [estimated_state]); with the true-state tuning over the wire 14.5 / 18.15 / 19.5 / 17.95 / 11.45 s,
-    3 of 10 seeds (docs/controller.md, "Tuning for the estimated state")."""
+    3 of 10 seeds (docs/controller.md, "Tuning for the estimated state"). Over the paper's 40 s it is not
+    held in every seed: the test below."""
     times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"])
              for r in [depth_lockstep_run, *depth_lockstep_other_seeds]]  # fmt: skip
     assert all(t is not None for t in times), times
+
+
+_PAPER_DURATION_S = 40.0  # the mission's own length, the paper's runs (Sec. IV-A)
+
+_DEPTH_40_SHORTFALL = (
+    "known shortfall (2026-12-12, 23:50 UTC): over the paper's 40 s the truth's depth holds the 2 % "
+    "band (5 mm) for the final quarter in 5 of 10 lockstep seeds (seeds 0-4: from 37.5 / 29.85 / 4.6 / "
+    "39.85 / 4.5 s; 5-9: 31.15 / 34.05 / 36.45 / 25.55 / 20.75 s): z std ~2 mm, excursions of 5.4-6.8 mm "
+    "every 10-20 s where it fails. With the true-state tuning seed 0 from 34.35 s. Tried and no better: "
+    "wrench-move weight 1.0, outer move weight 1.0, 20 Hz SCALED_PRESSURE, the estimator's pressure noise "
+    "at the sensor's 20 Pa, the camera's depth de-weighted (docs/controller.md, 'Tuning for the "
+    "estimated state')."
+)
+
+
+@pytest.fixture(scope="module")
+def depth_lockstep_40s_runs(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, Any]]:
+    """The depth-orientation mission at its full 40 s in lockstep, seeds 0-4."""
+    runs = []
+    for seed in range(5):
+        s = run_up(UpConfig(log_dir=tmp_path_factory.mktemp(f"up-depth-40-{seed}"),
+                            mission="depth-orientation", duration_s=_PAPER_DURATION_S, lockstep=True,
+                            pacing=False, baud=115200, plot=False, timeout_s=200.0, seed=seed))  # fmt: skip
+        assert s["error"] is None and s["gcs_exit_code"] == 0, (seed, s.get("error"), s.get("gcs_reason"))
+        runs.append(s)
+    return runs
+
+
+@pytest.mark.xfail(strict=True, reason=_DEPTH_40_SHORTFALL)
+def test_depth_orientation_depth_settles_in_the_paper_band_over_the_paper_40_s(
+    depth_lockstep_40s_runs: list[dict[str, Any]],
+) -> None:
+    """The same 2 % band, held for the final quarter (10 s) of the paper's 40 s run, every seed 0-4."""
+    times = [r["truth"]["settled_within"]["z"][f"{PAPER_BANDS['z']:g}"] for r in depth_lockstep_40s_runs]
+    assert all(t is not None and t <= (1.0 - _STEADY_FRACTION) * _PAPER_DURATION_S for t in times), times
 
 
 def test_the_steady_state_check_refuses_a_band_entered_at_the_end() -> None:
