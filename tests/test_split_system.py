@@ -383,9 +383,10 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     assert ratio < 4.0 and s["rmse"]["total"] < 0.2
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
-                     "four interleaved runs, seeds 0-3, 22:38 UTC: medians 2.80x with the board's "
-                     "interval-mean acceleration, 2.98x without; the controller/allocation's roll limit "
-                     "cycle)")  # fmt: skip
+                     "with oat-gcs's estimated-state tuning, interleaved runs of seeds 0-2 (23:32 and "
+                     "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
+                     "tuning (2.08x in the first set); the radio's delay and losses enlarge a roll/yaw "
+                     "saturation cycle)")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
