@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from groundstation.config import TUNINGS
 from protocol.cli_support import add_verbose_argument, setup_logging
 from protocol.errors import OatError
 
@@ -158,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--tuning",
-        choices=("estimated-state", "true-state"),
+        choices=TUNINGS,
         default="estimated-state",
         help="controller tuning: the controller file's [estimated_state] overrides, made for the "
         "estimated state this process controls on (default), or the plain file (the offline "

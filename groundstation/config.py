@@ -7,6 +7,7 @@ the reason (:class:`ControllerConfigError`).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ from groundstation.errors import ControllerConfigError
 from protocol.datafile import TableReader, read_table_file
 
 __all__ = [
+    "TUNINGS",
     "AdaptiveConfig",
     "ControlConfig",
     "ControllerConfig",
@@ -146,17 +148,44 @@ class ControllerConfig:
     pid: PidConfig
     pid_tuning: PidTuningConfig
     source: str = "<memory>"
-    #: this configuration with the file's ``[estimated_state]`` loop overrides applied (None: none)
-    estimated_state: ControllerConfig | None = None
+    #: the file's ``[estimated_state]`` loop overrides, validated: per loop ("outer", "inner") the
+    #: keys it sets and their values (empty: the file has no such table)
+    estimated_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+
+    @property
+    def has_estimated_state(self) -> bool:
+        """Whether the file gives an ``[estimated_state]`` tuning (else it equals the plain one)."""
+        return bool(self.estimated_overrides)
 
     def for_estimated_state(self) -> ControllerConfig:
         """The configuration for a cascade fed an estimated state (``oat-gcs`` over the wire).
 
         The file's ``[estimated_state.inner]`` / ``[estimated_state.outer]`` keys replace those of
-        ``[inner]`` / ``[outer]``; without that table, this configuration itself. The offline runner
+        ``[inner]`` / ``[outer]`` (applied to this object's loops, so a ``dataclasses.replace`` of
+        other keys carries over); without that table, this configuration itself. The offline runner
         feeds the true state and uses the plain one unless asked (``oat-hil run --tuning``).
         """
-        return self.estimated_state if self.estimated_state is not None else self
+        if not self.estimated_overrides:
+            return self
+        loops = {
+            loop: dataclasses.replace(getattr(self, loop), **dict(values))
+            for loop, values in self.estimated_overrides
+        }
+        return dataclasses.replace(
+            self, **loops, estimated_overrides=(), source=f"{self.source} [estimated_state]"
+        )
+
+    def for_tuning(self, tuning: str) -> ControllerConfig:
+        """This configuration for ``tuning``, one of :data:`TUNINGS`."""
+        if tuning not in TUNINGS:
+            raise ControllerConfigError("tuning", f"must be one of {', '.join(TUNINGS)}, got {tuning!r}")
+        return self.for_estimated_state() if tuning == "estimated-state" else self
+
+
+#: the controller tunings a run can ask for: the file's ``[estimated_state]`` overrides (what a
+#: cascade fed an estimated state runs: oat-gcs's default) or the plain file (the true state:
+#: the offline runner's default); docs/controller.md, "Tuning for the estimated state"
+TUNINGS = ("estimated-state", "true-state")
 
 
 #: environment variable naming a controller file that replaces the shipped one (read at each
@@ -193,7 +222,18 @@ def _gains(r: TableReader, name: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+#: the keys of each loop's table (``_loop`` reads these and refuses others; ``[estimated_state]`` may
+#: override any of them)
+_LOOP_KEYS: dict[str, tuple[str, ...]] = {
+    "outer": ("np", "nc", "r1", "r2", "terminal", "error_scale", "velocity_fraction", "velocity_cap",
+              "accel_fraction", "reference_feedforward", "position_gain"),
+    "inner": ("np", "nc", "r1", "r2", "terminal", "delta_tau_fraction", "tau_fraction", "thrust_lag",
+              "increment_gain", "velocity_gain"),
+}  # fmt: skip
+
+
 def _loop(r: TableReader, outer: bool) -> LoopConfig:
+    r.check_keys(_LOOP_KEYS["outer" if outer else "inner"])
     np_ = r.integer("np", lo=1, hi=200)
     nc = r.integer("nc", lo=1, hi=200)
     if nc > np_:
@@ -229,32 +269,52 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
     )
 
 
-#: the keys an ``[estimated_state]`` table may override, per loop (those ``_loop`` reads)
-_LOOP_KEYS: dict[str, tuple[str, ...]] = {
-    "outer": ("np", "nc", "r1", "r2", "terminal", "error_scale", "velocity_fraction", "velocity_cap",
-              "accel_fraction", "reference_feedforward", "position_gain"),
-    "inner": ("np", "nc", "r1", "r2", "terminal", "delta_tau_fraction", "tau_fraction", "thrust_lag",
-              "increment_gain", "velocity_gain"),
-}  # fmt: skip
 
 
-def _estimated_state(top: TableReader, data: Mapping[str, Any], source: str) -> ControllerConfig | None:
-    """The whole configuration with the ``[estimated_state]`` loop overrides merged in, validated."""
+_TABLES = ("control", "outer", "inner", "adaptive", "solver", "pid", "pid_tuning", "estimated_state")
+
+
+def _estimated_overrides(
+    top: TableReader, data: Mapping[str, Any], source: str
+) -> tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]:
+    """The ``[estimated_state]`` loop overrides, validated as part of the whole merged file.
+
+    An error in the merged file that comes from an override is named by its key in the override
+    (``estimated_state.inner.r2``), one that a merge made (``nc`` above an overridden ``np``) says so.
+    """
     if not top.has("estimated_state"):
-        return None
+        return ()
     est = top.table("estimated_state")
     est.check_keys(tuple(_LOOP_KEYS))
     merged = {k: v for k, v in data.items() if k != "estimated_state"}
+    overridden: dict[str, tuple[str, ...]] = {}
     for loop, keys in _LOOP_KEYS.items():
         if est.has(loop):
-            est.table(loop).check_keys(keys)
-            merged[loop] = {**top.table(loop).data, **est.table(loop).data}
-    return parse_controller_config(merged, f"{source} [estimated_state]")
+            table = est.table(loop)
+            table.check_keys(keys)
+            merged[loop] = {**top.table(loop).data, **table.data}
+            overridden[loop] = tuple(table.data)
+    try:
+        parsed = parse_controller_config(merged, source)
+    except ControllerConfigError as err:
+        loop, _, key = err.key.partition(".")
+        if key in overridden.get(loop, ()):
+            raise ControllerConfigError(f"estimated_state.{err.key}", err.reason, source) from err
+        if loop in overridden:
+            raise ControllerConfigError(
+                err.key, f"{err.reason} (with the [estimated_state.{loop}] overrides)", source
+            ) from err
+        raise
+    return tuple(
+        (loop, tuple((k, getattr(getattr(parsed, loop), k)) for k in keys))
+        for loop, keys in overridden.items()
+    )
 
 
 def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -> ControllerConfig:
     """Validate a parsed TOML mapping into a :class:`ControllerConfig`."""
     top = TableReader(data, "", source, ControllerConfigError)
+    top.check_keys(_TABLES)
     c = top.table("control")
     a = top.table("adaptive")
     s = top.table("solver")
@@ -310,7 +370,7 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             step=step,
         ),
         source=source,
-        estimated_state=_estimated_state(top, data, source),
+        estimated_overrides=_estimated_overrides(top, data, source),
     )
 
 

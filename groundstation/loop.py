@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from groundstation.config import TUNINGS
 from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
 from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
 from groundstation.estimation import EstimatorConfig, StateEstimator, compile_kernels
@@ -90,10 +91,6 @@ _FEED_RANK: dict[str, int] = {**dict.fromkeys(_IMU_TYPES, 0), **dict.fromkeys(_F
 
 
 # ---------------------------------------------------------------- options and result
-
-
-#: the controller tunings ``GcsOptions.tuning`` (``oat-gcs --tuning``) chooses from
-TUNINGS = ("estimated-state", "true-state")
 
 
 @dataclass(frozen=True)
@@ -700,7 +697,13 @@ class _Run:
         self.dt_s = 1.0 / self.rate_hz
         self.duration_s = options.duration_s if options.duration_s is not None else self.mission.duration_s
         base_config = load_controller_config()
-        config = base_config.for_estimated_state() if options.tuning == "estimated-state" else base_config
+        #: whether the run's tuning differs from the plain file (False: true-state asked, or a file
+        #: without an [estimated_state] table, which is warned about)
+        self.tuning_applied = options.tuning == "estimated-state" and base_config.has_estimated_state
+        if options.tuning == "estimated-state" and not base_config.has_estimated_state:
+            _log.warning("controller file %s has no [estimated_state] table: the plain tuning runs",
+                         base_config.source)  # fmt: skip
+        config = base_config.for_tuning(options.tuning)
         self.controller = make_controller(options.controller, self.vehicle, self.mission.dofs, config)
         self.controller_config = config
         if abs(self.controller.dt_s - self.dt_s) > 1e-9:
@@ -1604,8 +1607,9 @@ def run_gcs(
     run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
                   mission=options.mission, controller=options.controller)  # fmt: skip
     cc = run.controller_config
-    run.log.event(0.0, "controller_config", tuning=options.tuning, source=cc.source,
-                  inner=dataclasses.asdict(cc.inner), outer=dataclasses.asdict(cc.outer))  # fmt: skip
+    run.log.event(0.0, "controller_config", tuning=options.tuning, applied=run.tuning_applied,
+                  source=cc.source, inner=dataclasses.asdict(cc.inner),
+                  outer=dataclasses.asdict(cc.outer))  # fmt: skip
     code, reason = EXIT_OK, "completed"
     try:
         run.open()

@@ -9,6 +9,7 @@ import sys
 import time
 from typing import Any, TextIO
 
+from groundstation.config import TUNINGS
 from hil.cli_types import finite_float, int_at_least, output_dir, positive_float
 
 HELP = "run one mission offline (plant, controller, allocation in one process) and print its metrics"
@@ -69,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--tuning",
-        choices=("true-state", "estimated-state"),
+        choices=TUNINGS,
         default="true-state",
         help="controller tuning: the plain controller file, for the true state this runner feeds "
         "(default), or its [estimated_state] overrides, what oat-gcs runs over the wire",

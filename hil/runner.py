@@ -55,7 +55,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from groundstation.allocation import ThrustAllocator
-from groundstation.config import ControllerConfig, load_controller_config
+from groundstation.config import TUNINGS, ControllerConfig, load_controller_config
 from groundstation.control_types import DOF_NAMES, Controller, VehicleState
 from groundstation.controllers import make_controller
 from groundstation.metrics import (
@@ -127,8 +127,8 @@ class RunOptions:
     tuning: str = "true-state"
 
     def __post_init__(self) -> None:
-        if self.tuning not in ("true-state", "estimated-state"):
-            raise ValueError(f"tuning must be 'true-state' or 'estimated-state', got {self.tuning!r}")
+        if self.tuning not in TUNINGS:
+            raise ValueError(f"tuning must be one of {', '.join(TUNINGS)}, got {self.tuning!r}")
 
 
 @dataclass(frozen=True)
@@ -293,9 +293,7 @@ class _Unwrapper:
 
 
 def _controller_config(options: RunOptions, model_error_pct: float) -> ControllerConfig:
-    base = options.controller_config or load_controller_config()
-    if options.tuning == "estimated-state":
-        base = base.for_estimated_state()
+    base = (options.controller_config or load_controller_config()).for_tuning(options.tuning)
     return dataclasses.replace(
         base, control=dataclasses.replace(base.control, model_error_pct=model_error_pct)
     )

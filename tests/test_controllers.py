@@ -578,25 +578,35 @@ def test_inner_model_with_thrust_lag_is_the_zoh_of_the_lagged_plant(
 def test_the_estimated_state_tuning_overrides_only_its_keys() -> None:
     raw = _raw_config()
     raw.pop("estimated_state", None)
-    plain = parse_controller_config(raw)
-    assert plain.for_estimated_state() is plain  # no table: the same configuration
+    plain = parse_controller_config(raw, "test.toml")
+    assert not plain.has_estimated_state and plain.for_estimated_state() is plain  # no table: the same
     raw["estimated_state"] = {"inner": {"r2": 0.7, "thrust_lag": "command"}, "outer": {"np": 10}}
     cfg = parse_controller_config(raw, "test.toml")
     est = cfg.for_estimated_state()
-    assert (cfg.inner.r2, cfg.inner.thrust_lag) == (plain.inner.r2, plain.inner.thrust_lag)
-    assert cfg.outer.np == plain.outer.np
+    assert cfg.has_estimated_state and not est.has_estimated_state
+    assert dataclasses.replace(cfg, estimated_overrides=()) == plain  # the plain tuning is untouched
     assert (est.inner.r2, est.inner.thrust_lag, est.outer.np) == (0.7, "command", 10)
     assert dataclasses.replace(est.inner, r2=cfg.inner.r2, thrust_lag=cfg.inner.thrust_lag) == cfg.inner
-    assert est.adaptive == cfg.adaptive and est.solver == cfg.solver and est.estimated_state is None
+    assert dataclasses.replace(est.outer, np=cfg.outer.np) == cfg.outer
+    for table in ("control", "adaptive", "solver", "pid", "pid_tuning"):
+        assert getattr(est, table) == getattr(cfg, table), table
+    assert cfg.for_tuning("true-state") is cfg and cfg.for_tuning("estimated-state") == est
+    with pytest.raises(ControllerConfigError, match="must be one of"):
+        cfg.for_tuning("estimated")
+    # applied to the object's own loops: a replace of another key carries over
+    changed = dataclasses.replace(cfg, inner=dataclasses.replace(cfg.inner, np=12, nc=3))
+    assert (changed.for_estimated_state().inner.np, changed.for_estimated_state().inner.r2) == (12, 0.7)
 
 
 @pytest.mark.parametrize(
     ("override", "key", "reason"),
     [
-        ({"inner": {"r2": -1.0}}, "inner.r2", "must be > 0"),
+        ({"inner": {"r2": -1.0}}, "estimated_state.inner.r2", "must be > 0"),
         ({"inner": {"rr2": 1.0}}, "estimated_state.inner.rr2", "unknown field"),
         ({"adaptive": {"lambda": 1.0}}, "estimated_state.adaptive", "unknown field"),
-        ({"inner": {"thrust_lag": "sometimes"}}, "inner.thrust_lag", "thrust_lag|one of"),
+        ({"inner": {"thrust_lag": "sometimes"}}, "estimated_state.inner.thrust_lag", "must be one of"),
+        # a check the merge fails (the base nc 4 above the override's np 3): the base key, and why
+        ({"inner": {"np": 3}}, "inner.nc", r"<= np \(3\).*with the \[estimated_state.inner\] overrides"),
     ],
 )
 def test_a_bad_estimated_state_override_is_refused_with_its_key(
@@ -606,7 +616,17 @@ def test_a_bad_estimated_state_override_is_refused_with_its_key(
     raw["estimated_state"] = override
     with pytest.raises(ControllerConfigError, match=reason) as err:
         parse_controller_config(raw, "test.toml")
-    assert err.value.key == key
+    assert err.value.key == key, err.value
+
+
+@pytest.mark.parametrize(("table", "key"), [("", "estimated-state"), ("inner", "rr2"), ("outer", "r3")])
+def test_an_unknown_table_or_loop_key_is_refused(table: str, key: str) -> None:
+    # a misspelt [estimated-state] table or loop key would otherwise be ignored without a word
+    raw = _raw_config()
+    (raw[table] if table else raw)[key] = {"inner": {"r2": 1.0}} if not table else 1.0
+    with pytest.raises(ControllerConfigError, match="unknown field") as err:
+        parse_controller_config(raw, "test.toml")
+    assert err.value.key == (f"{table}.{key}" if table else key)
 
 
 def test_the_shipped_estimated_state_tuning_is_the_measured_one(config: ControllerConfig) -> None:

@@ -225,7 +225,8 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     assert not [e for e in events if e["name"] == "estimator_degraded"]
     # the cascade runs the controller file's estimated-state tuning (the state it gets is estimated)
     tuning = next(e for e in events if e["name"] == "controller_config")
-    assert tuning["tuning"] == "estimated-state" and tuning["source"].endswith("[estimated_state]")
+    assert tuning["tuning"] == "estimated-state" and tuning["applied"] is True
+    assert tuning["source"].endswith("[estimated_state]")
     assert tuning["inner"]["thrust_lag"] == "command" and tuning["inner"]["r2"] == 0.5
     # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
     assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
@@ -822,3 +823,10 @@ def test_an_imu_stream_switched_off_by_param_is_refused_with_its_name(bench: Ben
     result = run_gcs(options(bench, tmp_path, params={"SR0_RAW_SENS": 0.0}, predict=False))
     assert result.exit_code != EXIT_OK
     assert "SR0_RAW_SENS" in result.reason, result.reason
+
+
+def test_an_unknown_controller_tuning_is_refused(tmp_path: Path) -> None:
+    from groundstation.errors import GcsError
+
+    with pytest.raises(GcsError, match="tuning must be one of estimated-state, true-state"):
+        GcsOptions(connect="/dev/null", run_dir=tmp_path, tuning="estimated")
