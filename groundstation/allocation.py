@@ -187,8 +187,10 @@ def _build_problem(
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
-    # where the cone solver, at its 1e-10 tolerances, gives none); cut, the point moves by at most
-    # ~1e-10 |t| in residual
+    # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
+    # optimum without those directions; within the discs its residual exceeds the true optimum's by at
+    # most rcond sigma_max |rho| (~2e-9 for this vehicle: sigma_max ~2, |rho| 10 N), under the 1e-8
+    # attainability tolerance of _fast_path (a vehicle with far larger thrusters would need a smaller rcond)
     pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
     return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv)
 

@@ -10,7 +10,7 @@ from typing import Any, cast
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
@@ -413,6 +413,9 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_cone_solvers_optimum(
     angles, st.lists(st.booleans(), min_size=4, max_size=4), st.floats(-1.0, 1.0), st.integers(0, 2**31 - 1),
     st.sampled_from([None, (2, 3, 4, 5), (0, 5)]),
 )  # fmt: skip
+# two held tilts 1e-12 rad apart: numpy's default pinv cut (1e-15) inverted their 1e-12 singular value
+# and gave 0.13 N of opposing forces for a 1e-12 N request (the allocation's rcond 1e-10 since)
+@example(np.array([0.0, 0.0, 0.0, 1e-12]), [False, False, True, True], 1e-12, 0, None)
 def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with_held_tilts(
     angle_rad: np.ndarray, held: list[bool], scale: float, seed: int, dofs: tuple[int, ...] | None
 ) -> None:
@@ -445,7 +448,7 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
         np.testing.assert_allclose(null.T @ fast, 0.0, atol=1e-9 * (1.0 + float(np.linalg.norm(fast))))
     # B's condition over its nonzero singular values (a held tilt's exact zeros left out)
     sv = np.linalg.svd(p.b, compute_uv=False)
-    sv = sv[sv > 1e-12 * sv[0]]
+    sv = sv[sv > 1e-10 * sv[0]]  # the allocation's own pinv cut (allocation._build_problem)
     if sv[0] / sv[-1] > 1e6:
         return  # nearly parallel held thrusters: the cone solver's 1e-10 tolerances no longer fix y
     cones = _ConeSolver(p)
@@ -460,6 +463,7 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
     # held tilts 0.06 rad apart, sigma_min 0.04: 3e-4, hypothesis found it)
     slack = res * 5e-10 + 1e-12
     tol = max(1e-4 * (1.0 + float(np.linalg.norm(t))), 2.0 * math.sqrt(2.0 * res * slack) / float(sv[-1]))
+    assume(tol < 0.1 * float(p.rho.min()))  # beyond that the cone solver cannot pin the point at all
     np.testing.assert_allclose(fast, y_eff, atol=tol)
 
 
