@@ -454,7 +454,11 @@ def test_pseudo_inverse_point_inside_the_discs_is_the_least_squares_optimum_with
     cones = _ConeSolver(p)
     y_ls = _project_discs(p, cones.least_squares(t))
     res = float(np.linalg.norm(p.b @ y_ls - t))
-    assert attainable == (res <= 1e-8 * (1.0 + float(np.abs(t).max())) + 1e-12)  # program 2's verdict
+    # program 2's verdict, where the cone solver can give one: its residual carries ~1e-8 absolute of its
+    # own (3e-8 seen on a 5e-10 request), so a residual just above the threshold is no verdict
+    threshold = 1e-8 * (1.0 + float(np.abs(t).max())) + 1e-12
+    if not threshold < res <= threshold + 1e-7:
+        assert attainable == (res <= threshold)
     assert float(np.linalg.norm(p.b @ fast - t)) <= res + 1e-7  # the least residual over the discs
     y_eff = _project_discs(p, cones.min_effort(t, res * (1.0 + 5e-10) + 1e-12))
     # and the least effort at it: program 3's bound carries a slack (5e-10 res + 1e-12), which lets its
