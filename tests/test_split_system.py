@@ -24,6 +24,7 @@ from typing import Any
 
 import pytest
 
+from groundstation.missions import load_mission
 from hil.launcher import (
     PAPER_BANDS,
     RUNLOG_NAME,
@@ -156,10 +157,15 @@ def depth_lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, An
     return s
 
 
-def _steady(settled: dict[str, dict[str, float | None]], dof: str, band: float) -> float | None:
+def _steady(
+    settled: dict[str, dict[str, float | None]],
+    dof: str,
+    band: float,
+    duration_s: float = _LOCKSTEP_DURATION_S,
+) -> float | None:
     """The settling time into ``band`` when it leaves at least the final quarter inside it, else None."""
     t = settled[dof][f"{band:g}"]
-    return t if t is not None and t <= (1.0 - _STEADY_FRACTION) * _LOCKSTEP_DURATION_S else None
+    return t if t is not None and t <= (1.0 - _STEADY_FRACTION) * duration_s else None
 
 
 def test_depth_orientation_angles_settle_in_the_paper_band(depth_lockstep_run: dict[str, Any]) -> None:
@@ -204,13 +210,13 @@ def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20
     assert all(t is not None for t in times), times
 
 
-_PAPER_DURATION_S = 40.0  # the mission's own length, the paper's runs (Sec. IV-A)
+_PAPER_DURATION_S = load_mission("depth-orientation").duration_s  # its own length, the paper's 40 s (IV-A)
 
 _DEPTH_40_SHORTFALL = (
     "known shortfall (2026-12-12, 23:50 UTC): over the paper's 40 s the truth's depth holds the 2 % "
     "band (5 mm) for the final quarter in 5 of 10 lockstep seeds (seeds 0-4: from 37.5 / 29.85 / 4.6 / "
     "39.85 / 4.5 s; 5-9: 31.15 / 34.05 / 36.45 / 25.55 / 20.75 s): z std ~2 mm, excursions of 5.4-6.8 mm "
-    "every 10-20 s where it fails. With the true-state tuning seed 0 from 34.35 s. Tried and no better: "
+    "every 10-20 s where it fails; with the true-state tuning 2 of 10 (seed 0 from 34.35 s). No better: "
     "wrench-move weight 1.0, outer move weight 1.0, 20 Hz SCALED_PRESSURE, the estimator's pressure noise "
     "at the sensor's 20 Pa, the camera's depth de-weighted (docs/controller.md, 'Tuning for the "
     "estimated state')."
@@ -230,13 +236,14 @@ def depth_lockstep_40s_runs(tmp_path_factory: pytest.TempPathFactory) -> list[di
     return runs
 
 
-@pytest.mark.xfail(strict=True, reason=_DEPTH_40_SHORTFALL)
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=_DEPTH_40_SHORTFALL)
 def test_depth_orientation_depth_settles_in_the_paper_band_over_the_paper_40_s(
     depth_lockstep_40s_runs: list[dict[str, Any]],
 ) -> None:
     """The same 2 % band, held for the final quarter (10 s) of the paper's 40 s run, every seed 0-4."""
-    times = [r["truth"]["settled_within"]["z"][f"{PAPER_BANDS['z']:g}"] for r in depth_lockstep_40s_runs]
-    assert all(t is not None and t <= (1.0 - _STEADY_FRACTION) * _PAPER_DURATION_S for t in times), times
+    times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"], _PAPER_DURATION_S)
+             for r in depth_lockstep_40s_runs]  # fmt: skip
+    assert all(t is not None for t in times), times
 
 
 def test_the_steady_state_check_refuses_a_band_entered_at_the_end() -> None:
