@@ -161,8 +161,9 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
         cfg0 = dataclasses.replace(config, solver=dataclasses.replace(config.solver, model_update_tol=0.0))
         before = make_controller("ffampc", vehicle, dofs, cfg0, model_error_pct=20.0)
         assert isinstance(before, CascadeMPC)
-        # the inner model with the ESC thrust-lag state ([inner] thrust_lag = "command", not the
-        # shipped default): same replay, interleaved too. It decides differently (another model),
+        # the inner model with the ESC thrust-lag state ([inner] thrust_lag = "command": not the
+        # offline (true-state) default, but what oat-gcs's estimated-state tuning runs, with r2 0.5
+        # there): same replay, interleaved too. It decides differently (another model),
         # so its wrenches are not compared; the QP has the same size, the condensing twice the states.
         lag_name = "delivered" if config.inner.thrust_lag == "command" else "command"
         cfg_lag = dataclasses.replace(config, inner=dataclasses.replace(config.inner, thrust_lag=lag_name))
@@ -212,7 +213,8 @@ def measure(steps: int = 400, cvxpy_steps: int = 100) -> dict[str, Any]:
             },
             "speedup_vs_refactor_every_step": float(np.median(t_before) / np.median(t_ours)),
             "thrust_lag": {
-                "variant": f"[inner] thrust_lag = {lag_name!r} (shipped: {config.inner.thrust_lag!r})",
+                "variant": f"[inner] thrust_lag = {lag_name!r} (true-state tuning: "
+                f"{config.inner.thrust_lag!r}; oat-gcs's estimated-state tuning runs 'command')",
                 "step_us": {"median": float(np.median(t_lag)), "p99": float(np.percentile(t_lag, 99))},
                 "over_shipped": float(np.median(t_lag) / np.median(t_ours)),
             },

@@ -460,6 +460,9 @@ def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> 
         **(_relayed(duration_s, work, rtf) if compare_relays else {}),
         "rmse_truth": s.get("rmse"),
         "rmse_offline": offline.metrics.get("rmse"),
+        # the wire's oat-gcs runs the estimated-state tuning, the offline runner the true-state one
+        # (docs/controller.md, "Tuning for the estimated state")
+        "tuning": {"wire": "estimated-state", "offline": "true-state"},
     }
 
 

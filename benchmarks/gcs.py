@@ -221,6 +221,7 @@ def gcs_answer_time(
         "controller": controller,
         "board": board_mode,
         "paths": "reference" if reference else "fast",
+        "tuning": options.tuning,  # GcsOptions' default: the controller file's estimated-state keys
         "exit_code": result.exit_code,
         "reason": result.reason,
         "regrids": result.summary.get("regrids"),
