@@ -269,8 +269,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
     )
 
 
-
-
+#: the tables a controller file may hold (any other is refused: a misspelt table would be ignored)
 _TABLES = ("control", "outer", "inner", "adaptive", "solver", "pid", "pid_tuning", "estimated_state")
 
 
