@@ -714,6 +714,19 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
     return cleaned
 
 
+def check_log_dir(log_dir: Path) -> None:
+    """Refuse a log directory that already holds a run (raises LauncherError).
+
+    The plant and the board would overwrite their files, oat-gcs refuses its used run directory
+    (exit 2), and the summary would then be read from the old run's files: a new run silently
+    reported as the old one's figures, and the old run's summary overwritten.
+    """
+    names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}")
+    used = [n for n in names if (log_dir / n).exists()]
+    if used:
+        raise LauncherError(f"{log_dir}: already holds a run ({', '.join(used)}); choose another --log-dir")
+
+
 def run_up(
     config: UpConfig,
     progress: Callable[[Progress], None] | None = None,
@@ -721,8 +734,10 @@ def run_up(
 ) -> dict[str, Any]:
     """One whole run of the split system; returns the summary (also written to ``summary.json``).
 
-    ``on_started`` is called once everything runs (tests use it to inject faults).
+    ``on_started`` is called once everything runs (tests use it to inject faults). A log directory
+    that already holds a run is refused before anything starts (LauncherError, nothing written).
     """
+    check_log_dir(Path(config.log_dir))
     system = SplitSystem(config)
     gcs_code: int | None = None
     error: str | None = None

@@ -113,3 +113,21 @@ def test_up_passes_gcs_args_through_to_oat_gcs(tmp_path: Path, capsys: pytest.Ca
     err = capsys.readouterr().err
     assert code == 2, err
     assert "unrecognized arguments: --no-such-option" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("used", ["summary.json", "truth.jsonl", "gcs/run.jsonl", "gcs/telemetry.tlog"])
+def test_up_refuses_a_log_dir_that_holds_a_run(
+    used: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Before, the plant and board overwrote their files, oat-gcs refused its used directory, and the
+    # summary was read from the old run's files (and overwrote its summary): nothing may be touched.
+    old = tmp_path / "run" / used
+    old.parent.mkdir(parents=True)
+    old.write_text("the old run\n")
+    code = main(["up", "--duration", "2", "--no-plot", "--log-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert f"already holds a run ({used})" in err and "--log-dir" in err and "Traceback" not in err, err
+    assert old.read_text() == "the old run\n"
+    assert sorted(p.relative_to(tmp_path / "run").as_posix() for p in (tmp_path / "run").rglob("*")
+                  if p.is_file()) == [used]  # fmt: skip

@@ -387,7 +387,12 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the
     # controller + allocation (slew-limited on 84-96 % of the steps even on a clean radio);
     # extrapolating the state does not remove it.
-    assert ratio < 4.0 and s["rmse"]["total"] < 0.2
+    # The bound is absolute: the ratio swings with the clean run (0.0096-0.0257 in runs on one
+    # machine) and with the machine's load (7.4x, impaired 0.084, in a suite run beside a pip
+    # install on 2026-12-24; 3.0-3.7x, impaired 0.034-0.045, idle, the same hour; the worst single
+    # DOF seen, roll, 0.11 rad). A diverging attitude fails the per-DOF bound long before the total.
+    assert s["rmse"]["total"] < 0.15, s["rmse"]
+    assert max(v for k, v in s["rmse"].items() if k != "total") < 0.3, s["rmse"]
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
                      "with oat-gcs's estimated-state tuning, interleaved runs of seeds 0-2 (23:32 and "
