@@ -54,6 +54,7 @@ from hil.errors import LauncherError
 from hil.vlink import DirectPty, Impairments, VirtualNullModem
 from protocol.capture import RUNLOG_NAME, TLOG_NAME
 from protocol.errors import OatError
+from protocol.scenario import load_scenario
 
 __all__ = [
     "LauncherError",
@@ -735,9 +736,13 @@ def run_up(
     """One whole run of the split system; returns the summary (also written to ``summary.json``).
 
     ``on_started`` is called once everything runs (tests use it to inject faults). A log directory
-    that already holds a run is refused before anything starts (LauncherError, nothing written).
+    that already holds a run (LauncherError) or a mission that cannot be read (ScenarioError) is
+    refused before anything starts, nothing written.
     """
     check_log_dir(Path(config.log_dir))
+    # A bad mission is refused here, not by oat-gcs once all three processes run (ScenarioError: the
+    # field and the reason); the ground station's own parse of the file stays the full check.
+    load_scenario(config.mission)
     system = SplitSystem(config)
     gcs_code: int | None = None
     error: str | None = None

@@ -131,3 +131,21 @@ def test_up_refuses_a_log_dir_that_holds_a_run(
     assert old.read_text() == "the old run\n"
     assert sorted(p.relative_to(tmp_path / "run").as_posix() for p in (tmp_path / "run").rglob("*")
                   if p.is_file()) == [used]  # fmt: skip
+
+
+@pytest.mark.parametrize("mission", ["no-such-mission", "bad.toml"])
+def test_up_refuses_a_bad_mission_before_starting_anything(
+    mission: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = Path(__file__).parents[1] / "protocol" / "data" / "missions" / "depth-orientation.toml"
+    six_zeros = "nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]"
+    (tmp_path / "bad.toml").write_text(good.read_text().replace(six_zeros, "nu = [0.0]"))
+    run_dir = tmp_path / "run"
+    code = main(["up", "--mission", str(tmp_path / mission) if mission.endswith(".toml") else mission,
+                 "--no-plot", "--log-dir", str(run_dir)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("oat-hil up: error: ") and mission in last, last
+    assert "not a built-in mission" in last if mission == "no-such-mission" else "initial.nu" in last, last
+    assert not run_dir.exists()  # nothing started, nothing written
