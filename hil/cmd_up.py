@@ -61,7 +61,7 @@ def _fmt(x: Any, spec: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the split system once; print and write the summary."""
-    from hil.launcher import Progress, UpConfig, run_up
+    from hil.launcher import Progress, UpConfig, check_run_inputs, run_up
 
     log_dir = args.log_dir
     if log_dir is None:
@@ -88,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         relay_links=args.relay_links,
         gcs_args=tuple(args.gcs_arg),
     )
+    check_run_inputs(config)  # refused before the banner (run_up checks again: the API's callers)
     tty = sys.stderr.isatty()
     if not args.json:
         print(f"oat-hil up: {args.mission} / {args.controller}, logs in {log_dir}", file=sys.stderr)

@@ -62,6 +62,7 @@ __all__ = [
     "RunLogTail",
     "SplitSystem",
     "UpConfig",
+    "check_run_inputs",
     "gcs_supports_lockstep",
     "run_up",
 ]
@@ -722,10 +723,23 @@ def check_log_dir(log_dir: Path) -> None:
     (exit 2), and the summary would then be read from the old run's files: a new run silently
     reported as the old one's figures, and the old run's summary overwritten.
     """
-    names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}")
+    # What a run leaves (its summary, the truth, the GCS's capture and summary, the plots); the
+    # processes' stdout/stderr, board.parm and the signing key are rewritten by every run.
+    names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}",
+             f"{GCS_RUN_SUBDIR}/{SUMMARY_NAME}", "plots")  # fmt: skip
     used = [n for n in names if (log_dir / n).exists()]
     if used:
         raise LauncherError(f"{log_dir}: already holds a run ({', '.join(used)}); choose another --log-dir")
+
+
+def check_run_inputs(config: UpConfig) -> None:
+    """What ``run_up`` refuses before it starts anything: a used log directory, an unreadable mission.
+
+    The mission is read here, not first by oat-gcs once the processes run (ScenarioError: the field
+    and the reason); the ground station's own parse of the file stays the full check.
+    """
+    check_log_dir(Path(config.log_dir))
+    load_scenario(config.mission)
 
 
 def run_up(
@@ -739,10 +753,7 @@ def run_up(
     that already holds a run (LauncherError) or a mission that cannot be read (ScenarioError) is
     refused before anything starts, nothing written.
     """
-    check_log_dir(Path(config.log_dir))
-    # A bad mission is refused here, not by oat-gcs once all three processes run (ScenarioError: the
-    # field and the reason); the ground station's own parse of the file stays the full check.
-    load_scenario(config.mission)
+    check_run_inputs(config)
     system = SplitSystem(config)
     gcs_code: int | None = None
     error: str | None = None

@@ -366,7 +366,7 @@ def test_helix_over_a_clean_link_tracks(clean_helix: dict[str, Any]) -> None:
 
 
 def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_helix: dict[str, Any]) -> None:
-    """5 % loss (64-byte air frames), 30 ms latency, BER 1e-5: RMSE within 2x clean; losses counted."""
+    """5 % loss (64-byte air frames), 30 ms latency, BER 1e-5: stable, losses counted; 2x clean or xfail."""
     s = run_up(UpConfig(log_dir=tmp_path, mission="helix", duration_s=HELIX_S, plot=False, timeout_s=120.0,
                         loss=0.05, loss_block_bytes=64, latency_s=0.030, ber=1e-5))  # fmt: skip
     assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
@@ -387,18 +387,19 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the
     # controller + allocation (slew-limited on 84-96 % of the steps even on a clean radio);
     # extrapolating the state does not remove it.
-    # The bound is absolute: the ratio swings with the clean run (0.0096-0.0257 in runs on one
-    # machine) and with the machine's load (7.4x, impaired 0.084, in a suite run beside a pip
-    # install on 2026-12-24; 3.0-3.7x, impaired 0.034-0.045, idle, the same hour; the worst single
-    # DOF seen, roll, 0.11 rad). A diverging attitude fails the per-DOF bound long before the total.
+    # The bound is absolute: the ratio swings with the clean run and with the machine's load
+    # (2026-12-24, docs/controller.md "Tuning for the estimated state": this pair 3.0-3.7x idle,
+    # impaired 0.034-0.045; 7.4x, impaired 0.084, in a .ci/run beside a pip install; the worst single
+    # DOF seen in the shipped tuning, roll, 0.11 rad). One diverging DOF fails the per-DOF bound at
+    # 0.3 (the total alone would let it reach sqrt(6) x 0.15 = 0.37).
     assert s["rmse"]["total"] < 0.15, s["rmse"]
     assert max(v for k, v in s["rmse"].items() if k != "total") < 0.3, s["rmse"]
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
                      "with oat-gcs's estimated-state tuning, interleaved runs of seeds 0-2 (23:32 and "
                      "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
-                     "tuning (2.08x in the first set); 2026-12-24, 13:55 UTC: 3.23x; the radio's delay and "
-                     "losses enlarge a roll/yaw saturation cycle)")  # fmt: skip
+                     "tuning (2.08x in the first set); 2026-12-24, 13:55 UTC: 3.23x (seed 0: 3.63x); the "
+                     "delay and the losses enlarge a roll/yaw saturation cycle)")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
