@@ -729,7 +729,9 @@ def check_log_dir(log_dir: Path) -> None:
              f"{GCS_RUN_SUBDIR}/{SUMMARY_NAME}", "plots")  # fmt: skip
     used = [n for n in names if (log_dir / n).exists()]
     if used:
-        raise LauncherError(f"{log_dir}: already holds a run ({', '.join(used)}); choose another --log-dir")
+        raise LauncherError(
+            f"{log_dir}: already holds a run ({', '.join(used)}); choose another --log-dir (or remove it)"
+        )
 
 
 def check_run_inputs(config: UpConfig) -> None:
