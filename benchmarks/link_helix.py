@@ -1,0 +1,155 @@
+"""The helix over an impaired radio against a clean one, over several seeds (issue 6).
+
+``python -m benchmarks.link_helix --json [--seeds 0 1 2 3 4] [--gcs-arg=--predict]``.
+
+Issue 6 asks that with 5 % loss, 30 ms latency and a bit error rate of 1e-5 on the wireless
+link the helix stays within 2x the clean run's RMSE. One pair of real-time runs says little:
+on one machine the ratio of a single seed spans 1.9-4.4x (docs/controller.md, "Tuning for the
+estimated state"). This runs, per seed, the clean run (the baseline, measured in the same
+invocation) and then the impaired one, through ``oat-hil up``'s launcher (three processes, pty
+links, the vlink relay for the impaired radio), one at a time, and prints:
+
+- per seed: truth RMSE (total and per DOF) of both, their ratio, the GCS's losses and CRC errors;
+- the medians of both and the ratio of the medians (the figure set against the 2x target), and
+  the range of the per-seed ratios;
+- the servo gap: the share of the plant's armed steps where a servo's commanded angle is more
+  than one control period's slew from its actual angle (from the truth log's ``servo_pwm_us``
+  and ``angle_rad``): a lost setpoint leaves a servo a step behind the allocator's belief.
+
+``--gcs-arg`` passes options to oat-gcs in both runs (a variant measured against itself).
+Real-time figures move with the machine's load: the load average is printed with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.launcher import UpConfig, run_up
+from protocol.vehicle import ServoMap, load_vehicle
+
+#: the issue's impairments (issue 6, "Must show"); the loss block is the radio's air frame
+IMPAIRED: dict[str, float] = {"loss": 0.05, "loss_block_bytes": 64, "latency_s": 0.030, "ber": 1e-5}
+TARGET_RATIO = 2.0
+HELIX_S = 12.0  # the tests' duration (tests/test_split_system.py)
+DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+def servo_gap_share(truth_path: Path, servo: ServoMap, slew_step_rad: float) -> float:
+    """Share of the armed plant steps with a servo commanded more than ``slew_step_rad`` from its angle.
+
+    The command is the angle the servo's PWM at the plant asks for (``ServoMap.angle_from_pwm``:
+    trim and reversal included), the angle the plant's slew-limited servo state; steps with every
+    servo at the neutral pulse (not armed yet, failsafe) are left out.
+    """
+    neutral_us = [servo.pwm_from_angle(i, 0.0) for i in range(len(servo.trim_us))]
+    gaps = 0
+    armed = 0
+    with truth_path.open(encoding="utf-8") as f:
+        for line in f:
+            r = json.loads(line)
+            pwm, ang = r.get("servo_pwm_us"), r.get("angle_rad")
+            if pwm is None or ang is None or all(p == n for p, n in zip(pwm, neutral_us, strict=True)):
+                continue
+            armed += 1
+            if any(
+                abs(servo.angle_from_pwm(i, p) - a) > slew_step_rad
+                for i, (p, a) in enumerate(zip(pwm, ang, strict=True))
+            ):
+                gaps += 1
+    return gaps / armed if armed else math.nan
+
+
+def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[str, ...],
+         impaired: bool) -> dict[str, Any]:  # fmt: skip
+    extra: dict[str, Any] = dict(IMPAIRED) if impaired else {}
+    s = run_up(UpConfig(log_dir=work / name, mission="helix", duration_s=duration_s, seed=seed, plot=False,
+                        timeout_s=duration_s * 10 + 60.0, gcs_args=gcs_args, **extra))  # fmt: skip
+    out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": s.get("gcs_exit_code")}
+    rmse = s.get("rmse") or {}
+    out["rmse_total"] = rmse.get("total")
+    out["rmse"] = {k: rmse.get(k) for k in DOFS}
+    codec = (s.get("link") or {}).get("gcs_codec") or {}
+    out["lost"] = codec.get("lost")
+    out["crc_errors"] = codec.get("crc_errors")
+    out["truth_path"] = str(work / name / "truth.jsonl")
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true", help="the figures as JSON on stdout")
+    p.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="plant and link seeds (default 0 1 2)"
+    )
+    p.add_argument("--duration", type=float, default=HELIX_S, help=f"mission seconds (default {HELIX_S:g})")
+    p.add_argument("--gcs-arg", action="append", default=[], metavar="ARG",
+                   help="one more argument for oat-gcs in every run, repeatable")  # fmt: skip
+    args = p.parse_args()
+    if not (math.isfinite(args.duration) and args.duration > 0.0):
+        p.error(f"--duration must be > 0 s, got {args.duration}")
+    servo = load_vehicle().servo
+    # one control period's slew at the helix's 20 Hz (protocol/data/missions/helix.toml)
+    slew_step = servo.slew_rate_rad_s / 20.0
+    gcs_args = tuple(args.gcs_arg)
+    result: dict[str, Any] = {"load_average_start": os.getloadavg(), "duration_s": args.duration,
+                              "impairments": IMPAIRED, "gcs_args": list(gcs_args), "seeds": {}}  # fmt: skip
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="bench-link-helix-") as tmp:
+        work = Path(tmp)
+        for i, seed in enumerate(args.seeds):
+            row: dict[str, Any] = {}
+            for kind in ("clean", "impaired"):
+                print(f"[{i + 1}/{len(args.seeds)}] seed {seed} {kind} ({time.monotonic() - t0:.0f} s)",
+                      file=sys.stderr)  # fmt: skip
+                r = _one(work, f"{kind}-{seed}", seed, args.duration, gcs_args, kind == "impaired")
+                r["servo_gap_share"] = servo_gap_share(Path(r.pop("truth_path")), servo, slew_step)
+                row[kind] = r
+            c, m = row["clean"]["rmse_total"], row["impaired"]["rmse_total"]
+            row["ratio"] = m / c if c and m is not None else None
+            result["seeds"][str(seed)] = row
+    rows = list(result["seeds"].values())
+    ok = [
+        r
+        for r in rows
+        if r["ratio"] is not None and r["clean"]["error"] is None and r["impaired"]["error"] is None
+    ]
+    result["runs_ok"] = len(ok)
+    if ok:
+        med_c = statistics.median(r["clean"]["rmse_total"] for r in ok)
+        med_i = statistics.median(r["impaired"]["rmse_total"] for r in ok)
+        ratios = [r["ratio"] for r in ok]
+        result["median_rmse_clean"] = med_c
+        result["median_rmse_impaired"] = med_i
+        result["ratio_of_medians"] = med_i / med_c
+        result["seed_ratio_min"], result["seed_ratio_max"] = min(ratios), max(ratios)
+        result["servo_gap_share_median"] = {
+            k: statistics.median(r[k]["servo_gap_share"] for r in ok) for k in ("clean", "impaired")
+        }
+        result["target_ratio"] = TARGET_RATIO
+        result["target_met"] = bool(result["ratio_of_medians"] <= TARGET_RATIO)
+    result["wall_s"] = time.monotonic() - t0
+    result["load_average_end"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for seed, r in result["seeds"].items():
+            print(f"seed {seed}: clean {r['clean']['rmse_total']}, impaired {r['impaired']['rmse_total']}, "
+                  f"ratio {r['ratio']}")  # fmt: skip
+        if ok:
+            print(f"medians {result['median_rmse_clean']:.4f} / {result['median_rmse_impaired']:.4f} = "
+                  f"{result['ratio_of_medians']:.2f}x (per seed {result['seed_ratio_min']:.2f}-"
+                  f"{result['seed_ratio_max']:.2f}x; target {TARGET_RATIO:g}x)")  # fmt: skip
+    return 0 if len(ok) == len(rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
