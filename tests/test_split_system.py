@@ -389,8 +389,9 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     # extrapolating the state does not remove it.
     # The bound is absolute: the ratio swings with the clean run and with the machine's load
     # (2026-12-24, docs/controller.md "Tuning for the estimated state": this pair 3.0-3.7x idle,
-    # impaired 0.034-0.045; 7.4x, impaired 0.084, in a .ci/run beside a pip install; the worst single
-    # DOF seen in the shipped tuning, roll, 0.11 rad). One diverging DOF fails the per-DOF bound at
+    # impaired 0.034-0.045; 7.4x, impaired 0.084, in a .ci/run beside a pip install; the worst seen in
+    # the shipped tuning, seed 1 of benchmarks.link_helix: total 0.083, yaw 0.13 rad, roll 0.13 rad).
+    # One diverging DOF fails the per-DOF bound at
     # 0.3 (the total alone would let it reach sqrt(6) x 0.15 = 0.37).
     assert s["rmse"]["total"] < 0.15, s["rmse"]
     assert max(v for k, v in s["rmse"].items() if k != "total") < 0.3, s["rmse"]
