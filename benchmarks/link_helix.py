@@ -16,7 +16,9 @@ links, the vlink relay for the impaired radio), one at a time, and prints:
   than one control period's slew from its actual angle (from the truth log's ``servo_pwm_us``
   and ``angle_rad``): a lost setpoint leaves a servo a step behind the allocator's belief.
 
-``--gcs-arg`` passes options to oat-gcs in both runs (a variant measured against itself).
+``--gcs-arg`` passes options to oat-gcs in both runs (a variant measured against itself);
+``--loss``, ``--loss-block``, ``--latency-ms`` and ``--ber`` change the impaired run's radio (one
+impairment alone: the others 0); the 2x target is reported for the issue's set only.
 Real-time figures move with the machine's load: the load average is printed with them.
 """
 
@@ -34,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.launcher import UpConfig, run_up
+from protocol.errors import OatError
 from protocol.vehicle import ServoMap, load_vehicle
 
 #: the issue's impairments (issue 6, "Must show"); the loss block is the radio's air frame
@@ -69,8 +72,8 @@ def servo_gap_share(truth_path: Path, servo: ServoMap, slew_step_rad: float) -> 
 
 
 def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[str, ...],
-         impaired: bool) -> dict[str, Any]:  # fmt: skip
-    extra: dict[str, Any] = dict(IMPAIRED) if impaired else {}
+         impairments: dict[str, float] | None) -> dict[str, Any]:  # fmt: skip
+    extra: dict[str, Any] = dict(impairments or {})
     s = run_up(UpConfig(log_dir=work / name, mission="helix", duration_s=duration_s, seed=seed, plot=False,
                         timeout_s=duration_s * 10 + 60.0, gcs_args=gcs_args, **extra))  # fmt: skip
     out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": s.get("gcs_exit_code")}
@@ -93,15 +96,53 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=HELIX_S, help=f"mission seconds (default {HELIX_S:g})")
     p.add_argument("--gcs-arg", action="append", default=[], metavar="ARG",
                    help="one more argument for oat-gcs in every run, repeatable")  # fmt: skip
+    p.add_argument(
+        "--loss",
+        type=float,
+        default=IMPAIRED["loss"],
+        help=f"impaired run: block loss probability (default {IMPAIRED['loss']:g})",
+    )
+    p.add_argument(
+        "--loss-block",
+        type=int,
+        default=int(IMPAIRED["loss_block_bytes"]),
+        help=f"impaired run: lost block bytes (default {IMPAIRED['loss_block_bytes']:g})",
+    )
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=IMPAIRED["latency_s"] * 1e3,
+        help=f"impaired run: one-way latency (default {IMPAIRED['latency_s'] * 1e3:g} ms)",
+    )
+    p.add_argument(
+        "--ber",
+        type=float,
+        default=IMPAIRED["ber"],
+        help=f"impaired run: bit error rate (default {IMPAIRED['ber']:g})",
+    )
     args = p.parse_args()
+    impaired = {"loss": args.loss, "loss_block_bytes": args.loss_block, "latency_s": args.latency_ms / 1e3,
+                "ber": args.ber}  # fmt: skip
+    if impaired == {"loss": 0.0, "loss_block_bytes": args.loss_block, "latency_s": 0.0, "ber": 0.0}:
+        p.error("the impaired run has no impairment left (--loss, --latency-ms and --ber all 0)")
+    try:  # the radio's own checks, before the first run
+        UpConfig(log_dir=Path("."), **impaired).radio_impairments()
+    except OatError as err:
+        p.error(str(err))
     if not (math.isfinite(args.duration) and args.duration > 0.0):
         p.error(f"--duration must be > 0 s, got {args.duration}")
     servo = load_vehicle().servo
     # one control period's slew at the helix's 20 Hz (protocol/data/missions/helix.toml)
     slew_step = servo.slew_rate_rad_s / 20.0
     gcs_args = tuple(args.gcs_arg)
-    result: dict[str, Any] = {"load_average_start": os.getloadavg(), "duration_s": args.duration,
-                              "impairments": IMPAIRED, "gcs_args": list(gcs_args), "seeds": {}}  # fmt: skip
+    result: dict[str, Any] = {
+        "load_average_start": os.getloadavg(),
+        "duration_s": args.duration,
+        "impairments": impaired,
+        "issue_impairments": impaired == IMPAIRED,
+        "gcs_args": list(gcs_args),
+        "seeds": {},
+    }
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="bench-link-helix-") as tmp:
         work = Path(tmp)
@@ -110,7 +151,8 @@ def main() -> int:
             for kind in ("clean", "impaired"):
                 print(f"[{i + 1}/{len(args.seeds)}] seed {seed} {kind} ({time.monotonic() - t0:.0f} s)",
                       file=sys.stderr)  # fmt: skip
-                r = _one(work, f"{kind}-{seed}", seed, args.duration, gcs_args, kind == "impaired")
+                r = _one(work, f"{kind}-{seed}", seed, args.duration, gcs_args,
+                         impaired if kind == "impaired" else None)  # fmt: skip
                 r["servo_gap_share"] = servo_gap_share(Path(r.pop("truth_path")), servo, slew_step)
                 row[kind] = r
             c, m = row["clean"]["rmse_total"], row["impaired"]["rmse_total"]
@@ -135,7 +177,10 @@ def main() -> int:
             k: statistics.median(r[k]["servo_gap_share"] for r in ok) for k in ("clean", "impaired")
         }
         result["target_ratio"] = TARGET_RATIO
-        result["target_met"] = bool(result["ratio_of_medians"] <= TARGET_RATIO)
+        # the target is the issue's, for the issue's impairments only
+        result["target_met"] = (
+            bool(result["ratio_of_medians"] <= TARGET_RATIO) if impaired == IMPAIRED else None
+        )
     result["wall_s"] = time.monotonic() - t0
     result["load_average_end"] = os.getloadavg()
     if args.json:
