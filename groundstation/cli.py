@@ -158,6 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(measured worse over the wire, see docs/groundstation.md)",
     )
     p.add_argument(
+        "--stale-step",
+        choices=("held", "extrapolated"),
+        default="extrapolated",
+        help="real time: a control step with no IMU sample since the one before (lost on the radio) "
+        "gets the last two states fed to the controller carried one period on (extrapolated, default) "
+        "or the estimator's last state (held); see docs/groundstation.md",
+    )
+    p.add_argument(
         "--tuning",
         choices=TUNINGS,
         default="estimated-state",
@@ -221,6 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             event_driven=not args.timer_driven,
             skip_slew_limited=args.adapt_skip_slew,
             tuning=args.tuning,
+            stale_step=args.stale_step,
         )
         result = run_gcs(options, stop=stop)
     except (OatError, OSError, ValueError) as err:

@@ -157,8 +157,16 @@ class GcsOptions:
     #: overrides: what this process feeds the cascade) or "true-state" (the plain file, the offline
     #: runner's default; docs/controller.md, "Tuning for the estimated state")
     tuning: str = "estimated-state"
+    #: real time: a step with no IMU sample since the step before (its SCALED_IMU lost on the radio)
+    #: gets the state "extrapolated" one period on from the last two states fed to the controller
+    #: (the incremental MPCs then see a one-period increment, not none and a double one on the next
+    #: step) or "held" (the estimator's last, as before 2026-12-24). Measured on the impaired helix,
+    #: ten seeds (benchmarks.link_helix): impaired RMSE median 0.0469 -> 0.0312 (docs/groundstation.md)
+    stale_step: str = "extrapolated"
 
     def __post_init__(self) -> None:
+        if self.stale_step not in ("held", "extrapolated"):
+            raise GcsError(f"--stale-step must be 'held' or 'extrapolated', got {self.stale_step!r}")
         if self.tuning not in TUNINGS:
             raise GcsError(f"tuning must be one of {', '.join(TUNINGS)}, got {self.tuning!r}")
         if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
@@ -633,6 +641,49 @@ class _Unwrap:
         return e
 
 
+def extrapolated(older: VehicleState, newer: VehicleState, dt_s: float) -> VehicleState:
+    """``newer`` carried one period ``dt_s`` on along the line through ``older`` (angles wrapped)."""
+    d_eta = newer.eta - older.eta
+    d_eta[3:] = (d_eta[3:] + math.pi) % (2.0 * math.pi) - math.pi
+    eta = newer.eta + d_eta
+    eta[3:] = (eta[3:] + math.pi) % (2.0 * math.pi) - math.pi
+    return VehicleState(t_s=newer.t_s + dt_s, eta=eta, nu=2.0 * newer.nu - older.nu)
+
+
+class StaleSteps:
+    """Real time: the state for a control step that has no IMU sample since the step before.
+
+    The incremental MPCs take the state's increment over the period as their input: a step on the
+    estimator's last state again (its SCALED_IMU lost on the radio) shows them an increment of zero,
+    and the next step one of two periods. With ``extrapolate`` such a step gets the last two states
+    fed to the controller carried one period on instead, for at most ``max_extrapolated`` steps in a
+    row (a lost sample or two); a longer silence gets the last state held, as without it (a line
+    through two samples is no model of a vehicle for long, and the link checks end such a run).
+    """
+
+    def __init__(self, dt_s: float, *, extrapolate: bool, max_extrapolated: int = 2) -> None:
+        self.dt_s = dt_s
+        self.extrapolate = extrapolate
+        self.max_extrapolated = max_extrapolated
+        self.stale_steps = 0  # steps with no new sample (counted in either mode)
+        self.extrapolated_steps = 0
+        self._run = 0  # stale steps in a row
+        self._fed: list[tuple[float | None, VehicleState]] = []  # the last two (IMU time, state fed)
+
+    def state_for_step(self, imu_t: float | None, est: VehicleState) -> VehicleState:
+        """The state to feed for a step whose newest IMU sample is at ``imu_t`` (``est``: the estimate)."""
+        if self._fed and self._fed[-1][0] == imu_t:
+            self.stale_steps += 1
+            self._run += 1
+            if self.extrapolate and len(self._fed) == 2 and self._run <= self.max_extrapolated:
+                est = extrapolated(self._fed[0][1], self._fed[1][1], self.dt_s)
+                self.extrapolated_steps += 1
+        else:
+            self._run = 0
+        self._fed = [*self._fed[-1:], (imu_t, est)]
+        return est
+
+
 def _full_wrench(wrench: Any, dofs: Sequence[int]) -> FloatArray:
     w = np.asarray(wrench, dtype=np.float64).ravel()
     if w.shape == (6,):
@@ -775,6 +826,8 @@ class _Run:
         self._answer_s = 1.5e-3
         self.horizons_s: list[float] = []  # the prediction horizon of each predicted step
         self.unpredicted_steps = 0  # predict on, but no downlink measurement (yet) or no board time
+        # real time: steps with no IMU sample since the step before (options.stale_step)
+        self._stale = StaleSteps(self.dt_s, extrapolate=options.stale_step == "extrapolated")
         self._prev_state_t: float | None = None  # the previous step's sample time (local clock)
         self.stale_periods = 0  # real time: periods without a fresh sample at one end (a lost sample)
 
@@ -1295,6 +1348,8 @@ class _Run:
         imu_age = tick_start - imu_t if imu_t is not None else math.inf
         if imu_age > self.options.link_timeout_s:
             raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
+        if predicted is None:
+            est = self._stale.state_for_step(imu_t, est)
         # the answer first: the health report (for the logs) after the setpoint has gone
         self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window,
                    predicted=predicted, horizon_s=horizon_s)  # fmt: skip
@@ -1667,6 +1722,8 @@ def run_gcs(
             predict_s=_percentiles(run.horizons_s),
             unpredicted_steps=run.unpredicted_steps,
             stale_periods=run.stale_periods,
+            stale_steps=run._stale.stale_steps,
+            extrapolated_steps=run._stale.extrapolated_steps,
             timesync_answers=run.board.downlink.answers if run.board is not None else 0,
             mission=run.mission.name,
             controller=options.controller,

@@ -507,8 +507,11 @@ def test_the_timer_keeps_the_control_rate_when_the_stream_stops(bench: Bench, tm
     bench.ticking.set()
     assert result.exit_code == EXIT_LINK_LOST, result.reason
     assert result.summary["timer_ticks"] >= 10  # about 1 s of 20 Hz steps without a sample
-    # each of those periods ends on the last state again: counted as stale
-    assert result.summary["stale_periods"] >= result.summary["timer_ticks"]
+    # each of those steps has no new sample: counted as stale; the first two of the silence get the
+    # last two states carried on (--stale-step extrapolated), the rest the last state held
+    assert result.summary["stale_steps"] >= result.summary["timer_ticks"]
+    assert result.summary["extrapolated_steps"] >= 1
+    assert result.summary["stale_periods"] >= result.summary["timer_ticks"] - 2
 
 
 @pytest.mark.integration
@@ -830,3 +833,39 @@ def test_an_unknown_controller_tuning_is_refused(tmp_path: Path) -> None:
 
     with pytest.raises(GcsError, match="tuning must be one of estimated-state, true-state"):
         GcsOptions(connect="/dev/null", run_dir=tmp_path, tuning="estimated")
+
+
+def test_a_step_without_a_new_sample_gets_the_last_two_states_carried_on_for_two_steps_at_most() -> None:
+    from groundstation.control_types import VehicleState
+    from groundstation.loop import StaleSteps
+
+    def st(t: float, x: float, yaw: float, u: float) -> VehicleState:
+        eta = np.array([x, 0.0, 1.0, 0.0, 0.0, yaw])
+        return VehicleState(t_s=t, eta=eta, nu=np.array([u, 0.0, 0.0, 0.0, 0.0, 0.5]))
+
+    s = StaleSteps(0.05, extrapolate=True)
+    a, b = st(0.00, 0.0, 3.10, 0.10), st(0.05, 0.01, 3.13, 0.12)
+    assert s.state_for_step(0.00, a) is a and s.state_for_step(0.05, b) is b  # fresh: as given
+    c = s.state_for_step(0.05, b)  # no sample since the step before: one period on
+    assert c.t_s == pytest.approx(0.10)
+    assert c.eta[0] == pytest.approx(0.02) and c.nu[0] == pytest.approx(0.14)
+    assert c.eta[5] == pytest.approx(3.16 - 2.0 * math.pi)  # through +-pi, wrapped
+    d = s.state_for_step(0.05, b)  # again: on from (b, c)
+    assert d.eta[0] == pytest.approx(0.03) and d.nu[0] == pytest.approx(0.16)
+    assert s.state_for_step(0.05, b) is b  # a third in a row: held
+    assert (s.stale_steps, s.extrapolated_steps) == (3, 2)
+    e = st(0.20, 0.04, 3.0, 0.2)
+    assert s.state_for_step(0.20, e) is e  # a sample again: as given, the run of stale steps over
+    assert s.state_for_step(0.20, e).eta[0] == pytest.approx(0.04 + 0.03)  # on from (b held, e)
+
+    held = StaleSteps(0.05, extrapolate=False)
+    held.state_for_step(0.0, a)
+    held.state_for_step(0.05, b)
+    assert held.state_for_step(0.05, b) is b and (held.stale_steps, held.extrapolated_steps) == (1, 0)
+
+
+def test_an_unknown_stale_step_mode_is_refused(tmp_path: Path) -> None:
+    from groundstation.errors import GcsError
+
+    with pytest.raises(GcsError, match="--stale-step must be 'held' or 'extrapolated'"):
+        GcsOptions(connect="/dev/null", run_dir=tmp_path, stale_step="predicted")
