@@ -1348,8 +1348,12 @@ class _Run:
         imu_age = tick_start - imu_t if imu_t is not None else math.inf
         if imu_age > self.options.link_timeout_s:
             raise LinkLostError(f"no sensor data from the board for {imu_age:.1f} s")
+        # every step goes through the bookkeeping (so its last two states are consecutive steps'),
+        # its state only where the step is not predicted; the run log's estimate record of such a
+        # step is the state the controller was given
+        fed = self._stale.state_for_step(imu_t, est)
         if predicted is None:
-            est = self._stale.state_for_step(imu_t, est)
+            est = fed
         # the answer first: the health report (for the logs) after the setpoint has gone
         self._step(k, k * self.dt_s, est, None, tick_start, time_usec=None, window=window,
                    predicted=predicted, horizon_s=horizon_s)  # fmt: skip
