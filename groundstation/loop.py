@@ -161,7 +161,7 @@ class GcsOptions:
     #: gets the state "extrapolated" one period on from the last two states fed to the controller
     #: (the incremental MPCs then see a one-period increment, not none and a double one on the next
     #: step) or "held" (the estimator's last, as before 2026-12-24). Measured on the impaired helix,
-    #: ten seeds (benchmarks.link_helix): impaired RMSE median 0.0469 -> 0.0312 (docs/groundstation.md)
+    #: fifteen seeds (benchmarks.link_helix): impaired RMSE median 0.0465 -> 0.0342 (docs/groundstation.md)
     stale_step: str = "extrapolated"
 
     def __post_init__(self) -> None:

@@ -399,8 +399,8 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
                      "with oat-gcs's estimated-state tuning, interleaved runs of seeds 0-2 (23:32 and "
                      "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
-                     "tuning (2.08x in the first set); 2026-12-24, benchmarks.link_helix over ten seeds: "
-                     "3.53x, and 2.03x with oat-gcs --stale-step extrapolated (the default since), seed 0 "
+                     "tuning (2.08x in the first set); 2026-12-24, benchmarks.link_helix over fifteen "
+                     "seeds: 3.53x held, 2.35x with oat-gcs --stale-step extrapolated (the default), seed 0 "
                      "1.72x; docs/groundstation.md 'A step without a new sample')")  # fmt: skip
 
 
