@@ -37,13 +37,13 @@ from typing import Any
 
 from hil.launcher import UpConfig, run_up
 from protocol.errors import OatError
+from protocol.scenario import DOF_NAMES, load_scenario
 from protocol.vehicle import ServoMap, load_vehicle
 
 #: the issue's impairments (issue 6, "Must show"); the loss block is the radio's air frame
 IMPAIRED: dict[str, float] = {"loss": 0.05, "loss_block_bytes": 64, "latency_s": 0.030, "ber": 1e-5}
 TARGET_RATIO = 2.0
 HELIX_S = 12.0  # the tests' duration (tests/test_split_system.py)
-DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
 
 
 def servo_gap_share(truth_path: Path, servo: ServoMap, slew_step_rad: float) -> float:
@@ -79,7 +79,7 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": s.get("gcs_exit_code")}
     rmse = s.get("rmse") or {}
     out["rmse_total"] = rmse.get("total")
-    out["rmse"] = {k: rmse.get(k) for k in DOFS}
+    out["rmse"] = {k: rmse.get(k) for k in DOF_NAMES}
     codec = (s.get("link") or {}).get("gcs_codec") or {}
     out["lost"] = codec.get("lost")
     out["crc_errors"] = codec.get("crc_errors")
@@ -123,7 +123,7 @@ def main() -> int:
     args = p.parse_args()
     impaired = {"loss": args.loss, "loss_block_bytes": args.loss_block, "latency_s": args.latency_ms / 1e3,
                 "ber": args.ber}  # fmt: skip
-    if impaired == {"loss": 0.0, "loss_block_bytes": args.loss_block, "latency_s": 0.0, "ber": 0.0}:
+    if args.loss == 0.0 and args.latency_ms == 0.0 and args.ber == 0.0:
         p.error("the impaired run has no impairment left (--loss, --latency-ms and --ber all 0)")
     try:  # the radio's own checks, before the first run
         UpConfig(log_dir=Path("."), **impaired).radio_impairments()
@@ -132,8 +132,7 @@ def main() -> int:
     if not (math.isfinite(args.duration) and args.duration > 0.0):
         p.error(f"--duration must be > 0 s, got {args.duration}")
     servo = load_vehicle().servo
-    # one control period's slew at the helix's 20 Hz (protocol/data/missions/helix.toml)
-    slew_step = servo.slew_rate_rad_s / 20.0
+    slew_step = servo.slew_rate_rad_s / load_scenario("helix").control_rate_hz  # one control period's
     gcs_args = tuple(args.gcs_arg)
     result: dict[str, Any] = {
         "load_average_start": os.getloadavg(),

@@ -42,6 +42,7 @@ from groundstation.config import TUNINGS
 from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
 from groundstation.errors import BoardDisarmedError, GcsError, LinkLostError
 from groundstation.estimation import EstimatorConfig, StateEstimator, compile_kernels
+from groundstation.metrics import wrap_angle
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TelemetryError, TlogWriter
 from protocol.budget import BITS_PER_BYTE, frame_bytes
@@ -644,9 +645,9 @@ class _Unwrap:
 def extrapolated(older: VehicleState, newer: VehicleState, dt_s: float) -> VehicleState:
     """``newer`` carried one period ``dt_s`` on along the line through ``older`` (angles wrapped)."""
     d_eta = newer.eta - older.eta
-    d_eta[3:] = (d_eta[3:] + math.pi) % (2.0 * math.pi) - math.pi
+    d_eta[3:] = wrap_angle(d_eta[3:])
     eta = newer.eta + d_eta
-    eta[3:] = (eta[3:] + math.pi) % (2.0 * math.pi) - math.pi
+    eta[3:] = wrap_angle(eta[3:])
     return VehicleState(t_s=newer.t_s + dt_s, eta=eta, nu=2.0 * newer.nu - older.nu)
 
 
