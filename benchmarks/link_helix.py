@@ -152,7 +152,12 @@ def main() -> int:
                       file=sys.stderr)  # fmt: skip
                 r = _one(work, f"{kind}-{seed}", seed, args.duration, gcs_args,
                          impaired if kind == "impaired" else None)  # fmt: skip
-                r["servo_gap_share"] = servo_gap_share(Path(r.pop("truth_path")), servo, slew_step)
+                truth = Path(r.pop("truth_path"))
+                # a run that ended before the plant wrote its truth (oat-gcs refused to start, say)
+                # is kept with its error; the other seeds still run
+                r["servo_gap_share"] = servo_gap_share(truth, servo, slew_step) if truth.exists() else None
+                if r["error"] is None and not truth.exists():
+                    r["error"] = f"no truth log ({truth.name})"
                 row[kind] = r
             c, m = row["clean"]["rmse_total"], row["impaired"]["rmse_total"]
             row["ratio"] = m / c if c and m is not None else None

@@ -110,6 +110,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="board silence that ends a run as link loss (default 3 s)",
     )
     p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="wait for each answer to a parameter read or set or a command (default 1 s)",
+    )
+    p.add_argument(
+        "--command-retries",
+        type=int,
+        default=5,
+        metavar="N",
+        help="tries of each parameter read or set and command before giving up (default 5; "
+        "a lossy radio loses requests and answers)",
+    )
+    p.add_argument(
         "--ready-timeout",
         type=float,
         default=10.0,
@@ -221,6 +236,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             heartbeat_timeout_s=args.heartbeat_timeout,
             link_timeout_s=args.link_timeout,
             ready_timeout_s=args.ready_timeout,
+            command_timeout_s=args.command_timeout,
+            command_retries=args.command_retries,
             status=not args.no_status,
             lockstep=args.lockstep,
             predict=args.predict,

@@ -115,7 +115,11 @@ class GcsOptions:
     ready_timeout_s: float = 10.0
     link_timeout_s: float = 3.0
     command_timeout_s: float = 1.0
-    command_retries: int = 3
+    #: tries of each start-up parameter read or set and command (one timeout each): a request and
+    #: its answer each cross the radio, so on the issue-6 radio (5 % of 64-byte blocks lost, BER
+    #: 1e-5) about one try in seven fails; with 3 tries one start in ~25 failed on an unanswered
+    #: parameter (ten reads and sets), with 5 about one in 10 000 would
+    command_retries: int = 5
     status: bool = True
     #: real time: give the controller the state extrapolated to the instant its setpoint takes
     #: effect at the board (sample age + answer time + downlink), with the downlink MEASURED
@@ -176,6 +180,8 @@ class GcsOptions:
             raise GcsError(f"--rate must be in 0.5..100 Hz, got {self.rate_hz}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
             raise GcsError(f"--duration must be > 0 s, got {self.duration_s}")
+        if not 1 <= self.command_retries <= 100:
+            raise GcsError(f"--command-retries must be in 1..100, got {self.command_retries}")
         for name in (
             "heartbeat_timeout_s",
             "ready_timeout_s",

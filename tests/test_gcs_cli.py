@@ -29,3 +29,18 @@ def test_the_older_spellings_still_parse() -> None:
         ["--connect", "tcp:127.0.0.1:5760", "--camera", "udpin:1.2.3.4:1", "--run-dir", "d"]
     )
     assert args.camera == "udpin:1.2.3.4:1" and args.run_dir == Path("d")
+
+
+def test_command_retries_and_timeout_reach_the_options_and_nonsense_is_refused(tmp_path: Path) -> None:
+    import pytest
+
+    from groundstation.errors import GcsError
+    from groundstation.loop import GcsOptions
+
+    args = build_parser().parse_args(["--connect", "/dev/ttyUSB0", "--command-retries", "8",
+                                      "--command-timeout", "0.5"])  # fmt: skip
+    assert args.command_retries == 8 and args.command_timeout == 0.5
+    defaults = build_parser().parse_args(["--connect", "/dev/ttyUSB0"])
+    assert defaults.command_retries == GcsOptions(connect="x", run_dir=tmp_path).command_retries == 5
+    with pytest.raises(GcsError, match=r"--command-retries must be in 1\.\.100, got 0"):
+        GcsOptions(connect="x", run_dir=tmp_path, command_retries=0)
