@@ -117,8 +117,9 @@ class GcsOptions:
     command_timeout_s: float = 1.0
     #: tries of each start-up parameter read or set and command (one timeout each): a request and
     #: its answer each cross the radio, so on the issue-6 radio (5 % of 64-byte blocks lost, BER
-    #: 1e-5) about one try in seven fails; with 3 tries one start in ~25 failed on an unanswered
-    #: parameter (ten reads and sets), with 5 about one in 10 000 would
+    #: 1e-5) about one try in six or seven fails (0.95^1.7 x 0.995 a ~45-byte frame, squared);
+    #: with 3 tries ~4e-3 an operation, one start in ~25 (ten reads and sets), with 5 ~1e-4,
+    #: one start in ~1000
     command_retries: int = 5
     status: bool = True
     #: real time: give the controller the state extrapolated to the instant its setpoint takes
