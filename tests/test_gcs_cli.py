@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from groundstation.cli import build_parser
+from groundstation.errors import GcsError
+from groundstation.loop import GcsOptions
 
 
 def test_the_documented_spellings_parse() -> None:
@@ -32,11 +36,6 @@ def test_the_older_spellings_still_parse() -> None:
 
 
 def test_command_retries_and_timeout_reach_the_options_and_nonsense_is_refused(tmp_path: Path) -> None:
-    import pytest
-
-    from groundstation.errors import GcsError
-    from groundstation.loop import GcsOptions
-
     args = build_parser().parse_args(["--connect", "/dev/ttyUSB0", "--command-retries", "8",
                                       "--command-timeout", "0.5"])  # fmt: skip
     assert args.command_retries == 8 and args.command_timeout == 0.5
