@@ -13,6 +13,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from hil.cli_types import positive_float
+
 HELP = "the plant on the vehicle bus: PWM in, IMU/pressure/mag/ESC status out, camera fixes to the GCS"
 
 
@@ -33,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mission", default=None, metavar="NAME_OR_FILE", help="initial state, duration and disturbance"
     )
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="plant seconds to run")
+    parser.add_argument(
+        "--duration", type=positive_float, default=None, metavar="S", help="plant seconds to run"
+    )
     parser.add_argument("--seed", type=int, default=None, help="seed of the sensor noise and disturbances")
     parser.add_argument("--log", type=Path, default=None, metavar="FILE", help="truth log, JSON lines")
     parser.add_argument(
@@ -92,6 +96,7 @@ def scenario_from_mission(name_or_path: str, vehicle: Any, seed: int | None) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Run the plant node until its duration has passed or SIGINT/SIGTERM."""
+    from hil.errors import PlantNodeConfigError
     from hil.plant import PlantConfig
     from hil.plant_node import PlantNode, PlantNodeConfig, open_truth_log
     from protocol.canbus import bus_from_args
@@ -123,7 +128,12 @@ def run(args: argparse.Namespace) -> int:
             vision = open_link(args.vision) if args.vision is not None else None
             if vision is not None:
                 stack.callback(vision.close)
-            truth = open_truth_log(args.log) if args.log is not None else None
+            try:
+                truth = open_truth_log(args.log) if args.log is not None else None
+            except OSError as err:
+                raise PlantNodeConfigError(
+                    f"--log {args.log}: cannot write the truth log: {err.strerror}"
+                ) from err
             if truth is not None:
                 stack.enter_context(truth)
             node = PlantNode(

@@ -47,3 +47,7 @@ class LockstepTimeoutError(PlantError, TimeoutError):
 
 class LauncherError(HilError, RuntimeError):
     """The split system could not be started, or a run could not go on (``oat-hil up``)."""
+
+
+class RunnerError(HilError, ValueError):
+    """An offline run (``oat-hil run``, ``oat-hil paper``) cannot be set up: an option out of range."""

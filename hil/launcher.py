@@ -725,6 +725,8 @@ def check_log_dir(log_dir: Path) -> None:
     """
     # What a run leaves (its summary, the truth, the GCS's capture and summary, the plots); the
     # processes' stdout/stderr, board.parm and the signing key are rewritten by every run.
+    if log_dir.exists() and not log_dir.is_dir():
+        raise LauncherError(f"{log_dir}: exists and is not a directory; choose another --log-dir")
     names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}",
              f"{GCS_RUN_SUBDIR}/{SUMMARY_NAME}", "plots")  # fmt: skip
     used = [n for n in names if (log_dir / n).exists()]

@@ -80,6 +80,7 @@ from hil.dynamics import (
     plant_model,
     wave_amplitude_from_pose,
 )
+from hil.errors import RunnerError
 from hil.plant import Plant, PlantConfig, PlantState
 from protocol.vehicle import EscCurve, ServoMap, VehicleDescription, load_vehicle
 
@@ -418,7 +419,7 @@ def run_mission(
     ``controller`` replaces the one ``make_controller`` would build (same step contract).
     """
     if controller is None and options.controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {options.controller!r}")
+        raise RunnerError(f"controller must be one of {', '.join(CONTROLLERS)}, got {options.controller!r}")
     veh = vehicle or load_vehicle()
     dist_on = mission.disturbance.enabled if options.disturbance is None else options.disturbance
     model_error = mission.model_error_pct if options.model_error_pct is None else options.model_error_pct
@@ -426,10 +427,15 @@ def run_mission(
     dt_ctrl = mission.control_dt_s
     n_sub = round(dt_ctrl / options.plant_dt_s)
     if n_sub < 1 or abs(n_sub * options.plant_dt_s - dt_ctrl) > 1e-9:
-        raise ValueError(
+        raise RunnerError(
             f"control period {dt_ctrl} s is not a multiple of the plant step {options.plant_dt_s}"
         )
     n_steps = round(duration / dt_ctrl)
+    if n_steps < 1:  # (no step, no metric: the summary's means would be of nothing)
+        raise RunnerError(
+            f"duration {duration:g} s is shorter than one control period ({dt_ctrl:g} s at "
+            f"{1.0 / dt_ctrl:g} Hz): nothing to run"
+        )
 
     model = plant_model(veh, neutral_buoyancy=True)
     plant_cfg, initial = plant_setup(mission, veh, dist_on, options.seed, options.plant_dt_s)

@@ -149,3 +149,36 @@ def test_up_refuses_a_bad_mission_before_starting_anything(
     assert last.startswith("oat-hil up: error: ") and mission in last, last
     assert "not a built-in mission" in last if mission == "no-such-mission" else "initial.nu" in last, last
     assert not run_dir.exists()  # nothing started, nothing written
+
+
+def test_up_refuses_a_log_dir_that_is_a_file(blocked: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["up", "--duration", "2", "--no-plot", "--log-dir", str(blocked.parent)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.endswith("exists and is not a directory; choose another --log-dir"), err
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "0", "-1"])
+def test_plant_duration_must_be_finite_and_positive(value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, last = _usage_error(["plant", "--can", "virtual:p", "--duration", value], capsys)
+    assert code == 2 and "argument --duration" in last, last
+
+
+def test_plant_truth_log_that_cannot_be_written(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for bad in (tmp_path, tmp_path / "missing" / "truth.jsonl"):
+        assert main(["plant", "--can", f"virtual:p-{bad.name}", "--duration", "0.1", "--log", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err, err
+        assert f"--log {bad}: cannot write the truth log" in err.strip().splitlines()[-1], err
+
+
+@pytest.mark.parametrize("command", ["run", "paper"])
+def test_a_run_shorter_than_one_control_period_is_refused(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    paper = ["paper", "--out", str(tmp_path / "p"), "--controllers", "pid"]
+    argv = ["run", "sine"] if command == "run" else paper
+    assert main([*argv, "--no-progress", "--duration", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "shorter than one control period (0.05 s at 20 Hz)" in err, err

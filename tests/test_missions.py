@@ -194,6 +194,10 @@ def test_bad_files_are_refused_with_location(tmp_path: Path) -> None:
     notable.write_text("[1, 2]", encoding="utf-8")
     with pytest.raises(MissionError, match="expected a table"):
         load_mission(notable)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(bytes(range(128, 256)))
+    with pytest.raises(MissionError, match=r"binary\.toml: <file>: not UTF-8 text \(byte 0\)"):
+        load_mission(binary)
 
 
 @pytest.mark.parametrize("name", BUILTIN_MISSIONS)
