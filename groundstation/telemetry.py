@@ -56,6 +56,7 @@ __all__ = [
     "field_names",
     "flatten",
     "frame_info",
+    "gcs_system_id_of",
     "group_by_kind",
     "iter_messages",
     "load_summary",
@@ -63,6 +64,7 @@ __all__ = [
     "read_runlog",
     "read_tlog",
     "tracking_errors",
+    "vector_series",
     "write_summary",
 ]
 
@@ -558,14 +560,26 @@ def _stats(values: Iterable[float | None]) -> dict[str, float | int | None]:
     }
 
 
-def _series(records: Sequence[Mapping[str, Any]], key: str, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Times and rows of a vector field (rows with a missing/short value become NaN)."""
-    t = np.array([r["t_s"] if r.get("t_s") is not None else math.nan for r in records], dtype=np.float64)
-    rows = np.full((len(records), width), math.nan)
-    for i, r in enumerate(records):
-        v = r.get(key)
-        if isinstance(v, list) and len(v) >= width:
-            rows[i] = [math.nan if x is None else x for x in v[:width]]
+def _number(x: Any) -> float:
+    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
+
+
+def vector_series(
+    records: Sequence[Mapping[str, Any]], key: str, width: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Times and rows of a vector field of run-log records, as float arrays.
+
+    ``width`` None: the longest row's. A missing or non-numeric time, or an entry that is not
+    a number (None, a string: a hand-edited or foreign log), becomes NaN, and so does a row
+    shorter than ``width`` in full; callers skip the NaNs.
+    """
+    t = np.array([_number(r.get("t_s")) for r in records], dtype=np.float64)
+    lists = [v if isinstance(v := r.get(key), list) else [] for r in records]
+    n = max((len(v) for v in lists), default=0) if width is None else width
+    rows = np.full((len(records), n), math.nan)
+    for i, v in enumerate(lists):
+        if len(v) >= n:
+            rows[i] = [_number(x) for x in v[:n]]
     return t, rows
 
 
@@ -578,8 +592,8 @@ def tracking_errors(contents: RunLogContents) -> tuple[np.ndarray, np.ndarray, l
     ests = contents.of_kind("estimate")
     if not refs or len(ests) < 1:
         return np.zeros(0), np.zeros((0, 6)), []
-    t_r, eta_r = _series(refs, "eta", 6)
-    t_e, eta_e = _series(ests, "eta", 6)
+    t_r, eta_r = vector_series(refs, "eta", 6)
+    t_e, eta_e = vector_series(ests, "eta", 6)
     order = np.argsort(t_e, kind="stable")
     t_e, eta_e = t_e[order], eta_e[order]
     err = np.full_like(eta_r, math.nan)
@@ -650,6 +664,12 @@ def _tlog_summary(tlog: TlogContents, gcs_system_id: int) -> dict[str, Any]:
     }
 
 
+def gcs_system_id_of(runlog: RunLogContents) -> int:
+    """The ground station's MAVLink system id of a run: its ``run_start`` event's, else 255."""
+    start = next((r for r in runlog.of_kind("event") if r.get("name") == "run_start"), None)
+    return int(start.get("gcs_system_id", DEFAULT_GCS_SYSTEM_ID)) if start else DEFAULT_GCS_SYSTEM_ID
+
+
 def build_summary(run_dir: str | Path, *, gcs_system_id: int | None = None) -> dict[str, Any]:
     """Summarise a run directory from its files (either file may be missing).
 
@@ -663,10 +683,7 @@ def build_summary(run_dir: str | Path, *, gcs_system_id: int | None = None) -> d
         read_runlog(run / RUNLOG_NAME) if (run / RUNLOG_NAME).exists() else RunLogContents([], False, 0)
     )
     if gcs_system_id is None:
-        start = next((r for r in contents.of_kind("event") if r.get("name") == "run_start"), None)
-        gcs_system_id = (
-            int(start.get("gcs_system_id", DEFAULT_GCS_SYSTEM_ID)) if start else DEFAULT_GCS_SYSTEM_ID
-        )
+        gcs_system_id = gcs_system_id_of(contents)
     summary["gcs_system_id"] = gcs_system_id
     kinds = Counter(str(r["kind"]) for r in contents.records)
     summary["records"] = {k: kinds.get(k, 0) for k in RECORD_KINDS}

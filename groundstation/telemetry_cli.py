@@ -13,7 +13,6 @@ import argparse
 import csv
 import json
 import logging
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -24,17 +23,21 @@ import numpy as np
 from groundstation.control_types import DOF_NAMES
 from groundstation.telemetry import (
     RUNLOG_NAME,
+    SUMMARY_NAME,
     TLOG_NAME,
     RunLogContents,
     TlogContents,
     build_summary,
     field_names,
     flatten,
+    gcs_system_id_of,
     group_by_kind,
     iter_messages,
+    load_summary,
     read_runlog,
     read_tlog,
     tracking_errors,
+    vector_series,
     write_summary,
 )
 from protocol.cli_support import add_verbose_argument, setup_logging
@@ -62,11 +65,25 @@ def _load(run_dir: Path) -> tuple[RunLogContents, TlogContents]:
 # ---------------------------------------------------------------- summary
 
 
+def _existing_summary(run_dir: Path) -> dict[str, Any]:
+    """The run directory's summary.json, or {} when it is missing or unreadable (said so)."""
+    if not (run_dir / SUMMARY_NAME).exists():
+        return {}
+    try:
+        return load_summary(run_dir)
+    except OatError as err:
+        _log.warning("%s: rebuilt from the logs only", err)
+        return {}
+
+
 def cmd_summary(args: argparse.Namespace) -> int:
-    """Rebuild, write and show the summary."""
+    """Rebuild, write and show the summary (what only the run knew, e.g. its exit code, is kept)."""
     run_dir = Path(args.run_dir)
     _load(run_dir)
-    summary = build_summary(run_dir, gcs_system_id=args.gcs_system_id)
+    rebuilt = build_summary(run_dir, gcs_system_id=args.gcs_system_id)
+    # oat-gcs's own summary.json also holds what no log file says (controller, mission, exit code and
+    # reason, stale steps, ...): those keys stay, the ones rebuilt from the files are refreshed
+    summary = {**_existing_summary(run_dir), **rebuilt}
     path = write_summary(run_dir, summary)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
@@ -118,7 +135,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         _write_csv(path, [flatten(r) for r in records])
         written.append(path)
     if tlog.records:
-        gcs = args.gcs_system_id if args.gcs_system_id is not None else 255
+        gcs = args.gcs_system_id if args.gcs_system_id is not None else gcs_system_id_of(runlog)
         rows = [
             {
                 "wall_s": f"{r.wall_s:.6f}",
@@ -142,16 +159,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- plots
-
-
-def _series(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
-    t = np.array([r["t_s"] for r in records if isinstance(r.get(key), list)], dtype=np.float64)
-    rows = [[math.nan if x is None else x for x in r[key]] for r in records if isinstance(r.get(key), list)]
-    width = max((len(row) for row in rows), default=0)
-    arr = np.full((len(rows), width), math.nan)
-    for i, row in enumerate(rows):
-        arr[i, : len(row)] = row
-    return t, arr
 
 
 def _scalar(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -189,8 +196,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     refs, ests = groups.get("reference", []), groups.get("estimate", [])
     if refs or ests:
         fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-        t_r, eta_r = _series(refs, "eta")
-        t_e, eta_e = _series(ests, "eta")
+        t_r, eta_r = vector_series(refs, "eta", len(DOF_NAMES))
+        t_e, eta_e = vector_series(ests, "eta", len(DOF_NAMES))
         for j, ax in enumerate(axes.T.reshape(-1)):
             if eta_e.size:
                 ax.plot(t_e, _display(j, eta_e[:, j]), label="estimate", lw=1.2)
@@ -221,8 +228,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     alloc = groups.get("allocation", [])
     if alloc:
-        t_f, force = _series(alloc, "force_n")
-        t_a, angle = _series(alloc, "angle_rad")
+        t_f, force = vector_series(alloc, "force_n")
+        t_a, angle = vector_series(alloc, "angle_rad")
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
         for i in range(force.shape[1]):
             ax1.plot(t_f, force[:, i], label=f"f{i + 1}", lw=1.0)
@@ -284,7 +291,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if tlog.records:
         wall = np.array([r.wall_s for r in tlog.records])
         t0 = wall[0]
-        gcs = args.gcs_system_id if args.gcs_system_id is not None else 255
+        gcs = args.gcs_system_id if args.gcs_system_id is not None else gcs_system_id_of(runlog)
         tx = np.array([r.info.sysid == gcs for r in tlog.records])
         size = np.array([len(r.raw) for r in tlog.records], dtype=np.float64)
         edges = np.arange(0.0, max(wall[-1] - t0, 1.0) + 1.0, 1.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import io
 import itertools
 import json
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections import Counter
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -42,10 +44,10 @@ BOARD_SYSID = 1
 GCS_SYSID = 255
 
 
-def board_and_gcs() -> tuple[mavlink.MAVLink, mavlink.MAVLink]:
+def board_and_gcs(gcs_sysid: int = GCS_SYSID) -> tuple[mavlink.MAVLink, mavlink.MAVLink]:
     return (
         mavlink.MAVLink(None, srcSystem=BOARD_SYSID, srcComponent=1),
-        mavlink.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=190),
+        mavlink.MAVLink(None, srcSystem=gcs_sysid, srcComponent=190),
     )
 
 
@@ -289,15 +291,15 @@ def test_kill_9_leaves_readable_logs(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- summary and oat-telemetry
 
 
-def synthetic_run(run_dir: Path, seed: int = 0) -> dict[str, object]:
+def synthetic_run(run_dir: Path, seed: int = 0, gcs_sysid: int = GCS_SYSID) -> dict[str, object]:
     """A run with known truth: estimate = reference + offsets, solve times, packets with gaps."""
     rng = np.random.default_rng(seed)
     offsets = rng.uniform(-0.05, 0.05, 6)
     solve = rng.uniform(20.0, 200.0, 200)
-    board, gcs = board_and_gcs()
+    board, gcs = board_and_gcs(gcs_sysid)
     dropped = 0
-    with RunCapture(run_dir, gcs_system_id=GCS_SYSID) as cap:
-        cap.log.event(0.0, "run_start", gcs_system_id=GCS_SYSID)
+    with RunCapture(run_dir, gcs_system_id=gcs_sysid) as cap:
+        cap.log.event(0.0, "run_start", gcs_system_id=gcs_sysid)
         for k in range(200):
             t = 0.05 * k
             ref = np.array([np.sin(t), np.cos(t), 1.0 + 0.1 * t, 0.0, 0.1 * np.sin(t), 3.1])
@@ -404,6 +406,53 @@ def test_oat_telemetry_summary_export_plot(tmp_path: Path, capsys: pytest.Captur
     for name in ("tracking.png", "errors.png", "forces_angles.png", "pwm.png", "theta_tilde.png", "link.png"):
         data = (plots / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+
+
+def test_oat_telemetry_summary_keeps_what_only_the_run_knew_and_export_takes_the_gcs_id_from_the_log(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_dir = tmp_path / "run"
+    synthetic_run(run_dir, seed=4, gcs_sysid=7)  # not the default 255: said in run_start only
+    written = load_summary(run_dir)
+    written.update({"exit_code": 0, "reason": "completed", "controller": "ffampc", "rmse": "stale"})
+    (run_dir / SUMMARY_NAME).write_text(json.dumps(written))
+    assert telemetry_main(["summary", str(run_dir), "--json"]) == 0
+    capsys.readouterr()
+    s = load_summary(run_dir)
+    assert (s["exit_code"], s["reason"], s["controller"]) == (0, "completed", "ffampc")  # kept
+    assert s["rmse"] == build_summary(run_dir)["rmse"]  # rebuilt from the logs
+    assert telemetry_main(["export", str(run_dir)]) == 0
+    capsys.readouterr()
+    with (run_dir / "csv" / "packets.csv").open() as fh:
+        directions = Counter(row["direction"] for row in csv.DictReader(fh))
+    assert directions["tx"] == s["messages"]["tx"]["HEARTBEAT"] == 50  # the GCS's own packets
+
+
+def test_vector_series_turns_what_is_not_a_number_into_nan() -> None:
+    from groundstation.telemetry import vector_series
+
+    recs = [{"t_s": 0.0, "eta": [1, 2, 3]}, {"t_s": "abc", "eta": [1, 2, 3]}, {"t_s": 0.2, "eta": [1, 2]},
+            {"t_s": 0.3, "eta": [1, "x", None]}, {"t_s": True, "eta": "no"}]  # fmt: skip
+    t, rows = vector_series(recs, "eta", 3)
+    assert np.array_equal(t, [0.0, np.nan, 0.2, 0.3, np.nan], equal_nan=True)
+    assert rows[0].tolist() == [1, 2, 3] and np.isnan(rows[2]).all() and np.isnan(rows[4]).all()
+    assert rows[3][0] == 1 and np.isnan(rows[3][1:]).all()
+    assert vector_series(recs, "eta")[1].shape == (5, 3)  # no width: the longest row's
+
+
+def test_oat_telemetry_plot_survives_records_with_wrong_types(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_dir = tmp_path / "run"
+    synthetic_run(run_dir)
+    lines = (run_dir / RUNLOG_NAME).read_text().splitlines()
+    est = [i for i, line in enumerate(lines) if '"kind":"estimate"' in line.replace(" ", "")]
+    for i, change in zip(est[:3], ({"t_s": "abc"}, {"eta": [1.0, 2.0]}, {"eta": ["x"] * 6}), strict=True):
+        lines[i] = json.dumps({**json.loads(lines[i]), **change})
+    (run_dir / RUNLOG_NAME).write_text("\n".join(lines) + "\n")
+    assert telemetry_main(["plot", str(run_dir)]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    assert (run_dir / "plots" / "tracking.png").stat().st_size > 5000
 
 
 def test_oat_telemetry_refuses_a_missing_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
