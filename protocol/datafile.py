@@ -46,7 +46,8 @@ def read_table_file(path: Path, make_error: ErrorFactory) -> dict[str, Any]:
     except OSError as err:
         raise make_error("<file>", f"cannot read: {err.strerror}", str(path)) from err
     except UnicodeDecodeError as err:
-        raise make_error("<file>", f"not UTF-8 text (byte {err.start}): not a TOML or JSON file", str(path)) from err
+        why = f"not UTF-8 text (byte {err.start}): not a TOML or JSON file"
+        raise make_error("<file>", why, str(path)) from err
     if path.suffix.lower() == ".json":
         try:
             data = json.loads(text)

@@ -64,7 +64,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
-FD_WRITE_STALL_S = 0.02  # FdLink: a write blocked this long by a peer that reads nothing is dropped
 
 
 @dataclass(frozen=True)
@@ -197,6 +196,7 @@ class SerialLink(Link):
             raise LinkError(f"{path}: cannot open serial device at {baud} baud: {err}") from err
         self._fd = int(self._port.fileno())
         os.set_blocking(self._fd, False)
+        self._stalled = False  # the last write found no room for write_stall_s (warned once)
 
     # Reads and writes go to the descriptor pyserial opened (non-blocking), with one select
     # when there is nothing to read or no room to write. Why not ``Serial.read``/``write``:
@@ -204,15 +204,32 @@ class SerialLink(Link):
     # write with a select (its infinite write timeout); for a 60-byte chunk that was 30-40 us
     # against 11 us here, on each of the GCS's and the board's link reads.
 
+    #: a write that makes no progress for this long is dropped, and later ones at once until one
+    #: goes through again (counted in dropped_out): the peer does not read, or flow control holds
+    #: the line. A board must not stop its loop, nor a process its signals, on a full output
+    #: buffer (seen: oat-firmware on a pty nobody read ignored SIGTERM for minutes).
+    write_stall_s = 2.0
+
     def _send_internal(self, data: bytes) -> bool:
         view = memoryview(data)
+        stalled_since: float | None = None
         try:
             while view:
                 try:
                     n = os.write(self._fd, view)
                 except BlockingIOError:  # the tty's buffer is full: wait until it drains
-                    select.select([], [self._fd], [], 1.0)
+                    now = time.monotonic()
+                    stalled_since = now if stalled_since is None else stalled_since
+                    if self._stalled or now - stalled_since >= self.write_stall_s:
+                        if not self._stalled:
+                            logger.warning("%s: no room to write for %g s: output dropped until the "
+                                           "peer reads again", self.name, self.write_stall_s)  # fmt: skip
+                        self._stalled = True
+                        return False
+                    select.select([], [self._fd], [], self.write_stall_s)
                     continue
+                stalled_since = None
+                self._stalled = False
                 view = view[n:]
         except OSError as err:
             raise LinkError(f"{self.name}: write failed: {err}") from err
@@ -249,6 +266,10 @@ class FdLink(SerialLink):
     owns the descriptor and closes it.
     """
 
+    #: a peer reading nothing this long (its end held open by the parent after it exited) makes
+    #: the rest of the chunk dropped, as a radio drops what nobody receives
+    write_stall_s = 0.02
+
     def __init__(self, fd: int) -> None:
         # not SerialLink.__init__: that opens a device by path through pyserial
         Link.__init__(self, f"fd:{fd}")
@@ -266,31 +287,6 @@ class FdLink(SerialLink):
                 pass
         except (BlockingIOError, OSError):
             pass
-
-    def _send_internal(self, data: bytes) -> bool:
-        # As SerialLink's, except that a peer reading nothing for FD_WRITE_STALL_S (its end held
-        # open by the parent after it exited) makes the rest of the chunk dropped (counted in
-        # dropped_out), as a radio drops what nobody receives, instead of blocking the sender.
-        view = memoryview(data)
-        stalled_since: float | None = None
-        try:
-            while view:
-                try:
-                    n = os.write(self._fd, view)
-                except BlockingIOError:
-                    now = time.monotonic()
-                    stalled_since = now if stalled_since is None else stalled_since
-                    if self._stalled or now - stalled_since >= FD_WRITE_STALL_S:
-                        self._stalled = True  # until a write goes through again: drop at once
-                        return False
-                    select.select([], [self._fd], [], FD_WRITE_STALL_S)
-                    continue
-                stalled_since = None
-                self._stalled = False
-                view = view[n:]
-        except OSError as err:
-            raise LinkError(f"{self.name}: write failed: {err}") from err
-        return True
 
     def _fileno_internal(self) -> int | None:
         return self._fd

@@ -204,7 +204,7 @@ def test_fd_link_on_a_pty_master_against_a_serial_link_on_its_slave(opened: list
 def test_fd_link_to_a_peer_that_reads_nothing_drops_instead_of_blocking(
     opened: list[Link], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(links_module, "FD_WRITE_STALL_S", 0.05)
+    monkeypatch.setattr(FdLink, "write_stall_s", 0.05)
     master, slave = os.openpty()  # the slave held open, never read: a GCS that exited
     tty.setraw(slave)  # as hil.vlink.DirectPty makes it (canonical mode discards instead)
     try:
@@ -216,6 +216,37 @@ def test_fd_link_to_a_peer_that_reads_nothing_drops_instead_of_blocking(
         assert time.monotonic() - t0 < 10.0
         assert link.stats.dropped_out > 0
         assert link.stats.bytes_out + 1000 * link.stats.dropped_out >= 200 * 1000 - 1000
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_serial_link_to_a_device_nobody_reads_drops_instead_of_blocking(
+    opened: list[Link], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A serial device whose other end never reads (or flow control that holds the line): sends
+    give up after write_stall_s and then drop at once, so the sender's loop and its signal handling
+    go on (before, oat-firmware on such a pty ignored SIGTERM for minutes)."""
+    monkeypatch.setattr(SerialLink, "write_stall_s", 0.05)
+    master, slave = os.openpty()
+    try:
+        link = open_link(os.ttyname(slave))
+        opened.append(link)
+        t0 = time.monotonic()
+        for _ in range(200):
+            link.send(b"x" * 1000)
+        assert time.monotonic() - t0 < 5.0
+        assert link.stats.dropped_out > 100  # once stalled, at once: not 0.05 s a send
+        os.set_blocking(master, False)
+        while True:  # the peer reads again: writes go through again
+            try:
+                if not os.read(master, 65536):
+                    break
+            except BlockingIOError:
+                break
+        before = link.stats.bytes_out
+        link.send(b"y" * 10)
+        assert link.stats.bytes_out == before + 10
     finally:
         os.close(master)
         os.close(slave)
