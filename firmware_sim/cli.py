@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from protocol.cli_support import add_verbose_argument, setup_logging
+from protocol.cli_support import add_verbose_argument, baud_rate, setup_logging
 from protocol.errors import OatError
 
 logger = logging.getLogger("firmware_sim.cli")
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DEV",
         help="GCS link: a serial device (a pty path works) or tcp:/udpin:/udpout: spec",
     )
-    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
     add_can_arguments(p, default=None)
     p.add_argument(
         "--params",

@@ -23,7 +23,7 @@ from pathlib import Path
 from types import FrameType
 
 from groundstation.config import TUNINGS
-from protocol.cli_support import add_verbose_argument, setup_logging
+from protocol.cli_support import add_verbose_argument, baud_rate, setup_logging
 from protocol.errors import OatError
 
 _log = logging.getLogger("groundstation.cli")
@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DEV_OR_URL",
         help="board link: a serial device (a pty path works) or tcp:/udpin:/udpout:/memory: spec",
     )
-    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
     p.add_argument(
         "--mission",
         default="sine",

@@ -43,3 +43,17 @@ def test_command_retries_and_timeout_reach_the_options_and_nonsense_is_refused(t
     assert defaults.command_retries == GcsOptions(connect="x", run_dir=tmp_path).command_retries == 5
     with pytest.raises(GcsError, match=r"--command-retries must be in 1\.\.100, got 0"):
         GcsOptions(connect="x", run_dir=tmp_path, command_retries=0)
+
+
+@pytest.mark.parametrize("baud", ["0", "-1", "7x", "99999999"])
+def test_a_baud_rate_out_of_range_is_a_usage_error_in_both_serial_commands(
+    baud: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from firmware_sim.cli import build_parser as firmware_parser
+
+    for parser, argv in ((build_parser(), ["--connect", "/dev/ttyUSB0"]),
+                         (firmware_parser(), ["--link", "/dev/ttyUSB0", "--can", "virtual:x"])):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args([*argv, "--baud", baud])
+        assert exc.value.code == 2
+        assert "argument --baud" in capsys.readouterr().err
