@@ -85,6 +85,8 @@ DEFAULT_GCS_SYSTEM_ID = 255
 _MAGIC_V2 = 0xFD
 _MAGIC_V1 = 0xFE
 _TS = struct.Struct(">Q")
+#: the longest MAVLink 2 frame: 10-byte header, 255-byte payload, 2-byte CRC, 13-byte signature
+_MAX_FRAME_BYTES = 10 + 255 + 2 + 13
 
 
 # ---------------------------------------------------------------- MAVLink framing
@@ -308,6 +310,9 @@ def read_tlog(path: str | Path) -> TlogContents:
         records.append(TlogRecord(t_us * 1e-6, data[pos + _TS.size : end], info))
         pos = end
     torn = len(data) - pos
+    if not records and torn > _TS.size + _MAX_FRAME_BYTES:
+        # more than one torn record could be, and not one whole: not a .tlog at all
+        raise TelemetryError(f"{path}: not a MAVLink .tlog (no timestamped frame in its {torn} bytes)")
     if torn:
         _log.warning("%s: %d trailing bytes are not a whole record (torn write?)", path, torn)
     return TlogContents(records, torn)

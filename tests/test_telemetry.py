@@ -455,6 +455,18 @@ def test_oat_telemetry_plot_survives_records_with_wrong_types(
     assert (run_dir / "plots" / "tracking.png").stat().st_size > 5000
 
 
+def test_a_file_that_is_no_tlog_is_refused_and_a_short_torn_one_is_not(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / TLOG_NAME).write_bytes(b"\x00" * 5000)  # no frame marker anywhere
+    assert telemetry_main(["summary", str(run_dir)]) == 2
+    assert "not a MAVLink .tlog (no timestamped frame in its 5000 bytes)" in capsys.readouterr().err
+    (run_dir / TLOG_NAME).write_bytes(b"\x00" * 20)  # a first record cut short by a crash
+    assert read_tlog(run_dir / TLOG_NAME).torn_bytes == 20
+
+
 def test_oat_telemetry_refuses_a_missing_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert telemetry_main(["summary", str(tmp_path / "nope")]) == 2
     assert "not a run directory" in capsys.readouterr().err
