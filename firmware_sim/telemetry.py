@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from protocol.generated import oat as mavlink
+from protocol.mavlink_codec import STATUSTEXT_LEN
 from protocol.units import STANDARD_GRAVITY_M_S2  # the "g" of SCALED_IMU's mG unit
 
 __all__ = [
@@ -32,7 +33,6 @@ __all__ = [
     "sys_status",
 ]
 
-STATUSTEXT_LEN = 50  # STATUSTEXT.text is char[50] (common.xml)
 _ZERO_C_K = 273.15
 
 _INT16 = (-32768, 32767)

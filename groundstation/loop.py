@@ -47,7 +47,7 @@ from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import RunCapture, TelemetryError, TlogWriter
 from protocol.budget import BITS_PER_BYTE, frame_bytes
 from protocol.links import Link, LinkError, SerialLink, open_link
-from protocol.mavlink_codec import MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
+from protocol.mavlink_codec import STATUSTEXT_LEN, MavCodec, MavEndpoint, Message, VectorSetpoint, mavlink
 from protocol.signing import SigningConfig, load_key, state_path_for
 from protocol.vehicle import VehicleDescription, load_vehicle
 
@@ -375,6 +375,9 @@ class GcsLink:
         self.params: dict[str, float] = {}
         self.acks: dict[int, list[int]] = {}
         self.texts: list[tuple[int, str]] = []
+        # a long STATUSTEXT in MAVLink 2 chunks (id != 0, chunk_seq 0, 1, ...; the last one shorter
+        # than the 50-byte field): the chunks so far of the one being received, by id
+        self._text_chunks: tuple[int, int, list[str]] | None = None  # (id, severity, texts)
         self.received: dict[str, int] = {}
         self.error: BaseException | None = None
         self.dispatch_errors = 0
@@ -528,15 +531,41 @@ class GcsLink:
                 )
                 self.params[name.split("\x00", 1)[0]] = float(msg.param_value)
             elif kind == "STATUSTEXT":
-                text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-                text = text.split("\x00", 1)[0]
-                self.texts.append((int(msg.severity), text))
-                _log.info("%s STATUSTEXT %d: %s", self.name, msg.severity, text)
-                if self._on_text is not None:
-                    self._on_text(int(msg.severity), text)
+                for severity, text in self._statustext(msg):
+                    self.texts.append((severity, text))
+                    _log.info("%s STATUSTEXT %d: %s", self.name, severity, text)
+                    if self._on_text is not None:
+                        self._on_text(severity, text)
             else:
                 return
             self._cond.notify_all()
+
+    def _statustext(self, msg: Any) -> list[tuple[int, str]]:
+        """The whole texts a STATUSTEXT completes: itself, or a chunked one once its last chunk is in.
+
+        MAVLink 2 (common.xml): chunks share a non-zero ``id`` and count up in ``chunk_seq``; a NUL in
+        the text ends the last one. A text whose last chunk fills the field ends when another id
+        (or an unchunked text) comes; a lost chunk leaves the text with what arrived. Caller holds
+        the lock.
+        """
+        raw = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+        text, ended = raw.split("\x00", 1)[0], "\x00" in raw or len(raw) < STATUSTEXT_LEN
+        severity, msg_id = int(msg.severity), int(getattr(msg, "id", 0) or 0)
+        out: list[tuple[int, str]] = []
+        pending = self._text_chunks
+        if pending is not None and pending[0] != msg_id:  # another text: the one pending is done
+            out.append((pending[1], "".join(pending[2])))
+            self._text_chunks = pending = None
+        if msg_id == 0:
+            return [*out, (severity, text)]
+        parts = pending[2] if pending is not None else []
+        parts.append(text)
+        if ended:
+            self._text_chunks = None
+            out.append((severity, "".join(parts)))
+        else:
+            self._text_chunks = (msg_id, severity, parts)
+        return out
 
     # ------------------------------------------------------------ waiting
 
@@ -1018,10 +1047,10 @@ class _Run:
                 return
             if self.stop.is_set():
                 raise KeyboardInterrupt
+        key = ", with the same signing key" if o.signing_key is not None else ""
         raise GcsError(
             f"no HEARTBEAT from system {o.target_system} on {o.connect} within {o.heartbeat_timeout_s:g} s: "
-            f"is oat-firmware (or the vehicle) running on the other end, at {o.baud} baud, "
-            f"with the same signing key?"
+            f"is oat-firmware (or the vehicle) running on the other end, at {o.baud} baud{key}?"
         )
 
     def check_params(self) -> dict[str, float]:

@@ -32,6 +32,7 @@ from protocol.signing import (
 )
 
 __all__ = [
+    "STATUSTEXT_LEN",
     "CodecStats",
     "EndpointStats",
     "MavCodec",
@@ -42,6 +43,9 @@ __all__ = [
 ]
 
 Message = mavlink.MAVLink_message
+
+#: STATUSTEXT.text is char[50] (common.xml); a longer text goes in chunks (id, chunk_seq)
+STATUSTEXT_LEN = 50
 
 _BAD_DATA = mavlink.MAVLINK_MSG_ID_BAD_DATA
 _UNKNOWN = mavlink.MAVLINK_MSG_ID_UNKNOWN

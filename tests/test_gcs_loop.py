@@ -670,6 +670,38 @@ def test_waiting_for_an_ack_keeps_the_heartbeat_going(tmp_path: Path) -> None:
         board_end.close()
 
 
+def test_a_long_statustext_in_chunks_is_put_back_together(tmp_path: Path) -> None:
+    """The board splits a text over 50 characters into MAVLink 2 chunks (firmware_sim.telemetry.
+    statustext); the GCS reports the whole text once, not its first 50 characters."""
+    from firmware_sim.telemetry import statustext
+    from groundstation.loop import GcsLink
+    from groundstation.telemetry import TlogWriter
+    from protocol.links import MemoryLink
+    from protocol.mavlink_codec import MavCodec, MavEndpoint
+
+    gcs_end, board_end = MemoryLink.pair(f"text-chunks-{os.getpid()}")
+    seen: list[tuple[int, str]] = []
+    link = GcsLink(MavEndpoint(gcs_end, MavCodec(255, 190)), TlogWriter(tmp_path / "t.tlog"), 1,
+                   lambda m, t: None, on_text=lambda sev, text: seen.append((sev, text)))  # fmt: skip
+    link.start()
+    board = MavCodec(1, 1)
+    long_text = "PARAM_SET refused: WATER_DENSITY value nan is not finite (must be 900..1100 kg/m^3)"
+    exactly_100 = "x" * 100  # its last chunk fills the field: it ends when the next text comes
+    try:
+        for text in (long_text, "short one", exactly_100, "after"):
+            for msg in statustext(4, text):
+                board_end.send(board.encode(msg))
+        deadline = time.monotonic() + 5.0
+        while len(seen) < 4 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert seen == [(4, long_text), (4, "short one"), (4, exactly_100), (4, "after")]
+        assert link.texts == seen
+    finally:
+        link.close()
+        gcs_end.close()
+        board_end.close()
+
+
 @pytest.mark.integration
 def test_one_late_sample_does_not_lock_the_steps_half_a_period_late(
     bench: Bench, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
