@@ -175,27 +175,28 @@ class GcsOptions:
             raise GcsError(f"--stale-step must be 'held' or 'extrapolated', got {self.stale_step!r}")
         if self.tuning not in TUNINGS:
             raise GcsError(f"tuning must be one of {', '.join(TUNINGS)}, got {self.tuning!r}")
-        if not 1 <= self.sysid <= 255 or not 1 <= self.target_system <= 255:
-            raise GcsError("system ids must be in 1..255")
+        for option, sysid in (("--sysid", self.sysid), ("--target-system", self.target_system)):
+            if not 1 <= sysid <= 255:
+                raise GcsError(f"{option} must be a MAVLink system id in 1..255, got {sysid}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and 0.5 <= self.rate_hz <= 100.0):
             raise GcsError(f"--rate must be in 0.5..100 Hz, got {self.rate_hz}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
-            raise GcsError(f"--duration must be > 0 s, got {self.duration_s}")
+            raise GcsError(f"--duration must be a finite number of seconds > 0, got {self.duration_s}")
         if not 1 <= self.command_retries <= 100:
             raise GcsError(f"--command-retries must be in 1..100, got {self.command_retries}")
-        for name in (
-            "heartbeat_timeout_s",
-            "ready_timeout_s",
-            "link_timeout_s",
-            "command_timeout_s",
-            "lockstep_timeout_s",
-            "camera_rate_hz",
-            "timesync_interval_s",
-            "max_predict_s",
+        for name, option in (
+            ("heartbeat_timeout_s", "--heartbeat-timeout"),
+            ("ready_timeout_s", "--ready-timeout"),
+            ("link_timeout_s", "--link-timeout"),
+            ("command_timeout_s", "--command-timeout"),
+            ("lockstep_timeout_s", "--lockstep-timeout"),
+            ("camera_rate_hz", "--camera-rate"),
+            ("timesync_interval_s", "timesync_interval_s"),  # (no option: the field's name)
+            ("max_predict_s", "max_predict_s"),
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
-                raise GcsError(f"{name} must be > 0, got {value}")
+                raise GcsError(f"{option} must be a finite number > 0, got {value}")
 
 
 @dataclass(frozen=True)

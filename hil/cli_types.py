@@ -33,7 +33,14 @@ def finite_float(lo: float = -math.inf, hi: float = math.inf) -> Callable[[str],
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
         if not (math.isfinite(value) and lo <= value <= hi):
-            where = "" if math.isinf(lo) and math.isinf(hi) else f" in [{lo:g}, {hi:g}]"
+            if math.isinf(lo) and math.isinf(hi):
+                where = ""
+            elif math.isinf(hi):
+                where = f" >= {lo:g}"
+            elif math.isinf(lo):
+                where = f" <= {hi:g}"
+            else:
+                where = f" in [{lo:g}, {hi:g}]"
             raise argparse.ArgumentTypeError(f"{text!r} must be a finite number{where}")
         return value
 

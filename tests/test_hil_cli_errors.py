@@ -182,3 +182,20 @@ def test_a_run_shorter_than_one_control_period_is_refused(
     assert main([*argv, "--no-progress", "--duration", "0.01"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "shorter than one control period (0.05 s at 20 Hz)" in err, err
+
+
+@pytest.mark.parametrize("command", ["vlink", "up"])
+@pytest.mark.parametrize(
+    ("option", "value", "reason"),
+    [
+        ("--latency-ms", "-5", ">= 0"),
+        ("--jitter-ms", "inf", ">= 0"),
+        ("--loss", "1.5", "in [0, 1]"),
+        ("--ber", "nan", "in [0, 1]"),
+    ],
+)
+def test_radio_impairments_out_of_range_name_the_option(
+    command: str, option: str, value: str, reason: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, last = _usage_error([command, option, value], capsys)
+    assert code == 2 and last.endswith(f"argument {option}: '{value}' must be a finite number {reason}"), last
