@@ -1702,7 +1702,7 @@ def run_gcs(
     frozen = False
     run = _Run(options, stop, clock)
     run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
-                  mission=options.mission, controller=options.controller)  # fmt: skip
+                  baud=options.baud, mission=options.mission, controller=options.controller)  # fmt: skip
     cc = run.controller_config
     run.log.event(0.0, "controller_config", tuning=options.tuning, applied=run.tuning_applied,
                   source=cc.source, inner=dataclasses.asdict(cc.inner),

@@ -13,6 +13,7 @@ import argparse
 import csv
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -161,6 +162,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- plots
 
 
+def _positive_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
 def _scalar(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
     pairs = [(r["t_s"], r[key]) for r in records if isinstance(r.get(key), int | float)]
     arr = np.array(pairs, dtype=np.float64).reshape(-1, 2)
@@ -294,15 +299,21 @@ def cmd_plot(args: argparse.Namespace) -> int:
         gcs = args.gcs_system_id if args.gcs_system_id is not None else gcs_system_id_of(runlog)
         tx = np.array([r.info.sysid == gcs for r in tlog.records])
         size = np.array([len(r.raw) for r in tlog.records], dtype=np.float64)
-        edges = np.arange(0.0, max(wall[-1] - t0, 1.0) + 1.0, 1.0)
+        # 1 s bins; a run shorter than 10 s of wall time gets ten bins (a single bin draws nothing)
+        span = max(float(wall[-1] - t0), 1e-3)
+        width = 1.0 if span >= 10.0 else span / 10.0
+        edges = np.arange(0.0, span + width, width)
+        start = next((r for r in groups.get("event", []) if r.get("name") == "run_start"), {})
+        baud = start.get("baud") if _positive_number(start.get("baud")) else None  # (older logs: none)
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
         for mask, label in ((~tx, "rx (board -> GCS)"), (tx, "tx (GCS -> board)")):
             counts, _ = np.histogram(wall[mask] - t0, edges)
             nbytes, _ = np.histogram(wall[mask] - t0, edges, weights=size[mask])
-            ax1.step(edges[:-1], counts, where="post", label=label)
-            ax2.step(edges[:-1], nbytes * 10 / 57600 * 100, where="post", label=label)
+            ax1.stairs(counts / width, edges, label=label)
+            load = nbytes / width * 10 / baud * 100 if baud else nbytes / width
+            ax2.stairs(load, edges, label=label)
         ax1.set_ylabel("packets / s")
-        ax2.set_ylabel("% of 57600 baud")
+        ax2.set_ylabel(f"% of {baud:g} baud (8N1)" if baud else "bytes / s")
         ax2.set_xlabel("t since first packet (s)")
         for ax in (ax1, ax2):
             ax.grid(True, alpha=0.3)
