@@ -46,6 +46,10 @@ def run(args: argparse.Namespace) -> int:
     if bad or not ctrls:
         sys.stderr.write(f"oat-hil paper: error: --controllers: unknown {', '.join(bad) or '(none)'}\n")
         return 2
+    twice = sorted({c for c in ctrls if ctrls.count(c) > 1})
+    if twice:  # (one column and one legend entry per controller in the report)
+        sys.stderr.write(f"oat-hil paper: error: --controllers: {', '.join(twice)} given twice\n")
+        return 2
     progress = None
     if not args.no_progress and sys.stderr.isatty():
 

@@ -41,6 +41,11 @@ def _spin(t_s: float) -> tuple[FloatArray, FloatArray]:
 MANEUVERS: dict[str, Schedule] = {"helix": _helix, "surge": _surge, "spin": _spin}
 
 
+#: the largest current component taken (m/s): twice the vehicle's 3 kn top speed (1.54 m/s, paper
+#: Sec. II) and more than any pool or harbour; far beyond it the 1 ms integration blows up to NaN
+MAX_CURRENT_M_S = 3.0
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``oat-hil sim``."""
     parser.add_argument("--maneuver", choices=sorted(MANEUVERS), default="helix")
@@ -49,8 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--command-rate", type=float, default=50.0, metavar="HZ", help="schedule update rate")
     parser.add_argument("--vehicle", type=Path, default=None, help="vehicle description TOML")
     parser.add_argument(
-        "--current", type=finite_float(), nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D"),
-        help="constant current in NED (m/s)",
+        "--current", type=finite_float(-MAX_CURRENT_M_S, MAX_CURRENT_M_S), nargs=3, default=(0.0, 0.0, 0.0),
+        metavar=("N", "E", "D"), help=f"constant current in NED (m/s, each within +-{MAX_CURRENT_M_S:g})",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument(

@@ -533,7 +533,8 @@ def add_can_arguments(parser: argparse.ArgumentParser, default: str | None = "vi
         default=None if default is None else parse_can_spec(default),
         required=default is None,
         metavar="IFACE:CHANNEL",
-        help=f"vehicle bus, IFACE one of {', '.join(ACCEPTED_INTERFACES)} (default: {default})",
+        help=f"vehicle bus, IFACE one of {', '.join(ACCEPTED_INTERFACES)} "
+        + ("(required)" if default is None else f"(default: {default})"),
     )
     parser.add_argument(
         "--can-baud",

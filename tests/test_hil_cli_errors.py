@@ -199,3 +199,8 @@ def test_radio_impairments_out_of_range_name_the_option(
 ) -> None:
     code, last = _usage_error([command, option, value], capsys)
     assert code == 2 and last.endswith(f"argument {option}: '{value}' must be a finite number {reason}"), last
+
+
+def test_paper_refuses_a_controller_given_twice(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["paper", "--out", str(tmp_path / "p"), "--controllers", "pid,mpc,pid", "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().endswith("--controllers: pid given twice")
