@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect",
         required=True,
         metavar="DEV_OR_URL",
-        help="board link: a serial device (a pty path works) or tcp:/udpin:/udpout:/memory: spec",
+        help="board link: a serial device (a pty path works) or a tcp:/udpin:/udpout: spec",
     )
     p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
     p.add_argument(
