@@ -58,7 +58,10 @@ def servo_gap_share(truth_path: Path, servo: ServoMap, slew_step_rad: float) -> 
     armed = 0
     with truth_path.open(encoding="utf-8") as f:
         for line in f:
-            r = json.loads(line)
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:  # a torn last line (a run ended at its timeout)
+                continue
             pwm, ang = r.get("servo_pwm_us"), r.get("angle_rad")
             if pwm is None or ang is None or all(p == n for p, n in zip(pwm, neutral_us, strict=True)):
                 continue

@@ -187,6 +187,8 @@ def statustext(severity: int, text: str) -> list[mavlink.MAVLink_statustext_mess
         return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
     msg_id = (zlib.crc32(data) & 0xFFFE) + 1  # any non-zero id groups the chunks
     chunks = [data[i : i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
+    if len(chunks[-1]) == STATUSTEXT_LEN:  # the last one fills the field: an empty chunk ends the text
+        chunks.append(b"")
     return [mavlink.MAVLink_statustext_message(severity, c, msg_id, k) for k, c in enumerate(chunks)]
 
 

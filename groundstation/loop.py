@@ -376,9 +376,9 @@ class GcsLink:
         self.params: dict[str, float] = {}
         self.acks: dict[int, list[int]] = {}
         self.texts: list[tuple[int, str]] = []
-        # a long STATUSTEXT in MAVLink 2 chunks (id != 0, chunk_seq 0, 1, ...; the last one shorter
-        # than the 50-byte field): the chunks so far of the one being received, by id
-        self._text_chunks: tuple[int, int, list[str]] | None = None  # (id, severity, texts)
+        # long STATUSTEXTs in MAVLink 2 chunks being received: (sender system, component, id) ->
+        # (severity, the next chunk_seq expected, the chunks' texts)
+        self._text_chunks: dict[tuple[int, int, int], tuple[int, int, list[str]]] = {}
         self.received: dict[str, int] = {}
         self.error: BaseException | None = None
         self.dispatch_errors = 0
@@ -413,6 +413,7 @@ class GcsLink:
         """Stop the receive thread (the endpoint is closed by its owner)."""
         self._stop.set()
         self._thread.join(timeout=2.0)
+        self._flush_texts()
 
     # ------------------------------------------------------------ sending
 
@@ -533,10 +534,7 @@ class GcsLink:
                 self.params[name.split("\x00", 1)[0]] = float(msg.param_value)
             elif kind == "STATUSTEXT":
                 for severity, text in self._statustext(msg):
-                    self.texts.append((severity, text))
-                    _log.info("%s STATUSTEXT %d: %s", self.name, severity, text)
-                    if self._on_text is not None:
-                        self._on_text(severity, text)
+                    self._report_text(severity, text)
             else:
                 return
             self._cond.notify_all()
@@ -544,29 +542,44 @@ class GcsLink:
     def _statustext(self, msg: Any) -> list[tuple[int, str]]:
         """The whole texts a STATUSTEXT completes: itself, or a chunked one once its last chunk is in.
 
-        MAVLink 2 (common.xml): chunks share a non-zero ``id`` and count up in ``chunk_seq``; a NUL in
-        the text ends the last one. A text whose last chunk fills the field ends when another id
-        (or an unchunked text) comes; a lost chunk leaves the text with what arrived. Caller holds
-        the lock.
+        MAVLink 2 (common.xml): a long text's chunks share a non-zero ``id`` and count up in
+        ``chunk_seq`` from 0; the last one is shorter than the 50-byte field (a NUL ends it; our
+        board sends an empty chunk after a text that fills its last one). Kept apart by sender and
+        id; a chunk_seq of 0 or a gap ends the text pending under that key with what arrived (a
+        lost chunk, a text sent again). Caller holds the lock.
         """
         raw = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
         text, ended = raw.split("\x00", 1)[0], "\x00" in raw or len(raw) < STATUSTEXT_LEN
         severity, msg_id = int(msg.severity), int(getattr(msg, "id", 0) or 0)
-        out: list[tuple[int, str]] = []
-        pending = self._text_chunks
-        if pending is not None and pending[0] != msg_id:  # another text: the one pending is done
-            out.append((pending[1], "".join(pending[2])))
-            self._text_chunks = pending = None
         if msg_id == 0:
-            return [*out, (severity, text)]
-        parts = pending[2] if pending is not None else []
+            return [(severity, text)]
+        key = (msg.get_srcSystem(), msg.get_srcComponent(), msg_id)
+        seq = int(getattr(msg, "chunk_seq", 0) or 0)
+        out: list[tuple[int, str]] = []
+        pending = self._text_chunks.pop(key, None)
+        if pending is not None and (seq == 0 or seq != pending[1]):  # a new text, or chunks lost
+            out.append((pending[0], "".join(pending[2]) + " [...]"))
+            pending = None
+        parts = pending[2] if pending is not None else ([] if seq == 0 else ["[...] "])
         parts.append(text)
         if ended:
-            self._text_chunks = None
             out.append((severity, "".join(parts)))
         else:
-            self._text_chunks = (msg_id, severity, parts)
+            self._text_chunks[key] = (severity, seq + 1, parts)
         return out
+
+    def _flush_texts(self) -> None:
+        """Report the chunked texts whose last chunk never came (at close)."""
+        with self._cond:
+            pending, self._text_chunks = self._text_chunks, {}
+            for severity, _, parts in pending.values():
+                self._report_text(severity, "".join(parts) + " [...]")
+
+    def _report_text(self, severity: int, text: str) -> None:
+        self.texts.append((severity, text))
+        _log.info("%s STATUSTEXT %d: %s", self.name, severity, text)
+        if self._on_text is not None:
+            self._on_text(severity, text)
 
     # ------------------------------------------------------------ waiting
 
@@ -1001,6 +1014,9 @@ class _Run:
             )
         ep = _open_endpoint(o.connect, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID, signing), "board")
         self._endpoints.append(ep)
+        # the line speed, for a serial line only (a radio, a pty; a network link has none)
+        serial_baud = o.baud if isinstance(ep.link, SerialLink) else None
+        self.log.event(0.0, "board_link", connect=o.connect, serial_baud=serial_baud)
         self.board = GcsLink(
             ep, self.capture.tlog, o.target_system, self.on_sensor, on_text=self.on_text, clock=self.clock,
             remote_time=o.lockstep,
@@ -1008,7 +1024,7 @@ class _Run:
         if o.predict and not o.lockstep:
             self.board.timesync_interval_s = o.timesync_interval_s
             # a serial line (a radio, a pty) serialises at --baud; a network link does not
-            self.board.line_baud = o.baud if isinstance(ep.link, SerialLink) else 0
+            self.board.line_baud = serial_baud or 0
         self.board.start()
         if o.camera is not None:
             cam = _open_endpoint(o.camera, o.baud, MavCodec(o.sysid, GCS_COMPONENT_ID + 1), "camera")
@@ -1702,7 +1718,7 @@ def run_gcs(
     frozen = False
     run = _Run(options, stop, clock)
     run.log.event(0.0, "run_start", gcs_system_id=options.sysid, connect=options.connect,
-                  baud=options.baud, mission=options.mission, controller=options.controller)  # fmt: skip
+                  mission=options.mission, controller=options.controller)  # fmt: skip
     cc = run.controller_config
     run.log.event(0.0, "controller_config", tuning=options.tuning, applied=run.tuning_applied,
                   source=cc.source, inner=dataclasses.asdict(cc.inner),

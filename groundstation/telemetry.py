@@ -292,7 +292,11 @@ class TlogContents:
 
 
 def read_tlog(path: str | Path) -> TlogContents:
-    """Read every whole record of a ``.tlog``; a torn or unparseable tail is counted, not raised."""
+    """Read every whole record of a ``.tlog``; a torn or unparseable tail is counted, not raised.
+
+    A file with not one record in more bytes than one torn record can have is no ``.tlog``:
+    :class:`TelemetryError`.
+    """
     try:
         data = Path(path).read_bytes()
     except OSError as err:
@@ -757,7 +761,7 @@ def load_summary(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / SUMMARY_NAME
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise TelemetryError(f"cannot read {path}: {err}") from err
     if not isinstance(data, dict):
         raise TelemetryError(f"{path}: expected a JSON object")

@@ -162,12 +162,30 @@ def cmd_export(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- plots
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def _positive_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+    return _is_number(x) and x > 0
 
 
-def _scalar(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
-    pairs = [(r["t_s"], r[key]) for r in records if isinstance(r.get(key), int | float)]
+def _vectors(
+    records: Sequence[dict[str, Any]], key: str, width: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vector_series` without the records whose time is not a number (said once, as a warning);
+    entries that are not numbers stay as NaN gaps."""
+    t, rows = vector_series(records, key, width)
+    bad = ~np.isfinite(t)
+    if bad.any():
+        _log.warning("%d record(s) of %s with a time that is not a number left out of the plots",
+                     int(bad.sum()), key)  # fmt: skip
+    return t[~bad], rows[~bad]
+
+
+def _scalar(records: Sequence[dict[str, Any]], key: str, t_key: str = "t_s") -> tuple[np.ndarray, np.ndarray]:
+    """Times and values of a numeric field; records where either is not a number are left out."""
+    pairs = [(r[t_key], r[key]) for r in records if _is_number(r.get(key)) and _is_number(r.get(t_key))]
     arr = np.array(pairs, dtype=np.float64).reshape(-1, 2)
     return arr[:, 0], arr[:, 1]
 
@@ -201,8 +219,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     refs, ests = groups.get("reference", []), groups.get("estimate", [])
     if refs or ests:
         fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-        t_r, eta_r = vector_series(refs, "eta", len(DOF_NAMES))
-        t_e, eta_e = vector_series(ests, "eta", len(DOF_NAMES))
+        t_r, eta_r = _vectors(refs, "eta", len(DOF_NAMES))
+        t_e, eta_e = _vectors(ests, "eta", len(DOF_NAMES))
         for j, ax in enumerate(axes.T.reshape(-1)):
             if eta_e.size:
                 ax.plot(t_e, _display(j, eta_e[:, j]), label="estimate", lw=1.2)
@@ -233,8 +251,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     alloc = groups.get("allocation", [])
     if alloc:
-        t_f, force = vector_series(alloc, "force_n")
-        t_a, angle = vector_series(alloc, "angle_rad")
+        t_f, force = _vectors(alloc, "force_n")
+        t_a, angle = _vectors(alloc, "angle_rad")
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
         for i in range(force.shape[1]):
             ax1.plot(t_f, force[:, i], label=f"f{i + 1}", lw=1.0)
@@ -301,10 +319,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
         size = np.array([len(r.raw) for r in tlog.records], dtype=np.float64)
         # 1 s bins; a run shorter than 10 s of wall time gets ten bins (a single bin draws nothing)
         span = max(float(wall[-1] - t0), 1e-3)
-        width = 1.0 if span >= 10.0 else span / 10.0
-        edges = np.arange(0.0, span + width, width)
-        start = next((r for r in groups.get("event", []) if r.get("name") == "run_start"), {})
-        baud = start.get("baud") if _positive_number(start.get("baud")) else None  # (older logs: none)
+        n_bins = math.ceil(span) if span >= 10.0 else 10
+        width = math.ceil(span) / n_bins if span >= 10.0 else span / n_bins
+        edges = np.linspace(0.0, n_bins * width, n_bins + 1)  # (the last packet on the last edge: inside)
+        opened = next((r for r in groups.get("event", []) if r.get("name") == "board_link"), {})
+        baud = opened.get("serial_baud")  # None: a network link, or a run log before 2026-12-24
+        baud = baud if _positive_number(baud) else None
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
         for mask, label in ((~tx, "rx (board -> GCS)"), (tx, "tx (GCS -> board)")):
             counts, _ = np.histogram(wall[mask] - t0, edges)
@@ -320,9 +340,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
             ax.legend(loc="upper right", fontsize="small")
         link = groups.get("link", [])
         if link:
-            pairs = [(r["wall_s"], r["lost"]) for r in link if isinstance(r.get("lost"), int | float)]
-            if pairs:
-                w_l, lost = np.array(pairs, dtype=np.float64).T
+            w_l, lost = _scalar(link, "lost", "wall_s")
+            if w_l.size:
                 ax3 = ax1.twinx()
                 ax3.plot(w_l - t0, lost, "r:", label="lost (cumulative, reported)")
                 ax3.set_ylabel("lost packets")

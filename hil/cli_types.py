@@ -68,3 +68,9 @@ def int_at_least(lo: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+#: a delay in ms (the radio's latency and jitter): finite, >= 0
+milliseconds = finite_float(0.0)
+#: a probability (the radio's loss and bit error rate): finite, in [0, 1]
+probability = finite_float(0.0, 1.0)

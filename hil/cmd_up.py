@@ -12,10 +12,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from hil.cli_types import finite_float
-
-_MS = finite_float(0.0)  # a delay in ms: finite, >= 0
-_PROB = finite_float(0.0, 1.0)  # a probability
+from hil.cli_types import milliseconds, probability
+from protocol.cli_support import baud_rate
 
 HELP = "the whole split system as three processes over virtual links: plant, oat-firmware, oat-gcs"
 
@@ -29,14 +27,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", help="the plant is the clock")
     mode.add_argument("--realtime", dest="lockstep", action="store_false", help="wall clock (default)")
     parser.set_defaults(lockstep=False)
-    parser.add_argument("--baud", type=int, default=57600, help="radio baud rate (default 57600)")
+    parser.add_argument("--baud", type=baud_rate, default=57600, help="radio baud rate (default 57600)")
     parser.add_argument("--no-pacing", action="store_true", help="radio at full speed (no baud emulation)")
     g = parser.add_argument_group("wireless-link impairments (oat-hil vlink's)")
-    g.add_argument("--latency-ms", type=_MS, default=0.0, help="one-way delay in ms")
-    g.add_argument("--jitter-ms", type=_MS, default=0.0, help="extra delay uniform in [0, Y] ms")
-    g.add_argument("--loss", type=_PROB, default=0.0, help="probability a block of the byte stream is lost")
+    g.add_argument("--latency-ms", type=milliseconds, default=0.0, help="one-way delay in ms")
+    g.add_argument("--jitter-ms", type=milliseconds, default=0.0, help="extra delay uniform in [0, Y] ms")
+    g.add_argument(
+        "--loss", type=probability, default=0.0, help="probability a block of the byte stream is lost"
+    )
     g.add_argument("--loss-block", type=int, default=1, metavar="BYTES", help="lost block size (default 1)")
-    g.add_argument("--ber", type=_PROB, default=0.0, help="bit error rate")
+    g.add_argument("--ber", type=probability, default=0.0, help="bit error rate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the plant and the link (default 0)")
     parser.add_argument(
         "--log-dir", type=Path, default=None, metavar="DIR", help="default runs/up-<UTC time>-<mission>"

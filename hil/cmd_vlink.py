@@ -12,11 +12,8 @@ from dataclasses import asdict
 from pathlib import Path
 from types import FrameType
 
-from hil.cli_types import finite_float
+from hil.cli_types import milliseconds, probability
 from hil.errors import VlinkError
-
-_MS = finite_float(0.0)  # a delay in ms: finite, >= 0
-_PROB = finite_float(0.0, 1.0)  # a probability
 
 HELP = "virtual null-modem: two linked pty devices with baud pacing, latency, loss and bit errors"
 
@@ -30,11 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="emulated baud rate, 10 bits a byte (default 57600; 0: no pacing)",
     )
     parser.add_argument("--no-pacing", action="store_true", help="relay at full speed (same as --baud 0)")
-    parser.add_argument("--latency-ms", type=_MS, default=0.0, help="fixed one-way delay in ms")
+    parser.add_argument("--latency-ms", type=milliseconds, default=0.0, help="fixed one-way delay in ms")
     parser.add_argument(
-        "--jitter-ms", type=_MS, default=0.0, help="extra delay uniform in [0, Y] ms per chunk"
+        "--jitter-ms", type=milliseconds, default=0.0, help="extra delay uniform in [0, Y] ms per chunk"
     )
-    parser.add_argument("--loss", type=_PROB, default=0.0, help="probability a block of the stream is lost")
+    parser.add_argument(
+        "--loss", type=probability, default=0.0, help="probability a block of the stream is lost"
+    )
     parser.add_argument(
         "--loss-block",
         type=int,
@@ -43,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="size of the lost blocks (default 1: per byte)",
     )
     parser.add_argument(
-        "--ber", type=_PROB, default=0.0, help="bit error rate: probability each bit is flipped"
+        "--ber", type=probability, default=0.0, help="bit error rate: probability each bit is flipped"
     )
     parser.add_argument("--seed", type=int, default=None, help="seed of the loss, bit-error and jitter draws")
     parser.add_argument(

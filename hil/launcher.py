@@ -330,7 +330,10 @@ class SplitSystem:
                 "sets OAT_SETPOINT_FLAGS_LOCKSTEP, so a lockstep board would wait for a setpoint that "
                 "never comes); run in real time (--realtime)"
             )
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise LauncherError(f"{self.log_dir}: cannot create the log directory: {err.strerror}") from err
         self.started_wall_s = time.monotonic()
         try:
             if c.signing:
@@ -725,8 +728,12 @@ def check_log_dir(log_dir: Path) -> None:
     """
     # What a run leaves (its summary, the truth, the GCS's capture and summary, the plots); the
     # processes' stdout/stderr, board.parm and the signing key are rewritten by every run.
-    if log_dir.exists() and not log_dir.is_dir():
-        raise LauncherError(f"{log_dir}: exists and is not a directory; choose another --log-dir")
+    for d in (log_dir, *log_dir.parents):  # the directory, or the nearest one of its parents there is
+        if d.exists():
+            if not d.is_dir():
+                where = "exists" if d == log_dir else f"is below {d}, which exists"
+                raise LauncherError(f"{log_dir}: {where} and is not a directory; choose another --log-dir")
+            break
     names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}",
              f"{GCS_RUN_SUBDIR}/{SUMMARY_NAME}", "plots")  # fmt: skip
     used = [n for n in names if (log_dir / n).exists()]

@@ -431,7 +431,7 @@ def run_mission(
             f"control period {dt_ctrl} s is not a multiple of the plant step {options.plant_dt_s}"
         )
     n_steps = round(duration / dt_ctrl)
-    if n_steps < 1:  # (no step, no metric: the summary's means would be of nothing)
+    if duration < dt_ctrl - 1e-9:  # (no step, no metric: the summary's means would be of nothing)
         raise RunnerError(
             f"duration {duration:g} s is shorter than one control period ({dt_ctrl:g} s at "
             f"{1.0 / dt_ctrl:g} Hz): nothing to run"

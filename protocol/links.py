@@ -209,6 +209,8 @@ class SerialLink(Link):
     #: the line. A board must not stop its loop, nor a process its signals, on a full output
     #: buffer (seen: oat-firmware on a pty nobody read ignored SIGTERM for minutes).
     write_stall_s = 2.0
+    #: say so (once a stall) in the log: a serial device that takes nothing is worth a warning
+    warn_on_stall = True
 
     def _send_internal(self, data: bytes) -> bool:
         view = memoryview(data)
@@ -221,7 +223,7 @@ class SerialLink(Link):
                     now = time.monotonic()
                     stalled_since = now if stalled_since is None else stalled_since
                     if self._stalled or now - stalled_since >= self.write_stall_s:
-                        if not self._stalled:
+                        if not self._stalled and self.warn_on_stall:
                             logger.warning("%s: no room to write for %g s: output dropped until the "
                                            "peer reads again", self.name, self.write_stall_s)  # fmt: skip
                         self._stalled = True
@@ -269,6 +271,8 @@ class FdLink(SerialLink):
     #: a peer reading nothing this long (its end held open by the parent after it exited) makes
     #: the rest of the chunk dropped, as a radio drops what nobody receives
     write_stall_s = 0.02
+    #: a harness's pty end whose peer exited is routine (oat-hil up's clean links): dropped quietly
+    warn_on_stall = False
 
     def __init__(self, fd: int) -> None:
         # not SerialLink.__init__: that opens a device by path through pyserial

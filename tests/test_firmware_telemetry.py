@@ -66,6 +66,8 @@ def test_servo_output_raw_channels_and_statustext_chunks() -> None:
     chunks = statustext(mavlink.MAV_SEVERITY_WARNING, "x" * 120)
     assert len(chunks) == 3 and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
     assert [c.chunk_seq for c in chunks] == [0, 1, 2]
+    full = statustext(mavlink.MAV_SEVERITY_WARNING, "x" * 100)  # fills its last chunk
+    assert [len(c.text) for c in full] == [50, 50, 0]  # an empty chunk ends it (common.xml: a NUL)
     p = _roundtrip(param_value("SYSID_MYGCS", 255, True, 30, 1))
     assert p.param_id == "SYSID_MYGCS" and p.param_value == 255.0
     assert p.param_type == mavlink.MAV_PARAM_TYPE_INT32 and (p.param_count, p.param_index) == (30, 1)

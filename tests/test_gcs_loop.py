@@ -684,22 +684,31 @@ def test_a_long_statustext_in_chunks_is_put_back_together(tmp_path: Path) -> Non
     link = GcsLink(MavEndpoint(gcs_end, MavCodec(255, 190)), TlogWriter(tmp_path / "t.tlog"), 1,
                    lambda m, t: None, on_text=lambda sev, text: seen.append((sev, text)))  # fmt: skip
     link.start()
-    board = MavCodec(1, 1)
+    board, other = MavCodec(1, 1), MavCodec(1, 2)  # the board and another component of it
     long_text = "PARAM_SET refused: WATER_DENSITY value nan is not finite (must be 900..1100 kg/m^3)"
-    exactly_100 = "x" * 100  # its last chunk fills the field: it ends when the next text comes
+    exactly_100 = "x" * 100  # its last chunk fills the field: the board sends an empty one after it
+    again = statustext(4, long_text)  # the same text (and id) again, its second chunk lost
+    mine, theirs = statustext(4, "a" * 60), statustext(6, "b" * 70)  # interleaved, same id or not
+    frames = [board.encode(m) for t in (long_text, "short one", exactly_100) for m in statustext(4, t)]
+    frames += [board.encode(again[0])]
+    frames += [board.encode(mine[0]), other.encode(theirs[0]), board.encode(mine[1]), other.encode(theirs[1])]
+    frames += [board.encode(m) for m in statustext(4, long_text)]
+    frames += [board.encode(statustext(2, "c" * 80)[0])]  # its last chunk never comes
+    expected = [(4, long_text), (4, "short one"), (4, exactly_100), (4, "a" * 60), (6, "b" * 70),
+                (4, long_text[:50] + " [...]"), (4, long_text)]  # fmt: skip
     try:
-        for text in (long_text, "short one", exactly_100, "after"):
-            for msg in statustext(4, text):
-                board_end.send(board.encode(msg))
+        for frame in frames:
+            board_end.send(frame)
         deadline = time.monotonic() + 5.0
-        while len(seen) < 4 and time.monotonic() < deadline:
+        while len(seen) < len(expected) and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert seen == [(4, long_text), (4, "short one"), (4, exactly_100), (4, "after")]
-        assert link.texts == seen
+        assert seen == expected
     finally:
         link.close()
         gcs_end.close()
         board_end.close()
+    assert seen[-1] == (2, "c" * 50 + " [...]")  # reported at close, marked incomplete
+    assert link.texts == seen
 
 
 @pytest.mark.integration

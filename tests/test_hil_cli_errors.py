@@ -151,12 +151,17 @@ def test_up_refuses_a_bad_mission_before_starting_anything(
     assert not run_dir.exists()  # nothing started, nothing written
 
 
-def test_up_refuses_a_log_dir_that_is_a_file(blocked: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(["up", "--duration", "2", "--no-plot", "--log-dir", str(blocked.parent)])
+@pytest.mark.parametrize("below", [False, True])
+def test_up_refuses_a_log_dir_that_is_or_is_below_a_file(
+    below: bool, blocked: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log_dir = blocked if below else blocked.parent  # (blocked: a path below a regular file)
+    code = main(["up", "--duration", "2", "--no-plot", "--log-dir", str(log_dir)])
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
-    assert last.endswith("exists and is not a directory; choose another --log-dir"), err
+    assert last.endswith("and is not a directory; choose another --log-dir"), err
+    assert ("is below" in last) == below, last
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "0", "-1"])

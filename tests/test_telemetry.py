@@ -449,6 +449,9 @@ def test_oat_telemetry_plot_survives_records_with_wrong_types(
     est = [i for i, line in enumerate(lines) if '"kind":"estimate"' in line.replace(" ", "")]
     for i, change in zip(est[:3], ({"t_s": "abc"}, {"eta": [1.0, 2.0]}, {"eta": ["x"] * 6}), strict=True):
         lines[i] = json.dumps({**json.loads(lines[i]), **change})
+    for kind, change in (("control", {"t_s": "abc"}), ("link", {"wall_s": None})):
+        i = next(i for i, line in enumerate(lines) if f'"kind":"{kind}"' in line.replace(" ", ""))
+        lines[i] = json.dumps({k: v for k, v in {**json.loads(lines[i]), **change}.items() if v is not None})
     (run_dir / RUNLOG_NAME).write_text("\n".join(lines) + "\n")
     assert telemetry_main(["plot", str(run_dir)]) == 0
     assert "Traceback" not in capsys.readouterr().err
