@@ -17,8 +17,9 @@ links, the vlink relay for the impaired radio), one at a time, and prints:
   and ``angle_rad``): a lost setpoint leaves a servo a step behind the allocator's belief.
 
 ``--gcs-arg`` passes options to oat-gcs in both runs (a variant measured against itself);
-``--loss``, ``--loss-block``, ``--latency-ms`` and ``--ber`` change the impaired run's radio (one
-impairment alone: the others 0); the 2x target is reported for the issue's set only.
+``--loss``, ``--loss-block``, ``--latency-ms``, ``--ber`` and ``--impair`` (which way) change the
+impaired run's radio (one impairment alone: the others 0); the 2x target is reported for the
+issue's set only.
 Real-time figures move with the machine's load: the load average is printed with them.
 """
 
@@ -123,9 +124,17 @@ def main() -> int:
         default=IMPAIRED["ber"],
         help=f"impaired run: bit error rate (default {IMPAIRED['ber']:g})",
     )
+    p.add_argument(
+        "--impair",
+        choices=("both", "uplink", "downlink"),
+        default="both",
+        help="impaired run: which way (oat-hil up --impair; default both, the issue's)",
+    )
     args = p.parse_args()
     impaired = {"loss": args.loss, "loss_block_bytes": args.loss_block, "latency_s": args.latency_ms / 1e3,
                 "ber": args.ber}  # fmt: skip
+    issue_set = impaired == IMPAIRED and args.impair == "both"
+    impaired["impaired_direction"] = args.impair
     if args.loss == 0.0 and args.latency_ms == 0.0 and args.ber == 0.0:
         p.error("the impaired run has no impairment left (--loss, --latency-ms and --ber all 0)")
     try:  # the radio's own checks, before the first run
@@ -141,7 +150,7 @@ def main() -> int:
         "load_average_start": os.getloadavg(),
         "duration_s": args.duration,
         "impairments": impaired,
-        "issue_impairments": impaired == IMPAIRED,
+        "issue_impairments": issue_set,
         "gcs_args": list(gcs_args),
         "seeds": {},
     }
@@ -186,7 +195,7 @@ def main() -> int:
         result["target_ratio"] = TARGET_RATIO
         # the target is the issue's, for the issue's impairments only
         result["target_met"] = (
-            bool(result["ratio_of_medians"] <= TARGET_RATIO) if impaired == IMPAIRED else None
+            bool(result["ratio_of_medians"] <= TARGET_RATIO) if issue_set else None
         )
     result["wall_s"] = time.monotonic() - t0
     result["load_average_end"] = os.getloadavg()

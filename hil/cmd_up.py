@@ -37,6 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--loss-block", type=int, default=1, metavar="BYTES", help="lost block size (default 1)")
     g.add_argument("--ber", type=probability, default=0.0, help="bit error rate")
+    g.add_argument(
+        "--impair",
+        choices=("both", "uplink", "downlink"),  # = hil.launcher.IMPAIRED_DIRECTIONS
+        default="both",
+        help="which way the impairments apply: both (default), uplink (GCS -> board) or downlink "
+        "(board -> GCS); the baud pacing applies both ways",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the plant and the link (default 0)")
     parser.add_argument(
         "--log-dir", type=Path, default=None, metavar="DIR", help="default runs/up-<UTC time>-<mission>"
@@ -85,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
         loss=args.loss,
         loss_block_bytes=args.loss_block,
         ber=args.ber,
+        impaired_direction=args.impair,
         seed=args.seed,
         signing=not args.no_signing,
         camera=not args.no_camera,

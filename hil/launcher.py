@@ -111,6 +111,9 @@ class UpConfig:
     loss: float = 0.0
     loss_block_bytes: int = 1
     ber: float = 0.0
+    #: which way the latency, jitter, loss and bit errors apply: "both", "uplink" (GCS -> board:
+    #: setpoints, commands) or "downlink" (board -> GCS: telemetry); the pacing applies both ways
+    impaired_direction: str = "both"
     seed: int = 0
     signing: bool = True
     camera: bool = True
@@ -134,10 +137,14 @@ class UpConfig:
             raise LauncherError(f"grace_s must be > 0, got {self.grace_s}")
         if self.timeout_s is not None and not self.timeout_s > 0.0:
             raise LauncherError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.impaired_direction not in IMPAIRED_DIRECTIONS:
+            raise LauncherError(
+                f"--impair must be one of {', '.join(IMPAIRED_DIRECTIONS)}, got {self.impaired_direction!r}"
+            )
         self.radio_impairments()  # validates the impairment values (VlinkConfigError)
 
     def radio_impairments(self) -> Impairments:
-        """What the wireless link's null-modem does (the bus is never impaired)."""
+        """What the wireless link's null-modem does (the bus is never impaired), where it is impaired."""
         return Impairments(
             baud=self.baud if self.pacing else 0,
             latency_s=self.latency_s,
@@ -146,6 +153,19 @@ class UpConfig:
             ber=self.ber,
             loss_block_bytes=self.loss_block_bytes,
         )
+
+    def radio_directions(self) -> tuple[Impairments, Impairments]:
+        """(GCS -> board, board -> GCS) impairments: ``impaired_direction``'s way, pacing only the other."""
+        full = self.radio_impairments()
+        paced = Impairments(baud=full.baud)
+        return (
+            full if self.impaired_direction in ("both", "uplink") else paced,
+            full if self.impaired_direction in ("both", "downlink") else paced,
+        )
+
+
+#: ``UpConfig.impaired_direction`` (``oat-hil up --impair``)
+IMPAIRED_DIRECTIONS = ("both", "uplink", "downlink")
 
 
 @dataclass(frozen=True)
@@ -342,7 +362,8 @@ class SplitSystem:
                 write_key(self.key_path, overwrite=True)
             clean_radio = c.radio_impairments() == Impairments(baud=0)
             if self._radio_paths is None and (c.relay_links or not clean_radio):
-                self.radio = VirtualNullModem(c.radio_impairments(), seed=c.seed).start()
+                up, down = c.radio_directions()  # (the GCS on end A, the board on end B)
+                self.radio = VirtualNullModem(up, seed=c.seed, impairments_b_to_a=down).start()
                 self._radio_paths = self.radio.paths
             elif self._radio_paths is None:
                 self.radio_pty = DirectPty().start()
@@ -588,7 +609,8 @@ class SplitSystem:
         if self.radio is not None:
             s = self.radio.stats()
             out["radio"] = {"gcs_to_board": asdict(s["a_to_b"]), "board_to_gcs": asdict(s["b_to_a"]),
-                            "impairments": asdict(self.config.radio_impairments())}  # fmt: skip
+                            "impairments": asdict(self.config.radio_impairments()),
+                            "impaired_direction": self.config.impaired_direction}  # fmt: skip
         if self.bus is not None:
             s = self.bus.stats()
             out["bus"] = {"board_to_plant": asdict(s["a_to_b"]), "plant_to_board": asdict(s["b_to_a"])}

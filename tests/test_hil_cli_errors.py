@@ -9,6 +9,7 @@ import pytest
 
 from hil.cli import main
 from hil.cli_types import output_dir
+from protocol.errors import OatError
 
 
 def _usage_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[object, str]:
@@ -209,3 +210,17 @@ def test_radio_impairments_out_of_range_name_the_option(
 def test_paper_refuses_a_controller_given_twice(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["paper", "--out", str(tmp_path / "p"), "--controllers", "pid,mpc,pid", "--no-progress"]) == 2
     assert capsys.readouterr().err.strip().endswith("--controllers: pid given twice")
+
+
+def test_impairments_apply_the_way_asked_and_the_pacing_both_ways(tmp_path: Path) -> None:
+    from hil.launcher import UpConfig
+    from hil.vlink import Impairments
+
+    kw = {"log_dir": tmp_path, "loss": 0.05, "loss_block_bytes": 64, "latency_s": 0.03, "ber": 1e-5}
+    full = UpConfig(**kw).radio_impairments()
+    paced = Impairments(baud=57600)
+    assert UpConfig(**kw).radio_directions() == (full, full)
+    assert UpConfig(**kw, impaired_direction="uplink").radio_directions() == (full, paced)
+    assert UpConfig(**kw, impaired_direction="downlink").radio_directions() == (paced, full)
+    with pytest.raises(OatError, match="--impair must be one of both, uplink, downlink"):
+        UpConfig(**kw, impaired_direction="sideways")
