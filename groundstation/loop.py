@@ -1134,7 +1134,14 @@ class _Run:
 
     def wait_ready(self) -> None:
         o = self.options
-        self._kernels.join()  # (no deadline: compiling on a clean checkout takes what it takes)
+        # (no deadline: compiling on a clean checkout takes what it takes), beating meanwhile: a
+        # fresh clone's 15-20 s of compiling without our HEARTBEAT tripped the board's GCS failsafe
+        assert self.board is not None
+        while self._kernels.is_alive():
+            self._kernels.join(0.05)
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            self.board.beat_if_due()
         if o.camera is None and any(d in (0, 1) for d in self.mission.dofs):
             _log.warning("mission %s controls x/y but no --camera is given: x, y are dead-reckoned and drift",
                          self.mission.name)  # fmt: skip

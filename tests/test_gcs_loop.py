@@ -670,6 +670,29 @@ def test_waiting_for_an_ack_keeps_the_heartbeat_going(tmp_path: Path) -> None:
         board_end.close()
 
 
+@pytest.mark.integration
+def test_the_gcs_keeps_beating_while_its_kernels_compile(
+    bench: Bench, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A fresh clone compiles the numba kernels for 15-20 s before arming; oat-gcs waited for them
+    without a HEARTBEAT and the board's GCS failsafe tripped ("Failsafe: GCS heartbeat lost")."""
+    import groundstation.loop as loop
+
+    def slow_compile() -> float:
+        time.sleep(2.5)  # FS_GCS_TIMEOUT is 1 s (the board's default)
+        return 2.5
+
+    monkeypatch.setattr(loop, "compile_kernels", slow_compile)
+    result = run_gcs(options(bench, tmp_path, duration_s=1.0, predict=False))
+    assert result.exit_code == EXIT_OK, result.reason
+    events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
+    assert any(e["name"] == "kernels_ready" and e["wall_s_taken"] == 2.5 for e in events)
+    texts = [e["text"] for e in events if e["name"] == "statustext"]
+    # (the bench's board may report the GCS lost before our first HEARTBEAT: after it clears, never)
+    cleared = next((i for i, t in enumerate(texts) if t == "Failsafe cleared: GCS heartbeat lost"), -1)
+    assert "Failsafe: GCS heartbeat lost" not in texts[cleared + 1 :], texts
+
+
 def test_a_long_statustext_in_chunks_is_put_back_together(tmp_path: Path) -> None:
     """The board splits a text over 50 characters into MAVLink 2 chunks (firmware_sim.telemetry.
     statustext); the GCS reports the whole text once, not its first 50 characters."""
