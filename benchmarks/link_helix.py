@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.launcher import UpConfig, run_up
+from hil.launcher import IMPAIRED_DIRECTIONS, UpConfig, run_up
 from protocol.errors import OatError
 from protocol.scenario import DOF_NAMES, load_scenario
 from protocol.vehicle import ServoMap, load_vehicle
@@ -126,7 +126,7 @@ def main() -> int:
     )
     p.add_argument(
         "--impair",
-        choices=("both", "uplink", "downlink"),
+        choices=IMPAIRED_DIRECTIONS,
         default="both",
         help="impaired run: which way (oat-hil up --impair; default both, the issue's)",
     )

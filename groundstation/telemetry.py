@@ -52,6 +52,7 @@ __all__ = [
     "TlogContents",
     "TlogRecord",
     "TlogWriter",
+    "as_number",
     "build_summary",
     "field_names",
     "flatten",
@@ -569,7 +570,8 @@ def _stats(values: Iterable[float | None]) -> dict[str, float | int | None]:
     }
 
 
-def _number(x: Any) -> float:
+def as_number(x: Any) -> float:
+    """``x`` as a float when it is a number (not a bool, not None, not a string), else NaN."""
     return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
 
 
@@ -582,13 +584,13 @@ def vector_series(
     a number (None, a string: a hand-edited or foreign log), becomes NaN, and so does a row
     shorter than ``width`` in full; callers skip the NaNs.
     """
-    t = np.array([_number(r.get("t_s")) for r in records], dtype=np.float64)
+    t = np.array([as_number(r.get("t_s")) for r in records], dtype=np.float64)
     lists = [v if isinstance(v := r.get(key), list) else [] for r in records]
     n = max((len(v) for v in lists), default=0) if width is None else width
     rows = np.full((len(records), n), math.nan)
     for i, v in enumerate(lists):
         if len(v) >= n:
-            rows[i] = [_number(x) for x in v[:n]]
+            rows[i] = [as_number(x) for x in v[:n]]
     return t, rows
 
 

@@ -15,7 +15,7 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ from groundstation.telemetry import (
     TLOG_NAME,
     RunLogContents,
     TlogContents,
+    as_number,
     build_summary,
     field_names,
     flatten,
@@ -41,7 +42,7 @@ from groundstation.telemetry import (
     vector_series,
     write_summary,
 )
-from protocol.cli_support import add_verbose_argument, setup_logging
+from protocol.cli_support import add_verbose_argument, int_in, setup_logging
 from protocol.errors import OatError
 
 _log = logging.getLogger(__name__)
@@ -163,7 +164,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+    return math.isfinite(as_number(x))
 
 
 def _positive_number(x: Any) -> bool:
@@ -319,9 +320,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
         size = np.array([len(r.raw) for r in tlog.records], dtype=np.float64)
         # 1 s bins; a run shorter than 10 s of wall time gets ten bins (a single bin draws nothing)
         span = max(float(wall[-1] - t0), 1e-3)
-        n_bins = math.ceil(span) if span >= 10.0 else 10
-        width = math.ceil(span) / n_bins if span >= 10.0 else span / n_bins
-        edges = np.linspace(0.0, n_bins * width, n_bins + 1)  # (the last packet on the last edge: inside)
+        width = 1.0 if span >= 10.0 else span / 10.0
+        edges = width * np.arange(math.ceil(span / width) + 1)  # (histogram's last bin holds its edge)
         opened = next((r for r in groups.get("event", []) if r.get("name") == "board_link"), {})
         baud = opened.get("serial_baud")  # None: a network link, or a run log before 2026-12-24
         baud = baud if _positive_number(baud) else None
@@ -360,21 +360,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- entry point
 
 
-def _int_in(lo: int, hi: int) -> Callable[[str], int]:
-    """An argparse type: an integer in ``lo..hi`` (argparse turns the refusal into a usage error)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{value} is not in {lo}..{hi}")
-        return value
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``oat-telemetry`` parser."""
     parser = argparse.ArgumentParser(prog="oat-telemetry", description=__doc__.splitlines()[0])
@@ -385,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("run_dir", metavar="RUN_DIR", help="directory holding telemetry.tlog and run.jsonl")
         p.add_argument(
             "--gcs-system-id",
-            type=_int_in(1, 255),  # MAVLink system ids
+            type=int_in(1, 255),  # MAVLink system ids
             default=None,
             help="system id of the GCS in the tlog (default: from the run log, else 255)",
         )
@@ -401,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="PNG plots of tracking, errors, forces/angles, PWM, Theta-tilde, link")
     common(p)
     p.add_argument("--out", help="output directory (default RUN_DIR/plots)")
-    p.add_argument("--dpi", type=_int_in(10, 1200), default=110, help="resolution of the PNGs (default 110)")
+    p.add_argument("--dpi", type=int_in(10, 1200), default=110, help="resolution of the PNGs (default 110)")
     p.set_defaults(_run=cmd_plot)
     return parser
 

@@ -224,3 +224,15 @@ def test_impairments_apply_the_way_asked_and_the_pacing_both_ways(tmp_path: Path
     assert UpConfig(**kw, impaired_direction="downlink").radio_directions() == (paced, full)
     with pytest.raises(OatError, match="--impair must be one of both, uplink, downlink"):
         UpConfig(**kw, impaired_direction="sideways")
+
+
+def test_up_impair_choices_are_the_launcher_directions() -> None:
+    import argparse
+
+    from hil.cmd_up import add_arguments
+    from hil.launcher import IMPAIRED_DIRECTIONS
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    action = next(a for a in parser._actions if a.dest == "impair")
+    assert tuple(action.choices) == IMPAIRED_DIRECTIONS  # the CLI's literal list (a light import)
