@@ -96,7 +96,9 @@ def scenario_from_mission(name_or_path: str, vehicle: Any, seed: int | None) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Run the plant node until its duration has passed or SIGINT/SIGTERM."""
-    from hil.errors import PlantNodeConfigError
+    import can
+
+    from hil.errors import PlantNodeConfigError, PlantNodeError
     from hil.plant import PlantConfig
     from hil.plant_node import PlantNode, PlantNodeConfig, open_truth_log
     from protocol.canbus import bus_from_args
@@ -142,7 +144,10 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
             mode = "lockstep" if args.lockstep else "real time"
             _emit(f"plant: {vehicle.name} on {args.can} ({mode}), camera fixes to {args.vision or 'nowhere'}")
-            stats = node.run(duration_s, stop)
+            try:
+                stats = node.run(duration_s, stop)
+            except can.CanError as err:  # the board's end of the bus went away (its process ended)
+                raise PlantNodeError(f"--can {args.can}: the vehicle bus failed: {err}") from err
     finally:
         for signum, handler in old.items():
             signal.signal(signum, handler)

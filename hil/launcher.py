@@ -45,7 +45,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -448,7 +448,7 @@ class SplitSystem:
         try:
             proc = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True,
-                pass_fds=self._inherited_fds(name),
+                pass_fds=self._inherited_fds(name), preexec_fn=_end_with_launcher(os.getpid()),
             )
         except OSError as e:
             out.close()
@@ -739,6 +739,45 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
     summary["skipped_ticks"] = gcs.get("skipped_ticks")
     cleaned: dict[str, Any] = _json_clean(summary)
     return cleaned
+
+
+def _prctl() -> Callable[..., int] | None:
+    """libc's ``prctl`` (Linux), looked up once here: the child between fork and exec must not load it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        return cast("Callable[..., int]", ctypes.CDLL(None, use_errno=True).prctl)
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl()
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _end_with_launcher(launcher_pid: int) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the child sent SIGTERM when the launcher dies (Linux ``PR_SET_PDEATHSIG``).
+
+    The children run in their own sessions (a Ctrl-C reaches only the launcher, which stops them in
+    order), so a launcher killed outright (SIGKILL, the OOM killer, a benchmark's SIGTERM before its
+    handler was in) used to leave all three running: the board and the plant went on for ever.
+    The signal is SIGTERM, which each command handles (the board sends neutral, the plant writes its
+    logs). A launcher already gone by the time the child runs this ends the child at once. (Linux
+    sends it when the *thread* that started the child ends: start the system from a thread that
+    outlives it, as the commands and the tests do, the main one.)
+    """
+    prctl = _PRCTL
+    if prctl is None:
+        return None
+
+    def preexec() -> None:  # (in the child, between fork and exec: no locks, no imports)
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != launcher_pid:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
 
 
 def check_log_dir(log_dir: Path) -> None:

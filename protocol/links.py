@@ -28,6 +28,9 @@ pair. None means the link has no such descriptor: poll ``recv`` with a timeout.
 from __future__ import annotations
 
 import abc
+import contextlib
+import dataclasses
+import errno
 import logging
 import os
 import queue
@@ -52,6 +55,7 @@ __all__ = [
     "LinkError",
     "LinkStats",
     "MemoryLink",
+    "ReopeningLink",
     "SerialLink",
     "TcpLink",
     "TcpServerLink",
@@ -64,6 +68,9 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _RECV_SIZE = 65536  # bytes per read: the largest UDP datagram
+#: write errors that mean the device went away rather than a bad write: EIO (a pty whose master
+#: closed, a tty hung up), ENXIO / ENODEV (the device was removed)
+_HANGUP_ERRNOS = frozenset({errno.EIO, errno.ENXIO, errno.ENODEV})
 
 
 @dataclass(frozen=True)
@@ -234,6 +241,8 @@ class SerialLink(Link):
                 self._stalled = False
                 view = view[n:]
         except OSError as err:
+            if err.errno in _HANGUP_ERRNOS:  # gone: a pty's other end closed, a USB radio unplugged
+                raise LinkClosedError(f"{self.name}: write failed (peer gone?): {err}") from err
             raise LinkError(f"{self.name}: write failed: {err}") from err
         return True
 
@@ -711,3 +720,140 @@ def open_link(spec: str, baud: int = 57600) -> Link:
             + ", ".join(f"{s}:" for s in link_schemes())
         )
     return SerialLink(spec, baud)
+
+
+# ---------------------------------------------------------------- a device that comes and goes
+
+
+def _sum_stats(*parts: LinkStats) -> LinkStats:
+    return LinkStats(*(sum(getattr(p, f.name) for p in parts) for f in dataclasses.fields(LinkStats)))
+
+
+class ReopeningLink:
+    """A link that outlives its device: a serial radio unplugged and plugged in again, a pty whose
+    other end closed (the launcher of a HIL run gone).
+
+    A read or a write that finds the device gone (:class:`LinkClosedError`) closes it and logs one
+    warning; from then on a read waits out its timeout and returns nothing (a hung-up descriptor is
+    readable at once, forever: a loop around it would spin and log without end), a write is dropped
+    (``dropped_out``), :meth:`fileno` is None, and every ``retry_s`` ``opener()`` is tried again
+    (quietly: one info line when it succeeds). ``recv``/``send``/``fileno``/``stats``/``close`` as a
+    :class:`Link`'s, so a board loop keeps running on it, failsafe included, whatever the radio does.
+    """
+
+    def __init__(
+        self,
+        opener: Callable[[], Link],
+        link: Link | None = None,
+        *,
+        retry_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not (retry_s > 0.0 and retry_s < float("inf")):
+            raise ValueError(f"retry_s must be > 0, got {retry_s}")
+        self._opener = opener
+        self._link: Link | None = link if link is not None else opener()
+        self.name = self._link.name
+        self.retry_s = retry_s
+        self._clock = clock
+        self._sleep = sleep
+        self._next_try_s = 0.0
+        self._closed = False
+        self._dropped_while_down = 0
+        self._past = LinkStats()  # the counters of the devices closed so far
+        #: times the device was lost, and opened again
+        self.losses = 0
+        self.reopens = 0
+
+    @property
+    def up(self) -> bool:
+        """Whether a device is open."""
+        return self._link is not None
+
+    def _lost(self, err: OSError) -> None:
+        assert self._link is not None
+        self.losses += 1
+        logger.warning("%s: link lost (%s): reads idle and writes are dropped; reopening every %g s",
+                       self.name, err, self.retry_s)  # fmt: skip
+        self._retire()
+        self._next_try_s = self._clock() + self.retry_s
+
+    def _retire(self) -> None:
+        assert self._link is not None
+        st = self._link.stats
+        p = self._past
+        self._past = _sum_stats(p, st)
+        with contextlib.suppress(OSError):
+            self._link.close()
+        self._link = None
+
+    def _try_reopen(self) -> bool:
+        now = self._clock()
+        if now < self._next_try_s:
+            return False
+        self._next_try_s = now + self.retry_s
+        try:
+            self._link = self._opener()
+        except (OSError, OatError) as err:
+            logger.debug("%s: reopen failed: %s", self.name, err)
+            return False
+        self.reopens += 1
+        logger.info("%s: link open again", self.name)
+        return True
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise LinkClosedError(f"{self.name}: link is closed")
+
+    def recv(self, timeout_s: float | None = None) -> bytes:
+        """As :meth:`Link.recv`; while the device is gone, ``b""`` after ``timeout_s`` (None: ``retry_s``)."""
+        self._check_open()
+        if self._link is None and not self._try_reopen():
+            wait = max(self._next_try_s - self._clock(), 0.0) if timeout_s is None else timeout_s
+            if wait > 0.0:
+                self._sleep(wait)
+            return b""
+        assert self._link is not None
+        try:
+            return self._link.recv(timeout_s)
+        except LinkClosedError as err:
+            self._lost(err)
+            return b""
+
+    def send(self, data: bytes) -> None:
+        """As :meth:`Link.send`; while the device is gone the bytes are dropped (``dropped_out``)."""
+        self._check_open()
+        if self._link is None and not self._try_reopen():
+            self._dropped_while_down += 1
+            return
+        assert self._link is not None
+        try:
+            self._link.send(data)
+        except LinkClosedError as err:
+            self._dropped_while_down += 1
+            self._lost(err)
+
+    def fileno(self) -> int | None:
+        """The device's descriptor; None while it is gone (poll :meth:`recv` with a timeout then)."""
+        self._check_open()
+        return None if self._link is None else self._link.fileno()
+
+    @property
+    def stats(self) -> LinkStats:
+        """The counters over every device opened (a send while none was: ``dropped_out``)."""
+        now = self._link.stats if self._link is not None else LinkStats()
+        return _sum_stats(self._past, now, LinkStats(dropped_out=self._dropped_while_down))
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+    def close(self) -> None:
+        """Close the device (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._link is not None:
+            self._retire()

@@ -18,6 +18,7 @@ from protocol.links import (
     LinkClosedError,
     LinkError,
     MemoryLink,
+    ReopeningLink,
     SerialLink,
     TcpServerLink,
     UdpLink,
@@ -468,3 +469,88 @@ def test_fileno_of_a_closed_link_is_refused() -> None:
     b.close()
     with pytest.raises(LinkClosedError):
         a.fileno()
+
+
+# ---------------------------------------------------------------- a device that goes away
+
+
+def _pty_link() -> tuple[int, int, Link]:
+    """A pty pair and a SerialLink on its slave path (master, slave, link)."""
+    master, slave = os.openpty()
+    tty.setraw(master)
+    return master, slave, open_link(os.ttyname(slave))
+
+
+def test_a_hung_up_serial_device_reads_and_writes_as_closed() -> None:
+    master, slave, link = _pty_link()
+    try:
+        os.close(slave)  # only the link holds the slave now
+        os.close(master)  # the other end goes away: the slave reads EOF/EIO, writes EIO
+        with pytest.raises(LinkClosedError, match="peer gone"):
+            link.recv(0.1)
+        with pytest.raises(LinkClosedError, match="peer gone"):
+            link.send(b"x")
+    finally:
+        link.close()
+
+
+def test_a_reopening_link_idles_while_its_device_is_gone_and_comes_back(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The other end of the pty closes: one warning, reads wait out their timeout (no busy loop on
+    the hung-up descriptor), writes are dropped and counted, no descriptor to select on; the opener
+    is tried every retry_s and the link carries bytes again once it opens."""
+    master, slave, first = _pty_link()
+    os.close(slave)
+    fresh: list[tuple[int, int, Link]] = []
+    attempts: list[float] = []
+    now = [100.0]
+
+    def opener() -> Link:
+        attempts.append(now[0])
+        if len(attempts) < 3:
+            raise LinkError("no such device")
+        fresh.append(_pty_link())
+        return fresh[-1][2]
+
+    slept: list[float] = []
+    link = ReopeningLink(opener, first, retry_s=1.0, clock=lambda: now[0], sleep=slept.append)
+    try:
+        os.write(master, b"hello")
+        assert link.recv(1.0) == b"hello" and link.up and link.fileno() is not None
+        os.close(master)
+        with caplog.at_level("WARNING", logger="protocol.links"):
+            for _ in range(50):
+                assert link.recv(0.02) == b""
+                link.send(b"x" * 10)
+        lost = [r for r in caplog.records if "link lost" in r.getMessage()]
+        assert len(lost) == 1 and link.losses == 1 and not link.up
+        assert link.fileno() is None
+        assert len(slept) == 49 and all(s == 0.02 for s in slept)  # each read waited its timeout
+        assert attempts == [] and link.stats.dropped_out == 50  # within retry_s: no reopen tried yet
+        assert link.stats.bytes_in == 5
+        now[0] += 1.0
+        assert link.recv(0.5) == b"" and attempts == [101.0]  # tried once, failed (quietly)
+        link.recv(0.5)
+        assert attempts == [101.0]
+        now[0] += 1.0
+        link.send(b"y")
+        now[0] += 1.0
+        assert link.recv(0.0) == b"" and len(attempts) == 3 and link.up and link.reopens == 1
+        m2 = fresh[0][0]
+        os.write(m2, b"again")
+        assert link.recv(1.0) == b"again"
+        link.send(b"out")
+        assert os.read(m2, 100) == b"out"
+        assert link.stats.bytes_in == 10 and link.stats.bytes_out == 3
+    finally:
+        link.close()
+        link.close()  # idempotent
+        for m, s_, _ in fresh:
+            os.close(m)
+            os.close(s_)
+    assert link.closed
+    with pytest.raises(LinkClosedError):
+        link.recv(0.0)
+    with pytest.raises(ValueError, match="retry_s"):
+        ReopeningLink(opener, retry_s=0.0)
