@@ -40,6 +40,19 @@ mechanism keeps a vehicle description with ``angle_max_rad < 90 deg`` (where a
 thruster no longer reaches its whole disc) within its limits: directions beyond the
 limit are held at it and solved again (feasible, not necessarily optimal).
 
+Turn weight (``turn_weight`` w, default 0): the effort becomes ``|c|^2 + w |c_across|^2``, where
+``c_across`` is each free thruster's vector across the line its servo is at now, so a push the
+servo can give where it points costs less than one it must turn for. Its only fixed point is the
+plain minimum effort (a vector with nothing across its line), so a constant request still settles
+there; what it changes is how a changing one is followed: over the wire the estimated state's noise
+swings the direction of small forces, and the servos, slewing after it, spend most steps pointing
+wrong (docs/groundstation.md, "Turning the servos less"). It is the change of variables
+``y = H^(-1/2) z`` (``_turn_map``), so the programs keep their form (the discs' rows carry
+``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-thruster allocation (Johansen, Fossen,
+Berge, "Constrained nonlinear control allocation with singularity avoidance using sequential
+quadratic programming", IEEE TCST 12(1), 2004), in this allocation's linear form: for a small turn
+``|c_across| ~ |f| |d theta|``.
+
 Reduced cases (paper eqs. 4, 5): ``dofs`` picks the requested wrench components;
 the others are *held at zero* (a surge-only controller must not yaw the vehicle
 as a side effect), or left free with ``hold_others=False``. ``groups`` ties
@@ -153,6 +166,9 @@ class _Problem:
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
     reach: float  # an upper bound on |B y| over the discs
     pinv: FloatArray  # (2 nb, m): the Moore-Penrose pseudo-inverse of B (the exact fast path)
+    #: (nb, 2, 2): with a turn penalty the variable is z, y_k = disc[k] @ z_k the disc's vector
+    #: (``_turn_map``); None: z = y
+    disc: FloatArray | None = None
 
 
 def _spectral_norm_2col(m: FloatArray) -> float:
@@ -167,9 +183,28 @@ def _spectral_norm_2col(m: FloatArray) -> float:
     return math.sqrt(max(0.5 * (a + d) + math.hypot(0.5 * (a - d), b), 0.0))
 
 
+def _turn_map(angle_rad: float, turn_weight: float) -> FloatArray:
+    """``H^(-1/2)`` of the effort ``|c|^2 + w |c_perp|^2`` of a servo at ``angle_rad``.
+
+    ``c_perp`` is the vector's part across the servo's line.
+
+    With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep their form.
+    """
+    n = np.array([math.cos(angle_rad), -math.sin(angle_rad)])  # across the line (sin th, cos th)
+    return np.eye(2) + (1.0 / math.sqrt(1.0 + turn_weight) - 1.0) * np.outer(n, n)
+
+
 def _build_problem(
-    w: FloatArray, rows: Sequence[int], q: FloatArray, groups: Sequence[ThrusterGroup], force_max_n: float
+    w: FloatArray,
+    rows: Sequence[int],
+    q: FloatArray,
+    groups: Sequence[ThrusterGroup],
+    force_max_n: float,
+    turn_angles_rad: Sequence[float] | None = None,
+    turn_weight: float = 0.0,
 ) -> _Problem:
+    """The scaled problem; with ``turn_angles_rad`` (the groups' present tilts) and ``turn_weight`` > 0
+    a force across a free group's present line costs ``1 + turn_weight`` times one along it."""
     n_thr = w.shape[1] // 2
     s = np.zeros((2 * n_thr, 2 * len(groups)))
     rho = np.empty(len(groups))
@@ -185,6 +220,13 @@ def _build_problem(
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
+    disc = None
+    if turn_angles_rad is not None and turn_weight > 0.0:
+        disc = np.empty((len(groups), 2, 2))
+        for k, g in enumerate(groups):
+            disc[k] = np.eye(2) if g.angle_rad is not None else _turn_map(turn_angles_rad[k], turn_weight)
+            s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
+            b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
     # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
@@ -192,7 +234,7 @@ def _build_problem(
     # most rcond sigma_max |rho| (~2e-9 for this vehicle: sigma_max ~2, |rho| 10 N), under the 1e-8
     # attainability tolerance of _fast_path (a vehicle with far larger thrusters would need a smaller rcond)
     pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
-    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv)
+    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv, disc=disc)
 
 
 class _ConeSolver:
@@ -230,12 +272,13 @@ class _ConeSolver:
         a[1 : m + 1, :n] = p.b
         b = np.zeros(m + 1 + 3 * nb)
         for k in range(nb):
-            a[m + 1 + 3 * k + 1, 2 * k] = -1.0
-            a[m + 1 + 3 * k + 2, 2 * k + 1] = -1.0
+            self._set_disc(a, m, k, p)
             b[m + 1 + 3 * k] = p.rho[k]
         self._a, self._b = a, b
         pattern = a.copy()
         pattern[1 : m + 1, :n] = 1.0
+        for k in range(nb):  # (dense 2x2 blocks: a turn penalty changes them, _turn_map)
+            pattern[m + 1 + 3 * k + 1 : m + 1 + 3 * k + 3, 2 * k : 2 * k + 2] = 1.0
 
         def matrix(rows: slice, cols: slice) -> tuple[Any, tuple[FloatArray, FloatArray]]:
             csc = sparse.csc_matrix(pattern[rows, cols])
@@ -259,13 +302,27 @@ class _ConeSolver:
             sparse.identity(n, format="csc"), np.zeros(n), eff_a, b.copy(), cones, settings
         )
         self._current = p.b.copy()
+        self._current_disc = None if p.disc is None else p.disc.copy()
         self._solved = clarabel.SolverStatus.Solved
         self._almost = clarabel.SolverStatus.AlmostSolved
 
+    @staticmethod
+    def _set_disc(a: FloatArray, m: int, k: int, p: _Problem) -> None:
+        """Disc k's rows of ``a``: the slack (rho_k, y_k) with y_k = disc_k z_k (identity without one)."""
+        r = m + 1 + 3 * k + 1
+        a[r : r + 2, 2 * k : 2 * k + 2] = -(np.eye(2) if p.disc is None else p.disc[k])
+
     def use(self, p: _Problem) -> _ConeSolver:
-        """Switch to the matrix of ``p`` (same shape as the one built for); returns self."""
-        if not np.array_equal(p.b, self._current):
+        """Switch to the matrices of ``p`` (same shape as the one built for); returns self."""
+        old = self._current_disc
+        disc_changed = (p.disc is None) != (old is None) or (
+            p.disc is not None and old is not None and not np.array_equal(p.disc, old)
+        )
+        if disc_changed or not np.array_equal(p.b, self._current):
             self._a[1 : self._m + 1, : self._n] = p.b
+            for k in range(p.rho.size):
+                self._set_disc(self._a, self._m, k, p)
+            self._current_disc = None if p.disc is None else p.disc.copy()
             self._eq.update(A=self._a[self._eq_idx])
             self._ls.update(A=self._a[self._ls_idx])
             self._eff.update(A=self._a[self._eff_idx])
@@ -298,10 +355,17 @@ class _ConeSolver:
         return np.asarray(self._eff.solve().x, dtype=np.float64)
 
 
+def _disc_vectors(p: _Problem, y: FloatArray) -> FloatArray:
+    """The (nb, 2) vectors the discs bound: the blocks of ``y``, mapped by ``p.disc`` when there is one."""
+    yb = y.reshape(-1, 2)
+    return yb if p.disc is None else np.einsum("kij,kj->ki", p.disc, yb)
+
+
 def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
     """Clip each block of ``y`` into its disc (removes an interior point's last 1e-10)."""
     yb = y.reshape(-1, 2).copy()
-    n = np.sqrt((yb * yb).sum(axis=1))
+    v = _disc_vectors(p, y)
+    n = np.sqrt((v * v).sum(axis=1))
     over = n > p.rho
     yb[over] *= (p.rho[over] / n[over])[:, None]
     return yb.ravel()
@@ -322,7 +386,7 @@ def _fast_path(p: _Problem, t: FloatArray, scale: float) -> tuple[FloatArray, bo
     485 -> 272 us.
     """
     y: FloatArray = p.pinv @ t
-    yl = y.tolist()
+    yl = y.tolist() if p.disc is None else _disc_vectors(p, y).ravel().tolist()
     for k, rho in enumerate(p.rho.tolist()):
         if yl[2 * k] ** 2 + yl[2 * k + 1] ** 2 > rho * rho:
             return None
@@ -472,6 +536,7 @@ class ThrustAllocator:
         saturation_tol_n: float = SATURATION_TOL_N,
         fast_path: bool = True,
         hold_periods: int = HOLD_PERIODS,
+        turn_weight: float = 0.0,
     ) -> None:
         self.vehicle = vehicle
         #: solve with the pseudo-inverse when no disc is active (exact; see _fast_path);
@@ -504,6 +569,10 @@ class ThrustAllocator:
         if hold_periods < 1:
             raise AllocationError(f"hold_periods must be >= 1, got {hold_periods}")
         self.hold_periods = int(hold_periods)
+        if not (math.isfinite(turn_weight) and turn_weight >= 0.0):
+            raise AllocationError(f"turn_weight must be a finite number >= 0, got {turn_weight}")
+        #: extra cost of a force across a servo's present line (0: plain minimum effort)
+        self.turn_weight = float(turn_weight)
         # per group: periods in a row held at the tilt limit; whether the hold expired (flipping)
         self._held = [0] * len(self.groups)
         self._releasing = [False] * len(self.groups)
@@ -566,7 +635,10 @@ class ThrustAllocator:
         hi = [min(p + step, lim) for p in prev]
         t = full[self._row_idx] * self._q_rows
         groups = list(self.groups)
+        turn = [prev[g.members[0][0]] for g in groups] if self.turn_weight > 0.0 else None
         problem = self._base
+        if turn is not None:
+            problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max, turn, self.turn_weight)
         solver = self._cones
         y, _ = _solve(problem, t, solver, self.fast_path)
         thetas: dict[int, float] = {}
@@ -602,7 +674,7 @@ class ThrustAllocator:
                     changed = True
             if not changed:
                 break
-            problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max)
+            problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max, turn, self.turn_weight)
             y, _ = _solve(problem, t, solver, self.fast_path)
         self._update_holds(kinds, arrived)
         c = (problem.to_c @ y).reshape(-1, 2).tolist()

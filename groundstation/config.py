@@ -21,6 +21,7 @@ from protocol.datafile import TableReader, read_table_file
 __all__ = [
     "TUNINGS",
     "AdaptiveConfig",
+    "AllocationConfig",
     "ControlConfig",
     "ControllerConfig",
     "ControllerConfigError",
@@ -80,6 +81,14 @@ class LoopConfig:
     # outer loop: the same for the position (x, y, z only; 1: the measured pose; below 1: the
     # observer's, predicted by the pose increment the velocity estimate gives)
     position_gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class AllocationConfig:
+    """How the loop's thrust allocation weighs a servo's turn (``groundstation.allocation``)."""
+
+    #: a force across a servo's present line costs 1 + this times one along it (0: minimum effort)
+    turn_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -147,9 +156,10 @@ class ControllerConfig:
     solver: SolverConfig
     pid: PidConfig
     pid_tuning: PidTuningConfig
+    allocation: AllocationConfig = AllocationConfig()
     source: str = "<memory>"
-    #: the file's ``[estimated_state]`` loop overrides, validated: per loop ("outer", "inner") the
-    #: keys it sets and their values (empty: the file has no such table)
+    #: the file's ``[estimated_state]`` overrides, validated: per table ("outer", "inner",
+    #: "allocation") the keys it sets and their values (empty: the file has no such table)
     estimated_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
     @property
@@ -160,8 +170,9 @@ class ControllerConfig:
     def for_estimated_state(self) -> ControllerConfig:
         """The configuration for a cascade fed an estimated state (``oat-gcs`` over the wire).
 
-        The file's ``[estimated_state.inner]`` / ``[estimated_state.outer]`` keys replace those of
-        ``[inner]`` / ``[outer]`` (applied to this object's loops, so a ``dataclasses.replace`` of
+        The file's ``[estimated_state.inner]`` / ``[estimated_state.outer]`` /
+        ``[estimated_state.allocation]`` keys replace those of ``[inner]`` / ``[outer]`` /
+        ``[allocation]`` (applied to this object's loops, so a ``dataclasses.replace`` of
         other keys carries over); without that table, this configuration itself. The offline runner
         feeds the true state and uses the plain one unless asked (``oat-hil run --tuning``).
         """
@@ -230,6 +241,17 @@ _LOOP_KEYS: dict[str, tuple[str, ...]] = {
     "inner": ("np", "nc", "r1", "r2", "terminal", "delta_tau_fraction", "tau_fraction", "thrust_lag",
               "increment_gain", "velocity_gain"),
 }  # fmt: skip
+#: the tables ``[estimated_state]`` may override, and their keys
+_OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight",)}
+
+
+def _allocation(top: TableReader) -> AllocationConfig:
+    """The optional ``[allocation]`` table (a file without it: plain minimum effort)."""
+    if not top.has("allocation"):
+        return AllocationConfig()
+    r = top.table("allocation")
+    r.check_keys(_OVERRIDABLE_KEYS["allocation"])
+    return AllocationConfig(turn_weight=r.number("turn_weight", AllocationConfig.turn_weight, lo=0.0, hi=1e6))
 
 
 def _loop(r: TableReader, outer: bool) -> LoopConfig:
@@ -270,7 +292,8 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
 
 
 #: the tables a controller file may hold (any other is refused: a misspelt table would be ignored)
-_TABLES = ("control", "outer", "inner", "adaptive", "solver", "pid", "pid_tuning", "estimated_state")
+_TABLES = ("control", "outer", "inner", "adaptive", "solver", "pid", "pid_tuning", "allocation",
+           "estimated_state")  # fmt: skip
 
 
 def _estimated_overrides(
@@ -284,14 +307,15 @@ def _estimated_overrides(
     if not top.has("estimated_state"):
         return ()
     est = top.table("estimated_state")
-    est.check_keys(tuple(_LOOP_KEYS))
+    est.check_keys(tuple(_OVERRIDABLE_KEYS))
     merged = {k: v for k, v in data.items() if k != "estimated_state"}
     overridden: dict[str, tuple[str, ...]] = {}
-    for loop, keys in _LOOP_KEYS.items():
+    for loop, keys in _OVERRIDABLE_KEYS.items():
         if est.has(loop):
             table = est.table(loop)
             table.check_keys(keys)
-            merged[loop] = {**top.table(loop).data, **table.data}
+            base = top.table(loop).data if top.has(loop) else {}
+            merged[loop] = {**base, **table.data}
             overridden[loop] = tuple(table.data)
     try:
         parsed = parse_controller_config(merged, source)
@@ -368,6 +392,7 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
             sine_period_s=t.number("sine_period_s", lo=0.0, lo_open=True),
             step=step,
         ),
+        allocation=_allocation(top),
         source=source,
         estimated_overrides=_estimated_overrides(top, data, source),
     )

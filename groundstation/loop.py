@@ -816,7 +816,9 @@ class _Run:
                 self.mission.control_rate_hz,
             )
         fast = not options.reference_paths
-        self.allocator = ThrustAllocator(self.vehicle, self.mission.dofs, fast_path=fast)
+        self.allocator = ThrustAllocator(
+            self.vehicle, self.mission.dofs, fast_path=fast, turn_weight=config.allocation.turn_weight
+        )
         self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
         self.log = self.capture.log
         self.est_lock = threading.Lock()

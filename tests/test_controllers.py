@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from groundstation.allocation import ThrustAllocator
 from groundstation.config import (
+    AllocationConfig,
     ControllerConfig,
     ControllerConfigError,
     default_config_path,
@@ -598,10 +599,51 @@ def test_the_estimated_state_tuning_overrides_only_its_keys() -> None:
     assert (changed.for_estimated_state().inner.np, changed.for_estimated_state().inner.r2) == (12, 0.7)
 
 
+def test_the_allocation_table_is_optional_and_overridable_for_the_estimated_state() -> None:
+    raw = _raw_config()
+    raw.pop("allocation", None)
+    raw.pop("estimated_state", None)
+    plain = parse_controller_config(raw, "test.toml")
+    assert plain.allocation == AllocationConfig() and plain.allocation.turn_weight == 0.0  # minimum effort
+    raw["allocation"] = {"turn_weight": 2.0}
+    assert parse_controller_config(raw, "test.toml").allocation.turn_weight == 2.0
+    raw.pop("allocation")
+    raw["estimated_state"] = {"allocation": {"turn_weight": 1.5}}  # (no [allocation] table to override)
+    cfg = parse_controller_config(raw, "test.toml")
+    assert cfg.allocation.turn_weight == 0.0 and cfg.for_estimated_state().allocation.turn_weight == 1.5
+    assert cfg.for_estimated_state().inner == cfg.inner
+
+
+def test_the_shipped_file_turns_the_servos_only_for_the_estimated_state() -> None:
+    cfg = load_controller_config()
+    assert cfg.allocation.turn_weight == 0.0  # the true state's runs (the paper's) keep minimum effort
+    assert cfg.for_estimated_state().allocation.turn_weight > 0.0
+
+
+@pytest.mark.parametrize(
+    ("where", "value", "key", "reason"),
+    [
+        ("plain", -1.0, "allocation.turn_weight", ">= 0"),
+        ("plain", "heavy", "allocation.turn_weight", "number"),
+        ("estimated", -0.5, "estimated_state.allocation.turn_weight", ">= 0"),
+    ],
+)
+def test_a_bad_turn_weight_is_refused_with_its_key(where: str, value: object, key: str, reason: str) -> None:
+    raw = _raw_config()
+    if where == "plain":
+        raw["allocation"] = {"turn_weight": value}
+    else:
+        raw["estimated_state"] = {"allocation": {"turn_weight": value}}
+    with pytest.raises(ControllerConfigError, match=reason) as err:
+        parse_controller_config(raw, "test.toml")
+    assert err.value.key == key, err.value
+
+
 @pytest.mark.parametrize(
     ("override", "key", "reason"),
     [
         ({"inner": {"r2": -1.0}}, "estimated_state.inner.r2", "must be > 0"),
+        ({"allocation": {"turn": 1.0}}, "estimated_state.allocation.turn", "unknown field"),
         ({"inner": {"rr2": 1.0}}, "estimated_state.inner.rr2", "unknown field"),
         ({"adaptive": {"lambda": 1.0}}, "estimated_state.adaptive", "unknown field"),
         ({"inner": {"thrust_lag": "sometimes"}}, "estimated_state.inner.thrust_lag", "must be one of"),
