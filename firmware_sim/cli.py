@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from firmware_sim.errors import LockstepTimeoutError
     from firmware_sim.params import ParamTable, default_param_specs
     from protocol.canbus import CanNode, bus_from_args
-    from protocol.links import ReopeningLink, open_link
+    from protocol.links import ReopeningLink, open_link, reopener_for
     from protocol.signing import SigningConfig, load_key, signing_key_from_args, state_path_for
     from protocol.vehicle import load_vehicle
 
@@ -115,9 +115,9 @@ def run(args: argparse.Namespace) -> int:
 
     old_int = signal.signal(signal.SIGINT, on_signal)
     old_term = signal.signal(signal.SIGTERM, on_signal)
-    # a board keeps its loop (and its failsafe) when the radio goes away: reads idle, the device
-    # is opened again every second (an unplugged USB radio plugged back in)
-    link = ReopeningLink(lambda: open_link(args.link, args.baud))
+    # a board keeps its loop (and its failsafe) when the radio goes away: reads idle, and a serial
+    # device is opened again every second (an unplugged USB radio plugged back in)
+    link = ReopeningLink(reopener_for(args.link, args.baud), open_link(args.link, args.baud))
     try:
         bus = bus_from_args(args)
     except BaseException:

@@ -110,6 +110,10 @@ SLEW_HOLD_RAD = math.radians(60.0)
 #: on ``oat-hil run sway-pitch --controller ffampc``: 5 or 10 periods release holds the oscillating
 #: request would have ended by itself (late undelivered 24 % -> 53 % / 44 %); 20 leaves it as it was.
 HOLD_PERIODS = 20
+#: Largest ``turn_weight``: in the weighted variables a disc's vector may be sqrt(1 + w) times its
+#: force, which scales the pseudo-inverse's rcond error (``_build_problem``) by as much; at 1e3 it
+#: stays ~6e-8, near the fast path's 1e-8 attainability tolerance (the weights that help are 1-10).
+MAX_TURN_WEIGHT = 1e3
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
 #: Requests beyond this multiple of the attainable size are scaled down before solving.
@@ -252,7 +256,7 @@ class _ConeSolver:
     dense in the sparsity pattern so held-angle re-solves can change it).
     """
 
-    def __init__(self, p: _Problem) -> None:
+    def __init__(self, p: _Problem, *, turn: bool = False) -> None:
         import clarabel  # imported here: importing the module stays light
         from scipy import sparse
 
@@ -277,10 +281,12 @@ class _ConeSolver:
         self._a, self._b = a, b
         pattern = a.copy()
         pattern[1 : m + 1, :n] = 1.0
-        for k in range(nb):  # (dense 2x2 blocks: a turn penalty changes them, _turn_map)
+        for k in range(nb if turn else 0):  # dense 2x2 blocks: a turn weight changes them (_turn_map)
+            # (only then: explicit zeros change Clarabel's factorisation in the last digits, and with
+            # them every lockstep figure measured before)
             pattern[m + 1 + 3 * k + 1 : m + 1 + 3 * k + 3, 2 * k : 2 * k + 2] = 1.0
 
-        def matrix(rows: slice, cols: slice) -> tuple[Any, tuple[FloatArray, FloatArray]]:
+        def matrix(rows: slice, cols: slice) -> tuple[Any, tuple[NDArray[np.intp], NDArray[np.intp]]]:
             csc = sparse.csc_matrix(pattern[rows, cols])
             r0 = rows.start or 0
             idx = (csc.indices + r0, np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr)))
@@ -569,10 +575,9 @@ class ThrustAllocator:
         if hold_periods < 1:
             raise AllocationError(f"hold_periods must be >= 1, got {hold_periods}")
         self.hold_periods = int(hold_periods)
-        if not (math.isfinite(turn_weight) and turn_weight >= 0.0):
-            raise AllocationError(f"turn_weight must be a finite number >= 0, got {turn_weight}")
-        #: extra cost of a force across a servo's present line (0: plain minimum effort)
-        self.turn_weight = float(turn_weight)
+        if not (math.isfinite(turn_weight) and 0.0 <= turn_weight <= MAX_TURN_WEIGHT):
+            raise AllocationError(f"turn_weight must be in [0, {MAX_TURN_WEIGHT:g}], got {turn_weight}")
+        self._turn_weight = float(turn_weight)
         # per group: periods in a row held at the tilt limit; whether the hold expired (flipping)
         self._held = [0] * len(self.groups)
         self._releasing = [False] * len(self.groups)
@@ -586,7 +591,13 @@ class ThrustAllocator:
         self._base = _build_problem(self._w, self.rows, self._q_rows, self.groups, vehicle.force_max_n)
         self._angle = np.zeros(n_thr)
         # built now, not on the first call: the control loop should not see the setup
-        self._cones = _ConeSolver(self._base)
+        self._cones = _ConeSolver(self._base, turn=self.turn_weight > 0.0)
+
+    @property
+    def turn_weight(self) -> float:
+        """Extra cost of a force across a servo's present line (0: plain minimum effort); fixed at
+        construction (the cone programs' sparsity depends on it)."""
+        return self._turn_weight
 
     @property
     def angle_rad(self) -> FloatArray:

@@ -15,6 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from groundstation.allocation import MAX_TURN_WEIGHT
 from groundstation.errors import ControllerConfigError
 from protocol.datafile import TableReader, read_table_file
 
@@ -251,7 +252,8 @@ def _allocation(top: TableReader) -> AllocationConfig:
         return AllocationConfig()
     r = top.table("allocation")
     r.check_keys(_OVERRIDABLE_KEYS["allocation"])
-    return AllocationConfig(turn_weight=r.number("turn_weight", AllocationConfig.turn_weight, lo=0.0, hi=1e6))
+    weight = r.number("turn_weight", AllocationConfig.turn_weight, lo=0.0, hi=MAX_TURN_WEIGHT)
+    return AllocationConfig(turn_weight=weight)
 
 
 def _loop(r: TableReader, outer: bool) -> LoopConfig:

@@ -764,7 +764,7 @@ def _end_with_launcher(launcher_pid: int) -> Callable[[], None] | None:
     order), so a launcher killed outright (SIGKILL, the OOM killer, a benchmark's SIGTERM before its
     handler was in) used to leave all three running: the board and the plant went on for ever.
     The signal is SIGTERM, which each command handles (the board sends neutral, the plant writes its
-    logs). A launcher already gone by the time the child runs this ends the child at once. (Linux
+    logs). A launcher already gone by the time the child runs this ends the child before exec. (Linux
     sends it when the *thread* that started the child ends: start the system from a thread that
     outlives it, as the commands and the tests do, the main one.)
     """
@@ -773,9 +773,13 @@ def _end_with_launcher(launcher_pid: int) -> Callable[[], None] | None:
         return None
 
     def preexec() -> None:  # (in the child, between fork and exec: no locks, no imports)
+        # the launcher's own SIGTERM handler is still in place until exec: the default action, so a
+        # signal arriving before exec ends the child instead of running (or losing) that handler
+        with contextlib.suppress(ValueError):  # (not the main thread: Python refuses; exec resets it anyway)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         if os.getppid() != launcher_pid:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os._exit(1)
 
     return preexec
 

@@ -63,6 +63,7 @@ __all__ = [
     "link_schemes",
     "open_link",
     "register_link_scheme",
+    "reopener_for",
 ]
 
 logger = logging.getLogger(__name__)
@@ -725,6 +726,20 @@ def open_link(spec: str, baud: int = 57600) -> Link:
 # ---------------------------------------------------------------- a device that comes and goes
 
 
+def reopener_for(spec: str, baud: int = 57600) -> Callable[[], Link] | None:
+    """An opener :class:`ReopeningLink` may call again for ``spec``: a serial device path, else None.
+
+    Not a pty (``/dev/pts/N``): a pty whose other end closed never comes back, and its number goes to
+    the next pty opened on the machine (another run's: reopening it would split that run's bytes).
+    Not ``fd:N`` (the descriptor is closed with the link; the number is reused). Not the network
+    schemes: their connect can block the loop for seconds.
+    """
+    scheme, sep, _ = spec.partition(":")
+    if (sep and scheme in _SCHEMES) or spec.startswith("/dev/pts/"):
+        return None
+    return lambda: open_link(spec, baud)
+
+
 def _sum_stats(*parts: LinkStats) -> LinkStats:
     return LinkStats(*(sum(getattr(p, f.name) for p in parts) for f in dataclasses.fields(LinkStats)))
 
@@ -737,13 +752,16 @@ class ReopeningLink:
     warning; from then on a read waits out its timeout and returns nothing (a hung-up descriptor is
     readable at once, forever: a loop around it would spin and log without end), a write is dropped
     (``dropped_out``), :meth:`fileno` is None, and every ``retry_s`` ``opener()`` is tried again
-    (quietly: one info line when it succeeds). ``recv``/``send``/``fileno``/``stats``/``close`` as a
-    :class:`Link`'s, so a board loop keeps running on it, failsafe included, whatever the radio does.
+    (quietly: one info line when it succeeds); with no opener the link stays down. ``recv``/``send``/
+    ``fileno``/``stats``/``close`` as a :class:`Link`'s, so a board loop keeps running on it, failsafe
+    included, whatever the radio does. Unlike a :class:`Link` it is for one thread (the board's loop):
+    the opener runs inside ``recv``/``send``, so it must be quick (a serial device's open is; a TCP
+    connect is not: see :func:`reopener_for`).
     """
 
     def __init__(
         self,
-        opener: Callable[[], Link],
+        opener: Callable[[], Link] | None,
         link: Link | None = None,
         *,
         retry_s: float = 1.0,
@@ -752,8 +770,12 @@ class ReopeningLink:
     ) -> None:
         if not (retry_s > 0.0 and retry_s < float("inf")):
             raise ValueError(f"retry_s must be > 0, got {retry_s}")
+        if link is None:
+            if opener is None:
+                raise ValueError("a ReopeningLink needs a link or an opener")
+            link = opener()
         self._opener = opener
-        self._link: Link | None = link if link is not None else opener()
+        self._link: Link | None = link
         self.name = self._link.name
         self.retry_s = retry_s
         self._clock = clock
@@ -774,8 +796,8 @@ class ReopeningLink:
     def _lost(self, err: OSError) -> None:
         assert self._link is not None
         self.losses += 1
-        logger.warning("%s: link lost (%s): reads idle and writes are dropped; reopening every %g s",
-                       self.name, err, self.retry_s)  # fmt: skip
+        again = f"reopening every {self.retry_s:g} s" if self._opener is not None else "not reopened"
+        logger.warning("%s: link lost (%s): reads idle and writes are dropped; %s", self.name, err, again)
         self._retire()
         self._next_try_s = self._clock() + self.retry_s
 
@@ -790,7 +812,7 @@ class ReopeningLink:
 
     def _try_reopen(self) -> bool:
         now = self._clock()
-        if now < self._next_try_s:
+        if self._opener is None or now < self._next_try_s:
             return False
         self._next_try_s = now + self.retry_s
         try:

@@ -714,7 +714,7 @@ def test_turn_weight_delivers_a_noisy_request_more_often() -> None:
     assert travel[1.0] <= travel[0.0], travel
 
 
-@pytest.mark.parametrize("bad", [-1.0, math.nan, math.inf])
+@pytest.mark.parametrize("bad", [-1.0, math.nan, math.inf, 1e4])
 def test_bad_turn_weight_is_refused(bad: float) -> None:
     with pytest.raises(AllocationError, match="turn_weight"):
         ThrustAllocator(VEHICLE, turn_weight=bad)

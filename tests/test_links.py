@@ -554,3 +554,30 @@ def test_a_reopening_link_idles_while_its_device_is_gone_and_comes_back(
         link.recv(0.0)
     with pytest.raises(ValueError, match="retry_s"):
         ReopeningLink(opener, retry_s=0.0)
+    with pytest.raises(ValueError, match="a link or an opener"):
+        ReopeningLink(None)
+
+
+@pytest.mark.parametrize(
+    ("spec", "reopens"),
+    [("/dev/ttyUSB0", True), ("/dev/serial/by-id/usb-radio", True), ("/dev/pts/7", False), ("fd:5", False),
+     ("tcp:127.0.0.1:5760", False), ("udpin:0.0.0.0:14550", False), ("memory:x", False)],
+)  # fmt: skip
+def test_only_a_serial_device_that_can_come_back_is_reopened(spec: str, reopens: bool) -> None:
+    """A USB radio's path is opened again; a pty never comes back (its number goes to the next pty:
+    another run's), an inherited descriptor's number is reused, and a network connect would block."""
+    assert (links_module.reopener_for(spec) is not None) == reopens
+
+
+def test_a_link_with_no_opener_stays_down_after_its_device_goes() -> None:
+    master, slave, first = _pty_link()
+    os.close(slave)
+    link = ReopeningLink(None, first, sleep=lambda s: None)
+    try:
+        os.close(master)
+        assert link.recv(0.0) == b"" and not link.up
+        for _ in range(3):
+            assert link.recv(0.0) == b""
+        assert not link.up and link.reopens == 0
+    finally:
+        link.close()
