@@ -114,6 +114,8 @@ HOLD_PERIODS = 20
 #: force, which scales the pseudo-inverse's rcond error (``_build_problem``) by as much; at 1e3 it
 #: stays ~6e-8, near the fast path's 1e-8 attainability tolerance (the weights that help are 1-10).
 MAX_TURN_WEIGHT = 1e3
+_EYE2 = np.eye(2)
+_EYE2.setflags(write=False)
 #: In-plane vectors shorter than this (N) count as zero: the servo keeps its angle.
 _ZERO_FORCE_N = 1e-9
 #: Requests beyond this multiple of the attainable size are scaled down before solving.
@@ -194,8 +196,10 @@ def _turn_map(angle_rad: float, turn_weight: float) -> FloatArray:
 
     With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep their form.
     """
-    n = np.array([math.cos(angle_rad), -math.sin(angle_rad)])  # across the line (sin th, cos th)
-    return np.eye(2) + (1.0 / math.sqrt(1.0 + turn_weight) - 1.0) * np.outer(n, n)
+    # I + k n n' with n = (cos th, -sin th) across the line (sin th, cos th); on floats (on the loop's path)
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
+    return np.array([[1.0 + k * c * c, -k * c * s], [-k * c * s, 1.0 + k * s * s]])
 
 
 def _build_problem(
@@ -214,7 +218,7 @@ def _build_problem(
     rho = np.empty(len(groups))
     for k, g in enumerate(groups):
         if g.angle_rad is None:
-            e = np.eye(2)
+            e = _EYE2
         else:
             e = np.array([[math.sin(g.angle_rad), 0.0], [math.cos(g.angle_rad), 0.0]])
         n_k = len(g.members)
@@ -226,11 +230,12 @@ def _build_problem(
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
     disc = None
     if turn_angles_rad is not None and turn_weight > 0.0:
-        disc = np.empty((len(groups), 2, 2))
-        for k, g in enumerate(groups):
-            disc[k] = np.eye(2) if g.angle_rad is not None else _turn_map(turn_angles_rad[k], turn_weight)
-            s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
-            b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
+        disc = np.array([_EYE2 if g.angle_rad is not None else _turn_map(turn_angles_rad[k], turn_weight)
+                         for k, g in enumerate(groups)])  # fmt: skip
+        nb = len(groups)
+        # each column pair times its 2x2 block, all at once
+        s = np.einsum("rkj,kji->rki", s.reshape(-1, nb, 2), disc).reshape(s.shape)
+        b = np.einsum("rkj,kji->rki", b.reshape(-1, nb, 2), disc).reshape(b.shape)
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
     # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
