@@ -196,10 +196,8 @@ def _turn_map(angle_rad: float, turn_weight: float) -> FloatArray:
 
     With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep their form.
     """
-    # I + k n n' with n = (cos th, -sin th) across the line (sin th, cos th); on floats (on the loop's path)
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
-    return np.array([[1.0 + k * c * c, -k * c * s], [-k * c * s, 1.0 + k * s * s]])
+    n = np.array([math.cos(angle_rad), -math.sin(angle_rad)])  # across the line (sin th, cos th)
+    return _EYE2 + (1.0 / math.sqrt(1.0 + turn_weight) - 1.0) * np.outer(n, n)
 
 
 def _build_problem(
@@ -232,10 +230,11 @@ def _build_problem(
     if turn_angles_rad is not None and turn_weight > 0.0:
         disc = np.array([_EYE2 if g.angle_rad is not None else _turn_map(turn_angles_rad[k], turn_weight)
                          for k, g in enumerate(groups)])  # fmt: skip
-        nb = len(groups)
-        # each column pair times its 2x2 block, all at once
-        s = np.einsum("rkj,kji->rki", s.reshape(-1, nb, 2), disc).reshape(s.shape)
-        b = np.einsum("rkj,kji->rki", b.reshape(-1, nb, 2), disc).reshape(b.shape)
+        # (block by block: the products' last digits are what the lockstep figures were measured with;
+        # an einsum, 15 us faster, moves them, and with them which seeds hold the depth band)
+        for k in range(len(groups)):
+            s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
+            b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
     # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
