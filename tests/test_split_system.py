@@ -402,7 +402,8 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
                      "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
                      "tuning (2.08x in the first set); 2026-12-24, benchmarks.link_helix over fifteen "
                      "seeds: 3.53x held, 2.35x with oat-gcs --stale-step extrapolated (the default), seed 0 "
-                     "1.72x; docs/groundstation.md 'A step without a new sample')")  # fmt: skip
+                     "1.72x; 2026-12-25 with the allocation's turn weight, seeds 0-9: 2.79x (3.12x without "
+                     "it in the same hour); docs/groundstation.md 'Turning the servos less')")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
