@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,12 +16,20 @@ __all__ = ["finite_float", "int_at_least", "output_dir", "positive_float"]
 
 
 def output_dir(text: str) -> Path:
-    """An output directory, created now (``mkdir -p``) so a bad path fails before the run, not after."""
+    """An output directory that can be made: checked now, so a bad path fails before the run, not after.
+
+    Not created here (the writers make it): a command refused for another option (``oat-hil paper
+    --controllers``, checked after parsing) leaves no empty directory behind.
+    """
     path = Path(text)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {err.strerror}") from err
+    for d in (path, *path.parents):  # the path, or the nearest of its parents that exists
+        if d.exists():
+            if not d.is_dir():
+                why = "it is a file" if d == path else f"{d} is a file"
+                raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {why}")
+            if not os.access(d, os.W_OK | os.X_OK):
+                raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {d} is not writable")
+            break
     return path
 
 

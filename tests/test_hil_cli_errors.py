@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -49,9 +50,27 @@ def test_aurora_tilt_in_range_still_runs(capsys: pytest.CaptureFixture[str]) -> 
     assert doc["aurora_like"]["tilt_deg"] == 30.0
 
 
-def test_output_dir_is_made_with_its_parents(tmp_path: Path) -> None:
+def test_output_dir_is_checked_but_made_by_the_writer(tmp_path: Path) -> None:
     assert output_dir(str(tmp_path / "new" / "dir")) == tmp_path / "new" / "dir"
-    assert (tmp_path / "new" / "dir").is_dir()
+    assert not (tmp_path / "new").exists()  # made when something is written there, not at parsing
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(argparse.ArgumentTypeError, match="it is a file"):
+        output_dir(str(tmp_path / "f"))
+
+
+def test_paper_refused_for_its_controllers_leaves_no_output_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "paper"
+    assert main(["paper", "--out", str(out), "--controllers", "lqr", "--no-progress"]) == 2
+    assert "--controllers: unknown lqr" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_sim_makes_its_plot_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "a" / "b"
+    assert main(["sim", "--duration", "0.05", "--plot", str(out)]) == 0
+    assert any(out.glob("*.png"))
 
 
 def test_sim_current_must_be_finite(capsys: pytest.CaptureFixture[str]) -> None:
