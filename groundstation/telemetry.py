@@ -505,8 +505,40 @@ def read_runlog(path: str | Path) -> RunLogContents:
 # ---------------------------------------------------------------- capture of one run
 
 
+def _captured_nothing(run_dir: Path) -> bool:
+    """Whether the directory's capture holds no packet at all: a run whose link never opened (a
+    mistyped ``--connect``); an open link logs at least the GCS's own HEARTBEAT."""
+    tlog = run_dir / TLOG_NAME
+    try:
+        return tlog.stat().st_size == 0
+    except OSError:
+        return False
+
+
+def _set_aside_failed_start(run_dir: Path) -> Path:
+    """Move a packet-less capture into ``failed-start-N/`` (kept, not overwritten) and return that."""
+    n = 1
+    while (run_dir / f"failed-start-{n}").exists():
+        n += 1
+    aside = run_dir / f"failed-start-{n}"
+    try:
+        aside.mkdir()
+        for name in (TLOG_NAME, RUNLOG_NAME, SUMMARY_NAME):
+            if (run_dir / name).exists():
+                (run_dir / name).rename(aside / name)
+    except OSError as err:
+        raise TelemetryError(f"{run_dir}: cannot set the earlier failed start aside: {err.strerror}") from err
+    _log.info("%s: an earlier start that captured nothing moved to %s", run_dir, aside.name)
+    return aside
+
+
 class RunCapture:
-    """A run directory: the ``.tlog``, the run log, and ``summary.json`` written on close."""
+    """A run directory: the ``.tlog``, the run log, and ``summary.json`` written on close.
+
+    A directory that already holds a capture is refused (the logs append), unless that capture holds
+    no packet (its link never opened): it is moved into ``failed-start-N/`` and the directory reused,
+    so a retry after a mistyped ``--connect`` can keep its ``--log-dir``.
+    """
 
     def __init__(
         self,
@@ -524,6 +556,9 @@ class RunCapture:
         # The logs are opened O_APPEND (crash safety): a second run into the same directory
         # would silently interleave with the first one's records and summary.
         used = [n for n in (TLOG_NAME, RUNLOG_NAME) if (self.run_dir / n).exists()]
+        if used and _captured_nothing(self.run_dir):
+            _set_aside_failed_start(self.run_dir)
+            used = []
         if used:
             raise TelemetryError(
                 f"{self.run_dir}: already holds a capture ({', '.join(used)}); choose another run directory"

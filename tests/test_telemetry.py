@@ -334,8 +334,10 @@ def synthetic_run(run_dir: Path, seed: int = 0, gcs_sysid: int = GCS_SYSID) -> d
 
 def test_a_second_run_into_the_same_directory_is_refused(tmp_path: Path) -> None:
     """The logs append (crash safety): reusing a run directory would mix two runs' records."""
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     with RunCapture(tmp_path / "run") as cap:
         cap.log.event(0.0, "run_start")
+        cap.tlog.write(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs), "tx")
     before = (tmp_path / "run" / RUNLOG_NAME).read_bytes()
     with pytest.raises(TelemetryError, match="already holds a capture"):
         RunCapture(tmp_path / "run")
@@ -528,3 +530,18 @@ def test_format_status_reports_errors_in_cm_and_deg() -> None:
     ref = np.array([1.0, 0.0, 0.50, 0.0, 0.0, math.radians(-179.0)])
     text = format_status(3.0, state, ref, dofs=[2, 5], link={"lost": 3})
     assert "ez=  +2.0cm" in text and "eyaw= -2.00deg" in text and "lost=3" in text
+
+
+def test_a_retry_after_a_link_that_never_opened_keeps_its_run_directory(tmp_path: Path) -> None:
+    """oat-gcs with a mistyped --connect, twice into the same --log-dir: the second start fails for
+    the link again (not for the directory), and the first start's logs are kept aside, not lost."""
+    run_dir = tmp_path / "run"
+    argv = [sys.executable, "-m", "groundstation.cli", "--connect", str(tmp_path / "no-such-radio"),
+            "--log-dir", str(run_dir), "--no-signing"]  # fmt: skip
+    for attempt in (1, 2):
+        p = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        assert p.returncode != 0 and "cannot open the board link" in p.stderr, p.stderr
+        assert "already holds a capture" not in p.stderr
+    first = json.loads((run_dir / "failed-start-1" / RUNLOG_NAME).read_text().splitlines()[0])
+    assert first["name"] == "run_start"
+    assert (run_dir / RUNLOG_NAME).exists() and not (run_dir / "failed-start-2").exists()
