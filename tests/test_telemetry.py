@@ -538,7 +538,7 @@ def test_a_retry_after_a_link_that_never_opened_keeps_its_run_directory(tmp_path
     run_dir = tmp_path / "run"
     argv = [sys.executable, "-m", "groundstation.cli", "--connect", str(tmp_path / "no-such-radio"),
             "--log-dir", str(run_dir), "--no-signing"]  # fmt: skip
-    for attempt in (1, 2):
+    for _ in range(2):
         p = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert p.returncode != 0 and "cannot open the board link" in p.stderr, p.stderr
         assert "already holds a capture" not in p.stderr
