@@ -614,10 +614,10 @@ def test_the_allocation_table_is_optional_and_overridable_for_the_estimated_stat
     assert cfg.for_estimated_state().inner == cfg.inner
 
 
-def test_the_shipped_file_turns_the_servos_only_for_the_estimated_state() -> None:
+def test_the_shipped_file_weighs_servo_turns_in_both_tunings() -> None:
     cfg = load_controller_config()
-    assert cfg.allocation.turn_weight == 0.0  # the true state's runs (the paper's) keep minimum effort
-    assert cfg.for_estimated_state().allocation.turn_weight > 0.0
+    assert cfg.allocation.turn_weight == 10.0  # the true state's (the spiral's cycle gone)
+    assert cfg.for_estimated_state().allocation.turn_weight == 1.0  # the wire's (measured there)
 
 
 @pytest.mark.parametrize(

@@ -300,11 +300,23 @@ def test_outer_reference_feedforward_ends_the_sine_chatter(vehicle: VehicleDescr
 
 
 @pytest.mark.slow
+def test_spiral_has_no_limit_cycle_with_the_allocations_turn_weight(vehicle: VehicleDescription) -> None:
+    # The spiral cycled until 2026-12-25 (99 % late undelivered, 3.5 N ripple: the X thrusters
+    # alternating 0 / +-20 deg each period as the servos chased the minimum-effort direction); with
+    # the shipped [allocation] turn_weight = 10 (a push across a servo's line costs 11 times one along
+    # it) measured 0 % / 0.05 N (w = 3: 1 % / 0.68 N). This fails with turn_weight = 0.
+    undelivered, ripple_n = _limit_cycle_figures(vehicle, "spiral", 20.0)
+    assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
+    assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
+
+
+@pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="open (19:30 UTC, with the outer reference feedforward, 20 s, seed 0): spiral 99 % late "
-    "undelivered / 3.5 N ripple, sway-pitch 37 % / 5.9 N (before it, 19:10: 97 % / 11.1 N, 33 % / 4.2 N). "
-    "Both cycles need "
+    reason="open (19:30 UTC, with the outer reference feedforward, 20 s, seed 0; 2026-12-25 with the "
+    "allocation's turn weight 10: 35 % / 4.6 N, unchanged; the spiral's cycle is gone, test above): "
+    "sway-pitch 37 % / 5.9 N (before it, 19:10: 33 % / 4.2 N). "
+    "It needs "
     "the real actuators: with the servo slew and the ESC lag made ideal they are gone (test below). Spiral: "
     "the ESC lag drives the command ripple (fast servo alone: 0 % / 3.2 N; with [inner] thrust_lag 0.00 N), "
     "the servo slew the undelivered share (fast ESC alone: 100 %, the X thrusters alternating 0 / +-20 deg "
@@ -312,8 +324,8 @@ def test_outer_reference_feedforward_ends_the_sine_chatter(vehicle: VehicleDescr
     "where only one sign of pitch moment exists without a 180 deg swing; the allocation then holds both and "
     "flips both at once. docs/controller.md, 'Limit cycle, second pass'.",
 )
-@pytest.mark.parametrize("name", ["spiral", "sway-pitch"])
-def test_spiral_and_sway_pitch_have_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
+@pytest.mark.parametrize("name", ["sway-pitch"])
+def test_sway_pitch_has_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
     undelivered, ripple_n = _limit_cycle_figures(vehicle, name, 20.0)
     assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
     assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
