@@ -42,11 +42,13 @@ limit are held at it and solved again (feasible, not necessarily optimal).
 
 Turn weight (``turn_weight`` w, default 0): the effort becomes ``|c|^2 + w |c_across|^2``, where
 ``c_across`` is each free thruster's vector across the line its servo is at now, so a push the
-servo can give where it points costs less than one it must turn for. Its only fixed point is the
-plain minimum effort (a vector with nothing across its line), so a constant request still settles
-there; what it changes is how a changing one is followed: over the wire the estimated state's noise
-swings the direction of small forces, and the servos, slewing after it, spend most steps pointing
-wrong (docs/groundstation.md, "Turning the servos less"). It is the change of variables
+servo can give where it points costs less than one it must turn for. Away from the tilt limits its
+only fixed point is the plain minimum effort (a vector with nothing across its line), so a constant
+request settles there; a servo that reaches +-90 deg may stay there, held, the others making up
+(within 0.6 % of the least effort at w = 1, tests). What it changes is how a changing request is
+followed: over the wire the estimated state's noise swings the direction of small forces, and the
+servos, slewing after it, spend most steps pointing wrong (docs/groundstation.md, "Turning the
+servos less"); offline it ends the spiral's limit cycle (docs/controller.md, "Turn weight"). It is the change of variables
 ``y = H^(-1/2) z`` (``_turn_map``), so the programs keep their form (the discs' rows carry
 ``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-thruster allocation (Johansen, Fossen,
 Berge, "Constrained nonlinear control allocation with singularity avoidance using sequential
