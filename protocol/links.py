@@ -832,7 +832,7 @@ class ReopeningLink:
         """As :meth:`Link.recv`; while the device is gone, ``b""`` after ``timeout_s`` (None: ``retry_s``)."""
         self._check_open()
         if self._link is None and not self._try_reopen():
-            wait = max(self._next_try_s - self._clock(), 0.0) if timeout_s is None else timeout_s
+            wait = self.retry_s if timeout_s is None else timeout_s  # (never 0 for "wait forever": no spin)
             if wait > 0.0:
                 self._sleep(wait)
             return b""
