@@ -48,9 +48,9 @@ request settles there; a servo that reaches +-90 deg may stay there, held, the o
 (within 0.6 % of the least effort at w = 1, tests). What it changes is how a changing request is
 followed: over the wire the estimated state's noise swings the direction of small forces, and the
 servos, slewing after it, spend most steps pointing wrong (docs/groundstation.md, "Turning the
-servos less"); offline it ends the spiral's limit cycle (docs/controller.md, "Turn weight"). It is the change of variables
-``y = H^(-1/2) z`` (``_turn_map``), so the programs keep their form (the discs' rows carry
-``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-thruster allocation (Johansen, Fossen,
+servos less"); offline it ends the spiral's limit cycle (docs/controller.md, "Turn weight"). It is
+the change of variables ``y = H^(-1/2) z`` (``_turn_map``), so the programs keep their form (the
+discs' rows carry ``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-thruster allocation (Johansen, Fossen,
 Berge, "Constrained nonlinear control allocation with singularity avoidance using sequential
 quadratic programming", IEEE TCST 12(1), 2004), in this allocation's linear form: for a small turn
 ``|c_across| ~ |f| |d theta|``.
@@ -202,6 +202,29 @@ def _turn_map(angle_rad: float, turn_weight: float) -> FloatArray:
     return _EYE2 + (1.0 / math.sqrt(1.0 + turn_weight) - 1.0) * np.outer(n, n)
 
 
+def _turn_maps(angles_rad: Sequence[float], turn_weight: float) -> FloatArray:
+    """:func:`_turn_map` for several servos at once, (n, 2, 2) (the same operations, the same bits)."""
+    a = np.asarray(angles_rad, dtype=np.float64)
+    n = np.stack([np.cos(a), -np.sin(a)], axis=1)
+    k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
+    return _EYE2 + k * (n[:, :, None] * n[:, None, :])
+
+
+def _turned(base: _Problem, disc: FloatArray) -> _Problem:
+    """``base`` (no group held, no turn weight) in the turn-weighted variables of ``disc``.
+
+    What :func:`_build_problem` gives for the same groups and tilts, without rebuilding the rest
+    (the allocation's every step with a turn weight: ~60 us instead of ~150).
+    """
+    s = base.to_c.copy()
+    b = base.b.copy()
+    for k in range(disc.shape[0]):
+        s[:, 2 * k : 2 * k + 2] = base.to_c[:, 2 * k : 2 * k + 2] @ disc[k]
+        b[:, 2 * k : 2 * k + 2] = base.b[:, 2 * k : 2 * k + 2] @ disc[k]
+    pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)  # (rcond: _build_problem)
+    return _Problem(b=b, rho=base.rho, to_c=s, reach=base.reach, pinv=pinv, disc=disc)
+
+
 def _build_problem(
     w: FloatArray,
     rows: Sequence[int],
@@ -315,6 +338,7 @@ class _ConeSolver:
         )
         self._current = p.b.copy()
         self._current_disc = None if p.disc is None else p.disc.copy()
+        self._stale: set[str] = set()  # programs whose matrix lags self._a (see use)
         self._solved = clarabel.SolverStatus.Solved
         self._almost = clarabel.SolverStatus.AlmostSolved
 
@@ -335,14 +359,24 @@ class _ConeSolver:
             for k in range(p.rho.size):
                 self._set_disc(self._a, self._m, k, p)
             self._current_disc = None if p.disc is None else p.disc.copy()
-            self._eq.update(A=self._a[self._eq_idx])
-            self._ls.update(A=self._a[self._ls_idx])
-            self._eff.update(A=self._a[self._eff_idx])
+            # each program takes the new matrix when it is next solved (most allocations need
+            # program 1 only; with a turn weight the matrix changes every step, and each update is
+            # a refactorisation: three of them were ~0.45 ms of the GCS's answer)
+            self._stale = {"eq", "ls", "eff"}
             self._current = p.b.copy()
         return self
 
+    def _fresh(self, name: str) -> None:
+        """Hand program ``name`` the current matrix if it has not had it yet."""
+        if name in self._stale:
+            self._stale.discard(name)
+            solver, idx = {"eq": (self._eq, self._eq_idx), "ls": (self._ls, self._ls_idx),
+                           "eff": (self._eff, self._eff_idx)}[name]  # fmt: skip
+            solver.update(A=self._a[idx])
+
     def min_effort_exact(self, t: FloatArray) -> FloatArray | None:
         """Program 1: the minimum-effort ``y`` with ``B y = t``, or None if out of reach."""
+        self._fresh("eq")
         b = self._b[1:].copy()
         b[: self._m] = t
         self._eq.update(b=b)
@@ -353,6 +387,7 @@ class _ConeSolver:
 
     def least_squares(self, t: FloatArray) -> FloatArray:
         """Program 2: a ``y`` in the discs minimising ``|B y - t|``."""
+        self._fresh("ls")
         b = self._b.copy()
         b[1 : self._m + 1] = t
         self._ls.update(b=b)
@@ -360,6 +395,7 @@ class _ConeSolver:
 
     def min_effort(self, t: FloatArray, bound: float) -> FloatArray:
         """Program 3: the smallest ``y`` in the discs with ``|B y - t| <= bound``."""
+        self._fresh("eff")
         b = self._b.copy()
         b[0] = bound
         b[1 : self._m + 1] = t
@@ -655,7 +691,9 @@ class ThrustAllocator:
         turn = [prev[g.members[0][0]] for g in groups] if self.turn_weight > 0.0 else None
         problem = self._base
         if turn is not None:
-            problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max, turn, self.turn_weight)
+            free = [g.angle_rad is None for g in groups]
+            maps = _turn_maps(turn, self.turn_weight)
+            problem = _turned(self._base, np.where(np.array(free)[:, None, None], maps, _EYE2))
         solver = self._cones
         y, _ = _solve(problem, t, solver, self.fast_path)
         thetas: dict[int, float] = {}

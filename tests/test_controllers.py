@@ -614,10 +614,11 @@ def test_the_allocation_table_is_optional_and_overridable_for_the_estimated_stat
     assert cfg.for_estimated_state().inner == cfg.inner
 
 
-def test_the_shipped_file_weighs_servo_turns_in_both_tunings() -> None:
+def test_the_shipped_file_weighs_servo_turns_for_the_true_state_only() -> None:
     cfg = load_controller_config()
     assert cfg.allocation.turn_weight == 10.0  # the true state's (the spiral's cycle gone)
-    assert cfg.for_estimated_state().allocation.turn_weight == 1.0  # the wire's (measured there)
+    # the wire's: measured at 1 (docs/groundstation.md), not shipped for the GCS's answer time
+    assert cfg.for_estimated_state().allocation.turn_weight == 0.0
 
 
 @pytest.mark.parametrize(

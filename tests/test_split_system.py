@@ -213,10 +213,10 @@ def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20
 _PAPER_DURATION_S = load_mission("depth-orientation").duration_s  # its own length, the paper's 40 s (IV-A)
 
 _DEPTH_40_SHORTFALL = (
-    "known shortfall (2026-12-12, 23:50 UTC; re-measured 2026-12-25 with the allocation's turn weight): "
-    "over the paper's 40 s the truth's depth holds the 2 % band (5 mm) for the final quarter in 5 of 10 "
-    "lockstep seeds (seeds 0-4: from 26.75 / 29.7 / 23.35 / never / 4.6 s; 5-9: 36.6 / 34.05 / 36.5 / "
-    "25.75 / never; without the weight 5 of 10 too): z std ~2 mm, excursions of 5.4-6.8 mm "
+    "known shortfall (2026-12-12, 23:50 UTC; reproduced 2026-12-25): over the paper's 40 s the truth's "
+    "depth holds the 2 % band (5 mm) for the final quarter in 5 of 10 lockstep seeds (seeds 0-4: from "
+    "37.5 / 29.85 / 4.6 / 39.85 / 4.5 s; 5-9: 31.15 / 34.05 / 36.45 / 25.55 / 20.75 s; with the "
+    "allocation's turn weight 1, measured, not shipped: 5 of 10 too): z std ~2 mm, excursions of 5.4-6.8 mm "
     "every 10-20 s where it fails; with the true-state tuning 2 of 10 (seed 0 from 34.35 s). No better: "
     "wrench-move weight 1.0, outer move weight 1.0, 20 Hz SCALED_PRESSURE, the estimator's pressure noise "
     "at the sensor's 20 Pa, the camera's depth de-weighted (docs/controller.md, 'Tuning for the "
@@ -402,8 +402,9 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
                      "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
                      "tuning (2.08x in the first set); 2026-12-24, benchmarks.link_helix over fifteen "
                      "seeds: 3.53x held, 2.35x with oat-gcs --stale-step extrapolated (the default), seed 0 "
-                     "1.72x; 2026-12-25 with the allocation's turn weight, seeds 0-9: 2.79x (3.12x without "
-                     "it in the same hour); docs/groundstation.md 'Turning the servos less')")  # fmt: skip
+                     "1.72x; 2026-12-25, seeds 0-9: 3.12x, with the allocation's turn weight 1 (measured, "
+                     "not shipped: the GCS's answer time) 2.79x; "
+                     "docs/groundstation.md 'Turning the servos less')")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep
