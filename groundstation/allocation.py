@@ -51,9 +51,9 @@ servos, slewing after it, spend most steps pointing wrong (docs/groundstation.md
 servos less"); offline it ends the spiral's limit cycle (docs/controller.md, "Turn weight"). It is
 the change of variables ``y = H^(-1/2) z`` (``_turn_map``), so the programs keep their form (the
 discs' rows carry ``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-thruster allocation
-(Johansen, Fossen, Berge, "Constrained nonlinear control allocation with singularity avoidance using sequential
-quadratic programming", IEEE TCST 12(1), 2004), in this allocation's linear form: for a small turn
-``|c_across| ~ |f| |d theta|``.
+(Johansen, Fossen, Berge, "Constrained nonlinear control allocation with singularity avoidance
+using sequential quadratic programming", IEEE TCST 12(1), 2004), in this allocation's linear form:
+for a small turn ``|c_across| ~ |f| |d theta|``.
 
 Reduced cases (paper eqs. 4, 5): ``dofs`` picks the requested wrench components;
 the others are *held at zero* (a surge-only controller must not yaw the vehicle
