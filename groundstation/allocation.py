@@ -191,23 +191,32 @@ def _spectral_norm_2col(m: FloatArray) -> float:
     return math.sqrt(max(0.5 * (a + d) + math.hypot(0.5 * (a - d), b), 0.0))
 
 
-def _turn_map(angle_rad: float, turn_weight: float) -> FloatArray:
-    """``H^(-1/2)`` of the effort ``|c|^2 + w |c_perp|^2`` of a servo at ``angle_rad``.
+def _turn_map(groups: Sequence[ThrusterGroup], angles_rad: Sequence[float], turn_weight: float) -> FloatArray:
+    """Per group, ``H^(-1/2)`` of the effort ``|c|^2 + w |c_perp|^2`` at the group's tilt, (nb, 2, 2).
 
-    ``c_perp`` is the vector's part across the servo's line.
-
-    With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep their form.
+    ``c_perp`` is the vector's part across the servo's line; a group with a fixed tilt has none
+    (identity). With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep
+    their form.
     """
-    n = np.array([math.cos(angle_rad), -math.sin(angle_rad)])  # across the line (sin th, cos th)
-    return _EYE2 + (1.0 / math.sqrt(1.0 + turn_weight) - 1.0) * np.outer(n, n)
-
-
-def _turn_maps(angles_rad: Sequence[float], turn_weight: float) -> FloatArray:
-    """:func:`_turn_map` for several servos at once, (n, 2, 2) (the same operations, the same bits)."""
     a = np.asarray(angles_rad, dtype=np.float64)
-    n = np.stack([np.cos(a), -np.sin(a)], axis=1)
+    n = np.stack([np.cos(a), -np.sin(a)], axis=1)  # across the line (sin th, cos th)
     k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
-    return _EYE2 + k * (n[:, :, None] * n[:, None, :])
+    maps = _EYE2 + k * (n[:, :, None] * n[:, None, :])
+    fixed = np.array([g.angle_rad is not None for g in groups])
+    return np.where(fixed[:, None, None], _EYE2, maps)
+
+
+def _weighed(s: FloatArray, b: FloatArray, disc: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``to_c`` and ``B`` in the weighted variables: each column pair times its 2x2 block.
+
+    Block by block: the products' last digits are what the lockstep figures were measured with; an
+    einsum, 15 us faster, moves them, and with them which seeds hold the depth band.
+    """
+    s, b = s.copy(), b.copy()
+    for k in range(disc.shape[0]):
+        s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
+        b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
+    return s, b
 
 
 def _turned(base: _Problem, disc: FloatArray) -> _Problem:
@@ -216,11 +225,7 @@ def _turned(base: _Problem, disc: FloatArray) -> _Problem:
     What :func:`_build_problem` gives for the same groups and tilts, without rebuilding the rest
     (the allocation's every step with a turn weight: ~60 us instead of ~150).
     """
-    s = base.to_c.copy()
-    b = base.b.copy()
-    for k in range(disc.shape[0]):
-        s[:, 2 * k : 2 * k + 2] = base.to_c[:, 2 * k : 2 * k + 2] @ disc[k]
-        b[:, 2 * k : 2 * k + 2] = base.b[:, 2 * k : 2 * k + 2] @ disc[k]
+    s, b = _weighed(base.to_c, base.b, disc)
     pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)  # (rcond: _build_problem)
     return _Problem(b=b, rho=base.rho, to_c=s, reach=base.reach, pinv=pinv, disc=disc)
 
@@ -253,13 +258,8 @@ def _build_problem(
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
     disc = None
     if turn_angles_rad is not None and turn_weight > 0.0:
-        disc = np.array([_EYE2 if g.angle_rad is not None else _turn_map(turn_angles_rad[k], turn_weight)
-                         for k, g in enumerate(groups)])  # fmt: skip
-        # (block by block: the products' last digits are what the lockstep figures were measured with;
-        # an einsum, 15 us faster, moves them, and with them which seeds hold the depth band)
-        for k in range(len(groups)):
-            s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
-            b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
+        disc = _turn_map(groups, turn_angles_rad, turn_weight)
+        s, b = _weighed(s, b, disc)
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
     # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
@@ -339,6 +339,8 @@ class _ConeSolver:
         self._current = p.b.copy()
         self._current_disc = None if p.disc is None else p.disc.copy()
         self._stale: set[str] = set()  # programs whose matrix lags self._a (see use)
+        self._programs = {"eq": (self._eq, self._eq_idx), "ls": (self._ls, self._ls_idx),
+                          "eff": (self._eff, self._eff_idx)}  # fmt: skip
         self._solved = clarabel.SolverStatus.Solved
         self._almost = clarabel.SolverStatus.AlmostSolved
 
@@ -370,8 +372,7 @@ class _ConeSolver:
         """Hand program ``name`` the current matrix if it has not had it yet."""
         if name in self._stale:
             self._stale.discard(name)
-            solver, idx = {"eq": (self._eq, self._eq_idx), "ls": (self._ls, self._ls_idx),
-                           "eff": (self._eff, self._eff_idx)}[name]  # fmt: skip
+            solver, idx = self._programs[name]
             solver.update(A=self._a[idx])
 
     def min_effort_exact(self, t: FloatArray) -> FloatArray | None:
@@ -691,9 +692,7 @@ class ThrustAllocator:
         turn = [prev[g.members[0][0]] for g in groups] if self.turn_weight > 0.0 else None
         problem = self._base
         if turn is not None:
-            free = [g.angle_rad is None for g in groups]
-            maps = _turn_maps(turn, self.turn_weight)
-            problem = _turned(self._base, np.where(np.array(free)[:, None, None], maps, _EYE2))
+            problem = _turned(self._base, _turn_map(groups, turn, self.turn_weight))
         solver = self._cones
         y, _ = _solve(problem, t, solver, self.fast_path)
         thetas: dict[int, float] = {}

@@ -12,7 +12,12 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["finite_float", "int_at_least", "output_dir", "positive_float"]
+__all__ = ["finite_float", "int_at_least", "nearest_existing", "output_dir", "positive_float"]
+
+
+def nearest_existing(path: Path) -> Path | None:
+    """``path`` itself or the nearest of its parents that exists (None: not even the root)."""
+    return next((d for d in (path, *path.parents) if d.exists()), None)
 
 
 def output_dir(text: str) -> Path:
@@ -22,14 +27,13 @@ def output_dir(text: str) -> Path:
     --controllers``, checked after parsing) leaves no empty directory behind.
     """
     path = Path(text)
-    for d in (path, *path.parents):  # the path, or the nearest of its parents that exists
-        if d.exists():
-            if not d.is_dir():
-                why = "it is a file" if d == path else f"{d} is a file"
-                raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {why}")
-            if not os.access(d, os.W_OK | os.X_OK):
-                raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {d} is not writable")
-            break
+    d = nearest_existing(path)
+    if d is not None:
+        if not d.is_dir():
+            why = "it is a file" if d == path else f"{d} is a file"
+            raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {why}")
+        if not os.access(d, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"cannot create directory {text!r}: {d} is not writable")
     return path
 
 

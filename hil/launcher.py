@@ -50,6 +50,7 @@ from typing import IO, Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.cli_types import nearest_existing
 from hil.errors import LauncherError
 from hil.vlink import DirectPty, Impairments, VirtualNullModem
 from protocol.capture import RUNLOG_NAME, TLOG_NAME
@@ -793,12 +794,10 @@ def check_log_dir(log_dir: Path) -> None:
     """
     # What a run leaves (its summary, the truth, the GCS's capture and summary, the plots); the
     # processes' stdout/stderr, board.parm and the signing key are rewritten by every run.
-    for d in (log_dir, *log_dir.parents):  # the directory, or the nearest one of its parents there is
-        if d.exists():
-            if not d.is_dir():
-                where = "exists" if d == log_dir else f"is below {d}, which exists"
-                raise LauncherError(f"{log_dir}: {where} and is not a directory; choose another --log-dir")
-            break
+    d = nearest_existing(log_dir)
+    if d is not None and not d.is_dir():
+        where = "exists" if d == log_dir else f"is below {d}, which exists"
+        raise LauncherError(f"{log_dir}: {where} and is not a directory; choose another --log-dir")
     names = (SUMMARY_NAME, TRUTH_NAME, f"{GCS_RUN_SUBDIR}/{RUNLOG_NAME}", f"{GCS_RUN_SUBDIR}/{TLOG_NAME}",
              f"{GCS_RUN_SUBDIR}/{SUMMARY_NAME}", "plots")  # fmt: skip
     used = [n for n in names if (log_dir / n).exists()]
