@@ -217,6 +217,8 @@ def gcs_answer_time(
     }
     shares["controller_us"] = float(np.median(ctrl)) if ctrl else None
     shares["allocation_us"] = float(np.median(alloc)) if alloc else None
+    acpu = [float(r["cpu_time_us"]) for r in allocs if r.get("cpu_time_us") is not None]
+    shares["allocation_cpu_us"] = float(np.median(acpu)) if acpu else None
     out: dict[str, Any] = {
         "controller": controller,
         "board": board_mode,

@@ -177,6 +177,7 @@ class _Problem:
     #: (nb, 2, 2): with a turn penalty the variable is z, y_k = disc[k] @ z_k the disc's vector
     #: (``_turn_map``); None: z = y
     disc: FloatArray | None = None
+    disc_full: FloatArray | None = None  # (2 nb, 2 nb): the block-diagonal matrix of ``disc``
 
 
 def _spectral_norm_2col(m: FloatArray) -> float:
@@ -191,43 +192,59 @@ def _spectral_norm_2col(m: FloatArray) -> float:
     return math.sqrt(max(0.5 * (a + d) + math.hypot(0.5 * (a - d), b), 0.0))
 
 
-def _turn_map(groups: Sequence[ThrusterGroup], angles_rad: Sequence[float], turn_weight: float) -> FloatArray:
-    """Per group, ``H^(-1/2)`` of the effort ``|c|^2 + w |c_perp|^2`` at the group's tilt, (nb, 2, 2).
+def _turn_map(
+    groups: Sequence[ThrusterGroup], angles_rad: Sequence[float], turn_weight: float
+) -> tuple[FloatArray, FloatArray]:
+    """Per group, ``H^(-1/2)`` of the effort ``|c|^2 + w |c_perp|^2`` at the group's tilt: the blocks
+    (nb, 2, 2) and the block-diagonal matrix they make, (2 nb, 2 nb).
 
     ``c_perp`` is the vector's part across the servo's line; a group with a fixed tilt has none
     (identity). With ``y = H^(-1/2) z`` the weighted effort is ``|z|^2``, so the three programs keep
     their form.
+
+    Python floats, then two arrays: this runs every control step, and in the GCS a step runs after
+    50 ms idle, when each numpy call costs 5-10x its time in a loop (measured: the numpy version of
+    this, 95 us in oat-gcs against ~10 us replayed hot; docs/groundstation.md, "Cold steps").
     """
-    a = np.asarray(angles_rad, dtype=np.float64)
-    n = np.stack([np.cos(a), -np.sin(a)], axis=1)  # across the line (sin th, cos th)
     k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
-    maps = _EYE2 + k * (n[:, :, None] * n[:, None, :])
-    fixed = np.array([g.angle_rad is not None for g in groups])
-    return np.where(fixed[:, None, None], _EYE2, maps)
+    nb = len(groups)
+    blocks: list[list[list[float]]] = []
+    full = [[0.0] * (2 * nb) for _ in range(2 * nb)]
+    for j, (g, a) in enumerate(zip(groups, angles_rad, strict=True)):
+        if g.angle_rad is not None:
+            blk = [[1.0, 0.0], [0.0, 1.0]]
+        else:
+            n0, n1 = math.cos(a), -math.sin(a)  # across the line (sin th, cos th)
+            blk = [[1.0 + k * n0 * n0, k * n0 * n1], [k * n1 * n0, 1.0 + k * n1 * n1]]
+        blocks.append(blk)
+        full[2 * j][2 * j : 2 * j + 2] = blk[0]
+        full[2 * j + 1][2 * j : 2 * j + 2] = blk[1]
+    return np.array(blocks), np.array(full)
 
 
-def _weighed(s: FloatArray, b: FloatArray, disc: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``to_c`` and ``B`` in the weighted variables: each column pair times its 2x2 block.
+def _pinv(b: FloatArray, well_conditioned: bool) -> FloatArray:
+    """The Moore-Penrose pseudo-inverse of ``b`` (m <= n).
 
-    Block by block: the products' last digits are what the lockstep figures were measured with; an
-    einsum, 15 us faster, moves them, and with them which seeds hold the depth band.
+    ``well_conditioned`` (full row rank, condition number a few thousand at most): ``b^T (b b^T)^-1``,
+    one small solve, where the SVD numpy's ``pinv`` takes was 255 us of a cold step in oat-gcs (about
+    25 hot); the squared condition number stays ~1e9 at worst, and the fast path checks the
+    residual of what it returns anyway. Otherwise (a held tilt can make ``b`` rank-deficient) the SVD,
+    rcond 1e-10 (see :func:`_build_problem`).
     """
-    s, b = s.copy(), b.copy()
-    for k in range(disc.shape[0]):
-        s[:, 2 * k : 2 * k + 2] = s[:, 2 * k : 2 * k + 2] @ disc[k]
-        b[:, 2 * k : 2 * k + 2] = b[:, 2 * k : 2 * k + 2] @ disc[k]
-    return s, b
+    if well_conditioned:
+        return np.asarray(np.linalg.solve(b @ b.T, b).T, dtype=np.float64)
+    return np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
 
 
-def _turned(base: _Problem, disc: FloatArray) -> _Problem:
+def _turned(base: _Problem, disc: FloatArray, disc_full: FloatArray, well_conditioned: bool) -> _Problem:
     """``base`` (no group held, no turn weight) in the turn-weighted variables of ``disc``.
 
-    What :func:`_build_problem` gives for the same groups and tilts, without rebuilding the rest
-    (the allocation's every step with a turn weight: ~60 us instead of ~150).
+    What :func:`_build_problem` gives for the same groups and tilts (to rounding: the pseudo-inverse
+    by :func:`_pinv`), without rebuilding the rest: the allocation's every step with a turn weight.
     """
-    s, b = _weighed(base.to_c, base.b, disc)
-    pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)  # (rcond: _build_problem)
-    return _Problem(b=b, rho=base.rho, to_c=s, reach=base.reach, pinv=pinv, disc=disc)
+    b = base.b @ disc_full
+    return _Problem(b=b, rho=base.rho, to_c=base.to_c @ disc_full, reach=base.reach,
+                    pinv=_pinv(b, well_conditioned), disc=disc, disc_full=disc_full)  # fmt: skip
 
 
 def _build_problem(
@@ -256,10 +273,10 @@ def _build_problem(
         rho[k] = force_max_n * math.sqrt(n_k)
     b = (q[:, None] * w[list(rows)]) @ s
     reach = sum(_spectral_norm_2col(b[:, 2 * k : 2 * k + 2]) * rho[k] for k in range(len(groups)))
-    disc = None
+    disc = disc_full = None
     if turn_angles_rad is not None and turn_weight > 0.0:
-        disc = _turn_map(groups, turn_angles_rad, turn_weight)
-        s, b = _weighed(s, b, disc)
+        disc, disc_full = _turn_map(groups, turn_angles_rad, turn_weight)
+        s, b = s @ disc_full, b @ disc_full
     # rcond 1e-10, not numpy's 1e-15: two held tilts 1e-12 rad apart leave a singular value ~1e-12 of
     # B's largest, which numpy's default inverts (0.13 N of opposing forces for a 1e-12 N request,
     # where the cone solver, at its 1e-10 tolerances, gives none). Cut, the point is the least-squares
@@ -267,7 +284,7 @@ def _build_problem(
     # most rcond sigma_max |rho| (~2e-9 for this vehicle: sigma_max ~2, |rho| 10 N), under the 1e-8
     # attainability tolerance of _fast_path (a vehicle with far larger thrusters would need a smaller rcond)
     pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
-    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv, disc=disc)
+    return _Problem(b=b, rho=rho, to_c=s, reach=max(reach, 1e-12), pinv=pinv, disc=disc, disc_full=disc_full)
 
 
 class _ConeSolver:
@@ -406,8 +423,7 @@ class _ConeSolver:
 
 def _disc_vectors(p: _Problem, y: FloatArray) -> FloatArray:
     """The (nb, 2) vectors the discs bound: the blocks of ``y``, mapped by ``p.disc`` when there is one."""
-    yb = y.reshape(-1, 2)
-    return yb if p.disc is None else np.einsum("kij,kj->ki", p.disc, yb)
+    return y.reshape(-1, 2) if p.disc_full is None else (p.disc_full @ y).reshape(-1, 2)
 
 
 def _project_discs(p: _Problem, y: FloatArray) -> FloatArray:
@@ -443,6 +459,45 @@ def _fast_path(p: _Problem, t: FloatArray, scale: float) -> tuple[FloatArray, bo
     if max(map(abs, res)) <= 1e-9 * scale:
         return y, True
     return y, math.hypot(*res) <= 1e-8 * scale
+
+
+def _turn_inverse(
+    groups: Sequence[ThrusterGroup], angles_rad: Sequence[float], turn_weight: float
+) -> FloatArray:
+    """``H^-1`` of the turn-weighted effort (the square of :func:`_turn_map`'s block-diagonal matrix),
+    (2 nb, 2 nb): per free group ``I + (1/(1 + w) - 1) n n^T``, ``n`` across the present line."""
+    k2 = 1.0 / (1.0 + turn_weight) - 1.0
+    nb = len(groups)
+    full = [[0.0] * (2 * nb) for _ in range(2 * nb)]
+    for j, (g, a) in enumerate(zip(groups, angles_rad, strict=True)):
+        n0, n1 = (0.0, 0.0) if g.angle_rad is not None else (math.cos(a), -math.sin(a))
+        full[2 * j][2 * j : 2 * j + 2] = [1.0 + k2 * n0 * n0, k2 * n0 * n1]
+        full[2 * j + 1][2 * j : 2 * j + 2] = [k2 * n1 * n0, 1.0 + k2 * n1 * n1]
+    return np.array(full)
+
+
+def _turn_fast_path(base: _Problem, h_inv: FloatArray, t: FloatArray) -> FloatArray | None:
+    """The exact fast path with a turn weight, in the base problem's variables: the discs' vectors
+    ``v`` minimising ``v^T H v`` with ``B v = t``, when they lie inside every disc; else None.
+
+    ``v = H^-1 B^T (B H^-1 B^T)^-1 t``: what :func:`_fast_path` gives on :func:`_turned`'s problem
+    (``v = D y``, ``y = pinv(B D) t``, ``D = H^(-1/2)``) without building it; for a base with full row
+    rank (``ThrustAllocator._base_well_conditioned``; ``t`` is then always in range). Five numpy
+    calls instead of ~twenty: the GCS's step runs cold (docs/groundstation.md, "Cold steps").
+    """
+    t_l = t.tolist()
+    if math.hypot(*t_l) > _FAR * base.reach:
+        return None  # (_solve scales it down, with its warning)
+    g = base.b @ h_inv
+    v: FloatArray = g.T @ np.linalg.solve(g @ base.b.T, t)  # (h_inv symmetric)
+    vl = v.tolist()
+    for k, rho in enumerate(base.rho.tolist()):
+        if vl[2 * k] ** 2 + vl[2 * k + 1] ** 2 > rho * rho:
+            return None
+    scale = 1.0 + max(map(abs, t_l), default=0.0)
+    if max(map(abs, (base.b @ v - t).tolist())) > 1e-9 * scale:
+        return None  # (rounding on a badly scaled request: the cone solver decides)
+    return v
 
 
 def _solve(
@@ -632,6 +687,11 @@ class ThrustAllocator:
         self._free_idx = np.array([j for j in range(6) if j not in self.dofs], dtype=int)
         self._q_rows = q[self._row_idx]
         self._base = _build_problem(self._w, self.rows, self._q_rows, self.groups, vehicle.force_max_n)
+        # a turn weight's H^(-1/2) has condition number sqrt(1 + w) <= ~32: a base of condition 1e3 or
+        # less (this vehicle's: 1.5) keeps the weighted B's normal equations accurate (see _pinv)
+        sv = np.linalg.svd(self._base.b, compute_uv=False)
+        m_rows, n_cols = self._base.b.shape
+        self._base_well_conditioned = bool(m_rows <= n_cols and sv[-1] > 1e-3 * sv[0])
         self._angle = np.zeros(n_thr)
         # built now, not on the first call: the control loop should not see the setup
         self._cones = _ConeSolver(self._base, turn=self.turn_weight > 0.0)
@@ -691,10 +751,19 @@ class ThrustAllocator:
         groups = list(self.groups)
         turn = [prev[g.members[0][0]] for g in groups] if self.turn_weight > 0.0 else None
         problem = self._base
-        if turn is not None:
-            problem = _turned(self._base, _turn_map(groups, turn, self.turn_weight))
         solver = self._cones
-        y, _ = _solve(problem, t, solver, self.fast_path)
+        y: FloatArray | None = None
+        fast = self.fast_path
+        if turn is not None:
+            if fast and self._base_well_conditioned:
+                # y in the base's variables (the discs' vectors), as the passes below read it
+                y = _turn_fast_path(self._base, _turn_inverse(groups, turn, self.turn_weight), t)
+                fast = False  # a disc is active when it returns None: the turned fast path would fail too
+            if y is None:
+                problem = _turned(self._base, *_turn_map(groups, turn, self.turn_weight),
+                                  self._base_well_conditioned)  # fmt: skip
+        if y is None:
+            y, _ = _solve(problem, t, solver, fast)
         thetas: dict[int, float] = {}
         slew_limited = False
         kinds: dict[int, int] = {}

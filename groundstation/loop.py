@@ -1570,7 +1570,9 @@ class _Run:
         c0 = time.perf_counter()
         out = self.controller.step(state, ctrl_window)
         c1 = time.perf_counter()
+        cpu1 = time.thread_time()
         alloc = self.allocator.allocate(_full_wrench(out.wrench, dofs), self.dt_s)
+        cpu2 = time.thread_time()
         c2 = time.perf_counter()
         seq = self.send_setpoint(est.t_s, alloc.force_n, alloc.angle_rad, time_usec=time_usec)
         sent = self._last_sent_perf
@@ -1628,6 +1630,7 @@ class _Run:
         self.log.control(t, logged, solve_time_us=_solve_time_us(out), step_time_us=(c1 - c0) * 1e6,
                          overrun=overrun, rx_to_tx_us=rx_to_tx_us, **shares)  # fmt: skip
         self.log.allocation(t, alloc.force_n, alloc.angle_rad, solve_time_us=(c2 - c1) * 1e6,
+                            cpu_time_us=(cpu2 - cpu1) * 1e6,
                             saturated=alloc.saturated, slew_limited=alloc.slew_limited,
                             wrench=alloc.wrench, seq=seq,
                             time_usec=self.last_setpoint_usec)  # fmt: skip

@@ -478,6 +478,9 @@ def _allocator(case: str, fast_path: bool) -> ThrustAllocator:
         return a
     if case == "6dof-turn":
         return ThrustAllocator(VEHICLE, fast_path=fast_path, turn_weight=3.0)
+    if case == "paper4-turn":  # fixed tilts, a rank-deficient base: the SVD branch of the weighted path
+        p4 = paper_four_dof_allocator(VEHICLE)
+        return ThrustAllocator(VEHICLE, p4.dofs, groups=p4.groups, fast_path=fast_path, turn_weight=3.0)
     dofs = {"6dof": range(6), "4dof": (2, 3, 4, 5), "1dof": (3,)}[case]
     return ThrustAllocator(VEHICLE, dofs, fast_path=fast_path)
 
@@ -485,7 +488,7 @@ def _allocator(case: str, fast_path: bool) -> ThrustAllocator:
 @settings(max_examples=150, deadline=None)
 @given(
     forces, angles, angles, st.floats(0.0, 1.0),
-    st.sampled_from(["6dof", "4dof", "paper4", "1dof", "6dof-turn"]),
+    st.sampled_from(["6dof", "4dof", "paper4", "1dof", "6dof-turn", "paper4-turn"]),
     st.sampled_from([None, 0.05]),
 )  # fmt: skip
 def test_fast_path_allocator_equals_the_cone_solver_allocator(
@@ -514,7 +517,7 @@ def test_fast_path_allocator_equals_the_cone_solver_allocator(
     ls_tol = 1e-4 * (1.0 + float(np.linalg.norm(tau)))
     # a thruster held at the tilt limit (a direction just beyond it) is such a fixed tilt too
     held = bool(np.any((np.abs(np.abs(y.angle_rad) - TH_MAX) < 1e-12) & (np.abs(y.force_n) > 1e-6)))
-    if y.slew_limited or held or case == "paper4":
+    if y.slew_limited or held or case.startswith("paper4"):
         # least squares: the delivered wrench is unique (t projected on B's range), the point is not
         # pinned as finely: program 3's slack moves it along B's weakest direction by ~slack / sigma_min
         # (8e-4 N on 0.1 N forces with two held tilts, hypothesis found it), and which tilts end up held
