@@ -173,7 +173,9 @@ class _Problem:
     rho: FloatArray  # (nb,)
     to_c: FloatArray  # (8, 2 nb): c = to_c @ y
     reach: float  # an upper bound on |B y| over the discs
-    pinv: FloatArray  # (2 nb, m): the Moore-Penrose pseudo-inverse of B (the exact fast path)
+    #: (2 nb, m): the Moore-Penrose pseudo-inverse of B (the exact fast path); None: built for the cone
+    #: programs only (:func:`_turned`)
+    pinv: FloatArray | None
     #: (nb, 2, 2): with a turn penalty the variable is z, y_k = disc[k] @ z_k the disc's vector
     #: (``_turn_map``); None: z = y
     disc: FloatArray | None = None
@@ -222,29 +224,17 @@ def _turn_map(
     return np.array(blocks), np.array(full)
 
 
-def _pinv(b: FloatArray, well_conditioned: bool) -> FloatArray:
-    """The Moore-Penrose pseudo-inverse of ``b`` (m <= n).
-
-    ``well_conditioned`` (full row rank, condition number a few thousand at most): ``b^T (b b^T)^-1``,
-    one small solve, where the SVD numpy's ``pinv`` takes was 255 us of a cold step in oat-gcs (about
-    25 hot); the squared condition number stays ~1e9 at worst, and the fast path checks the
-    residual of what it returns anyway. Otherwise (a held tilt can make ``b`` rank-deficient) the SVD,
-    rcond 1e-10 (see :func:`_build_problem`).
-    """
-    if well_conditioned:
-        return np.asarray(np.linalg.solve(b @ b.T, b).T, dtype=np.float64)
-    return np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64)
-
-
-def _turned(base: _Problem, disc: FloatArray, disc_full: FloatArray, well_conditioned: bool) -> _Problem:
+def _turned(base: _Problem, disc: FloatArray, disc_full: FloatArray, fast_path: bool) -> _Problem:
     """``base`` (no group held, no turn weight) in the turn-weighted variables of ``disc``.
 
-    What :func:`_build_problem` gives for the same groups and tilts (to rounding: the pseudo-inverse
-    by :func:`_pinv`), without rebuilding the rest: the allocation's every step with a turn weight.
+    What :func:`_build_problem` gives for the same groups and tilts, without rebuilding the rest.
+    The pseudo-inverse (an SVD: 255 us of a cold step in oat-gcs) only with ``fast_path``: where
+    :func:`_turn_fast_path` has been tried the cone programs decide and it would go unused.
     """
     b = base.b @ disc_full
-    return _Problem(b=b, rho=base.rho, to_c=base.to_c @ disc_full, reach=base.reach,
-                    pinv=_pinv(b, well_conditioned), disc=disc, disc_full=disc_full)  # fmt: skip
+    pinv = np.asarray(np.linalg.pinv(b, rcond=1e-10), dtype=np.float64) if fast_path else None  # rcond: below
+    return _Problem(b=b, rho=base.rho, to_c=base.to_c @ disc_full, reach=base.reach, pinv=pinv,
+                    disc=disc, disc_full=disc_full)  # fmt: skip
 
 
 def _build_problem(
@@ -450,6 +440,8 @@ def _fast_path(p: _Problem, t: FloatArray, scale: float) -> tuple[FloatArray, bo
     (docs/hil.md, "Lockstep speed, third pass"): cone solves 190 -> 58 of 800 allocations, mean
     485 -> 272 us.
     """
+    if p.pinv is None:
+        raise AllocationError("internal: a fast path on a problem built without its pseudo-inverse")
     y: FloatArray = p.pinv @ t
     yl = y.tolist() if p.disc is None else _disc_vectors(p, y).ravel().tolist()
     for k, rho in enumerate(p.rho.tolist()):
@@ -688,7 +680,7 @@ class ThrustAllocator:
         self._q_rows = q[self._row_idx]
         self._base = _build_problem(self._w, self.rows, self._q_rows, self.groups, vehicle.force_max_n)
         # a turn weight's H^(-1/2) has condition number sqrt(1 + w) <= ~32: a base of condition 1e3 or
-        # less (this vehicle's: 1.5) keeps the weighted B's normal equations accurate (see _pinv)
+        # less (this vehicle's: 1.5) keeps the weighted B's normal equations accurate (_turn_fast_path)
         sv = np.linalg.svd(self._base.b, compute_uv=False)
         m_rows, n_cols = self._base.b.shape
         self._base_well_conditioned = bool(m_rows <= n_cols and sv[-1] > 1e-3 * sv[0])
@@ -760,8 +752,7 @@ class ThrustAllocator:
                 y = _turn_fast_path(self._base, _turn_inverse(groups, turn, self.turn_weight), t)
                 fast = False  # a disc is active when it returns None: the turned fast path would fail too
             if y is None:
-                problem = _turned(self._base, *_turn_map(groups, turn, self.turn_weight),
-                                  self._base_well_conditioned)  # fmt: skip
+                problem = _turned(self._base, *_turn_map(groups, turn, self.turn_weight), fast)
         if y is None:
             y, _ = _solve(problem, t, solver, fast)
         thetas: dict[int, float] = {}
