@@ -24,7 +24,9 @@ loop on the reference paths (``GcsOptions.reference_paths``: the numpy estimator
 allocation always through the cone solver), as before the fast paths, so the JSON carries
 ``reference_over_fast_median``. ``shares_median_us`` splits the answer: the read's decoding,
 the estimator's update, estimator -> step start (the rest of the read, the thread hand-over),
-controller, allocation, setpoint built/encoded/written (medians: not exactly additive).
+controller, allocation, setpoint built/encoded/written (medians: not exactly additive);
+``allocation_cpu_us`` is the allocation's thread CPU time (equal to its wall time: the GCS's steps
+run cold after the idle between samples, not preempted; docs/groundstation.md, "Cold steps").
 """
 
 from __future__ import annotations
