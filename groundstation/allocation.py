@@ -55,6 +55,21 @@ discs' rows carry ``H^(-1/2)``). The idea is the angle-rate penalty of azimuth-t
 using sequential quadratic programming", IEEE TCST 12(1), 2004), in this allocation's linear form:
 for a small turn ``|c_across| ~ |f| |d theta|``.
 
+Sides (``side_lock``, default off; the shipped offline configuration turns it on with the turn
+weight): for a tilt within +-90 deg ``cos th >= 0``, so the sign of a thruster's force is the sign
+of its vector's vertical part ``b``, its side of the limit. A kept side ``s`` is the half-plane
+``s b >= 0`` (``s f >= 0`` along a held tilt): one linear row per group in the programs (a second
+cone solver with those rows; ``_side_fast_path`` first), and with it fixed the tilt
+``atan2(s a, s b)`` is continuous, no flip across the limit. A group keeps its sign from
+``SIDE_LOCK_RAD`` / ``SIDE_LOCK_N`` on and lets it go near vertical or near zero force; it changes
+it where that is cheap (the wanted vector on the other side where the servo is, or its push
+reversing along the limit: the hold at the limit) or when the kept sides cannot deliver what the
+free allocation could (the one change with the least effort). A pair tilting in one plane that pushes
+along it from opposite sides keeps both signs; when the two share one push (sway-pitch's thrusters 3,
+4 at +90 / -90 deg: one sign of pitch moment without a 180 deg swing) the one with the smaller
+vertical part goes over to its partner's side, so either sign of the moment is one servo tilting
+inward (docs/controller.md, "Sides").
+
 Reduced cases (paper eqs. 4, 5): ``dofs`` picks the requested wrench components;
 the others are *held at zero* (a surge-only controller must not yaw the vehicle
 as a side effect), or left free with ``hold_others=False``. ``groups`` ties
@@ -112,6 +127,26 @@ SLEW_HOLD_RAD = math.radians(60.0)
 #: on ``oat-hil run sway-pitch --controller ffampc``: 5 or 10 periods release holds the oscillating
 #: request would have ended by itself (late undelivered 24 % -> 53 % / 44 %); 20 leaves it as it was.
 HOLD_PERIODS = 20
+#: Sides (``side_lock``, see the module docstring): a group keeps its force's sign once its tilt is this
+#: far from vertical with at least ``SIDE_LOCK_N``, and lets it go within ``SIDE_UNLOCK_RAD`` of vertical
+#: or below ``SIDE_UNLOCK_N`` (where a force reversal costs little). Measured (docs/controller.md,
+#: "Sides"): sway-pitch's cycle is gone for lock 40-50 deg, unlock 25-35 deg; but lock 50 deg costs the
+#: spiral and the helix 0.4 N of ripple, unlock 35 deg the helix 0.27 N, unlock force 0.05 N the spiral
+#: its cycle back (31 %): a working region, not a wide one.
+SIDE_LOCK_RAD = math.radians(45.0)
+SIDE_UNLOCK_RAD = math.radians(30.0)
+SIDE_LOCK_N = 0.25
+SIDE_UNLOCK_N = 0.1
+#: a pair in one plane counts as sharing a push when both push along it by at least this (N) ...
+SIDE_SHARE_N = 0.2
+#: ... and one goes over to its partner's side only while their push is at most this (N) and the
+#: period delivered (the partner carries it alone meanwhile); 2.0-2.5 measured alike, 3.0 brings
+#: sway-pitch's cycle back (the swap then falls in the start-up transient)
+SIDE_SWAP_MAX_N = 2.5
+#: a group whose side a period changed (a force reversal) keeps the new one this many periods (without:
+#: a force reversal and the hold at the limit alternated every period on random step requests; 5 brings
+#: the spiral's cycle back, 2-3 not)
+SIDE_COOLDOWN_PERIODS = 3
 #: Largest ``turn_weight``: in the weighted variables a disc's vector may be sqrt(1 + w) times its
 #: force, which scales the pseudo-inverse's rcond error (``_build_problem``) by as much; at 1e3 it
 #: stays ~6e-8, near the fast path's 1e-8 attainability tolerance (the weights that help are 1-10).
@@ -302,25 +337,32 @@ class _ConeSolver:
     dense in the sparsity pattern so held-angle re-solves can change it).
     """
 
-    def __init__(self, p: _Problem, *, turn: bool = False) -> None:
+    def __init__(self, p: _Problem, *, turn: bool = False, sides: bool = False) -> None:
         import clarabel  # imported here: importing the module stays light
         from scipy import sparse
 
         m, n = p.b.shape
         nb = p.rho.size
         self._n, self._m = n, m
+        n_side = nb if sides else 0
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_gap_abs = 1e-10
         settings.tol_gap_rel = 1e-10
         settings.tol_feas = 1e-10
         settings.presolve_enable = False
-        discs = [clarabel.SecondOrderConeT(3) for _ in range(nb)]
+        discs: list[Any] = [clarabel.SecondOrderConeT(3) for _ in range(nb)]
+        if n_side:
+            # the side rows: slack = -(-G y) = G y >= 0 (``_side_rows``), zero rows for groups without a side
+            discs.append(clarabel.NonnegativeConeT(n_side))
+        self._side_row0 = m + 1 + 3 * nb
+        self._n_side = n_side
+        self._current_side: FloatArray | None = np.zeros((n_side, n)) if n_side else None
         # x = [y, s]; slack = b - A x: rows (s, t - B y), then (rho_k, y_k) per disc
-        a = np.zeros((m + 1 + 3 * nb, n + 1))
+        a = np.zeros((m + 1 + 3 * nb + n_side, n + 1))
         a[0, n] = -1.0
         a[1 : m + 1, :n] = p.b
-        b = np.zeros(m + 1 + 3 * nb)
+        b = np.zeros(m + 1 + 3 * nb + n_side)
         for k in range(nb):
             self._set_disc(a, m, k, p)
             b[m + 1 + 3 * k] = p.rho[k]
@@ -331,6 +373,8 @@ class _ConeSolver:
             # (only then: explicit zeros change Clarabel's factorisation in the last digits, and with
             # them every lockstep figure measured before)
             pattern[m + 1 + 3 * k + 1 : m + 1 + 3 * k + 3, 2 * k : 2 * k + 2] = 1.0
+        if n_side:
+            pattern[self._side_row0 :, :n] = 1.0
 
         def matrix(rows: slice, cols: slice) -> tuple[Any, tuple[NDArray[np.intp], NDArray[np.intp]]]:
             csc = sparse.csc_matrix(pattern[rows, cols])
@@ -367,8 +411,16 @@ class _ConeSolver:
         r = m + 1 + 3 * k + 1
         a[r : r + 2, 2 * k : 2 * k + 2] = -(np.eye(2) if p.disc is None else p.disc[k])
 
-    def use(self, p: _Problem) -> _ConeSolver:
-        """Switch to the matrices of ``p`` (same shape as the one built for); returns self."""
+    def use(self, p: _Problem, side: FloatArray | None = None) -> _ConeSolver:
+        """Switch to the matrices of ``p`` (same shape as the one built for); returns self.
+
+        ``side`` (nb, n), on a solver built with ``sides``: the rows ``G`` of ``G y >= 0``."""
+        if self._n_side:
+            g = np.zeros((self._n_side, self._n)) if side is None else side
+            if self._current_side is None or not np.array_equal(g, self._current_side):
+                self._a[self._side_row0 :, : self._n] = -g
+                self._current_side = g.copy()
+                self._stale = {"eq", "ls", "eff"}
         old = self._current_disc
         disc_changed = (p.disc is None) != (old is None) or (
             p.disc is not None and old is not None and not np.array_equal(p.disc, old)
@@ -500,10 +552,52 @@ def _turn_fast_path(base: _Problem, h_inv: FloatArray, t: FloatArray) -> FloatAr
     return v
 
 
+def _sides_hold(side: FloatArray | None, y: FloatArray, scale: float) -> bool:
+    """Whether ``y`` meets the side rows ``G y >= 0`` (to 1e-9 of the request's scale)."""
+    return side is None or float((side @ y).min()) >= -1e-9 * scale
+
+
+def _side_fast_path(
+    p: _Problem, t: FloatArray, side: FloatArray, active: NDArray[np.bool_], scale: float
+) -> FloatArray | None:
+    """The exact fast path with kept sides: the least ``|y|`` with ``B y = t`` and the ``active`` side
+    rows at equality, when it is the optimum of the sided program 1 (else None: the cone solver decides).
+
+    It is when every disc and side row holds there and the active rows' multipliers are >= 0 (KKT of
+    a convex program: ``y = B^T mu + G_A^T lam``, ``lam >= 0``). ``active`` is the set the unconstrained
+    point violates: one small solve, where the cone program was ~0.2 ms a step.
+    """
+    m = np.vstack([p.b, side[active]])
+    rhs = np.concatenate([t, np.zeros(int(active.sum()))])
+    try:
+        nu = np.linalg.solve(m @ m.T, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    y: FloatArray = m.T @ nu
+    if not np.all(np.isfinite(y)):
+        return None
+    tol = 1e-9 * scale
+    if float(np.abs(p.b @ y - t).max()) > tol or float(nu[t.size :].min()) < -tol:
+        return None
+    if float((side @ y).min()) < -tol:
+        return None
+    v = _disc_vectors(p, y)
+    if np.any((v * v).sum(axis=1) > p.rho * p.rho):
+        return None
+    return y
+
+
 def _solve(
-    p: _Problem, t: FloatArray, solver: _ConeSolver, fast_path: bool = True
+    p: _Problem,
+    t: FloatArray,
+    solver: _ConeSolver,
+    fast_path: bool = True,
+    side: FloatArray | None = None,
 ) -> tuple[FloatArray, bool]:
-    """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable)."""
+    """Minimum-effort ``y`` with ``B y = t`` in the discs, else least squares; (y, attainable).
+
+    ``side`` (nb, n): also ``side @ y >= 0`` (the groups' kept sides), ``solver`` then one built
+    with ``sides``."""
     t_l = t.tolist()
     t_norm = math.hypot(*t_l)  # (hypot scales internally: no overflow on absurd requests)
     if t_norm > _FAR * p.reach:
@@ -515,9 +609,13 @@ def _solve(
     scale = 1.0 + max(map(abs, t_l), default=0.0)
     if fast_path:
         fast = _fast_path(p, t, scale)
-        if fast is not None:
+        if fast is not None and _sides_hold(side, fast[0], scale):
             return fast
-    cones = solver.use(p)
+        if fast is not None and side is not None and fast[1]:
+            y_side = _side_fast_path(p, t, side, side @ fast[0] < -1e-9 * scale, scale)
+            if y_side is not None:
+                return y_side, True
+    cones = solver.use(p, side) if side is not None else solver.use(p)
     y_exact = cones.min_effort_exact(t)
     if y_exact is not None:
         y = _project_discs(p, y_exact)
@@ -641,6 +739,7 @@ class ThrustAllocator:
         fast_path: bool = True,
         hold_periods: int = HOLD_PERIODS,
         turn_weight: float = 0.0,
+        side_lock: bool = False,
     ) -> None:
         self.vehicle = vehicle
         #: solve with the pseudo-inverse when no disc is active (exact; see _fast_path);
@@ -695,6 +794,21 @@ class ThrustAllocator:
         self._angle = np.zeros(n_thr)
         # built now, not on the first call: the control loop should not see the setup
         self._cones = _ConeSolver(self._base, turn=self.turn_weight > 0.0)
+        #: per group, the sign its force keeps (+1, -1; 0: none), when ``side_lock`` (see "Sides")
+        self.side_lock = bool(side_lock)
+        self._side = [0] * len(self.groups)
+        self._pinned: dict[int, int] = {}  # groups going over to their partner's side: periods so far
+        self._flipped = [0] * len(self.groups)  # periods since _keep_sides last changed the group's side
+        self._last_saturated = False
+        self._side_cones = (
+            _ConeSolver(self._base, turn=self.turn_weight > 0.0, sides=True) if side_lock else None
+        )
+        # pairs of free single-thruster groups tilting in one plane (this vehicle: 1-2 in xz, 3-4 in yz)
+        by_plane: dict[str, list[int]] = {}
+        for k, g in enumerate(self.groups):
+            if g.angle_rad is None and len(g.members) == 1:
+                by_plane.setdefault(vehicle.tilt_planes[g.members[0][0]], []).append(k)
+        self._pairs = [(ks[0], ks[1]) for ks in by_plane.values() if len(ks) == 2]
 
     @property
     def turn_weight(self) -> float:
@@ -717,6 +831,33 @@ class ThrustAllocator:
         self._angle = np.clip(a, -lim, lim)
         self._held = [0] * len(self.groups)
         self._releasing = [False] * len(self.groups)
+        self._side = [0] * len(self.groups)
+        self._pinned = {}
+        self._flipped = [0] * len(self.groups)
+        self._last_saturated = False
+
+    def _side_rows(
+        self, problem: _Problem, groups: Sequence[ThrusterGroup], sides: Sequence[int]
+    ) -> FloatArray | None:
+        """The rows ``G`` of ``G y >= 0`` keeping each sided group's force sign, in ``problem``'s variables.
+
+        A free group: ``s b >= 0`` (``b`` its vector's vertical part, whose sign is the force's for a
+        tilt within +-90 deg); a group held at a tilt: ``s f >= 0`` (``f`` the force along it)."""
+        if not any(sides):
+            return None
+        to_c = problem.to_c
+        g = np.zeros((len(groups), to_c.shape[1]))
+        for k, grp in enumerate(groups):
+            sk = sides[k]
+            if sk == 0:
+                continue
+            lead, lead_sign = grp.members[0]
+            if grp.angle_rad is None:
+                row = to_c[2 * lead + 1]
+            else:
+                row = math.sin(grp.angle_rad) * to_c[2 * lead] + math.cos(grp.angle_rad) * to_c[2 * lead + 1]
+            g[k] = (sk * lead_sign) * row
+        return g
 
     def _requested(self, tau: ArrayLike) -> FloatArray:
         # on Python floats: numpy's fancy indexing and isfinite cost ~30 us here, per call
@@ -762,8 +903,13 @@ class ThrustAllocator:
             if y is None:
                 problem = _turned(self._base, *_turn_map(groups, turn, self.turn_weight),
                                   self._base_well_conditioned)  # fmt: skip
+        free_ok = True
         if y is None:
-            y, _ = _solve(problem, t, solver, fast)
+            y, free_ok = _solve(problem, t, solver, fast)
+        side_solver = self._side_cones
+        sides = list(self._side)
+        if side_solver is not None and any(sides):
+            problem, y, sides = self._keep_sides(problem, y, free_ok, t, groups, turn, prev, step, sides)
         thetas: dict[int, float] = {}
         slew_limited = False
         kinds: dict[int, int] = {}
@@ -780,7 +926,12 @@ class ThrustAllocator:
                 # other side, without being held back at the limit while it travels
                 released = self._releasing[k]
                 margin, hold = (0.0, 0.0) if released else (self.flip_margin_rad, self.slew_hold_rad)
-                want, kind = _target_angle_kind(a, b, prev[lead], lim, margin, step, hold)
+                sk = sides[k]
+                if sk != 0 and math.hypot(a, b) >= _ZERO_FORCE_N:
+                    # a kept side: the one tilt within the limits with the force of that sign
+                    want, kind = max(-lim, min(lim, math.atan2(sk * a, max(sk * b, 0.0)))), _WITHIN
+                else:
+                    want, kind = _target_angle_kind(a, b, prev[lead], lim, margin, step, hold)
                 kinds[k] = kind
                 g_lo, g_hi = _reach(g, lo, hi)
                 reach = min(max(want, g_lo), g_hi)
@@ -798,7 +949,12 @@ class ThrustAllocator:
             if not changed:
                 break
             problem = _build_problem(self._w, self.rows, self._q_rows, groups, f_max, turn, self.turn_weight)
-            y, _ = _solve(problem, t, solver, self.fast_path)
+            g_rows = self._side_rows(problem, groups, sides) if side_solver is not None else None
+            if g_rows is None:
+                y, _ = _solve(problem, t, solver, self.fast_path)
+            else:
+                assert side_solver is not None
+                y, _ = _solve(problem, t, side_solver, self.fast_path, g_rows)
         self._update_holds(kinds, arrived)
         c = (problem.to_c @ y).reshape(-1, 2).tolist()
         force = [0.0] * len(prev)
@@ -824,6 +980,9 @@ class ThrustAllocator:
         if not self.hold_others:
             residual[self._free_idx] = 0.0
         saturated = math.hypot(*(residual * self.weights).tolist()) > self.saturation_tol_n
+        if side_solver is not None:
+            self._last_saturated = saturated
+            self._update_sides(sides, force, angle, arrived)
         self._angle = angle_rad.copy()
         for arr in (force_n, angle_rad, achieved, residual):
             arr.setflags(write=False)
@@ -835,6 +994,127 @@ class ThrustAllocator:
             saturated=saturated,
             slew_limited=slew_limited,
         )
+
+    def _keep_sides(
+        self,
+        problem: _Problem,
+        y: FloatArray,
+        free_ok: bool,
+        t: FloatArray,
+        groups: Sequence[ThrusterGroup],
+        turn: Sequence[float] | None,
+        prev: Sequence[float],
+        step: float,
+        sides: list[int],
+    ) -> tuple[_Problem, FloatArray, list[int]]:
+        """The unconstrained ``y`` (attainable: ``free_ok``) made to keep the groups' sides: (problem,
+        y, sides); see "Sides" in the module docstring."""
+        side_solver = self._side_cones
+        assert side_solver is not None
+        lim = self.vehicle.angle_max_rad
+        scale = 1.0 + float(np.abs(t).max(initial=0.0))
+        c = (problem.to_c @ y).reshape(-1, 2).tolist()
+        wrong: list[int] = []
+        for k, g in enumerate(groups):
+            sk = sides[k]
+            if sk == 0:
+                continue
+            lead, lead_sign = g.members[0]
+            a, b = lead_sign * c[lead][0], lead_sign * c[lead][1]
+            pinned = k in self._pinned or self._flipped[k] < SIDE_COOLDOWN_PERIODS
+            if sk * b >= -1e-9 * scale:  # on its side
+                if pinned or math.hypot(a, b) < _ZERO_FORCE_N:
+                    continue
+                if abs(math.atan2(sk * a, max(sk * b, 0.0)) - prev[lead]) <= step + 1e-12:
+                    continue
+                # out of reach on its side (its push reverses): the other side's tilt, held at the
+                # limit, is where the servo is (the hold at the limit of _target_angle_kind)
+                phi = math.atan2(-sk * a, -sk * b)
+                if (
+                    abs(phi) - lim <= self.slew_hold_rad
+                    and abs(math.copysign(lim, phi) - prev[lead]) <= step + 1e-12
+                ):
+                    sides[k] = -sk
+                    self._flipped[k] = 0
+                continue
+            if not pinned and abs(math.atan2(-sk * a, -sk * b) - prev[lead]) <= step + 1e-12:
+                sides[k] = -sk  # wanted on the other side where the servo is: a force reversal
+                self._flipped[k] = 0
+            else:
+                wrong.append(k)
+        if not wrong:
+            return problem, y, sides
+        if turn is not None and problem.disc is None:
+            problem = _turned(
+                self._base, *_turn_map(groups, turn, self.turn_weight), self._base_well_conditioned
+            )
+        y_s, ok = _solve(problem, t, side_solver, self.fast_path, self._side_rows(problem, groups, sides))
+        if ok or not free_ok:
+            return problem, y_s, sides
+        # the kept sides cannot deliver what the free allocation does: the one change of side that
+        # delivers with the least effort (that servo goes round)
+        best: tuple[float, FloatArray, list[int]] | None = None
+        for k in wrong:
+            if k in self._pinned:
+                continue
+            trial = list(sides)
+            trial[k] = -trial[k]
+            y_k, ok_k = _solve(
+                problem, t, side_solver, self.fast_path, self._side_rows(problem, groups, trial)
+            )
+            if ok_k and (best is None or float(y_k @ y_k) < best[0]):
+                best = (float(y_k @ y_k), y_k, trial)
+        if best is None:
+            return problem, y_s, sides
+        return problem, best[1], best[2]
+
+    def _update_sides(
+        self, sides: list[int], force: Sequence[float], angle: Sequence[float], arrived: dict[int, bool]
+    ) -> None:
+        """The sides for the next period, from this period's forces and tilts (see "Sides")."""
+        self._flipped = [n + 1 for n in self._flipped]
+        for k in list(self._pinned):
+            self._pinned[k] += 1
+            if arrived.get(k, False) or self._pinned[k] > self.hold_periods:
+                del self._pinned[k]  # there, or (the request moved on) let go like an expired hold
+        for k, g in enumerate(self.groups):
+            if g.angle_rad is not None or k in self._pinned:
+                continue
+            lead, lead_sign = g.members[0]
+            th = abs(angle[lead])
+            f = lead_sign * force[lead]
+            if th <= SIDE_UNLOCK_RAD or (abs(f) < SIDE_UNLOCK_N and arrived.get(k, True)):
+                sides[k] = 0
+            elif th >= SIDE_LOCK_RAD - 1e-12 and abs(f) >= SIDE_LOCK_N:
+                sides[k] = 1 if f > 0.0 else -1
+        for j, k in self._pairs:
+            if j in self._pinned or k in self._pinned:
+                continue
+            lj, sj = self.groups[j].members[0]
+            lk, sk = self.groups[k].members[0]
+            fj, fk = sj * force[lj], sk * force[lk]
+            if fj * fk >= 0.0 or min(abs(fj), abs(fk)) < SIDE_LOCK_N:
+                continue  # one side already (or a force too small to matter)
+            aj, ak = fj * math.sin(angle[lj]), fk * math.sin(angle[lk])
+            if min(abs(aj), abs(ak)) < SIDE_SHARE_N:
+                continue
+            # both push along their plane from opposite sides: each keeps its side, whatever its tilt ...
+            sides[j] = 1 if fj > 0.0 else -1
+            sides[k] = 1 if fk > 0.0 else -1
+            if aj * ak <= 0.0:
+                continue  # (opposite pushes: a moment about the other axis)
+            if abs(aj) + abs(ak) > SIDE_SWAP_MAX_N or self._last_saturated:
+                continue  # not now (this period not delivered, or a push the partner could not carry alone)
+            # ... and sharing one push, they have one sign of this plane's moment only: the one with the
+            # smaller vertical part goes over to its partner's side (kept there until it arrives)
+            bj, bk = abs(fj * math.cos(angle[lj])), abs(fk * math.cos(angle[lk]))
+            if bj < bk or (bj == bk and abs(fj) <= abs(fk)):
+                sides[j] = sides[k]
+                self._pinned[j] = 0
+            else:
+                sides[k] = sides[j]
+                self._pinned[k] = 0
+        self._side = sides
 
     def _update_holds(self, kinds: dict[int, int], arrived: dict[int, bool]) -> None:
         """Count the periods each group was held at its tilt limit; expire a hold held too long.

@@ -90,6 +90,9 @@ class AllocationConfig:
 
     #: a force across a servo's present line costs 1 + this times one along it (0: minimum effort)
     turn_weight: float = 0.0
+    #: each thruster keeps its force's sign (its side of the tilt limit) with hysteresis, a pair sharing
+    #: a push on one side (``ThrustAllocator(side_lock=True)``; docs/controller.md, "Sides")
+    side_lock: bool = False
 
 
 @dataclass(frozen=True)
@@ -243,7 +246,7 @@ _LOOP_KEYS: dict[str, tuple[str, ...]] = {
               "increment_gain", "velocity_gain"),
 }  # fmt: skip
 #: the tables ``[estimated_state]`` may override, and their keys
-_OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight",)}
+_OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight", "side_lock")}
 
 
 def _allocation(top: TableReader) -> AllocationConfig:
@@ -253,7 +256,7 @@ def _allocation(top: TableReader) -> AllocationConfig:
     r = top.table("allocation")
     r.check_keys(_OVERRIDABLE_KEYS["allocation"])
     weight = r.number("turn_weight", AllocationConfig.turn_weight, lo=0.0, hi=MAX_TURN_WEIGHT)
-    return AllocationConfig(turn_weight=weight)
+    return AllocationConfig(turn_weight=weight, side_lock=r.boolean("side_lock", AllocationConfig.side_lock))
 
 
 def _loop(r: TableReader, outer: bool) -> LoopConfig:

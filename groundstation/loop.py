@@ -817,7 +817,11 @@ class _Run:
             )
         fast = not options.reference_paths
         self.allocator = ThrustAllocator(
-            self.vehicle, self.mission.dofs, fast_path=fast, turn_weight=config.allocation.turn_weight
+            self.vehicle,
+            self.mission.dofs,
+            fast_path=fast,
+            turn_weight=config.allocation.turn_weight,
+            side_lock=config.allocation.side_lock,
         )
         self.capture = RunCapture(options.run_dir, gcs_system_id=options.sysid)
         self.log = self.capture.log

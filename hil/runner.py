@@ -445,7 +445,9 @@ def run_mission(
     ctrl = controller or make_controller(options.controller, veh, dofs, cfg, options.seed)
     if abs(ctrl.dt_s - dt_ctrl) > 1e-12:
         _log.warning("controller period %.4f s differs from the mission's %.4f s", ctrl.dt_s, dt_ctrl)
-    allocator = ThrustAllocator(veh, dofs, turn_weight=cfg.allocation.turn_weight)
+    allocator = ThrustAllocator(
+        veh, dofs, turn_weight=cfg.allocation.turn_weight, side_lock=cfg.allocation.side_lock
+    )
     ctrl.reset(VehicleState(t_s=0.0, eta=mission.controller_initial_eta(), nu=np.array(mission.initial.nu)))
     unwrap = _Unwrapper(mission.initial.eta)
     linearize = InnerModelLinearizer(model, dofs, dt_ctrl)

@@ -721,3 +721,56 @@ def test_turn_weight_delivers_a_noisy_request_more_often() -> None:
 def test_bad_turn_weight_is_refused(bad: float) -> None:
     with pytest.raises(AllocationError, match="turn_weight"):
         ThrustAllocator(VEHICLE, turn_weight=bad)
+
+
+@pytest.mark.parametrize("turn_weight", [0.0, 10.0])
+def test_side_lock_keeps_a_shared_push_through_a_moment_sign_change(turn_weight: float) -> None:
+    """Sway-pitch's request without its controller: a constant sway push and a pitch moment whose sign
+    turns every 7.5 s. Without sides thrusters 3, 4 push Y from opposite sides of the +-90 deg limit
+    (the minimum-effort split), where one sign of pitch moment exists without a 180 deg swing: each
+    sign change goes undelivered for ~1 s (measured 19 % of the steps after 2 s, residual up to
+    0.86 N). With ``side_lock`` the pair goes over to one side and every request is delivered."""
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    undelivered = {}
+    for on in (False, True):
+        alloc = ThrustAllocator(VEHICLE, turn_weight=turn_weight, side_lock=on)
+        prev = alloc.angle_rad
+        late = []
+        for k in range(600):
+            tau = [0.0, 0.7, 0.0, 0.0, 0.5 * math.cos(2.0 * math.pi * k * dt_s / 15.0), 0.0]
+            out = alloc.allocate(tau, dt_s)
+            check_limits(out)
+            assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)
+            prev = out.angle_rad
+            if k >= 40:
+                late.append(out.saturated)
+        undelivered[on] = float(np.mean(late))
+    assert undelivered[False] > 0.1 and undelivered[True] == 0.0, undelivered
+
+
+def test_side_lock_does_not_deadlock_a_constant_request() -> None:
+    """The hold expiry's scenario (above) with ``side_lock`` and the shipped turn weight 10: every
+    attainable constant request is delivered within 3 s, the slew respected on every step."""
+    rng = np.random.default_rng(0)
+    scale = np.array([3.0, 3.0, 3.0, 0.5, 0.5, 0.5])
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    checked = 0
+    for _ in range(60):
+        pre, tau = rng.normal(size=6) * scale, rng.normal(size=6) * scale
+        if allocate_once(VEHICLE, tau).saturated:
+            continue
+        alloc = ThrustAllocator(VEHICLE, turn_weight=10.0, side_lock=True)
+        for _ in range(10):
+            alloc.allocate(pre, dt_s)
+        prev = alloc.angle_rad
+        for _ in range(60):
+            out = alloc.allocate(tau, dt_s)
+            check_limits(out)
+            assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)
+            prev = out.angle_rad
+        checked += 1
+        assert not out.saturated, (pre, tau, out.residual)
+        np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
+    assert checked >= 40

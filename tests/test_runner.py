@@ -311,21 +311,14 @@ def test_spiral_has_no_limit_cycle_with_the_allocations_turn_weight(vehicle: Veh
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (19:30 UTC, with the outer reference feedforward, 20 s, seed 0; 2026-12-25 with the "
-    "allocation's turn weight 10: 35 % / 4.6 N, unchanged; the spiral's cycle is gone, test above): "
-    "sway-pitch 37 % / 5.9 N (before it, 19:10: 33 % / 4.2 N). "
-    "It needs "
-    "the real actuators: with the servo slew and the ESC lag made ideal they are gone (test below). Spiral: "
-    "the ESC lag drives the command ripple (fast servo alone: 0 % / 3.2 N; with [inner] thrust_lag 0.00 N), "
-    "the servo slew the undelivered share (fast ESC alone: 100 %, the X thrusters alternating 0 / +-20 deg "
-    "each period). Sway-pitch: thrusters 3, 4 push +Y from opposite sides of the tilt limit (+90 / -90 deg), "
-    "where only one sign of pitch moment exists without a 180 deg swing; the allocation then holds both and "
-    "flips both at once. docs/controller.md, 'Limit cycle, second pass'.",
-)
 @pytest.mark.parametrize("name", ["sway-pitch"])
 def test_sway_pitch_has_no_limit_cycle(vehicle: VehicleDescription, name: str) -> None:
+    # A strict xfail until 2026-12-25 (35 % late undelivered / 4.6 N force ripple, 20 s, seed 0):
+    # thrusters 3, 4 pushed +Y from opposite sides of the tilt limit (+90 / -90 deg), where only one
+    # sign of pitch moment exists without a 180 deg swing, and the allocation held both, then flipped
+    # both at once. With the shipped [allocation] side_lock (a pair sharing a push brought to one
+    # side, each force sign kept with hysteresis; docs/controller.md, "Sides") measured 0 % / 0.08 N,
+    # RMSE 9.6 -> 5.6 mm. This fails with side_lock = false.
     undelivered, ripple_n = _limit_cycle_figures(vehicle, name, 20.0)
     assert undelivered <= LIMIT_CYCLE_UNDELIVERED_MAX, undelivered
     assert ripple_n <= LIMIT_CYCLE_RIPPLE_MAX_N, ripple_n
