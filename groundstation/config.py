@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -90,6 +90,19 @@ class AllocationConfig:
 
     #: a force across a servo's present line costs 1 + this times one along it (0: minimum effort)
     turn_weight: float = 0.0
+    #: each thruster keeps its force's sign (its side of the tilt limit) with hysteresis, a pair sharing
+    #: a push on one side (``ThrustAllocator(side_lock=True)``; docs/controller.md, "Sides"), in missions
+    #: that control all six DOF (:meth:`side_lock_for`)
+    side_lock: bool = False
+
+    def side_lock_for(self, dofs: Sequence[int]) -> bool:
+        """Whether the allocation of a mission controlling ``dofs`` keeps sides: ``side_lock`` and all six.
+
+        Measured on the 6-DOF composites (sway-pitch's cycle gone); in the 4-DOF yaw step it made the
+        MPC baseline cycle (seeds 0 and 2: 31-33 % of its allocations not delivered, settling 18.6 and
+        28.9 s against 2.1 and 4.3 s), so the reduced tasks (the paper's) keep the allocation they had.
+        """
+        return self.side_lock and len(set(dofs)) == 6
 
 
 @dataclass(frozen=True)
@@ -243,7 +256,7 @@ _LOOP_KEYS: dict[str, tuple[str, ...]] = {
               "increment_gain", "velocity_gain"),
 }  # fmt: skip
 #: the tables ``[estimated_state]`` may override, and their keys
-_OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight",)}
+_OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight", "side_lock")}
 
 
 def _allocation(top: TableReader) -> AllocationConfig:
@@ -253,7 +266,7 @@ def _allocation(top: TableReader) -> AllocationConfig:
     r = top.table("allocation")
     r.check_keys(_OVERRIDABLE_KEYS["allocation"])
     weight = r.number("turn_weight", AllocationConfig.turn_weight, lo=0.0, hi=MAX_TURN_WEIGHT)
-    return AllocationConfig(turn_weight=weight)
+    return AllocationConfig(turn_weight=weight, side_lock=r.boolean("side_lock", AllocationConfig.side_lock))
 
 
 def _loop(r: TableReader, outer: bool) -> LoopConfig:

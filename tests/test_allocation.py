@@ -568,6 +568,30 @@ def test_fast_path_carries_a_smooth_mission_request(monkeypatch: pytest.MonkeyPa
     assert hits["fast"] >= 0.9 * 200, hits
 
 
+def _step_requests() -> list[tuple[np.ndarray, np.ndarray]]:
+    """60 seeded random (previous, new) constant requests; only attainable new ones (their undelivered
+    share is then the allocation's fault)."""
+    rng = np.random.default_rng(0)
+    scale = np.array([3.0, 3.0, 3.0, 0.5, 0.5, 0.5])
+    pairs = [(rng.normal(size=6) * scale, rng.normal(size=6) * scale) for _ in range(60)]
+    return [(pre, tau) for pre, tau in pairs if not allocate_once(VEHICLE, tau).saturated]
+
+
+def _after_a_step(alloc: ThrustAllocator, pre: np.ndarray, tau: np.ndarray, dt_s: float = 0.05) -> Allocation:
+    """``pre`` for 10 periods, then ``tau`` for 60 (3 s): the last allocation; the slew respected on
+    every step (continuous: no jumps)."""
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    for _ in range(10):
+        alloc.allocate(pre, dt_s)
+    prev = alloc.angle_rad
+    for _ in range(60):
+        out = alloc.allocate(tau, dt_s)
+        check_limits(out)
+        assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)
+        prev = out.angle_rad
+    return out
+
+
 def test_a_hold_at_the_tilt_limit_expires_instead_of_deadlocking() -> None:
     """Servos parked at +-90 deg by one request, then a constant attainable request whose directions
     lie beyond the limit: the hold (no 180 deg flip for a passing crossing) must not last forever.
@@ -575,25 +599,10 @@ def test_a_hold_at_the_tilt_limit_expires_instead_of_deadlocking() -> None:
     On random pairs (seeded) the hold that never expired left 144 of 300 such requests undelivered
     after 3 s; with the expiry every one is delivered, the slew respected on every step.
     """
-    rng = np.random.default_rng(0)
-    scale = np.array([3.0, 3.0, 3.0, 0.5, 0.5, 0.5])
-    dt_s = 0.05
-    step = VEHICLE.servo.slew_rate_rad_s * dt_s
     checked = stuck_without = 0
-    for _ in range(60):
-        pre, tau = rng.normal(size=6) * scale, rng.normal(size=6) * scale
-        if allocate_once(VEHICLE, tau).saturated:
-            continue  # only attainable requests: their undelivered share is the allocation's fault
+    for pre, tau in _step_requests():
         for periods, outcome in ((HOLD_PERIODS, "expiring"), (10**9, "never")):
-            alloc = ThrustAllocator(VEHICLE, hold_periods=periods)
-            for _ in range(10):
-                alloc.allocate(pre, dt_s)
-            prev = alloc.angle_rad
-            for _ in range(60):
-                out = alloc.allocate(tau, dt_s)
-                check_limits(out)
-                assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)  # continuous: no jumps
-                prev = out.angle_rad
+            out = _after_a_step(ThrustAllocator(VEHICLE, hold_periods=periods), pre, tau)
             if outcome == "expiring":
                 checked += 1
                 assert not out.saturated, (pre, tau, out.residual)
@@ -721,3 +730,41 @@ def test_turn_weight_delivers_a_noisy_request_more_often() -> None:
 def test_bad_turn_weight_is_refused(bad: float) -> None:
     with pytest.raises(AllocationError, match="turn_weight"):
         ThrustAllocator(VEHICLE, turn_weight=bad)
+
+
+@pytest.mark.parametrize("turn_weight", [0.0, 10.0])
+def test_side_lock_keeps_a_shared_push_through_a_moment_sign_change(turn_weight: float) -> None:
+    """Sway-pitch's request without its controller: a constant sway push and a pitch moment whose sign
+    turns every 7.5 s. Without sides thrusters 3, 4 push Y from opposite sides of the +-90 deg limit
+    (the minimum-effort split), where one sign of pitch moment exists without a 180 deg swing: each
+    sign change goes undelivered for ~1 s (measured 19 % of the steps after 2 s, residual up to
+    0.86 N). With ``side_lock`` the pair goes over to one side and every request is delivered."""
+    dt_s = 0.05
+    step = VEHICLE.servo.slew_rate_rad_s * dt_s
+    undelivered = {}
+    for on in (False, True):
+        alloc = ThrustAllocator(VEHICLE, turn_weight=turn_weight, side_lock=on)
+        prev = alloc.angle_rad
+        late = []
+        for k in range(600):
+            tau = [0.0, 0.7, 0.0, 0.0, 0.5 * math.cos(2.0 * math.pi * k * dt_s / 15.0), 0.0]
+            out = alloc.allocate(tau, dt_s)
+            check_limits(out)
+            assert np.all(np.abs(out.angle_rad - prev) <= step + 1e-12)
+            prev = out.angle_rad
+            if k >= 40:
+                late.append(out.saturated)
+        undelivered[on] = float(np.mean(late))
+    assert undelivered[False] > 0.1 and undelivered[True] == 0.0, undelivered
+
+
+def test_side_lock_does_not_deadlock_a_constant_request() -> None:
+    """The hold expiry's scenario (above) with ``side_lock`` and the shipped turn weight 10: every
+    attainable constant request is delivered within 3 s, the slew respected on every step."""
+    checked = 0
+    for pre, tau in _step_requests():
+        out = _after_a_step(ThrustAllocator(VEHICLE, turn_weight=10.0, side_lock=True), pre, tau)
+        checked += 1
+        assert not out.saturated, (pre, tau, out.residual)
+        np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
+    assert checked >= 40

@@ -619,6 +619,20 @@ def test_the_shipped_file_weighs_servo_turns_for_the_true_state_only() -> None:
     assert cfg.allocation.turn_weight == 10.0  # the true state's (the spiral's cycle gone)
     # the wire's: measured at 1 (docs/groundstation.md), not shipped for the GCS's answer time
     assert cfg.for_estimated_state().allocation.turn_weight == 0.0
+    # the sides likewise (sway-pitch's cycle gone offline; not measured over the wire)
+    assert cfg.allocation.side_lock is True and cfg.for_estimated_state().allocation.side_lock is False
+    # ... and for the missions that control all six DOF only (the 4-DOF yaw step's MPC cycled with it)
+    assert cfg.allocation.side_lock_for(range(6)) and not cfg.allocation.side_lock_for((2, 3, 4, 5))
+    assert not cfg.for_estimated_state().allocation.side_lock_for(range(6))
+
+
+@pytest.mark.parametrize("value", ["yes", 1, 0.0])
+def test_a_side_lock_that_is_not_a_boolean_is_refused_with_its_key(value: object) -> None:
+    raw = _raw_config()
+    raw["allocation"] = {"turn_weight": 10.0, "side_lock": value}
+    with pytest.raises(ControllerConfigError) as err:
+        parse_controller_config(raw, "test.toml")
+    assert err.value.key == "allocation.side_lock", err.value
 
 
 @pytest.mark.parametrize(
