@@ -157,6 +157,8 @@ _EYE2.setflags(write=False)
 _ZERO_FORCE_N = 1e-9
 #: Requests beyond this multiple of the attainable size are scaled down before solving.
 _FAR = 1e3
+#: a kept side's vertical part below this fraction of its vector counts as zero (the side row active)
+_SIDE_ACTIVE_REL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -790,7 +792,8 @@ class ThrustAllocator:
         self.side_lock = bool(side_lock)
         self._side = [0] * len(self.groups)
         self._pinned: dict[int, int] = {}  # groups going over to their partner's side: periods so far
-        self._flipped = [0] * len(self.groups)  # periods since _keep_sides last changed the group's side
+        # periods since _keep_sides last changed the group's side (none yet: no cooldown)
+        self._flipped = [SIDE_COOLDOWN_PERIODS] * len(self.groups)
         self._last_saturated = False
         self._side_cones = (
             _ConeSolver(self._base, turn=self.turn_weight > 0.0, sides=True) if side_lock else None
@@ -825,7 +828,7 @@ class ThrustAllocator:
         self._releasing = [False] * len(self.groups)
         self._side = [0] * len(self.groups)
         self._pinned = {}
-        self._flipped = [0] * len(self.groups)
+        self._flipped = [SIDE_COOLDOWN_PERIODS] * len(self.groups)
         self._last_saturated = False
 
     def _side_rows(
@@ -919,8 +922,13 @@ class ThrustAllocator:
                 margin, hold = (0.0, 0.0) if released else (self.flip_margin_rad, self.slew_hold_rad)
                 sk = sides[k]
                 if sk != 0 and math.hypot(a, b) >= _ZERO_FORCE_N:
-                    # a kept side: the one tilt within the limits with the force of that sign
-                    want, kind = max(-lim, min(lim, math.atan2(sk * a, max(sk * b, 0.0)))), _WITHIN
+                    # a kept side: the one tilt within the limits with the force of that sign. On an
+                    # active side row (b zero to the solvers' tolerance: exactly 0 from the fast path,
+                    # ~1e-11 from the cone solver) the tilt is the limit itself, for both paths alike
+                    sb = sk * b
+                    if sb <= _SIDE_ACTIVE_REL * math.hypot(a, b):
+                        sb = 0.0
+                    want, kind = max(-lim, min(lim, math.atan2(sk * a, sb))), _WITHIN
                 else:
                     want, kind = _target_angle_kind(a, b, prev[lead], lim, margin, step, hold)
                 kinds[k] = kind

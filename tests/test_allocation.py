@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
@@ -768,3 +769,32 @@ def test_side_lock_does_not_deadlock_a_constant_request() -> None:
         assert not out.saturated, (pre, tau, out.residual)
         np.testing.assert_allclose(out.wrench, tau, atol=1e-6)
     assert checked >= 40
+
+
+_SIDE_STATE = ("_angle", "_held", "_releasing", "_side", "_pinned", "_flipped", "_last_saturated")
+
+
+@pytest.mark.parametrize("seed", [25, 27])
+def test_side_lock_fast_path_equals_the_cone_solver_step_by_step(seed: int) -> None:
+    """With sides the fast and the reference allocator, each step from the same state, deliver the same
+    allocation (to 1e-3 N and rad) wherever both deliver. Seeds 25 and 27 are the ones a review found
+    (2026-12-25): on an active side row the fast path's vertical part was exactly 0, the cone solver's
+    ~1e-11, so one wanted the tilt limit and held the servo one slew step short of it, the other not
+    (0.04-0.13 N and 0.13 rad apart)."""
+    rng = np.random.default_rng(seed)
+    fast = ThrustAllocator(VEHICLE, fast_path=True, turn_weight=10.0, side_lock=True)
+    ref = ThrustAllocator(VEHICLE, fast_path=False, turn_weight=10.0, side_lock=True)
+    compared = 0
+    tau = np.zeros(6)
+    for k in range(300):
+        if k % 20 == 0:
+            tau = rng.uniform(-2.0, 2.0, 6) * np.array([1.0, 1.0, 1.0, 0.3, 0.3, 0.3])
+        for name in _SIDE_STATE:
+            setattr(ref, name, copy.deepcopy(getattr(fast, name)))
+        x, y = fast.allocate(tau, 0.05), ref.allocate(tau, 0.05)
+        if x.saturated or y.saturated:
+            continue  # least squares: the point is not pinned as finely (see the test above)
+        compared += 1
+        np.testing.assert_allclose(x.force_n, y.force_n, atol=1e-3, err_msg=f"step {k}")
+        np.testing.assert_allclose(x.angle_rad, y.angle_rad, atol=1e-3, err_msg=f"step {k}")
+    assert compared > 150

@@ -501,7 +501,10 @@ def test_increment_observer_halves_the_noisy_helix_error(vehicle: VehicleDescrip
     # state increment the horizontal estimate noise drives the helix into the roll/yaw
     # saturation cycle (RMSE 0.017-0.034 over four noise seeds of the harness); the observer
     # ([inner] increment_gain 0.5 on surge and sway) 0.011-0.014. Medians over three noise
-    # seeds; this fails without the observer.
+    # seeds; this fails without the observer. The allocation is oat-gcs's (the estimated state's:
+    # no turn weight, no sides), which the observer is for and which this was measured with: with the
+    # true state's (turn weight 10, 2026-12-25) the same medians were 0.775x, with its sides too 1.14x
+    # (the allocation's own changes to the cycle swamp the observer's).
     from groundstation.controllers import make_controller
 
     mission = load_mission("helix")
@@ -509,7 +512,7 @@ def test_increment_observer_halves_the_noisy_helix_error(vehicle: VehicleDescrip
     rmse: dict[float, list[float]] = {1.0: [], 0.5: []}
     for gain, seed in itertools.product((1.0, 0.5), (1, 2, 3)):
         inner = dataclasses.replace(base.inner, increment_gain=(gain, gain, 1.0, 1.0, 1.0, 1.0))
-        cfg = dataclasses.replace(base, inner=inner)
+        cfg = dataclasses.replace(base, inner=inner, allocation=base.for_estimated_state().allocation)
         opts = RunOptions(controller="ffampc", controller_config=cfg, theta_tilde=False)
         ctrl = _NoisyState(
             make_controller("ffampc", vehicle, mission.dofs, cfg, model_error_pct=mission.model_error_pct),
