@@ -245,7 +245,16 @@ def _turn_map(
     50 ms idle, when each numpy call costs 5-10x its time in a loop (measured: the numpy version of
     this, 95 us in oat-gcs against ~10 us replayed hot; docs/groundstation.md, "Cold steps").
     """
-    k = 1.0 / math.sqrt(1.0 + turn_weight) - 1.0
+    blocks, full = _turn_blocks(groups, angles_rad, 1.0 / math.sqrt(1.0 + turn_weight) - 1.0)
+    return np.array(blocks), np.array(full)
+
+
+def _turn_blocks(
+    groups: Sequence[ThrusterGroup], angles_rad: Sequence[float], k: float
+) -> tuple[list[list[list[float]]], list[list[float]]]:
+    """Per free group ``I + k n n^T`` (``n`` across the present line), identity for a fixed tilt: the
+    blocks and the block-diagonal matrix, as Python lists (``k = 1/sqrt(1 + w) - 1``: ``H^(-1/2)``;
+    ``k = 1/(1 + w) - 1``: ``H^-1``)."""
     nb = len(groups)
     blocks: list[list[list[float]]] = []
     full = [[0.0] * (2 * nb) for _ in range(2 * nb)]
@@ -258,7 +267,7 @@ def _turn_map(
         blocks.append(blk)
         full[2 * j][2 * j : 2 * j + 2] = blk[0]
         full[2 * j + 1][2 * j : 2 * j + 2] = blk[1]
-    return np.array(blocks), np.array(full)
+    return blocks, full
 
 
 def _turned(base: _Problem, disc: FloatArray, disc_full: FloatArray, fast_path: bool) -> _Problem:
@@ -512,14 +521,7 @@ def _turn_inverse(
 ) -> FloatArray:
     """``H^-1`` of the turn-weighted effort (the square of :func:`_turn_map`'s block-diagonal matrix),
     (2 nb, 2 nb): per free group ``I + (1/(1 + w) - 1) n n^T``, ``n`` across the present line."""
-    k2 = 1.0 / (1.0 + turn_weight) - 1.0
-    nb = len(groups)
-    full = [[0.0] * (2 * nb) for _ in range(2 * nb)]
-    for j, (g, a) in enumerate(zip(groups, angles_rad, strict=True)):
-        n0, n1 = (0.0, 0.0) if g.angle_rad is not None else (math.cos(a), -math.sin(a))
-        full[2 * j][2 * j : 2 * j + 2] = [1.0 + k2 * n0 * n0, k2 * n0 * n1]
-        full[2 * j + 1][2 * j : 2 * j + 2] = [k2 * n1 * n0, 1.0 + k2 * n1 * n1]
-    return np.array(full)
+    return np.array(_turn_blocks(groups, angles_rad, 1.0 / (1.0 + turn_weight) - 1.0)[1])
 
 
 def _turn_fast_path(base: _Problem, h_inv: FloatArray, t: FloatArray) -> FloatArray | None:
@@ -573,7 +575,7 @@ def _side_fast_path(
     tol = 1e-9 * scale
     if float(np.abs(p.b @ y - t).max()) > tol or float(nu[t.size :].min()) < -tol:
         return None
-    if float((side @ y).min()) < -tol:
+    if not _sides_hold(side, y, scale):
         return None
     v = _disc_vectors(p, y)
     if np.any((v * v).sum(axis=1) > p.rho * p.rho):
@@ -609,7 +611,7 @@ def _solve(
             y_side = _side_fast_path(p, t, side, side @ fast[0] < -1e-9 * scale, scale)
             if y_side is not None:
                 return y_side, True
-    cones = solver.use(p, side) if side is not None else solver.use(p)
+    cones = solver.use(p, side)
     y_exact = cones.min_effort_exact(t)
     if y_exact is not None:
         y = _project_discs(p, y_exact)
