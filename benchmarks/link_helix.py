@@ -17,9 +17,10 @@ links, the vlink relay for the impaired radio), one at a time, and prints:
   and ``angle_rad``): a lost setpoint leaves a servo a step behind the allocator's belief.
 
 ``--gcs-arg`` passes options to oat-gcs in both runs (a variant measured against itself);
-``--loss``, ``--loss-block``, ``--latency-ms``, ``--ber`` and ``--impair`` (which way) change the
+``--loss``, ``--loss-unit`` (whole MAVLink frames, the default, or ``block``: 64-byte blocks of
+the stream, ``--loss-block``), ``--latency-ms``, ``--ber`` and ``--impair`` (which way) change the
 impaired run's radio (one impairment alone: the others 0); the 2x target is reported for the
-issue's set only.
+issue's set only (with either loss unit, which the JSON names).
 Real-time figures move with the machine's load: the load average is printed with them.
 """
 
@@ -37,12 +38,17 @@ from pathlib import Path
 from typing import Any
 
 from hil.launcher import IMPAIRED_DIRECTIONS, UpConfig, run_up
+from hil.vlink import LOSS_UNITS
 from protocol.errors import OatError
 from protocol.scenario import DOF_NAMES, load_scenario
 from protocol.vehicle import ServoMap, load_vehicle
 
-#: the issue's impairments (issue 6, "Must show"); the loss block is the radio's air frame
-IMPAIRED: dict[str, float] = {"loss": 0.05, "loss_block_bytes": 64, "latency_s": 0.030, "ber": 1e-5}
+#: the issue's impairments (issue 6, "Must show"): its 5 % loss as whole MAVLink frames, as a
+#: SiK-style radio (DESIGN section 5) with MAVLink framing on loses them (docs/hil.md, "Loss
+#: granularity"); ``--loss-unit block`` loses 64-byte blocks of the stream instead (AIR_BLOCK_BYTES),
+#: the harsher model used before 2026-12-25: 8-10 % of the frames, and cut ones
+IMPAIRED: dict[str, Any] = {"loss": 0.05, "loss_unit": "mavlink", "latency_s": 0.030, "ber": 1e-5}
+AIR_BLOCK_BYTES = 64
 TARGET_RATIO = 2.0
 HELIX_S = 12.0  # the tests' duration (tests/test_split_system.py)
 
@@ -87,6 +93,8 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     codec = (s.get("link") or {}).get("gcs_codec") or {}
     out["lost"] = codec.get("lost")
     out["crc_errors"] = codec.get("crc_errors")
+    # the downlink's message loss as the GCS's capture counts it (sequence gaps)
+    out["rx_loss_ratio"] = ((s.get("link") or {}).get("gcs_tlog") or {}).get("rx_loss_ratio")
     out["truth_path"] = str(work / name / "truth.jsonl")
     return out
 
@@ -104,13 +112,20 @@ def main() -> int:
         "--loss",
         type=float,
         default=IMPAIRED["loss"],
-        help=f"impaired run: block loss probability (default {IMPAIRED['loss']:g})",
+        help=f"impaired run: loss probability per frame or block (default {IMPAIRED['loss']:g})",
     )
     p.add_argument(
         "--loss-block",
         type=int,
-        default=int(IMPAIRED["loss_block_bytes"]),
-        help=f"impaired run: lost block bytes (default {IMPAIRED['loss_block_bytes']:g})",
+        default=None,
+        help=f"impaired run, --loss-unit block: lost block bytes (default {AIR_BLOCK_BYTES})",
+    )
+    p.add_argument(
+        "--loss-unit",
+        choices=LOSS_UNITS,
+        default=IMPAIRED["loss_unit"],
+        help="impaired run: what --loss loses, whole MAVLink frames (default: a SiK radio with MAVLink "
+        "framing) or blocks of the byte stream (oat-hil up --loss-unit)",
     )
     p.add_argument(
         "--latency-ms",
@@ -131,9 +146,17 @@ def main() -> int:
         help="impaired run: which way (oat-hil up --impair; default both, the issue's)",
     )
     args = p.parse_args()
-    impaired = {"loss": args.loss, "loss_block_bytes": args.loss_block, "latency_s": args.latency_ms / 1e3,
-                "ber": args.ber}  # fmt: skip
-    issue_set = impaired == IMPAIRED and args.impair == "both"
+    if args.loss_block is None:
+        args.loss_block = AIR_BLOCK_BYTES if args.loss_unit == "block" else 1
+    impaired: dict[str, Any] = {
+        "loss": args.loss, "loss_unit": args.loss_unit, "latency_s": args.latency_ms / 1e3, "ber": args.ber
+    }  # fmt: skip
+    # The issue's set: its loss, latency and bit errors both ways; the loss as whole MAVLink frames
+    # (the default), or as the harsher 64-byte stream blocks, reported with its unit.
+    issue_set = args.impair == "both" and impaired == {**IMPAIRED, "loss_unit": args.loss_unit} and (
+        args.loss_unit == "mavlink" or args.loss_block == AIR_BLOCK_BYTES
+    )
+    impaired["loss_block_bytes"] = args.loss_block
     impaired["impaired_direction"] = args.impair
     if args.loss == 0.0 and args.latency_ms == 0.0 and args.ber == 0.0:
         p.error("the impaired run has no impairment left (--loss, --latency-ms and --ber all 0)")

@@ -677,19 +677,24 @@ def _tlog_summary(tlog: TlogContents, gcs_system_id: int) -> dict[str, Any]:
     counts: dict[str, Counter[str]] = {"rx": Counter(), "tx": Counter()}
     nbytes = {"rx": 0, "tx": 0}
     last_seq: dict[tuple[int, int], int] = {}
-    lost = 0
+    # per source (system, component): the board's messages cross the radio, the pool camera's
+    # fixes do not, so one ratio over every received message would dilute the radio's loss
+    by_source: dict[tuple[int, int], list[int]] = {}
     for rec in tlog.records:
         direction = "tx" if rec.info.sysid == gcs_system_id else "rx"
         counts[direction][rec.name] += 1
         nbytes[direction] += len(rec.raw)
         if direction == "rx":
             key = (rec.info.sysid, rec.info.compid)
+            tally = by_source.setdefault(key, [0, 0])  # packets, lost
+            tally[0] += 1
             prev = last_seq.get(key)
             if prev is not None:
                 gap = (rec.info.seq - prev - 1) % 256
                 if gap < 128:  # a larger jump is a restart or reorder, not loss
-                    lost += gap
+                    tally[1] += gap
             last_seq[key] = rec.info.seq
+    lost = sum(t[1] for t in by_source.values())
     times = [r.wall_s for r in tlog.records]
     duration = (times[-1] - times[0]) if len(times) > 1 else 0.0
     rx = sum(counts["rx"].values())
@@ -702,6 +707,10 @@ def _tlog_summary(tlog: TlogContents, gcs_system_id: int) -> dict[str, Any]:
             "tx_bytes": nbytes["tx"],
             "rx_lost_by_seq": lost,
             "rx_loss_ratio": lost / (rx + lost) if rx + lost else 0.0,
+            "rx_by_source": {
+                f"{sysid}/{compid}": {"packets": n, "lost_by_seq": k, "loss_ratio": k / (n + k)}
+                for (sysid, compid), (n, k) in sorted(by_source.items())
+            },
             "rx_bytes_per_s": nbytes["rx"] / duration if duration > 0 else None,
             "tx_bytes_per_s": nbytes["tx"] / duration if duration > 0 else None,
             "tlog_torn_bytes": tlog.torn_bytes,

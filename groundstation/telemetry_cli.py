@@ -106,6 +106,11 @@ def cmd_summary(args: argparse.Namespace) -> int:
             f"  link: rx {link['rx_packets']} pkts / {link['rx_bytes']} B, tx {link['tx_packets']} pkts / "
             f"{link['tx_bytes']} B, rx lost {link['rx_lost_by_seq']} ({100 * link['rx_loss_ratio']:.2f} %)"
         )
+        for source, src in link.get("rx_by_source", {}).items():
+            print(
+                f"    from {source}: {src['packets']} pkts, lost {src['lost_by_seq']} "
+                f"({100 * src['loss_ratio']:.2f} %)"
+            )
     for direction in ("rx", "tx"):
         msgs = summary["messages"].get(direction, {})
         if msgs:

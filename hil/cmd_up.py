@@ -36,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss", type=probability, default=0.0, help="probability a block of the byte stream is lost"
     )
     g.add_argument("--loss-block", type=int, default=1, metavar="BYTES", help="lost block size (default 1)")
+    g.add_argument(
+        "--loss-unit",
+        choices=("block", "mavlink"),  # = hil.vlink.LOSS_UNITS
+        default="block",
+        help="what --loss loses: blocks of --loss-block bytes (default) or whole MAVLink frames",
+    )
     g.add_argument("--ber", type=probability, default=0.0, help="bit error rate")
     g.add_argument(
         "--impair",
@@ -91,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         jitter_s=args.jitter_ms / 1000.0,
         loss=args.loss,
         loss_block_bytes=args.loss_block,
+        loss_unit=args.loss_unit,
         ber=args.ber,
         impaired_direction=args.impair,
         seed=args.seed,

@@ -42,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="size of the lost blocks (default 1: per byte)",
     )
     parser.add_argument(
+        "--loss-unit",
+        choices=("block", "mavlink"),  # = hil.vlink.LOSS_UNITS
+        default="block",
+        help="what --loss loses: blocks of --loss-block stream bytes (default), or whole MAVLink "
+        "frames (a SiK radio with MAVLink framing)",
+    )
+    parser.add_argument(
         "--ber", type=probability, default=0.0, help="bit error rate: probability each bit is flipped"
     )
     parser.add_argument("--seed", type=int, default=None, help="seed of the loss, bit-error and jitter draws")
@@ -83,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         loss=args.loss,
         ber=args.ber,
         loss_block_bytes=args.loss_block,
+        loss_unit=args.loss_unit,
     )
     stop = threading.Event()
 

@@ -111,6 +111,7 @@ class UpConfig:
     jitter_s: float = 0.0
     loss: float = 0.0
     loss_block_bytes: int = 1
+    loss_unit: str = "block"
     ber: float = 0.0
     #: which way the latency, jitter, loss and bit errors apply: "both", "uplink" (GCS -> board:
     #: setpoints, commands) or "downlink" (board -> GCS: telemetry); the pacing applies both ways
@@ -153,6 +154,7 @@ class UpConfig:
             loss=self.loss,
             ber=self.ber,
             loss_block_bytes=self.loss_block_bytes,
+            loss_unit=self.loss_unit,
         )
 
     def radio_directions(self) -> tuple[Impairments, Impairments]:

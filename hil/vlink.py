@@ -9,7 +9,8 @@ the way ``socat pty,raw pty,raw`` does, plus what socat does not do:
 - latency: a fixed delay plus a seeded jitter, uniform in ``[0, jitter_s]`` and drawn
   per chunk the relay reads; order is always kept (a byte never overtakes another);
 - loss: independent loss of ``loss_block_bytes``-byte blocks of the stream with
-  probability ``loss`` (default blocks of one byte: per-byte loss, see below);
+  probability ``loss`` (default blocks of one byte: per-byte loss, see below), or, with
+  ``loss_unit = "mavlink"``, of whole MAVLink frames;
 - bit errors: independent bit flips with probability ``ber`` per bit.
 
 Loss granularity (a decision, documented in docs/hil.md): the loss and flip patterns
@@ -19,7 +20,12 @@ damage to the same byte stream on every run, which lockstep reproducibility
 (DESIGN section 7) needs. ``loss_block_bytes = 1`` (the default) loses single bytes:
 a MAVLink packet of L bytes then fails its CRC with probability 1 - (1 - P)^L.
 Set ``loss_block_bytes`` to a radio's air-frame size (e.g. 64) to lose contiguous
-runs as a SiK radio does when a frame is lost. Lost bytes still use wire time.
+runs as a SiK radio does when a frame is lost. ``loss_unit = "mavlink"`` loses whole
+MAVLink frames instead, each with probability ``loss``: a SiK radio with MAVLink framing
+on (its ``MAVLINK`` parameter, "usually enabled": discuss.px4.io/t/20162) aligns its
+air packets to MAVLink frames, so a lost air packet takes whole frames, never parts of
+two. The frame boundaries come from the sender's bytes (before any bit error), so the
+damage is still a function of the seed and the stream alone. Lost bytes still use wire time.
 
 Buffers. Paced (``baud > 0``), as on a real UART: a direction holds at most
 ``buffer_bytes`` not yet released; beyond that the relay stops reading the sender,
@@ -72,6 +78,10 @@ _log = logging.getLogger(__name__)
 BITS_PER_BYTE = 10
 _READ_CHUNK = 4096
 _GAP_BATCH = 256
+#: ``Impairments.loss_unit``: blocks of ``loss_block_bytes`` stream bytes, or whole MAVLink frames
+LOSS_UNITS = ("block", "mavlink")
+_MAVLINK2_STX = 0xFD
+_MAVLINK1_STX = 0xFE
 
 
 # Errors live here because hil/ has no errors module yet (none is owned by anyone);
@@ -91,6 +101,7 @@ class Impairments:
     loss: float = 0.0
     ber: float = 0.0
     loss_block_bytes: int = 1
+    loss_unit: str = "block"
     buffer_bytes: int = 4096
     stall_s: float = 1.0
 
@@ -107,6 +118,14 @@ class Impairments:
                 raise VlinkConfigError(f"{name} must be a probability in [0, 1], got {v!r}")
         if self.loss_block_bytes < 1:
             raise VlinkConfigError(f"loss_block_bytes must be >= 1, got {self.loss_block_bytes}")
+        if self.loss_unit not in LOSS_UNITS:
+            units = ", ".join(LOSS_UNITS)
+            raise VlinkConfigError(f"loss_unit must be one of {units}, got {self.loss_unit!r}")
+        if self.loss_unit == "mavlink" and self.loss_block_bytes != 1:
+            raise VlinkConfigError(
+                f"loss_block_bytes ({self.loss_block_bytes}) applies to loss_unit 'block' only: "
+                "'mavlink' loses whole frames"
+            )
         if self.buffer_bytes < 1:
             raise VlinkConfigError(f"buffer_bytes must be >= 1, got {self.buffer_bytes}")
         if not (math.isfinite(self.stall_s) and self.stall_s > 0.0):
@@ -161,6 +180,56 @@ class _EventStream:
         return np.array(out, dtype=np.int64)
 
 
+class _MavlinkFrames:
+    """Which loss unit each byte of a stream is in: a whole MAVLink frame, or one stray byte.
+
+    Written here rather than with pymavlink's parser: only a frame's length is needed
+    (magic, ``len`` and, for MAVLink 2, the signed flag), chunk by chunk, without checking
+    CRCs or knowing the dialect, as a radio's framer does. A frame is ``12 + len`` bytes
+    (MAVLink 2: 10 header + payload + 2 CRC), ``+ 13`` signed (incompat flag 0x01), or
+    ``8 + len`` (MAVLink 1); mavlink.io/en/guide/serialization.html. A byte outside a frame
+    is a unit by itself.
+    """
+
+    def __init__(self) -> None:
+        self._unit = -1
+        self._left = 0  # bytes of the current frame still to come, once its length is known
+        self._head = bytearray()  # the current frame's header while its length is not known
+
+    def units(self, data: bytes) -> NDArray[np.int64]:
+        """The unit index of each byte of ``data`` (the stream's next bytes)."""
+        n = len(data)
+        out = np.empty(n, dtype=np.int64)
+        i = 0
+        while i < n:
+            if self._left:
+                k = min(self._left, n - i)
+                out[i : i + k] = self._unit
+                self._left -= k
+                i += k
+                continue
+            b = data[i]
+            if not self._head:
+                self._unit += 1
+            out[i] = self._unit
+            i += 1
+            if self._head or b in (_MAVLINK2_STX, _MAVLINK1_STX):
+                self._head.append(b)
+                self._frame_length()
+        return out
+
+    def _frame_length(self) -> None:
+        h = self._head
+        if h[0] == _MAVLINK2_STX and len(h) >= 3:
+            total = 12 + h[1] + (13 if h[2] & 0x01 else 0)
+        elif h[0] == _MAVLINK1_STX and len(h) >= 2:
+            total = 8 + h[1]
+        else:
+            return
+        self._left = total - len(h)
+        self._head = bytearray()
+
+
 class _Direction:
     """One direction of the relay: its queue, impairment streams and counters."""
 
@@ -179,7 +248,8 @@ class _Direction:
         self._wire_free_t = -math.inf
         self._last_release_t = -math.inf
         self._stream_pos = 0
-        self._last_lost_block = -1
+        self._last_lost_unit = -1
+        self._frames = _MavlinkFrames() if imp.loss_unit == "mavlink" else None
         self.queue: deque[tuple[bytes, NDArray[np.float64]]] = deque()
         self.queued_bytes = 0
         self.out_buf = bytearray()
@@ -259,14 +329,17 @@ class _Direction:
             np.bitwise_xor.at(arr, flips // 8, (1 << (flips % 8)).astype(np.uint8))
         keep = np.ones(n, dtype=bool)
         if self.imp.loss > 0.0:
-            block = self.imp.loss_block_bytes
-            first_block, last_block = pos0 // block, (pos0 + n - 1) // block
-            lost = self._loss.take_until(last_block + 1)
-            if self._last_lost_block == first_block:
-                lost = np.concatenate([[first_block], lost])
+            if self._frames is not None:  # from the sender's bytes, before the bit errors
+                unit = self._frames.units(data)
+            else:
+                unit = (pos0 + np.arange(n)) // self.imp.loss_block_bytes
+            first_unit, last_unit = int(unit[0]), int(unit[-1])
+            lost = self._loss.take_until(last_unit + 1)
+            if self._last_lost_unit == first_unit:  # a unit lost in the previous chunk goes on here
+                lost = np.concatenate([[first_unit], lost])
             if lost.size:
-                self._last_lost_block = int(lost[-1])
-                keep = ~np.isin((pos0 + np.arange(n)) // block, lost)
+                self._last_lost_unit = int(lost[-1])
+                keep = ~np.isin(unit, lost)
         n_kept = int(keep.sum())
         self.bytes_dropped += n - n_kept
         if flips.size:

@@ -367,44 +367,33 @@ def test_helix_over_a_clean_link_tracks(clean_helix: dict[str, Any]) -> None:
 
 
 def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_helix: dict[str, Any]) -> None:
-    """5 % loss (64-byte air frames), 30 ms latency, BER 1e-5: stable, losses counted; 2x clean or xfail."""
+    """5 % of the MAVLink frames lost, 30 ms latency, BER 1e-5: stable, losses counted; 2x clean or xfail."""
+    # The loss as a SiK-style radio with MAVLink framing loses it: whole frames (docs/hil.md,
+    # "Loss granularity"); benchmarks.link_helix measures the harsher 64-byte stream blocks too.
     s = run_up(UpConfig(log_dir=tmp_path, mission="helix", duration_s=HELIX_S, plot=False, timeout_s=120.0,
-                        loss=0.05, loss_block_bytes=64, latency_s=0.030, ber=1e-5))  # fmt: skip
+                        loss=0.05, loss_unit="mavlink", latency_s=0.030, ber=1e-5))  # fmt: skip
     assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
     radio = s["link"]["radio"]
     assert radio["board_to_gcs"]["bytes_dropped"] > 0 and radio["gcs_to_board"]["bytes_dropped"] > 0
     codec = s["link"]["gcs_codec"]
     assert codec["lost"] + codec["crc_errors"] > 0, codec  # the telemetry counts the losses
     assert s["link"]["gcs_tlog"]["rx_lost_by_seq"] > 0
+    board = s["link"]["gcs_tlog"]["rx_by_source"]["1/1"]  # the board's frames, the ones on the radio
+    assert 0.01 < board["loss_ratio"] < 0.12, board  # 5 % of the frames, 600-900 of them in 12 s
     ratio = s["rmse"]["total"] / clean_helix["rmse"]["total"]
     print(f"helix RMSE impaired / clean = {s['rmse']['total']:.4f} / {clean_helix['rmse']['total']:.4f} "
           f"= {ratio:.2f}; GCS codec lost {codec['lost']}, crc errors {codec['crc_errors']}")  # fmt: skip
-    # Stable: the run completed (above) and the error stays bounded; the issue's 2x is checked
-    # below. Six impaired and five clean runs (19:00-19:20 UTC, docs/groundstation.md "Delay
-    # compensation"): medians 0.0459 impaired / 0.0193 clean = 2.38x (2.46x with oat-gcs --predict to
-    # the measured setpoint time); with the board's interval-mean acceleration (21:21-21:26 UTC, four
-    # runs each, not interleaved, "IMU decimation") 0.0451 / 0.0167 = 2.70x, against 0.0429 / 0.0186 =
-    # 2.31x without it: overlapping ranges, no significant difference. The radio's 30 ms each way
-    # (1.76x alone) and 5 % loss (1.6x alone) enlarge a roll/yaw saturation limit cycle of the
-    # controller + allocation (slew-limited on 84-96 % of the steps even on a clean radio);
-    # extrapolating the state does not remove it.
-    # The bound is absolute: the ratio swings with the clean run and with the machine's load
-    # (2026-12-24, docs/controller.md "Tuning for the estimated state": this pair 3.0-3.7x idle,
-    # impaired 0.034-0.045; 7.4x, impaired 0.084, in a .ci/run beside a pip install; the worst seen in
-    # the shipped tuning, seed 1 of benchmarks.link_helix: total 0.083, yaw 0.13 rad, roll 0.13 rad).
-    # One diverging DOF fails the per-DOF bound at
-    # 0.3 (the total alone would let it reach sqrt(6) x 0.15 = 0.37).
+    # Stable: the run completed (above) and the error stays bounded. The bound is absolute: one
+    # pair's ratio swings with the clean run and the machine's load (the same seed 1.2-2.7x, 7.4x
+    # once in a .ci/run beside a pip install; docs/groundstation.md "Frame loss"), so the issue's
+    # 2x is measured over seeds by benchmarks.link_helix and only reported here. One diverging
+    # DOF fails the per-DOF bound at 0.3 (the total alone would let it reach sqrt(6) x 0.15 = 0.37).
     assert s["rmse"]["total"] < 0.15, s["rmse"]
     assert max(v for k, v in s["rmse"].items() if k != "total") < 0.3, s["rmse"]
     if ratio > 2.0:
-        pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link (issue 6 asks <= 2x; "
-                     "with oat-gcs's estimated-state tuning, interleaved runs of seeds 0-2 (23:32 and "
-                     "00:03 UTC): medians 2.23x and 3.03x, both errors ~25 % lower than with the true-state "
-                     "tuning (2.08x in the first set); 2026-12-24, benchmarks.link_helix over fifteen "
-                     "seeds: 3.53x held, 2.35x with oat-gcs --stale-step extrapolated (the default), seed 0 "
-                     "1.72x; 2026-12-25, seeds 0-9: 3.12x, with the allocation's turn weight 1 (measured, "
-                     "not shipped: the GCS's answer time) 2.79x; "
-                     "docs/groundstation.md 'Turning the servos less')")  # fmt: skip
+        pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link in this one pair (issue 6 "
+                     "asks <= 2x; over seeds: python -m benchmarks.link_helix --json --seeds 0 1 2 3 4 5 6 "
+                     "7 8 9, docs/groundstation.md 'Frame loss')")  # fmt: skip
 
 
 # ---------------------------------------------------------------- lockstep

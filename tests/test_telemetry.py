@@ -368,6 +368,8 @@ def test_summary_figures_match_what_was_logged(tmp_path: Path) -> None:
     assert s["messages"]["tx"] == {"HEARTBEAT": 50}
     # SCALED_IMU and SERVO_OUTPUT_RAW share the board's sequence: each dropped packet is a gap
     assert s["link"]["rx_lost_by_seq"] == truth["dropped"]
+    (board,) = s["link"]["rx_by_source"].values()
+    assert board == {"packets": 400 - dropped, "lost_by_seq": dropped, "loss_ratio": dropped / 400}
     assert s["link_reported"]["lost"] == 9  # the last link record, at k = 180, before the 10th drop
     assert s["durations"]["run_s"] == pytest.approx(10.0)
     assert s["durations"]["tlog_s"] == pytest.approx(0.05 * 199 + 0.001, abs=1e-5)

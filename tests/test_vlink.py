@@ -216,6 +216,90 @@ def test_loss_blocks_drop_whole_aligned_blocks(no_leaks: None) -> None:
     assert abs(lost - n_blocks * p) < 5 * sigma
 
 
+def _mavlink_units(n_frames: int, seed: int) -> list[bytes]:
+    """Distinct frames of the three kinds (MAVLink 2 unsigned and signed, MAVLink 1), with stray bytes."""
+    from protocol.mavlink_codec import MavCodec, VectorSetpoint, mavlink
+
+    rng = np.random.default_rng(seed)
+    plain = MavCodec(1, 1)
+    signed = mavlink.MAVLink(None, 2, 1)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    signed.signing.timestamp = 1
+    units: list[bytes] = []
+    for i in range(n_frames):
+        kind = i % 4
+        if kind == 0:
+            setpoint = VectorSetpoint(i, i, (1.0, 2.0, 3.0, 4.0), (0.0, 0.1, 0.2, 0.3))
+            units.append(plain.encode(setpoint.to_message()))
+        elif kind == 1:
+            units.append(bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, i % 256, 4, 3).pack(signed)))
+            signed.seq = (signed.seq + 1) & 0xFF
+        elif kind == 2:  # MAVLink 1: magic, len, seq, sys, comp, msgid, payload, CRC (not checked here)
+            payload = i.to_bytes(4, "little") + bytes(int(rng.integers(0, 20)))
+            units.append(bytes([0xFE, len(payload), i % 256, 3, 1, 0]) + payload + b"\x00\x00")
+        else:  # a stray byte between frames (line noise): a unit by itself
+            units.append(bytes([int(rng.integers(0, 0xFD))]))
+    return units
+
+
+def _kept_units(got: bytes, units: list[bytes]) -> list[int]:
+    """Indices of the ``units`` whose concatenation in order is ``got``; fails if there is none.
+
+    Greedy is exact here: the units are distinct, a frame starts with 0xFD / 0xFE and a stray
+    byte (below 0xFD) is always followed by a frame.
+    """
+    kept, pos = [], 0
+    for i, u in enumerate(units):
+        if got.startswith(u, pos):
+            kept.append(i)
+            pos += len(u)
+    assert pos == len(got), f"bytes {pos}.. of the received stream are not a whole unit"
+    return kept
+
+
+def test_mavlink_loss_unit_drops_whole_frames(no_leaks: None) -> None:
+    """loss_unit "mavlink": what arrives is whole frames in order, never a part; the rate is P per unit."""
+    p = 0.2
+    units = _mavlink_units(3000, 5)
+    payload = b"".join(units)
+    got, stats = _send_through(Impairments(loss=p, loss_unit="mavlink"), 14, payload, 700)
+    kept = _kept_units(got, units)
+    lost = len(units) - len(kept)
+    assert stats["a_to_b"].bytes_dropped == len(payload) - len(got)
+    sigma = math.sqrt(len(units) * p * (1 - p))
+    assert abs(lost - len(units) * p) < 5 * sigma, lost
+    # each kind lost with the next unit kept: no length rule runs into the next unit
+    # (a frame measured too long would take its neighbour's first bytes with it)
+    kept_set = set(kept)
+    for kind in range(4):
+        assert any(i not in kept_set and i + 1 in kept_set for i in range(kind, len(units) - 1, 4)), kind
+
+
+@given(
+    n_frames=st.integers(1, 60),
+    cuts=st.lists(st.integers(0, 3000), max_size=30),
+    loss=st.sampled_from([0.1, 0.5, 1.0]),
+    ber=st.sampled_from([0.0, 0.01]),
+    seed=st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=100, deadline=None)
+def test_mavlink_loss_depends_on_the_stream_not_on_chunking(
+    n_frames: int, cuts: list[int], loss: float, ber: float, seed: int
+) -> None:
+    units = _mavlink_units(n_frames, seed % 1000)
+    payload = b"".join(units)
+    imp = Impairments(loss=loss, ber=ber, loss_unit="mavlink", buffer_bytes=1 << 20)
+    whole = _damage(imp, seed, payload, [])
+    assert _damage(imp, seed, payload, cuts) == whole
+    out, dropped, _ = whole
+    assert len(out) + dropped == len(payload)
+    if loss == 1.0:
+        assert out == b""
+    if ber == 0.0:
+        _kept_units(out, units)
+
+
 def test_bit_error_rate_matches_setting(no_leaks: None) -> None:
     n, q = 20_000, 0.01
     got, stats = _send_through(Impairments(ber=q), 13, bytes(n), 2500)
@@ -434,6 +518,8 @@ def test_stop_is_idempotent_and_discards_what_is_in_flight(no_leaks: None) -> No
         {"loss": 1.5},
         {"ber": -0.01},
         {"loss_block_bytes": 0},
+        {"loss_unit": "packet"},
+        {"loss_unit": "mavlink", "loss_block_bytes": 64},
     ],
 )
 def test_bad_impairments_are_refused(kwargs: dict) -> None:
