@@ -81,6 +81,11 @@ MAX_LINK_CHUNKS_PER_TICK = 64  # bounds one tick's work on a flooded link
 MAX_CAN_TRANSFERS_PER_TICK = 256
 STATUSTEXT_MIN_INTERVAL_S = 1.0  # per kind of complaint
 SETPOINT_TOLERANCE = 1.01  # a setpoint 1 % beyond a limit is clamped; more is refused
+# Real time: a setpoint that has not come 1.2 periods after the last one is taken as lost on the
+# radio, and the last two are carried one period on (SP_COAST_MAX periods at most); the 0.2
+# period is the margin for the arrival jitter (GCS answer time, telemetry queued on the radio).
+COAST_AFTER_PERIODS = 1.2
+COAST_PERIOD_MAX_S = 0.2  # two setpoints further apart than this give no slope to carry on
 # Streams the GCS does not time its control step by start 2-3 ticks into their grid, so they
 # do not land on the tick where every stream and the heartbeat fire together (the board
 # tick's p99 was that tick: benchmarks/protocol.py). SCALED_IMU and SCALED_PRESSURE stay
@@ -223,6 +228,7 @@ class BoardStats:
     pwm_clamps: int
     failsafe_disarms: int
     input_errors: int
+    setpoints_coasted: int = 0
 
     @property
     def link_dropped(self) -> int:
@@ -293,6 +299,13 @@ class Board:
         self._setpoint_angle: tuple[float, ...] | None = None
         self._setpoint_neutral = False
         self._last_seq: int | None = None
+        # the last setpoint received (seq, time_usec, force, angle), for carrying it on
+        self._last_rx: tuple[int, int, tuple[float, ...], tuple[float, ...]] | None = None
+        self._coast_step: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+        self._coast_period_s = 0.0
+        self._coast_due_s: float | None = None
+        self._coasted = 0  # periods carried on since the last setpoint received
+        self.setpoints_coasted = 0
         self._mixed_key: tuple[Any, ...] | None = None
         self._mixed_outputs: ActuatorOutputs | None = None
         self._param_queue: deque[int] = deque()
@@ -337,6 +350,7 @@ class Board:
     def tick(self, now_s: float) -> int:
         """Run every task due at ``now_s`` (board time, s); return how many ran."""
         self._now_s = now_s
+        self._coast_if_due(now_s)
         return self.sched.tick(now_s)
 
     def wait_link(self, timeout_s: float, clock: Callable[[], float]) -> bool:
@@ -402,8 +416,9 @@ class Board:
         return True
 
     def next_due_s(self) -> float:
-        """Board time at which the next task is due."""
-        return self.sched.next_due_s()
+        """Board time at which the next task (or a missing setpoint's stand-in) is due."""
+        due = self.sched.next_due_s()
+        return due if self._coast_due_s is None else min(due, self._coast_due_s)
 
     def shutdown(self, now_s: float) -> None:
         """Neutral outputs on the bus and a last STATUSTEXT; disarm. For SIGINT/SIGTERM."""
@@ -447,6 +462,7 @@ class Board:
             pwm_clamps=n.pwm_clamps,
             failsafe_disarms=self.safety.failsafe_disarms,
             input_errors=n.input_errors,
+            setpoints_coasted=self.setpoints_coasted,
         )
 
     # ================================================================ lockstep
@@ -981,6 +997,7 @@ class Board:
         self._setpoint_force = tuple(float(f) for f in force)
         self._setpoint_angle = tuple(float(a) for a in angle)
         self._setpoint_neutral = bool(int(msg.flags) & mavlink.OAT_SETPOINT_FLAGS_NEUTRAL)
+        self._plan_coast(int(msg.seq), int(msg.time_usec), now_s)
         self.setpoint = msg
         self._n.setpoints_accepted += 1
         self.safety.note_setpoint(now_s)
@@ -988,6 +1005,59 @@ class Board:
             # lockstep: the GCS's heartbeats run on its wall clock, the board on plant time; a
             # setpoint answering a plant step is the better proof that the GCS is alive
             self.safety.note_gcs_heartbeat(now_s)
+
+    def _plan_coast(self, seq: int, time_usec: int, now_s: float) -> None:
+        """After a received setpoint: when to stand in for the next one, and with what slope.
+
+        Real time only (lockstep answers every plant sample, and nothing on the wall clock may
+        steer it). The slope is the change from the last setpoint received per period, the
+        period the difference of their ``time_usec`` (the board times of the samples they
+        answer) per sequence step; none after a neutral setpoint, a restart or a long gap.
+        """
+        force, angle = self._setpoint_force, self._setpoint_angle
+        assert force is not None and angle is not None
+        last, self._last_rx = self._last_rx, (seq, time_usec, force, angle)
+        self._coasted = 0
+        self._coast_due_s = None
+        if self.lockstep is not None or self._setpoint_neutral or last is None:
+            return
+        if self.params.get_int("SP_COAST_MAX") <= 0:
+            return
+        dseq = (seq - last[0]) & 0xFFFFFFFF
+        period_s = (time_usec - last[1]) * 1e-6 / dseq if 1 <= dseq <= 4 else 0.0
+        if not 0.0 < period_s <= COAST_PERIOD_MAX_S:
+            return
+        self._coast_step = (
+            tuple((f - f0) / dseq for f, f0 in zip(force, last[2], strict=True)),
+            tuple((a - a0) / dseq for a, a0 in zip(angle, last[3], strict=True)),
+        )
+        self._coast_period_s = period_s
+        self._coast_due_s = now_s + COAST_AFTER_PERIODS * period_s
+
+    def _coast_if_due(self, now_s: float) -> None:
+        """A setpoint missing at its time: carry the last ones on by a period, and mix at once.
+
+        The GCS's allocator plans each step from the angles it commanded last; a setpoint lost on
+        the radio leaves the servos a period behind that belief (docs/firmware.md, "A missing
+        setpoint"). Bounded by the vehicle's force and tilt limits; the setpoint timeout
+        (FS_SETPT_TIMEOUT) is not touched: only a received setpoint resets it.
+        """
+        due = self._coast_due_s
+        if due is None or now_s < due:
+            return
+        force, angle = self._setpoint_force, self._setpoint_angle
+        if not self.safety.armed or force is None or angle is None or self._setpoint_neutral:
+            self._coast_due_s = None
+            return
+        f_max, a_max = self.vehicle.force_max_n, self.vehicle.angle_max_rad
+        df, da = self._coast_step
+        self._setpoint_force = tuple(min(max(f + d, -f_max), f_max) for f, d in zip(force, df, strict=True))
+        self._setpoint_angle = tuple(min(max(a + d, -a_max), a_max) for a, d in zip(angle, da, strict=True))
+        self._coasted += 1
+        self.setpoints_coasted += 1
+        more = self._coasted < self.params.get_int("SP_COAST_MAX")
+        self._coast_due_s = due + self._coast_period_s if more else None
+        self._task_mixer(now_s)
 
     # ---------------------------------------------------------------- commands
 
@@ -1017,6 +1087,8 @@ class Board:
                 self._ever_armed = True
                 self._last_seq = None  # a new session: the GCS may restart its setpoint sequence
                 self._setpoint_force = self._setpoint_angle = None
+                self._last_rx = None
+                self._coast_due_s = None
                 self._ack(msg, mavlink.MAV_RESULT_ACCEPTED)
                 self._text(mavlink.MAV_SEVERITY_INFO, "Armed")
             else:

@@ -162,10 +162,11 @@ def run(args: argparse.Namespace) -> int:
             board.shutdown(time.monotonic() - t0)
         st = board.stats
         logger.info(
-            "stopped: link dropped %d, setpoints %d accepted / %d refused, overruns %d",
+            "stopped: link dropped %d, setpoints %d accepted / %d refused / %d carried on, overruns %d",
             st.link_dropped,
             st.setpoints_accepted,
             st.setpoints_refused,
+            st.setpoints_coasted,
             st.scheduler.overruns,
         )
     finally:

@@ -176,6 +176,9 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
         # the IMU node's publish rate on the bus (hil.plant_node.PlantNodeConfig.imu_hz: 100 Hz); the
         # GCS scales the accelerometer's per-sample noise by 1/sqrt(INS_RATE_HZ / SR0_RAW_SENS)
         ParamSpec("INS_RATE_HZ", "float", 100.0, 1.0, 1000.0, "IMU sample rate on the vehicle bus", "Hz"),
+        # Ours (docs/firmware.md, "A missing setpoint"): in real time a setpoint 1.2 periods late
+        # is stood in for by the last two carried on, for at most this many periods; 0: hold.
+        ParamSpec("SP_COAST_MAX", "int", 1, 0, 5, "periods a missing setpoint is carried on (0: hold)"),
     ]
     return tuple(specs)
 

@@ -395,6 +395,72 @@ def test_a_setpoint_goes_to_the_bus_on_arrival_between_ticks(
     assert plant.pump() == []
 
 
+def _deliver(board: Board, gcs: Gcs, msg: Message, t_s: float) -> None:
+    """A setpoint arriving between ticks at board time ``t_s`` (real time: handled at once)."""
+    gcs.send(msg)
+    assert board.wait_link(0.5, lambda: t_s)
+
+
+def _esc_pwm(plant: Plant, vehicle: VehicleDescription) -> list[int]:
+    """The ESC pulses of the newest actuator command on the bus."""
+    esc, _ = plant.pump()[-1].thruster_pwm(vehicle)
+    return [round(e) for e in esc]
+
+
+def test_a_missing_setpoint_is_carried_on_from_the_last_two_once(
+    rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription
+) -> None:
+    """Real time: 1.2 periods after the last setpoint, the last two carried one period on (SP_COAST_MAX 1)."""
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    assert board.armed
+    plant.pump()
+    a1, a2 = [0.1, -0.2, 0.3, 1.5], [0.2, -0.3, 0.3, 1.55]
+    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0, -1.0, 2.0, 0.5], a1), t + 0.001)
+    _deliver(board, gcs, setpoint(board.sysid, 2, [1.5, -2.0, 2.0, 0.0], a2), t + 0.051)  # 50 ms on
+    plant.pump()
+    assert board.next_due_s() <= t + 0.051 + 0.06 + 1e-9  # the loop wakes for the stand-in
+    board.tick(t + 0.051 + 0.059)  # not yet 1.2 periods
+    assert board.setpoints_coasted == 0
+    plant.pump()
+    board.tick(t + 0.051 + 0.0601)
+    assert board.setpoints_coasted == 1
+    want = [2.0, -3.0, 2.0, -0.5]
+    assert _esc_pwm(plant, vehicle) == [round(vehicle.esc.pwm_from_thrust(f)) for f in want]
+    # the angles too, the front servo's clamped at the tilt limit (1.55 + 0.05 > pi / 2)
+    assert board._setpoint_angle == pytest.approx([0.3, -0.4, 0.3, vehicle.angle_max_rad])
+    board.tick(t + 0.051 + 0.111)  # SP_COAST_MAX = 1: a second missing period holds
+    assert board.setpoints_coasted == 1
+    # the next setpoint received replaces the stand-in (seq 3 was lost on the radio)
+    f4 = [0.5, 0.5, 0.5, 0.5]
+    _deliver(board, gcs, setpoint(board.sysid, 4, f4, a2), t + 0.2)
+    assert _esc_pwm(plant, vehicle) == [round(vehicle.esc.pwm_from_thrust(f)) for f in f4]
+    stats = board.stats
+    assert stats.setpoints_coasted == 1 and stats.setpoints_accepted == 3
+
+
+@pytest.mark.parametrize("case", ["param 0", "neutral", "disarmed", "gap"])
+def test_no_setpoint_is_carried_on_when_it_should_not_be(rig3: tuple[Board, Gcs, Plant], case: str) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    if case == "param 0":
+        gcs.send(param_set(board.sysid, "SP_COAST_MAX", 0))
+        t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    second = setpoint(board.sysid, 2 if case != "gap" else 9, [1.5] * 4, [0.0] * 4)  # seq 1 -> 9: no slope
+    if case == "neutral":
+        second.flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
+    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
+    _deliver(board, gcs, second, t + 0.051)
+    if case == "disarmed":
+        gcs.send(command(board.sysid, ARM, 0))
+        assert board.wait_link(0.5, lambda: t + 0.052)
+        assert not board.armed
+    board.tick(t + 0.2)
+    assert board.setpoints_coasted == 0
+
+
 def test_scaled_imu_leaves_on_the_arrival_of_its_sample(vehicle: VehicleDescription, tmp_path: Path) -> None:
     """Real time on a serial bus: ``wait_io`` wakes on the sample and sends SCALED_IMU with it at once.
 
