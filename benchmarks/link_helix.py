@@ -86,7 +86,12 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     extra: dict[str, Any] = dict(impairments or {})
     s = run_up(UpConfig(log_dir=work / name, mission="helix", duration_s=duration_s, seed=seed, plot=False,
                         timeout_s=duration_s * 10 + 60.0, gcs_args=gcs_args, **extra))  # fmt: skip
-    out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": s.get("gcs_exit_code")}
+    code = s.get("gcs_exit_code")
+    out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": code, "gcs_reason": s.get("gcs_reason")}
+    if out["error"] is None and code != 0:
+        # oat-gcs stopped before the mission's end (the link lost, the board disarmed): its RMSE
+        # covers a shorter run and is left out of the medians (it was counted before 2026-12-25)
+        out["error"] = f"oat-gcs exit code {code}: {s.get('gcs_reason')}"
     rmse = s.get("rmse") or {}
     out["rmse_total"] = rmse.get("total")
     out["rmse"] = {k: rmse.get(k) for k in DOF_NAMES}
