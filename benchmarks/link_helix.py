@@ -10,8 +10,9 @@ invocation) and then the impaired one, through ``oat-hil up``'s launcher (three 
 links, the vlink relay for the impaired radio), one at a time, and prints:
 
 - per seed: truth RMSE (total and per DOF) of both, their ratio, the GCS's losses and CRC errors;
-- the medians of both and the ratio of the medians (the figure set against the 2x target), and
-  the range of the per-seed ratios;
+- the medians of both and the ratio of the medians over the pairs that completed, and the range of
+  the per-seed ratios; the target is judged on ``ratio_of_medians_failed_as_inf``, where an
+  impaired run in which oat-gcs stopped early (``runs_failed``) counts as an infinite error;
 - the servo gap: the share of the plant's armed steps where a servo's commanded angle is more
   than one control period's slew from its actual angle (from the truth log's ``servo_pwm_us``
   and ``angle_rad``): a lost setpoint leaves a servo a step behind the allocator's belief.
@@ -98,8 +99,9 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     codec = (s.get("link") or {}).get("gcs_codec") or {}
     out["lost"] = codec.get("lost")
     out["crc_errors"] = codec.get("crc_errors")
-    # the downlink's message loss as the GCS's capture counts it (sequence gaps)
-    out["rx_loss_ratio"] = ((s.get("link") or {}).get("gcs_tlog") or {}).get("rx_loss_ratio")
+    # the board's frames lost on the downlink, as the GCS's capture counts them (sequence gaps)
+    sources = ((s.get("link") or {}).get("gcs_tlog") or {}).get("rx_by_source") or {}
+    out["board_loss_ratio"] = (sources.get("1/1") or {}).get("loss_ratio")
     out["truth_path"] = str(work / name / "truth.jsonl")
     return out
 
@@ -220,10 +222,19 @@ def main() -> int:
         result["servo_gap_share_median"] = {
             k: statistics.median(r[k]["servo_gap_share"] for r in ok) for k in ("clean", "impaired")
         }
+    # An impaired run that stopped early is the worst outcome, not a missing one: leaving it out
+    # biases the medians low, so the target is judged with it counted as an infinite error
+    # (a pair whose clean run failed has no baseline and stays out).
+    based = [r for r in rows if r["clean"]["error"] is None and r["clean"]["rmse_total"]]
+    result["runs_failed"] = {k: sum(r[k]["error"] is not None for r in rows) for k in ("clean", "impaired")}
+    if ok and based:
+        worst = [r["impaired"]["rmse_total"] if r["impaired"]["error"] is None else math.inf for r in based]
+        med_c_all = statistics.median(r["clean"]["rmse_total"] for r in based)
+        result["ratio_of_medians_failed_as_inf"] = statistics.median(worst) / med_c_all
         result["target_ratio"] = TARGET_RATIO
         # the target is the issue's, for the issue's impairments only
         result["target_met"] = (
-            bool(result["ratio_of_medians"] <= TARGET_RATIO) if issue_set else None
+            bool(result["ratio_of_medians_failed_as_inf"] <= TARGET_RATIO) if issue_set else None
         )
     result["wall_s"] = time.monotonic() - t0
     result["load_average_end"] = os.getloadavg()

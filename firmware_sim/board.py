@@ -1016,7 +1016,9 @@ class Board:
         """
         force, angle = self._setpoint_force, self._setpoint_angle
         assert force is not None and angle is not None
-        last, self._last_rx = self._last_rx, (seq, time_usec, force, angle)
+        # a neutral setpoint's values are no start for a slope: the next one starts afresh
+        last = self._last_rx
+        self._last_rx = None if self._setpoint_neutral else (seq, time_usec, force, angle)
         self._coasted = 0
         self._coast_due_s = None
         if self.lockstep is not None or self._setpoint_neutral or last is None:
@@ -1045,6 +1047,9 @@ class Board:
         due = self._coast_due_s
         if due is None or now_s < due:
             return
+        self._task_gcs_in(now_s)  # a setpoint already in the link's buffer comes first
+        if self._coast_due_s != due:
+            return  # it came (and planned afresh)
         force, angle = self._setpoint_force, self._setpoint_angle
         if not self.safety.armed or force is None or angle is None or self._setpoint_neutral:
             self._coast_due_s = None

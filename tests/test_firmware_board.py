@@ -440,7 +440,41 @@ def test_a_missing_setpoint_is_carried_on_from_the_last_two_once(
     assert stats.setpoints_coasted == 1 and stats.setpoints_accepted == 3
 
 
-@pytest.mark.parametrize("case", ["param 0", "neutral", "disarmed", "gap"])
+def test_carried_on_for_sp_coast_max_periods_without_touching_the_setpoint_timeout(
+    rig3: tuple[Board, Gcs, Plant],
+) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    gcs.send(param_set(board.sysid, "SP_COAST_MAX", 2))
+    t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
+    _deliver(board, gcs, setpoint(board.sysid, 2, [1.2] * 4, [0.0] * 4), t + 0.051)
+    last_rx_s = board.safety.last_setpoint_s
+    assert board.next_due_s() <= t + 0.051 + 0.06 + 1e-9
+    board.tick(t + 0.051 + 0.0601)
+    assert board.setpoints_coasted == 1 and board.next_due_s() <= t + 0.051 + 0.11 + 1e-9
+    board.tick(t + 0.051 + 0.1101)  # the second period
+    assert board.setpoints_coasted == 2
+    assert board._setpoint_force == pytest.approx([1.6] * 4)
+    board.tick(t + 0.051 + 0.1601)  # SP_COAST_MAX = 2: the third holds
+    assert board.setpoints_coasted == 2
+    assert board.safety.last_setpoint_s == last_rx_s  # only a received setpoint resets FS_SETPT_TIMEOUT
+
+
+def test_a_setpoint_waiting_in_the_link_comes_before_a_stand_in(rig3: tuple[Board, Gcs, Plant]) -> None:
+    board, gcs, plant = rig3
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
+    _deliver(board, gcs, setpoint(board.sysid, 2, [1.2] * 4, [0.0] * 4), t + 0.051)
+    gcs.send(setpoint(board.sysid, 3, [0.7] * 4, [0.0] * 4))  # arrived, not read yet
+    board.tick(t + 0.051 + 0.0601)
+    assert board.setpoints_coasted == 0
+    assert board._setpoint_force == pytest.approx([0.7] * 4)
+
+
+@pytest.mark.parametrize("case", ["param 0", "neutral", "after neutral", "disarmed", "gap"])
 def test_no_setpoint_is_carried_on_when_it_should_not_be(rig3: tuple[Board, Gcs, Plant], case: str) -> None:
     board, gcs, plant = rig3
     t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
@@ -449,9 +483,12 @@ def test_no_setpoint_is_carried_on_when_it_should_not_be(rig3: tuple[Board, Gcs,
         t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
     t = _arm(board, gcs, plant, t)
     second = setpoint(board.sysid, 2 if case != "gap" else 9, [1.5] * 4, [0.0] * 4)  # seq 1 -> 9: no slope
+    first = setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4)
     if case == "neutral":
         second.flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
-    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
+    if case == "after neutral":  # the first active setpoint after a neutral one has no slope yet
+        first.flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
+    _deliver(board, gcs, first, t + 0.001)
     _deliver(board, gcs, second, t + 0.051)
     if case == "disarmed":
         gcs.send(command(board.sysid, ARM, 0))
