@@ -91,7 +91,8 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     out: dict[str, Any] = {"error": s.get("error"), "gcs_exit_code": code, "gcs_reason": s.get("gcs_reason")}
     if out["error"] is None and code != 0:
         # oat-gcs stopped before the mission's end (the link lost, the board disarmed): its RMSE
-        # covers a shorter run and is left out of the medians (it was counted before 2026-12-25)
+        # covers a shorter run; it is left out of ratio_of_medians and counts as an infinite error
+        # in ratio_of_medians_failed_as_inf (it was counted as it stood before 2026-12-25)
         out["error"] = f"oat-gcs exit code {code}: {s.get('gcs_reason')}"
     rmse = s.get("rmse") or {}
     out["rmse_total"] = rmse.get("total")
@@ -103,6 +104,43 @@ def _one(work: Path, name: str, seed: int, duration_s: float, gcs_args: tuple[st
     sources = ((s.get("link") or {}).get("gcs_tlog") or {}).get("rx_by_source") or {}
     out["board_loss_ratio"] = (sources.get("1/1") or {}).get("loss_ratio")
     out["truth_path"] = str(work / name / "truth.jsonl")
+    return out
+
+
+def summarise(rows: list[dict[str, Any]], issue_set: bool) -> dict[str, Any]:
+    """The medians, ratios and target verdict of the per-seed rows (``{"clean", "impaired", "ratio"}``)."""
+    out: dict[str, Any] = {}
+    ok = [
+        r
+        for r in rows
+        if r["ratio"] is not None and r["clean"]["error"] is None and r["impaired"]["error"] is None
+    ]
+    out["runs_ok"] = len(ok)
+    if ok:
+        med_c = statistics.median(r["clean"]["rmse_total"] for r in ok)
+        med_i = statistics.median(r["impaired"]["rmse_total"] for r in ok)
+        ratios = [r["ratio"] for r in ok]
+        out["median_rmse_clean"] = med_c
+        out["median_rmse_impaired"] = med_i
+        out["ratio_of_medians"] = med_i / med_c
+        out["seed_ratio_min"], out["seed_ratio_max"] = min(ratios), max(ratios)
+        out["servo_gap_share_median"] = {
+            k: statistics.median(r[k]["servo_gap_share"] for r in ok) for k in ("clean", "impaired")
+        }
+    # An impaired run that stopped early is the worst outcome, not a missing one: leaving it out
+    # biases the medians low, so the target is judged with it counted as an infinite error
+    # (a pair whose clean run failed has no baseline and stays out).
+    based = [r for r in rows if r["clean"]["error"] is None and r["clean"]["rmse_total"]]
+    out["runs_failed"] = {k: sum(r[k]["error"] is not None for r in rows) for k in ("clean", "impaired")}
+    if based:
+        worst = [r["impaired"]["rmse_total"] if r["impaired"]["error"] is None else math.inf for r in based]
+        med_c_all = statistics.median(r["clean"]["rmse_total"] for r in based)
+        judged = statistics.median(worst) / med_c_all
+        # None when half the impaired runs or more stopped early (strict JSON has no infinity)
+        out["ratio_of_medians_failed_as_inf"] = judged if math.isfinite(judged) else None
+        out["target_ratio"] = TARGET_RATIO
+        # the target is the issue's, for the issue's impairments only
+        out["target_met"] = bool(judged <= TARGET_RATIO) if issue_set else None
     return out
 
 
@@ -205,37 +243,8 @@ def main() -> int:
             row["ratio"] = m / c if c and m is not None else None
             result["seeds"][str(seed)] = row
     rows = list(result["seeds"].values())
-    ok = [
-        r
-        for r in rows
-        if r["ratio"] is not None and r["clean"]["error"] is None and r["impaired"]["error"] is None
-    ]
-    result["runs_ok"] = len(ok)
-    if ok:
-        med_c = statistics.median(r["clean"]["rmse_total"] for r in ok)
-        med_i = statistics.median(r["impaired"]["rmse_total"] for r in ok)
-        ratios = [r["ratio"] for r in ok]
-        result["median_rmse_clean"] = med_c
-        result["median_rmse_impaired"] = med_i
-        result["ratio_of_medians"] = med_i / med_c
-        result["seed_ratio_min"], result["seed_ratio_max"] = min(ratios), max(ratios)
-        result["servo_gap_share_median"] = {
-            k: statistics.median(r[k]["servo_gap_share"] for r in ok) for k in ("clean", "impaired")
-        }
-    # An impaired run that stopped early is the worst outcome, not a missing one: leaving it out
-    # biases the medians low, so the target is judged with it counted as an infinite error
-    # (a pair whose clean run failed has no baseline and stays out).
-    based = [r for r in rows if r["clean"]["error"] is None and r["clean"]["rmse_total"]]
-    result["runs_failed"] = {k: sum(r[k]["error"] is not None for r in rows) for k in ("clean", "impaired")}
-    if ok and based:
-        worst = [r["impaired"]["rmse_total"] if r["impaired"]["error"] is None else math.inf for r in based]
-        med_c_all = statistics.median(r["clean"]["rmse_total"] for r in based)
-        result["ratio_of_medians_failed_as_inf"] = statistics.median(worst) / med_c_all
-        result["target_ratio"] = TARGET_RATIO
-        # the target is the issue's, for the issue's impairments only
-        result["target_met"] = (
-            bool(result["ratio_of_medians_failed_as_inf"] <= TARGET_RATIO) if issue_set else None
-        )
+    result.update(summarise(rows, issue_set))
+    ok = result["runs_ok"]
     result["wall_s"] = time.monotonic() - t0
     result["load_average_end"] = os.getloadavg()
     if args.json:
@@ -248,7 +257,7 @@ def main() -> int:
             print(f"medians {result['median_rmse_clean']:.4f} / {result['median_rmse_impaired']:.4f} = "
                   f"{result['ratio_of_medians']:.2f}x (per seed {result['seed_ratio_min']:.2f}-"
                   f"{result['seed_ratio_max']:.2f}x; target {TARGET_RATIO:g}x)")  # fmt: skip
-    return 0 if len(ok) == len(rows) else 1
+    return 0 if ok == len(rows) else 1
 
 
 if __name__ == "__main__":

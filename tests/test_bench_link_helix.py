@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from benchmarks.link_helix import servo_gap_share
+from benchmarks.link_helix import servo_gap_share, summarise
 from protocol.vehicle import load_vehicle
 
 
@@ -40,3 +40,23 @@ def test_servo_gap_of_a_log_never_armed_is_nan(tmp_path: Path) -> None:
     path = tmp_path / "truth.jsonl"
     path.write_text(json.dumps({"servo_pwm_us": pwm, "angle_rad": [0.0] * n}) + "\n")
     assert math.isnan(servo_gap_share(path, servo, 0.35))
+
+
+def _row(clean: float, impaired: float, impaired_error: str | None = None) -> dict:
+    run = lambda rmse, err=None: {"rmse_total": rmse, "error": err, "servo_gap_share": 0.1}  # noqa: E731
+    return {"clean": run(clean), "impaired": run(impaired, impaired_error), "ratio": impaired / clean}
+
+
+def test_an_impaired_run_stopped_early_counts_as_an_infinite_error_for_the_target() -> None:
+    rows = [_row(1.0, 1.5), _row(1.0, 1.8), _row(1.0, 1.9), _row(1.0, 0.1, "oat-gcs exit code 3: link lost")]
+    s = summarise(rows, issue_set=True)
+    assert s["runs_ok"] == 3 and s["runs_failed"] == {"clean": 0, "impaired": 1}
+    assert s["ratio_of_medians"] == 1.8  # the completed pairs only: the stopped run's 0.1 is not in it
+    assert s["ratio_of_medians_failed_as_inf"] == (1.8 + 1.9) / 2  # its error counted as the worst
+    assert s["target_met"] is True
+    rows[1] = _row(1.0, 2.5)
+    assert summarise(rows, issue_set=True)["target_met"] is False  # median (1.9 + 2.5) / 2 > 2
+    half = [_row(1.0, 1.5), _row(1.0, 0.1, "stopped"), _row(1.0, 0.1, "stopped")]
+    s = summarise(half, issue_set=True)
+    assert s["ratio_of_medians_failed_as_inf"] is None and s["target_met"] is False
+    assert summarise(rows, issue_set=False)["target_met"] is None  # not the issue's radio: no verdict
