@@ -792,11 +792,7 @@ class ThrustAllocator:
         self._cones = _ConeSolver(self._base, turn=self.turn_weight > 0.0)
         #: per group, the sign its force keeps (+1, -1; 0: none), when ``side_lock`` (see "Sides")
         self.side_lock = bool(side_lock)
-        self._side = [0] * len(self.groups)
-        self._pinned: dict[int, int] = {}  # groups going over to their partner's side: periods so far
-        # periods since _keep_sides last changed the group's side (none yet: no cooldown)
-        self._flipped = [SIDE_COOLDOWN_PERIODS] * len(self.groups)
-        self._last_saturated = False
+        self._forget_sides()
         self._side_cones = (
             _ConeSolver(self._base, turn=self.turn_weight > 0.0, sides=True) if side_lock else None
         )
@@ -828,8 +824,13 @@ class ThrustAllocator:
         self._angle = np.clip(a, -lim, lim)
         self._held = [0] * len(self.groups)
         self._releasing = [False] * len(self.groups)
+        self._forget_sides()
+
+    def _forget_sides(self) -> None:
+        """No group keeps a side, none is going over to its partner's, no cooldown runs."""
         self._side = [0] * len(self.groups)
-        self._pinned = {}
+        self._pinned: dict[int, int] = {}  # groups going over to their partner's side: periods so far
+        # periods since _keep_sides last changed the group's side (none yet: no cooldown)
         self._flipped = [SIDE_COOLDOWN_PERIODS] * len(self.groups)
         self._last_saturated = False
 

@@ -407,34 +407,50 @@ def _esc_pwm(plant: Plant, vehicle: VehicleDescription) -> list[int]:
     return [round(e) for e in esc]
 
 
+def _armed_with_two_setpoints(
+    board: Board, gcs: Gcs, plant: Plant, first: Message, second: Message, coast_max: int | None = None
+) -> float:
+    """Arm (after setting SP_COAST_MAX, if given), then ``first`` and ``second`` 50 ms apart; the
+    board time of ``second``."""
+    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
+    if coast_max is not None:
+        gcs.send(param_set(board.sysid, "SP_COAST_MAX", coast_max))
+        t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
+    t = _arm(board, gcs, plant, t)
+    assert board.armed
+    plant.pump()
+    _deliver(board, gcs, first, t + 0.001)
+    _deliver(board, gcs, second, t + 0.051)
+    plant.pump()
+    return t + 0.051
+
+
 def test_a_missing_setpoint_is_carried_on_from_the_last_two_once(
     rig3: tuple[Board, Gcs, Plant], vehicle: VehicleDescription
 ) -> None:
     """Real time: 1.2 periods after the last setpoint, the last two carried one period on (SP_COAST_MAX 1)."""
     board, gcs, plant = rig3
-    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
-    t = _arm(board, gcs, plant, t)
-    assert board.armed
-    plant.pump()
     a1, a2 = [0.1, -0.2, 0.3, 1.5], [0.2, -0.3, 0.3, 1.55]
-    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0, -1.0, 2.0, 0.5], a1), t + 0.001)
-    _deliver(board, gcs, setpoint(board.sysid, 2, [1.5, -2.0, 2.0, 0.0], a2), t + 0.051)  # 50 ms on
-    plant.pump()
-    assert board.next_due_s() <= t + 0.051 + 0.06 + 1e-9  # the loop wakes for the stand-in
-    board.tick(t + 0.051 + 0.059)  # not yet 1.2 periods
+    t2 = _armed_with_two_setpoints(
+        board, gcs, plant,
+        setpoint(board.sysid, 1, [1.0, -1.0, 2.0, 0.5], a1),
+        setpoint(board.sysid, 2, [1.5, -2.0, 2.0, 0.0], a2),
+    )  # fmt: skip
+    assert board.next_due_s() <= t2 + 0.06 + 1e-9  # the loop wakes for the stand-in
+    board.tick(t2 + 0.059)  # not yet 1.2 periods
     assert board.setpoints_coasted == 0
     plant.pump()
-    board.tick(t + 0.051 + 0.0601)
+    board.tick(t2 + 0.0601)
     assert board.setpoints_coasted == 1
     want = [2.0, -3.0, 2.0, -0.5]
     assert _esc_pwm(plant, vehicle) == [round(vehicle.esc.pwm_from_thrust(f)) for f in want]
     # the angles too, the front servo's clamped at the tilt limit (1.55 + 0.05 > pi / 2)
     assert board._setpoint_angle == pytest.approx([0.3, -0.4, 0.3, vehicle.angle_max_rad])
-    board.tick(t + 0.051 + 0.111)  # SP_COAST_MAX = 1: a second missing period holds
+    board.tick(t2 + 0.111)  # SP_COAST_MAX = 1: a second missing period holds
     assert board.setpoints_coasted == 1
     # the next setpoint received replaces the stand-in (seq 3 was lost on the radio)
     f4 = [0.5, 0.5, 0.5, 0.5]
-    _deliver(board, gcs, setpoint(board.sysid, 4, f4, a2), t + 0.2)
+    _deliver(board, gcs, setpoint(board.sysid, 4, f4, a2), t2 + 0.149)
     assert _esc_pwm(plant, vehicle) == [round(vehicle.esc.pwm_from_thrust(f)) for f in f4]
     stats = board.stats
     assert stats.setpoints_coasted == 1 and stats.setpoints_accepted == 3
@@ -444,32 +460,26 @@ def test_carried_on_for_sp_coast_max_periods_without_touching_the_setpoint_timeo
     rig3: tuple[Board, Gcs, Plant],
 ) -> None:
     board, gcs, plant = rig3
-    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
-    gcs.send(param_set(board.sysid, "SP_COAST_MAX", 2))
-    t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
-    t = _arm(board, gcs, plant, t)
-    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
-    _deliver(board, gcs, setpoint(board.sysid, 2, [1.2] * 4, [0.0] * 4), t + 0.051)
+    first, second = (setpoint(board.sysid, k, [f] * 4, [0.0] * 4) for k, f in ((1, 1.0), (2, 1.2)))
+    t2 = _armed_with_two_setpoints(board, gcs, plant, first, second, coast_max=2)
     last_rx_s = board.safety.last_setpoint_s
-    assert board.next_due_s() <= t + 0.051 + 0.06 + 1e-9
-    board.tick(t + 0.051 + 0.0601)
-    assert board.setpoints_coasted == 1 and board.next_due_s() <= t + 0.051 + 0.11 + 1e-9
-    board.tick(t + 0.051 + 0.1101)  # the second period
+    assert board.next_due_s() <= t2 + 0.06 + 1e-9
+    board.tick(t2 + 0.0601)
+    assert board.setpoints_coasted == 1 and board.next_due_s() <= t2 + 0.11 + 1e-9
+    board.tick(t2 + 0.1101)  # the second period
     assert board.setpoints_coasted == 2
     assert board._setpoint_force == pytest.approx([1.6] * 4)
-    board.tick(t + 0.051 + 0.1601)  # SP_COAST_MAX = 2: the third holds
+    board.tick(t2 + 0.1601)  # SP_COAST_MAX = 2: the third holds
     assert board.setpoints_coasted == 2
     assert board.safety.last_setpoint_s == last_rx_s  # only a received setpoint resets FS_SETPT_TIMEOUT
 
 
 def test_a_setpoint_waiting_in_the_link_comes_before_a_stand_in(rig3: tuple[Board, Gcs, Plant]) -> None:
     board, gcs, plant = rig3
-    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
-    t = _arm(board, gcs, plant, t)
-    _deliver(board, gcs, setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4), t + 0.001)
-    _deliver(board, gcs, setpoint(board.sysid, 2, [1.2] * 4, [0.0] * 4), t + 0.051)
+    first, second = (setpoint(board.sysid, k, [f] * 4, [0.0] * 4) for k, f in ((1, 1.0), (2, 1.2)))
+    t2 = _armed_with_two_setpoints(board, gcs, plant, first, second)
     gcs.send(setpoint(board.sysid, 3, [0.7] * 4, [0.0] * 4))  # arrived, not read yet
-    board.tick(t + 0.051 + 0.0601)
+    board.tick(t2 + 0.0601)
     assert board.setpoints_coasted == 0
     assert board._setpoint_force == pytest.approx([0.7] * 4)
 
@@ -477,24 +487,19 @@ def test_a_setpoint_waiting_in_the_link_comes_before_a_stand_in(rig3: tuple[Boar
 @pytest.mark.parametrize("case", ["param 0", "neutral", "after neutral", "disarmed", "gap"])
 def test_no_setpoint_is_carried_on_when_it_should_not_be(rig3: tuple[Board, Gcs, Plant], case: str) -> None:
     board, gcs, plant = rig3
-    t = _run(board, 0.0, 0.2, plant=plant, gcs=gcs)
-    if case == "param 0":
-        gcs.send(param_set(board.sysid, "SP_COAST_MAX", 0))
-        t = _run(board, t, t + 0.02, plant=plant, gcs=gcs)
-    t = _arm(board, gcs, plant, t)
     second = setpoint(board.sysid, 2 if case != "gap" else 9, [1.5] * 4, [0.0] * 4)  # seq 1 -> 9: no slope
     first = setpoint(board.sysid, 1, [1.0] * 4, [0.0] * 4)
     if case == "neutral":
         second.flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
     if case == "after neutral":  # the first active setpoint after a neutral one has no slope yet
         first.flags = mavlink.OAT_SETPOINT_FLAGS_NEUTRAL
-    _deliver(board, gcs, first, t + 0.001)
-    _deliver(board, gcs, second, t + 0.051)
+    coast_max = 0 if case == "param 0" else None
+    t2 = _armed_with_two_setpoints(board, gcs, plant, first, second, coast_max)
     if case == "disarmed":
         gcs.send(command(board.sysid, ARM, 0))
-        assert board.wait_link(0.5, lambda: t + 0.052)
+        assert board.wait_link(0.5, lambda: t2 + 0.001)
         assert not board.armed
-    board.tick(t + 0.2)
+    board.tick(t2 + 0.149)
     assert board.setpoints_coasted == 0
 
 
