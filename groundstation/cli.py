@@ -107,7 +107,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=3.0,
         metavar="S",
-        help="board silence that ends a run as link loss (default 3 s)",
+        help="silence of the board's sensor stream that ends a run as link loss (default 3 s)",
+    )
+    p.add_argument(
+        "--heartbeat-loss",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="the board's HEARTBEATs missing this long (its data still arriving) end a run "
+        "(default 5 s: five missed 1 Hz beats, the RF-link norm; never below --link-timeout)",
     )
     p.add_argument(
         "--command-timeout",
@@ -235,6 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             params=dict(args.param),
             heartbeat_timeout_s=args.heartbeat_timeout,
             link_timeout_s=args.link_timeout,
+            heartbeat_loss_s=args.heartbeat_loss,
             ready_timeout_s=args.ready_timeout,
             command_timeout_s=args.command_timeout,
             command_retries=args.command_retries,

@@ -113,7 +113,16 @@ class GcsOptions:
     params: Mapping[str, float] = field(default_factory=dict)
     heartbeat_timeout_s: float = 10.0
     ready_timeout_s: float = 10.0
+    #: real time: silence of the board's sensor stream (SCALED_IMU, 20+ Hz) that ends a run as link loss
     link_timeout_s: float = 3.0
+    #: real time: the board's HEARTBEATs missing this long while its data still arrives end the run
+    #: (a board that stops beating is faulted, mavlink.io/en/services/heartbeat.html). The board beats
+    #: at 1 Hz, and "on RF telemetry links [components] consider another system to have disconnected
+    #: if four or five messages are not received" (same page): 5 s. Until 2026-12-25 the limit was
+    #: ``link_timeout_s`` (3 s), so two beats lost in a row on the issue-6 radio (5 % of frames,
+    #: 0.25 % a beat) could end a run: 3 of 130 impaired 12 s helix runs did, and 1 of 3 at 30 %
+    #: downlink frame loss ("no HEARTBEAT from the board for 3.0 s (limit 3 s)")
+    heartbeat_loss_s: float = 5.0
     command_timeout_s: float = 1.0
     #: tries of each start-up parameter read or set and command (one timeout each): a request and
     #: its answer each cross the radio, so on the issue-6 radio (5 % of 64-byte blocks lost, BER
@@ -188,6 +197,7 @@ class GcsOptions:
             ("heartbeat_timeout_s", "--heartbeat-timeout"),
             ("ready_timeout_s", "--ready-timeout"),
             ("link_timeout_s", "--link-timeout"),
+            ("heartbeat_loss_s", "--heartbeat-loss"),
             ("command_timeout_s", "--command-timeout"),
             ("lockstep_timeout_s", "--lockstep-timeout"),
             ("camera_rate_hz", "--camera-rate"),
@@ -1270,7 +1280,8 @@ class _Run:
         if self.board.error is not None:
             raise LinkLostError(f"board link failed: {self.board.error}")
         age = self.board.heartbeat_age_s()
-        limit = self.options.lockstep_timeout_s if self.options.lockstep else self.options.link_timeout_s
+        o = self.options
+        limit = o.lockstep_timeout_s if o.lockstep else max(o.heartbeat_loss_s, o.link_timeout_s)
         if age > limit:
             raise LinkLostError(f"no HEARTBEAT from the board for {age:.1f} s (limit {limit:g} s)")
         # a heartbeat dispatched after the arming ACK reflects the board's state after arming

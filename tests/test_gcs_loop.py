@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -313,6 +313,59 @@ def test_link_loss_mid_run_ends_with_logs(bench: Bench, tmp_path: Path) -> None:
     events = [r["name"] for r in read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")]
     assert events[-1] == "run_end" and "armed" in events
     assert result.summary["records"]["control"] > 0
+
+
+def _drop_board_heartbeats(bench: Bench, after_armed_s: float, for_s: float) -> threading.Event:
+    """From ``after_armed_s`` into the mission, the board's HEARTBEATs vanish for ``for_s`` (all else flows).
+
+    The radio losing them, or a board whose heartbeat stopped (``for_s`` inf). Set when they resume.
+    """
+    board = bench.board
+    send = board._send
+    window: list[float] = []  # [start, end] on the monotonic clock, once armed
+    resumed = threading.Event()
+
+    def send_without_heartbeats(msgs: Any) -> None:
+        items = msgs if isinstance(msgs, Sequence) else [msgs]
+        if window and window[0] <= time.monotonic() < window[1]:
+            items = [m for m in items if m.get_type() != "HEARTBEAT"]
+        elif window and not resumed.is_set() and time.monotonic() >= window[1]:
+            resumed.set()
+        if items:
+            send(items)
+
+    def arm_window() -> None:
+        while not bench.armed_seen:
+            time.sleep(0.01)
+        start = time.monotonic() + after_armed_s
+        window[:] = [start, start + for_s]
+
+    board._send = send_without_heartbeats  # type: ignore[method-assign]
+    threading.Thread(target=arm_window, daemon=True).start()
+    return resumed
+
+
+@pytest.mark.integration
+def test_lost_board_heartbeats_do_not_end_a_run_while_its_data_flows(bench: Bench, tmp_path: Path) -> None:
+    """One or two beats lost in a row on the radio (a 2-3 s gap): the sensor stream shows the link is up."""
+    resumed = _drop_board_heartbeats(bench, after_armed_s=0.3, for_s=1.6)
+    result = run_gcs(options(bench, tmp_path, duration_s=4.5, link_timeout_s=1.5, heartbeat_loss_s=3.5))
+    assert resumed.is_set()  # the gap was inside the mission
+    assert result.exit_code == 0, result.reason
+    assert result.reason == "completed"
+
+
+@pytest.mark.integration
+def test_a_board_whose_heartbeat_stops_ends_the_run_after_the_heartbeat_loss_limit(
+    bench: Bench, tmp_path: Path
+) -> None:
+    """Data without heartbeats is a faulted board (mavlink.io): link lost after --heartbeat-loss."""
+    _drop_board_heartbeats(bench, after_armed_s=0.3, for_s=math.inf)
+    t0 = time.monotonic()
+    result = run_gcs(options(bench, tmp_path, duration_s=20.0, link_timeout_s=1.0, heartbeat_loss_s=2.5))
+    assert result.exit_code == EXIT_LINK_LOST, result.reason
+    assert "no HEARTBEAT from the board" in result.reason and "limit 2.5 s" in result.reason
+    assert time.monotonic() - t0 < 15.0  # long before the mission's end
 
 
 @pytest.mark.integration
