@@ -202,6 +202,25 @@ class SensorState:
     #: lockstep: the newest plant time (us) in that sum; a resent sample is not counted twice
     accel_last_usec: int = -1
 
+    #: sum, sample-time sum and count of the pressures accepted since the last SCALED_PRESSURE (BARO_MEAN)
+    pressure_sum_pa: float = 0.0
+    pressure_t_sum_s: float = 0.0
+    pressure_count: int = 0
+    #: lockstep: this step's pressure (value, time), summed when the IMU sample closing the step is a
+    #: new one, dropped when it is a resend (the plant resends the whole step: counted once)
+    pressure_pending: tuple[float, float] | None = None
+
+    def add_pressure(self, pressure_pa: float, t_s: float) -> None:
+        self.pressure_sum_pa += pressure_pa
+        self.pressure_t_sum_s += t_s
+        self.pressure_count += 1
+
+    def restart_pressure_mean(self) -> None:
+        """The next SCALED_PRESSURE's mean starts from here."""
+        self.pressure_sum_pa = 0.0
+        self.pressure_t_sum_s = 0.0
+        self.pressure_count = 0
+
     def restart_accel_mean(self) -> None:
         """The next SCALED_IMU's acceleration mean starts from here."""
         self.accel_sum_m_s2 = [0.0, 0.0, 0.0]
@@ -785,12 +804,15 @@ class Board:
             # time: every arrival is a new sample (the plant stamps plant time, never resends).
             if self.lockstep is None or msg.timestamp_usec > s.accel_last_usec:
                 s.accel_last_usec = msg.timestamp_usec
+                if s.pressure_pending is not None:  # lockstep: the step's pressure, once
+                    s.add_pressure(*s.pressure_pending)
                 acc = s.accel_sum_m_s2
                 a = msg.accel_m_s2
                 acc[0] += a[0]
                 acc[1] += a[1]
                 acc[2] += a[2]
                 s.accel_count += 1
+            s.pressure_pending = None
             s.imu_t_s = now_s
             self._imu_samples += 1
             self.safety.note_imu(now_s)
@@ -801,6 +823,10 @@ class Board:
                 return False
             s.pressure_pa = p
             s.pressure_t_s = now_s
+            if self.lockstep is None:
+                s.add_pressure(p, now_s)
+            else:
+                s.pressure_pending = (p, now_s)
             self.safety.note_pressure(now_s)
             return True
         if isinstance(msg, StaticTemperature):
@@ -906,7 +932,13 @@ class Board:
 
     def _build_scaled_pressure(self, now_s: float) -> list[Message]:
         s = self.sensors
-        return [scaled_pressure(int(now_s * 1000.0), s.pressure_pa, s.temperature_k)]
+        pressure_pa, t_s = s.pressure_pa, now_s
+        n = s.pressure_count
+        if n > 0 and "BARO_MEAN" in self.params and self.params.get_int("BARO_MEAN"):
+            # the mean, at the mean of its samples' times (for a steady climb, the depth then)
+            pressure_pa, t_s = s.pressure_sum_pa / n, s.pressure_t_sum_s / n
+        s.restart_pressure_mean()
+        return [scaled_pressure(int(t_s * 1000.0), pressure_pa, s.temperature_k)]
 
     def _build_sys_status(self, now_s: float) -> list[Message]:
         # the counters it needs, not the whole ``stats`` snapshot (per-task tuples and all)
@@ -1200,6 +1232,8 @@ class Board:
         """A new SCALED_IMU rate: its next acceleration mean starts now (not over a stream switched off)."""
         if name == "SCALED_IMU":
             self.sensors.restart_accel_mean()
+        elif name == "SCALED_PRESSURE":
+            self.sensors.restart_pressure_mean()
 
     def _apply_params(self, changed: str, now_s: float) -> None:
         self.safety.config = SafetyConfig.from_params(self.params)

@@ -179,6 +179,19 @@ def default_param_specs(vehicle: VehicleDescription) -> tuple[ParamSpec, ...]:
         # Ours (docs/firmware.md, "A missing setpoint"): in real time a setpoint 1.2 periods late
         # is stood in for by the last two carried on, for at most this many periods; 0: hold.
         ParamSpec("SP_COAST_MAX", "int", 1, 0, 5, "periods a missing setpoint is carried on (0: hold)"),
+        # SCALED_PRESSURE at SR0_PRESSURE carries one of every BARO_RATE_HZ / SR0_PRESSURE bus samples
+        # (50 / 10 = 5). The newest alone keeps one sample's 20 Pa (2 mm of water) and throws four
+        # away; the mean of the period's samples, stamped at their mean time, has 1/sqrt(5) of it.
+        # ArduPilot's MS56XX driver does the same: its timer accumulates every conversion and
+        # update() hands the frontend their average (libraries/AP_Baro/AP_Baro_MS5611.cpp,
+        # _update_and_wrap_accumulator). docs/firmware.md, "Pressure decimation".
+        ParamSpec("BARO_MEAN", "int", 1, 0, 1,
+                  "1: SCALED_PRESSURE is the mean of the pressure samples since the last one, stamped at "
+                  "their mean time; 0: the newest"),
+        # the baro node's publish rate on the bus (hil.plant_node.PlantNodeConfig.pressure_hz: 50 Hz); the
+        # GCS scales the pressure noise of a mean by 1/sqrt(BARO_RATE_HZ / SR0_PRESSURE)
+        ParamSpec("BARO_RATE_HZ", "float", 50.0, 1.0, 1000.0, "pressure sample rate on the vehicle bus",
+                  "Hz"),
     ]
     return tuple(specs)
 

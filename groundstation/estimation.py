@@ -340,6 +340,9 @@ class EstimatorConfig:
     #: message the step is longer: the mean is used over its own interval and the gap before it gets
     #: the trapezoid of the means on both sides, not the newest mean over the whole step
     accel_interval_s: float = 0.0
+    #: how many bus samples a pressure message is the mean of (BARO_RATE_HZ / SR0_PRESSURE with the
+    #: board's BARO_MEAN; 1: one sample): its depth's noise is ``pressure_noise_pa / sqrt(pressure_mean_of)``
+    pressure_mean_of: float = 1.0
 
     def __post_init__(self) -> None:
         positives = {
@@ -352,6 +355,7 @@ class EstimatorConfig:
             "fix_noise_m": self.fix_noise_m,
             "max_imu_dt_s": self.max_imu_dt_s,
             "accel_mean_of": self.accel_mean_of,
+            "pressure_mean_of": self.pressure_mean_of,
         }
         for name, value in positives.items():
             if not (math.isfinite(value) and value > 0.0):
@@ -923,7 +927,7 @@ class StateEstimator:
             else:
                 self._unpaired_pressure = (sample.t_s, p)
         depth_m = (p - self._p0_pa) / (c.water_density_kg_m3 * c.gravity_m_s2)
-        var = (c.pressure_noise_pa / (c.water_density_kg_m3 * c.gravity_m_s2)) ** 2
+        var = (c.pressure_noise_pa / (c.water_density_kg_m3 * c.gravity_m_s2)) ** 2 / c.pressure_mean_of
         h = np.zeros((1, 9))
         h[0, 2] = 1.0
         self._position_measurement(sample.t_s, h, np.array([depth_m]), np.array([[var]]), "depth")

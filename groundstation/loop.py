@@ -1106,7 +1106,9 @@ class _Run:
         # sends the newest sample, as before (a warning and a logged event, not a refusal). All the
         # tries: on a lossy radio one lost reply must not pass a new board for an old one. (100 Hz:
         # the board's INS_RATE_HZ default, firmware_sim.params, not imported across the border.)
-        for name, before in (("INS_ACC_MEAN", 0.0), ("INS_RATE_HZ", 100.0)):
+        # The same for its pressure stream (firmware of 2026-12-25 on; 50 Hz: BARO_RATE_HZ's default).
+        for name, before in (("INS_ACC_MEAN", 0.0), ("INS_RATE_HZ", 100.0), ("SR0_PRESSURE", 10.0),
+                             ("BARO_MEAN", 0.0), ("BARO_RATE_HZ", 50.0)):  # fmt: skip
             try:
                 values[name] = self.board.read_param(name, t, n)
             except GcsError:
@@ -1138,10 +1140,15 @@ class _Run:
             raise GcsError(f"SR0_RAW_SENS = {values['SR0_RAW_SENS']:g}: the board would send no IMU stream")
         mean = bool(values["INS_ACC_MEAN"])
         per_message = max(values["INS_RATE_HZ"] / values["SR0_RAW_SENS"], 1.0) if mean else 1.0
+        # SCALED_PRESSURE as the board makes it: the mean of BARO_RATE_HZ / SR0_PRESSURE bus samples
+        # (BARO_MEAN), stamped at their mean time: one sample's pressure noise over sqrt(that)
+        baro_mean = bool(values["BARO_MEAN"]) and values["SR0_PRESSURE"] > 0.0
+        per_pressure = max(values["BARO_RATE_HZ"] / values["SR0_PRESSURE"], 1.0) if baro_mean else 1.0
         with self.est_lock:  # the board's water density and IMU stream; a fresh start for the estimator
             config = dataclasses.replace(
                 self.estimator.config, water_density_kg_m3=density, accel_interval_mean=mean,
                 accel_mean_of=per_message, accel_interval_s=1.0 / values["SR0_RAW_SENS"],
+                pressure_mean_of=per_pressure,
             )  # fmt: skip
             self.estimator = StateEstimator(config, fast=not o.reference_paths)
             self._rt_pending = []

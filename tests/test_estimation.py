@@ -438,6 +438,26 @@ def test_surface_pressure_parameter_and_density() -> None:
         est.set_surface_pressure(-1.0)
 
 
+@pytest.mark.parametrize("mean_of", [1.0, 5.0])
+def test_a_mean_pressure_weighs_as_its_samples_together(mean_of: float) -> None:
+    """``pressure_mean_of`` n (the board's BARO_MEAN): one message's depth variance is one sample's over n,
+    i.e. the Kalman gain of a depth correction is P / (P + R / n)."""
+    rho = 1000.0
+    cfg = EstimatorConfig(surface_pressure_pa=100_000.0, water_density_kg_m3=rho, pressure_mean_of=mean_of)
+    est = StateEstimator(cfg)
+    est.update_imu(ImuSample(0.0, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+    for k in range(100):
+        t = 0.01 * (k + 1)
+        est.update_imu(ImuSample(t, np.zeros(3), np.array([0.0, 0.0, -G]), MAG_NED))
+        if k % 10 == 9:
+            est.update_pressure(PressureSample(t, 100_000.0 + rho * STANDARD_GRAVITY_M_S2 * 2.0))
+    z_before, p_zz = float(est.state().eta[2]), float(est._p_pos[2, 2])
+    est.update_pressure(PressureSample(1.0, 100_000.0 + rho * STANDARD_GRAVITY_M_S2 * 2.01))  # 10 mm deeper
+    r = (cfg.pressure_noise_pa / (rho * STANDARD_GRAVITY_M_S2)) ** 2 / mean_of
+    gain = p_zz / (p_zz + r)
+    assert float(est.state().eta[2]) - z_before == pytest.approx(gain * (2.01 - z_before), rel=1e-6)
+
+
 def test_surface_pressure_is_referenced_to_the_camera_when_starting_submerged() -> None:
     est = StateEstimator(default_config())
     depth = 1.25

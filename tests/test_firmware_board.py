@@ -15,7 +15,7 @@ import pytest
 from firmware_sim.board import Board
 from firmware_sim.harness import SensorFeeder
 from firmware_sim.params import ParamTable, default_param_specs
-from protocol.canbus import ActuatorCommand, CanNode, RawImu
+from protocol.canbus import ActuatorCommand, CanNode, RawImu, StaticPressure
 from protocol.links import MemoryLink
 from protocol.mavlink_codec import MavCodec, Message, mavlink
 from protocol.vehicle import VehicleDescription
@@ -601,6 +601,42 @@ def test_scaled_imu_acceleration_is_the_mean_of_its_interval(vehicle: VehicleDes
             want = np.mean([float(np.float16(-9.5 - 0.05 * j)) for j in ks]) / 9.80665 * 1000.0
             assert zacc_mg == pytest.approx(want, abs=1.0), (k, mean)
 
+
+
+@pytest.mark.parametrize("mean", [1, 0])
+def test_scaled_pressure_is_the_mean_of_its_interval_at_its_mean_time(
+    vehicle: VehicleDescription, mean: int
+) -> None:
+    """BARO_MEAN 1 (default): SCALED_PRESSURE is the mean of the pressure samples accepted since the
+    previous one, stamped at the mean of their arrival times; 0: the newest sample, stamped when sent."""
+    params = ParamTable(default_param_specs(vehicle))
+    assert params.get_int("BARO_MEAN") == 1 and params.get("BARO_RATE_HZ") == 50.0
+    assert params.get("SR0_PRESSURE") == 10.0
+    params.set("BARO_MEAN", mean)
+    with _imu_bench(vehicle, params) as (board, gcs, feeder):
+        arrived: list[tuple[float, float]] = []  # (board time, Pa) of each pressure sample
+        got: list[tuple[float, int, float]] = []  # (sent at, time_boot_ms, Pa)
+        for k in range(60):  # 100 Hz ticks, pressure on every other (50 Hz): 0.6 s; SCALED_PRESSURE at 10 Hz
+            t = k * 0.01 + 0.001
+            if k % 2 == 0:
+                feeder.pressure_pa = 110_000.0 + 100.0 * k  # each sample its own value
+                feeder.publish([StaticPressure])
+                arrived.append((t, feeder.pressure_pa))
+            board.tick(t)
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_PRESSURE":
+                    got.append((t, int(getattr(m, "time_boot_ms")), float(getattr(m, "press_abs")) * 100.0))  # noqa: B009
+        assert len(got) >= 5
+        for (t_prev, _, _), (t_sent, stamp_ms, pa) in itertools.pairwise(got):
+            covered = [(ta, p) for ta, p in arrived if t_prev < ta <= t_sent]
+            assert len(covered) == 5  # 50 Hz over a 10 Hz period
+            if mean:
+                want_pa = float(np.mean([p for _, p in covered]))
+                want_ms = int(float(np.mean([ta for ta, _ in covered])) * 1000.0)
+            else:
+                want_pa, want_ms = covered[-1][1], int(t_sent * 1000.0)
+            assert pa == pytest.approx(want_pa, abs=0.5)  # press_abs is a float of hPa
+            assert abs(stamp_ms - want_ms) <= 1
 
 
 def test_a_new_scaled_imu_rate_restarts_the_acceleration_mean(vehicle: VehicleDescription) -> None:

@@ -242,6 +242,43 @@ def _scaled_imu_with(
         rig.close()
 
 
+def _scaled_pressure_with(
+    vehicle: VehicleDescription, tmp_path: Path, resend_at: int | None
+) -> list[tuple[int, float]]:
+    """(time_boot_ms, press_abs) of every SCALED_PRESSURE over 21 lockstep steps, a pressure sample on
+    every other step (50 Hz), each its own value; with ``resend_at``, the plant's resend of that whole
+    step (pressure, then IMU) arrives before the next step."""
+    rig = LockstepRig(vehicle, tmp_path)
+    try:
+        for k in range(21):
+            tid = lockstep_transfer_id(k)
+            sample = RawImu(k * STEP_US, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81))
+            pressure = StaticPressure(101_325.0 + 1000.0 * k) if k % 2 == 0 else None
+            if pressure is not None:
+                rig.baro.send(pressure, transfer_id=tid)
+            rig.imu.send(sample, transfer_id=tid)
+            rig.board.lockstep_step()
+            if k == resend_at:  # the plant resends while it waits (a stall of its wall-clock timeout)
+                if pressure is not None:
+                    rig.baro.send(pressure, transfer_id=tid)
+                rig.imu.send(sample, transfer_id=tid)
+        msgs = rig.gcs_messages()
+        return [(m.time_boot_ms, m.press_abs) for m in msgs if m.get_type() == "SCALED_PRESSURE"]
+    finally:
+        rig.close()
+
+
+def test_a_resent_pressure_does_not_weigh_in_the_scaled_pressure_mean(
+    vehicle: VehicleDescription, tmp_path: Path
+) -> None:
+    """BARO_MEAN averages each step's pressure once: a run with a resend sends what one without does."""
+    plain = _scaled_pressure_with(vehicle, tmp_path, None)
+    assert len(plain) >= 2
+    # the means move with the samples (not the newest held), so a double count would show
+    assert len({p for _, p in plain}) == len(plain)
+    assert _scaled_pressure_with(vehicle, tmp_path, 12) == plain
+
+
 def test_a_resent_sample_does_not_weigh_in_the_scaled_imu_mean(
     vehicle: VehicleDescription, tmp_path: Path
 ) -> None:

@@ -222,6 +222,8 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     # the board's SCALED_IMU acceleration is the mean of 100 / 20 samples (INS_ACC_MEAN, INS_RATE_HZ)
     assert config["accel_interval_mean"] is True
     assert config["accel_mean_of"] == pytest.approx(5.0) and config["accel_noise_m_s2"] == pytest.approx(0.03)
+    # and its SCALED_PRESSURE the mean of 50 / 10 (BARO_MEAN, BARO_RATE_HZ, SR0_PRESSURE)
+    assert config["pressure_mean_of"] == pytest.approx(5.0)
     assert not [e for e in events if e["name"] == "estimator_degraded"]
     # the cascade runs the controller file's estimated-state tuning (the state it gets is estimated)
     tuning = next(e for e in events if e["name"] == "controller_config")
@@ -562,9 +564,11 @@ def test_the_timer_keeps_the_control_rate_when_the_stream_stops(bench: Bench, tm
     assert result.summary["timer_ticks"] >= 10  # about 1 s of 20 Hz steps without a sample
     # each of those steps has no new sample: counted as stale; the first two of the silence get the
     # last two states carried on (--stale-step extrapolated), the rest the last state held
-    assert result.summary["stale_steps"] >= result.summary["timer_ticks"]
+    # the last timer tick is the one that finds the sensor stream 1 s old and ends the run: no step
+    stepped = result.summary["timer_ticks"] - 1
+    assert result.summary["stale_steps"] >= stepped
     assert result.summary["extrapolated_steps"] >= 1
-    assert result.summary["stale_periods"] >= result.summary["timer_ticks"] - 2
+    assert result.summary["stale_periods"] >= stepped - 2
 
 
 @pytest.mark.integration
@@ -924,19 +928,29 @@ def test_lockstep_wait_sees_a_sample_recorded_before_it_began(tmp_path: Path) ->
         run.capture.close()
 
 
-def test_a_board_without_the_imu_decimation_parameters_is_taken_as_sending_point_samples(
-    vehicle: VehicleDescription, tmp_path: Path
+@pytest.mark.parametrize(
+    ("without", "estimator"),
+    [
+        # an older board (no INS_ACC_MEAN / INS_RATE_HZ): SCALED_IMU taken as the newest sample
+        ({"INS_ACC_MEAN": 0.0, "INS_RATE_HZ": 100.0}, {"accel_interval_mean": False, "accel_mean_of": 1.0}),
+        # a board from before BARO_MEAN: SCALED_PRESSURE taken as the newest sample, the IMU mean kept
+        ({"BARO_MEAN": 0.0, "BARO_RATE_HZ": 50.0}, {"pressure_mean_of": 1.0, "accel_mean_of": 5.0}),
+    ],
+    ids=["imu", "pressure"],
+)
+def test_a_board_without_the_decimation_parameters_is_taken_as_sending_point_samples(
+    vehicle: VehicleDescription, tmp_path: Path, without: dict[str, float], estimator: dict[str, object]
 ) -> None:
-    """An older board (no INS_ACC_MEAN / INS_RATE_HZ): a warning and a logged event, not a refusal;
-    the estimator takes SCALED_IMU as the newest sample with one sample's noise."""
-    with running_bench(vehicle, tmp_path, without_params=("INS_ACC_MEAN", "INS_RATE_HZ")) as bench:
+    """A warning and a logged event for each parameter missing, not a refusal; the estimator takes the
+    stream as the newest sample with one sample's noise."""
+    with running_bench(vehicle, tmp_path, without_params=tuple(without)) as bench:
         result = run_gcs(options(bench, tmp_path, command_timeout_s=0.3, predict=False))
     assert result.exit_code == EXIT_OK, result.reason
     events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
     missing = {e["param"]: e["assumed"] for e in events if e["name"] == "param_missing"}
-    assert missing == {"INS_ACC_MEAN": 0.0, "INS_RATE_HZ": 100.0}
+    assert missing == without
     config = next(e for e in events if e["name"] == "estimator_config")
-    assert config["accel_interval_mean"] is False and config["accel_mean_of"] == 1.0
+    assert {k: config[k] for k in estimator} == estimator
 
 
 def test_an_imu_stream_switched_off_by_param_is_refused_with_its_name(bench: Bench, tmp_path: Path) -> None:

@@ -200,11 +200,12 @@ def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20
     """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth,
     with every seed 0-4: one seed holding it by half a second is no steady state of the system.
 
-    Held from 14.25 / 9.85 / 4.6 / 9.4 / 4.5 s (seeds 5-9: 4.65 / 4.25 / 4.7 / 13.7 / 5.25 s) with oat-gcs's
-    estimated-state tuning (the ESC lag in the inner model, wrench-move weight 0.5: controller.toml's
-    [estimated_state]); with the true-state tuning over the wire 14.5 / 18.15 / 19.5 / 17.95 / 11.45 s,
-    3 of 10 seeds (docs/controller.md, "Tuning for the estimated state"). Over the paper's 40 s it is not
-    held in every seed: the test below."""
+    Held from 6.35 / 4.2 / 4.15 / 4.35 / 4.4 s (seeds 5-9: 4.55 / 4.1 / 4.35 / 4.45 / 5.5 s; 2026-12-25,
+    with the board's pressure mean, BARO_MEAN) with oat-gcs's estimated-state tuning (the ESC lag in the
+    inner model, wrench-move weight 0.5: controller.toml's [estimated_state]); before the pressure mean
+    14.25 / 9.85 / 4.6 / 9.4 / 4.5 s (5-9: 4.65 / 4.25 / 4.7 / 13.7 / 5.25 s), and with the true-state
+    tuning over the wire 14.5 / 18.15 / 19.5 / 17.95 / 11.45 s, 3 of 10 seeds (docs/controller.md,
+    "Tuning for the estimated state"). Over the paper's 40 s: the test below."""
     times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"])
              for r in [depth_lockstep_run, *depth_lockstep_other_seeds]]  # fmt: skip
     assert all(t is not None for t in times), times
@@ -212,16 +213,6 @@ def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20
 
 _PAPER_DURATION_S = load_mission("depth-orientation").duration_s  # its own length, the paper's 40 s (IV-A)
 
-_DEPTH_40_SHORTFALL = (
-    "known shortfall (2026-12-12, 23:50 UTC; reproduced 2026-12-25): over the paper's 40 s the truth's "
-    "depth holds the 2 % band (5 mm) for the final quarter in 5 of 10 lockstep seeds (seeds 0-4: from "
-    "37.5 / 29.85 / 4.6 / 39.85 / 4.5 s; 5-9: 31.15 / 34.05 / 36.45 / 25.55 / 20.75 s; with the "
-    "allocation's turn weight 1, measured, not shipped: 5 of 10 too): z std ~2 mm, excursions of 5.4-6.8 mm "
-    "every 10-20 s where it fails; with the true-state tuning 2 of 10 (seed 0 from 34.35 s). No better: "
-    "wrench-move weight 1.0, outer move weight 1.0, 20 Hz SCALED_PRESSURE, the estimator's pressure noise "
-    "at the sensor's 20 Pa, the camera's depth de-weighted (docs/controller.md, 'Tuning for the "
-    "estimated state')."
-)
 
 
 @pytest.fixture(scope="module")
@@ -237,11 +228,17 @@ def depth_lockstep_40s_runs(tmp_path_factory: pytest.TempPathFactory) -> list[di
     return runs
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=_DEPTH_40_SHORTFALL)
 def test_depth_orientation_depth_settles_in_the_paper_band_over_the_paper_40_s(
     depth_lockstep_40s_runs: list[dict[str, Any]],
 ) -> None:
-    """The same 2 % band, held for the final quarter (10 s) of the paper's 40 s run, every seed 0-4."""
+    """The same 2 % band, held for the final quarter (10 s) of the paper's 40 s run, every seed 0-4.
+
+    Held from 6.35 / 4.2 / 4.15 / 4.35 / 4.4 s (seeds 5-9: 4.55 / 4.1 / 4.35 / 29.15 / 5.5 s; 2026-12-25)
+    since the board sends the mean of the pressure samples of each SCALED_PRESSURE period (BARO_MEAN,
+    docs/firmware.md "Pressure decimation"). With the newest sample alone, as before, the band was held
+    for the final quarter in 5 of 10 seeds (37.5 / 29.85 / 4.6 / 39.85 / 4.5 / 31.15 / 34.05 / 36.45 /
+    25.55 / 20.75 s): the estimate's depth error (1.2 mm std), doubled by the loop, made excursions of
+    5.4-6.8 mm every 10-20 s."""
     times = [_steady(r["truth"]["settled_within"], "z", PAPER_BANDS["z"], _PAPER_DURATION_S)
              for r in depth_lockstep_40s_runs]  # fmt: skip
     assert all(t is not None for t in times), times
