@@ -56,6 +56,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_LINK_LOST",
     "EXIT_OK",
+    "GCS_BEATS_PER_TIMEOUT",
     "BoardDisarmedError",
     "ClockMapper",
     "GcsError",
@@ -73,6 +74,15 @@ FloatArray = NDArray[np.float64]
 EXIT_OK = 0
 EXIT_ERROR = 2
 EXIT_LINK_LOST = 3
+
+#: Our HEARTBEATs per board FS_GCS_TIMEOUT (at most 1 s apart, at least 0.1 s). At exactly one per
+#: timeout, jitter alone tripped the board's failsafe; at four (until 2026-12-25) three lost in a row
+#: did in about half the cases (the gap is then the timeout plus the send jitter): 2 of 7 12 s helix
+#: runs at 30 % uplink frame loss, and about one 10-minute mission in eight at the issue-6 radio's 5 %
+#: (a replay of the beats' send times with independent losses and the board's 10 Hz check). At eight,
+#: seven in a row (7.8e-10 at 5 %; the same seven runs at 30 % all completed); 4 more 34-byte signed
+#: frames a second, 2.4 % of 57600 baud.
+GCS_BEATS_PER_TIMEOUT = 8.0
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
 
 GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
@@ -397,9 +407,9 @@ class GcsLink:
         self.read_perf_s = 0.0
         #: ``time.perf_counter()`` when that read's bytes were decoded (the codec's share)
         self.decoded_perf_s = 0.0
-        #: our HEARTBEAT period (the session sets four per FS_GCS_TIMEOUT); kept here so that
+        #: our HEARTBEAT period (the session sets GCS_BEATS_PER_TIMEOUT per FS_GCS_TIMEOUT); kept here so that
         #: every wait on this link (command ACKs, parameters) keeps beating, not only the loop
-        self.heartbeat_interval_s = 0.25
+        self.heartbeat_interval_s = 1.0 / GCS_BEATS_PER_TIMEOUT  # the default FS_GCS_TIMEOUT's, until read
         self._next_beat_s = -math.inf
         #: TIMESYNC requests (the board's answers measure the downlink, :class:`DownlinkDelay`):
         #: their period in s, None for none (lockstep: nothing on the wall clock may steer it)
@@ -448,17 +458,27 @@ class GcsLink:
             return max(self._clock(), self._line_free_s)
 
     def heartbeat(self) -> None:
-        """Our HEARTBEAT (MAV_TYPE_GCS): the board's failsafe watches for it."""
+        """Our HEARTBEAT (MAV_TYPE_GCS) now: the board's failsafe watches for it."""
         self._next_beat_s = self._clock() + self.heartbeat_interval_s
+        self._send_heartbeat()
+
+    def _send_heartbeat(self) -> None:
         self.send(
             mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
         )
 
     def beat_if_due(self) -> None:
-        """Send our HEARTBEAT (and a TIMESYNC request, when enabled) when its period has passed."""
+        """Send our HEARTBEAT (and a TIMESYNC request, when enabled) when its period has passed.
+
+        The beats keep a grid of ``heartbeat_interval_s`` (the next one is due a period after this
+        one was due, not after it went): polled once per control step, a beat due 0.125 s on goes
+        0.15 s on, and from ``now`` the lateness would add up every time (6.7 beats a second for 8).
+        A caller more than a period late restarts the grid from now."""
         now = self._clock()
         if now >= self._next_beat_s:
-            self.heartbeat()
+            due = self._next_beat_s + self.heartbeat_interval_s
+            self._next_beat_s = due if due > now else now + self.heartbeat_interval_s
+            self._send_heartbeat()
         if self.timesync_interval_s is not None and now >= self._next_sync_s:
             self._next_sync_s = now + self.timesync_interval_s
             # stamped with the time it starts on the line: it is written right behind the step's
@@ -1129,9 +1149,8 @@ class _Run:
             values[name] = self.board.set_param(name, value, t, n)
             self.log.event(0.0, "param_set", param=name, value=value)
         self.log.event(0.0, "params", **{k.lower(): v for k, v in values.items()})
-        # four heartbeats per failsafe timeout: one late or lost heartbeat must not trip it
-        # (at exactly 1 Hz against the default FS_GCS_TIMEOUT of 1 s, jitter alone did)
-        self.board.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / 4.0))
+        # GCS_BEATS_PER_TIMEOUT heartbeats per failsafe timeout: lost or late heartbeats must not trip it
+        self.board.heartbeat_interval_s = min(1.0, max(0.1, values["FS_GCS_TIMEOUT"] / GCS_BEATS_PER_TIMEOUT))
         density = values["WATER_DENSITY"]
         # SCALED_IMU's acceleration as the board makes it: the mean of the INS_RATE_HZ / SR0_RAW_SENS
         # bus samples of its interval (INS_ACC_MEAN); the velocity integration's noise is one

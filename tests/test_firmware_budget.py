@@ -15,6 +15,7 @@ from firmware_sim.board import Board
 from firmware_sim.harness import SensorFeeder
 from firmware_sim.params import ParamTable, default_param_specs
 from firmware_sim.telemetry import stream_rates_from_params
+from groundstation.loop import GCS_BEATS_PER_TIMEOUT
 from protocol.budget import link_budget
 from protocol.canbus import CanNode
 from protocol.links import MemoryLink
@@ -25,8 +26,8 @@ from protocol.vehicle import VehicleDescription
 BAUD = 57600  # DESIGN section 5: SiK-style radio default
 LIMIT = 0.70  # DESIGN section 5
 SETPOINT_RATE_HZ = 20.0  # the GCS control loop (DESIGN section 4 / issue text)
-# oat-gcs heartbeats four times per FS_GCS_TIMEOUT (groundstation/loop.py): 4 Hz at the 1 s default.
-GCS_HEARTBEAT_HZ = 4.0
+# oat-gcs heartbeats GCS_BEATS_PER_TIMEOUT times per FS_GCS_TIMEOUT: 8 Hz at the 1 s default.
+GCS_HEARTBEAT_HZ = GCS_BEATS_PER_TIMEOUT / 1.0
 KEY = bytes(range(32))
 _n = itertools.count()
 

@@ -230,8 +230,14 @@ def test_a_run_arms_sends_setpoints_disarms_and_logs(bench: Bench, tmp_path: Pat
     assert tuning["tuning"] == "estimated-state" and tuning["applied"] is True
     assert tuning["source"].endswith("[estimated_state]")
     assert tuning["inner"]["thrust_lag"] == "command" and tuning["inner"]["r2"] == 0.5
-    # heartbeats four per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
-    assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 4
+    # heartbeats eight per FS_GCS_TIMEOUT (1 s): the board's failsafe never tripped during the run
+    assert s["messages"]["tx"]["HEARTBEAT"] >= 1.5 * 8
+    ours = [r.wall_s for r in read_tlog(result.run_dir / TLOG_NAME).records
+            if r.name == "HEARTBEAT" and r.info.sysid == 255]  # fmt: skip
+    # eight a second on average over the mission's last ones (sent at the control steps: 0.1 / 0.15 s)
+    gaps = np.diff(ours[-9:])
+    assert float(np.mean(gaps)) == pytest.approx(1.0 / 8, abs=0.01), gaps
+    assert float(np.max(gaps)) <= 1.0 / 8 + 0.06, gaps
     armed_at = next(i for i, e in enumerate(events) if e["name"] == "armed")
     texts = [e.get("text", "") for e in events[armed_at:] if e["name"] == "statustext"]
     assert not [t for t in texts if "ailsafe" in t], texts
