@@ -71,6 +71,11 @@ class LoopConfig:
     # pose increments through Gamma1), so the input held after the Nc moves follows the reference
     # instead of lagging it (docs/controller.md, "Reference feedforward"); False: Wang's plain form
     reference_feedforward: bool = False
+    # outer loop, FF-AMPC: the free response's pose increment. "velocity": J(eta_k) nu_k dT from the
+    # measured velocity; "increment": the measured pose increment carried into the current frame,
+    # J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1}) (Wang's state increment of eq. 8, consistent with a
+    # Gamma1 that moves with J; the MPC baseline's eta_k - eta_{k-1} wherever J is constant)
+    free_response: str = "velocity"
     # inner loop: weight of the measured velocity increment in the state increment the MPC
     # predicts from (1: the measured difference, Wang's plain form; below 1: the model's
     # one-step prediction corrected by this share of the innovation, an observer on the
@@ -251,9 +256,9 @@ def _gains(r: TableReader, name: str) -> tuple[float, ...]:
 #: override any of them)
 _LOOP_KEYS: dict[str, tuple[str, ...]] = {
     "outer": ("np", "nc", "r1", "r2", "terminal", "error_scale", "velocity_fraction", "velocity_cap",
-              "accel_fraction", "reference_feedforward", "position_gain"),
+              "accel_fraction", "reference_feedforward", "position_gain", "free_response"),
     "inner": ("np", "nc", "r1", "r2", "terminal", "delta_tau_fraction", "tau_fraction", "thrust_lag",
-              "increment_gain", "velocity_gain"),
+              "increment_gain", "velocity_gain", "reference_feedforward"),
 }  # fmt: skip
 #: the tables ``[estimated_state]`` may override, and their keys
 _OVERRIDABLE_KEYS: dict[str, tuple[str, ...]] = {**_LOOP_KEYS, "allocation": ("turn_weight", "side_lock")}
@@ -291,6 +296,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
             reference_feedforward=r.boolean("reference_feedforward", default=False),
             position_gain=r.number("position_gain", default=1.0, lo=0.0, hi=1.0, lo_open=True),
+            free_response=r.string("free_response", ("velocity", "increment"), default="velocity"),
         )
     return LoopConfig(
         np=np_,
@@ -303,6 +309,7 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
         thrust_lag=r.string("thrust_lag", ("off", "command", "delivered")),
         increment_gain=_gains(r, "increment_gain"),
         velocity_gain=r.number("velocity_gain", default=1.0, lo=0.0, hi=1.0, lo_open=True),
+        reference_feedforward=r.boolean("reference_feedforward", default=False),
     )
 
 

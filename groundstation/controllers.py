@@ -289,6 +289,124 @@ def _reference_velocity_kernel(
 
 
 @numba.njit(cache=True)
+def _increment_kernel(
+    eta: FloatArray, prev_eta: FloatArray, idx: NDArray[np.int64], sy: FloatArray, dx_s: FloatArray
+) -> None:  # pragma: no cover - compiled
+    """``[outer] free_response = "increment"``: ``J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1})`` on ``idx``, scaled.
+
+    Wang's state increment of the outer model with a moving ``Gamma1 = J dT``: with
+    ``eta_k - eta_{k-1} = J_{k-1} u_{k-1} dT`` the increment the held input gives next is
+    ``J_k u_{k-1} dT``. J is block-diagonal (rotation, angular map), each block solved here.
+    """
+    two_pi = 2.0 * math.pi
+    j_now = np.zeros((6, 6))
+    j_prev = np.zeros((6, 6))
+    _kinematic_kernel(eta[3], eta[4], eta[5], j_now)
+    _kinematic_kernel(prev_eta[3], prev_eta[4], prev_eta[5], j_prev)
+    deta = np.empty(6)
+    for i in range(6):
+        v = eta[i] - prev_eta[i]
+        if i >= 3:
+            v = (v + math.pi) % two_pi - math.pi
+        deta[i] = v
+    body = np.zeros(6)
+    for i in range(3):  # the rotation's inverse is its transpose
+        acc = 0.0
+        for k in range(3):
+            acc += j_prev[k, i] * deta[k]
+        body[i] = acc
+    body[3:] = np.linalg.solve(np.ascontiguousarray(j_prev[3:, 3:]), np.ascontiguousarray(deta[3:]))
+    for a in range(idx.shape[0]):
+        i = idx[a]
+        acc = 0.0
+        for k in range(6):
+            acc += j_now[i, k] * body[k]
+        dx_s[a] = acc / sy[a]
+
+
+@numba.njit(cache=True)
+def _inner_feedforward_kernel(
+    v_ref: FloatArray, phi: FloatArray, gamma: FloatArray, g_ss: FloatArray, y_ff: FloatArray
+) -> int:  # pragma: no cover - compiled
+    """``[inner] reference_feedforward``: the model's response ``y_ff`` (Np, d) to the wrench increments
+    that keep it on the reference velocity's own increments; 0 done, 2 singular.
+
+    ``dtau_l = G^-1 (dv_l - Phi_uu dv_{l-1})``, ``dv_l = v_ref,l - v_ref,l-1``, for moves l >= 2 (the first
+    two are the QP's: they need the velocity increment before the window); ``G`` the model's
+    steady-state input matrix of the velocity rows (``g_ss``). ``y_ff`` is the augmented model run from
+    zero with those increments: the QP plans its moves on top of them (reference minus ``y_ff``).
+    """
+    np_h, d = y_ff.shape
+    nx = phi.shape[0]
+    lu = g_ss.copy()
+    perm = np.arange(d)
+    for c in range(d):
+        p = c
+        best = abs(lu[c, c])
+        for r in range(c + 1, d):
+            if abs(lu[r, c]) > best:
+                best = abs(lu[r, c])
+                p = r
+        if not best > 1e-300:
+            return 2
+        if p != c:
+            for k in range(d):
+                tmp = lu[c, k]
+                lu[c, k] = lu[p, k]
+                lu[p, k] = tmp
+            tmp_i = perm[c]
+            perm[c] = perm[p]
+            perm[p] = tmp_i
+        for r in range(c + 1, d):
+            f = lu[r, c] / lu[c, c]
+            lu[r, c] = f
+            for k in range(c + 1, d):
+                lu[r, k] -= f * lu[c, k]
+    rows = v_ref.shape[0]
+    dx = np.zeros(nx)
+    nxt = np.zeros(nx)
+    y = np.zeros(d)
+    rhs = np.empty(d)
+    x = np.empty(d)
+    for l in range(np_h):
+        for a in range(d):
+            x[a] = 0.0
+        if l >= 2:
+            for a in range(d):
+                i1 = min(l, rows - 1)
+                i0 = min(l - 1, rows - 1)
+                i00 = min(l - 2, rows - 1)
+                acc = v_ref[i1, a] - v_ref[i0, a]
+                for b in range(d):
+                    acc -= phi[a, b] * (v_ref[i0, b] - v_ref[i00, b])
+                rhs[a] = acc
+            for a in range(d):
+                x[a] = rhs[perm[a]]
+            for a in range(d):
+                for k in range(a):
+                    x[a] -= lu[a, k] * x[k]
+            for a in range(d - 1, -1, -1):
+                for k in range(a + 1, d):
+                    x[a] -= lu[a, k] * x[k]
+                x[a] /= lu[a, a]
+        for i in range(nx):
+            acc = 0.0
+            for k in range(nx):
+                acc += phi[i, k] * dx[k]
+            for k in range(d):
+                acc += gamma[i, k] * x[k]
+            nxt[i] = acc
+        for i in range(nx):
+            dx[i] = nxt[i]
+        for a in range(d):
+            y[a] += dx[a]
+            if not math.isfinite(y[a]):
+                return 2
+            y_ff[l, a] = y[a]
+    return 0
+
+
+@numba.njit(cache=True)
 def _regressor_kernel(
     applied: FloatArray,
     thrust: FloatArray,
@@ -546,6 +664,11 @@ class CascadeMPC:
         g1 = self._gamma1_scaled(np.eye(6)[np.ix_(idx, idx)] * self.dt_s)
         self.reference_feedforward = oc.reference_feedforward
         self._r0_s = np.zeros(d)
+        # FF-AMPC's free response (docs/controller.md, "Free response and inner feedforward"); the MPC
+        # baseline's Gamma1 is constant and its free response always the measured pose increment
+        self.free_response = oc.free_response
+        self.inner_feedforward = ic.reference_feedforward
+        self._y_ff = np.zeros((ic.np, d))
         self.outer = IncrementalMPC(
             np.eye(d),
             g1,
@@ -830,6 +953,8 @@ class CascadeMPC:
             self.dt_s, self.feedforward, first, self._g1_conv, y_s, ref_s, dx_s, nu_s, dnu_s, gamma1_s,
         )  # fmt: skip
         nu_meas_s = nu_s.copy()  # the adaptive law's increments stay the measured ones
+        if self.feedforward and not first and self.free_response == "increment":
+            _increment_kernel(eta, self._prev_eta, idx, self._sy, dx_s)
         if self._observer and not first:
             self._observe_velocity(eta, nu, ref_eta, nu_s, y_s, ref_s, dx_s)
         elif self._observer:
@@ -890,6 +1015,14 @@ class CascadeMPC:
             ref_in = u_ref_seq_s[:n_in]
         else:
             ref_in = np.vstack([u_ref_seq_s, np.repeat(u_ref_seq_s[-1:], n_in - u_ref_seq_s.shape[0], 0)])
+        if self.inner_feedforward and feedforward is not None:
+            # plan the wrench moves on top of those that keep the inner model on the reference's own
+            # velocity increments (the outer loop's reference feedforward, one loop down)
+            # (the model the inner QP is condensed with: set_model may have kept an older one)
+            phi_q, gamma_q = self.inner.model
+            g_ss = gamma_q[:d, :] + phi_q[:d, d:] if self.thrust_lag else gamma_q[:d, :]
+            if _inner_feedforward_kernel(feedforward[0], phi_q, gamma_q, np.ascontiguousarray(g_ss), self._y_ff) == 0:
+                ref_in = ref_in - self._y_ff
         sol_i = self.inner.solve(self._dx_in, nu_s, self._tau_s, ref_in)  # dx = [du; df] (lag) or du
         tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
         self._dtau_cmd_s = tau_s - self._tau_s

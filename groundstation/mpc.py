@@ -543,6 +543,11 @@ class IncrementalMPC:
         self._condense(phi_a, gamma_a)
 
     @property
+    def model(self) -> tuple[FloatArray, FloatArray]:
+        """``(Phi, Gamma)`` the QP is condensed with (no copies: read, do not modify)."""
+        return self._phi, self._gamma
+
+    @property
     def gamma(self) -> FloatArray:
         """The ``Gamma`` the QP is condensed with (a copy; ``set_model`` may keep an older one, see there)."""
         return self._gamma.copy()

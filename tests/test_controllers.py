@@ -305,6 +305,101 @@ def test_reference_feedforward_removes_the_move_blocking_lag_on_a_sine(
     assert late_rmse[True] < 0.9 * late_rmse[False], late_rmse
 
 
+def _surge_sine_late_rmse(ctrl: CascadeMPC, phi: np.ndarray, gamma: np.ndarray, trapezoid: bool) -> float:
+    """Late RMSE (10-20 s, m) of surge tracking 0.3 sin(2 pi t / 20) m on the linear model (phi, gamma)."""
+    eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
+    ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
+    errors = []
+    for k in range(400):
+        t = k * ctrl.dt_s
+        ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
+        ref = np.zeros((ts.size, 6))
+        ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
+        out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
+        errors.append(eta[0] - ref[0, 0])
+        nu_next = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
+        eta[0] += ctrl.dt_s * (0.5 * (nu[0] + nu_next) if trapezoid else nu[0])
+        nu[0] = nu_next
+    return float(np.sqrt(np.mean(np.square(errors[200:]))))
+
+
+@pytest.mark.parametrize("name", ["ffampc", "mpc"])
+def test_inner_reference_feedforward_removes_the_inner_move_blocking_lag(
+    vehicle: VehicleDescription, config: ControllerConfig, name: str
+) -> None:
+    """[inner] reference_feedforward: the inner loop's 4 wrench moves, then held, cannot follow a
+    velocity reference that keeps changing; on top of the moves that follow the reference velocity's
+    increments under the inner model they can. Exact linear surge model, the plant's position as the
+    mean of the period's two velocities ("trapezoid", like the real plant's continuous kinematics).
+    Measured, late RMSE (10-20 s) off -> on, mm: FF-AMPC 0.715 -> 0.405 (what is left is its outer
+    free response's timing, docs/controller.md), MPC 0.329 -> 0.018.
+    """
+    adaptive = dataclasses.replace(config.adaptive, lag_compensation=False)
+    late = {}
+    for on in (False, True):
+        cfg = dataclasses.replace(
+            config, adaptive=adaptive, inner=dataclasses.replace(config.inner, reference_feedforward=on)
+        )
+        ctrl = make_controller(name, vehicle, (0,), cfg)
+        assert isinstance(ctrl, CascadeMPC)
+        phi, gamma = inner_model(vehicle, ctrl.dt_s, (0,))
+        late[on] = _surge_sine_late_rmse(ctrl, phi, gamma, trapezoid=True)
+    assert late[True] < 0.7 * late[False], late
+
+
+def test_increment_free_response_is_the_mpc_where_j_is_constant(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """[outer] free_response = "increment": at zero attitude (J = I) FF-AMPC without adaptation is the
+    MPC baseline (same biased model, same measured pose increment) to solver precision."""
+    cfg = dataclasses.replace(config, outer=dataclasses.replace(config.outer, free_response="increment"))
+    wrenches = []
+    for name in ("ffampc", "mpc"):
+        ctrl = make_controller(name, vehicle, (0,), cfg, model_error_pct=20.0)
+        assert isinstance(ctrl, CascadeMPC)
+        ctrl.adaptive = False
+        phi, gamma = inner_model(vehicle, ctrl.dt_s, (0,))
+        eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
+        ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
+        seq = []
+        for k in range(60):
+            t = k * ctrl.dt_s
+            ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
+            ref = np.zeros((ts.size, 6))
+            ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
+            out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
+            seq.append(out.wrench[0])
+            nu_next = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
+            eta[0] += ctrl.dt_s * 0.5 * (nu[0] + nu_next)
+            nu[0] = nu_next
+        wrenches.append(seq)
+    np.testing.assert_allclose(wrenches[0], wrenches[1], atol=1e-6)
+
+
+def test_increment_free_response_carries_the_pose_increment_into_the_current_frame(
+    vehicle: VehicleDescription, config: ControllerConfig
+) -> None:
+    """J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1}) on the controlled rows, yaw wrapped across pi."""
+    from groundstation.controllers import _increment_kernel
+
+    rng = np.random.default_rng(3)
+    idx = np.array([0, 1, 2, 3, 4, 5], dtype=np.int64)
+    sy = np.array([0.1, 0.2, 0.1, 0.3, 0.1, 0.5])
+    for _ in range(20):
+        prev = np.r_[rng.normal(size=3), rng.uniform(-1.0, 1.0, 2), rng.uniform(-math.pi, math.pi)]
+        eta = prev + 0.05 * rng.normal(size=6)
+        out = np.empty(6)
+        _increment_kernel(eta, prev, idx, sy, out)
+        deta = eta - prev
+        expect = kinematic_matrix(eta) @ np.linalg.solve(kinematic_matrix(prev), deta)
+        np.testing.assert_allclose(out * sy, expect, atol=1e-12)
+    prev = np.array([0.0, 0.0, 1.0, 0.0, 0.0, math.pi - 0.01])
+    eta = np.array([0.0, 0.0, 1.0, 0.0, 0.0, -math.pi + 0.01])  # 0.02 rad across the wrap
+    out = np.empty(6)
+    _increment_kernel(eta, prev, idx, sy, out)
+    assert out[5] * sy[5] == pytest.approx(0.02, abs=1e-12)
+
+
 def test_reference_feedforward_leaves_a_set_point_bit_for_bit(
     vehicle: VehicleDescription, config: ControllerConfig
 ) -> None:
