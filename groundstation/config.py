@@ -74,7 +74,10 @@ class LoopConfig:
     # outer loop, FF-AMPC: the free response's pose increment. "velocity": J(eta_k) nu_k dT from the
     # measured velocity; "increment": the measured pose increment carried into the current frame,
     # J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1}) (Wang's state increment of eq. 8, consistent with a
-    # Gamma1 that moves with J; the MPC baseline's eta_k - eta_{k-1} wherever J is constant)
+    # Gamma1 that moves with J; the MPC baseline's eta_k - eta_{k-1} wherever J is constant);
+    # "trapezoid": J(eta_k) (nu_k + nu_{k-1}) / 2 dT, the measured increment to second order where J is
+    # constant, in the current frame without J_{k-1}^-1 (measured: breaks the 6-DOF composites as
+    # "increment" does, through the adaptive law; docs/controller.md)
     free_response: str = "velocity"
     # inner loop: weight of the measured velocity increment in the state increment the MPC
     # predicts from (1: the measured difference, Wang's plain form; below 1: the model's
@@ -296,7 +299,9 @@ def _loop(r: TableReader, outer: bool) -> LoopConfig:
             accel_fraction=r.number("accel_fraction", lo=0.0, hi=1.0, lo_open=True),
             reference_feedforward=r.boolean("reference_feedforward", default=False),
             position_gain=r.number("position_gain", default=1.0, lo=0.0, hi=1.0, lo_open=True),
-            free_response=r.string("free_response", ("velocity", "increment"), default="velocity"),
+            free_response=r.string(
+                "free_response", ("velocity", "increment", "trapezoid"), default="velocity"
+            ),
         )
     return LoopConfig(
         np=np_,

@@ -292,7 +292,7 @@ def _reference_velocity_kernel(
 def _increment_kernel(
     eta: FloatArray, prev_eta: FloatArray, idx: NDArray[np.int64], sy: FloatArray, dx_s: FloatArray
 ) -> None:  # pragma: no cover - compiled
-    """``[outer] free_response = "increment"``: ``J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1})`` on ``idx``, scaled.
+    """``[outer] free_response = "increment"``: ``J(eta_k) J(eta_{k-1})^-1 (eta_k - eta_{k-1})``, scaled.
 
     Wang's state increment of the outer model with a moving ``Gamma1 = J dT``: with
     ``eta_k - eta_{k-1} = J_{k-1} u_{k-1} dT`` the increment the held input gives next is
@@ -322,6 +322,27 @@ def _increment_kernel(
         for k in range(6):
             acc += j_now[i, k] * body[k]
         dx_s[a] = acc / sy[a]
+
+
+@numba.njit(cache=True)
+def _trapezoid_kernel(
+    eta: FloatArray, nu: FloatArray, prev_nu: FloatArray, idx: NDArray[np.int64], sy: FloatArray, dt: float,
+    dx_s: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """``[outer] free_response = "trapezoid"``: ``J(eta_k) (nu_k + nu_{k-1}) / 2 dT`` on ``idx``, scaled.
+
+    The trapezoid of the last period's velocities, rotated with the current ``J``: where J is constant
+    the measured pose increment to second order (the MPC's free response), and with a moving J the
+    increment the held velocities give in the current frame, without ``J(eta_{k-1})^-1``.
+    """
+    jac = np.zeros((6, 6))
+    _kinematic_kernel(eta[3], eta[4], eta[5], jac)
+    for a in range(idx.shape[0]):
+        i = idx[a]
+        acc = 0.0
+        for k in range(6):
+            acc += jac[i, k] * 0.5 * (nu[k] + prev_nu[k])
+        dx_s[a] = acc * dt / sy[a]
 
 
 @numba.njit(cache=True)
@@ -368,14 +389,14 @@ def _inner_feedforward_kernel(
     y = np.zeros(d)
     rhs = np.empty(d)
     x = np.empty(d)
-    for l in range(np_h):
+    for mv in range(np_h):
         for a in range(d):
             x[a] = 0.0
-        if l >= 2:
+        if mv >= 2:
             for a in range(d):
-                i1 = min(l, rows - 1)
-                i0 = min(l - 1, rows - 1)
-                i00 = min(l - 2, rows - 1)
+                i1 = min(mv, rows - 1)
+                i0 = min(mv - 1, rows - 1)
+                i00 = min(mv - 2, rows - 1)
                 acc = v_ref[i1, a] - v_ref[i0, a]
                 for b in range(d):
                     acc -= phi[a, b] * (v_ref[i0, b] - v_ref[i00, b])
@@ -402,7 +423,7 @@ def _inner_feedforward_kernel(
             y[a] += dx[a]
             if not math.isfinite(y[a]):
                 return 2
-            y_ff[l, a] = y[a]
+            y_ff[mv, a] = y[a]
     return 0
 
 
@@ -741,6 +762,7 @@ class CascadeMPC:
         self._lag_mean = (t_m / self.dt_s) * (1.0 - self._lag_decay) if ac.lag_compensation else 0.0
         self._started = False
         self._prev_eta = np.zeros(6)
+        self._prev_nu = np.zeros(6)
         self._prev_nu_s = np.zeros(d)
         self._prev_dnu_s = np.zeros(d)
         self._tau_s = np.zeros(d)
@@ -871,6 +893,7 @@ class CascadeMPC:
         eta, nu = _check_state(state)
         d = len(self._idx)
         self._prev_eta = eta.copy()
+        self._prev_nu = nu.copy()
         self._prev_nu_s = nu[self._idx] / self._sv
         self._prev_dnu_s = np.zeros(d)
         self._tau_s = np.zeros(d)
@@ -955,6 +978,8 @@ class CascadeMPC:
         nu_meas_s = nu_s.copy()  # the adaptive law's increments stay the measured ones
         if self.feedforward and not first and self.free_response == "increment":
             _increment_kernel(eta, self._prev_eta, idx, self._sy, dx_s)
+        elif self.feedforward and not first and self.free_response == "trapezoid":
+            _trapezoid_kernel(eta, nu, self._prev_nu, idx, self._sy, self.dt_s, dx_s)
         if self._observer and not first:
             self._observe_velocity(eta, nu, ref_eta, nu_s, y_s, ref_s, dx_s)
         elif self._observer:
@@ -1021,7 +1046,8 @@ class CascadeMPC:
             # (the model the inner QP is condensed with: set_model may have kept an older one)
             phi_q, gamma_q = self.inner.model
             g_ss = gamma_q[:d, :] + phi_q[:d, d:] if self.thrust_lag else gamma_q[:d, :]
-            if _inner_feedforward_kernel(feedforward[0], phi_q, gamma_q, np.ascontiguousarray(g_ss), self._y_ff) == 0:
+            g_ss = np.ascontiguousarray(g_ss)
+            if _inner_feedforward_kernel(feedforward[0], phi_q, gamma_q, g_ss, self._y_ff) == 0:
                 ref_in = ref_in - self._y_ff
         sol_i = self.inner.solve(self._dx_in, nu_s, self._tau_s, ref_in)  # dx = [du; df] (lag) or du
         tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
@@ -1029,6 +1055,7 @@ class CascadeMPC:
         self._dx_in_prev = self._dx_in.copy()
 
         self._prev_eta = eta.copy()
+        self._prev_nu = nu.copy()
         self._prev_nu_s = nu_meas_s
         self._prev_dnu_s = dnu_s
         self._tau_s = tau_s

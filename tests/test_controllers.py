@@ -347,12 +347,14 @@ def test_inner_reference_feedforward_removes_the_inner_move_blocking_lag(
     assert late[True] < 0.7 * late[False], late
 
 
+@pytest.mark.parametrize("form", ["increment", "trapezoid"])
 def test_increment_free_response_is_the_mpc_where_j_is_constant(
-    vehicle: VehicleDescription, config: ControllerConfig
+    vehicle: VehicleDescription, config: ControllerConfig, form: str
 ) -> None:
-    """[outer] free_response = "increment": at zero attitude (J = I) FF-AMPC without adaptation is the
-    MPC baseline (same biased model, same measured pose increment) to solver precision."""
-    cfg = dataclasses.replace(config, outer=dataclasses.replace(config.outer, free_response="increment"))
+    """[outer] free_response = "increment" or "trapezoid": at zero attitude (J = I) FF-AMPC without
+    adaptation is the MPC baseline (same biased model, same measured pose increment: this plant
+    integrates the pose by the trapezoid, so the two forms are the same number) to solver precision."""
+    cfg = dataclasses.replace(config, outer=dataclasses.replace(config.outer, free_response=form))
     wrenches = []
     for name in ("ffampc", "mpc"):
         ctrl = make_controller(name, vehicle, (0,), cfg, model_error_pct=20.0)
@@ -398,6 +400,22 @@ def test_increment_free_response_carries_the_pose_increment_into_the_current_fra
     out = np.empty(6)
     _increment_kernel(eta, prev, idx, sy, out)
     assert out[5] * sy[5] == pytest.approx(0.02, abs=1e-12)
+
+
+def test_trapezoid_free_response_rotates_the_mean_velocity_with_the_current_j() -> None:
+    """[outer] free_response = "trapezoid": J(eta_k) (nu_k + nu_{k-1}) / 2 dT on the controlled rows."""
+    from groundstation.controllers import _trapezoid_kernel
+
+    rng = np.random.default_rng(4)
+    idx = np.array([0, 2, 3, 5], dtype=np.int64)
+    sy = np.array([0.1, 0.2, 0.3, 0.5])
+    for _ in range(20):
+        eta = np.r_[rng.normal(size=3), rng.uniform(-1.0, 1.0, 2), rng.uniform(-math.pi, math.pi)]
+        nu, prev_nu = rng.normal(size=6), rng.normal(size=6)
+        out = np.empty(4)
+        _trapezoid_kernel(eta, nu, prev_nu, idx, sy, 0.05, out)
+        expect = (kinematic_matrix(eta) @ (0.5 * (nu + prev_nu)) * 0.05)[idx]
+        np.testing.assert_allclose(out * sy, expect, atol=1e-12)
 
 
 def test_reference_feedforward_leaves_a_set_point_bit_for_bit(
