@@ -212,6 +212,54 @@ def _prepare_kernel(
 
 
 @numba.njit(cache=True)
+def _lu_factor_kernel(lu: FloatArray, perm: NDArray[np.int64]) -> bool:  # pragma: no cover - compiled
+    """LU with partial pivoting of the small square ``lu`` in place (Doolittle; the row swaps in ``perm``,
+    which starts as ``arange``); False when singular. Hand-written because numpy's ``solve`` in numba
+    allocates per call and these d <= 6 systems are solved every control step."""
+    d = lu.shape[0]
+    for c in range(d):
+        p = c
+        best = abs(lu[c, c])
+        for r in range(c + 1, d):
+            if abs(lu[r, c]) > best:
+                best = abs(lu[r, c])
+                p = r
+        if not best > 1e-300:
+            return False
+        if p != c:
+            for k in range(d):
+                tmp = lu[c, k]
+                lu[c, k] = lu[p, k]
+                lu[p, k] = tmp
+            tmp_i = perm[c]
+            perm[c] = perm[p]
+            perm[p] = tmp_i
+        for r in range(c + 1, d):
+            f = lu[r, c] / lu[c, c]
+            lu[r, c] = f
+            for k in range(c + 1, d):
+                lu[r, k] -= f * lu[c, k]
+    return True
+
+
+@numba.njit(cache=True)
+def _lu_solve_kernel(
+    lu: FloatArray, perm: NDArray[np.int64], b: FloatArray, x: FloatArray
+) -> None:  # pragma: no cover - compiled
+    """``x`` = the solution of ``A x = b`` from :func:`_lu_factor_kernel`'s ``lu`` and ``perm`` of ``A``."""
+    d = lu.shape[0]
+    for a in range(d):
+        x[a] = b[perm[a]]
+    for a in range(d):
+        for k in range(a):
+            x[a] -= lu[a, k] * x[k]
+    for a in range(d - 1, -1, -1):
+        for k in range(a + 1, d):
+            x[a] -= lu[a, k] * x[k]
+        x[a] /= lu[a, a]
+
+
+@numba.njit(cache=True)
 def _reference_velocity_kernel(
     eta: FloatArray,
     ref_eta: FloatArray,
@@ -246,40 +294,12 @@ def _reference_velocity_kernel(
         return 1
     lu = g1.copy()
     perm = np.arange(d)
-    for c in range(d):
-        p = c
-        best = abs(lu[c, c])
-        for r in range(c + 1, d):
-            if abs(lu[r, c]) > best:
-                best = abs(lu[r, c])
-                p = r
-        if not best > 1e-300:
-            return 2
-        if p != c:
-            for k in range(d):
-                tmp = lu[c, k]
-                lu[c, k] = lu[p, k]
-                lu[p, k] = tmp
-            tmp_i = perm[c]
-            perm[c] = perm[p]
-            perm[p] = tmp_i
-        for r in range(c + 1, d):
-            f = lu[r, c] / lu[c, c]
-            lu[r, c] = f
-            for k in range(c + 1, d):
-                lu[r, k] -= f * lu[c, k]
+    if not _lu_factor_kernel(lu, perm):
+        return 2
     x = np.empty(d)
     biggest = 0.0
     for j in range(np_h):
-        for a in range(d):
-            x[a] = v_out[j, perm[a]]
-        for a in range(d):
-            for k in range(a):
-                x[a] -= lu[a, k] * x[k]
-        for a in range(d - 1, -1, -1):
-            for k in range(a + 1, d):
-                x[a] -= lu[a, k] * x[k]
-            x[a] /= lu[a, a]
+        _lu_solve_kernel(lu, perm, v_out[j], x)
         for a in range(d):
             if not math.isfinite(x[a]):
                 return 2
@@ -361,28 +381,8 @@ def _inner_feedforward_kernel(
     nx = phi.shape[0]
     lu = g_ss.copy()
     perm = np.arange(d)
-    for c in range(d):
-        p = c
-        best = abs(lu[c, c])
-        for r in range(c + 1, d):
-            if abs(lu[r, c]) > best:
-                best = abs(lu[r, c])
-                p = r
-        if not best > 1e-300:
-            return 2
-        if p != c:
-            for k in range(d):
-                tmp = lu[c, k]
-                lu[c, k] = lu[p, k]
-                lu[p, k] = tmp
-            tmp_i = perm[c]
-            perm[c] = perm[p]
-            perm[p] = tmp_i
-        for r in range(c + 1, d):
-            f = lu[r, c] / lu[c, c]
-            lu[r, c] = f
-            for k in range(c + 1, d):
-                lu[r, k] -= f * lu[c, k]
+    if not _lu_factor_kernel(lu, perm):
+        return 2
     rows = v_ref.shape[0]
     dx = np.zeros(nx)
     nxt = np.zeros(nx)
@@ -401,15 +401,7 @@ def _inner_feedforward_kernel(
                 for b in range(d):
                     acc -= phi[a, b] * (v_ref[i0, b] - v_ref[i00, b])
                 rhs[a] = acc
-            for a in range(d):
-                x[a] = rhs[perm[a]]
-            for a in range(d):
-                for k in range(a):
-                    x[a] -= lu[a, k] * x[k]
-            for a in range(d - 1, -1, -1):
-                for k in range(a + 1, d):
-                    x[a] -= lu[a, k] * x[k]
-                x[a] /= lu[a, a]
+            _lu_solve_kernel(lu, perm, rhs, x)
         for i in range(nx):
             acc = 0.0
             for k in range(nx):
