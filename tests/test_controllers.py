@@ -289,19 +289,7 @@ def test_reference_feedforward_removes_the_move_blocking_lag_on_a_sine(
         ctrl = make_controller(name, vehicle, (0,), cfg)
         assert isinstance(ctrl, CascadeMPC)
         phi, gamma = inner_model(vehicle, ctrl.dt_s, (0,))
-        eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
-        ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
-        errors = []
-        for k in range(400):
-            t = k * ctrl.dt_s
-            ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
-            ref = np.zeros((ts.size, 6))
-            ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
-            out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
-            errors.append(eta[0] - ref[0, 0])
-            eta[0] += ctrl.dt_s * nu[0]
-            nu[0] = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
-        late_rmse[on] = float(np.sqrt(np.mean(np.square(errors[200:]))))
+        late_rmse[on] = _surge_sine_late_rmse(ctrl, phi, gamma, trapezoid=False)
     assert late_rmse[True] < 0.9 * late_rmse[False], late_rmse
 
 
