@@ -1229,7 +1229,7 @@ class Board:
         self._send_param(self.params.index(name))
 
     def _stream_rate_changed(self, name: str) -> None:
-        """A new SCALED_IMU rate: its next acceleration mean starts now (not over a stream switched off)."""
+        """A new SCALED_IMU or SCALED_PRESSURE rate: its next mean starts now (not over a stream off)."""
         if name == "SCALED_IMU":
             self.sensors.restart_accel_mean()
         elif name == "SCALED_PRESSURE":

@@ -74,6 +74,7 @@ FloatArray = NDArray[np.float64]
 EXIT_OK = 0
 EXIT_ERROR = 2
 EXIT_LINK_LOST = 3
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
 
 #: Our HEARTBEATs per board FS_GCS_TIMEOUT (at most 1 s apart, at least 0.1 s). At exactly one per
 #: timeout, jitter alone tripped the board's failsafe; at four (until 2026-12-25) three lost in a row
@@ -83,7 +84,6 @@ EXIT_LINK_LOST = 3
 #: seven in a row (7.8e-10 at 5 %; the same seven runs at 30 % all completed); 4 more 34-byte signed
 #: frames a second, 2.4 % of 57600 baud.
 GCS_BEATS_PER_TIMEOUT = 8.0
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
 
 GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
 BOARD_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
