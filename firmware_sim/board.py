@@ -642,7 +642,7 @@ class Board:
                     self._send(heartbeat(False, active, False))
                     next_beat = now + 1.0 / HEARTBEAT_RATE_HZ
                 if now >= next_stream:
-                    self._send(self._build_scaled_pressure(hold_t_s) + self._build_scaled_imu(hold_t_s))
+                    self._send(self._build_held_scaled_pressure(hold_t_s) + self._build_scaled_imu(hold_t_s))
                     next_stream = now + stream_period
                 self._task_params_out(now)
                 try:
@@ -705,6 +705,8 @@ class Board:
 
     def _send(self, msgs: Message | Sequence[Message]) -> None:
         items = msgs if isinstance(msgs, Sequence) else [msgs]
+        if not items:
+            return  # (a stream with nothing new this period: BARO_MEAN without a sample)
         data = b"".join(self.codec.encode(m) for m in items)
         if self._link_hold is not None:
             self._link_hold += data
@@ -804,8 +806,9 @@ class Board:
             # time: every arrival is a new sample (the plant stamps plant time, never resends).
             if self.lockstep is None or msg.timestamp_usec > s.accel_last_usec:
                 s.accel_last_usec = msg.timestamp_usec
-                if s.pressure_pending is not None:  # lockstep: the step's pressure, once
-                    s.add_pressure(*s.pressure_pending)
+                if s.pressure_pending is not None:  # lockstep: the step's pressure, once, at the step's
+                    # plant time (the board's clock still reads the step before while it takes the step in)
+                    s.add_pressure(s.pressure_pending[0], msg.timestamp_usec * 1e-6)
                 acc = s.accel_sum_m_s2
                 a = msg.accel_m_s2
                 acc[0] += a[0]
@@ -931,14 +934,28 @@ class Board:
         return [scaled_imu(int(now_s * 1000.0), accel, s.gyro_rad_s, s.mag_gauss)]
 
     def _build_scaled_pressure(self, now_s: float) -> list[Message]:
+        """SCALED_PRESSURE: with BARO_MEAN the mean of the period's samples at their mean time, and
+        nothing when the period had none (a stalled sensor's last sample, sent again as new, would
+        count as a fresh mean of several at the GCS); without, the newest sample stamped now."""
         s = self.sensors
-        pressure_pa, t_s = s.pressure_pa, now_s
         n = s.pressure_count
-        if n > 0 and "BARO_MEAN" in self.params and self.params.get_int("BARO_MEAN"):
-            # the mean, at the mean of its samples' times (for a steady climb, the depth then)
+        if "BARO_MEAN" in self.params and self.params.get_int("BARO_MEAN"):
+            if n == 0:
+                return []
+            # the mean, at the mean of its samples' times (for a steady climb, the depth then);
+            # rounded, not truncated, and never stamped after the send's own stamp
             pressure_pa, t_s = s.pressure_sum_pa / n, s.pressure_t_sum_s / n
+            s.restart_pressure_mean()
+            stamp_ms = min(round(t_s * 1000.0), int(now_s * 1000.0))
+            return [scaled_pressure(stamp_ms, pressure_pa, s.temperature_k)]
         s.restart_pressure_mean()
-        return [scaled_pressure(int(t_s * 1000.0), pressure_pa, s.temperature_k)]
+        return [scaled_pressure(int(now_s * 1000.0), s.pressure_pa, s.temperature_k)]
+
+    def _build_held_scaled_pressure(self, hold_t_s: float) -> list[Message]:
+        """Lockstep, holding the first sample: that sample's pressure, at its time, every time."""
+        s = self.sensors
+        s.restart_pressure_mean()
+        return [scaled_pressure(int(hold_t_s * 1000.0), s.pressure_pa, s.temperature_k)]
 
     def _build_sys_status(self, now_s: float) -> list[Message]:
         # the counters it needs, not the whole ``stats`` snapshot (per-task tuples and all)

@@ -384,13 +384,20 @@ def parse_controller_config(data: Mapping[str, Any], source: str = "<memory>") -
         lag_compensation=a.boolean("lag_compensation"),
     )
     step = _floats(t, "step", 6)
+    outer, inner = _loop(top.table("outer"), outer=True), _loop(top.table("inner"), outer=False)
+    if inner.reference_feedforward and not outer.reference_feedforward:
+        # the inner feedforward follows the reference velocity the outer one hands down: alone it does nothing
+        raise ControllerConfigError(
+            "inner.reference_feedforward", "needs [outer] reference_feedforward = true (it acts on what that "
+            "hands down; alone it would do nothing)", source,
+        )  # fmt: skip
     return ControllerConfig(
         control=ControlConfig(
             rate_hz=c.number("rate_hz", lo=0.0, hi=1000.0, lo_open=True),
             model_error_pct=c.number("model_error_pct", lo=-90.0, hi=500.0),
         ),
-        outer=_loop(top.table("outer"), outer=True),
-        inner=_loop(top.table("inner"), outer=False),
+        outer=outer,
+        inner=inner,
         adaptive=adaptive,
         solver=SolverConfig(
             eps_abs=s.number("eps_abs", lo=0.0, hi=1e-2, lo_open=True),

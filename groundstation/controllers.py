@@ -376,6 +376,8 @@ def _inner_feedforward_kernel(
     two are the QP's: they need the velocity increment before the window); ``G`` the model's
     steady-state input matrix of the velocity rows (``g_ss``). ``y_ff`` is the augmented model run from
     zero with those increments: the QP plans its moves on top of them (reference minus ``y_ff``).
+    3: an increment beyond the whole scaled wrench bound (1) in one step, which no move could follow
+    (a nearly singular G, or a reference no wrench can keep to): the caller plans without it.
     """
     np_h, d = y_ff.shape
     nx = phi.shape[0]
@@ -402,6 +404,9 @@ def _inner_feedforward_kernel(
                     acc -= phi[a, b] * (v_ref[i0, b] - v_ref[i00, b])
                 rhs[a] = acc
             _lu_solve_kernel(lu, perm, rhs, x)
+            for a in range(d):
+                if not abs(x[a]) <= 1.0:  # (NaN too)
+                    return 3
         for i in range(nx):
             acc = 0.0
             for k in range(nx):
@@ -681,6 +686,8 @@ class CascadeMPC:
         # baseline's Gamma1 is constant and its free response always the measured pose increment
         self.free_response = oc.free_response
         self.inner_feedforward = ic.reference_feedforward
+        #: steps the inner feedforward was left out (its kernel found G singular or an increment too big)
+        self.inner_feedforward_skipped = 0
         self._y_ff = np.zeros((ic.np, d))
         self.outer = IncrementalMPC(
             np.eye(d),
@@ -1041,6 +1048,8 @@ class CascadeMPC:
             g_ss = np.ascontiguousarray(g_ss)
             if _inner_feedforward_kernel(feedforward[0], phi_q, gamma_q, g_ss, self._y_ff) == 0:
                 ref_in = ref_in - self._y_ff
+            else:
+                self.inner_feedforward_skipped += 1
         sol_i = self.inner.solve(self._dx_in, nu_s, self._tau_s, ref_in)  # dx = [du; df] (lag) or du
         tau_s = np.minimum(np.maximum(self._tau_s + sol_i.delta_v[0], -1.0), 1.0)
         self._dtau_cmd_s = tau_s - self._tau_s

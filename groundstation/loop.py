@@ -1129,6 +1129,9 @@ class _Run:
         # The same for its pressure stream (firmware of 2026-12-25 on; 50 Hz: BARO_RATE_HZ's default).
         for name, before in (("INS_ACC_MEAN", 0.0), ("INS_RATE_HZ", 100.0), ("SR0_PRESSURE", 10.0),
                              ("BARO_MEAN", 0.0), ("BARO_RATE_HZ", 50.0)):  # fmt: skip
+            if name == "BARO_RATE_HZ" and not values["BARO_MEAN"]:
+                values[name] = before  # unused without the mean (and a board without BARO_MEAN has neither)
+                continue
             try:
                 values[name] = self.board.read_param(name, t, n)
             except GcsError:
@@ -1144,6 +1147,8 @@ class _Run:
             wanted["FS_SETPT_TIMEOUT"] = min_timeout  # three missed setpoints, not one, trip it
         if values["SR0_RAW_SENS"] <= 0.0:
             wanted["SR0_RAW_SENS"] = 20.0  # no sensor stream, no estimate
+        if values["SR0_PRESSURE"] <= 0.0:
+            wanted["SR0_PRESSURE"] = 10.0  # no pressure stream, no depth
         wanted.update({k: float(v) for k, v in o.params.items()})
         for name, value in wanted.items():
             values[name] = self.board.set_param(name, value, t, n)
@@ -1157,11 +1162,21 @@ class _Run:
         # sample's over sqrt(that)
         if values["SR0_RAW_SENS"] <= 0.0:
             raise GcsError(f"SR0_RAW_SENS = {values['SR0_RAW_SENS']:g}: the board would send no IMU stream")
+        if values["SR0_PRESSURE"] <= 0.0:
+            raise GcsError(f"SR0_PRESSURE = {values['SR0_PRESSURE']:g}: the board would send no pressure, "
+                           "so no depth")  # fmt: skip
+        if values["BARO_MEAN"] and values["SR0_PRESSURE"] < 2.0:
+            # a mean is stamped half its period back: below 2 Hz that passes the estimator's 0.5 s
+            # history and the clock mapping's 0.5 s restart margin (a review's measurement: 0.8 Hz,
+            # 16 clock resets in a run), and the depth comes late
+            _log.warning("SR0_PRESSURE = %g Hz with BARO_MEAN: each pressure is a mean stamped %.2f s back; "
+                         "2 Hz or more is what the estimator is built for", values["SR0_PRESSURE"],
+                         0.5 / values["SR0_PRESSURE"])  # fmt: skip
         mean = bool(values["INS_ACC_MEAN"])
         per_message = max(values["INS_RATE_HZ"] / values["SR0_RAW_SENS"], 1.0) if mean else 1.0
         # SCALED_PRESSURE as the board makes it: the mean of BARO_RATE_HZ / SR0_PRESSURE bus samples
         # (BARO_MEAN), stamped at their mean time: one sample's pressure noise over sqrt(that)
-        baro_mean = bool(values["BARO_MEAN"]) and values["SR0_PRESSURE"] > 0.0
+        baro_mean = bool(values["BARO_MEAN"])
         per_pressure = max(values["BARO_RATE_HZ"] / values["SR0_PRESSURE"], 1.0) if baro_mean else 1.0
         with self.est_lock:  # the board's water density and IMU stream; a fresh start for the estimator
             config = dataclasses.replace(
@@ -1300,7 +1315,7 @@ class _Run:
         return "completed"
 
     def _beat(self) -> None:
-        """Our heartbeat (wall clock, 4 per FS_GCS_TIMEOUT, at most 1 s apart) and the board's liveness."""
+        """Our heartbeat (wall clock, GCS_BEATS_PER_TIMEOUT per FS_GCS_TIMEOUT) and the board's liveness."""
         assert self.board is not None
         self.board.beat_if_due()
         if self.board.error is not None:

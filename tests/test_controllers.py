@@ -60,6 +60,42 @@ def test_default_config_loads_with_documented_values(config: ControllerConfig) -
     assert config.outer.nc <= config.outer.np and config.inner.nc <= config.inner.np
     assert 0.0 <= config.adaptive.alpha <= 2.0 and config.adaptive.lam > 0.0
     assert config.solver.eps_abs < 1e-3 and config.solver.warm_starting
+    # both loops plan on the reference's own velocity (docs/controller.md "Reference feedforward",
+    # "Free response and inner feedforward"), FF-AMPC's free response from the measured velocity
+    assert config.outer.reference_feedforward and config.inner.reference_feedforward
+    assert config.outer.free_response == "velocity"
+
+
+def test_an_inner_feedforward_without_the_outer_one_is_refused_with_its_key() -> None:
+    data = _raw_config()
+    data["outer"]["reference_feedforward"] = False
+    with pytest.raises(ControllerConfigError, match="needs \\[outer\\] reference_feedforward") as err:
+        parse_controller_config(data, "test.toml")
+    assert err.value.key == "inner.reference_feedforward"
+    data["inner"]["reference_feedforward"] = False  # both off: Wang's plain form, accepted
+    assert not parse_controller_config(data).inner.reference_feedforward
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 4, 6])
+def test_the_small_lu_kernels_solve_as_numpy_does_pivoting_included(d: int) -> None:
+    from groundstation.controllers import _lu_factor_kernel, _lu_solve_kernel
+
+    rng = np.random.default_rng(d)
+    pivoted = 0
+    for _ in range(200):
+        a = rng.standard_normal((d, d))
+        if d > 1 and rng.random() < 0.5:
+            a[0, 0] = 1e-9 * a[0, 0]  # a tiny first pivot: the rows must be swapped
+        b = rng.standard_normal(d)
+        lu, perm = a.copy(), np.arange(d)
+        assert _lu_factor_kernel(lu, perm)
+        pivoted += int(not np.array_equal(perm, np.arange(d)))
+        x = np.empty(d)
+        _lu_solve_kernel(lu, perm, b, x)
+        assert np.allclose(a @ x, b, atol=1e-8 * max(1.0, float(np.abs(b).max()))), (a, b, x)
+    assert d == 1 or pivoted > 50
+    singular = np.zeros((d, d))
+    assert not _lu_factor_kernel(singular.copy(), np.arange(d))
 
 
 @pytest.mark.parametrize(

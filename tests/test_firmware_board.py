@@ -639,6 +639,47 @@ def test_scaled_pressure_is_the_mean_of_its_interval_at_its_mean_time(
             assert abs(stamp_ms - want_ms) <= 1
 
 
+@pytest.mark.parametrize("mean", [1, 0])
+def test_a_stalled_pressure_sensor_sends_no_mean_of_nothing(vehicle: VehicleDescription, mean: int) -> None:
+    """BARO_MEAN 1: a SCALED_PRESSURE period without a new sample sends none (the last sample again, as
+    new, would count as a fresh mean at the GCS); 0: the newest sample is sent stamped now, as before."""
+    params = ParamTable(default_param_specs(vehicle))
+    params.set("BARO_MEAN", mean)
+    with _imu_bench(vehicle, params) as (board, gcs, feeder):
+        sent_at: list[float] = []
+        for k in range(60):  # samples until 0.3 s, then the sensor stalls
+            t = k * 0.01 + 0.001
+            if k < 30 and k % 2 == 0:
+                feeder.publish([StaticPressure])
+            board.tick(t)
+            sent_at += [t for m in gcs.pump() if m.get_type() == "SCALED_PRESSURE"]
+        before, after = [t for t in sent_at if t < 0.31], [t for t in sent_at if t > 0.32]
+        assert len(before) >= 2
+        assert (after == []) if mean else (len(after) >= 2)
+
+
+def test_a_new_scaled_pressure_rate_restarts_the_pressure_mean(vehicle: VehicleDescription) -> None:
+    """SR0_PRESSURE 0, then 10 by PARAM_SET: the first mean covers the samples since it came back."""
+    with _imu_bench(vehicle, ParamTable(default_param_specs(vehicle))) as (board, gcs, feeder):
+        got: list[tuple[int, float]] = []
+        for k in range(80):
+            for at, rate in ((10, 0.0), (40, 10.0)):
+                if k == at:
+                    real32 = mavlink.MAV_PARAM_TYPE_REAL32
+                    gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"SR0_PRESSURE", rate, real32))
+            feeder.pressure_pa = 120_000.0 if 10 <= k < 40 else 110_000.0  # 120 kPa while off
+            if k % 2 == 0:
+                feeder.publish([StaticPressure])
+            board.tick(k * 0.01 + 0.001)
+            for m in gcs.pump():
+                if m.get_type() == "SCALED_PRESSURE":
+                    got.append((k, float(getattr(m, "press_abs")) * 100.0))  # noqa: B009
+        assert not [k for k, _ in got if 12 <= k < 40]  # off
+        after = [pa for k, pa in got if k >= 40]
+        assert len(after) >= 3
+        assert after == pytest.approx([110_000.0] * len(after), abs=1.0)  # none of the 120 kPa
+
+
 def test_a_new_scaled_imu_rate_restarts_the_acceleration_mean(vehicle: VehicleDescription) -> None:
     """The stream off and on again (SR0_RAW_SENS 0, then 20 by PARAM_SET): the first mean covers the
     samples since it came back, not the ones while it was off."""

@@ -277,6 +277,10 @@ def test_a_resent_pressure_does_not_weigh_in_the_scaled_pressure_mean(
     # the means move with the samples (not the newest held), so a double count would show
     assert len({p for _, p in plain}) == len(plain)
     assert _scaled_pressure_with(vehicle, tmp_path, 12) == plain
+    # each at its samples' mean plant time: sample k (every other step) is 101325 + 1000 k Pa at k x 10 ms
+    for stamp_ms, press_hpa in plain:
+        mean_k = (press_hpa * 100.0 - 101_325.0) / 1000.0
+        assert stamp_ms == pytest.approx(mean_k * STEP_US / 1000.0, abs=0.5), (stamp_ms, mean_k)
 
 
 def test_a_resent_sample_does_not_weigh_in_the_scaled_imu_mean(

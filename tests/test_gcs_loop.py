@@ -940,7 +940,8 @@ def test_lockstep_wait_sees_a_sample_recorded_before_it_began(tmp_path: Path) ->
         # an older board (no INS_ACC_MEAN / INS_RATE_HZ): SCALED_IMU taken as the newest sample
         ({"INS_ACC_MEAN": 0.0, "INS_RATE_HZ": 100.0}, {"accel_interval_mean": False, "accel_mean_of": 1.0}),
         # a board from before BARO_MEAN: SCALED_PRESSURE taken as the newest sample, the IMU mean kept
-        ({"BARO_MEAN": 0.0, "BARO_RATE_HZ": 50.0}, {"pressure_mean_of": 1.0, "accel_mean_of": 5.0}),
+        # (its BARO_RATE_HZ is not asked for: of no use without the mean, and no wait for a reply)
+        ({"BARO_MEAN": 0.0}, {"pressure_mean_of": 1.0, "accel_mean_of": 5.0}),
     ],
     ids=["imu", "pressure"],
 )
@@ -949,7 +950,8 @@ def test_a_board_without_the_decimation_parameters_is_taken_as_sending_point_sam
 ) -> None:
     """A warning and a logged event for each parameter missing, not a refusal; the estimator takes the
     stream as the newest sample with one sample's noise."""
-    with running_bench(vehicle, tmp_path, without_params=tuple(without)) as bench:
+    gone = (*without, "BARO_RATE_HZ") if "BARO_MEAN" in without else tuple(without)
+    with running_bench(vehicle, tmp_path, without_params=gone) as bench:
         result = run_gcs(options(bench, tmp_path, command_timeout_s=0.3, predict=False))
     assert result.exit_code == EXIT_OK, result.reason
     events = read_runlog(result.run_dir / RUNLOG_NAME).of_kind("event")
@@ -959,10 +961,13 @@ def test_a_board_without_the_decimation_parameters_is_taken_as_sending_point_sam
     assert {k: config[k] for k in estimator} == estimator
 
 
-def test_an_imu_stream_switched_off_by_param_is_refused_with_its_name(bench: Bench, tmp_path: Path) -> None:
-    result = run_gcs(options(bench, tmp_path, params={"SR0_RAW_SENS": 0.0}, predict=False))
+@pytest.mark.parametrize("stream", ["SR0_RAW_SENS", "SR0_PRESSURE"])
+def test_a_sensor_stream_switched_off_by_param_is_refused_with_its_name(
+    bench: Bench, tmp_path: Path, stream: str
+) -> None:
+    result = run_gcs(options(bench, tmp_path, params={stream: 0.0}, predict=False))
     assert result.exit_code != EXIT_OK
-    assert "SR0_RAW_SENS" in result.reason, result.reason
+    assert stream in result.reason, result.reason
 
 
 def test_an_unknown_controller_tuning_is_refused(tmp_path: Path) -> None:
