@@ -200,9 +200,10 @@ def test_depth_orientation_depth_holds_the_paper_band_for_the_last_quarter_of_20
     """Paper IV-A-2's 2 % depth band, held for the final quarter of the 20 s lockstep run, on the truth,
     with every seed 0-4: one seed holding it by half a second is no steady state of the system.
 
-    Held from 6.35 / 4.2 / 4.15 / 4.35 / 4.4 s (seeds 5-9: 4.55 / 4.1 / 4.35 / 4.45 / 5.5 s; 2026-12-25,
-    with the board's pressure mean, BARO_MEAN) with oat-gcs's estimated-state tuning (the ESC lag in the
-    inner model, wrench-move weight 0.5: controller.toml's [estimated_state]); before the pressure mean
+    Held from 6.4 / 4.25 / 7.95 / 4.35 / 4.6 s (seeds 5-9: never / 4.15 / 4.1 / 4.45 / 5.55 s, seed 5 out
+    at 18.6 s for 0.1 s; 2026-12-25, with the board's pressure mean, BARO_MEAN) with oat-gcs's
+    estimated-state tuning (the ESC lag in the inner model, wrench-move weight 0.5: controller.toml's
+    [estimated_state]); before the pressure mean
     14.25 / 9.85 / 4.6 / 9.4 / 4.5 s (5-9: 4.65 / 4.25 / 4.7 / 13.7 / 5.25 s), and with the true-state
     tuning over the wire 14.5 / 18.15 / 19.5 / 17.95 / 11.45 s, 3 of 10 seeds (docs/controller.md,
     "Tuning for the estimated state"). Over the paper's 40 s: the test below."""
@@ -233,7 +234,7 @@ def test_depth_orientation_depth_settles_in_the_paper_band_over_the_paper_40_s(
 ) -> None:
     """The same 2 % band, held for the final quarter (10 s) of the paper's 40 s run, every seed 0-4.
 
-    Held from 6.35 / 4.2 / 4.15 / 4.35 / 4.4 s (seeds 5-9: 4.55 / 4.1 / 4.35 / 29.15 / 5.5 s; 2026-12-25)
+    Held from 6.4 / 4.25 / 7.95 / 4.35 / 27.55 s (seeds 5-9: 18.7 / 4.15 / 4.1 / 4.45 / 29.25 s; 2026-12-25)
     since the board sends the mean of the pressure samples of each SCALED_PRESSURE period (BARO_MEAN,
     docs/firmware.md "Pressure decimation"). With the newest sample alone, as before, the band was held
     for the final quarter in 5 of 10 seeds (37.5 / 29.85 / 4.6 / 39.85 / 4.5 / 31.15 / 34.05 / 36.45 /
