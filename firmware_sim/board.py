@@ -206,9 +206,9 @@ class SensorState:
     pressure_sum_pa: float = 0.0
     pressure_t_sum_s: float = 0.0
     pressure_count: int = 0
-    #: lockstep: this step's pressure (value, time), summed when the IMU sample closing the step is a
-    #: new one, dropped when it is a resend (the plant resends the whole step: counted once)
-    pressure_pending: tuple[float, float] | None = None
+    #: lockstep: this step's pressure (Pa), summed at the step's time when the IMU sample closing the
+    #: step is a new one, dropped when it is a resend (the plant resends the whole step: counted once)
+    pressure_pending: float | None = None
 
     def add_pressure(self, pressure_pa: float, t_s: float) -> None:
         self.pressure_sum_pa += pressure_pa
@@ -642,7 +642,8 @@ class Board:
                     self._send(heartbeat(False, active, False))
                     next_beat = now + 1.0 / HEARTBEAT_RATE_HZ
                 if now >= next_stream:
-                    self._send(self._build_held_scaled_pressure(hold_t_s) + self._build_scaled_imu(hold_t_s))
+                    sample = self._build_newest_scaled_pressure(hold_t_s) + self._build_scaled_imu(hold_t_s)
+                    self._send(sample)
                     next_stream = now + stream_period
                 self._task_params_out(now)
                 try:
@@ -808,7 +809,7 @@ class Board:
                 s.accel_last_usec = msg.timestamp_usec
                 if s.pressure_pending is not None:  # lockstep: the step's pressure, once, at the step's
                     # plant time (the board's clock still reads the step before while it takes the step in)
-                    s.add_pressure(s.pressure_pending[0], msg.timestamp_usec * 1e-6)
+                    s.add_pressure(s.pressure_pending, msg.timestamp_usec * 1e-6)
                 acc = s.accel_sum_m_s2
                 a = msg.accel_m_s2
                 acc[0] += a[0]
@@ -829,7 +830,7 @@ class Board:
             if self.lockstep is None:
                 s.add_pressure(p, now_s)
             else:
-                s.pressure_pending = (p, now_s)
+                s.pressure_pending = p
             self.safety.note_pressure(now_s)
             return True
         if isinstance(msg, StaticTemperature):
@@ -948,14 +949,14 @@ class Board:
             s.restart_pressure_mean()
             stamp_ms = min(round(t_s * 1000.0), int(now_s * 1000.0))
             return [scaled_pressure(stamp_ms, pressure_pa, s.temperature_k)]
-        s.restart_pressure_mean()
-        return [scaled_pressure(int(now_s * 1000.0), s.pressure_pa, s.temperature_k)]
+        return self._build_newest_scaled_pressure(now_s)
 
-    def _build_held_scaled_pressure(self, hold_t_s: float) -> list[Message]:
-        """Lockstep, holding the first sample: that sample's pressure, at its time, every time."""
+    def _build_newest_scaled_pressure(self, t_s: float) -> list[Message]:
+        """The newest pressure sample stamped ``t_s`` (and no mean over it): without BARO_MEAN, and in
+        lockstep while the first sample is held (that sample, at its time, every time)."""
         s = self.sensors
         s.restart_pressure_mean()
-        return [scaled_pressure(int(hold_t_s * 1000.0), s.pressure_pa, s.temperature_k)]
+        return [scaled_pressure(int(t_s * 1000.0), s.pressure_pa, s.temperature_k)]
 
     def _build_sys_status(self, now_s: float) -> list[Message]:
         # the counters it needs, not the whole ``stats`` snapshot (per-task tuples and all)

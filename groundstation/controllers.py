@@ -316,7 +316,8 @@ def _increment_kernel(
 
     Wang's state increment of the outer model with a moving ``Gamma1 = J dT``: with
     ``eta_k - eta_{k-1} = J_{k-1} u_{k-1} dT`` the increment the held input gives next is
-    ``J_k u_{k-1} dT``. J is block-diagonal (rotation, angular map), each block solved here.
+    ``J_k u_{k-1} dT``. J is block-diagonal (rotation, angular map), each block solved here; with the
+    angular map singular ``dx_s`` is left as it came (the velocity form's).
     """
     two_pi = 2.0 * math.pi
     j_now = np.zeros((6, 6))
@@ -335,7 +336,13 @@ def _increment_kernel(
         for k in range(3):
             acc += j_prev[k, i] * deta[k]
         body[i] = acc
-    body[3:] = np.linalg.solve(np.ascontiguousarray(j_prev[3:, 3:]), np.ascontiguousarray(deta[3:]))
+    lu = np.ascontiguousarray(j_prev[3:, 3:])
+    perm = np.arange(3)
+    if not _lu_factor_kernel(lu, perm):
+        return  # the angular map singular (pitch at +-90 deg): the velocity form's dx_s stays
+    ang = np.empty(3)
+    _lu_solve_kernel(lu, perm, np.ascontiguousarray(deta[3:]), ang)
+    body[3:] = ang
     for a in range(idx.shape[0]):
         i = idx[a]
         acc = 0.0

@@ -329,21 +329,32 @@ def test_reference_feedforward_removes_the_move_blocking_lag_on_a_sine(
     assert late_rmse[True] < 0.9 * late_rmse[False], late_rmse
 
 
-def _surge_sine_late_rmse(ctrl: CascadeMPC, phi: np.ndarray, gamma: np.ndarray, trapezoid: bool) -> float:
-    """Late RMSE (10-20 s, m) of surge tracking 0.3 sin(2 pi t / 20) m on the linear model (phi, gamma)."""
+def _surge_sine(
+    ctrl: CascadeMPC, phi: np.ndarray, gamma: np.ndarray, trapezoid: bool, steps: int = 400
+) -> tuple[list[float], list[float]]:
+    """Surge tracking 0.3 sin(2 pi t / 20) m on the linear model (phi, gamma) from rest: the tracking
+    errors (m) and surge wrenches (N) of each step; the position by the period's first velocity or,
+    ``trapezoid``, the mean of its two (like the real plant's continuous kinematics)."""
     eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
     ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
-    errors = []
-    for k in range(400):
+    errors, wrenches = [], []
+    for k in range(steps):
         t = k * ctrl.dt_s
         ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
         ref = np.zeros((ts.size, 6))
         ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
         out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
         errors.append(eta[0] - ref[0, 0])
+        wrenches.append(float(out.wrench[0]))
         nu_next = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
         eta[0] += ctrl.dt_s * (0.5 * (nu[0] + nu_next) if trapezoid else nu[0])
         nu[0] = nu_next
+    return errors, wrenches
+
+
+def _surge_sine_late_rmse(ctrl: CascadeMPC, phi: np.ndarray, gamma: np.ndarray, trapezoid: bool) -> float:
+    """Late RMSE (10-20 s, m) of :func:`_surge_sine`."""
+    errors, _ = _surge_sine(ctrl, phi, gamma, trapezoid)
     return float(np.sqrt(np.mean(np.square(errors[200:]))))
 
 
@@ -385,20 +396,7 @@ def test_increment_free_response_is_the_mpc_where_j_is_constant(
         assert isinstance(ctrl, CascadeMPC)
         ctrl.adaptive = False
         phi, gamma = inner_model(vehicle, ctrl.dt_s, (0,))
-        eta, nu = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.zeros(6)
-        ctrl.reset(VehicleState(0.0, eta.copy(), nu.copy()))
-        seq = []
-        for k in range(60):
-            t = k * ctrl.dt_s
-            ts = np.asarray(t + ctrl.dt_s * np.arange(ctrl.horizon + 1), dtype=np.float64)
-            ref = np.zeros((ts.size, 6))
-            ref[:, 0], ref[:, 2] = 0.3 * np.sin(2.0 * math.pi * ts / 20.0), 1.0
-            out = ctrl.step(VehicleState(t, eta.copy(), nu.copy()), ReferenceWindow(ts, ref))
-            seq.append(out.wrench[0])
-            nu_next = float(phi[0, 0] * nu[0] + gamma[0, 0] * out.wrench[0])
-            eta[0] += ctrl.dt_s * 0.5 * (nu[0] + nu_next)
-            nu[0] = nu_next
-        wrenches.append(seq)
+        wrenches.append(_surge_sine(ctrl, phi, gamma, trapezoid=True, steps=60)[1])
     np.testing.assert_allclose(wrenches[0], wrenches[1], atol=1e-6)
 
 
