@@ -45,7 +45,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np
 
-from hil.launcher import SplitSystem, UpConfig, run_up
+from hil.launcher import SplitSystem, UpConfig, cpu_plan, run_up, usable_cpus
 from hil.vlink import DirectPty, Impairments, VirtualNullModem
 
 # DroneCAN data type ids (uavcan DSDL defaults): uavcan.equipment.ahrs.RawIMU = 1003,
@@ -302,9 +302,17 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
     """Plant and board in lockstep over a pty bus, no GCS: wall time per IMU step.
 
     The bus as ``oat-hil up`` makes it (one pty pair used directly: the plant on the master it
-    inherits, the board on the slave) or, with ``relay``, through a vlink relay (two pairs).
+    inherits, the board on the slave) or, with ``relay``, through a vlink relay (two pairs). Both
+    on the CPU ``oat-hil up`` gives them in lockstep (``hil.launcher.cpu_plan``), when it pins.
     """
     import subprocess
+
+    plan = cpu_plan(True, "auto", usable_cpus())
+    pinned = set(plan["plant"]) if plan is not None else None
+
+    def pin() -> None:  # (in the child, before exec)
+        if pinned is not None:
+            os.sched_setaffinity(0, pinned)
 
     direct = None if relay else DirectPty().start()
     bus = VirtualNullModem(Impairments(baud=0)).start() if relay else None
@@ -320,12 +328,12 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
     plant = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "plant", "--can", plant_can, "--lockstep",
          "--duration", str(duration_s), "--log", str(truth), "--json"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, pass_fds=fds,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, pass_fds=fds, preexec_fn=pin,
     )  # fmt: skip
     board = subprocess.Popen(
         [sys.executable, "-m", "firmware_sim.cli", "--link", radio.path_b, "--baud", "115200",
          "--can", board_can, "--lockstep", "--lockstep-no-hold", "--no-signing"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, preexec_fn=pin,
     )  # fmt: skip
     n_steps = round(duration_s * 100)
     first, last = n_steps // 10, n_steps - n_steps // 10  # leave out start-up and the end
@@ -369,6 +377,7 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
         "wall_s": wall,
         "ms_per_imu_step": wall / steps * 1e3,
         "realtime_factor": steps * 0.01 / wall,
+        "cpus": sorted(pinned) if pinned is not None else None,
     }
 
 
@@ -414,11 +423,15 @@ class _ChildCpu:
                 self.cpu_s[role] = (int(stat[11]) + int(stat[12])) / self._tick
 
 
-def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> dict[str, Any]:
+def lockstep_rtf(
+    duration_s: float, work: Path, compare_relays: bool = True, compare_pinning: bool = True
+) -> dict[str, Any]:
     """The split system in lockstep (115200 baud, no pacing) against the offline runner.
 
     ``compare_relays``: the same run again with both links through vlink relays (as before the
     direct pty pairs), and the floor likewise, for the ratio of the two in the same session.
+    ``compare_pinning``: the same run again with ``cpu_pinning="off"`` (the scheduler's choice,
+    as before the pinning), for the ratio of the two in the same session.
     """
     from groundstation.missions import load_mission
     from hil.runner import RunOptions, run_mission
@@ -454,6 +467,8 @@ def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> 
         "split_over_offline": (rtf / offline_rtf) if rtf else None,
         "ms_per_imu_step": (mission_wall / (duration_s * 100) * 1e3) if mission_wall else None,
         "gcs_time": gcs,
+        "cpu_pinning": s.get("cpu_pinning"),
+        **(_unpinned(duration_s, work, rtf, s.get("rmse")) if compare_pinning else {}),
         # whole processes, start-up and the held first sample included (not only the mission)
         "cpu_s_by_process": {k: round(v, 2) for k, v in cpu.cpu_s.items()},
         "without_gcs": lockstep_floor(min(duration_s, 20.0), work),
@@ -466,23 +481,41 @@ def lockstep_rtf(duration_s: float, work: Path, compare_relays: bool = True) -> 
     }
 
 
+def _lockstep_variant(
+    duration_s: float, work: Path, name: str, **changes: Any
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The lockstep run again with ``changes`` to its UpConfig: (its summary, the figures compared)."""
+    s = run_up(UpConfig(log_dir=work / f"lockstep-{name}", mission="depth-orientation", duration_s=duration_s,
+                        lockstep=True, pacing=False, baud=115200, plot=False,
+                        timeout_s=duration_s * 20 + 120, **changes))  # fmt: skip
+    return s, {
+        "error": s.get("error"),
+        "exit_codes": s.get("exit_codes"),
+        "mission_wall_s": s.get("mission_wall_s"),
+        "mission_realtime_factor": s.get("mission_realtime_factor"),
+        "gcs_time": _gcs_time(s.get("gcs_run_dir")),
+    }
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a and b else None
+
+
+def _unpinned(duration_s: float, work: Path, pinned_rtf: float | None, pinned_rmse: Any) -> dict[str, Any]:
+    """The lockstep run with the children left to the scheduler (``UpConfig.cpu_pinning`` "off")."""
+    s, out = _lockstep_variant(duration_s, work, "unpinned", cpu_pinning="off")
+    out["pinned_over_unpinned"] = _ratio(pinned_rtf, out["mission_realtime_factor"])
+    # lockstep is deterministic: where the processes run must not change a digit
+    out["same_rmse_as_pinned"] = s.get("rmse") == pinned_rmse
+    return {"unpinned": out}
+
+
 def _relayed(duration_s: float, work: Path, direct_rtf: float | None) -> dict[str, Any]:
     """The lockstep run and the floor with both links relayed (``UpConfig.relay_links``)."""
-    s = run_up(UpConfig(log_dir=work / "lockstep-relayed", mission="depth-orientation", duration_s=duration_s,
-                        lockstep=True, pacing=False, baud=115200, plot=False, relay_links=True,
-                        timeout_s=duration_s * 20 + 120))  # fmt: skip
-    rtf = s.get("mission_realtime_factor")
-    return {
-        "relayed_links": {
-            "error": s.get("error"),
-            "exit_codes": s.get("exit_codes"),
-            "mission_wall_s": s.get("mission_wall_s"),
-            "mission_realtime_factor": rtf,
-            "direct_over_relayed": (direct_rtf / rtf) if direct_rtf and rtf else None,
-            "gcs_time": _gcs_time(s.get("gcs_run_dir")),
-            "without_gcs": lockstep_floor(min(duration_s, 20.0), work, relay=True),
-        }
-    }
+    _, out = _lockstep_variant(duration_s, work, "relayed", relay_links=True)
+    out["direct_over_relayed"] = _ratio(direct_rtf, out["mission_realtime_factor"])
+    out["without_gcs"] = lockstep_floor(min(duration_s, 20.0), work, relay=True)
+    return {"relayed_links": out}
 
 
 def main() -> int:
@@ -495,12 +528,15 @@ def main() -> int:
     p.add_argument("--only", choices=("lockstep", "realtime"), default=None, help="run one figure only")
     p.add_argument("--no-relay-comparison", action="store_true",
                    help="skip the lockstep run with relayed links (the baseline of the direct pty pairs)")
+    p.add_argument("--no-pinning-comparison", action="store_true",
+                   help="skip the lockstep run with the processes unpinned (the baseline of the CPU pinning)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-fil-") as tmp:
         work = Path(tmp)
         result: dict[str, Any] = {"load_average": os.getloadavg()}
         if args.only in (None, "lockstep"):
-            result["lockstep"] = lockstep_rtf(args.lockstep_s, work, not args.no_relay_comparison)
+            result["lockstep"] = lockstep_rtf(args.lockstep_s, work, not args.no_relay_comparison,
+                                              not args.no_pinning_comparison)
         if args.only in (None, "realtime"):
             result["realtime_latency"] = realtime_latency(args.realtime_s, args.baud, work)
     if args.json:

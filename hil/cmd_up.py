@@ -64,6 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="relay the bus (and a clean radio) through vlink null-modems instead of direct pty pairs",
     )
     parser.add_argument(
+        "--cpu-pinning",
+        choices=("auto", "off"),  # = hil.launcher.CPU_PINNING_MODES
+        default="auto",
+        help="auto (default): in lockstep, with two or more CPUs, oat-gcs on one CPU and the plant and "
+        "oat-firmware on another (the chain runs faster on warm caches); off: the scheduler's choice. "
+        "Real-time runs are never pinned",
+    )
+    parser.add_argument(
         "--gcs-arg",
         action="append",
         default=[],
@@ -106,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         plot=not args.no_plot,
         relay_links=args.relay_links,
+        cpu_pinning=args.cpu_pinning,
         gcs_args=tuple(args.gcs_arg),
     )
     check_run_inputs(config)  # refused before the banner (run_up checks again: the API's callers)

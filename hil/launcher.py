@@ -58,14 +58,17 @@ from protocol.errors import OatError
 from protocol.scenario import load_scenario
 
 __all__ = [
+    "CPU_PINNING_MODES",
     "LauncherError",
     "Progress",
     "RunLogTail",
     "SplitSystem",
     "UpConfig",
     "check_run_inputs",
+    "cpu_plan",
     "gcs_supports_lockstep",
     "run_up",
+    "usable_cpus",
 ]
 
 _log = logging.getLogger(__name__)
@@ -125,6 +128,10 @@ class UpConfig:
     # Relay the clean links (the bus; the radio when unimpaired and unpaced) through vlink's
     # null-modems (two pty pairs and a relay thread) instead of using one pty pair directly.
     relay_links: bool = False
+    #: "auto": in lockstep on a machine with two or more usable CPUs, oat-gcs on one CPU and the
+    #: plant and oat-firmware on another (:func:`cpu_plan`); "off": the scheduler's choice.
+    #: Real-time runs are never pinned.
+    cpu_pinning: str = "auto"
     gcs_args: tuple[str, ...] = ()
     firmware_args: tuple[str, ...] = ()
     plant_args: tuple[str, ...] = ()
@@ -139,6 +146,10 @@ class UpConfig:
             raise LauncherError(f"grace_s must be > 0, got {self.grace_s}")
         if self.timeout_s is not None and not self.timeout_s > 0.0:
             raise LauncherError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.cpu_pinning not in CPU_PINNING_MODES:
+            raise LauncherError(
+                f"--cpu-pinning must be one of {', '.join(CPU_PINNING_MODES)}, got {self.cpu_pinning!r}"
+            )
         if self.impaired_direction not in IMPAIRED_DIRECTIONS:
             raise LauncherError(
                 f"--impair must be one of {', '.join(IMPAIRED_DIRECTIONS)}, got {self.impaired_direction!r}"
@@ -169,6 +180,37 @@ class UpConfig:
 
 #: ``UpConfig.impaired_direction`` (``oat-hil up --impair``)
 IMPAIRED_DIRECTIONS = ("both", "uplink", "downlink")
+#: ``UpConfig.cpu_pinning`` (``oat-hil up --cpu-pinning``)
+CPU_PINNING_MODES = ("auto", "off")
+
+
+def usable_cpus() -> tuple[int, ...]:
+    """The CPUs this process may run on, in order (empty where the OS cannot say or pin)."""
+    getter = getattr(os, "sched_getaffinity", None)
+    if getter is None or not hasattr(os, "sched_setaffinity"):
+        return ()
+    return tuple(sorted(getter(0)))
+
+
+def cpu_plan(lockstep: bool, mode: str, cpus: tuple[int, ...]) -> dict[str, tuple[int, ...]] | None:
+    """Which CPUs each child may run on (None: unpinned).
+
+    Lockstep is one chain: the plant steps, the board answers it, on control ticks the GCS
+    answers the board, and nothing runs in parallel with it for long (the three processes'
+    CPU time added up to the mission's wall time, 1.07 cores of 2). Left to the scheduler, the
+    three migrate over both CPUs and each wakes on caches the others filled: one FF-AMPC step
+    took 130 us back to back but 400-580 us after a 3 ms pause, what it took inside oat-gcs.
+    With oat-gcs on one CPU and the plant and the board, which hand over to each other every
+    10 ms step, on the other, the 40 s depth-orientation mission ran at 9.26-9.72x real time
+    against 7.0-8.45x unpinned, the same three processes alternated (2-core machine, 2026-12-25;
+    the board beside the GCS instead: 7.28-8.43x). ``python -m benchmarks.fil --only lockstep``
+    measures both in one run. A machine with more CPUs uses the first two it offers us (only
+    two were measured). Real time is never pinned: there the plant and the board run on their
+    own clocks at once, and one CPU for both would make each wait for the other.
+    """
+    if not lockstep or mode == "off" or len(cpus) < 2:
+        return None
+    return {"gcs": (cpus[0],), "plant": (cpus[1],), "firmware": (cpus[1],)}
 
 
 @dataclass(frozen=True)
@@ -332,6 +374,8 @@ class SplitSystem:
         self.radio_pty: DirectPty | None = None
         self.camera_port: int | None = None
         self.children: dict[str, _Child] = {}
+        #: the children's CPUs (``UpConfig.cpu_pinning``); None: unpinned
+        self.cpu_plan = cpu_plan(config.lockstep, config.cpu_pinning, usable_cpus())
         self.started_wall_s: float | None = None
         self.stopped_wall_s: float | None = None
         self._stopped = False
@@ -448,10 +492,11 @@ class SplitSystem:
         out = out_path.open("wb")
         err = err_path.open("wb")
         env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+        cpus = (self.cpu_plan or {}).get(name)
         try:
             proc = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True,
-                pass_fds=self._inherited_fds(name), preexec_fn=_end_with_launcher(os.getpid()),
+                pass_fds=self._inherited_fds(name), preexec_fn=_child_setup(os.getpid(), cpus),
             )
         except OSError as e:
             out.close()
@@ -711,6 +756,7 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
         "gcs_exit_code": gcs_code,
         "gcs_reason": gcs.get("reason"),
         "error": error,
+        "cpu_pinning": {n: list(cpus) for n, cpus in system.cpu_plan.items()} if system.cpu_plan else None,
     }
     durations = gcs.get("durations") or {}
     summary["mission_sim_s"] = durations.get("run_s")
@@ -758,6 +804,23 @@ def _prctl() -> Callable[..., int] | None:
 
 _PRCTL = _prctl()
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _child_setup(launcher_pid: int, cpus: tuple[int, ...] | None) -> Callable[[], None] | None:
+    """The child's ``preexec_fn``: :func:`_end_with_launcher`'s, then its CPUs (``cpus``, when pinned).
+
+    Set before exec, so every thread the child starts inherits them."""
+    end = _end_with_launcher(launcher_pid)
+    if cpus is None:
+        return end
+    wanted = set(cpus)
+
+    def preexec() -> None:  # (in the child, between fork and exec)
+        if end is not None:
+            end()
+        os.sched_setaffinity(0, wanted)
+
+    return preexec
 
 
 def _end_with_launcher(launcher_pid: int) -> Callable[[], None] | None:

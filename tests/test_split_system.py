@@ -28,11 +28,14 @@ from groundstation.missions import load_mission
 from hil.launcher import (
     PAPER_BANDS,
     RUNLOG_NAME,
+    LauncherError,
     RunLogTail,
     SplitSystem,
     UpConfig,
+    cpu_plan,
     gcs_supports_lockstep,
     run_up,
+    usable_cpus,
 )
 from protocol.vehicle import load_vehicle
 
@@ -275,6 +278,32 @@ def _wait_mission(system: SplitSystem, controls: int, timeout_s: float = 90.0) -
     return counter
 
 
+def test_cpu_plan_pins_lockstep_only_with_two_cpus() -> None:
+    """Lockstep on >= 2 CPUs: the GCS on the first, the plant and the board together on the second."""
+    assert cpu_plan(True, "auto", (0, 1)) == {"gcs": (0,), "plant": (1,), "firmware": (1,)}
+    assert cpu_plan(True, "auto", (2, 5, 7)) == {"gcs": (2,), "plant": (5,), "firmware": (5,)}
+    assert cpu_plan(True, "auto", (3,)) is None  # one CPU: nothing to separate
+    assert cpu_plan(True, "auto", ()) is None  # the OS cannot pin
+    assert cpu_plan(True, "off", (0, 1)) is None
+    assert cpu_plan(False, "auto", (0, 1)) is None  # real time: the plant and the board run at once
+    with pytest.raises(LauncherError, match="--cpu-pinning must be one of auto, off"):
+        UpConfig(log_dir=Path("unused"), cpu_pinning="on")
+
+
+@pytest.mark.skipif(len(usable_cpus()) < 2, reason="needs two CPUs to pin")
+@pytest.mark.skipif(not gcs_supports_lockstep(), reason="oat-gcs has no --lockstep")
+def test_lockstep_children_run_on_their_planned_cpus(tmp_path: Path) -> None:
+    """The running processes (and every thread they started) have the plan's CPUs, not only the summary."""
+    with SplitSystem(_config(tmp_path, lockstep=True, pacing=False, baud=115200, duration_s=5.0)) as system:
+        _wait_mission(system, controls=5)
+        plan = system.cpu_plan
+        assert plan is not None
+        for name, cpus in plan.items():
+            pid = system.pid(name)
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                assert os.sched_getaffinity(int(tid)) == set(cpus), (name, tid)
+
+
 def test_killing_the_gcs_makes_the_board_fail_safe_within_1_5_s(tmp_path: Path) -> None:
     with SplitSystem(_config(tmp_path)) as system:
         _wait_mission(system, controls=30)  # 1.5 s into the mission: thrusters working
@@ -401,14 +430,19 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
 @pytest.mark.skipif(not gcs_supports_lockstep(), reason="oat-gcs has no --lockstep")
 def test_lockstep_same_seed_same_summary(tmp_path: Path) -> None:
     """Issue 6 item 4: same mission and seed in lockstep -> the same summary numbers to 1e-9."""
+    # the second run unpinned: where the processes run (hil.launcher.cpu_plan) must not change a digit
     runs = [
         run_up(UpConfig(log_dir=tmp_path / f"r{i}", mission="depth-orientation", duration_s=3.0,
-                        lockstep=True, pacing=False, baud=115200, plot=False, timeout_s=120.0, seed=7))
-        for i in range(2)
+                        lockstep=True, pacing=False, baud=115200, plot=False, timeout_s=120.0, seed=7,
+                        cpu_pinning=pinning))
+        for i, pinning in enumerate(("auto", "off"))
     ]  # fmt: skip
     for s in runs:
         assert s["error"] is None and s["gcs_exit_code"] == 0, (s.get("error"), s.get("gcs_reason"))
     a, b = runs
+    plan = cpu_plan(True, "auto", usable_cpus())
+    assert a["cpu_pinning"] == ({n: list(c) for n, c in plan.items()} if plan else None)
+    assert b["cpu_pinning"] is None
     # the mission starts at plant time 0 in both (the board held the first sample until armed)
     assert a["truth"]["time_offset_s"] == b["truth"]["time_offset_s"] == pytest.approx(0.0, abs=1e-9)
     assert a["mission_sim_s"] == pytest.approx(b["mission_sim_s"], abs=1e-9)
