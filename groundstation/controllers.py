@@ -431,6 +431,18 @@ def _inner_feedforward_kernel(
     return 0
 
 
+def _inner_sustained_gain(phi: FloatArray, gamma: FloatArray, d: int, thrust_lag: bool) -> FloatArray:
+    """The inner model's velocity gain to a sustained wrench increment (the feedforward's ``G``).
+
+    Without the lag state, ``Gamma_v``. With it (``x = [v; f]``, ``f' = a f + (1 - a) u``), an increment
+    ``w`` held in steady state moves ``f`` by ``w`` as well, so the velocity's increment takes
+    ``(Gamma_v + Phi_vf) w``: the wrench reaches the velocity through the lag (``Gamma_v`` is zero
+    there when the wrench acts only through ``f``).
+    """
+    g = gamma[:d, :] + phi[:d, d:] if thrust_lag else gamma[:d, :]
+    return np.ascontiguousarray(g)
+
+
 @numba.njit(cache=True)
 def _regressor_kernel(
     applied: FloatArray,
@@ -1051,8 +1063,7 @@ class CascadeMPC:
             # velocity increments (the outer loop's reference feedforward, one loop down)
             # (the model the inner QP is condensed with: set_model may have kept an older one)
             phi_q, gamma_q = self.inner.model
-            g_ss = gamma_q[:d, :] + phi_q[:d, d:] if self.thrust_lag else gamma_q[:d, :]
-            g_ss = np.ascontiguousarray(g_ss)
+            g_ss = _inner_sustained_gain(phi_q, gamma_q, d, self.thrust_lag)
             if _inner_feedforward_kernel(feedforward[0], phi_q, gamma_q, g_ss, self._y_ff) == 0:
                 ref_in = ref_in - self._y_ff
             else:

@@ -382,6 +382,40 @@ def test_inner_reference_feedforward_removes_the_inner_move_blocking_lag(
     assert late[True] < 0.7 * late[False], late
 
 
+def test_inner_feedforward_with_the_thrust_lag_follows_a_velocity_ramp_through_the_lag() -> None:
+    """[inner] thrust_lag with the inner feedforward: the wrench reaches the velocity only through the
+    lag state f (f' = a f + (1 - a) u, v' = p v + q f), so the model's gain to a sustained increment is
+    Gamma_v + Phi_vf = q, not Gamma_v = 0. The increments it computes keep the model on a velocity
+    ramp's own increments once the first two moves (the QP's) have passed; with Gamma_v alone the
+    gain is singular and the feedforward is given up (status 2)."""
+    from groundstation.controllers import _inner_feedforward_kernel, _inner_sustained_gain
+
+    a, p, q = 0.6, 0.9, 0.05  # lag pole, velocity pole, lag -> velocity (2 DOF, the same on both)
+    d = 2
+    phi = np.zeros((2 * d, 2 * d))
+    gamma = np.zeros((2 * d, d))
+    for i in range(d):
+        phi[i, i], phi[i, d + i], phi[d + i, d + i] = p, q, a
+        gamma[d + i, i] = 1.0 - a
+    n = 120  # long enough for the transient of the two moves left to the QP (poles 0.9, 0.6) to die
+    slope = np.array([0.01, -0.004])  # scaled velocity per step
+    v_ref = np.arange(n)[:, None] * slope[None, :]
+    y_ff = np.zeros((n, d))
+    g_ss = _inner_sustained_gain(phi, gamma, d, thrust_lag=True)  # what CascadeMPC.step gives the kernel
+    np.testing.assert_array_equal(g_ss, q * np.eye(d))
+    np.testing.assert_array_equal(_inner_sustained_gain(phi, gamma, d, thrust_lag=False), np.zeros((d, d)))
+    assert _inner_feedforward_kernel(v_ref, phi, gamma, g_ss, y_ff) == 0
+    # the model's velocity increments settle on the ramp's
+    np.testing.assert_allclose(np.diff(y_ff, axis=0)[-5:], np.tile(slope, (5, 1)), rtol=1e-3)
+    # a gain off by the lag's term (Gamma_v + Phi_vf scaled) follows another slope
+    y_off = np.zeros((n, d))
+    assert _inner_feedforward_kernel(v_ref, phi, gamma, np.ascontiguousarray(1.2 * g_ss), y_off) == 0
+    assert abs(np.diff(y_off, axis=0)[-1, 0] - slope[0]) > 0.1 * slope[0]
+    y_bad = np.zeros((n, d))
+    g_no_lag = _inner_sustained_gain(phi, gamma, d, thrust_lag=False)
+    assert _inner_feedforward_kernel(v_ref, phi, gamma, g_no_lag, y_bad) == 2
+
+
 @pytest.mark.parametrize("form", ["increment", "trapezoid"])
 def test_increment_free_response_is_the_mpc_where_j_is_constant(
     vehicle: VehicleDescription, config: ControllerConfig, form: str
