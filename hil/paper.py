@@ -12,6 +12,7 @@ The paper's numbers below are copied from ``shared/paper/oat-auv-paper.tex``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -96,6 +97,8 @@ class PaperRuns:
     sine_seed_rmse: dict[str, list[float]] = field(default_factory=dict)
     #: the disturbance sweep of the sine task: one dict per (period, size) cell, see run_paper
     sweep: list[dict[str, Any]] = field(default_factory=list)
+    #: the sine task's disturbance calibrated on the paper's MPC x4.8: one dict per period, see run_paper
+    calibrated: list[dict[str, Any]] = field(default_factory=list)
 
 
 SCENARIOS: tuple[tuple[str, str, bool], ...] = (
@@ -121,6 +124,21 @@ SWEEP_FORCE_FRACTIONS: tuple[float, ...] = (0.4, 0.8, 1.2)
 #: Seeds (disturbance phases) per sweep cell: seed, seed + 1, ...
 SWEEP_SEEDS = 3
 
+#: The sine task's disturbance calibrated on the one number the paper gives about its effect: with
+#: it "the RMSE for the MPC increased by 4.8 times compared to the undisturbed case" ([paper] IV-A-1).
+#: Per sweep period, the surge force (x the surge bound) at which the MPC baseline's disturbed RMSE,
+#: mean over CALIBRATION_SEEDS seeds, is that multiple of its disturbance-free RMSE, by bisection in
+#: CALIBRATION_BRACKET to CALIBRATION_TOL (FF-AMPC plays no part in it); then every controller on
+#: CALIBRATED_SEEDS seeds at that force. Measured 2026-12-25 (a helper's study, 10 seeds, and the
+#: same at 0.9 x and 1.1 x the force): the ratio is not smooth in the force at the 1e-4 level (the
+#: bisection ends on a jump; a line through a +-3 % scan crosses 4.8 within 1-1.5 % of it), so the
+#: fraction is good to about 1-2 %, which is why the tolerance is no finer.
+CALIBRATION_TARGET_X = 4.8
+CALIBRATION_BRACKET: tuple[float, float] = (0.1, 2.0)
+CALIBRATION_TOL = 0.005
+CALIBRATION_SEEDS = 3
+CALIBRATED_SEEDS = 5
+
 
 def run_paper(
     seed: int = 0,
@@ -130,6 +148,7 @@ def run_paper(
     vehicle: VehicleDescription | None = None,
     sine_seeds: int = 5,
     sweep: bool = True,
+    calibrate: bool = True,
 ) -> PaperRuns:
     """Run the paper's scenarios with each controller; ``duration_s`` overrides every duration.
 
@@ -155,7 +174,10 @@ def run_paper(
             rmses.append(float(res.metrics["rmse"]["x"]))
         out.sine_seed_rmse[c] = rmses
     if sweep:
-        out.sweep = _run_sweep(sine, veh, seed, duration_s, controllers)
+        out.sweep = _run_sweep(sine, veh, seed, duration_s, controllers, progress)
+    if calibrate and "mpc" in controllers:
+        free_mpc = float(out.runs[("sine-free", "mpc")].metrics["rmse"]["x"])
+        out.calibrated = _run_calibrated(sine, veh, seed, duration_s, controllers, free_mpc, progress)
     if COMPOSITE_CONTROLLER in controllers:
         for name in COMPOSITES:
             mission = out.missions.setdefault(name, load_mission(name))
@@ -192,9 +214,11 @@ def _run_sweep(
     seed: int,
     duration_s: float | None,
     controllers: Sequence[str],
+    progress: Callable[[str, float], None] | None = None,
 ) -> list[dict[str, Any]]:
     bound = float(attainable_box(vehicle, (0,))[0])
     cells: list[dict[str, Any]] = []
+    total = len(SWEEP_PERIODS_S) * len(SWEEP_FORCE_FRACTIONS)
     for period in SWEEP_PERIODS_S:
         for frac in SWEEP_FORCE_FRACTIONS:
             mission = sweep_mission(sine, vehicle, period, frac)
@@ -223,8 +247,120 @@ def _run_sweep(
                 cell["rmse"][c] = rm
                 cell["saturated_fraction"][c] = float(np.mean(sat))
             cells.append(cell)
+            if progress is not None:
+                progress("disturbance sweep", len(cells) / total)
             _log.info("sweep %g s x%g: %s", period, frac, {c: np.mean(v) for c, v in cell["rmse"].items()})
     return cells
+
+
+def bisect_crossing(
+    f: Callable[[float], float], lo: float, hi: float, target: float, tol: float
+) -> tuple[float | None, list[tuple[float, float]]]:
+    """Where ``f`` (rising across the bracket) crosses ``target`` in [lo, hi], to ``tol``; every (x, f(x)).
+
+    Returns the end of the final bracket whose value is nearer the target (``f`` need not be
+    continuous: the MPC's ratio jumps at small changes of the force), or None when the bracket's ends
+    do not straddle the target.
+    """
+    trace: list[tuple[float, float]] = []
+    f_lo, f_hi = f(lo), f(hi)
+    trace += [(lo, f_lo), (hi, f_hi)]
+    if not (f_lo < target <= f_hi):
+        return None, trace
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        f_mid = f(mid)
+        trace.append((mid, f_mid))
+        if f_mid < target:
+            lo, f_lo = mid, f_mid
+        else:
+            hi, f_hi = mid, f_mid
+    return (lo if abs(f_lo - target) <= abs(f_hi - target) else hi), trace
+
+
+def _run_calibrated(
+    sine: Mission,
+    vehicle: VehicleDescription,
+    seed: int,
+    duration_s: float | None,
+    controllers: Sequence[str],
+    free_mpc_rmse: float,
+    progress: Callable[[str, float], None] | None = None,
+) -> list[dict[str, Any]]:
+    bound = float(attainable_box(vehicle, (0,))[0])
+    lo0, hi0 = CALIBRATION_BRACKET
+    evaluations = 2 + math.ceil(math.log2((hi0 - lo0) / CALIBRATION_TOL))
+    per_period = evaluations * CALIBRATION_SEEDS + len(controllers) * CALIBRATED_SEEDS
+    done = [0]  # runs so far (the progress line's estimate: a bracket without a crossing ends early)
+
+    def rmse(c: str, period: float, frac: float, k: int) -> float:
+        mission = sweep_mission(sine, vehicle, period, frac)
+        options = RunOptions(controller=c, disturbance=True, seed=seed + k, duration_s=duration_s,
+                             theta_tilde=False)  # fmt: skip
+        value = float(run_mission(mission, options, vehicle).metrics["rmse"]["x"])
+        done[0] += 1
+        if progress is not None:
+            progress("calibrated disturbance", min(done[0] / (per_period * len(SWEEP_PERIODS_S)), 0.999))
+        return value
+
+    def mpc_x(period: float, frac: float) -> float:
+        mean = float(np.mean([rmse("mpc", period, frac, k) for k in range(CALIBRATION_SEEDS)]))
+        return mean / free_mpc_rmse
+
+    out: list[dict[str, Any]] = []
+    for period in SWEEP_PERIODS_S:
+        lo, hi = CALIBRATION_BRACKET
+        frac, trace = bisect_crossing(
+            functools.partial(mpc_x, period), lo, hi, CALIBRATION_TARGET_X, CALIBRATION_TOL
+        )
+        row: dict[str, Any] = {
+            "period_s": period,
+            "target_x": CALIBRATION_TARGET_X,
+            "calibration_seeds": list(range(seed, seed + CALIBRATION_SEEDS)),
+            "trace": [[x, fx] for x, fx in trace],
+            "force_fraction": frac,
+        }
+        if frac is not None:
+            row["force_n"] = frac * bound
+            mission = sweep_mission(sine, vehicle, period, frac)
+            row["pose_equivalent_m"] = float(mission.disturbance.pose_amplitude[0])
+            row["mpc_x_calibration"] = dict(trace)[frac]
+            row["seeds"] = list(range(seed, seed + CALIBRATED_SEEDS))
+            row["rmse"] = {
+                c: [rmse(c, period, frac, k) for k in range(CALIBRATED_SEEDS)] for c in controllers
+            }
+        out.append(row)
+        if progress is not None and len(out) == len(SWEEP_PERIODS_S):
+            progress("calibrated disturbance", 1.0)
+        _log.info("calibrated %g s: fraction %s, %s", period, frac,
+                  {c: np.mean(v) for c, v in row.get("rmse", {}).items()})  # fmt: skip
+    return out
+
+
+def _ffampc_best_seeds(rmse: Mapping[str, np.ndarray]) -> int:
+    """In how many seeds FF-AMPC's RMSE is the lowest of the three controllers'."""
+    n = len(rmse["ffampc"])
+    return sum(min(("ffampc", "mpc", "pid"), key=lambda c: float(rmse[c][k])) == "ffampc" for k in range(n))
+
+
+def _calibrated_summary(runs: PaperRuns) -> list[dict[str, Any]]:
+    free = {c: runs.runs[("sine-free", c)].metrics["rmse"]["x"] for (k, c) in runs.runs if k == "sine-free"}
+    out = []
+    for cell in runs.calibrated:
+        row = {k: v for k, v in cell.items()}
+        rm = {c: np.asarray(v) for c, v in cell.get("rmse", {}).items()}
+        if rm:
+            row["mean"] = {c: float(v.mean()) for c, v in rm.items()}
+            row["lowest"] = min(row["mean"], key=lambda c: row["mean"][c])
+            row["increase_x_vs_free"] = {c: row["mean"][c] / free[c] for c in rm if free.get(c)}
+            if {"ffampc", "mpc", "pid"} <= set(rm):
+                row["ffampc_best_seeds"] = _ffampc_best_seeds(rm)
+                row["mean_reduction_pct"] = {
+                    "vs_pid": _reduction_pct(row["mean"]["ffampc"], row["mean"]["pid"]),
+                    "vs_mpc": _reduction_pct(row["mean"]["ffampc"], row["mean"]["mpc"]),
+                }
+        out.append(row)
+    return out
 
 
 def _sweep_summary(runs: PaperRuns) -> list[dict[str, Any]]:
@@ -238,10 +374,7 @@ def _sweep_summary(runs: PaperRuns) -> list[dict[str, Any]]:
         row["std"] = {c: float(v.std(ddof=1)) if len(v) > 1 else 0.0 for c, v in rm.items()}
         row["lowest"] = min(row["mean"], key=lambda c: row["mean"][c])
         if {"ffampc", "mpc", "pid"} <= set(rm):
-            n = len(rm["ffampc"])
-            row["ffampc_best_seeds"] = sum(
-                min(("ffampc", "mpc", "pid"), key=lambda c: float(rm[c][k])) == "ffampc" for k in range(n)
-            )
+            row["ffampc_best_seeds"] = _ffampc_best_seeds(rm)
         row["increase_x_vs_free"] = {c: row["mean"][c] / free[c] for c in rm if free.get(c)}
         out.append(row)
     return out
@@ -366,6 +499,7 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
         if (name, COMPOSITE_CONTROLLER) in r
     }
     out["disturbance_sweep"] = _sweep_summary(runs)
+    out["calibrated_disturbance"] = _calibrated_summary(runs)
     out["checks"] = _checks(out, ctrls)
     return out
 
@@ -398,6 +532,23 @@ def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
                     "measured": f"lowest in {len(wins)} of {len(cells)} cells ("
                     + ", ".join(f"{c['period_s']:g} s x{c['force_fraction']:g}" for c in wins)
                     + ")",
+                }
+            )
+        cal = [c for c in s.get("calibrated_disturbance") or [] if "lowest" in c]
+        if cal:
+            wins = [c for c in cal if c["lowest"] == "ffampc"]
+            checks.append(
+                {
+                    "claim": "sine with the disturbance calibrated on the paper's MPC x4.8, at every period "
+                    "of the sweep: FF-AMPC's mean RMSE below MPC's and PID's",
+                    "pass": len(wins) == len(cal),
+                    "measured": "; ".join(
+                        f"{c['period_s']:g} s ({_f(c['force_n'], 3)} N): lowest {LABEL[c['lowest']]}, "
+                        f"FF-AMPC {_f(c['mean_reduction_pct']['vs_mpc'], 3)} % vs MPC, "
+                        f"{_f(c['mean_reduction_pct']['vs_pid'], 3)} % vs PID"
+                        for c in cal
+                        if "mean_reduction_pct" in c
+                    ),
                 }
             )
         checks.append(
@@ -784,6 +935,54 @@ def _sweep_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     return rows
 
 
+def _calibrated_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    cal = s.get("calibrated_disturbance") or []
+    rows = [
+        "The one number the paper gives about its sine task's disturbance is its effect on the MPC: "
+        "\"the RMSE for the MPC increased by 4.8 times compared to the undisturbed case\" ([paper] "
+        "IV-A-1). Here, for each period of the sweep, the surge wave force is set by bisection so that "
+        f"our MPC baseline's disturbed RMSE (mean over {CALIBRATION_SEEDS} seeds) is "
+        f"{CALIBRATION_TARGET_X:g} times its disturbance-free one; FF-AMPC plays no part in choosing it. "
+        "Then every controller runs at that force. The MPC's ratio is not smooth in the force (it jumps "
+        "at changes of 1e-4 of the bound), so the force is good to about 1-2 %.",
+        "",
+        "| period (s) | force (N, x bound) | pose-equivalent eta_e (m) | MPC x, calibration seeds | "
+        + " | ".join(f"{LABEL[c]} mean RMSE (m)" for c in ctrls)
+        + " | lowest mean | FF-AMPC lowest in seeds | FF-AMPC reduction vs MPC / vs PID "
+        "(paper 68.5 / 69.6 %) |",
+        "|---|---|---|---|" + "---|" * len(ctrls) + "---|---|---|",
+    ]
+    for c in cal:
+        if "mean" not in c:
+            rows.append(f"| {c['period_s']:g} | no force in {CALIBRATION_BRACKET} x the bound gives x"
+                        f"{CALIBRATION_TARGET_X:g} |" + " |" * (len(ctrls) + 5))  # fmt: skip
+            continue
+        best = c.get("ffampc_best_seeds")
+        best_txt = "-" if best is None else f"{best} of {len(c['seeds'])}"
+        red = c.get("mean_reduction_pct")
+        rows.append(
+            f"| {c['period_s']:g} | {_f(c['force_n'], 3)} ({_f(c['force_fraction'], 3)}) "
+            f"| {_f(c['pose_equivalent_m'], 3)} | x{_f(c['mpc_x_calibration'], 3)} | "
+            + " | ".join(_f(c["mean"][k], 4) for k in ctrls)
+            + f" | {LABEL[c['lowest']]} | {best_txt} | "
+            + ("-" if red is None else f"{_f(red['vs_mpc'], 3)} % / {_f(red['vs_pid'], 3)} %")
+            + " |"
+        )
+    rows.append("")
+    done = [c for c in cal if "lowest" in c]
+    if done and {"ffampc", "mpc", "pid"} <= set(ctrls):
+        wins = [f"{c['period_s']:g} s" for c in done if c["lowest"] == "ffampc"]
+        rows.append(
+            f"Plainly: calibrated this way, FF-AMPC has the lowest mean RMSE at {len(wins)} of {len(done)} "
+            f"periods ({', '.join(wins) or 'none'}); where it is lowest, by how much and over how many seeds "
+            "is in the table. None of these reductions is the paper's 68.5 % against the MPC."
+            if all(c.get("mean_reduction_pct", {}).get("vs_mpc", 100.0) < 68.5 for c in done)
+            else f"Calibrated this way, FF-AMPC has the lowest mean RMSE at {len(wins)} of {len(done)} "
+            f"periods ({', '.join(wins) or 'none'})."
+        )
+    return rows
+
+
 def _table4(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     t4 = s["table4"]
     p4 = PAPER["table4"]
@@ -898,6 +1097,11 @@ def write_report(runs: PaperRuns, out_dir: Path, vehicle: VehicleDescription | N
     lines.append("")
     lines.extend(_sweep_section(s, ctrls))
     lines.append("")
+    if s.get("calibrated_disturbance"):
+        lines.append("## The disturbance calibrated on the paper's MPC x4.8")
+        lines.append("")
+        lines.extend(_calibrated_section(s, ctrls))
+        lines.append("")
     lines.append("## Table IV: depth-orientation")
     lines.append("")
     lines.extend(_table4(s, ctrls))

@@ -404,6 +404,11 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     assert all(len(c["rmse"][k]) == SWEEP_SEEDS for c in cells for k in ("ffampc", "mpc", "pid"))
     assert "sweep of its size and frequency" in text
     assert any("sweep" in ch["claim"] for ch in res["checks"])
+    # the disturbance calibrated on the paper's MPC x4.8: a row per sweep period, in report and JSON
+    cal = res["calibrated_disturbance"]
+    assert [c["period_s"] for c in cal] == list(SWEEP_PERIODS_S)
+    assert all(len(c["trace"]) >= 2 for c in cal)
+    assert "calibrated on the paper's MPC x4.8" in text
 
 
 def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescription) -> None:
