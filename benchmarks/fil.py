@@ -505,8 +505,11 @@ def _unpinned(duration_s: float, work: Path, pinned_rtf: float | None, pinned_rm
     """The lockstep run with the children left to the scheduler (``UpConfig.cpu_pinning`` "off")."""
     s, out = _lockstep_variant(duration_s, work, "unpinned", cpu_pinning="off")
     out["pinned_over_unpinned"] = _ratio(pinned_rtf, out["mission_realtime_factor"])
-    # lockstep is deterministic: where the processes run must not change a digit
-    out["same_rmse_as_pinned"] = s.get("rmse") == pinned_rmse
+    # lockstep is deterministic: where the processes run must not change a digit (None: no truth to compare)
+    out["same_rmse_as_pinned"] = s.get("rmse") == pinned_rmse if pinned_rmse is not None else None
+    # run after the pinned one, every time: an order effect is not separated from the pinning's (the
+    # figures in docs/hil.md "CPU pinning" before the commit alternated the two)
+    out["order"] = "after the pinned run"
     return {"unpinned": out}
 
 

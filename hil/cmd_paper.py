@@ -32,6 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="ffampc,mpc,pid",
         help="comma-separated subset of ffampc,mpc,pid (default: all three)",
     )
+    parser.add_argument(
+        "--no-sweep", action="store_true", help="skip the disturbance sweep (3 periods x 3 sizes x 3 seeds)"
+    )
+    parser.add_argument(
+        "--no-calibration",
+        action="store_true",
+        help="skip the disturbance calibrated on the paper's MPC x4.8 (about half of the run's time)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary (results.json) on stdout")
     parser.add_argument("--no-progress", action="store_true", help="no progress line even on a terminal")
 
@@ -53,14 +61,22 @@ def run(args: argparse.Namespace) -> int:
     progress = None
     if not args.no_progress and sys.stderr.isatty():
 
-        def progress(label: str, fraction: float) -> None:
-            if fraction >= 1.0 or int(fraction * 1000) % 50 == 0:
-                sys.stderr.write(f"\r{label:<32} {100 * fraction:5.1f} %")
-                if fraction >= 1.0:
-                    sys.stderr.write("\n")
-                sys.stderr.flush()
+        last = [("", -1)]  # the (label, 5 % step) drawn last
 
-    runs = run_paper(seed=args.seed, duration_s=args.duration, controllers=ctrls, progress=progress)
+        def progress(label: str, fraction: float) -> None:
+            # a line per label, redrawn at every 5 % (a stage with few steps, the sweep's nine
+            # cells, shows each); the last one ends the line
+            step = int(fraction * 20)
+            if last[0] == (label, step) and fraction < 1.0:
+                return
+            last[0] = (label, step)
+            sys.stderr.write(f"\r{label:<32} {100 * fraction:5.1f} %")
+            if fraction >= 1.0:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    runs = run_paper(seed=args.seed, duration_s=args.duration, controllers=ctrls, progress=progress,
+                     sweep=not args.no_sweep, calibrate=not args.no_calibration)  # fmt: skip
     report = write_report(runs, args.out)
     if args.json:
         _out(json.dumps(json.loads((args.out / "results.json").read_text(encoding="utf-8")), indent=2))

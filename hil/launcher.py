@@ -189,7 +189,10 @@ def usable_cpus() -> tuple[int, ...]:
     getter = getattr(os, "sched_getaffinity", None)
     if getter is None or not hasattr(os, "sched_setaffinity"):
         return ()
-    return tuple(sorted(getter(0)))
+    try:
+        return tuple(sorted(getter(0)))
+    except OSError:  # (a sandbox that refuses the call: run unpinned)
+        return ()
 
 
 def cpu_plan(lockstep: bool, mode: str, cpus: tuple[int, ...]) -> dict[str, tuple[int, ...]] | None:
@@ -208,6 +211,8 @@ def cpu_plan(lockstep: bool, mode: str, cpus: tuple[int, ...]) -> dict[str, tupl
     two were measured). Real time is never pinned: there the plant and the board run on their
     own clocks at once, and one CPU for both would make each wait for the other.
     """
+    if mode not in CPU_PINNING_MODES:
+        raise LauncherError(f"--cpu-pinning must be one of {', '.join(CPU_PINNING_MODES)}, got {mode!r}")
     if not lockstep or mode == "off" or len(cpus) < 2:
         return None
     return {"gcs": (cpus[0],), "plant": (cpus[1],), "firmware": (cpus[1],)}
@@ -494,14 +499,25 @@ class SplitSystem:
         env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
         cpus = (self.cpu_plan or {}).get(name)
         try:
+            if cpus is not None and not set(cpus) <= set(usable_cpus()):
+                # (the machine's CPUs changed since the plan, e.g. a cpuset before a late restart)
+                raise LauncherError(
+                    f"cannot start {name} on CPU {', '.join(map(str, cpus))}: this process may use only "
+                    f"{', '.join(map(str, usable_cpus())) or 'none it can name'} now (--cpu-pinning off "
+                    "runs unpinned)"
+                )
             proc = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, start_new_session=True,
                 pass_fds=self._inherited_fds(name), preexec_fn=_child_setup(os.getpid(), cpus),
             )
-        except OSError as e:
+        except (OSError, subprocess.SubprocessError, LauncherError) as e:
             out.close()
             err.close()
-            raise LauncherError(f"cannot start {name}: {e}") from e
+            if isinstance(e, LauncherError):
+                raise
+            # SubprocessError: the preexec_fn raised (the affinity refused between fork and exec)
+            where = f" on CPU {', '.join(map(str, cpus))}" if cpus is not None else ""
+            raise LauncherError(f"cannot start {name}{where}: {e} (--cpu-pinning off runs unpinned)") from e
         child = _Child(name, argv, proc, out_path, err_path, [out, err], time.monotonic())
         if old is not None:
             child.restarts = old.restarts + 1
@@ -756,7 +772,9 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
         "gcs_exit_code": gcs_code,
         "gcs_reason": gcs.get("reason"),
         "error": error,
+        # the CPUs each child was given (None: unpinned: real time, --cpu-pinning off, or one CPU)
         "cpu_pinning": {n: list(cpus) for n, cpus in system.cpu_plan.items()} if system.cpu_plan else None,
+        "cpu_pinning_mode": c.cpu_pinning,
     }
     durations = gcs.get("durations") or {}
     summary["mission_sim_s"] = durations.get("run_s")

@@ -256,26 +256,47 @@ def _run_sweep(
 def bisect_crossing(
     f: Callable[[float], float], lo: float, hi: float, target: float, tol: float
 ) -> tuple[float | None, list[tuple[float, float]]]:
-    """Where ``f`` (rising across the bracket) crosses ``target`` in [lo, hi], to ``tol``; every (x, f(x)).
+    """Where ``f`` (rising across the bracket) reaches ``target`` in [lo, hi], to ``tol``; every (x, f(x)).
 
-    Returns the end of the final bracket whose value is nearer the target (``f`` need not be
-    continuous: the MPC's ratio jumps at small changes of the force), or None when the bracket's ends
-    do not straddle the target.
+    Bisects while ``f(lo) < target <= f(hi)`` and returns, of every point evaluated, the one whose
+    value is nearest the target, the latest of equals (``f`` need not be continuous or monotone: the
+    MPC's ratio jumps at small changes of the force, and the last bracket's ends need not be the
+    nearest values); None
+    when the ends do not straddle the target or ``f`` gave NaN (the trace says which end and value).
+    An end exactly on the target is returned at once.
     """
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"bisect_crossing: need a finite bracket lo < hi, got [{lo}, {hi}]")
+    if not tol > 0.0:
+        raise ValueError(f"bisect_crossing: tol must be > 0, got {tol}")
     trace: list[tuple[float, float]] = []
-    f_lo, f_hi = f(lo), f(hi)
-    trace += [(lo, f_lo), (hi, f_hi)]
-    if not (f_lo < target <= f_hi):
+    f_lo = f(lo)
+    trace.append((lo, f_lo))
+    if f_lo == target:
+        return lo, trace
+    f_hi = f(hi)
+    trace.append((hi, f_hi))
+    if f_hi == target:
+        return hi, trace
+    if not (f_lo < target < f_hi):  # (False for NaN too)
         return None, trace
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
+        if not lo < mid < hi:  # the bracket is down to adjacent floats
+            break
         f_mid = f(mid)
         trace.append((mid, f_mid))
+        if math.isnan(f_mid):
+            return None, trace
+        if f_mid == target:
+            return mid, trace
         if f_mid < target:
-            lo, f_lo = mid, f_mid
+            lo = mid
         else:
-            hi, f_hi = mid, f_mid
-    return (lo if abs(f_lo - target) <= abs(f_hi - target) else hi), trace
+            hi = mid
+    # (ties: the latest, i.e. the nearest the crossing, as with a step: all values 1 or 9)
+    best = min(reversed(trace), key=lambda p: abs(p[1] - target))
+    return best[0], trace
 
 
 def _run_calibrated(
@@ -292,12 +313,17 @@ def _run_calibrated(
     evaluations = 2 + math.ceil(math.log2((hi0 - lo0) / CALIBRATION_TOL))
     per_period = evaluations * CALIBRATION_SEEDS + len(controllers) * CALIBRATED_SEEDS
     done = [0]  # runs so far (the progress line's estimate: a bracket without a crossing ends early)
+    # (the MPC's calibration seeds at the force found are among the comparison's: run once)
+    cache: dict[tuple[str, float, float, int], float] = {}
 
     def rmse(c: str, period: float, frac: float, k: int) -> float:
+        key = (c, period, frac, k)
+        if key in cache:
+            return cache[key]
         mission = sweep_mission(sine, vehicle, period, frac)
         options = RunOptions(controller=c, disturbance=True, seed=seed + k, duration_s=duration_s,
                              theta_tilde=False)  # fmt: skip
-        value = float(run_mission(mission, options, vehicle).metrics["rmse"]["x"])
+        value = cache[key] = float(run_mission(mission, options, vehicle).metrics["rmse"]["x"])
         done[0] += 1
         if progress is not None:
             progress("calibrated disturbance", min(done[0] / (per_period * len(SWEEP_PERIODS_S)), 0.999))
@@ -514,6 +540,30 @@ def _max_error_after(result: RunResult, t0_s: float) -> dict[str, float]:
     return {DOF_NAMES[d]: float(m[j]) for j, d in enumerate(result.mission.dofs)}
 
 
+def _calibrated_check(cal: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The calibrated disturbance's check: FF-AMPC lowest at every period (None: not run).
+
+    Every period counts: one where no force was found (nothing compared there) is not a pass."""
+    if not cal:
+        return None
+    parts = []
+    for c in cal:
+        if "mean_reduction_pct" in c:
+            parts.append(
+                f"{c['period_s']:g} s ({_f(c['force_n'], 3)} N): lowest {LABEL[c['lowest']]}, "
+                f"FF-AMPC {_f(c['mean_reduction_pct']['vs_mpc'], 3)} % below the MPC, "
+                f"{_f(c['mean_reduction_pct']['vs_pid'], 3)} % below PID"
+            )
+        else:
+            parts.append(f"{c['period_s']:g} s: not compared ({_no_crossing_text(c)})")
+    return {
+        "claim": "sine with the disturbance calibrated on the paper's MPC x4.8, at every period "
+        "of the sweep: FF-AMPC's mean RMSE below MPC's and PID's",
+        "pass": all(c.get("lowest") == "ffampc" for c in cal),
+        "measured": "; ".join(parts),
+    }
+
+
 def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
     checks: list[dict[str, Any]] = []
     if {"ffampc", "mpc", "pid"} <= set(ctrls):
@@ -534,23 +584,9 @@ def _checks(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[dict[str, Any]]:
                     + ")",
                 }
             )
-        cal = [c for c in s.get("calibrated_disturbance") or [] if "lowest" in c]
-        if cal:
-            wins = [c for c in cal if c["lowest"] == "ffampc"]
-            checks.append(
-                {
-                    "claim": "sine with the disturbance calibrated on the paper's MPC x4.8, at every period "
-                    "of the sweep: FF-AMPC's mean RMSE below MPC's and PID's",
-                    "pass": len(wins) == len(cal),
-                    "measured": "; ".join(
-                        f"{c['period_s']:g} s ({_f(c['force_n'], 3)} N): lowest {LABEL[c['lowest']]}, "
-                        f"FF-AMPC {_f(c['mean_reduction_pct']['vs_mpc'], 3)} % vs MPC, "
-                        f"{_f(c['mean_reduction_pct']['vs_pid'], 3)} % vs PID"
-                        for c in cal
-                        if "mean_reduction_pct" in c
-                    ),
-                }
-            )
+        calibrated = _calibrated_check(s.get("calibrated_disturbance") or [])
+        if calibrated is not None:
+            checks.append(calibrated)
         checks.append(
             {
                 "claim": "sine with disturbance: FF-AMPC RMSE below MPC's and PID's",
@@ -935,6 +971,16 @@ def _sweep_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     return rows
 
 
+def _no_crossing_text(cell: Mapping[str, Any]) -> str:
+    """Why a calibration period has no force: the bracket's end values (or the NaN) from its trace."""
+    trace = cell.get("trace") or []
+    nan = [x for x, fx in trace if _isnan(fx)]
+    if nan:
+        return f"the MPC's ratio was NaN at {_f(nan[0], 3)} x the bound"
+    ends = ", ".join(f"x{_f(fx, 3)} at {_f(x, 3)} x the bound" for x, fx in trace[:2])
+    return f"the MPC's ratio {ends}: no crossing of x{_f(cell.get('target_x'), 3)} between them"
+
+
 def _calibrated_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     cal = s.get("calibrated_disturbance") or []
     rows = [
@@ -943,43 +989,51 @@ def _calibrated_section(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]
         "IV-A-1). Here, for each period of the sweep, the surge wave force is set by bisection so that "
         f"our MPC baseline's disturbed RMSE (mean over {CALIBRATION_SEEDS} seeds) is "
         f"{CALIBRATION_TARGET_X:g} times its disturbance-free one; FF-AMPC plays no part in choosing it. "
-        "Then every controller runs at that force. The MPC's ratio is not smooth in the force (it jumps "
-        "at changes of 1e-4 of the bound), so the force is good to about 1-2 %.",
+        f"Then every controller runs at that force on {CALIBRATED_SEEDS} seeds. Two limits to how well "
+        "the force is set: the MPC's ratio is not smooth in the force (it jumps at small changes of it), "
+        "and three seeds are a small sample of the disturbance's phase (the MPC's ratio over the "
+        "comparison's seeds is the column beside it).",
         "",
         "| period (s) | force (N, x bound) | pose-equivalent eta_e (m) | MPC x, calibration seeds | "
+        "MPC x, comparison seeds | "
         + " | ".join(f"{LABEL[c]} mean RMSE (m)" for c in ctrls)
         + " | lowest mean | FF-AMPC lowest in seeds | FF-AMPC reduction vs MPC / vs PID "
         "(paper 68.5 / 69.6 %) |",
-        "|---|---|---|---|" + "---|" * len(ctrls) + "---|---|---|",
+        "|---|---|---|---|---|" + "---|" * len(ctrls) + "---|---|---|",
     ]
     for c in cal:
         if "mean" not in c:
-            rows.append(f"| {c['period_s']:g} | no force in {CALIBRATION_BRACKET} x the bound gives x"
-                        f"{CALIBRATION_TARGET_X:g} |" + " |" * (len(ctrls) + 5))  # fmt: skip
+            empty = " |" * (len(ctrls) + 6)
+            rows.append(f"| {c['period_s']:g} | not found: {_no_crossing_text(c)} |{empty}")
             continue
         best = c.get("ffampc_best_seeds")
         best_txt = "-" if best is None else f"{best} of {len(c['seeds'])}"
         red = c.get("mean_reduction_pct")
+        mpc_x = c.get("increase_x_vs_free", {}).get("mpc")
         rows.append(
             f"| {c['period_s']:g} | {_f(c['force_n'], 3)} ({_f(c['force_fraction'], 3)}) "
             f"| {_f(c['pose_equivalent_m'], 3)} | x{_f(c['mpc_x_calibration'], 3)} | "
+            + ("-" if mpc_x is None else f"x{_f(mpc_x, 3)}")
+            + " | "
             + " | ".join(_f(c["mean"][k], 4) for k in ctrls)
             + f" | {LABEL[c['lowest']]} | {best_txt} | "
             + ("-" if red is None else f"{_f(red['vs_mpc'], 3)} % / {_f(red['vs_pid'], 3)} %")
             + " |"
         )
     rows.append("")
-    done = [c for c in cal if "lowest" in c]
-    if done and {"ffampc", "mpc", "pid"} <= set(ctrls):
-        wins = [f"{c['period_s']:g} s" for c in done if c["lowest"] == "ffampc"]
-        rows.append(
-            f"Plainly: calibrated this way, FF-AMPC has the lowest mean RMSE at {len(wins)} of {len(done)} "
-            f"periods ({', '.join(wins) or 'none'}); where it is lowest, by how much and over how many seeds "
-            "is in the table. None of these reductions is the paper's 68.5 % against the MPC."
-            if all(c.get("mean_reduction_pct", {}).get("vs_mpc", 100.0) < 68.5 for c in done)
-            else f"Calibrated this way, FF-AMPC has the lowest mean RMSE at {len(wins)} of {len(done)} "
-            f"periods ({', '.join(wins) or 'none'})."
+    if cal and {"ffampc", "mpc", "pid"} <= set(ctrls):
+        wins = [f"{c['period_s']:g} s" for c in cal if c.get("lowest") == "ffampc"]
+        missing = [f"{c['period_s']:g} s" for c in cal if "lowest" not in c]
+        text = (
+            f"Plainly: calibrated this way, FF-AMPC has the lowest mean RMSE at {len(wins)} of {len(cal)} "
+            f"periods ({', '.join(wins) or 'none'})"
         )
+        if missing:
+            text += f"; at {', '.join(missing)} no force was found, so nothing was compared there"
+        reds = [c["mean_reduction_pct"]["vs_mpc"] for c in cal if "mean_reduction_pct" in c]
+        if reds and all(r < 68.5 for r in reds):
+            text += ". None of the reductions against the MPC is the paper's 68.5 %"
+        rows.append(text + ".")
     return rows
 
 

@@ -416,6 +416,42 @@ def test_inner_feedforward_with_the_thrust_lag_follows_a_velocity_ramp_through_t
     assert _inner_feedforward_kernel(v_ref, phi, gamma, g_no_lag, y_bad) == 2
 
 
+def test_inner_sustained_gain_on_a_coupled_lag_model_and_what_the_cascade_hands_the_kernel(
+    vehicle: VehicleDescription, config: ControllerConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """G = Gamma_v + Phi_vf on a coupled model (both terms nonzero, not diagonal), Gamma_v without the
+    lag; and CascadeMPC.step with [inner] thrust_lag (oat-gcs's estimated-state tuning) gives the
+    feedforward kernel exactly that of the model its inner QP is condensed with."""
+    import groundstation.controllers as gc
+
+    rng = np.random.default_rng(11)
+    d = 3
+    phi, gamma = rng.normal(size=(2 * d, 2 * d)), rng.normal(size=(2 * d, d))
+    np.testing.assert_array_equal(gc._inner_sustained_gain(phi, gamma, d, True), gamma[:d] + phi[:d, d:])
+    np.testing.assert_array_equal(gc._inner_sustained_gain(phi, gamma, d, False), gamma[:d])
+
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    real = gc._inner_feedforward_kernel
+
+    def spy(v_ref: np.ndarray, phi_q: np.ndarray, gamma_q: np.ndarray, g_ss: np.ndarray, y_ff: np.ndarray
+            ) -> int:  # fmt: skip
+        seen.append((phi_q.copy(), gamma_q.copy(), g_ss.copy()))
+        return int(real(v_ref, phi_q, gamma_q, g_ss, y_ff))
+
+    monkeypatch.setattr(gc, "_inner_feedforward_kernel", spy)
+    cfg = dataclasses.replace(config, inner=dataclasses.replace(config.inner, thrust_lag="command"))
+    ctrl = make_controller("ffampc", vehicle, (0, 2), cfg, model_error_pct=20.0)
+    assert isinstance(ctrl, CascadeMPC) and ctrl.thrust_lag
+    phi_t, gamma_t = inner_model(vehicle, ctrl.dt_s, (0,))
+    _surge_sine(ctrl, phi_t, gamma_t, trapezoid=True, steps=10)
+    assert seen
+    for phi_q, gamma_q, g_ss in seen:
+        assert phi_q.shape == (4, 4)  # [v; f] of the two DOF: the lag state is in the model
+        np.testing.assert_array_equal(g_ss, gamma_q[:2] + phi_q[:2, 2:])
+        # both terms matter on the shipped lag model: the wrench acts on v at once and through f
+        assert np.any(gamma_q[:2] != 0.0) and np.any(phi_q[:2, 2:] != 0.0)
+
+
 @pytest.mark.parametrize("form", ["increment", "trapezoid"])
 def test_increment_free_response_is_the_mpc_where_j_is_constant(
     vehicle: VehicleDescription, config: ControllerConfig, form: str

@@ -15,7 +15,7 @@ import pytest
 
 from groundstation.config import load_controller_config
 from groundstation.control_types import ControlOutput, ReferenceWindow, VehicleState
-from groundstation.controllers import inner_model
+from groundstation.controllers import attainable_box, inner_model
 from groundstation.missions import load_mission
 from hil.cli import main as hil_main
 from hil.cmd_run import ProgressBar
@@ -409,6 +409,20 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
     assert [c["period_s"] for c in cal] == list(SWEEP_PERIODS_S)
     assert all(len(c["trace"]) >= 2 for c in cal)
     assert "calibrated on the paper's MPC x4.8" in text
+    from hil.paper import CALIBRATION_SEEDS
+    from protocol.vehicle import load_vehicle
+
+    bound = float(attainable_box(load_vehicle(), (0,))[0])
+    free_mpc = res["table3"]["mpc"]["free"]
+    for c in cal:
+        if c["force_fraction"] is None:
+            assert "not found" in text
+            continue
+        # the controllers ran at the force found: the MPC's first seeds there are the calibration's
+        assert c["force_n"] == pytest.approx(c["force_fraction"] * bound, rel=1e-12)
+        mpc_first = np.mean(c["rmse"]["mpc"][:CALIBRATION_SEEDS]) / free_mpc
+        assert mpc_first == pytest.approx(c["mpc_x_calibration"], rel=1e-12)
+        assert [x for x, _ in c["trace"]].count(c["force_fraction"]) == 1
 
 
 def test_same_seed_same_run_other_seed_other_disturbance(vehicle: VehicleDescription) -> None:

@@ -288,6 +288,37 @@ def test_cpu_plan_pins_lockstep_only_with_two_cpus() -> None:
     assert cpu_plan(False, "auto", (0, 1)) is None  # real time: the plant and the board run at once
     with pytest.raises(LauncherError, match="--cpu-pinning must be one of auto, off"):
         UpConfig(log_dir=Path("unused"), cpu_pinning="on")
+    with pytest.raises(LauncherError, match="--cpu-pinning must be one of auto, off"):
+        cpu_plan(True, "on", (0, 1))
+    # what SplitSystem takes: real time unpinned whatever the machine
+    assert SplitSystem(UpConfig(log_dir=Path("unused"), lockstep=False)).cpu_plan is None
+
+
+@pytest.mark.skipif(len(usable_cpus()) < 2, reason="needs two CPUs to pin")
+def test_pinned_child_setup_still_ends_the_child_with_its_launcher_and_sets_the_cpu() -> None:
+    """_child_setup = _end_with_launcher's preexec (a child of a launcher already gone ends before exec)
+    and then the affinity: a pinned child loses neither."""
+    from hil.launcher import _child_setup
+
+    cpu = usable_cpus()[1]
+    code = "import os; print(sorted(os.sched_getaffinity(0)))"
+    ok = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                        preexec_fn=_child_setup(os.getpid(), (cpu,)), check=False)  # fmt: skip
+    assert ok.returncode == 0 and ok.stdout.strip() == f"[{cpu}]", (ok.returncode, ok.stdout, ok.stderr)
+    gone = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                          preexec_fn=_child_setup(os.getpid() + 999_999, (cpu,)), check=False)  # fmt: skip
+    assert gone.returncode == 1 and gone.stdout == ""  # "its launcher" is not its parent: ended before exec
+
+
+@pytest.mark.skipif(not gcs_supports_lockstep(), reason="oat-gcs has no --lockstep")
+def test_a_planned_cpu_the_machine_no_longer_offers_is_a_clear_error(tmp_path: Path) -> None:
+    """A plan naming a CPU this process may not use (the cpuset changed before a late restart) stops the
+    start with a LauncherError naming the CPU, and nothing is left running."""
+    system = SplitSystem(_config(tmp_path, lockstep=True, pacing=False, baud=115200, duration_s=2.0))
+    system.cpu_plan = {"gcs": (9999,), "plant": (9999,), "firmware": (9999,)}
+    with pytest.raises(LauncherError, match="cannot start plant on CPU 9999"):
+        system.start()
+    assert all(ch.proc.poll() is not None for ch in system.children.values())
 
 
 @pytest.mark.skipif(len(usable_cpus()) < 2, reason="needs two CPUs to pin")
@@ -301,7 +332,11 @@ def test_lockstep_children_run_on_their_planned_cpus(tmp_path: Path) -> None:
         for name, cpus in plan.items():
             pid = system.pid(name)
             for tid in os.listdir(f"/proc/{pid}/task"):
-                assert os.sched_getaffinity(int(tid)) == set(cpus), (name, tid)
+                try:
+                    got = os.sched_getaffinity(int(tid))
+                except ProcessLookupError:  # a thread that ended since the listing
+                    continue
+                assert got == set(cpus), (name, tid)
 
 
 def test_killing_the_gcs_makes_the_board_fail_safe_within_1_5_s(tmp_path: Path) -> None:
