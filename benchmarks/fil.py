@@ -37,6 +37,7 @@ import tempfile
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -302,17 +303,19 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
     """Plant and board in lockstep over a pty bus, no GCS: wall time per IMU step.
 
     The bus as ``oat-hil up`` makes it (one pty pair used directly: the plant on the master it
-    inherits, the board on the slave) or, with ``relay``, through a vlink relay (two pairs). Both
-    on the CPU ``oat-hil up`` gives them in lockstep (``hil.launcher.cpu_plan``), when it pins.
+    inherits, the board on the slave) or, with ``relay``, through a vlink relay (two pairs). Each
+    on the CPU ``oat-hil up`` gives it in lockstep (``hil.launcher.cpu_plan``), when it pins.
     """
     import subprocess
 
     plan = cpu_plan(True, "auto", usable_cpus())
-    pinned = set(plan["plant"]) if plan is not None else None
 
-    def pin() -> None:  # (in the child, before exec)
-        if pinned is not None:
-            os.sched_setaffinity(0, pinned)
+    def pin(name: str) -> Callable[[], None]:
+        def preexec() -> None:  # (in the child, before exec)
+            if plan is not None:
+                os.sched_setaffinity(0, set(plan[name]))
+
+        return preexec
 
     direct = None if relay else DirectPty().start()
     bus = VirtualNullModem(Impairments(baud=0)).start() if relay else None
@@ -328,12 +331,12 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
     plant = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "plant", "--can", plant_can, "--lockstep",
          "--duration", str(duration_s), "--log", str(truth), "--json"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, pass_fds=fds, preexec_fn=pin,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, pass_fds=fds, preexec_fn=pin("plant"),
     )  # fmt: skip
     board = subprocess.Popen(
         [sys.executable, "-m", "firmware_sim.cli", "--link", radio.path_b, "--baud", "115200",
          "--can", board_can, "--lockstep", "--lockstep-no-hold", "--no-signing"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, preexec_fn=pin,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, preexec_fn=pin("firmware"),
     )  # fmt: skip
     n_steps = round(duration_s * 100)
     first, last = n_steps // 10, n_steps - n_steps // 10  # leave out start-up and the end
@@ -377,7 +380,7 @@ def lockstep_floor(duration_s: float, work: Path, relay: bool = False) -> dict[s
         "wall_s": wall,
         "ms_per_imu_step": wall / steps * 1e3,
         "realtime_factor": steps * 0.01 / wall,
-        "cpus": sorted(pinned) if pinned is not None else None,
+        "cpus": {n: list(plan[n]) for n in ("plant", "firmware")} if plan is not None else None,
     }
 
 

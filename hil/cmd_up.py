@@ -67,8 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cpu-pinning",
         choices=("auto", "off"),  # = hil.launcher.CPU_PINNING_MODES
         default="auto",
-        help="auto (default): in lockstep, with two or more CPUs, oat-gcs on one CPU and the plant and "
-        "oat-firmware on another (the chain runs faster on warm caches); off: the scheduler's choice. "
+        help="auto (default): in lockstep, with two or more CPUs, oat-firmware on one CPU and the plant "
+        "and oat-gcs on another (the chain runs faster on warm caches); off: the scheduler's choice. "
         "Real-time runs are never pinned",
     )
     parser.add_argument(

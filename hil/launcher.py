@@ -128,8 +128,8 @@ class UpConfig:
     # Relay the clean links (the bus; the radio when unimpaired and unpaced) through vlink's
     # null-modems (two pty pairs and a relay thread) instead of using one pty pair directly.
     relay_links: bool = False
-    #: "auto": in lockstep on a machine with two or more usable CPUs, oat-gcs on one CPU and the
-    #: plant and oat-firmware on another (:func:`cpu_plan`); "off": the scheduler's choice.
+    #: "auto": in lockstep on a machine with two or more usable CPUs, oat-firmware on one CPU and the
+    #: plant and oat-gcs on another (:func:`cpu_plan`); "off": the scheduler's choice.
     #: Real-time runs are never pinned.
     cpu_pinning: str = "auto"
     gcs_args: tuple[str, ...] = ()
@@ -199,23 +199,25 @@ def cpu_plan(lockstep: bool, mode: str, cpus: tuple[int, ...]) -> dict[str, tupl
     """Which CPUs each child may run on (None: unpinned).
 
     Lockstep is one chain: the plant steps, the board answers it, on control ticks the GCS
-    answers the board, and nothing runs in parallel with it for long (the three processes'
-    CPU time added up to the mission's wall time, 1.07 cores of 2). Left to the scheduler, the
-    three migrate over both CPUs and each wakes on caches the others filled: one FF-AMPC step
-    took 130 us back to back but 400-580 us after a 3 ms pause, what it took inside oat-gcs.
-    With oat-gcs on one CPU and the plant and the board, which hand over to each other every
-    10 ms step, on the other, the 40 s depth-orientation mission ran at 9.26-9.72x real time
-    against 7.0-8.45x unpinned, the same three processes alternated (2-core machine, 2026-12-25;
-    the board beside the GCS instead: 7.28-8.43x). ``python -m benchmarks.fil --only lockstep``
-    measures both in one run. A machine with more CPUs uses the first two it offers us (only
-    two were measured). Real time is never pinned: there the plant and the board run on their
-    own clocks at once, and one CPU for both would make each wait for the other.
+    answers the board (the three processes' CPU time added up to 1.07 cores of 2 over a run).
+    Left to the scheduler, the three migrate over both CPUs and wake on caches others filled:
+    one FF-AMPC step took 130 us back to back but 400-580 us after a 3 ms pause, what it took
+    inside oat-gcs. The board is the chain's hub, so it gets a CPU of its own, and the plant and
+    the GCS, which never run at once (each waits on the board), share the other: what either
+    does after handing over to the board (the plant's truth log, the GCS's run log) then runs
+    beside the board instead of before it. Measured (40 s depth-orientation, 2-core machine,
+    2026-12-25, the variants alternated): the board alone 9.65-14.74x real time against
+    8.07-13.98x with the plant beside the board (6 of 7 pairs; means 12.5 / 10.5x), which itself
+    beat the unpinned 7.0-8.45x (9.26-9.72x, three pairs), and the board beside the GCS 7.28-8.43x.
+    ``python -m benchmarks.fil --only lockstep`` measures pinned against unpinned in one run. A
+    machine with more CPUs uses the first two it offers us (only two were measured). Real time
+    is never pinned: there the plant and the GCS run on their own clocks at once.
     """
     if mode not in CPU_PINNING_MODES:
         raise LauncherError(f"--cpu-pinning must be one of {', '.join(CPU_PINNING_MODES)}, got {mode!r}")
     if not lockstep or mode == "off" or len(cpus) < 2:
         return None
-    return {"gcs": (cpus[0],), "plant": (cpus[1],), "firmware": (cpus[1],)}
+    return {"gcs": (cpus[0],), "plant": (cpus[0],), "firmware": (cpus[1],)}
 
 
 @dataclass(frozen=True)

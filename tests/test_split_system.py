@@ -279,9 +279,9 @@ def _wait_mission(system: SplitSystem, controls: int, timeout_s: float = 90.0) -
 
 
 def test_cpu_plan_pins_lockstep_only_with_two_cpus() -> None:
-    """Lockstep on >= 2 CPUs: the GCS on the first, the plant and the board together on the second."""
-    assert cpu_plan(True, "auto", (0, 1)) == {"gcs": (0,), "plant": (1,), "firmware": (1,)}
-    assert cpu_plan(True, "auto", (2, 5, 7)) == {"gcs": (2,), "plant": (5,), "firmware": (5,)}
+    """Lockstep on >= 2 CPUs: the board (the chain's hub) alone on the second, plant and GCS on the first."""
+    assert cpu_plan(True, "auto", (0, 1)) == {"gcs": (0,), "plant": (0,), "firmware": (1,)}
+    assert cpu_plan(True, "auto", (2, 5, 7)) == {"gcs": (2,), "plant": (2,), "firmware": (5,)}
     assert cpu_plan(True, "auto", (3,)) is None  # one CPU: nothing to separate
     assert cpu_plan(True, "auto", ()) is None  # the OS cannot pin
     assert cpu_plan(True, "off", (0, 1)) is None
