@@ -129,10 +129,11 @@ SWEEP_SEEDS = 3
 #: Per sweep period, the surge force (x the surge bound) at which the MPC baseline's disturbed RMSE,
 #: mean over CALIBRATION_SEEDS seeds, is that multiple of its disturbance-free RMSE, by bisection in
 #: CALIBRATION_BRACKET to CALIBRATION_TOL (FF-AMPC plays no part in it); then every controller on
-#: CALIBRATED_SEEDS seeds at that force. Measured 2026-12-25 (a helper's study, 10 seeds, and the
-#: same at 0.9 x and 1.1 x the force): the ratio is not smooth in the force at the 1e-4 level (the
-#: bisection ends on a jump; a line through a +-3 % scan crosses 4.8 within 1-1.5 % of it), so the
-#: fraction is good to about 1-2 %, which is why the tolerance is no finer.
+#: CALIBRATED_SEEDS seeds at that force. Measured 2026-12-25 (``python -m studies.calibrated_disturbance``:
+#: 10 seeds, and the same at 0.9 x and 1.1 x the force): the ratio is not smooth in the force at the
+#: 1e-4 level (a line through a +-3 % scan crosses 4.8 within 1-1.5 % of the bisection's end), and the
+#: ratio on seeds 0-2 and 0-9 differs by 10-13 %: the force is uncertain by several per cent, which is
+#: why the tolerance is no finer.
 CALIBRATION_TARGET_X = 4.8
 CALIBRATION_BRACKET: tuple[float, float] = (0.1, 2.0)
 CALIBRATION_TOL = 0.005
@@ -258,12 +259,11 @@ def bisect_crossing(
 ) -> tuple[float | None, list[tuple[float, float]]]:
     """Where ``f`` (rising across the bracket) reaches ``target`` in [lo, hi], to ``tol``; every (x, f(x)).
 
-    Bisects while ``f(lo) < target <= f(hi)`` and returns, of every point evaluated, the one whose
+    Bisects while ``f(lo) < target < f(hi)`` and returns, of every point evaluated, the one whose
     value is nearest the target, the latest of equals (``f`` need not be continuous or monotone: the
     MPC's ratio jumps at small changes of the force, and the last bracket's ends need not be the
-    nearest values); None
-    when the ends do not straddle the target or ``f`` gave NaN (the trace says which end and value).
-    An end exactly on the target is returned at once.
+    nearest values); None when the ends do not straddle the target or ``f`` gave NaN (the trace says
+    which end and value). A point exactly on the target is returned at once.
     """
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ValueError(f"bisect_crossing: need a finite bracket lo < hi, got [{lo}, {hi}]")
