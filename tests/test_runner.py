@@ -414,9 +414,11 @@ def test_paper_report_holds_tables_paper_numbers_and_figures(tmp_path: Path) -> 
 
     bound = float(attainable_box(load_vehicle(), (0,))[0])
     free_mpc = res["table3"]["mpc"]["free"]
+    section = text.split("## The disturbance calibrated on the paper's MPC x4.8", 1)[1].split("\n## ", 1)[0]
     for c in cal:
+        assert f"\n| {c['period_s']:g} | " in section  # a row per period in the report's own section
         if c["force_fraction"] is None:
-            assert "not found" in text
+            assert "not found" in section
             continue
         # the controllers ran at the force found: the MPC's first seeds there are the calibration's
         assert c["force_n"] == pytest.approx(c["force_fraction"] * bound, rel=1e-12)
