@@ -135,6 +135,22 @@ def test_up_passes_gcs_args_through_to_oat_gcs(tmp_path: Path, capsys: pytest.Ca
     assert "unrecognized arguments: --no-such-option" in err and "Traceback" not in err, err
 
 
+def test_up_cpu_pinning_flag_reaches_the_run_and_refuses_a_bad_mode(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``oat-hil up --cpu-pinning off`` in lockstep: the summary says what was asked and that nothing
+    was pinned; an unknown mode is argparse's usage error, before anything starts."""
+    code = main(["up", "--lockstep", "--no-pacing", "--baud", "115200", "--duration", "1", "--no-plot",
+                 "--json", "--cpu-pinning", "off", "--log-dir", str(tmp_path / "run")])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["cpu_pinning_mode"] == "off" and summary["cpu_pinning"] is None
+    code, last = _usage_error(["up", "--cpu-pinning", "on", "--log-dir", str(tmp_path / "other")], capsys)
+    assert code == 2 and "argument --cpu-pinning: invalid choice: 'on'" in last, last
+    assert not (tmp_path / "other").exists()
+
+
 @pytest.mark.parametrize("used", ["summary.json", "truth.jsonl", "gcs/run.jsonl", "gcs/telemetry.tlog"])
 def test_up_refuses_a_log_dir_that_holds_a_run(
     used: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
