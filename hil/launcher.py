@@ -501,11 +501,12 @@ class SplitSystem:
         env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
         cpus = (self.cpu_plan or {}).get(name)
         try:
-            if cpus is not None and not set(cpus) <= set(usable_cpus()):
+            now_usable = usable_cpus() if cpus is not None else ()
+            if cpus is not None and not set(cpus) <= set(now_usable):
                 # (the machine's CPUs changed since the plan, e.g. a cpuset before a late restart)
                 raise LauncherError(
                     f"cannot start {name} on CPU {', '.join(map(str, cpus))}: this process may use only "
-                    f"{', '.join(map(str, usable_cpus())) or 'none it can name'} now (--cpu-pinning off "
+                    f"{', '.join(map(str, now_usable)) or 'none it can name'} now (--cpu-pinning off "
                     "runs unpinned)"
                 )
             proc = subprocess.Popen(

@@ -369,11 +369,16 @@ def _ffampc_best_seeds(rmse: Mapping[str, np.ndarray]) -> int:
     return sum(min(("ffampc", "mpc", "pid"), key=lambda c: float(rmse[c][k])) == "ffampc" for k in range(n))
 
 
+def _free_sine_rmse(runs: PaperRuns) -> dict[str, float]:
+    """The disturbance-free sine's surge RMSE per controller (what the disturbed ones are divided by)."""
+    return {c: runs.runs[("sine-free", c)].metrics["rmse"]["x"] for (k, c) in runs.runs if k == "sine-free"}
+
+
 def _calibrated_summary(runs: PaperRuns) -> list[dict[str, Any]]:
-    free = {c: runs.runs[("sine-free", c)].metrics["rmse"]["x"] for (k, c) in runs.runs if k == "sine-free"}
+    free = _free_sine_rmse(runs)
     out = []
     for cell in runs.calibrated:
-        row = {k: v for k, v in cell.items()}
+        row = dict(cell)
         rm = {c: np.asarray(v) for c, v in cell.get("rmse", {}).items()}
         if rm:
             row["mean"] = {c: float(v.mean()) for c, v in rm.items()}
@@ -391,7 +396,7 @@ def _calibrated_summary(runs: PaperRuns) -> list[dict[str, Any]]:
 
 def _sweep_summary(runs: PaperRuns) -> list[dict[str, Any]]:
     out = []
-    free = {c: runs.runs[("sine-free", c)].metrics["rmse"]["x"] for (k, c) in runs.runs if k == "sine-free"}
+    free = _free_sine_rmse(runs)
     for cell in runs.sweep:
         rm = {c: np.asarray(v) for c, v in cell["rmse"].items()}
         row = {k: v for k, v in cell.items() if k != "rmse"}

@@ -15,7 +15,9 @@ the paper's x4.8") are its output at commit 635b3f0::
     python -m studies.calibrated_disturbance > cal_study.json
 
 ``oat-hil paper`` runs a shorter form of it (3 calibration seeds, 5 comparison seeds, no 0.9 x / 1.1 x:
-``hil.paper.CALIBRATION_*``).
+``hil.paper.CALIBRATION_*``, through ``hil.paper.bisect_crossing``). This study keeps its own grid scan and
+bisection (the last bracket's nearer end, to 1e-4) so that its output stays the one the docs quote; it
+is not the report's search.
 """
 
 from __future__ import annotations
