@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from groundstation.control_types import DOF_NAMES
 from groundstation.controllers import attainable_box
@@ -437,6 +438,41 @@ def yaw_step_metrics(result: RunResult) -> dict[str, float]:
     }
 
 
+#: Where Table III's sine RMSE is also split (s): the start, where the reference sets off at its
+#: full speed (0.094 m/s) with the vehicle at rest, against the tracking after it. Ours (measured
+#: 2026-12-25, seed 0, disturbed): the first 5 s hold 90 % of FF-AMPC's squared error, 95 % of the
+#: MPC's (PID's: 47 %), so the whole-run figure of the cascades mostly ranks their start.
+START_WINDOW_S: float = 5.0
+
+
+def rmse_split(t_s: NDArray[np.float64], error: NDArray[np.float64], split_s: float) -> dict[str, float]:
+    """RMSE of ``error`` before ``split_s`` and from it on, and the share of the squared error before it.
+
+    A window without samples has NaN RMSE; the share is NaN when the error is zero throughout.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    e2 = np.asarray(error, dtype=np.float64) ** 2
+    if t.shape != e2.shape:
+        raise ValueError(f"t_s and error differ in shape: {t.shape} vs {e2.shape}")
+    early = t < split_s
+    total = float(e2.sum())
+
+    def rms(mask: NDArray[np.bool_]) -> float:
+        return float(np.sqrt(e2[mask].mean())) if mask.any() else math.nan
+
+    return {
+        "split_s": float(split_s),
+        "start": rms(early),
+        "after_start": rms(~early),
+        "start_share_of_squared_error": float(e2[early].sum()) / total if total > 0 else math.nan,
+    }
+
+
+def _sine_split(result: RunResult) -> dict[str, float]:
+    rec = result.record
+    return rmse_split(rec.t_s, rec.eta[:, 0] - rec.eta_ref[:, 0], START_WINDOW_S)
+
+
 def _reduction_pct(ours: float, theirs: float) -> float:
     return 100.0 * (1.0 - ours / theirs) if theirs > 0 else math.nan
 
@@ -453,6 +489,11 @@ def summarize(runs: PaperRuns) -> dict[str, Any]:
             "disturbed": r[("sine-disturbed", c)].metrics["rmse"]["x"]
             if ("sine-disturbed", c) in r
             else math.nan,
+            "split": {
+                label: _sine_split(r[(key, c)])
+                for key, label in (("sine-free", "free"), ("sine-disturbed", "disturbed"))
+                if (key, c) in r
+            },
         }
     out["table3"] = t3
     if {"ffampc", "mpc", "pid"} <= set(ctrls):
@@ -891,6 +932,47 @@ def _table3(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
             f"With disturbance, FF-AMPC's RMSE is {_f(red['vs_pid'], 3)} % below PID's (paper 69.6 %) and "
             f"{_f(red['vs_mpc'], 3)} % below MPC's (paper 68.5 %). MPC's RMSE grows "
             f"x{_f(s['table3_mpc_increase_x'], 3)} with the disturbance (paper x4.8)."
+        )
+    rows.extend(_table3_split(s, ctrls))
+    return rows
+
+
+def _table3_split(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
+    """Table III's runs split at START_WINDOW_S: the start against the tracking after it."""
+    splits = {c: s["table3"][c].get("split") or {} for c in ctrls}
+    if not any(splits.values()):
+        return []
+    cut = next(iter(next(v for v in splits.values() if v).values()))["split_s"]
+    rows = [
+        "",
+        f"The same runs split at {cut:g} s. The reference sets off at its full speed with the vehicle at "
+        f"rest, so the first {cut:g} s are a start transient the disturbance does not cause; after them the "
+        "vehicle tracks the moving reference under the wave:",
+        "",
+        f"| Method | free: first {cut:g} s (m) | free: after (m) | disturbed: first {cut:g} s (m) "
+        f"| disturbed: after (m) | disturbed: share of the squared error in the first {cut:g} s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in ctrls:
+        free, dist = splits[c].get("free", {}), splits[c].get("disturbed", {})
+        share = dist.get("start_share_of_squared_error", math.nan)
+        rows.append(
+            f"| {LABEL[c]} | {_f(free.get('start', math.nan))} | {_f(free.get('after_start', math.nan))} "
+            f"| {_f(dist.get('start', math.nan))} | {_f(dist.get('after_start', math.nan))} "
+            f"| {_f(100.0 * share, 3)} % |"
+        )
+    after = {c: splits[c].get("disturbed", {}).get("after_start", math.nan) for c in ctrls}
+    finite = {c: v for c, v in after.items() if not _isnan(v)}
+    if finite:
+        best = min(finite, key=lambda c: finite[c])
+        rows.append("")
+        rows.append(
+            f"After the start, with the disturbance, the lowest RMSE is {LABEL[best]}'s"
+            + (
+                f"; FF-AMPC's is {_f(100.0 * (finite['ffampc'] / finite[best] - 1.0), 3)} % above it."
+                if best != "ffampc" and "ffampc" in finite
+                else "."
+            )
         )
     return rows
 

@@ -17,7 +17,9 @@ from hil.paper import (
     _calibrated_section,
     _calibrated_summary,
     _sweep_summary,
+    _table3_split,
     bisect_crossing,
+    rmse_split,
     sweep_mission,
 )
 from hil.runner import wave_amplitude_from_pose
@@ -133,3 +135,40 @@ def test_calibrated_check_fails_on_a_period_without_a_force_and_the_section_says
     assert "| 2 | 9 (0.9) | 0.03 | x4.7 | x2 | 1 | 2 | 3 | FF-AMPC | 2 of 2 | 50 % / 66.7 % |" in text
     assert "| 1 | not found: the MPC's ratio x0.93 at 0.1 x the bound, x3.1 at 2 x the bound" in text
     assert "lowest mean RMSE at 1 of 2 periods (2 s); at 1 s no force was found" in text
+
+
+def test_rmse_split_divides_the_error_at_the_time_and_keeps_the_total() -> None:
+    t = np.arange(0.0, 10.0, 0.05)
+    e = np.where(t < 5.0, 2.0, 0.5)
+    got = rmse_split(t, e, 5.0)
+    assert got["start"] == pytest.approx(2.0)
+    assert got["after_start"] == pytest.approx(0.5)
+    # equal windows: share = 4 / (4 + 0.25); the two RMSEs recombine into the whole run's
+    assert got["start_share_of_squared_error"] == pytest.approx(4.0 / 4.25)
+    whole = math.sqrt(0.5 * got["start"] ** 2 + 0.5 * got["after_start"] ** 2)
+    assert whole == pytest.approx(float(np.sqrt(np.mean(e**2))))
+    late = rmse_split(t, e, 20.0)  # nothing after the split
+    assert late["start"] == pytest.approx(float(np.sqrt(np.mean(e**2))))
+    assert math.isnan(late["after_start"]) and late["start_share_of_squared_error"] == pytest.approx(1.0)
+    assert math.isnan(rmse_split(t, np.zeros_like(t), 5.0)["start_share_of_squared_error"])
+    with pytest.raises(ValueError, match="shape"):
+        rmse_split(t, e[:-1], 5.0)
+
+
+def test_table3_split_names_the_lowest_after_the_start() -> None:
+    def split(start: float, after: float) -> dict[str, float]:
+        return {"split_s": 5.0, "start": start, "after_start": after, "start_share_of_squared_error": 0.9}
+
+    s = {
+        "table3": {
+            "ffampc": {"split": {"free": split(8e-3, 3e-4), "disturbed": split(7e-3, 9e-4)}},
+            "mpc": {"split": {"free": split(8e-3, 1e-4), "disturbed": split(7e-3, 6e-4)}},
+            "pid": {"split": {"free": split(7e-3, 8e-4), "disturbed": split(7e-3, 3e-3)}},
+        }
+    }
+    text = "\n".join(_table3_split(s, ("ffampc", "mpc", "pid")))
+    assert "split at 5 s" in text and "| MPC | 0.008 | 0.0001 | 0.007 | 0.0006 | 90 % |" in text
+    assert "the lowest RMSE is MPC's; FF-AMPC's is 50 % above it." in text
+    s["table3"]["ffampc"]["split"]["disturbed"] = split(7e-3, 5e-4)
+    assert "the lowest RMSE is FF-AMPC's." in "\n".join(_table3_split(s, ("ffampc", "mpc", "pid")))
+    assert _table3_split({"table3": {"mpc": {}}}, ("mpc",)) == []  # older results: no split, no section
