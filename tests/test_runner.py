@@ -329,11 +329,12 @@ def test_sway_pitch_has_no_limit_cycle(vehicle: VehicleDescription, name: str) -
 def test_spiral_and_sway_pitch_cycles_need_the_actuator_dynamics(
     vehicle: VehicleDescription, name: str
 ) -> None:
-    # The xfail above, on a copy of the vehicle description whose servos slew without limit (and
-    # without dead band) and whose ESC lag is 2 ms instead of 50 ms: the same controller and
-    # allocation code then meet the limit-cycle bounds (measured 0 % late undelivered, ripple
-    # 0.00 N spiral / 0.05 N sway-pitch). So the cycles are the controller and allocation meeting
-    # the real actuators, not a flaw of either with ideal ones; this fails if one of them cycles.
+    # The two tests above (strict xfails until the turn weight and the sides), on a copy of the
+    # vehicle description whose servos slew without limit (and without dead band) and whose ESC
+    # lag is 2 ms instead of 50 ms: the same controller and allocation code then meet the
+    # limit-cycle bounds (measured 0 % late undelivered, ripple 0.00 N spiral / 0.05 N sway-pitch).
+    # So the cycles were the controller and allocation meeting the real actuators, not a flaw of
+    # either with ideal ones; this fails if one of them cycles.
     ideal = dataclasses.replace(
         vehicle,
         servo=dataclasses.replace(vehicle.servo, slew_rate_rad_s=1e4, dead_band_us=0.0),
