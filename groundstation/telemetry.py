@@ -36,6 +36,7 @@ from types import TracebackType
 from typing import Any, Literal
 
 import numpy as np
+import orjson
 
 from groundstation.control_types import DOF_NAMES, ControlOutput, VehicleState
 from groundstation.errors import TelemetryError
@@ -357,6 +358,25 @@ def _jsonable(value: Any) -> Any:
     raise TelemetryError(f"cannot log a value of type {type(value).__name__}")
 
 
+def _orjson_default(value: Any) -> Any:
+    """orjson's hook for the numpy values it is not asked to take itself: as :func:`_jsonable` gives them.
+
+    ``tolist`` / ``item`` give Python floats (a float32 as its exact double, as ``float(x)`` does);
+    orjson writes a non-finite float as null, as ``_jsonable`` does. Anything else (a Mapping that
+    is not a dict, a set, a path) raises, and :meth:`RunLog.record` takes the general path.
+    """
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is left to the general path")
+
+
+# Not OPT_SERIALIZE_NUMPY: orjson would write a float32 as its shortest float32 text (0.1), not as
+# the double it is (0.10000000149011612), which is what _jsonable and every reader of the log take.
+_ORJSON_OPTIONS = orjson.OPT_APPEND_NEWLINE
+
+
 class RunLog:
     """The structured run log: JSON lines, one record a line, each handed to the kernel at once.
 
@@ -384,14 +404,22 @@ class RunLog:
         """Append one record of ``kind`` at run time ``t_s``."""
         if kind not in RECORD_KINDS:
             raise TelemetryError(f"record kind must be one of {', '.join(RECORD_KINDS)}, got {kind!r}")
-        body = {"kind": kind, "t_s": _jsonable(float(t_s)), "wall_s": self._clock()}
+        body = {"kind": kind, "t_s": float(t_s), "wall_s": self._clock()}
         for key, value in fields.items():
             if key in body:
                 raise TelemetryError(f"field {key!r} is reserved")
-            body[key] = _jsonable(value)
-        line = json.dumps(body, separators=(",", ":"), allow_nan=False) + "\n"
+            body[key] = value
+        # orjson (a maintained C serialiser) rather than json: four records a control step took
+        # 50-54 us each through _jsonable and json.dumps, 2.4 us this way (the records of a lockstep
+        # run replayed, parsed back equal; docs/groundstation.md, "The run log's serialiser").
+        # orjson.JSONEncodeError is a TypeError.
+        try:
+            line = orjson.dumps(body, default=_orjson_default, option=_ORJSON_OPTIONS)
+        except TypeError:
+            plain = {key: _jsonable(value) for key, value in body.items()}
+            line = (json.dumps(plain, separators=(",", ":"), allow_nan=False) + "\n").encode("utf-8")
         with self._out.lock:
-            self._out.append(line.encode("utf-8"))
+            self._out.append(line)
             self.counts[kind] += 1
 
     def reference(

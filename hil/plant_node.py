@@ -41,7 +41,6 @@ while the board process may still be starting) of wall clock raises
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -53,6 +52,7 @@ from typing import IO, Any
 
 import can
 import numpy as np
+import orjson
 
 from hil.errors import LockstepTimeoutError, PlantNodeConfigError, PlantNodeError
 from hil.plant import Plant, PlantConfig, PlantState
@@ -590,7 +590,10 @@ class PlantNode:
         }
         if not self.config.lockstep and self._t0_wall_s is not None:
             record["wall_s"] = self._clock() - self._t0_wall_s
-        self._truth.write(json.dumps(record) + "\n")
+        # orjson (C) rather than json: the same values in 1.7 us instead of 32 us of the plant's
+        # step (docs/groundstation.md, "The run log's serialiser"); a non-finite value is written as
+        # null, which read_truth's float arrays take back as NaN.
+        self._truth.write(orjson.dumps(record, option=orjson.OPT_APPEND_NEWLINE).decode("ascii"))
         # Real time: every record on disk at once (a harness reads the log live). Lockstep: at
         # most TRUTH_FLUSH_S of wall clock behind (a write per step cost the plant ~30 us of a
         # ~1 ms step, benchmarks/fil.py); the file is complete when the node stops.

@@ -14,6 +14,7 @@ import sys
 import textwrap
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -32,6 +33,7 @@ from groundstation.telemetry import (
     RunLog,
     TelemetryError,
     TlogWriter,
+    _jsonable,
     build_summary,
     frame_info,
     load_summary,
@@ -208,6 +210,53 @@ def test_runlog_records_and_readers(tmp_path: Path) -> None:
     clash = contents.of_kind("control")[1]
     assert clash["solve_time_us"] == 7.0 and clash["t_s"] == 2.0 and clash["wrench"] == [0] * 6
     assert clash["internal_wrench"] == 1.0 and clash["internal_t_s"] == 9.0
+    for line in path.read_text().splitlines():
+        json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+
+
+@dataclass(frozen=True)
+class _Sample:
+    name: str
+    value_m: np.ndarray
+
+
+def test_runlog_fast_serialiser_writes_what_the_general_path_writes(tmp_path: Path) -> None:
+    # RunLog.record goes through orjson and falls back to _jsonable + json for what orjson does not
+    # take; both must log the same values (float32 as its exact double, NaN / inf as null, numpy
+    # scalars and arrays as plain numbers, dataclasses as their fields, tuples as lists).
+    fields = {
+        "f": 0.1,
+        "nan": math.nan,
+        "inf": -math.inf,
+        "f64": np.float64(2.5),
+        "f64_nan": np.float64(math.nan),
+        "f32": np.float32(0.1),
+        "i64": np.int64(-3),
+        "flag": np.bool_(True),
+        "arr": np.array([1.0, math.nan, math.inf, -0.0]),
+        "arr32": np.array([0.1, 0.2], dtype=np.float32),
+        "ints": np.arange(3),
+        "bools": np.array([True, False]),
+        "matrix": np.eye(2),
+        "nested": {"a": (1, 2.0), "b": [np.float64(1.0), None, "s"]},
+        "sample": _Sample("x", np.array([0.5, math.nan])),
+        "big": 2**70,  # beyond orjson's 64-bit integers: the general path
+        "strided": np.arange(6.0)[::2],  # a strided view
+    }
+    expected = {k: _jsonable(v) for k, v in fields.items()}
+    path = tmp_path / RUNLOG_NAME
+    with RunLog(path, clock=lambda: 1.0) as log:
+        log.record("event", 0.5, **{k: v for k, v in fields.items() if k != "big"})  # the orjson path
+        log.record("event", 0.5, **fields)  # orjson refuses the big int: the general path
+        log.record("event", 0.5, keys={1: "one"})  # a non-str key: the general path, str(key)
+        with pytest.raises(TelemetryError, match="cannot log a value of type set"):
+            log.record("event", 0.5, bad={1, 2})  # what neither path takes is refused, as before
+    first, second, keyed = read_runlog(path).records
+    del expected["big"]
+    assert {k: first[k] for k in expected} == expected
+    assert second["big"] == 2**70 and {k: second[k] for k in expected} == expected
+    assert first["f32"] == float(np.float32(0.1)) != 0.1 and first["nan"] is None
+    assert keyed["keys"] == {"1": "one"}
     for line in path.read_text().splitlines():
         json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
 
