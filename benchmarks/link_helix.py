@@ -75,7 +75,7 @@ def servo_gap_share(truth_path: Path, servo: ServoMap, slew_step_rad: float) -> 
                 continue
             armed += 1
             if any(
-                abs(servo.angle_from_pwm(i, p) - a) > slew_step_rad
+                a is not None and abs(servo.angle_from_pwm(i, p) - a) > slew_step_rad  # null: not finite
                 for i, (p, a) in enumerate(zip(pwm, ang, strict=True))
             ):
                 gaps += 1

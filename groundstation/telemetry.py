@@ -359,22 +359,29 @@ def _jsonable(value: Any) -> Any:
 
 
 def _orjson_default(value: Any) -> Any:
-    """orjson's hook for the numpy values it is not asked to take itself: as :func:`_jsonable` gives them.
+    """orjson's hook for the values it is not asked to take itself: as :func:`_jsonable` gives them.
 
-    ``tolist`` / ``item`` give Python floats (a float32 as its exact double, as ``float(x)`` does);
-    orjson writes a non-finite float as null, as ``_jsonable`` does. Anything else (a Mapping that
-    is not a dict, a set, a path) raises, and :meth:`RunLog.record` takes the general path.
+    Numeric numpy arrays and scalars as ``tolist`` / ``item`` (Python floats: a float32 as its
+    exact double, as ``float(x)`` does; orjson writes a non-finite float as null, as ``_jsonable``
+    does); a dataclass as ``asdict`` (orjson's own dataclass support leaves out ``_``-prefixed
+    fields). Anything else (another numpy kind, a datetime, a Mapping that is not a dict, a set, a
+    path) raises, and :meth:`RunLog.record` takes the general path, which refuses what it cannot log.
+    (orjson itself writes an Enum as its value and a UUID as text, which ``_jsonable`` refuses.)
     """
-    if isinstance(value, np.ndarray):
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
         return value.tolist()
-    if isinstance(value, np.generic):
+    if isinstance(value, np.number | np.bool_):
         return value.item()
+    if is_dataclass(value) and not isinstance(value, type):
+        return asdict(value)
     raise TypeError(f"{type(value).__name__} is left to the general path")
 
 
 # Not OPT_SERIALIZE_NUMPY: orjson would write a float32 as its shortest float32 text (0.1), not as
 # the double it is (0.10000000149011612), which is what _jsonable and every reader of the log take.
-_ORJSON_OPTIONS = orjson.OPT_APPEND_NEWLINE
+_ORJSON_OPTIONS = (
+    orjson.OPT_APPEND_NEWLINE | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
+)
 
 
 class RunLog:

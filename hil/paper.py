@@ -956,10 +956,11 @@ def _table3_split(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     for c in ctrls:
         free, dist = splits[c].get("free", {}), splits[c].get("disturbed", {})
         share = dist.get("start_share_of_squared_error", math.nan)
+        share_txt = "NaN" if _isnan(share) else f"{_f(100.0 * share, 3)} %"
         rows.append(
             f"| {LABEL[c]} | {_f(free.get('start', math.nan))} | {_f(free.get('after_start', math.nan))} "
             f"| {_f(dist.get('start', math.nan))} | {_f(dist.get('after_start', math.nan))} "
-            f"| {_f(100.0 * share, 3)} % |"
+            f"| {share_txt} |"
         )
     after = {c: splits[c].get("disturbed", {}).get("after_start", math.nan) for c in ctrls}
     finite = {c: v for c, v in after.items() if not _isnan(v)}
@@ -970,7 +971,7 @@ def _table3_split(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
             f"After the start, with the disturbance, the lowest RMSE is {LABEL[best]}'s"
             + (
                 f"; FF-AMPC's is {_f(100.0 * (finite['ffampc'] / finite[best] - 1.0), 3)} % above it."
-                if best != "ffampc" and "ffampc" in finite
+                if best != "ffampc" and "ffampc" in finite and finite[best] > 0.0
                 else "."
             )
         )

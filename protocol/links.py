@@ -348,15 +348,23 @@ class _Readable:
     """Waits for a socket to be readable with one ``poll`` object, registered once.
 
     A ``selectors.DefaultSelector`` built, registered and closed per receive cost 11 us against
-    0.8 us (measured), on every camera fix and TCP read.
+    0.8 us (measured), on every camera fix and TCP read. Where ``select.poll`` does not exist
+    (Windows) the selector per call stays. One reader at a time, as for every :class:`Link`.
     """
 
     def __init__(self, sock: socket.socket) -> None:
-        self._poll = select.poll()
-        self._poll.register(sock, select.POLLIN)
+        self._sock = sock
+        self._poll: select.poll | None = None
+        if hasattr(select, "poll"):
+            self._poll = select.poll()
+            self._poll.register(sock, select.POLLIN)
 
     def wait(self, timeout_s: float | None) -> bool:
         """Whether the socket is readable (or in error: the read then says which) within ``timeout_s``."""
+        if self._poll is None:  # pragma: no cover - not on Linux
+            with selectors.DefaultSelector() as sel:
+                sel.register(self._sock, selectors.EVENT_READ)
+                return bool(sel.select(timeout_s))
         timeout_ms = -1 if timeout_s is None else max(0, math.ceil(timeout_s * 1000.0))
         return bool(self._poll.poll(timeout_ms))
 

@@ -172,3 +172,8 @@ def test_table3_split_names_the_lowest_after_the_start() -> None:
     s["table3"]["ffampc"]["split"]["disturbed"] = split(7e-3, 5e-4)
     assert "the lowest RMSE is FF-AMPC's." in "\n".join(_table3_split(s, ("ffampc", "mpc", "pid")))
     assert _table3_split({"table3": {"mpc": {}}}, ("mpc",)) == []  # older results: no split, no section
+    # from results.json (NaN written as null) and a zero best: no crash, no ratio
+    s["table3"]["mpc"]["split"]["disturbed"] = {**split(7e-3, 0.0), "start_share_of_squared_error": None}
+    s["table3"]["ffampc"]["split"]["disturbed"] = split(7e-3, 9e-4)
+    text = "\n".join(_table3_split(s, ("ffampc", "mpc", "pid")))
+    assert "| 0.007 | 0 | NaN |" in text and "the lowest RMSE is MPC's." in text

@@ -16,6 +16,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -23,6 +24,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from groundstation import telemetry
 from groundstation.control_types import DOF_NAMES, ControlOutput, VehicleState
 from groundstation.status import StatusLine, format_status
 from groundstation.telemetry import (
@@ -218,12 +220,15 @@ def test_runlog_records_and_readers(tmp_path: Path) -> None:
 class _Sample:
     name: str
     value_m: np.ndarray
+    _raw: float = 0.0  # orjson's own dataclass support would leave this field out
 
 
-def test_runlog_fast_serialiser_writes_what_the_general_path_writes(tmp_path: Path) -> None:
+def test_runlog_fast_serialiser_writes_what_the_general_path_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # RunLog.record goes through orjson and falls back to _jsonable + json for what orjson does not
     # take; both must log the same values (float32 as its exact double, NaN / inf as null, numpy
-    # scalars and arrays as plain numbers, dataclasses as their fields, tuples as lists).
+    # scalars and arrays as plain numbers, dataclasses as all their fields, tuples as lists).
     fields = {
         "f": 0.1,
         "nan": math.nan,
@@ -239,23 +244,31 @@ def test_runlog_fast_serialiser_writes_what_the_general_path_writes(tmp_path: Pa
         "bools": np.array([True, False]),
         "matrix": np.eye(2),
         "nested": {"a": (1, 2.0), "b": [np.float64(1.0), None, "s"]},
-        "sample": _Sample("x", np.array([0.5, math.nan])),
-        "big": 2**70,  # beyond orjson's 64-bit integers: the general path
+        "sample": _Sample("x", np.array([0.5, math.nan]), 2.0),
         "strided": np.arange(6.0)[::2],  # a strided view
     }
     expected = {k: _jsonable(v) for k, v in fields.items()}
     path = tmp_path / RUNLOG_NAME
+    general = telemetry._jsonable
     with RunLog(path, clock=lambda: 1.0) as log:
-        log.record("event", 0.5, **{k: v for k, v in fields.items() if k != "big"})  # the orjson path
-        log.record("event", 0.5, **fields)  # orjson refuses the big int: the general path
-        log.record("event", 0.5, keys={1: "one"})  # a non-str key: the general path, str(key)
-        with pytest.raises(TelemetryError, match="cannot log a value of type set"):
-            log.record("event", 0.5, bad={1, 2})  # what neither path takes is refused, as before
+        # the fast path alone: the general path would fail the record
+        with monkeypatch.context() as m:
+            m.setattr(telemetry, "_jsonable", lambda v: pytest.fail(f"general path taken for {v!r}"))
+            log.record("event", 0.5, **fields)
+        # what orjson refuses (a 70-bit int, a non-str key) takes the general path: it must be taken
+        calls: list[Any] = []
+        monkeypatch.setattr(telemetry, "_jsonable", lambda v: (calls.append(v), general(v))[1])
+        log.record("event", 0.5, big=2**70, **fields)
+        assert calls, "the general path was not taken for a value orjson refuses"
+        log.record("event", 0.5, keys={1: "one"})
+        for bad in ({1, 2}, np.datetime64("2026-12-25"), np.array([1 + 2j])):
+            with pytest.raises(TelemetryError, match="cannot log a value of type"):
+                log.record("event", 0.5, bad=bad)  # what neither path takes is refused, as before
     first, second, keyed = read_runlog(path).records
-    del expected["big"]
     assert {k: first[k] for k in expected} == expected
     assert second["big"] == 2**70 and {k: second[k] for k in expected} == expected
     assert first["f32"] == float(np.float32(0.1)) != 0.1 and first["nan"] is None
+    assert first["sample"] == {"name": "x", "value_m": [0.5, None], "_raw": 2.0}
     assert keyed["keys"] == {"1": "one"}
     for line in path.read_text().splitlines():
         json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
