@@ -454,7 +454,7 @@ def test_helix_stays_stable_on_a_lossy_slow_noisy_link(tmp_path: Path, clean_hel
     assert max(v for k, v in s["rmse"].items() if k != "total") < 0.3, s["rmse"]
     if ratio > 2.0:
         pytest.xfail(f"helix RMSE {ratio:.2f}x the clean run on the impaired link in this one pair (issue 6 "
-                     "asks <= 2x; seed by seed 17 of 20 pairs are, the medians 1.67x / 1.71x on 2026-12-25: "
+                     "asks <= 2x; over seeds the ratio of medians was 1.67-1.88x on 2026-12-25: "
                      "python -m benchmarks.link_helix --json --seeds 0 1 2 3 4 5 6 7 8 9, "
                      "docs/groundstation.md 'Frame loss')")  # fmt: skip
 
