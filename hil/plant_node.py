@@ -593,7 +593,8 @@ class PlantNode:
         # orjson (C) rather than json: the same values in 1.7 us instead of 32 us of the plant's
         # step (docs/groundstation.md, "The run log's serialiser"); a non-finite value is written as
         # null, which read_truth's float arrays take back as NaN.
-        self._truth.write(orjson.dumps(record, option=orjson.OPT_APPEND_NEWLINE).decode("ascii"))
+        line = orjson.dumps(record, default=_numpy_value, option=orjson.OPT_APPEND_NEWLINE)
+        self._truth.write(line.decode("ascii"))
         # Real time: every record on disk at once (a harness reads the log live). Lockstep: at
         # most TRUTH_FLUSH_S of wall clock behind (a write per step cost the plant ~30 us of a
         # ~1 ms step, benchmarks/fil.py); the file is complete when the node stops.
@@ -601,6 +602,13 @@ class PlantNode:
         if not self.config.lockstep or now - self._truth_flushed_s >= TRUTH_FLUSH_S:
             self._truth.flush()
             self._truth_flushed_s = now
+
+
+def _numpy_value(value: Any) -> Any:
+    """orjson's hook for a numpy scalar or array in a truth record (json took a float64 as a float)."""
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"a truth record cannot hold a {type(value).__name__}")
 
 
 def open_truth_log(path: Path) -> IO[str]:

@@ -15,10 +15,17 @@ from collections.abc import Callable, Iterator
 
 import can
 import numpy as np
+import orjson
 import pytest
 
 from hil.plant import Plant, PlantConfig
-from hil.plant_node import LockstepTimeoutError, PlantNode, PlantNodeConfig, PlantNodeConfigError
+from hil.plant_node import (
+    LockstepTimeoutError,
+    PlantNode,
+    PlantNodeConfig,
+    PlantNodeConfigError,
+    _numpy_value,
+)
 from hil.vlink import Impairments, VirtualNullModem
 from protocol.canbus import (
     ActuatorCommand,
@@ -142,6 +149,16 @@ def test_lockstep_equals_the_offline_plant_bit_for_bit(vehicle: VehicleDescripti
     assert records[3]["t_s"] == pytest.approx(0.03)
     # The PWM logged at sample k is the command held over the period that ended there.
     assert records[3]["esc_pwm_us"] == list(_command(vehicle, 2).thruster_pwm(vehicle)[0])
+
+
+def test_truth_records_take_numpy_values_and_refuse_other_objects() -> None:
+    # The truth log is written by orjson, which takes no numpy value itself; json took a float64 as
+    # a float, so a numpy time or array in a record must still be written, as plain numbers.
+    record = {"k": np.int64(3), "t_s": np.float64(0.03), "nu": np.array([0.5, math.nan], dtype=np.float32)}
+    line = orjson.dumps(record, default=_numpy_value)
+    assert json.loads(line) == {"k": 3, "t_s": 0.03, "nu": [0.5, None]}
+    with pytest.raises(TypeError, match="set"):  # orjson.JSONEncodeError names the type
+        orjson.dumps({"x": {1, 2}}, default=_numpy_value)
 
 
 def _lockstep_run(vehicle: VehicleDescription, seed: int) -> tuple[str, list[tuple]]:
