@@ -469,8 +469,8 @@ def rmse_split(t_s: NDArray[np.float64], error: NDArray[np.float64], split_s: fl
 
 
 def _sine_split(result: RunResult) -> dict[str, float]:
-    rec = result.record
-    return rmse_split(rec.t_s, rec.eta[:, 0] - rec.eta_ref[:, 0], START_WINDOW_S)
+    rec = result.record  # the error metrics["rmse"]["x"] is of
+    return rmse_split(rec.t_s, tracking_error(rec.eta, rec.eta_ref, (0,))[:, 0], START_WINDOW_S)
 
 
 def _reduction_pct(ours: float, theirs: float) -> float:
@@ -942,7 +942,7 @@ def _table3_split(s: Mapping[str, Any], ctrls: Sequence[str]) -> list[str]:
     splits = {c: s["table3"][c].get("split") or {} for c in ctrls}
     if not any(splits.values()):
         return []
-    cut = next(iter(next(v for v in splits.values() if v).values()))["split_s"]
+    cut = next(part["split_s"] for split in splits.values() for part in split.values())
     rows = [
         "",
         f"The same runs split at {cut:g} s. The reference sets off at its full speed with the vehicle at "
