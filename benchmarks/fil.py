@@ -3,7 +3,8 @@
 1. Lockstep real-time factor: the depth-orientation mission (40 s) through the three
    processes in lockstep over pty links at 115200 baud without pacing; the baseline,
    measured in the same run, is the offline runner (``hil.runner.run_mission``: plant,
-   controller and allocation in one process, no wire). Target >= 10x real time. Where the
+   controller and allocation in one process, no wire), timed before each run. Target >= 10x
+   real time, judged on the median of ``--repeats`` runs (default 3; every run is printed). Where the
    wall time goes: the GCS's own time per control step (from its .tlog: SCALED_IMU read ->
    setpoint written) summed over the mission, and the same lockstep
    without a GCS (plant and board processes only, the board never armed: every step
@@ -427,15 +428,99 @@ class _ChildCpu:
 
 
 def lockstep_rtf(
-    duration_s: float, work: Path, compare_relays: bool = True, compare_pinning: bool = True
+    duration_s: float,
+    work: Path,
+    compare_relays: bool = True,
+    compare_pinning: bool = True,
+    repeats: int = 3,
 ) -> dict[str, Any]:
     """The split system in lockstep (115200 baud, no pacing) against the offline runner.
 
-    ``compare_relays``: the same run again with both links through vlink relays (as before the
-    direct pty pairs), and the floor likewise, for the ratio of the two in the same session.
-    ``compare_pinning``: the same run again with ``cpu_pinning="off"`` (the scheduler's choice,
-    as before the pinning), for the ratio of the two in the same session.
+    The pinned run (``oat-hil up``'s own plan) is repeated ``repeats`` times; the figure and the
+    target are the median run's. Why: on the shared 2-core machines of docs/hil.md the same code
+    read 7.98-14.53x in 19 single runs within 15 minutes, so one run says which minute it was.
+    ``compare_pinning``: each repeat also runs with ``cpu_pinning="off"`` (the scheduler's choice),
+    the two in alternating order (pinned first in even repeats), so an order effect falls on both.
+    ``compare_relays``: the same run once more with both links through vlink relays (as before
+    the direct pty pairs), and the floor likewise, for the ratio of the two in the same session.
     """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    runs: list[dict[str, Any]] = []
+    unpinned: list[dict[str, Any]] = []
+    for i in range(repeats):
+        order = ("pinned", "unpinned") if i % 2 == 0 else ("unpinned", "pinned")
+        for variant in order:
+            if variant == "pinned":
+                runs.append(_pinned_run(duration_s, work / f"pinned-{i}", i))
+            elif compare_pinning:
+                summary, figures = _lockstep_variant(duration_s, work, f"unpinned-{i}", cpu_pinning="off")
+                figures["repeat"] = i
+                figures["rmse_truth"] = summary.get("rmse")
+                unpinned.append(figures)
+    median = _median_run(runs)
+    rtf = median.get("mission_realtime_factor")
+    rtfs = [r.get("mission_realtime_factor") for r in runs]
+    rmses = [r.get("rmse_truth") for r in runs]
+    out: dict[str, Any] = {
+        "mission_s": duration_s,
+        "repeats": repeats,
+        # the median run's figures (the target is judged on it); every run's in "runs"
+        "median_run": median.get("repeat"),
+        "error": median.get("error"),
+        "gcs_exit_code": median.get("gcs_exit_code"),
+        "exit_codes": median.get("exit_codes"),
+        "mission_wall_s": median.get("mission_wall_s"),
+        "mission_realtime_factor": rtf,
+        "mission_realtime_factor_range": _range(rtfs),
+        "runs_meeting_target": sum(1 for x in rtfs if x is not None and x >= 10.0),
+        "whole_run_wall_s": median.get("whole_run_wall_s"),
+        "whole_run_realtime_factor": median.get("whole_run_realtime_factor"),
+        "target_realtime_factor": 10.0,
+        "target_met": bool(rtf is not None and rtf >= 10.0),
+        "baseline_offline_wall_s": median.get("baseline_offline_wall_s"),
+        "baseline_offline_realtime_factor": median.get("baseline_offline_realtime_factor"),
+        "split_over_offline": median.get("split_over_offline"),
+        "ms_per_imu_step": median.get("ms_per_imu_step"),
+        "gcs_time": median.get("gcs_time"),
+        "cpu_pinning": median.get("cpu_pinning"),
+        "cpu_s_by_process": median.get("cpu_s_by_process"),
+        # lockstep is deterministic: every repeat must give the same truth RMSE to the digit
+        "same_rmse_every_run": all(r == rmses[0] for r in rmses) if rmses[0] is not None else None,
+        "runs": runs,
+    }
+    if compare_pinning:
+        u_rtfs = [u.get("mission_realtime_factor") for u in unpinned]
+        u_median = _median_run(unpinned)
+        out["unpinned"] = {
+            "mission_realtime_factor": u_median.get("mission_realtime_factor"),
+            "mission_realtime_factor_range": _range(u_rtfs),
+            "pinned_over_unpinned": _ratio(rtf, u_median.get("mission_realtime_factor")),
+            # the pair of each repeat, pinned over unpinned (same minute of the machine)
+            "pair_ratios": [
+                _ratio(r.get("mission_realtime_factor"), u.get("mission_realtime_factor"))
+                for r, u in zip(runs, unpinned, strict=True)
+            ],
+            # where the processes run must not change a digit (None: no truth to compare)
+            "same_rmse_as_pinned": (
+                all(u.get("rmse_truth") == rmses[0] for u in unpinned) if rmses[0] is not None else None
+            ),
+            "order": "alternating: pinned first in even repeats, unpinned first in odd ones",
+            "runs": unpinned,
+        }
+    out["without_gcs"] = lockstep_floor(min(duration_s, 20.0), work)
+    if compare_relays:
+        out.update(_relayed(duration_s, work, rtf))
+    out["rmse_truth"] = median.get("rmse_truth")
+    out["rmse_offline"] = median.get("rmse_offline")
+    # the wire's oat-gcs runs the estimated-state tuning, the offline runner the true-state one
+    # (docs/controller.md, "Tuning for the estimated state")
+    out["tuning"] = {"wire": "estimated-state", "offline": "true-state"}
+    return out
+
+
+def _pinned_run(duration_s: float, work: Path, repeat: int) -> dict[str, Any]:
+    """One pinned lockstep run with the offline baseline timed just before it (the same minute)."""
     from groundstation.missions import load_mission
     from hil.runner import RunOptions, run_mission
 
@@ -455,33 +540,40 @@ def lockstep_rtf(
         gcs["rest_of_mission_wall_s"] = mission_wall - gcs["imu_to_setpoint_total_s"]
         gcs["rest_ms_per_imu_step"] = gcs["rest_of_mission_wall_s"] / (duration_s * 100) * 1e3
     return {
-        "mission_s": duration_s,
+        "repeat": repeat,
         "error": s.get("error"),
         "gcs_exit_code": s.get("gcs_exit_code"),
         "exit_codes": s.get("exit_codes"),
-        "mission_wall_s": s.get("mission_wall_s"),
+        "mission_wall_s": mission_wall,
         "mission_realtime_factor": rtf,
         "whole_run_wall_s": s.get("wall_s"),
         "whole_run_realtime_factor": s.get("realtime_factor"),
-        "target_realtime_factor": 10.0,
-        "target_met": bool(rtf is not None and rtf >= 10.0),
         "baseline_offline_wall_s": offline_wall,
         "baseline_offline_realtime_factor": offline_rtf,
         "split_over_offline": (rtf / offline_rtf) if rtf else None,
         "ms_per_imu_step": (mission_wall / (duration_s * 100) * 1e3) if mission_wall else None,
         "gcs_time": gcs,
         "cpu_pinning": s.get("cpu_pinning"),
-        **(_unpinned(duration_s, work, rtf, s.get("rmse")) if compare_pinning else {}),
         # whole processes, start-up and the held first sample included (not only the mission)
         "cpu_s_by_process": {k: round(v, 2) for k, v in cpu.cpu_s.items()},
-        "without_gcs": lockstep_floor(min(duration_s, 20.0), work),
-        **(_relayed(duration_s, work, rtf) if compare_relays else {}),
         "rmse_truth": s.get("rmse"),
         "rmse_offline": offline.metrics.get("rmse"),
-        # the wire's oat-gcs runs the estimated-state tuning, the offline runner the true-state one
-        # (docs/controller.md, "Tuning for the estimated state")
-        "tuning": {"wire": "estimated-state", "offline": "true-state"},
     }
+
+
+def _median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run with the median real-time factor (the lower middle one of an even count; a failed
+    run, with no factor, counts as the slowest)."""
+    if not runs:
+        return {}
+    ranked = sorted(runs, key=lambda r: r.get("mission_realtime_factor") or 0.0)
+    return ranked[(len(ranked) - 1) // 2]
+
+
+def _range(values: list[float | None]) -> list[float | None]:
+    """[min, max] of the figures that exist ([None, None] when none does)."""
+    got = [v for v in values if v is not None]
+    return [min(got), max(got)] if got else [None, None]
 
 
 def _lockstep_variant(
@@ -504,18 +596,6 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a and b else None
 
 
-def _unpinned(duration_s: float, work: Path, pinned_rtf: float | None, pinned_rmse: Any) -> dict[str, Any]:
-    """The lockstep run with the children left to the scheduler (``UpConfig.cpu_pinning`` "off")."""
-    s, out = _lockstep_variant(duration_s, work, "unpinned", cpu_pinning="off")
-    out["pinned_over_unpinned"] = _ratio(pinned_rtf, out["mission_realtime_factor"])
-    # lockstep is deterministic: where the processes run must not change a digit (None: no truth to compare)
-    out["same_rmse_as_pinned"] = s.get("rmse") == pinned_rmse if pinned_rmse is not None else None
-    # run after the pinned one, every time: an order effect is not separated from the pinning's (the
-    # figures in docs/hil.md "CPU pinning" before the commit alternated the two)
-    out["order"] = "after the pinned run"
-    return {"unpinned": out}
-
-
 def _relayed(duration_s: float, work: Path, direct_rtf: float | None) -> dict[str, Any]:
     """The lockstep run and the floor with both links relayed (``UpConfig.relay_links``)."""
     _, out = _lockstep_variant(duration_s, work, "relayed", relay_links=True)
@@ -535,14 +615,19 @@ def main() -> int:
     p.add_argument("--no-relay-comparison", action="store_true",
                    help="skip the lockstep run with relayed links (the baseline of the direct pty pairs)")
     p.add_argument("--no-pinning-comparison", action="store_true",
-                   help="skip the lockstep run with the processes unpinned (the baseline of the CPU pinning)")
+                   help="skip the lockstep runs with the processes unpinned (the CPU pinning's baseline)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="pinned lockstep runs (each with an unpinned one); the figure is the median run's "
+                        "(default 3)")
     args = p.parse_args()
+    if args.repeats < 1:
+        p.error(f"--repeats must be >= 1, got {args.repeats}")
     with tempfile.TemporaryDirectory(prefix="bench-fil-") as tmp:
         work = Path(tmp)
         result: dict[str, Any] = {"load_average": os.getloadavg()}
         if args.only in (None, "lockstep"):
             result["lockstep"] = lockstep_rtf(args.lockstep_s, work, not args.no_relay_comparison,
-                                              not args.no_pinning_comparison)
+                                              not args.no_pinning_comparison, args.repeats)
         if args.only in (None, "realtime"):
             result["realtime_latency"] = realtime_latency(args.realtime_s, args.baud, work)
     if args.json:
@@ -550,8 +635,9 @@ def main() -> int:
     else:
         ls, rt = result.get("lockstep"), result.get("realtime_latency")
         if ls is not None:
-            print(f"lockstep RTF {ls['mission_realtime_factor']} "
-                  f"(offline {ls['baseline_offline_realtime_factor']:.1f})")  # fmt: skip
+            print(f"lockstep RTF {ls['mission_realtime_factor']} (median of {ls['repeats']}, "
+                  f"range {ls['mission_realtime_factor_range']}; "
+                  f"offline {ls['baseline_offline_realtime_factor']:.1f})")  # fmt: skip
         if rt is not None:
             print(f"latency median {rt.get('median_ms')} ms, p99 {rt.get('p99_ms')} ms, "
                   f"floor {rt.get('floor_ms')} ms")  # fmt: skip
