@@ -57,6 +57,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="resend an unanswered step (all its samples) this often (default 0.2; 0: off)",
     )
+    parser.add_argument(
+        "--no-speculation",
+        dest="speculate",
+        action="store_false",
+        help="lockstep: do not compute the next step while the board answers this one (the output is "
+        "the same either way; for measuring what it saves)",
+    )
     parser.add_argument("--vehicle", type=Path, default=None, metavar="TOML", help="vehicle description")
     parser.add_argument("--json", action="store_true", help="print the final statistics as JSON")
 
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout,
         lockstep_start_timeout_s=args.lockstep_start_timeout,
         lockstep_resend_s=args.lockstep_resend,
+        speculate=args.speculate,
     )
     stop = threading.Event()
 

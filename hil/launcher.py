@@ -804,7 +804,8 @@ def summarise(system: SplitSystem, gcs_code: int | None, error: str | None) -> d
     link["gcs_tlog"] = gcs.get("link") or {}
     summary["link"] = link
     summary["plant"] = {k: plant.get(k) for k in ("plant_steps", "lockstep_steps", "commands_applied",
-                                                   "late_events", "max_lateness_s", "published")}  # fmt: skip
+                                                   "late_events", "max_lateness_s", "published",
+                                                   "speculation")}  # fmt: skip
     summary["overruns"] = gcs.get("overruns")
     summary["skipped_ticks"] = gcs.get("skipped_ticks")
     cleaned: dict[str, Any] = _json_clean(summary)

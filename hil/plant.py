@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -227,6 +228,19 @@ class Plant:
             self._k += n_steps
             self._state = _trusted_state(self._t0_s + self._k * self._dt_s, self._buf[0])
         return self.state
+
+    def snapshot(self) -> tuple[Any, ...]:
+        """Everything :meth:`step` changes, for :meth:`restore` (the lockstep plant's work done ahead)."""
+        return (self._buf.copy(), self._targets.copy(), self._servo_cmd_us.copy(), self._last_cmd,
+                self._last_counts, self._k, self._state, self.pwm_clamped, self.pwm_nan)  # fmt: skip
+
+    def restore(self, snap: tuple[Any, ...]) -> None:
+        """Back to the moment of :meth:`snapshot`, bit for bit."""
+        buf, targets, servo_cmd, self._last_cmd, self._last_counts, self._k, self._state, clamped, nan = snap
+        self._buf[...] = buf
+        self._targets[...] = targets
+        self._servo_cmd_us = servo_cmd.copy()
+        self.pwm_clamped, self.pwm_nan = clamped, nan
 
     def body_acceleration(self) -> FloatArray:
         """The last nu' [u' v' w' p' q' r'] (body-frame derivative; inertial acceleration adds omega x v)."""

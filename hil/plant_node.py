@@ -29,7 +29,10 @@ Lockstep (DESIGN section 7, the convention of :mod:`protocol.canbus` / docs/prot
 the IMU sample of lockstep step k (plant time ``k / imu_rate_hz``) goes out with transfer
 id ``k mod 32``; the plant does not integrate past it until an ``ArrayCommand`` from the
 board with the same transfer id has arrived, then holds that command for the next IMU
-period. Commands that do not answer k (another transfer id) still update the held PWM
+period (on a serial bus the next step is computed while it waits, and sent at once when the
+answer leaves the held PWM unchanged: :meth:`PlantNode.step_lockstep`; nothing of it leaves
+the plant before the answer, and undone it leaves no trace). Commands that do not answer k
+(another transfer id) still update the held PWM
 but do not release the step (``unanswering_commands``). While it waits, the plant sends
 the same IMU sample again every ``lockstep_resend_s`` (0.5 s; ``samples_resent``), so a
 board that opened its port after the sample went out (pyserial flushes input on open)
@@ -59,6 +62,7 @@ from hil.plant import Plant, PlantConfig, PlantState
 from hil.sensors import SensorConfig, SensorSuite
 from protocol.canbus import (
     ActuatorCommand,
+    BufferedSerialBus,
     CanMessage,
     CanNode,
     CanNodeStats,
@@ -118,6 +122,10 @@ class PlantNodeConfig:
     max_backlog_s: float = 0.25
     camera_system_id: int = 1
     camera_component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY (MAVLink common.xml)
+    # Lockstep on a serial bus: compute the next step (physics, samples, frames) while the board
+    # works on this one, and keep it if the board's answer leaves the held PWM as it was (see
+    # PlantNode.step_lockstep); what goes out is the same to the bit either way.
+    speculate: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.step_hz) and self.step_hz > 0.0):
@@ -181,6 +189,40 @@ class PlantNodeStats:
     pwm_clamped: int
     pwm_nan: int
     bus: CanNodeStats = field(default_factory=CanNodeStats)
+    # lockstep steps computed ahead while the board answered, kept (the answer held the PWM) and undone
+    speculation: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Undo:
+    """What a step computed ahead changed, as it was before (:meth:`PlantNode._undo`)."""
+
+    plant: tuple[Any, ...]
+    sensors: tuple[Any, ...]
+    tx: dict[str, tuple[dict[int, int], int, int]]
+    n: int
+    # what the step computed ahead added to the publication and send-error counts (the receive
+    # counters move on while the answer is awaited: only these are taken back)
+    published: dict[str, int]
+    send_errors: int
+    last_imu: RawImu | None
+    step_sends: list[tuple[str, CanMessage]]
+    step_fix: Any
+
+
+@dataclass(frozen=True)
+class _Ahead:
+    """A lockstep step computed while the board answered the one before (:meth:`PlantNode._speculate`)."""
+
+    undo: _Undo
+    esc_pwm_us: tuple[float, ...]  # the PWM it was computed on
+    servo_pwm_us: tuple[float, ...]
+    frames: bytes  # its bus frames, unwritten
+    k: int | None  # its IMU sample's lockstep step
+    state: PlantState
+    fix: Any  # its camera fix, unsent
+    last_imu: RawImu | None
+    step_sends: list[tuple[str, CanMessage]]
 
 
 class PlantNode:
@@ -265,6 +307,10 @@ class PlantNode:
         self._step_fix: Any = None
         self._answered_once = False
         self._truth_flushed_s = -math.inf
+        self._pending_k: int | None = None  # a published IMU sample whose answer is still awaited
+        self._deferred_fix = False
+        self._ahead: _Ahead | None = None
+        self._speculation_counts = {"speculated": 0, "kept": 0, "undone": 0}
         if vision is not None:
             from protocol.mavlink_codec import MavCodec
 
@@ -290,6 +336,7 @@ class PlantNode:
             pwm_nan=self.plant.pwm_nan,
             bus=self._rx.stats,
             transfers_sent=sum(node.stats.transfers_out for node in self._nodes.values()),
+            speculation=dict(self._speculation_counts),
             **self._c,
         )
 
@@ -307,14 +354,112 @@ class PlantNode:
         return self.stats()
 
     def step_lockstep(self, n_end: int | None = None) -> None:
-        """Publish what is due; after an IMU sample wait for its answer; integrate to the next event."""
-        k_imu = self._publish_due()
-        if k_imu is not None and not self._wait_answer(k_imu):
+        """Publish what is due; after an IMU sample wait for its answer; integrate to the next event.
+
+        On a serial bus (``config.speculate``) the next step is computed while the board works on
+        this one: the physics on the PWM held now, the next event's samples, frames and truth
+        record, kept off the wire. Between control ticks the board's answer repeats the command
+        it answered last, so the held PWM stays as it was and that work is exactly what the
+        plant would compute after the answer: it goes out at once (the chain's wait for the plant
+        becomes the wait for the board alone). When the answer changes the PWM (a control tick, a
+        fail-safe), or anything else arrives that does, the work is undone (plant, noise streams,
+        transfer ids, counters back to where they were) and the step is computed as without it.
+        What is published and logged never depends on it: nothing leaves the plant before the
+        answer to the step before it, and the values are the same to the bit.
+        """
+        if self._pending_k is None:
+            k_imu = self._publish_due()
+            if k_imu is None:
+                self._advance_to(self._lockstep_target(n_end))
+                return
+            self._pending_k = k_imu
+        k = self._pending_k
+        self._ahead = self._speculate(n_end)
+        if not self._wait_answer(k):
+            self._undo()
             return  # stopped while waiting: never integrate past an unanswered sample
+        self._pending_k = None
+        ahead = self._ahead
+        if ahead is not None:
+            if ahead.esc_pwm_us == tuple(self._esc_pwm_us.tolist()) and ahead.servo_pwm_us == tuple(
+                self._servo_pwm_us.tolist()
+            ):
+                self._ahead = None
+                self._pending_k = self._keep(ahead)
+                return
+            self._undo()
+        self._advance_to(self._lockstep_target(n_end))
+
+    def _lockstep_target(self, n_end: int | None) -> int:
         target = self._next_event_step()
-        if n_end is not None:
-            target = min(target, n_end)
+        return target if n_end is None else min(target, n_end)
+
+    def _speculate(self, n_end: int | None) -> _Ahead | None:
+        """The next lockstep step computed on the PWM held now, nothing sent (None: not possible here)."""
+        bus = self._bus
+        if not (self.config.speculate and isinstance(bus, BufferedSerialBus)):
+            return None
+        target = self._lockstep_target(n_end)
+        n_imu = self._periods["imu"]
+        if (n_end is not None and target >= n_end) or target % n_imu:
+            return None  # the run ends there, or no IMU sample is due: nothing to get ahead of
+        plant, sensors = self.plant.snapshot(), self.sensors.snapshot()
+        tx = {name: node.tx_state() for name, node in self._nodes.items()}
+        n, published, send_errors = self._n, dict(self._published), self._c["send_errors"]
+        last_imu, step_sends, step_fix = self._last_imu, self._step_sends, self._step_fix
+        esc, servo = tuple(self._esc_pwm_us.tolist()), tuple(self._servo_pwm_us.tolist())
         self._advance_to(target)
+        self._deferred_fix = True
+        try:
+            with bus.capture() as frames:
+                k, state = self._publish_due_unbatched()
+        finally:
+            self._deferred_fix = False
+        undo = _Undo(
+            plant=plant, sensors=sensors, tx=tx, n=n,
+            published={name: self._published[name] - count for name, count in published.items()},
+            send_errors=self._c["send_errors"] - send_errors,
+            last_imu=last_imu, step_sends=step_sends, step_fix=step_fix,
+        )  # fmt: skip
+        ahead = _Ahead(
+            undo=undo, esc_pwm_us=esc, servo_pwm_us=servo, frames=bytes(frames), k=k, state=state,
+            fix=self._step_fix, last_imu=self._last_imu, step_sends=self._step_sends,
+        )  # fmt: skip
+        # while the answer is awaited, a resend repeats the step that was published
+        self._last_imu, self._step_sends, self._step_fix = last_imu, step_sends, step_fix
+        self._speculation_counts["speculated"] += 1
+        return ahead
+
+    def _keep(self, ahead: _Ahead) -> int | None:
+        """Send the step computed ahead as :meth:`_publish_due` would have: the fix, then the bus
+        frames in one write, then the truth record."""
+        self._last_imu, self._step_sends, self._step_fix = ahead.last_imu, ahead.step_sends, ahead.fix
+        if ahead.fix is not None:
+            self._send_fix(ahead.fix)
+        bus = self._bus
+        assert isinstance(bus, BufferedSerialBus)
+        bus.write_bytes(ahead.frames)  # a failing write raises, as the batched write does
+        if ahead.k is not None:
+            self._log_truth(ahead.k, ahead.state)
+        self._speculation_counts["kept"] += 1
+        return ahead.k
+
+    def _undo(self) -> None:
+        """Forget the step computed ahead, if any: everything back to before it."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is None:
+            return
+        u = ahead.undo
+        self.plant.restore(u.plant)
+        self.sensors.restore(u.sensors)
+        for name, node in self._nodes.items():
+            node.restore_tx(u.tx[name])
+        self._n = u.n
+        for name, added in u.published.items():
+            self._published[name] -= added
+        self._c["send_errors"] -= u.send_errors
+        self._last_imu, self._step_sends, self._step_fix = u.last_imu, u.step_sends, u.step_fix
+        self._speculation_counts["undone"] += 1
 
     def _wait_answer(self, k: int) -> bool:
         """Wait for the board's answer to step k; False if stopped first."""
@@ -358,6 +503,9 @@ class PlantNode:
 
     def _resend_step(self, tid: int) -> None:
         """Send the last lockstep step's publications again, unchanged (no new noise drawn)."""
+        # A resend takes transfer ids (and a camera-fix sequence number) before the next step
+        # would: a step computed ahead with the ids after it is forgotten first.
+        self._undo()
         with batched(self._bus):
             self._resend_step_unbatched(tid)
 
@@ -556,7 +704,8 @@ class PlantNode:
             return
         fix = self.sensors.vision(state)
         self._step_fix = fix
-        self._send_fix(fix)
+        if not self._deferred_fix:  # a step computed ahead sends its fix when it is kept
+            self._send_fix(fix)
 
     def _send_fix(self, fix: Any) -> None:
         if self._vision is None or self._codec is None:

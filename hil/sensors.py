@@ -223,6 +223,19 @@ class SensorSuite:
         fx, fy, fz = self.config.field_ned_gauss.tolist()
         self._field = (fx, fy, fz)
 
+    def snapshot(self) -> tuple[Any, ...]:
+        """The noise streams' positions and the bias walks, for :meth:`restore`."""
+        rngs = (self._rng_imu, self._rng_baro, self._rng_mag, self._rng_vision)
+        return (tuple(r.bit_generator.state for r in rngs), self.gyro_bias_rad_s, self.accel_bias_m_s2,
+                self._imu_t_s)  # fmt: skip
+
+    def restore(self, snap: tuple[Any, ...]) -> None:
+        """Back to the moment of :meth:`snapshot`: the same draws come out again."""
+        states, self.gyro_bias_rad_s, self.accel_bias_m_s2, self._imu_t_s = snap
+        rngs = (self._rng_imu, self._rng_baro, self._rng_mag, self._rng_vision)
+        for r, st in zip(rngs, states, strict=True):
+            r.bit_generator.state = st
+
     def imu(self, state: PlantState, nu_dot: ArrayLike) -> ImuSample:
         """An IMU sample; the biases random-walk over the time since the previous IMU sample."""
         gyro, accel = self.imu_values(state, nu_dot)

@@ -439,6 +439,30 @@ class BufferedSerialBus(SerialBus):
                 self._tx.clear()
                 self._write(data)
 
+    @contextlib.contextmanager
+    def capture(self) -> Iterator[bytearray]:
+        """Keep the wire bytes of every frame sent inside the block, unwritten, in the buffer yielded.
+
+        For work done ahead of time (the lockstep plant's next step, computed while the board
+        answers this one): :meth:`write_bytes` writes them later, or they are dropped.
+        """
+        out = bytearray()
+        start = len(self._tx)
+        self._hold += 1
+        try:
+            yield out
+        finally:
+            self._hold -= 1
+            out += self._tx[start:]
+            del self._tx[start:]
+
+    def write_bytes(self, data: bytes | bytearray) -> None:
+        """Write wire bytes made by :meth:`capture` (held if inside a :func:`batched` block)."""
+        if self._hold:
+            self._tx += data
+        elif data:
+            self._write(data)
+
 
 class _DescriptorPort:
     """The members of a pyserial ``Serial`` that :class:`BufferedSerialBus` uses, on a bare descriptor."""
@@ -1248,6 +1272,18 @@ class CanNode:
         self.send_frame_data(can_id, datas)
         self._c["transfers_out"] += 1
         return tid
+
+    def tx_state(self) -> tuple[dict[int, int], int, int]:
+        """What sending changes here (next transfer ids, transfers and frames out), for :meth:`restore_tx`."""
+        c = self._c
+        return dict(self._next_tid), c["transfers_out"], c["frames_out"]
+
+    def restore_tx(self, state: tuple[dict[int, int], int, int]) -> None:
+        """Undo the sends since :meth:`tx_state` (their frames were captured, never written)."""
+        next_tid, transfers_out, frames_out = state
+        self._next_tid = dict(next_tid)
+        self._c["transfers_out"] = transfers_out
+        self._c["frames_out"] = frames_out
 
     def send_frame_data(self, can_id: int, datas: Sequence[bytes]) -> None:
         """Send the frames of one transfer given as its CAN id and frame data (one write on serial)."""

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import itertools
 import json
 import math
 import os
@@ -26,7 +28,7 @@ from hil.plant_node import (
     PlantNodeConfigError,
     _numpy_value,
 )
-from hil.vlink import Impairments, VirtualNullModem
+from hil.vlink import DirectPty, Impairments, VirtualNullModem
 from protocol.canbus import (
     ActuatorCommand,
     BufferedSerialBus,
@@ -590,3 +592,101 @@ def test_cli_sigterm_while_waiting_stops_without_integrating(tmp_path) -> None:
     assert stop_s < 2.0
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["plant_steps"] == 0 and stats["published"]["imu"] == 1
+
+
+# ------------------------------------------------------------ the next step computed ahead
+
+
+def _serial_lockstep(
+    vehicle: VehicleDescription,
+    speculate: bool,
+    command_for: CommandFor,
+    duration_s: float = 0.5,
+    camera: bool = True,
+    resend_s: float = 0.2,
+    delay_s: float = 0.0,
+) -> dict[str, object]:
+    """A lockstep run over a real pty pair (the bus ``oat-hil up`` makes): what left the plant."""
+    from protocol.links import open_link
+
+    pair = DirectPty().start()
+    gcs = UdpLink("127.0.0.1", 0, listen=True) if camera else None
+    vision = open_link(f"udpout:{gcs.address[0]}:{gcs.address[1]}") if gcs is not None else None
+    plant_bus = open_bus(f"serial:fd:{pair.master_fd}")
+    board_bus = open_bus(f"serial:{pair.path}")
+    log = io.StringIO()
+    config = PlantNodeConfig(lockstep=True, speculate=speculate, lockstep_resend_s=resend_s)
+    try:
+        node = PlantNode(vehicle, plant_bus, config, seed=11, vision=vision, truth_log=log)
+        with Board(board_bus, vehicle.can_node_ids["board"], command_for, delay_s=delay_s) as board:
+            stats = node.run(duration_s)
+        fixes: list[tuple] = []
+        codec = MavCodec(255, 190)
+        while gcs is not None and (data := gcs.recv(0.2)):
+            fixes += [(m.usec, m.x, m.y, m.z, m.yaw) for m in codec.decode(data)
+                      if m.get_type() == "VISION_POSITION_ESTIMATE"]  # fmt: skip
+    finally:
+        plant_bus.shutdown()
+        board_bus.shutdown()
+        pair.stop()
+        for link in (vision, gcs):
+            if link is not None:
+                link.close()
+    return {
+        "truth": log.getvalue(),
+        "bus": [
+            (type(r.message).__name__, r.source_node_id, r.transfer_id, r.message) for r in board.received
+        ],
+        "fixes": fixes,
+        "state": (node.plant.state.position_m.tolist(), node.plant.state.nu.tolist()),
+        "stats": {k: v for k, v in dataclasses.asdict(stats).items() if k not in ("speculation", "bus")},
+        "speculation": stats.speculation,
+    }
+
+
+def test_the_step_computed_ahead_changes_nothing_that_leaves_the_plant(vehicle: VehicleDescription) -> None:
+    # A board holding its command for five steps, then changing it (a control tick at 20 Hz): the
+    # steps in between are kept, the ticks undone; everything sent and logged is the same to the bit.
+    def command_for(k: int) -> ActuatorCommand:
+        return _command(vehicle, k // 5)
+
+    ahead = _serial_lockstep(vehicle, True, command_for)
+    plain = _serial_lockstep(vehicle, False, command_for)
+    assert plain["speculation"] == {"speculated": 0, "kept": 0, "undone": 0}
+    spec = ahead["speculation"]
+    assert spec["kept"] >= 30 and spec["undone"] >= 8  # both paths taken
+    assert spec["speculated"] == spec["kept"] + spec["undone"]
+    assert len(ahead["fixes"]) == 10  # 20 Hz over 0.5 s
+    for key in ("truth", "bus", "fixes", "state", "stats"):
+        assert ahead[key] == plain[key], key
+
+
+def test_a_resend_while_a_step_is_computed_ahead_undoes_it_first(vehicle: VehicleDescription) -> None:
+    # The board answers every step late (0.12 s, past the 0.05 s resend period): each wait resends
+    # the published step, which takes transfer ids before the step computed ahead would have.
+    def answers_once() -> CommandFor:
+        seen: set[int] = set()
+
+        def command_for(k: int) -> ActuatorCommand | None:
+            if k in seen:
+                return None  # a resend of a step already answered (or being answered)
+            seen.add(k)
+            return _command(vehicle, 0)  # held: every step computed ahead would be kept
+
+        return command_for
+
+    kw: dict[str, object] = {"duration_s": 0.05, "camera": False, "resend_s": 0.05, "delay_s": 0.12}
+    ahead = _serial_lockstep(vehicle, True, answers_once(), **kw)  # type: ignore[arg-type]
+    plain = _serial_lockstep(vehicle, False, answers_once(), **kw)  # type: ignore[arg-type]
+    assert ahead["stats"]["samples_resent"] >= 5
+    assert ahead["speculation"]["undone"] >= 3
+    # resend timing is wall clock: compare what does not depend on how many resends there were
+    assert ahead["truth"] == plain["truth"] and ahead["state"] == plain["state"]
+    first = [m for name, _, _, m in ahead["bus"] if name == "RawImu"]
+    assert sorted(set(m.timestamp_usec for m in first)) == [10_000 * k for k in range(5)]
+    # each stream's transfer ids arrive one after the other, resends included (a step computed
+    # ahead and kept after a resend would arrive with the id before the resend's)
+    for kind in ("StaticPressure", "MagneticField", "NodeStatus", "EscStatus"):
+        for node_id in {src for name, src, _, _ in ahead["bus"] if name == kind}:
+            ids = [tid for name, src, tid, _ in ahead["bus"] if name == kind and src == node_id]
+            assert all(b == (a + 1) % 32 for a, b in itertools.pairwise(ids)), (kind, ids)

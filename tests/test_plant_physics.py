@@ -349,3 +349,16 @@ def test_batch_broadcasts_one_command_row_and_counts_clamps(vehicle: VehicleDesc
 def test_sim_refuses_bad_duration(capsys: pytest.CaptureFixture[str]) -> None:
     assert hil_cli.main(["sim", "--duration", "-1"]) == 2
     assert "--duration" in capsys.readouterr().err
+
+
+def test_restore_takes_the_plant_back_bit_for_bit(vehicle: VehicleDescription) -> None:
+    p = Plant(vehicle, PlantConfig(dt_s=0.001, seed=3))
+    p.step([1600.0] * 4, [1700.0] * 4, 30)
+    snap = p.snapshot()
+    p.step([1800.0, 1500.0, 1500.0, 1400.0], [1200.0] * 4, 25)  # a new command: targets and counters move
+    ahead = (p.state.position_m.copy(), p.state.nu.copy(), p.state.angle_rad.copy(), p.t_s)
+    p.restore(snap)
+    assert p.t_s == pytest.approx(0.030)
+    p.step([1800.0, 1500.0, 1500.0, 1400.0], [1200.0] * 4, 25)
+    assert np.array_equal(p.state.position_m, ahead[0]) and np.array_equal(p.state.nu, ahead[1])
+    assert np.array_equal(p.state.angle_rad, ahead[2]) and p.t_s == ahead[3]

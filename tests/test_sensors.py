@@ -241,3 +241,17 @@ def test_pressure_and_field_on_floats_are_the_matrix_formula() -> None:
         assert got.temperature_k == config.water_temperature_k + config.noise.temperature_k * noise[1]
         want_b = r.T @ config.field_ned_gauss + config.noise.mag_gauss * mag_rng.standard_normal(3)
         np.testing.assert_allclose(fast.mag_values(state), want_b, rtol=0.0, atol=1e-14)
+
+
+def test_restore_brings_back_the_same_draws() -> None:
+    s = SensorSuite(SensorConfig(), seed=5)
+    st = PlantState.from_eta(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.3]))
+    s.imu_values(st, np.zeros(6))
+    snap = s.snapshot()
+    later = dataclasses.replace(st, t_s=0.01)
+    first = (s.imu_values(later, np.zeros(6)), s.pressure(later), s.mag_values(later), s.vision(later))
+    s.restore(snap)
+    again = (s.imu_values(later, np.zeros(6)), s.pressure(later), s.mag_values(later), s.vision(later))
+    assert first[:3] == again[:3]
+    assert np.array_equal(first[3].position_m, again[3].position_m) and first[3].yaw_rad == again[3].yaw_rad
+    assert s.imu_values(later, np.zeros(6)) != first[0]  # and the streams go on from there
