@@ -375,18 +375,25 @@ class PlantNode:
             self._pending_k = k_imu
         k = self._pending_k
         self._ahead = self._speculate(n_end)
-        if not self._wait_answer(k):
+        try:
+            answered = self._wait_answer(k)
+        except BaseException:  # a timeout, a bus error, an interrupt: the node stays at step k
+            self._undo()
+            raise
+        if not answered:
             self._undo()
             return  # stopped while waiting: never integrate past an unanswered sample
         self._pending_k = None
         ahead = self._ahead
         if ahead is not None:
-            if ahead.esc_pwm_us == tuple(self._esc_pwm_us.tolist()) and ahead.servo_pwm_us == tuple(
-                self._servo_pwm_us.tolist()
+            stopping = self._stop is not None and self._stop.is_set()
+            if not stopping and ahead.esc_pwm_us == tuple(self._esc_pwm_us.tolist()) and (
+                ahead.servo_pwm_us == tuple(self._servo_pwm_us.tolist())
             ):
                 self._ahead = None
                 self._pending_k = self._keep(ahead)
                 return
+            # (a stop that came with the answer: integrate and stop before publishing, as without it)
             self._undo()
         self._advance_to(self._lockstep_target(n_end))
 
@@ -503,8 +510,8 @@ class PlantNode:
 
     def _resend_step(self, tid: int) -> None:
         """Send the last lockstep step's publications again, unchanged (no new noise drawn)."""
-        # A resend takes transfer ids (and a camera-fix sequence number) before the next step
-        # would: a step computed ahead with the ids after it is forgotten first.
+        # A resend takes the streams' next transfer ids, which the frames of a step computed
+        # ahead already carry: that step is forgotten first (and computed again after the answer).
         self._undo()
         with batched(self._bus):
             self._resend_step_unbatched(tid)

@@ -639,7 +639,7 @@ def _serial_lockstep(
         ],
         "fixes": fixes,
         "state": (node.plant.state.position_m.tolist(), node.plant.state.nu.tolist()),
-        "stats": {k: v for k, v in dataclasses.asdict(stats).items() if k not in ("speculation", "bus")},
+        "stats": {k: v for k, v in dataclasses.asdict(stats).items() if k != "speculation"},
         "speculation": stats.speculation,
     }
 
@@ -647,18 +647,54 @@ def _serial_lockstep(
 def test_the_step_computed_ahead_changes_nothing_that_leaves_the_plant(vehicle: VehicleDescription) -> None:
     # A board holding its command for five steps, then changing it (a control tick at 20 Hz): the
     # steps in between are kept, the ticks undone; everything sent and logged is the same to the bit.
+    # The ticks fall on steps with a camera fix and ESC status; at some only the servos change,
+    # at others the ESC pulses are out of range (clamped and counted); over 1.1 s the node status
+    # goes out too.
     def command_for(k: int) -> ActuatorCommand:
-        return _command(vehicle, k // 5)
+        tick = (k + 1) // 5
+        held = _command(vehicle, tick if tick % 3 else tick - 1)  # every third tick: the ESCs as before
+        esc, servo = held.thruster_pwm(vehicle)
+        if tick % 3 == 0:
+            servo = tuple(v + 13 for v in servo)
+        if tick % 4 == 1:
+            esc = (2150.0, *esc[1:])  # above the ESC's range
+        return ActuatorCommand.for_thrusters(vehicle, list(esc), list(servo))
 
-    ahead = _serial_lockstep(vehicle, True, command_for)
-    plain = _serial_lockstep(vehicle, False, command_for)
+    ahead = _serial_lockstep(vehicle, True, command_for, duration_s=1.1)
+    plain = _serial_lockstep(vehicle, False, command_for, duration_s=1.1)
     assert plain["speculation"] == {"speculated": 0, "kept": 0, "undone": 0}
     spec = ahead["speculation"]
-    assert spec["kept"] >= 30 and spec["undone"] >= 8  # both paths taken
+    assert spec["kept"] >= 80 and spec["undone"] >= 20  # both paths taken
     assert spec["speculated"] == spec["kept"] + spec["undone"]
-    assert len(ahead["fixes"]) == 10  # 20 Hz over 0.5 s
+    assert len(ahead["fixes"]) == 22  # 20 Hz over 1.1 s
+    assert ahead["stats"]["pwm_clamped"] > 0 and ahead["stats"]["published"]["node_status"] == 2
     for key in ("truth", "bus", "fixes", "state", "stats"):
         assert ahead[key] == plain[key], key
+
+
+def test_a_board_that_stops_answering_leaves_no_step_computed_ahead(vehicle: VehicleDescription) -> None:
+    # Resends off, so nothing else undoes the step computed ahead: the timeout must.
+    def command_for(k: int) -> ActuatorCommand | None:
+        return _command(vehicle, 0) if k < 20 else None
+
+    pair = DirectPty().start()
+    plant_bus = open_bus(f"serial:fd:{pair.master_fd}")
+    board_bus = open_bus(f"serial:{pair.path}")
+    config = PlantNodeConfig(lockstep=True, lockstep_timeout_s=0.3, lockstep_resend_s=0.0)
+    try:
+        node = PlantNode(vehicle, plant_bus, config, seed=2)
+        board = Board(board_bus, vehicle.can_node_ids["board"], command_for)
+        with board, pytest.raises(LockstepTimeoutError):
+            node.run(1.0)
+    finally:
+        plant_bus.shutdown()
+        board_bus.shutdown()
+        pair.stop()
+    s = node.stats()
+    assert s.speculation["undone"] >= 1
+    assert s.plant_steps == 200 and s.published["imu"] == 21  # step 20 published, never integrated past
+    per_publication = {"imu": 1, "pressure": 2, "mag": 1, "esc_status": 4, "node_status": 4}  # transfers each
+    assert s.transfers_sent == sum(s.published[name] * n for name, n in per_publication.items())
 
 
 def test_a_resend_while_a_step_is_computed_ahead_undoes_it_first(vehicle: VehicleDescription) -> None:
