@@ -1692,11 +1692,12 @@ class _Run:
                             time_usec=self.last_setpoint_usec)  # fmt: skip
         if k % max(round(self.rate_hz), 1) == 0:
             self.log_link(t)
-        self.status.update(
-            format_status(t, state, window.eta[0], dofs=dofs,
-                          link={"sp": self.setpoints_sent, "ovr": self.overruns},
-                          extra={"lost": self.board.endpoint.codec.stats.lost}),
-        )  # fmt: skip
+        if self.status.due():  # off the terminal (oat-hil up, CI) never: 26-38 us a step in lockstep
+            self.status.update(
+                format_status(t, state, window.eta[0], dofs=dofs,
+                              link={"sp": self.setpoints_sent, "ovr": self.overruns},
+                              extra={"lost": self.board.endpoint.codec.stats.lost}),
+            )  # fmt: skip
 
     def log_link(self, t: float) -> None:
         assert self.board is not None

@@ -44,6 +44,10 @@ class StatusLine:
         self._last_s = -math.inf
         self._shown = False
 
+    def due(self) -> bool:
+        """Whether :meth:`update` would show a line now (for callers whose text costs to build)."""
+        return self.enabled and self._clock() - self._last_s >= self._min_interval_s
+
     def update(self, text: str, *, force: bool = False) -> bool:
         """Show ``text`` (cut to the terminal width); False when throttled or disabled."""
         if not self.enabled:

@@ -567,19 +567,19 @@ def test_oat_telemetry_bad_options_and_outputs_give_one_line_errors(
 def test_status_line_only_on_a_tty() -> None:
     pipe = io.StringIO()
     line = StatusLine(pipe)
-    assert not line.enabled and not line.update("hello")
+    assert not line.enabled and not line.due() and not line.update("hello")
     line.close()
     assert pipe.getvalue() == ""
 
     master, slave = os.openpty()
     try:
         with os.fdopen(slave, "w", closefd=False) as tty:
-            clock = iter([0.0, 0.05, 0.5])
+            clock = iter([0.0, 0.0, 0.05, 0.05, 0.5, 0.5])  # due() and update() each read the clock
             status = StatusLine(tty, min_interval_s=0.2, clock=lambda: next(clock))
             assert status.enabled
-            assert status.update("first")
-            assert not status.update("throttled")
-            assert status.update("second")
+            assert status.due() and status.update("first")
+            assert not status.due() and not status.update("throttled")
+            assert status.due() and status.update("second")
             status.close()
         out = os.read(master, 4096).decode()
     finally:
