@@ -78,6 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ARG",
         help="one more argument for oat-gcs, repeatable (e.g. --gcs-arg=--predict)",
     )
+    parser.add_argument(
+        "--plant-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="one more argument for oat-hil plant, repeatable (e.g. --plant-arg=--no-speculation)",
+    )
     parser.add_argument("--json", action="store_true", help="only the summary, as JSON, on stdout")
 
 
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         relay_links=args.relay_links,
         cpu_pinning=args.cpu_pinning,
         gcs_args=tuple(args.gcs_arg),
+        plant_args=tuple(args.plant_arg),
     )
     check_run_inputs(config)  # refused before the banner (run_up checks again: the API's callers)
     tty = sys.stderr.isatty()

@@ -135,6 +135,16 @@ def test_up_passes_gcs_args_through_to_oat_gcs(tmp_path: Path, capsys: pytest.Ca
     assert "unrecognized arguments: --no-such-option" in err and "Traceback" not in err, err
 
 
+def test_up_passes_plant_args_through_to_the_plant(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["up", "--lockstep", "--no-pacing", "--baud", "115200", "--duration", "1", "--no-plot",
+                 "--json", "--plant-arg=--no-speculation", "--log-dir", str(tmp_path / "run")])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert json.loads(out)["plant"]["speculation"] == {"speculated": 0, "kept": 0, "undone": 0}
+
+
 def test_up_cpu_pinning_flag_reaches_the_run_and_refuses_a_bad_mode(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -146,6 +156,9 @@ def test_up_cpu_pinning_flag_reaches_the_run_and_refuses_a_bad_mode(
     assert code == 0, err
     summary = json.loads(out)
     assert summary["cpu_pinning_mode"] == "off" and summary["cpu_pinning"] is None
+    # the plant computed steps ahead between control ticks (the summary carries its counts)
+    spec = summary["plant"]["speculation"]
+    assert spec["kept"] > 0 and spec["speculated"] == spec["kept"] + spec["undone"], spec
     code, last = _usage_error(["up", "--cpu-pinning", "on", "--log-dir", str(tmp_path / "other")], capsys)
     assert code == 2 and "argument --cpu-pinning: invalid choice: 'on'" in last, last
     assert not (tmp_path / "other").exists()
