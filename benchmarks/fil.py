@@ -528,9 +528,7 @@ def _pinned_run(duration_s: float, work: Path, repeat: int) -> dict[str, Any]:
     offline = run_mission(load_mission("depth-orientation"), RunOptions(duration_s=duration_s))
     offline_wall = time.perf_counter() - t0
     with _ChildCpu() as cpu:
-        s = run_up(UpConfig(log_dir=work / "lockstep", mission="depth-orientation", duration_s=duration_s,
-                            lockstep=True, pacing=False, baud=115200, plot=False,
-                            timeout_s=duration_s * 20 + 120), on_started=cpu.watch)  # fmt: skip
+        s = run_up(_lockstep_config(duration_s, work / "lockstep"), on_started=cpu.watch)
     rtf = s.get("mission_realtime_factor")
     offline_rtf = duration_s / offline_wall
     gcs = _gcs_time(s.get("gcs_run_dir"))
@@ -576,13 +574,18 @@ def _range(values: list[float | None]) -> list[float | None]:
     return [min(got), max(got)] if got else [None, None]
 
 
+def _lockstep_config(duration_s: float, log_dir: Path, **changes: Any) -> UpConfig:
+    """The benchmark's lockstep run: depth-orientation over pty links at 115200 baud, unpaced."""
+    return UpConfig(log_dir=log_dir, mission="depth-orientation", duration_s=duration_s, lockstep=True,
+                    pacing=False, baud=115200, plot=False, timeout_s=duration_s * 20 + 120,
+                    **changes)  # fmt: skip
+
+
 def _lockstep_variant(
     duration_s: float, work: Path, name: str, **changes: Any
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The lockstep run again with ``changes`` to its UpConfig: (its summary, the figures compared)."""
-    s = run_up(UpConfig(log_dir=work / f"lockstep-{name}", mission="depth-orientation", duration_s=duration_s,
-                        lockstep=True, pacing=False, baud=115200, plot=False,
-                        timeout_s=duration_s * 20 + 120, **changes))  # fmt: skip
+    s = run_up(_lockstep_config(duration_s, work / f"lockstep-{name}", **changes))
     return s, {
         "error": s.get("error"),
         "exit_codes": s.get("exit_codes"),

@@ -308,7 +308,6 @@ class PlantNode:
         self._answered_once = False
         self._truth_flushed_s = -math.inf
         self._pending_k: int | None = None  # a published IMU sample whose answer is still awaited
-        self._deferred_fix = False
         self._ahead: _Ahead | None = None
         self._speculation_counts = {"speculated": 0, "kept": 0, "undone": 0}
         if vision is not None:
@@ -416,12 +415,8 @@ class PlantNode:
         last_imu, step_sends, step_fix = self._last_imu, self._step_sends, self._step_fix
         esc, servo = tuple(self._esc_pwm_us.tolist()), tuple(self._servo_pwm_us.tolist())
         self._advance_to(target)
-        self._deferred_fix = True
-        try:
-            with bus.capture() as frames:
-                k, state = self._publish_due_unbatched()
-        finally:
-            self._deferred_fix = False
+        with bus.capture() as frames:
+            k, state = self._publish_due_unbatched()  # its camera fix drawn, not sent
         undo = _Undo(
             plant=plant, sensors=sensors, tx=tx, n=n,
             published={name: self._published[name] - count for name, count in published.items()},
@@ -639,6 +634,8 @@ class PlantNode:
         """
         with batched(self._bus):
             k, state = self._publish_due_unbatched()
+            if self._step_fix is not None:  # the fix before the bus write, as a kept step sends it
+                self._send_fix(self._step_fix)
         if k is not None:  # after the write: the board answers while the truth is logged
             self._log_truth(k, state)
         return k
@@ -670,7 +667,7 @@ class PlantNode:
             self._send(*sends[-1])
             self._published["mag"] += 1
         if self._due("vision"):
-            self._send_vision(state)
+            self._draw_fix(state)
             self._published["vision"] += 1
         if not self._due("imu"):
             return None, state
@@ -706,13 +703,11 @@ class PlantNode:
     def _imu(self, state: PlantState) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         return self.sensors.imu_values(state, self.plant.body_acceleration())
 
-    def _send_vision(self, state: PlantState) -> None:
+    def _draw_fix(self, state: PlantState) -> None:
+        """The step's camera fix (sent by the caller: :meth:`_publish_due`, or :meth:`_keep`)."""
         if self._vision is None or self._codec is None:
             return
-        fix = self.sensors.vision(state)
-        self._step_fix = fix
-        if not self._deferred_fix:  # a step computed ahead sends its fix when it is kept
-            self._send_fix(fix)
+        self._step_fix = self.sensors.vision(state)
 
     def _send_fix(self, fix: Any) -> None:
         if self._vision is None or self._codec is None:
